@@ -1,0 +1,79 @@
+import math
+
+import numpy as np
+import pytest
+import torch
+from hypothesis import given, settings, strategies as st
+from hypothesis.extra.numpy import arrays
+
+from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualConfig, ResidualController
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_euler, matrix_to_rotation_6d
+
+
+residual_sequences = arrays(
+    np.float32,
+    st.tuples(st.integers(1, 60), st.just(RESIDUAL_DIM)),
+    elements=st.floats(-1e4, 1e4, width=32),
+)
+
+
+@settings(max_examples=200, deadline=None)
+@given(residual_sequences, st.floats(0.01, 1.0))
+def test_accumulator_never_leaves_its_bounds(seq, alpha):
+    ctrl = ResidualController(1, ResidualConfig(alpha=alpha))
+    bound = ctrl.config.bound()
+    for u in seq:
+        delta = ctrl.update(torch.from_numpy(u)[None])
+        assert (delta.abs() <= bound + 1e-7).all()
+
+
+def test_matches_hand_computed_sequence():
+    cfg = ResidualConfig(alpha=0.5, wrist_pos_scale=1.0, wrist_rot_scale_deg=math.degrees(1.0), fingertip_scale=1.0)
+    ctrl = ResidualController(1, cfg)
+    u = torch.zeros(1, RESIDUAL_DIM)
+    u[0, 0] = 1.0  # wrist x
+    # EMA: 0.5, 0.75, 0.875, 0.9375 ; delta += s * ema * 0.05 -> 0.025, 0.0625, 0.10625 -> clipped 0.1
+    expected = [0.025, 0.0625, 0.1, 0.1]
+    for e in expected:
+        assert ctrl.update(u)[0, 0].item() == pytest.approx(e, abs=1e-7)
+    # A negative command comes back through the EMA: ema = 0.5*-1 + 0.5*0.9375 = -0.03125
+    u[0, 0] = -1.0
+    assert ctrl.update(u)[0, 0].item() == pytest.approx(0.1 - 0.03125 * 0.05, abs=1e-7)
+
+
+def test_bounds_are_the_papers():
+    b = ResidualConfig().bound()
+    assert torch.allclose(b[:3], torch.tensor(0.1))
+    assert torch.allclose(b[3:6], torch.tensor(math.radians(40.0)))
+    assert torch.allclose(b[6:], torch.tensor(0.05))
+
+
+def test_corrected_target_adds_in_task_space_with_euler_rotation():
+    ctrl = ResidualController(1)
+    ref_euler = torch.tensor([[0.2, -0.3, 0.5]])
+    reference = torch.cat(
+        [torch.tensor([[0.1, 0.2, 0.3]]), matrix_to_rotation_6d(euler_to_matrix(ref_euler)), torch.rand(1, 12) * 0.1], -1
+    )
+    delta = torch.zeros(1, RESIDUAL_DIM)
+    delta[0, :3] = torch.tensor([0.01, -0.02, 0.03])
+    delta[0, 3:6] = torch.tensor([0.1, 0.0, -0.2])
+    delta[0, 6:] = 0.004
+    out = ctrl.apply(reference, delta)
+    assert torch.allclose(out[:, :3], reference[:, :3] + delta[:, :3])
+    assert torch.allclose(out[:, 9:], reference[:, 9:] + 0.004)
+    assert torch.allclose(out[:, 3:9], matrix_to_rotation_6d(euler_to_matrix(ref_euler + delta[:, 3:6])), atol=1e-6)
+    # zero residual gives the reference back
+    assert torch.allclose(ctrl.apply(reference, torch.zeros(1, RESIDUAL_DIM)), reference, atol=1e-6)
+
+
+def test_reset_per_env_and_bad_input():
+    ctrl = ResidualController(2)
+    ctrl.update(torch.ones(2, RESIDUAL_DIM))
+    ctrl.reset(torch.tensor([0]))
+    assert (ctrl.accumulated[0] == 0).all() and (ctrl.accumulated[1] != 0).all()
+    with pytest.raises(ValueError, match="shape"):
+        ctrl.update(torch.ones(2, 21))
+    with pytest.raises(ValueError, match="NaN or inf"):
+        ctrl.update(torch.full((2, RESIDUAL_DIM), float("nan")))
+    with pytest.raises(ValueError, match="alpha"):
+        ResidualConfig(alpha=0.0)

@@ -1,0 +1,142 @@
+"""Damped-least-squares IK that respects joint limits, for the arm (wrist pose) and the hand (fingertips).
+
+SAPIEN's Pinocchio IK ignores joint limits and ManiSkill's IK controller keeps the current qpos when IK
+fails, so an unreachable target would freeze the robot. This solver instead takes projected DLS steps
+(Wampler / Buss): dq = J^T (J J^T + lambda^2 I)^-1 e, clamps q to its limits, and drops the columns of
+joints that sit on a limit and push outward, so it converges to the nearest reachable solution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+import torch
+
+from unidex_bench.agents.kinematics import ChainKinematics
+from unidex_bench.utils.rotations import rotation_angle
+
+
+@dataclass
+class DLSConfig:
+    damping: float = 0.05
+    max_iterations: int = 30
+    pos_tolerance: float = 1e-3  # m
+    rot_tolerance: float = 0.005  # rad (0.3 deg)
+    max_step: float = 0.2  # rad per iteration and joint: keeps linearization honest far from the target
+    stall_ratio: float = 1e-3  # stop once an accepted step lowers the squared error by less than 0.1%
+    max_damping: float = 1.0  # stop once rejected steps have raised the damping this far
+
+
+ResidualFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
+
+
+def _dls_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
+    JJt = J @ J.transpose(-1, -2)
+    eye = torch.eye(JJt.shape[-1], dtype=J.dtype, device=J.device)
+    y = torch.linalg.solve(JJt + (damping**2)[:, None, None] * eye, e.unsqueeze(-1))
+    return (J.transpose(-1, -2) @ y).squeeze(-1)
+
+
+def dls_solve(residual: ResidualFn, q0: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, cfg: DLSConfig):
+    """Generic projected DLS. ``residual(q)`` returns (error e (B, m), Jacobian (B, m, n), done (B,)).
+
+    Levenberg-Marquardt damping: a step that does not lower |e| is rejected and the damping raised, so
+    the error never grows and an unreachable target settles at a fixed point instead of oscillating.
+    """
+    q = torch.minimum(torch.maximum(q0, lower), upper)
+    e, J, done = residual(q)
+    err = (e * e).sum(-1)
+    lam = torch.full_like(err, cfg.damping)
+    for _ in range(cfg.max_iterations):
+        if bool(done.all()):
+            break
+        dq = _dls_step(J, e, lam)
+        blocked = ((q <= lower) & (dq < 0)) | ((q >= upper) & (dq > 0))
+        if bool(blocked.any()):
+            dq = _dls_step(J * (~blocked).unsqueeze(-2), e, lam)
+        dq = dq.clamp(-cfg.max_step, cfg.max_step) * (~done).unsqueeze(-1)
+        q_new = torch.minimum(torch.maximum(q + dq, lower), upper)
+        e_new, J_new, done_new = residual(q_new)
+        err_new = (e_new * e_new).sum(-1)
+        better = (err_new < err) & ~done
+        # Converged to the nearest reachable point: the error has stopped shrinking.
+        stalled = better & (err - err_new < cfg.stall_ratio * err)
+        done_new = done_new | stalled
+        keep = better.unsqueeze(-1)
+        q = torch.where(keep, q_new, q)
+        e = torch.where(keep, e_new, e)
+        J = torch.where(keep.unsqueeze(-1), J_new, J)
+        done = torch.where(better, done_new, done)
+        err = torch.where(better, err_new, err)
+        lam = torch.where(better, (lam * 0.5).clamp(min=cfg.damping), lam * 4.0)
+        # Nothing left to gain anywhere: damping has grown so large that steps vanish.
+        if bool(((lam > cfg.max_damping) | done).all()):
+            break
+    return q
+
+
+def orientation_error(R: torch.Tensor, R_target: torch.Tensor) -> torch.Tensor:
+    """The resolved-rate orientation error 1/2 sum_i r_i x r_target_i (Siciliano et al., Robotics, 3.7.3):
+    the rotation axis scaled by sin(angle), cheap (no log map) and pointing the right way up to 180 deg."""
+    return 0.5 * torch.linalg.cross(R, R_target, dim=-2).sum(-1)
+
+
+class WristIK:
+    """Arm IK: the 7 Panda joints place the Allegro wrist frame at a target pose (root frame)."""
+
+    def __init__(self, kin: ChainKinematics, lower, upper, cfg: DLSConfig = DLSConfig()):
+        self.kin, self.cfg = kin, cfg
+        self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
+
+    def solve(self, q0: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """q0 (B, 7); target (B, 4, 4) wrist pose in the arm's root frame. Returns q (B, 7)."""
+        target = target.to(torch.float64)
+        lower, upper = self.lower.to(q0.device), self.upper.to(q0.device)
+
+        def residual(q):
+            T, J = self.kin.poses_and_jacobians(q)
+            T, J = T[:, 0], J[:, 0]
+            e_pos = target[:, :3, 3] - T[:, :3, 3]
+            e_rot = orientation_error(T[:, :3, :3], target[:, :3, :3])
+            done = (e_pos.norm(dim=-1) < self.cfg.pos_tolerance) & (e_rot.norm(dim=-1) < self.cfg.rot_tolerance)
+            return torch.cat([e_pos, e_rot], -1), J, done
+
+        return dls_solve(residual, q0.to(torch.float64), lower, upper, self.cfg).to(q0.dtype)
+
+    def error(self, q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Position (m) and rotation (rad) error of the wrist at q against target."""
+        T, _ = self.kin.poses_and_jacobians(q.to(torch.float64))
+        T = T[:, 0]
+        target = target.to(torch.float64)
+        return (target[:, :3, 3] - T[:, :3, 3]).norm(dim=-1), rotation_angle(T[:, :3, :3], target[:, :3, :3])
+
+
+class FingertipIK:
+    """Hand IK: each finger's 4 joints place its tip at a target point (hand root frame).
+
+    The fingers are independent, so J J^T is block-diagonal and one stacked DLS solve is the same as
+    four per-finger solves.
+    """
+
+    def __init__(self, kin: ChainKinematics, lower, upper, cfg: DLSConfig = DLSConfig()):
+        self.kin, self.cfg = kin, cfg
+        self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
+
+    def solve(self, q0: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
+        """q0 (B, 16); targets (B, 4, 3). Returns q (B, 16)."""
+        targets = targets.to(torch.float64)
+        lower, upper = self.lower.to(q0.device), self.upper.to(q0.device)
+        batch = q0.shape[0]
+
+        def residual(q):
+            T, J = self.kin.poses_and_jacobians(q)
+            e = targets - T[:, :, :3, 3]
+            done = (e.norm(dim=-1) < self.cfg.pos_tolerance).all(-1)
+            return e.reshape(batch, -1), J[:, :, :3].reshape(batch, -1, q.shape[-1]), done
+
+        return dls_solve(residual, q0.to(torch.float64), lower, upper, self.cfg).to(q0.dtype)
+
+    def tip_positions(self, q: torch.Tensor) -> torch.Tensor:
+        T, _ = self.kin.poses_and_jacobians(q.to(torch.float64))
+        return T[:, :, :3, 3]

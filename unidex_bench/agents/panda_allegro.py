@@ -1,0 +1,175 @@
+"""The ``panda_allegro`` agent: a Franka Panda arm (no gripper) carrying ManiSkill's right Allegro hand."""
+
+from __future__ import annotations
+
+from copy import deepcopy
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.agents.base_agent import BaseAgent, Keyframe
+from mani_skill.agents.controllers import PDJointPosControllerConfig, deepcopy_dict
+from mani_skill.agents.registration import register_agent
+from mani_skill.agents.robots.allegro_hand.allegro import AllegroHandRight
+from mani_skill.utils import sapien_utils
+
+from unidex_bench.agents.kinematics import ArmHandKinematics
+from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
+from unidex_bench.agents.sensors import FingertipContactSensor, proprioception
+from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
+from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, PDWristFingertipControllerConfig
+
+ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
+# Allegro joints in name order: index 0-3, middle 4-7, ring 8-11, thumb 12-15. (The articulation's own
+# qpos order interleaves fingers: joint_0, 4, 8, 12, 1, ...; everything here goes by name.)
+HAND_JOINTS = [f"joint_{i}.0" for i in range(16)]
+# Fingertips in the paper's order: thumb, index, middle, ring.
+TIP_LINKS = ["link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip"]
+FINGER_NAMES = ["thumb", "index", "middle", "ring"]
+
+# Franka Panda joint torque limits (Nm) from its datasheet; Allegro joints are ~0.7 Nm continuous on
+# the real hand; 5 Nm leaves headroom for the simulator's stiffer contacts.
+ARM_FORCE_LIMIT = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
+ARM_STIFFNESS, ARM_DAMPING = 1e3, 1e2
+HAND_STIFFNESS, HAND_DAMPING, HAND_FORCE_LIMIT = 2e2, 1e1, 5.0
+
+# Arm joints for the wrist about 0.3 m above the table, 0.55 m in front of the base, fingers pointing down;
+# the hand open with the thumb at its lower limits (its zero pose is outside them).
+REST_ARM_QPOS = np.array([0.0, 0.2, 0.0, -2.2, 0.0, 2.4, 0.785])
+REST_HAND_QPOS = np.array([0.0] * 12 + [0.263, -0.105, -0.189, -0.162])
+
+
+@register_agent()
+class PandaAllegro(BaseAgent):
+    uid = "panda_allegro"
+    # ManiSkill's own Allegro materials: high-friction fingertip pads.
+    urdf_config = deepcopy(AllegroHandRight.urdf_config)
+    keyframes = dict(
+        rest=Keyframe(qpos=np.concatenate([REST_ARM_QPOS, REST_HAND_QPOS]), pose=sapien.Pose()),
+    )
+    arm_joint_names = ARM_JOINTS
+    hand_joint_names = HAND_JOINTS
+    tip_link_names = TIP_LINKS
+    wrist_link_name = WRIST_LINK
+    contact_threshold = 1.0  # N: the paper's contact bit threshold (Sec. "A Four-Bit Tactile Interface")
+
+    def __init__(self, *args, contact_threshold: float | None = None, **kwargs):
+        self.description = build_robot_description()
+        self.urdf_path = str(self.description.urdf)
+        if contact_threshold is not None:
+            self.contact_threshold = float(contact_threshold)
+        super().__init__(*args, **kwargs)
+
+    # ------------------------------------------------------------------ controllers
+    @property
+    def _controller_configs(self):
+        joints = self.arm_joint_names + self.hand_joint_names
+        stiffness = [ARM_STIFFNESS] * 7 + [HAND_STIFFNESS] * 16
+        damping = [ARM_DAMPING] * 7 + [HAND_DAMPING] * 16
+        force_limit = ARM_FORCE_LIMIT + [HAND_FORCE_LIMIT] * 16
+
+        def joint_pos(names, sl, **kw):
+            return PDJointPosControllerConfig(
+                names, kw.pop("lower", None), kw.pop("upper", None),
+                stiffness[sl], damping[sl], force_limit[sl], normalize_action=False, **kw,
+            )
+
+        arm, hand = slice(0, 7), slice(7, 23)
+        configs = dict(
+            pd_joint_pos=dict(arm=joint_pos(self.arm_joint_names, arm), hand=joint_pos(self.hand_joint_names, hand)),
+            pd_joint_delta_pos=dict(
+                arm=joint_pos(self.arm_joint_names, arm, lower=-0.1, upper=0.1, use_delta=True),
+                hand=joint_pos(self.hand_joint_names, hand, lower=-0.1, upper=0.1, use_delta=True),
+            ),
+            pd_wrist_fingertip_target=PDWristFingertipControllerConfig(
+                joints, None, None, stiffness, damping, force_limit,
+                arm_joint_names=self.arm_joint_names,
+                hand_joint_names=self.hand_joint_names,
+                tip_link_names=self.tip_link_names,
+                wrist_link_name=self.wrist_link_name,
+                arm_urdf=str(self.description.arm_urdf),
+                hand_urdf=str(self.description.hand_urdf),
+            ),
+        )
+        # ManiSkill's joint-delta configs clip in [-1, 1] and scale; keep them normalized like upstream.
+        for c in configs["pd_joint_delta_pos"].values():
+            c.normalize_action = True
+        return deepcopy_dict(configs)
+
+    def set_control_mode(self, control_mode: str = None):
+        if control_mode is None:
+            control_mode = self._default_control_mode
+        if control_mode not in self.supported_control_modes:
+            raise ValueError(
+                f"unknown control mode {control_mode!r} for agent {self.uid!r}; "
+                f"choose one of {sorted(self.supported_control_modes)}"
+            )
+        super().set_control_mode(control_mode)
+
+    def set_action(self, action):
+        self.check_action(action)
+        super().set_action(action)
+
+    def check_action(self, action) -> None:
+        """Raise a ValueError that names the problem for a wrongly shaped or non-finite action."""
+        arr = action.detach().cpu().numpy() if isinstance(action, torch.Tensor) else np.asarray(action)
+        single = tuple(self.single_action_space.shape)
+        batched = (self.scene.num_envs, *single)
+        if arr.shape != batched and not (arr.shape == single and self.scene.num_envs == 1):
+            what = " (the 21-D wrist/fingertip target)" if single == (ACTION_DIM,) else ""
+            raise ValueError(
+                f"action for control mode {self.control_mode!r} has shape {arr.shape}; expected {batched}"
+                + (f" or {single}" if self.scene.num_envs == 1 else "") + what
+            )
+        if not np.isfinite(arr).all():
+            bad = sorted(set(np.argwhere(~np.isfinite(arr.reshape(-1, single[0])))[:, 1].tolist()))
+            raise ValueError(f"action contains NaN or inf at component(s) {bad}; every component must be finite")
+
+    # ------------------------------------------------------------------ links and sensors
+    def _after_init(self):
+        links = self.robot.get_links()
+        self.tip_links = sapien_utils.get_objs_by_names(links, self.tip_link_names)
+        self.wrist_link = sapien_utils.get_obj_by_name(links, self.wrist_link_name)
+        names = [j.name for j in self.robot.get_active_joints()]
+        self.arm_qpos_index = torch.tensor([names.index(j) for j in self.arm_joint_names], device=self.device)
+        self.hand_qpos_index = torch.tensor([names.index(j) for j in self.hand_joint_names], device=self.device)
+        self.contact_sensor = FingertipContactSensor(self, threshold=self.contact_threshold)
+        d = self.description
+        self.kinematics = ArmHandKinematics(
+            d.arm_urdf.read_text(), d.hand_urdf.read_text(), self.arm_joint_names, self.hand_joint_names,
+            self.tip_link_names, self.wrist_link_name, self.device,
+        )
+
+    @property
+    def tip_positions(self) -> torch.Tensor:
+        """(N, 4, 3) world positions of the thumb, index, middle and ring tips."""
+        return torch.stack([link.pose.p for link in self.tip_links], dim=1)
+
+    @property
+    def wrist_pose(self) -> torch.Tensor:
+        """(N, 7) world wrist pose: position and quaternion (w, x, y, z)."""
+        pose = self.wrist_link.pose
+        return torch.cat([pose.p, pose.q], dim=-1)
+
+    def current_target(self) -> torch.Tensor:
+        """(N, 21) the pd_wrist_fingertip_target action that holds the robot where it is now:
+        wrist position, wrist 6D rotation, fingertips in the wrist frame."""
+        wp = self.wrist_pose
+        R = quaternion_to_matrix(wp[:, 3:])
+        tips = (self.tip_positions - wp[:, None, :3]) @ R
+        return torch.cat([wp[:, :3], matrix_to_rotation_6d(R), tips.reshape(-1, 12)], dim=-1)
+
+    def hand_qpos(self) -> torch.Tensor:
+        return self.robot.get_qpos()[:, self.hand_qpos_index]
+
+    def arm_qpos(self) -> torch.Tensor:
+        return self.robot.get_qpos()[:, self.arm_qpos_index]
+
+    def proprioception_vector(self) -> torch.Tensor:
+        return proprioception(self)
+
+    def get_proprioception(self):
+        obs = super().get_proprioception()
+        obs["proprio"] = proprioception(self)
+        return obs

@@ -1,0 +1,109 @@
+"""The bounded residual controller of the specialists (paper eq. residual, Sec. "Object-Specific Residual RL").
+
+Per control step the policy emits a raw residual u_t in R^18: wrist translation (3), wrist Euler angles
+(3), wrist-frame fingertip positions (12). Then
+    u~_t    = alpha u_t + (1 - alpha) u~_{t-1}                      (EMA)
+    Delta_t = clip(Delta_{t-1} + s * u~_t * dt, Delta_min, Delta_max)   (eq. residual, dt = 0.05 s)
+and the corrected target is the reference plus Delta_t in task-space coordinates, the wrist rotation
+being accumulated in Euler angles: R = euler_to_matrix(euler(R_ref) + Delta_rot). The result is the
+final corrected 21-D target of eq. (action), the action that demonstrations store.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+
+from unidex_bench.agents.wrist_fingertip_controller import TIPS, WRIST_POS, WRIST_ROT6D
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_euler, matrix_to_rotation_6d, rotation_6d_to_matrix
+
+RESIDUAL_DIM = 18
+
+
+@dataclass
+class ResidualConfig:
+    alpha: float = 0.6  # EMA smoothing coefficient (1 = no smoothing)
+    dt: float = 0.05  # s, the 20 Hz control period
+    wrist_pos_bound: float = 0.10  # m
+    wrist_rot_bound_deg: float = 40.0
+    fingertip_bound: float = 0.05  # m
+    # Action scale s per group: how fast a saturated command (|u| = 1) moves the residual, per second.
+    # At these values a full command reaches its bound in 0.5 s.
+    wrist_pos_scale: float = 0.20
+    wrist_rot_scale_deg: float = 80.0
+    fingertip_scale: float = 0.10
+
+    def __post_init__(self):
+        if not 0.0 < self.alpha <= 1.0:
+            raise ValueError(f"ResidualConfig.alpha must be in (0, 1], got {self.alpha}")
+        if self.dt <= 0:
+            raise ValueError(f"ResidualConfig.dt must be positive, got {self.dt}")
+
+    def bound(self) -> torch.Tensor:
+        rot = math.radians(self.wrist_rot_bound_deg)
+        return torch.tensor([self.wrist_pos_bound] * 3 + [rot] * 3 + [self.fingertip_bound] * 12)
+
+    def scale(self) -> torch.Tensor:
+        rot = math.radians(self.wrist_rot_scale_deg)
+        return torch.tensor([self.wrist_pos_scale] * 3 + [rot] * 3 + [self.fingertip_scale] * 12)
+
+
+class ResidualController:
+    """Batched EMA + clipped accumulation of residuals, applied to a reference 21-D target stream."""
+
+    def __init__(self, num_envs: int, config: ResidualConfig = ResidualConfig(), device="cpu"):
+        self.config = config
+        self.num_envs = num_envs
+        self.device = torch.device(device)
+        self.bound = config.bound().to(self.device)
+        self.scale = config.scale().to(self.device)
+        self.smoothed = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
+        self.accumulated = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
+
+    def reset(self, env_idx: torch.Tensor | None = None) -> None:
+        if env_idx is None:
+            self.smoothed.zero_()
+            self.accumulated.zero_()
+        else:
+            self.smoothed[env_idx] = 0.0
+            self.accumulated[env_idx] = 0.0
+
+    def update(self, u: torch.Tensor) -> torch.Tensor:
+        """Advance by one control step with raw residual u (N, 18); returns Delta a_t (N, 18)."""
+        u = torch.as_tensor(u, dtype=torch.float32, device=self.device)
+        if u.shape != (self.num_envs, RESIDUAL_DIM):
+            raise ValueError(f"residual has shape {tuple(u.shape)}; expected ({self.num_envs}, {RESIDUAL_DIM})")
+        if not torch.isfinite(u).all():
+            raise ValueError("residual contains NaN or inf; every component must be finite")
+        a = self.config.alpha
+        self.smoothed = a * u + (1.0 - a) * self.smoothed
+        step = self.scale * self.smoothed * self.config.dt
+        self.accumulated = torch.clamp(self.accumulated + step, -self.bound, self.bound)
+        return self.accumulated
+
+    def apply(self, reference: torch.Tensor, delta: torch.Tensor | None = None) -> torch.Tensor:
+        """Corrected 21-D target = reference (N, 21) + Delta in task space (rotation via Euler angles)."""
+        delta = self.accumulated if delta is None else delta
+        return apply_residual(reference.to(self.device), delta)
+
+    def step(self, u: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
+        """One control step: accumulate u and return the corrected 21-D target."""
+        return self.apply(reference, self.update(u))
+
+    def get_state(self) -> dict:
+        return {"smoothed": self.smoothed.clone(), "accumulated": self.accumulated.clone()}
+
+    def set_state(self, state: dict) -> None:
+        self.smoothed = state["smoothed"].to(self.device).clone()
+        self.accumulated = state["accumulated"].to(self.device).clone()
+
+
+def apply_residual(reference: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    out = reference.clone().to(torch.float32)
+    out[:, WRIST_POS] = reference[:, WRIST_POS] + delta[:, 0:3]
+    euler = matrix_to_euler(rotation_6d_to_matrix(reference[:, WRIST_ROT6D].to(torch.float32)))
+    out[:, WRIST_ROT6D] = matrix_to_rotation_6d(euler_to_matrix(euler + delta[:, 3:6]))
+    out[:, TIPS] = reference[:, TIPS] + delta[:, 6:18]
+    return out

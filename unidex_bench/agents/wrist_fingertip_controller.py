@@ -1,0 +1,105 @@
+"""Control mode ``pd_wrist_fingertip_target``: the paper's 21-D task-space action (eq. action).
+
+a_t = (wrist position 3, wrist rotation 6D 6, thumb/index/middle/ring tip positions in the wrist frame 12),
+all in the environment's world frame for the wrist. Arm DLS IK tracks the wrist pose, per-finger IK
+tracks the fingertips, and the joint PD drives track the resulting 23 joint targets.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+from gymnasium import spaces
+
+from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosControllerConfig
+
+from unidex_bench.agents.ik import DLSConfig, FingertipIK, WristIK
+from unidex_bench.agents.kinematics import ArmHandKinematics
+from unidex_bench.utils.rotations import rotation_6d_to_matrix
+
+ACTION_DIM = 21
+WRIST_POS, WRIST_ROT6D, TIPS = slice(0, 3), slice(3, 9), slice(9, 21)
+
+
+@dataclass
+class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
+    arm_joint_names: list[str] = field(default_factory=list)
+    hand_joint_names: list[str] = field(default_factory=list)
+    tip_link_names: list[str] = field(default_factory=list)
+    wrist_link_name: str = "wrist"
+    arm_urdf: str = ""
+    hand_urdf: str = ""
+    arm_ik: DLSConfig = field(default_factory=DLSConfig)
+    hand_ik: DLSConfig = field(default_factory=lambda: DLSConfig(damping=0.01, max_iterations=20))
+    # Bounds of the action space (world frame for the wrist, wrist frame for the tips).
+    wrist_low: tuple = (-1.5, -1.5, -0.5)
+    wrist_high: tuple = (1.5, 1.5, 2.0)
+    tip_bound: float = 0.3
+    normalize_action: bool = False
+    controller_cls = None  # set below
+
+
+class PDWristFingertipController(PDJointPosController):
+    config: PDWristFingertipControllerConfig
+
+    def _initialize_joints(self):
+        super()._initialize_joints()
+        cfg = self.config
+        n_arm = len(cfg.arm_joint_names)
+        limits = self.articulation.get_qlimits()[0, self.active_joint_indices].cpu().double()
+        self.kinematics = ArmHandKinematics(
+            open(cfg.arm_urdf).read(), open(cfg.hand_urdf).read(), cfg.arm_joint_names, cfg.hand_joint_names,
+            cfg.tip_link_names, cfg.wrist_link_name, self.device,
+        )
+        self.arm_ik = WristIK(self.kinematics.arm, limits[:n_arm, 0], limits[:n_arm, 1], cfg.arm_ik)
+        self.hand_ik = FingertipIK(self.kinematics.hand, limits[n_arm:, 0], limits[n_arm:, 1], cfg.hand_ik)
+        self._n_arm = n_arm
+
+    def _initialize_action_space(self):
+        cfg = self.config
+        low = np.concatenate([cfg.wrist_low, -np.ones(6), -cfg.tip_bound * np.ones(12)]).astype(np.float32)
+        high = np.concatenate([cfg.wrist_high, np.ones(6), cfg.tip_bound * np.ones(12)]).astype(np.float32)
+        self.single_action_space = spaces.Box(low, high, dtype=np.float32)
+
+    def reset(self):
+        super().reset()
+        # Warm-start IK from the configuration the robot was reset to.
+        self._ik_qpos = self.qpos.clone().double()
+
+    def solve(self, action: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
+        """Joint targets (B, 23) for a batch of 21-D actions, warm-started from q0 (B, 23)."""
+        action = action.to(torch.float64)
+        batch = action.shape[0]
+        wrist_world = torch.eye(4, dtype=torch.float64, device=action.device).repeat(batch, 1, 1)
+        wrist_world[:, :3, :3] = rotation_6d_to_matrix(action[:, WRIST_ROT6D])
+        wrist_world[:, :3, 3] = action[:, WRIST_POS]
+        root_world = self.articulation.pose.to_transformation_matrix().to(action.device, torch.float64)
+        if root_world.shape[0] != batch:
+            root_world = root_world.expand(batch, 4, 4)
+        wrist_root = torch.linalg.inv(root_world) @ wrist_world
+        q_arm = self.arm_ik.solve(q0[:, : self._n_arm], wrist_root)
+
+        tips_hand = self.kinematics.wrist_to_hand(action[:, TIPS].reshape(batch, 4, 3))
+        q_hand = self.hand_ik.solve(q0[:, self._n_arm :], tips_hand)
+        return torch.cat([q_arm, q_hand], dim=-1)
+
+    def set_action(self, action: torch.Tensor):
+        action = self._preprocess_action(action)
+        self._step = 0
+        self._start_qpos = self.qpos
+        q = self.solve(torch.as_tensor(action, device=self.device), self._ik_qpos.to(self.device))
+        self._ik_qpos = q
+        self._target_qpos = q.to(self._start_qpos.dtype)
+        self.set_drive_targets(self._target_qpos)
+
+    def get_state(self) -> dict:
+        return {"ik_qpos": self._ik_qpos}
+
+    def set_state(self, state: dict):
+        if state is not None and "ik_qpos" in state:
+            self._ik_qpos = state["ik_qpos"]
+
+
+PDWristFingertipControllerConfig.controller_cls = PDWristFingertipController

@@ -1,0 +1,86 @@
+"""The main job on embedded defaults (for now): a scripted task-space rollout of the robot.
+
+It drives `pd_wrist_fingertip_target` through a short script (move and turn the wrist, curl the
+fingers, press the fingertips on the table, lift), prints how well each phase was tracked, the IK
+time and the contact bits, and saves a picture of the scene. Later issues grow this into the whole
+pipeline (references, evaluation, leaderboards).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import torch
+
+from unidex_bench.agents.panda_allegro import FINGER_NAMES
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_angle
+
+
+# A curled hand: each finger flexed at its three flexion joints, the thumb rotated in to oppose them.
+CURLED_HAND_QPOS = torch.tensor([0.0, 0.6, 0.6, 0.6] * 3 + [1.2, 0.3, 0.4, 0.4])
+
+
+def _script(agent, start: torch.Tensor) -> list[tuple[str, torch.Tensor, int]]:
+    R0 = torch.stack([start[3:6], start[6:9], torch.linalg.cross(start[3:6], start[6:9])], -1)
+    moved = start.clone()
+    moved[:3] += torch.tensor([0.08, 0.05, 0.0])
+    R1 = R0 @ euler_to_matrix(torch.tensor([0.0, 0.0, math.radians(30)]))
+    moved[3:9] = matrix_to_rotation_6d(R1)
+    curled = moved.clone()
+    # fingertip targets from FK of the curled hand: the fingertip IK must find that pose again
+    curled[9:] = agent.kinematics.tips_in_wrist(CURLED_HAND_QPOS[None])[0].reshape(-1).float()
+    press = moved.clone()
+    press[2] = start[2] - 0.06  # lower the open hand (fingers point down) by 6 cm onto the table
+    return [("hold", start, 10), ("move+turn", moved, 25), ("curl", curled, 20), ("open", moved, 15),
+            ("press table", press, 25), ("lift", moved, 15)]
+
+
+def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
+    import unidex_bench  # noqa: F401  (registers the agent and the scene)
+
+    out.mkdir(parents=True, exist_ok=True)
+    kwargs = dict(num_envs=1)
+    if render:
+        kwargs.update(render_mode="rgb_array", render_backend="cpu")
+    env = gym.make("UniDexRobotTable-v1", **kwargs)
+    env.reset(seed=seed)
+    agent = env.unwrapped.agent
+    ctrl = agent.controller
+    results, frames = [], []
+    print(f"panda_allegro: {int(agent.robot.dof[0])} joints, control mode {agent.control_mode}, "
+          f"{ctrl.single_action_space.shape[0]}-D action")
+    print(f"{'phase':<12} {'steps':>5} {'wrist mm':>9} {'wrist deg':>9} {'tip mm':>7} {'IK ms':>6}  contact bits "
+          f"({'/'.join(FINGER_NAMES)})")
+    for name, target, steps in _script(agent, agent.current_target()[0]):
+        ik_time = 0.0
+        for _ in range(steps):
+            t = time.perf_counter()
+            ctrl.solve(target[None].double(), ctrl._ik_qpos)  # timed separately: the step repeats it
+            ik_time += time.perf_counter() - t
+            env.step(target.numpy())
+        now = agent.current_target()[0]
+        wrist_mm = float((now[:3] - target[:3]).norm()) * 1e3
+        R = lambda a: torch.stack([a[3:6], a[6:9], torch.linalg.cross(a[3:6], a[6:9])], -1)
+        wrist_deg = math.degrees(float(rotation_angle(R(now), R(target))))
+        tip_mm = float((now[9:].reshape(4, 3) - target[9:].reshape(4, 3)).norm(dim=-1).max()) * 1e3
+        bits = agent.contact_sensor.bits()[0].int().tolist()
+        row = dict(phase=name, steps=steps, wrist_mm=wrist_mm, wrist_deg=wrist_deg, tip_mm=tip_mm,
+                   ik_ms=ik_time / steps * 1e3, contact=bits)
+        results.append(row)
+        print(f"{name:<12} {steps:>5} {wrist_mm:>9.1f} {wrist_deg:>9.2f} {tip_mm:>7.1f} {row['ik_ms']:>6.2f}  {bits}")
+        if render:
+            # The renderer runs on the CPU through Mesa lavapipe when no GPU is present.
+            frame = env.render()
+            frames.append(frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0])
+    if render:
+        from PIL import Image
+
+        rows = [np.concatenate(frames[i : i + 3], axis=1) for i in range(0, len(frames), 3)]
+        Image.fromarray(np.concatenate(rows, axis=0).astype(np.uint8)).save(out / "robot.png")
+        print(f"saved {out / 'robot.png'} (the end of each phase, left to right, top to bottom)")
+    env.close()
+    return dict(phases=results)

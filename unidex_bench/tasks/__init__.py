@@ -1,0 +1,3 @@
+"""ManiSkill tasks of unidex-bench, registered on import."""
+
+from unidex_bench.tasks.robot_table_scene import RobotTableEnv  # noqa: F401

@@ -1,0 +1,92 @@
+"""``UniDexRobotTable-v1``: the ``panda_allegro`` robot at its fixed base on ManiSkill's table, nothing else.
+
+The scene every grasp-and-lift task builds on, and the one the robot tests and `bench_robot.py` use.
+Physics: 100 Hz simulation, 20 Hz control (the paper's 20 Hz target rate, dt = 0.05 s), and a contact
+offset of 5 mm instead of ManiSkill's 2 cm: broad-phase pairs between the many small finger shapes
+are what makes dexterous scenes slow on a CPU, and 5 mm is still far above the per-substep travel of
+anything in the scene (< 1 mm at 0.1 m/s and 100 Hz), so grasps hold.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.envs.sapien_env import BaseEnv
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.scene_builder.table import TableSceneBuilder
+from mani_skill.utils.structs.types import GPUMemoryConfig, SceneConfig, SimConfig
+
+from unidex_bench.agents.panda_allegro import PandaAllegro
+
+ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0.0, 0.0])  # the Panda's base on the table top (z = 0)
+SIM_FREQ, CONTROL_FREQ = 100, 20
+CONTACT_OFFSET = 0.005
+
+
+def unidex_sim_config(num_envs: int = 1) -> SimConfig:
+    return SimConfig(
+        sim_freq=SIM_FREQ,
+        control_freq=CONTROL_FREQ,
+        scene_config=SceneConfig(contact_offset=CONTACT_OFFSET, solver_position_iterations=15),
+        gpu_memory_config=GPUMemoryConfig(
+            max_rigid_contact_count=num_envs * 1024 * 4, max_rigid_patch_count=num_envs * 1024
+        ),
+    )
+
+
+@register_env("UniDexRobotTable-v1", max_episode_steps=100)
+class RobotTableEnv(BaseEnv):
+    SUPPORTED_ROBOTS = ["panda_allegro"]
+    agent: PandaAllegro
+
+    def __init__(self, *args, robot_uids="panda_allegro", **kwargs):
+        kwargs.setdefault("control_mode", "pd_wrist_fingertip_target")
+        super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    @property
+    def _default_sim_config(self):
+        return unidex_sim_config(self.num_envs)
+
+    @property
+    def _default_sensor_configs(self):
+        return []
+
+    @property
+    def _default_human_render_camera_configs(self):
+        pose = sapien_utils.look_at([0.35, -0.45, 0.45], [-0.05, 0.0, 0.12])
+        return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 100)
+
+    def _load_agent(self, options: dict):
+        super()._load_agent(options, ROBOT_BASE_POSE)
+
+    def _load_scene(self, options: dict):
+        self.table_scene = TableSceneBuilder(self)
+        self.table_scene.build()
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        self.table_scene.initialize(env_idx)
+        # TableSceneBuilder skips robots whose uid contains "allegro": place ours here.
+        keyframe = self.agent.keyframes["rest"]
+        qpos = np.zeros(len(self.agent.robot.get_active_joints()))
+        names = [j.name for j in self.agent.robot.get_active_joints()]
+        for name, value in zip(self.agent.arm_joint_names + self.agent.hand_joint_names, keyframe.qpos):
+            qpos[names.index(name)] = value
+        qpos = torch.as_tensor(qpos, dtype=torch.float32, device=self.device).repeat(len(env_idx), 1)
+        self.agent.reset(qpos)
+        self.agent.robot.set_pose(ROBOT_BASE_POSE)
+
+    def evaluate(self):
+        return {}
+
+    def _get_obs_extra(self, info: dict):
+        return {}
+
+    def compute_dense_reward(self, obs, action, info):
+        return torch.zeros(self.num_envs, device=self.device)
+
+    def compute_normalized_dense_reward(self, obs, action, info):
+        return self.compute_dense_reward(obs, action, info)
