@@ -115,3 +115,21 @@ def test_controller_tracks_a_target_in_the_scene(robot_env):
     q = agent.robot.get_qpos()[0]
     lim = agent.robot.get_qlimits()[0]
     assert (q >= lim[:, 0] - 1e-3).all() and (q <= lim[:, 1] + 1e-3).all()
+
+
+def test_batched_torch_backend_solves_like_pinocchio(solvers):
+    """The GPU path (pytorch_kinematics, batched) gives the CPU path's answers; run here on the CPU."""
+    ctrl, arm_ik, hand_ik = solvers
+    desc_arm = ctrl.config.arm_urdf
+    from pathlib import Path
+
+    tk = TorchKinematics(Path(desc_arm).read_text(), ctrl.config.arm_joint_names, [ctrl.config.wrist_link_name])
+    gen = np.random.default_rng(4)
+    limits = torch.stack([arm_ik.lower, arm_ik.upper], -1)
+    q_goal = torch.as_tensor(np.stack([random_qpos(limits, gen, 0.2) for _ in range(6)]))
+    targets = arm_ik.kin.poses_and_jacobians(q_goal)[0][:, 0]
+    q0 = q_goal + torch.as_tensor(gen.uniform(-0.2, 0.2, size=(6, 7)))
+    cfg = DLSConfig(max_iterations=100)
+    q_torch = WristIK(tk, arm_ik.lower, arm_ik.upper, cfg).solve(q0, targets)
+    pos, rot = WristIK(arm_ik.kin, arm_ik.lower, arm_ik.upper, cfg).error(q_torch, targets)
+    assert pos.max().item() < 5e-3 and math.degrees(rot.max().item()) < 3.0

@@ -56,7 +56,7 @@ class FingertipContactSensor:
         self.threshold = float(threshold)
         self.scene = agent.scene
         self._hand_link_names = {l.name for l in _hand_links(agent)}
-        self._pad_normals = self._pad_normals_from_flexion()
+        self._pad_normals_cache: np.ndarray | None = None
         self._watched: list = []
         self._gpu_query = None
         if not self.scene.gpu_sim_enabled:
@@ -65,6 +65,13 @@ class FingertipContactSensor:
             self._tip_index = {id(body[n]): i for i, n in enumerate(agent.tip_link_names)}
             self._hand_ids = {id(body[n]) for n in self._hand_link_names}
             self._tip_entities = [body[n].entity for n in agent.tip_link_names]
+
+    @property
+    def _pad_normals(self) -> np.ndarray:
+        # Lazily: link poses are only readable once the simulation has been set up.
+        if self._pad_normals_cache is None:
+            self._pad_normals_cache = self._pad_normals_from_flexion()
+        return self._pad_normals_cache
 
     def _pad_normals_from_flexion(self) -> np.ndarray:
         """Per tip, the unit direction (tip frame) in which flexing the distal joint moves the tip:

@@ -66,6 +66,7 @@ class RobotTableEnv(BaseEnv):
     def _load_scene(self, options: dict):
         self.table_scene = TableSceneBuilder(self)
         self.table_scene.build()
+        self.agent.contact_sensor.watch([self.table_scene.table, self.table_scene.ground])
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         self.table_scene.initialize(env_idx)
