@@ -24,3 +24,4 @@ test: setup
 
 bench: setup
 	$(PY) benchmarks/bench_robot.py
+	$(PY) benchmarks/bench_tasks.py

@@ -34,7 +34,8 @@ def _script(agent, start: torch.Tensor) -> list[tuple[str, torch.Tensor, int]]:
     # fingertip targets from FK of the curled hand: the fingertip IK must find that pose again
     curled[9:] = agent.kinematics.tips_in_wrist(CURLED_HAND_QPOS[None])[0].reshape(-1).float()
     press = moved.clone()
-    press[2] = start[2] - 0.06  # lower the open hand (fingers point down) by 6 cm onto the table
+    lowest_tip = float(agent.tip_positions[0, :, 2].min())  # the fingers point down
+    press[2] = start[2] - lowest_tip  # lower the open hand until its longest finger presses the table
     return [("hold", start, 10), ("move+turn", moved, 25), ("curl", curled, 20), ("open", moved, 15),
             ("press table", press, 25), ("lift", moved, 15)]
 

@@ -34,9 +34,10 @@ ARM_FORCE_LIMIT = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 ARM_STIFFNESS, ARM_DAMPING = 1e3, 1e2
 HAND_STIFFNESS, HAND_DAMPING, HAND_FORCE_LIMIT = 2e2, 1e1, 5.0
 
-# Arm joints for the wrist about 0.3 m above the table, 0.55 m in front of the base, fingers pointing down;
-# the hand open with the thumb at its lower limits (its zero pose is outside them).
-REST_ARM_QPOS = np.array([0.0, 0.2, 0.0, -2.2, 0.0, 2.4, 0.785])
+# Arm joints for the wrist 0.5 m above the table and 0.515 m in front of the base, fingers pointing down
+# with their tips 0.27 m up, above the tallest object; the hand open with the thumb at its lower limits
+# (its zero pose is outside them).
+REST_ARM_QPOS = np.array([0.0, -0.1406, 0.0, -2.0519, 0.0, 1.9114, 0.785])
 REST_HAND_QPOS = np.array([0.0] * 12 + [0.263, -0.105, -0.189, -0.162])
 
 

@@ -13,8 +13,9 @@ pad j exceeds 1.0 N. What PhysX reports, and why the bits are robust to it:
   sets a bit), and only points on the pad: the palm-facing side and end of the fingertip, found from the
   finger's flexion direction rather than hard-coded.
 On the CPU every contact is examined per pair (exact about what touched what, and cheaper than
-`get_net_contact_forces`, which counts the hand touching itself); on the GPU ManiSkill's pairwise
-impulse queries are used against the actors the task registers with `watch` (no pad-region test there).
+`get_net_contact_forces`, which counts the hand touching itself); on the GPU PhysX's pairwise
+impulse queries are used against the actors the task registers with `watch` (no pad-region test there,
+and contacts with unwatched bodies are not seen).
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ class FingertipContactSensor:
             body = {name: link._bodies[0] for name, link in agent.robot.links_map.items()}
             self._tip_index = {id(body[n]): i for i, n in enumerate(agent.tip_link_names)}
             self._hand_ids = {id(body[n]) for n in self._hand_link_names}
+            self._robot_ids = {id(b) for b in body.values()}
             self._tip_entities = [body[n].entity for n in agent.tip_link_names]
 
     @property
@@ -95,9 +97,14 @@ class FingertipContactSensor:
 
     def forces(self) -> torch.Tensor:
         """(N, 4) total pad contact force in newtons, from the last physics substep."""
+        return self.measure()[0]
+
+    def measure(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """One pass over the contacts: pad forces (N, 4) and the total force (N,) of robot links other
+        than the fingertips against anything outside the robot (the reward's body-impact penalty)."""
         if self.scene.gpu_sim_enabled:
-            return self._forces_gpu()
-        return self._forces_cpu()
+            return self._measure_gpu()
+        return self._measure_cpu()
 
     def bits(self, forces: torch.Tensor | None = None) -> torch.Tensor:
         """(N, 4) contact bits b_t: pad force above the threshold (default 1.0 N)."""
@@ -105,19 +112,27 @@ class FingertipContactSensor:
             forces = self.forces()
         return forces > self.threshold
 
-    def _forces_cpu(self) -> torch.Tensor:
+    def _measure_cpu(self) -> tuple[torch.Tensor, torch.Tensor]:
         dt = self.scene.px.timestep
-        out = np.zeros(4)
+        tips, body = np.zeros(4), 0.0
         for contact in self.scene.px.get_contacts():
             b0, b1 = contact.bodies
-            i0, i1 = self._tip_index.get(id(b0)), self._tip_index.get(id(b1))
-            if i0 is None and i1 is None:
+            r0, r1 = id(b0) in self._robot_ids, id(b1) in self._robot_ids
+            if r0 == r1:  # robot self-contact, or nothing of the robot
+                if r0:
+                    for i, other in ((self._tip_index.get(id(b0)), b1), (self._tip_index.get(id(b1)), b0)):
+                        if i is not None and id(other) not in self._hand_ids:  # tip on the arm
+                            tips[i] += self._pad_impulse(i, contact.points) / dt
                 continue
-            for tip, other in ((i0, b1), (i1, b0)):
-                if tip is None or id(other) in self._hand_ids:
-                    continue
-                out[tip] += self._pad_impulse(tip, contact.points) / dt
-        return torch.tensor(out[None], dtype=torch.float32, device=self.agent.device)
+            robot, other = (b0, b1) if r0 else (b1, b0)
+            i = self._tip_index.get(id(robot))
+            if i is not None:
+                tips[i] += self._pad_impulse(i, contact.points) / dt
+            else:
+                body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
+        device = self.agent.device
+        return (torch.tensor(tips[None], dtype=torch.float32, device=device),
+                torch.tensor([body], dtype=torch.float32, device=device))
 
     def _pad_impulse(self, tip: int, points) -> float:
         T = self._tip_entities[tip].pose
@@ -130,23 +145,26 @@ class FingertipContactSensor:
                 total += float(np.linalg.norm(p.impulse))
         return total
 
-    def _forces_gpu(self) -> torch.Tensor:
+    def _measure_gpu(self) -> tuple[torch.Tensor, torch.Tensor]:
         if not self._watched:
             raise RuntimeError(
                 "the GPU contact path needs the actors to watch: call agent.contact_sensor.watch([object, table])"
             )
         px = self.scene.px
+        links = list(self.agent.tip_links) + [
+            l for l in self.agent.robot.get_links() if l.name not in self.agent.tip_link_names and l._bodies[0].get_collision_shapes()
+        ]
         if self._gpu_query is None:
             pairs = []
-            for tip in self.agent.tip_links:
+            for link in links:
                 for actor in self._watched:
-                    pairs.extend(zip(tip._bodies, actor._bodies))
+                    pairs.extend(zip(link._bodies, actor._bodies))
             self._gpu_query = px.gpu_create_contact_pair_impulse_query(pairs)
         px.gpu_query_contact_pair_impulses(self._gpu_query)
-        impulses = self._gpu_query.cuda_impulses.torch().clone()  # (4 * A * N, 3)
+        impulses = self._gpu_query.cuda_impulses.torch().clone()  # (links * actors * N, 3)
         n, a = self.scene.num_envs, len(self._watched)
-        norms = impulses.norm(dim=-1).reshape(4, a, n).sum(1).T
-        return norms / px.timestep
+        per_link = impulses.norm(dim=-1).reshape(len(links), a, n).sum(1) / px.timestep  # (links, N)
+        return per_link[:4].T, per_link[4:].sum(0)
 
 
 def _hand_links(agent: "PandaAllegro"):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import numpy as np
 import sapien
+from gymnasium.utils import seeding as gym_seeding
 import torch
 
 from mani_skill.envs.sapien_env import BaseEnv
@@ -46,6 +47,14 @@ class RobotTableEnv(BaseEnv):
     def __init__(self, *args, robot_uids="panda_allegro", **kwargs):
         kwargs.setdefault("control_mode", "pd_wrist_fingertip_target")
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
+
+    def reset(self, seed=None, options=None):
+        # ManiSkill seeds its own episode RNGs; also seed gymnasium's np_random so gymnasium's tools
+        # (its env checker among them) see a seeded env.
+        if seed is not None:
+            first = int(np.asarray(seed).reshape(-1)[0])
+            self._np_random, self._np_random_seed = gym_seeding.np_random(first)
+        return super().reset(seed=seed, options=options)
 
     @property
     def _default_sim_config(self):

@@ -1,0 +1,179 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import sapien
+import torch
+from gymnasium.utils.env_checker import check_env
+
+from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+from unidex_bench.tasks.grasp_lift import (
+    CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS,
+)
+from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
+from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+
+OBS_MODES = ["state", "state_dict", *CUSTOM_OBS_MODES]
+TASK_IDS = [f"UniDexGraspLift-{o}-v1" for o in OBJECT_IDS]
+
+
+def test_every_object_has_a_registered_task():
+    assert len(SEEN_OBJECTS) == 10 and len(UNSEEN_OBJECTS) == 5
+    for task_id in TASK_IDS + ["UniDexGraspLift-v1"]:
+        assert task_id in gym.registry
+
+
+@pytest.mark.parametrize("task_id", TASK_IDS)
+def test_every_task_makes_resets_and_steps_in_every_obs_mode(task_id):
+    for mode in OBS_MODES:
+        env = gym.make(task_id, obs_mode=mode)
+        obs, info = env.reset(seed=1)
+        hold = env.unwrapped.agent.current_target()
+        obs, reward, terminated, truncated, info = env.step(hold)
+        assert torch.isfinite(torch.as_tensor(reward)).all()
+        assert {"success", "lifted", "fail", "num_contacts"} <= set(info)
+        if mode == "visuotactile":
+            assert obs["pcd"].shape == (1, 512, 6) and obs["pcd"].dtype == torch.float32
+            assert obs["proprio"].shape == (1, 42) and obs["contact"].shape == (1, 4)
+        env.close()
+
+
+@pytest.mark.parametrize("mode", OBS_MODES)
+def test_gymnasium_env_checker_passes(mode):
+    # A fresh scene per episode: PhysX keeps contact caches across resets of one scene (see grasp_lift.py).
+    env = CPUGymWrapper(gym.make("UniDexGraspLift-025_mug-v1", obs_mode=mode, reconfiguration_freq=1))
+    # The checker's own close check re-makes the env from its spec, which ManiSkill's TimeLimit wrapper
+    # does not support; closing twice is checked here instead.
+    check_env(env, skip_render_check=True, skip_close_check=True)
+    env.close()
+    env.close()
+
+
+def test_multi_object_task_and_unknown_ids():
+    env = gym.make("UniDexGraspLift-v1", object_ids=["004_sugar_box"], obs_mode="state_baseline")
+    obs, _ = env.reset(seed=0)
+    assert obs["object_id"][0].argmax().item() == OBJECT_IDS.index("004_sugar_box")
+    env.close()
+    with pytest.raises(ValueError, match="valid ids are.*005_tomato_soup_can"):
+        gym.make("UniDexGraspLift-v1", object_ids=["007_not_an_object"])
+    with pytest.raises(ValueError, match="needs object_ids"):
+        gym.make("UniDexGraspLift-v1")
+    with pytest.raises(ValueError, match="unsupported obs_mode 'pcd'"):
+        gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="pcd")
+
+
+def test_same_seed_same_start_and_placements_inside_the_ranges():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    a, _ = env.reset(seed=7)
+    b, _ = env.reset(seed=7)
+    assert torch.equal(a, b)
+    u = env.unwrapped
+    xs, yaws = [], []
+    for seed in range(30):
+        env.reset(seed=seed)
+        p, q = u.obj.pose.p[0], u.obj.pose.q[0]
+        xs.append((p[:2] - torch.tensor(NOMINAL_OBJECT_XY)).abs().max().item())
+        yaws.append(abs(2 * torch.atan2(q[3], q[0]).item()))
+    assert max(xs) <= PLACEMENT_XY + 1e-6 and max(yaws) <= PLACEMENT_YAW + 1e-6
+    assert max(xs) > 0.5 * PLACEMENT_XY and len({round(x, 6) for x in xs}) == 30
+    env.close()
+
+
+def test_success_needs_60_held_steps_at_lift_height():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    env.reset(seed=0)
+    u = env.unwrapped
+    hold = u.agent.current_target()
+    up = u.init_obj_pos[0] + torch.tensor([0.0, 0.0, 0.25])
+    for step in range(1, HOLD_STEPS + 1):
+        # keep the object 0.25 m up by hand (it falls ~1 cm within a control step, still above 0.20 m)
+        u.obj.set_pose(sapien.Pose(up.numpy()))
+        u.obj.set_linear_velocity(torch.zeros(1, 3))
+        _, _, terminated, _, info = env.step(hold)
+        assert info["lifted"].item()
+        assert info["success"].item() == (step >= HOLD_STEPS), step
+    assert terminated.item()
+    # dropping it resets the hold
+    for _ in range(15):
+        _, _, _, _, info = env.step(hold)
+    assert not info["lifted"].item() and info["hold_steps"].item() == 0
+    env.close()
+
+
+def test_point_cloud_labels_fingertips_and_contact_bits_agree():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="visuotactile")
+    env.reset(seed=0)
+    u = env.unwrapped
+    agent = u.agent
+    # move the object away and press the open hand (fingers down) on the table: the longest finger touches
+    u.obj.set_pose(sapien.Pose([0.2, 0.3, 0.0]))
+    press = agent.current_target().clone()
+    press[0, 2] -= agent.tip_positions[0, :, 2].min() - 0.003
+    for _ in range(40):
+        obs, *_ = env.step(press)
+    pcd, contact = obs["pcd"][0], obs["contact"][0]
+    assert contact.sum() >= 1, "the test did not make a fingertip contact"
+    assert torch.equal(contact.bool(), u.contact_bits[0])
+    tips = pcd[508:]
+    for j in range(4):
+        expected = LABEL_TIP_CONTACT if contact[j] else LABEL_TIP
+        assert tips[j, 3:].tolist() == list(expected)
+    assert (pcd[:508, 3:] == torch.tensor(LABEL_CAMERA)).all()
+    q = agent.robot.get_qpos()
+    fk = agent.kinematics.tips_world(q[:, agent.arm_qpos_index], q[:, agent.hand_qpos_index],
+                                     agent.robot.pose.to_transformation_matrix())
+    assert torch.allclose(tips[:, :3], fk[0].float(), atol=1e-4)
+    # camera points are inside the workspace crop and off the table plane
+    cam = pcd[:508, :3].numpy()
+    assert u.workspace.mask(cam).all()
+    env.close()
+
+
+def test_raycast_depth_matches_the_rendered_camera():
+    """The CPU ray-cast source sees what ManiSkill's own camera renders (lavapipe here, a GPU elsewhere)."""
+    clouds = {}
+    for source in ("raycast", "camera"):
+        env = gym.make("UniDexGraspLift-006_mustard_bottle-v1", obs_mode="visuotactile", pcd_source=source,
+                       render_backend="cpu")
+        env.reset(seed=0)
+        clouds[source] = env.unwrapped.camera_points()[0]
+        env.close()
+    a, b = clouds["raycast"], clouds["camera"]
+    assert abs(len(a) - len(b)) < 0.1 * len(b)
+    from scipy.spatial import cKDTree
+
+    d, _ = cKDTree(b).query(a)
+    assert np.mean(d < 0.005) > 0.9
+
+
+def test_reward_terms_and_normalized_reward():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    env.reset(seed=0)
+    u = env.unwrapped
+    hold = u.agent.current_target()
+    _, r, *_ = env.step(hold)  # ManiSkill's default reward mode is the normalized dense reward
+    terms = u.reward_terms()
+    assert set(terms) >= {"r_obj", "r_hand", "r_wrist", "r_contact", "p_col", "p_reg"}
+    n = u.compute_normalized_dense_reward(None, None, None)
+    assert (n <= 1.0).all() and torch.isfinite(n).all()
+    assert torch.allclose(n, r)
+    assert torch.allclose(u.compute_dense_reward(None, None, None), n * u.reward_config.max_reward)
+    env.close()
+
+
+def test_domain_randomization_is_off_by_default_and_varies_when_on():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    env.reset(seed=0)
+    assert env.unwrapped.obj_mass.item() == pytest.approx(0.349)
+    assert env.unwrapped.obj._bodies[0].mass == pytest.approx(0.349, rel=1e-4)
+    env.close()
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", domain_randomization=True)
+    masses = set()
+    for seed in range(3):
+        env.reset(seed=seed)
+        u = env.unwrapped
+        masses.add(round(u.obj_mass.item(), 6))
+        assert 0.8 * 0.349 <= u.obj_mass.item() <= 1.2 * 0.349
+        assert u.obj._bodies[0].mass == pytest.approx(u.obj_mass.item(), rel=1e-4)
+    assert len(masses) == 3
+    env.close()

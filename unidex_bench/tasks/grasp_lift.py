@@ -1,0 +1,292 @@
+"""UniDex grasp-and-lift tasks (paper Sec. "Experimental Setup").
+
+``UniDexGraspLift-<object_id>-v1`` for every object and ``UniDexGraspLift-v1`` (``object_ids=[...]``,
+one object per sub-scene, for multi-task RL and for evaluating one generalist across objects).
+The object's position is perturbed uniformly by +-15 cm in x and y and its yaw by +-15 deg from the
+seed; success is the object lifted >= 0.20 m above its initial height and held there for >= 3 s
+(60 control steps at 20 Hz), as in "Robot Demonstrations from Specialist Rollouts".
+
+Observation modes, besides ManiSkill's own:
+- ``visuotactile`` (eq. observation): dict(pcd (N, 512, 6), proprio (N, 42), contact (N, 4)).
+- ``state`` / ``state_dict``: the specialists' privileged observation ("Privileged observation").
+- ``state_baseline`` / ``state_baseline_contact``: proprio, one-hot object identity, ground-truth object
+  pose (and the contact bits), the inputs of the state-based ACT, DP and BC-Transformer baselines.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import sapien
+import torch
+
+from mani_skill.sensors.camera import CameraConfig
+from mani_skill.utils import sapien_utils
+from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.actor import Actor
+from mani_skill.utils.structs.pose import Pose
+
+from unidex_bench.tasks.objects.loader import build_object
+from unidex_bench.tasks.objects.specs import OBJECTS, get_spec
+from unidex_bench.tasks.observations.pointcloud import (
+    NUM_CAMERA_POINTS, DepthCameraSpec, RaycastCamera, WorkspaceCrop, farthest_point_sample, labeled_point_cloud,
+)
+from unidex_bench.tasks.reward import RewardConfig, tracking_reward
+from unidex_bench.tasks.robot_table_scene import RobotTableEnv
+from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_angle
+
+OBJECT_IDS = list(OBJECTS)  # the one-hot identity order
+NOMINAL_OBJECT_XY = (-0.08, 0.0)  # in front of the hand's rest position, 0.54 m from the robot base
+PLACEMENT_XY = 0.15  # m, +- uniform
+PLACEMENT_YAW = math.radians(15.0)  # +- uniform
+LIFT_SUCCESS = 0.20  # m
+HOLD_STEPS = 60  # 3 s at 20 Hz
+EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
+# A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
+CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
+CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
+
+
+@dataclass
+class DomainRandomization:
+    """Multiplicative ranges sampled per sub-scene at each reconfiguration (off unless passed)."""
+
+    mass: tuple[float, float] = (0.8, 1.2)
+    friction: tuple[float, float] = (0.7, 1.3)
+    scale: tuple[float, float] = (0.9, 1.1)
+
+
+class UniDexGraspLiftEnv(RobotTableEnv):
+    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "pointcloud", "rgb", "depth", "rgbd",
+                           *CUSTOM_OBS_MODES)
+
+    def __init__(self, *args, object_ids=None, obs_mode=None, pcd_source: str = "raycast",
+                 domain_randomization: DomainRandomization | bool | None = None, use_real_ycb: bool = False,
+                 reward_config: RewardConfig | None = None, depth_camera: DepthCameraSpec = DepthCameraSpec(),
+                 workspace: WorkspaceCrop = WorkspaceCrop(), **kwargs):
+        if object_ids is None:
+            raise ValueError(f"UniDexGraspLift-v1 needs object_ids=[...]; valid ids are {OBJECT_IDS}")
+        if isinstance(object_ids, str):
+            object_ids = [object_ids]
+        self.object_specs = [get_spec(o) for o in object_ids]
+        if pcd_source not in ("raycast", "camera"):
+            raise ValueError(f"pcd_source must be 'raycast' or 'camera', got {pcd_source!r}")
+        if obs_mode is not None and obs_mode not in self.SUPPORTED_OBS_MODES:
+            raise ValueError(f"unsupported obs_mode {obs_mode!r}; choose one of {self.SUPPORTED_OBS_MODES}")
+        self.pcd_source = pcd_source
+        self.custom_obs_mode = obs_mode if obs_mode in CUSTOM_OBS_MODES else None
+        if domain_randomization is True:
+            domain_randomization = DomainRandomization()
+        self.domain_randomization = domain_randomization or None
+        self.use_real_ycb = use_real_ycb
+        self.reward_config = reward_config or RewardConfig()
+        self.depth_camera, self.workspace = depth_camera, workspace
+        # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
+        base_mode = obs_mode
+        if self.custom_obs_mode is not None:
+            base_mode = "pointcloud" if (obs_mode == "visuotactile" and pcd_source == "camera") else "state_dict"
+        kwargs.setdefault("reconfiguration_freq", 1 if self.domain_randomization else 0)
+        super().__init__(*args, obs_mode=base_mode, **kwargs)
+
+    # ------------------------------------------------------------------ scene
+    @property
+    def _default_sensor_configs(self):
+        pose = sapien_utils.look_at(CAMERA_EYE, CAMERA_TARGET)
+        cam = self.depth_camera
+        return [CameraConfig("depth_camera", pose, cam.width, cam.height, cam.fovy, cam.near, cam.far)]
+
+    def _load_scene(self, options: dict):
+        super()._load_scene(options)
+        n = self.num_envs
+        rng = np.random.default_rng(self._batched_episode_rng[0].randint(2**31) if self._batched_episode_rng else 0)
+        scales, mass_scales, friction_scales, actors = [], [], [], []
+        for i in range(n):
+            spec = self.object_specs[i % len(self.object_specs)]
+            dr = self.domain_randomization
+            s, m, f = (1.0, 1.0, 1.0) if dr is None else (rng.uniform(*dr.scale), rng.uniform(*dr.mass), rng.uniform(*dr.friction))
+            actors.append(build_object(self.scene, spec, name=f"object-{i}", scene_idxs=[i], scale=s, mass_scale=m,
+                                       friction_scale=f, use_real_ycb=self.use_real_ycb,
+                                       color_index=OBJECT_IDS.index(spec.object_id)))
+            scales.append(s), mass_scales.append(m), friction_scales.append(f)
+        self.obj = Actor.merge(actors, name="object")
+        specs = [self.object_specs[i % len(self.object_specs)] for i in range(n)]
+        with torch.device(self.device):
+            self.obj_scale = torch.tensor(scales, dtype=torch.float32)
+            self.obj_mass = torch.tensor([s.mass * m for s, m in zip(specs, mass_scales)], dtype=torch.float32)
+            self.obj_friction = torch.tensor([s.friction * f for s, f in zip(specs, friction_scales)], dtype=torch.float32)
+            self.obj_rest_z = torch.tensor([0.0 for _ in specs])  # proxies rest on their bottom at z = 0
+            ids = torch.tensor([OBJECT_IDS.index(s.object_id) for s in specs])
+            self.obj_onehot = torch.nn.functional.one_hot(ids, len(OBJECT_IDS)).float()
+            self.obj_height = torch.tensor([s.size[2] for s in specs], dtype=torch.float32) * self.obj_scale
+        self.agent.contact_sensor.watch([self.obj, self.table_scene.table, self.table_scene.ground])
+        self._raycasters = None
+
+    def _after_reconfigure(self, options):
+        super()._after_reconfigure(options)
+        self._raycasters = None  # the bodies changed: rebuild lazily
+
+    def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        super()._initialize_episode(env_idx, options)
+        b = len(env_idx)
+        rng = self._batched_episode_rng[env_idx]
+        xy = rng.uniform(-PLACEMENT_XY, PLACEMENT_XY, size=(2,))
+        yaw = rng.uniform(-PLACEMENT_YAW, PLACEMENT_YAW, size=(1,))
+        with torch.device(self.device):
+            xy = torch.as_tensor(np.asarray(xy), dtype=torch.float32).reshape(b, 2)
+            yaw = torch.as_tensor(np.asarray(yaw), dtype=torch.float32).reshape(b)
+            p = torch.zeros(b, 3)
+            p[:, 0] = NOMINAL_OBJECT_XY[0] + xy[:, 0]
+            p[:, 1] = NOMINAL_OBJECT_XY[1] + xy[:, 1]
+            p[:, 2] = self.obj_rest_z[env_idx] + 1e-3
+            q = torch.stack([torch.cos(yaw / 2), torch.zeros(b), torch.zeros(b), torch.sin(yaw / 2)], -1)
+            self.obj.set_pose(Pose.create_from_pq(p, q))
+            self.obj.set_linear_velocity(torch.zeros(b, 3))
+            self.obj.set_angular_velocity(torch.zeros(b, 3))
+            if not hasattr(self, "init_obj_pos") or self.init_obj_pos.shape[0] != self.num_envs:
+                self.init_obj_pos = torch.zeros(self.num_envs, 3)
+                self.hold_steps = torch.zeros(self.num_envs, dtype=torch.int32)
+                self.tip_forces = torch.zeros(self.num_envs, 4)
+                self.body_force = torch.zeros(self.num_envs)
+            self.init_obj_pos[env_idx] = p
+            self.hold_steps[env_idx] = 0
+            self.tip_forces[env_idx] = 0.0
+            self.body_force[env_idx] = 0.0
+
+    # ------------------------------------------------------------------ per step
+    def _after_control_step(self):
+        # Contacts once per control step: the bits, the info, the reward and the observations share them.
+        self.tip_forces, self.body_force = self.agent.contact_sensor.measure()
+        lifted = self.obj.pose.p[:, 2] - self.init_obj_pos[:, 2] >= LIFT_SUCCESS
+        self.hold_steps = torch.where(lifted, self.hold_steps + 1, torch.zeros_like(self.hold_steps))
+
+    @property
+    def contact_bits(self) -> torch.Tensor:
+        return self.tip_forces > self.agent.contact_sensor.threshold
+
+    def evaluate(self):
+        pos = self.obj.pose.p
+        lift = pos[:, 2] - self.init_obj_pos[:, 2]
+        off_table = pos[:, 2] < -0.05
+        left_workspace = (pos[:, :2] - torch.tensor(NOMINAL_OBJECT_XY, device=self.device)).abs().max(-1).values > 0.45
+        return dict(
+            success=self.hold_steps >= HOLD_STEPS,
+            lifted=lift >= LIFT_SUCCESS,
+            lift_height=lift,
+            hold_steps=self.hold_steps.clone(),
+            num_contacts=self.contact_bits.sum(-1),
+            fail=off_table | left_workspace,
+        )
+
+    # ------------------------------------------------------------------ goals and reward
+    def goals(self) -> dict[str, torch.Tensor]:
+        """The tracking goals of the reward: the lift goal until the references issue adds references."""
+        cfg = self.reward_config
+        obj_goal = self.init_obj_pos.clone()
+        obj_goal[:, 2] += cfg.lift_height
+        centre = self.obj.pose.p.clone()
+        centre[:, 2] += self.obj_height / 2
+        wrist_goal = centre + torch.tensor(cfg.wrist_offset, device=self.device)
+        return dict(obj=obj_goal, wrist=wrist_goal, tips=centre[:, None].expand(-1, 4, -1))
+
+    def compute_dense_reward(self, obs, action, info):
+        return self.reward_terms()["reward"]
+
+    def reward_terms(self) -> dict[str, torch.Tensor]:
+        g = self.goals()
+        wrist = self.agent.wrist_pose
+        down = torch.tensor([0.0, 1.0, 0.0, 0.0], device=self.device).expand(self.num_envs, 4)  # fingers down
+        rot_err = rotation_angle(quaternion_to_matrix(wrist[:, 3:]), quaternion_to_matrix(down))
+        return tracking_reward(
+            self.reward_config, self.obj.pose.p, g["obj"], self.agent.tip_positions, g["tips"], wrist[:, :3],
+            g["wrist"], rot_err, self.contact_bits, self.tip_forces, self.body_force, self.agent.robot.get_qvel(),
+        )
+
+    def compute_normalized_dense_reward(self, obs, action, info):
+        return self.compute_dense_reward(obs, action, info) / self.reward_config.max_reward
+
+    # ------------------------------------------------------------------ observations
+    def _get_obs_extra(self, info: dict):
+        """The privileged observation o_spec = (s_priv, p, b, F, tau_hat, e) of "Privileged observation"."""
+        agent = self.agent
+        obj = self.obj
+        tip_vel = torch.stack([l.linear_velocity for l in agent.tip_links], 1).reshape(self.num_envs, 12)
+        goals = self.goals()
+        return dict(
+            joint_torque=agent.robot.get_qf(),
+            joint_vel=agent.robot.get_qvel(),
+            obj_linear_vel=obj.linear_velocity,
+            obj_angular_vel=obj.angular_velocity,
+            tip_vel=tip_vel,
+            proprio=agent.proprioception_vector(),
+            contact=self.contact_bits.float(),
+            contact_force=self.tip_forces.clone(),
+            reference=torch.cat([goals["obj"], goals["wrist"]], -1),
+            # fresh tensors: observations must not share memory from one call to the next
+            obj_mass=self.obj_mass[:, None].clone(),
+            obj_friction=self.obj_friction[:, None].clone(),
+            obj_scale=self.obj_scale[:, None].clone(),
+            obj_pose=obj.pose.raw_pose.clone(),
+        )
+
+    def get_obs(self, info=None, unflattened: bool = False):
+        if self.custom_obs_mode is None:
+            return super().get_obs(info, unflattened)
+        if info is None:
+            info = self.get_info()
+        proprio = self.agent.proprioception_vector()
+        contact = self.contact_bits.float()
+        if self.custom_obs_mode == "visuotactile":
+            return dict(pcd=self.point_cloud(contact), proprio=proprio, contact=contact)
+        obs = dict(proprio=proprio, object_id=self.obj_onehot.clone(), object_pose=self.obj.pose.raw_pose.clone())
+        if self.custom_obs_mode == "state_baseline_contact":
+            obs["contact"] = contact
+        return obs
+
+    def camera_points(self) -> list[np.ndarray]:
+        """Per sub-scene, the world points the depth camera sees inside the workspace crop."""
+        if self.pcd_source == "camera":
+            obs = super().get_obs(unflattened=True)
+            xyzw = obs["pointcloud"]["xyzw"].cpu().numpy()
+            out = []
+            for cloud in xyzw:
+                pts = cloud[cloud[:, 3] > 0, :3]
+                out.append(pts[self.workspace.mask(pts)])
+            return out
+        if self._raycasters is None:
+            self._raycasters = self._build_raycasters()
+        out = []
+        for caster in self._raycasters:
+            pts = caster.points()
+            out.append(pts[self.workspace.mask(pts)])
+        return out
+
+    def _build_raycasters(self) -> list[RaycastCamera]:
+        pose = sapien_utils.look_at(CAMERA_EYE, CAMERA_TARGET)
+        cam_T = pose.sp.to_transformation_matrix()
+        casters = []
+        for i in range(self.num_envs):
+            bodies = [link._bodies[i] for link in self.agent.robot.get_links()]
+            bodies += [self.obj._bodies[i], self.table_scene.table._bodies[i]]
+            casters.append(RaycastCamera(cam_T, self.depth_camera, bodies))
+        return casters
+
+    def point_cloud(self, contact: torch.Tensor | None = None) -> torch.Tensor:
+        """P_t (N, 512, 6): 508 FPS camera points and the 4 FK fingertips with one-hot labels."""
+        if contact is None:
+            contact = self.contact_bits.float()
+        sampled = np.stack([farthest_point_sample(p, NUM_CAMERA_POINTS) for p in self.camera_points()])
+        cam = torch.as_tensor(sampled, device=self.device)
+        return labeled_point_cloud(cam, self.agent.tip_positions, contact)
+
+
+def _register():
+    register_env("UniDexGraspLift-v1", max_episode_steps=EPISODE_STEPS)(UniDexGraspLiftEnv)
+    for object_id in OBJECT_IDS:
+        # one class per registered id keeps ManiSkill's registry (which keys on the class) unambiguous
+        cls = type(f"UniDexGraspLift_{object_id}", (UniDexGraspLiftEnv,), {})
+        register_env(f"UniDexGraspLift-{object_id}-v1", max_episode_steps=EPISODE_STEPS, object_ids=[object_id])(cls)
+
+
+_register()
