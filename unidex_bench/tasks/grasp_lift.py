@@ -267,8 +267,9 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         cam_T = pose.sp.to_transformation_matrix()
         casters = []
         for i in range(self.num_envs):
-            bodies = [link._bodies[i] for link in self.agent.robot.get_links()]
-            bodies += [self.obj._bodies[i], self.table_scene.table._bodies[i]]
+            # The table is left out: everything it hides lies below its top, which the crop drops anyway,
+            # and it would cover most pixels (a 6x cheaper cast without it).
+            bodies = [link._bodies[i] for link in self.agent.robot.get_links()] + [self.obj._bodies[i]]
             casters.append(RaycastCamera(cam_T, self.depth_camera, bodies))
         return casters
 

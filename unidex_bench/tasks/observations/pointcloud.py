@@ -89,7 +89,7 @@ class RaycastCamera:
         """(M, 3) world points of the pixels that hit something between near and far."""
         posed = []
         for body, v in zip(self.bodies, self.local_vertices):
-            T = body.pose.to_transformation_matrix().astype(np.float32)
+            T = body.entity_pose.to_transformation_matrix().astype(np.float32)
             posed.append(v @ T[:3, :3].T + T[:3, 3])
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.concatenate(posed)), self.triangles)
