@@ -133,3 +133,17 @@ def test_batched_torch_backend_solves_like_pinocchio(solvers):
     q_torch = WristIK(tk, arm_ik.lower, arm_ik.upper, cfg).solve(q0, targets)
     pos, rot = WristIK(arm_ik.kin, arm_ik.lower, arm_ik.upper, cfg).error(q_torch, targets)
     assert pos.max().item() < 5e-3 and math.degrees(rot.max().item()) < 3.0
+
+
+def test_wrist_ik_turns_half_a_turn(solvers):
+    """A target rotated ~180 deg from the start: the sin-based error has a saddle there, the log map not."""
+    _, arm_ik, _ = solvers
+    ik = WristIK(arm_ik.kin, arm_ik.lower, arm_ik.upper, DLSConfig(max_iterations=300, stall_ratio=0.0, max_damping=1e3))
+    q0 = torch.tensor([[0.0, -0.1406, 0.0, -2.0519, 0.0, 1.9114, 0.785]], dtype=torch.float64)
+    start = ik.kin.poses_and_jacobians(q0)[0][:, 0]
+    target = start.clone()
+    flip = torch.tensor([[-1.0, 0, 0], [0, -1.0, 0], [0, 0, 1.0]], dtype=torch.float64)  # 180 deg about z
+    target[:, :3, :3] = start[:, :3, :3] @ flip
+    q = ik.solve(q0, target)
+    pos_err, rot_err = ik.error(q, target)
+    assert pos_err.item() < 5e-3 and math.degrees(rot_err.item()) < 3.0

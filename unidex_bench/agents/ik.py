@@ -14,7 +14,7 @@ from typing import Callable
 import torch
 
 from unidex_bench.agents.kinematics import ChainKinematics
-from unidex_bench.utils.rotations import rotation_angle
+from unidex_bench.utils.rotations import matrix_to_rotvec, rotation_angle
 
 
 @dataclass
@@ -77,9 +77,18 @@ def dls_solve(residual: ResidualFn, q0: torch.Tensor, lower: torch.Tensor, upper
 
 
 def orientation_error(R: torch.Tensor, R_target: torch.Tensor) -> torch.Tensor:
-    """The resolved-rate orientation error 1/2 sum_i r_i x r_target_i (Siciliano et al., Robotics, 3.7.3):
-    the rotation axis scaled by sin(angle), cheap (no log map) and pointing the right way up to 180 deg."""
-    return 0.5 * torch.linalg.cross(R, R_target, dim=-2).sum(-1)
+    """Rotation error as an axis times a magnitude, in the root frame.
+
+    Below 90 deg: the resolved-rate error 1/2 sum_i r_i x r_target_i (Siciliano et al., Robotics, 3.7.3),
+    the axis scaled by sin(angle), cheap (no log map). It vanishes again at 180 deg, a saddle the solver
+    would stall on, so larger errors take the axis-angle vector of the log map instead."""
+    e = 0.5 * torch.linalg.cross(R, R_target, dim=-2).sum(-1)
+    rel = R_target @ R.transpose(-1, -2)
+    large = rel.diagonal(dim1=-2, dim2=-1).sum(-1) < 1.0  # cos(angle) < 0
+    if bool(large.any()):
+        e = e.clone()
+        e[large] = matrix_to_rotvec(rel[large])
+    return e
 
 
 class WristIK:
