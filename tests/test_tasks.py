@@ -177,3 +177,14 @@ def test_domain_randomization_is_off_by_default_and_varies_when_on():
         assert u.obj._bodies[0].mass == pytest.approx(u.obj_mass.item(), rel=1e-4)
     assert len(masses) == 3
     env.close()
+
+
+def test_scripted_top_grasp_lifts_and_holds_the_soup_can():
+    """The physics holds a real grasp: the scripted top grasp lifts the can 0.2+ m and holds it 3 s."""
+    from unidex_bench.tasks.scripted_grasp import run_top_grasp
+
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    info = run_top_grasp(env, seed=0)
+    assert info["success"].item() and info["lift_height"].item() > 0.25
+    assert info["num_contacts"].item() >= 2  # the thumb and at least one finger press the can
+    env.close()

@@ -2,9 +2,11 @@
 
 The scene every grasp-and-lift task builds on, and the one the robot tests and `bench_robot.py` use.
 Physics: 100 Hz simulation, 20 Hz control (the paper's 20 Hz target rate, dt = 0.05 s), and a contact
-offset of 5 mm instead of ManiSkill's 2 cm: broad-phase pairs between the many small finger shapes
-are what makes dexterous scenes slow on a CPU, and 5 mm is still far above the per-substep travel of
-anything in the scene (< 1 mm at 0.1 m/s and 100 Hz), so grasps hold.
+offset of 5 mm instead of ManiSkill's 2 cm: contact pairs between the many small finger shapes are
+what makes dexterous scenes slow on a CPU, and 5 mm is still far above the per-substep travel of
+anything in the scene (< 1 mm at 0.1 m/s and 100 Hz). Measured by benchmarks/bench_physics.py (the
+scripted top grasp on the 10 seen objects x 2 seeds): 12/20 lifted and held at both 5 mm and 20 mm,
+with the same objects succeeding, and 164 vs 123 control steps/s (1.33x).
 """
 
 from __future__ import annotations
