@@ -1,9 +1,12 @@
-"""The main job on embedded defaults (for now): a scripted task-space rollout of the robot.
+"""The main job on embedded defaults (for now): scripted task-space rollouts.
 
-It drives `pd_wrist_fingertip_target` through a short script (move and turn the wrist, curl the
-fingers, press the fingertips on the table, lift), prints how well each phase was tracked, the IK
-time and the contact bits, and saves a picture of the scene. Later issues grow this into the whole
-pipeline (references, evaluation, leaderboards).
+1. The robot alone drives `pd_wrist_fingertip_target` through a short script (move and turn the wrist,
+   curl the fingers, press the fingertips on the table, lift) and prints how well each phase was
+   tracked, the IK time and the contact bits.
+2. The scripted top grasp lifts the tomato soup can in `UniDexGraspLift-005_tomato_soup_can-v1` and
+   prints each phase's lift height, hold time, contact bits and the success flag.
+Both save a picture. Later issues grow this into the whole pipeline (references, evaluation,
+leaderboards).
 """
 
 from __future__ import annotations
@@ -84,4 +87,36 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
         Image.fromarray(np.concatenate(rows, axis=0).astype(np.uint8)).save(out / "robot.png")
         print(f"saved {out / 'robot.png'} (the end of each phase, left to right, top to bottom)")
     env.close()
-    return dict(phases=results)
+    grasp = run_grasp_demo(out, seed=seed, render=render)
+    return dict(phases=results, grasp=grasp)
+
+
+def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str = "005_tomato_soup_can") -> list:
+    from unidex_bench.tasks.scripted_grasp import top_grasp_plan
+
+    kwargs = dict(obs_mode="state")
+    if render:
+        kwargs.update(render_mode="rgb_array", render_backend="cpu")
+    env = gym.make(f"UniDexGraspLift-{object_id}-v1", **kwargs)
+    env.reset(seed=seed)
+    u = env.unwrapped
+    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: scripted top grasp")
+    print(f"{'phase':<10} {'steps':>5} {'lift m':>7} {'held steps':>10} {'success':>8}  contact bits")
+    rows, frames = [], []
+    for name, action, steps in top_grasp_plan(u.obj.pose.p[0], u.object_specs[0].size):
+        for _ in range(steps):
+            _, _, _, _, info = env.step(action.numpy())
+        row = dict(phase=name, lift=float(info["lift_height"][0]), held=int(info["hold_steps"][0]),
+                   success=bool(info["success"][0]), contact=u.contact_bits[0].int().tolist())
+        rows.append(row)
+        print(f"{name:<10} {steps:>5} {row['lift']:>7.3f} {row['held']:>10} {str(row['success']):>8}  {row['contact']}")
+        if render:
+            frame = env.render()
+            frames.append(frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0])
+    if render:
+        from PIL import Image
+
+        Image.fromarray(np.concatenate(frames, axis=1).astype(np.uint8)).save(out / "grasp_lift.png")
+        print(f"saved {out / 'grasp_lift.png'}")
+    env.close()
+    return rows
