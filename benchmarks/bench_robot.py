@@ -19,40 +19,47 @@ import mani_skill.envs  # noqa: F401
 import unidex_bench  # noqa: F401
 
 
-def bench_reference(steps: int) -> float:
-    env = gym.make("RotateSingleObjectInHandLevel0-v1", num_envs=1, obs_mode="state")
-    env.reset(seed=0)
-    env.action_space.seed(0)
-    actions = [env.action_space.sample() for _ in range(steps)]
-    for a in actions[:20]:
+def steps_per_second(env, actions: list, warmup: int = 20) -> float:
+    """Control steps/s over ``actions`` after ``warmup`` untimed steps."""
+    for a in actions[:warmup]:
         env.step(a)
     t = time.perf_counter()
     for a in actions:
         env.step(a)
-    rate = steps / (time.perf_counter() - t)
+    return len(actions) / (time.perf_counter() - t)
+
+
+def bench_reference(steps: int) -> float:
+    env = gym.make("RotateSingleObjectInHandLevel0-v1", num_envs=1, obs_mode="state")
+    env.reset(seed=0)
+    env.action_space.seed(0)
+    rate = steps_per_second(env, [env.action_space.sample() for _ in range(steps)])
     env.close()
     return rate
 
 
-def bench_ours(steps: int) -> tuple[float, float]:
-    env = gym.make("UniDexRobotTable-v1", num_envs=1, obs_mode="state", control_mode="pd_wrist_fingertip_target")
-    env.reset(seed=0)
-    agent = env.unwrapped.agent
-    ctrl = agent.controller
+def moving_targets(agent, steps: int, fingers: bool = True) -> list:
+    """A moving 21-D target: the wrist circles 5 cm; with ``fingers`` the fingers open and close 2 cm."""
     start = agent.current_target()[0]
-    # A moving target: the wrist circles 5 cm, the fingers open and close by 2 cm.
     targets = []
     for i in range(steps):
         a = start.clone()
         phase = 2 * math.pi * i / 100
         a[0] += 0.05 * math.cos(phase) - 0.05
         a[1] += 0.05 * math.sin(phase)
-        tips = a[9:].reshape(4, 3)
-        tips[1:, 0] += 0.01 * (1 - math.cos(phase))
-        a[9:] = tips.reshape(-1)
+        if fingers:
+            tips = a[9:].reshape(4, 3)
+            tips[1:, 0] += 0.01 * (1 - math.cos(phase))
+            a[9:] = tips.reshape(-1)
         targets.append(a.numpy())
-    for a in targets[:20]:
-        env.step(a)
+    return targets
+
+
+def bench_ours(steps: int) -> tuple[float, float]:
+    env = gym.make("UniDexRobotTable-v1", num_envs=1, obs_mode="state", control_mode="pd_wrist_fingertip_target")
+    env.reset(seed=0)
+    ctrl = env.unwrapped.agent.controller
+    targets = moving_targets(env.unwrapped.agent, steps)
     ik_time = 0.0
     solve = ctrl.solve
 
@@ -64,12 +71,10 @@ def bench_ours(steps: int) -> tuple[float, float]:
         return out
 
     ctrl.solve = timed_solve
-    t = time.perf_counter()
-    for a in targets:
-        env.step(a)
-    rate = steps / (time.perf_counter() - t)
+    rate = steps_per_second(env, targets)
+    timed_steps = len(targets) + 20  # the warm-up steps solve IK too
     env.close()
-    return rate, ik_time / steps * 1e3
+    return rate, ik_time / timed_steps * 1e3
 
 
 def main():

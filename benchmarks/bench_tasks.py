@@ -9,7 +9,6 @@ Run: .venv/bin/python benchmarks/bench_tasks.py [--steps 300] [--object 005_toma
 from __future__ import annotations
 
 import argparse
-import math
 import sys
 import time
 from pathlib import Path
@@ -19,31 +18,13 @@ import torch
 
 import unidex_bench  # noqa: F401
 sys.path.insert(0, str(Path(__file__).resolve().parent))
-from bench_robot import bench_reference  # noqa: E402  (the same reference measurement as bench_robot)
-
-
-def moving_targets(agent, steps: int) -> list:
-    start = agent.current_target()[0]
-    out = []
-    for i in range(steps):
-        a = start.clone()
-        phase = 2 * math.pi * i / 100
-        a[0] += 0.05 * math.cos(phase) - 0.05
-        a[1] += 0.05 * math.sin(phase)
-        out.append(a.numpy())
-    return out
+from bench_robot import bench_reference, moving_targets, steps_per_second  # noqa: E402  (shared with bench_robot)
 
 
 def bench_state(task: str, steps: int) -> float:
     env = gym.make(task, obs_mode="state")
     env.reset(seed=0)
-    targets = moving_targets(env.unwrapped.agent, steps)
-    for a in targets[:20]:
-        env.step(a)
-    t = time.perf_counter()
-    for a in targets:
-        env.step(a)
-    rate = steps / (time.perf_counter() - t)
+    rate = steps_per_second(env, moving_targets(env.unwrapped.agent, steps, fingers=False))
     env.close()
     return rate
 
@@ -53,7 +34,7 @@ def bench_obs(task: str, obs_mode: str, steps: int, **kw) -> float:
     env = gym.make(task, obs_mode=obs_mode, **kw)
     env.reset(seed=0)
     u = env.unwrapped
-    targets = moving_targets(u.agent, steps)
+    targets = moving_targets(u.agent, steps, fingers=False)
     for a in targets[:5]:
         env.step(a)
     total = 0.0

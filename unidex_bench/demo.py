@@ -43,6 +43,12 @@ def _script(agent, start: torch.Tensor) -> list[tuple[str, torch.Tensor, int]]:
             ("press table", press, 25), ("lift", moved, 15)]
 
 
+def _frame(env) -> np.ndarray:
+    """The render camera's picture; the renderer runs on the CPU through Mesa lavapipe without a GPU."""
+    frame = env.render()
+    return frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0]
+
+
 def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
     import unidex_bench  # noqa: F401  (registers the agent and the scene)
 
@@ -77,9 +83,7 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
         results.append(row)
         print(f"{name:<12} {steps:>5} {wrist_mm:>9.1f} {wrist_deg:>9.2f} {tip_mm:>7.1f} {row['ik_ms']:>6.2f}  {bits}")
         if render:
-            # The renderer runs on the CPU through Mesa lavapipe when no GPU is present.
-            frame = env.render()
-            frames.append(frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0])
+            frames.append(_frame(env))
     if render:
         from PIL import Image
 
@@ -111,8 +115,7 @@ def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str
         rows.append(row)
         print(f"{name:<10} {steps:>5} {row['lift']:>7.3f} {row['held']:>10} {str(row['success']):>8}  {row['contact']}")
         if render:
-            frame = env.render()
-            frames.append(frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0])
+            frames.append(_frame(env))
     if render:
         from PIL import Image
 
