@@ -1,0 +1,1 @@
+"""Human-object interaction references (paper Sec. "Human-Object Interaction References")."""
