@@ -18,7 +18,9 @@ from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
 from unidex_bench.agents.sensors import FingertipContactSensor, proprioception
 from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
-from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, PDWristFingertipControllerConfig
+from unidex_bench.agents.wrist_fingertip_controller import (
+    ACTION_DIM, PDWristFingertipControllerConfig, PDWristFingertipResidualControllerConfig,
+)
 
 ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 # Allegro joints in name order: index 0-3, middle 4-7, ring 8-11, thumb 12-15. (The articulation's own
@@ -77,21 +79,22 @@ class PandaAllegro(BaseAgent):
             )
 
         arm, hand = slice(0, 7), slice(7, 23)
+        task_space = dict(
+            arm_joint_names=self.arm_joint_names, hand_joint_names=self.hand_joint_names,
+            tip_link_names=self.tip_link_names, wrist_link_name=self.wrist_link_name,
+            arm_urdf=str(self.description.arm_urdf), hand_urdf=str(self.description.hand_urdf),
+        )
         configs = dict(
             pd_joint_pos=dict(arm=joint_pos(self.arm_joint_names, arm), hand=joint_pos(self.hand_joint_names, hand)),
             pd_joint_delta_pos=dict(
                 arm=joint_pos(self.arm_joint_names, arm, lower=-0.1, upper=0.1, use_delta=True),
                 hand=joint_pos(self.hand_joint_names, hand, lower=-0.1, upper=0.1, use_delta=True),
             ),
-            pd_wrist_fingertip_target=PDWristFingertipControllerConfig(
-                joints, None, None, stiffness, damping, force_limit,
-                arm_joint_names=self.arm_joint_names,
-                hand_joint_names=self.hand_joint_names,
-                tip_link_names=self.tip_link_names,
-                wrist_link_name=self.wrist_link_name,
-                arm_urdf=str(self.description.arm_urdf),
-                hand_urdf=str(self.description.hand_urdf),
-            ),
+            pd_wrist_fingertip_target=PDWristFingertipControllerConfig(joints, None, None, stiffness, damping,
+                                                                        force_limit, **task_space),
+            # the residual of eq. (residual) on a reference stream that the task attaches
+            pd_wrist_fingertip_residual=PDWristFingertipResidualControllerConfig(
+                joints, None, None, stiffness, damping, force_limit, **task_space),
         )
         # ManiSkill's joint-delta configs clip in [-1, 1] and scale; keep them normalized like upstream.
         for c in configs["pd_joint_delta_pos"].values():

@@ -103,3 +103,74 @@ class PDWristFingertipController(PDJointPosController):
 
 
 PDWristFingertipControllerConfig.controller_cls = PDWristFingertipController
+
+
+@dataclass
+class PDWristFingertipResidualControllerConfig(PDWristFingertipControllerConfig):
+    residual: "ResidualConfig" = None  # set in __post_init__ (imported lazily: no cycle)
+    controller_cls = None  # set below
+
+    def __post_init__(self):
+        if self.residual is None:
+            from unidex_bench.agents.residual_controller import ResidualConfig
+
+            self.residual = ResidualConfig()
+
+
+class PDWristFingertipResidualController(PDWristFingertipController):
+    """Control mode ``pd_wrist_fingertip_residual``: the 18-D raw residual u_t in [-1, 1] of eq. (residual)
+    is smoothed, accumulated and added to the reference stream the task attaches; the corrected 21-D
+    target then goes through the same IK as ``pd_wrist_fingertip_target``. ``last_target`` holds the
+    final corrected target of the step: the action that demonstrations store."""
+
+    config: PDWristFingertipResidualControllerConfig
+
+    def _initialize_joints(self):
+        super()._initialize_joints()
+        from unidex_bench.agents.residual_controller import ResidualController
+
+        self.residual = ResidualController(self.scene.num_envs, self.config.residual, device=self.device)
+        self.reference_source = None
+        self.last_target = None
+
+    def _initialize_action_space(self):
+        from unidex_bench.agents.residual_controller import RESIDUAL_DIM
+
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(RESIDUAL_DIM,), dtype=np.float32)
+
+    def attach_reference(self, source) -> None:
+        """``source()`` returns the current reference targets (N, 21) of every sub-scene."""
+        self.reference_source = source
+
+    def reset(self):
+        super().reset()
+        self.residual.reset(torch.nonzero(self.scene._reset_mask).flatten())
+
+    def set_action(self, action: torch.Tensor):
+        if self.reference_source is None:
+            raise RuntimeError(
+                "control mode 'pd_wrist_fingertip_residual' needs a reference stream: use a UniDexGraspLift "
+                "task, which attaches its episode's reference, or call controller.attach_reference(fn)"
+            )
+        action = self._preprocess_action(action)
+        reference = torch.as_tensor(self.reference_source(), dtype=torch.float32, device=self.device)
+        self.last_target = self.residual.step(torch.as_tensor(action, device=self.device), reference)
+        self._step = 0
+        self._start_qpos = self.qpos
+        q = self.solve(self.last_target, self._ik_qpos.to(self.device))
+        self._ik_qpos = q
+        self._target_qpos = q.to(self._start_qpos.dtype)
+        self.set_drive_targets(self._target_qpos)
+
+    def get_state(self) -> dict:
+        state = super().get_state()
+        state.update({f"residual_{k}": v for k, v in self.residual.get_state().items()})
+        return state
+
+    def set_state(self, state: dict):
+        super().set_state(state)
+        if state is not None and "residual_smoothed" in state:
+            self.residual.set_state(dict(smoothed=state["residual_smoothed"], accumulated=state["residual_accumulated"]))
+
+
+PDWristFingertipResidualControllerConfig.controller_cls = PDWristFingertipResidualController

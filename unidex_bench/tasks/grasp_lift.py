@@ -35,7 +35,9 @@ from unidex_bench.tasks.observations.pointcloud import (
 )
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import RobotTableEnv
-from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_angle
+from unidex_bench.references.align import align_to_placement
+from unidex_bench.references.pool import load_reference_pool
+from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix, rotation_angle
 
 OBJECT_IDS = list(OBJECTS)  # the one-hot identity order
 NOMINAL_OBJECT_XY = (-0.08, 0.0)  # in front of the hand's rest position, 0.54 m from the robot base
@@ -65,7 +67,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
     def __init__(self, *args, object_ids=None, obs_mode=None, pcd_source: str = "raycast",
                  domain_randomization: DomainRandomization | bool | None = None, use_real_ycb: bool = False,
                  reward_config: RewardConfig | None = None, depth_camera: DepthCameraSpec = DepthCameraSpec(),
-                 workspace: WorkspaceCrop = WorkspaceCrop(), **kwargs):
+                 workspace: WorkspaceCrop = WorkspaceCrop(), reference=None, reference_seed: int = 0, **kwargs):
         if object_ids is None:
             raise ValueError(f"UniDexGraspLift-v1 needs object_ids=[...]; valid ids are {OBJECT_IDS}")
         if isinstance(object_ids, str):
@@ -83,6 +85,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.use_real_ycb = use_real_ycb
         self.reward_config = reward_config or RewardConfig()
         self.depth_camera, self.workspace = depth_camera, workspace
+        self._reference_pools = {o: load_reference_pool(reference, o, reference_seed) for o in object_ids}
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
         base_mode = obs_mode
         if self.custom_obs_mode is not None:
@@ -150,6 +153,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                 self.tip_forces = torch.zeros(self.num_envs, 4)
                 self.body_force = torch.zeros(self.num_envs)
             self.init_obj_pos[env_idx] = p
+            self._choose_references(env_idx, p, yaw)
             self.hold_steps[env_idx] = 0
             self.tip_forces[env_idx] = 0.0
             self.body_force[env_idx] = 0.0
@@ -180,15 +184,43 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         )
 
     # ------------------------------------------------------------------ goals and reward
+    # ------------------------------------------------------------------ references
+    def _choose_references(self, env_idx: torch.Tensor, obj_pos: torch.Tensor, yaw: torch.Tensor) -> None:
+        """Per reset sub-scene: a reference of its object, drawn from the seed, moved to the placement."""
+        n, specs = self.num_envs, [self.object_specs[i % len(self.object_specs)] for i in range(self.num_envs)]
+        horizon = max(len(r) for s in specs for r in self._reference_pools[s.object_id])
+        if not hasattr(self, "ref_actions") or self.ref_actions.shape[:2] != (n, horizon):
+            self.ref_actions = torch.zeros(n, horizon, 21, device=self.device)
+            self.ref_object_pos = torch.zeros(n, horizon, 3, device=self.device)
+            self.ref_index = torch.zeros(n, dtype=torch.long, device=self.device)
+        picks = self._batched_episode_rng[env_idx].randint(0, 2**31, size=())
+        for j, i in enumerate(env_idx.tolist()):
+            pool = self._reference_pools[specs[i].object_id]
+            k = int(np.asarray(picks).reshape(-1)[j]) % len(pool)
+            ref = align_to_placement(pool[k], obj_pos[j].cpu().numpy(), float(yaw[j]))
+            actions = ref.robot_actions().to(self.device)
+            pad = horizon - len(actions)  # shorter references hold their last frame
+            self.ref_actions[i] = torch.cat([actions, actions[-1:].expand(pad, -1)])
+            pos = torch.as_tensor(ref.object_pose[:, :3], dtype=torch.float32, device=self.device)
+            self.ref_object_pos[i] = torch.cat([pos, pos[-1:].expand(pad, -1)])
+            self.ref_index[i] = k
+        if hasattr(self.agent.controller, "attach_reference"):
+            self.agent.controller.attach_reference(self.reference_targets)
+
+    def _ref_step(self) -> torch.Tensor:
+        return self.elapsed_steps.clamp(max=self.ref_actions.shape[1] - 1).long()
+
+    def reference_targets(self) -> torch.Tensor:
+        """(N, 21) the mapped reference's robot targets at the current control step."""
+        return self.ref_actions[torch.arange(self.num_envs, device=self.device), self._ref_step()]
+
     def goals(self) -> dict[str, torch.Tensor]:
-        """The tracking goals of the reward: the lift goal until the references issue adds references."""
-        cfg = self.reward_config
-        obj_goal = self.init_obj_pos.clone()
-        obj_goal[:, 2] += cfg.lift_height
-        centre = self.obj.pose.p.clone()
-        centre[:, 2] += self.obj_height / 2
-        wrist_goal = centre + torch.tensor(cfg.wrist_offset, device=self.device)
-        return dict(obj=obj_goal, wrist=wrist_goal, tips=centre[:, None].expand(-1, 4, -1))
+        """The reward's tracking goals: the reference's object position, wrist pose and fingertips now."""
+        rows = torch.arange(self.num_envs, device=self.device)
+        target = self.reference_targets()
+        R = rotation_6d_to_matrix(target[:, 3:9])
+        tips = target[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + target[:, None, :3]
+        return dict(obj=self.ref_object_pos[rows, self._ref_step()], wrist=target[:, :3], wrist_rot=R, tips=tips)
 
     def compute_dense_reward(self, obs, action, info):
         return self.reward_terms()["reward"]
@@ -196,8 +228,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
     def reward_terms(self) -> dict[str, torch.Tensor]:
         g = self.goals()
         wrist = self.agent.wrist_pose
-        down = torch.tensor([0.0, 1.0, 0.0, 0.0], device=self.device).expand(self.num_envs, 4)  # fingers down
-        rot_err = rotation_angle(quaternion_to_matrix(wrist[:, 3:]), quaternion_to_matrix(down))
+        rot_err = rotation_angle(quaternion_to_matrix(wrist[:, 3:]), g["wrist_rot"])
         return tracking_reward(
             self.reward_config, self.obj.pose.p, g["obj"], self.agent.tip_positions, g["tips"], wrist[:, :3],
             g["wrist"], rot_err, self.contact_bits, self.tip_forces, self.body_force, self.agent.robot.get_qvel(),
@@ -222,7 +253,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             proprio=agent.proprioception_vector(),
             contact=self.contact_bits.float(),
             contact_force=self.tip_forces.clone(),
-            reference=torch.cat([goals["obj"], goals["wrist"]], -1),
+            reference=torch.cat([self.reference_targets(), goals["obj"]], -1),
             # fresh tensors: observations must not share memory from one call to the next
             obj_mass=self.obj_mass[:, None].clone(),
             obj_friction=self.obj_friction[:, None].clone(),

@@ -2,10 +2,9 @@
 
     r_t = w_obj r_obj + w_hand r_hand + w_wrist r_wrist + w_contact ||b_t||_1 + w_penalty (p_col + p_reg)
 
-Tracking terms are exp(-k * error) against the episode's goal stream. Until references exist (their
-own issue) the goals are a configurable lift goal: the object raised by ``lift_height``, the wrist
-``wrist_offset`` above the object and the fingertips on the object. p_col penalizes fingertip forces
-above ``max_tip_force`` and robot-body impacts with anything but the hand; p_reg = -a_v ||qdot||_2.
+Tracking terms are exp(-k * error) against the episode's HOI reference at the current step (the object
+pose, the mapped wrist pose and the fingertip targets). p_col penalizes fingertip forces above
+``max_tip_force`` and robot-body impacts with anything but the hand; p_reg = -a_v ||qdot||_2.
 """
 
 from __future__ import annotations
@@ -29,8 +28,6 @@ class RewardConfig:
     a_v: float = 0.05  # joint-velocity regularization
     max_tip_force: float = 30.0  # N
     max_body_force: float = 10.0  # N
-    lift_height: float = 0.25  # m, the lift goal above the initial object position
-    wrist_offset: tuple[float, float, float] = (0.0, 0.0, 0.20)  # m, above the object centre
 
     @property
     def max_reward(self) -> float:
