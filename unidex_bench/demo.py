@@ -3,8 +3,9 @@
 1. The robot alone drives `pd_wrist_fingertip_target` through a short script (move and turn the wrist,
    curl the fingers, press the fingertips on the table, lift) and prints how well each phase was
    tracked, the IK time and the contact bits.
-2. The scripted top grasp lifts the tomato soup can in `UniDexGraspLift-005_tomato_soup_can-v1` and
-   prints each phase's lift height, hold time, contact bits and the success flag.
+2. Reference replay on `UniDexGraspLift-005_tomato_soup_can-v1`: the zero residual follows the
+   episode's synthesized HOI reference; it prints each phase's lift height, hold time, contact bits
+   and the success flag.
 Both save a picture. Later issues grow this into the whole pipeline (references, evaluation,
 leaderboards).
 """
@@ -96,20 +97,25 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
 
 
 def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str = "005_tomato_soup_can") -> list:
-    from unidex_bench.tasks.scripted_grasp import top_grasp_plan
-
-    kwargs = dict(obs_mode="state")
+    """Reference replay on one task: the zero residual in pd_wrist_fingertip_residual follows the
+    episode's synthesized HOI reference (approach, pre-shape, close, lift, hold)."""
+    kwargs = dict(obs_mode="state", control_mode="pd_wrist_fingertip_residual")
     if render:
         kwargs.update(render_mode="rgb_array", render_backend="cpu")
     env = gym.make(f"UniDexGraspLift-{object_id}-v1", **kwargs)
     env.reset(seed=seed)
     u = env.unwrapped
-    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: scripted top grasp")
+    ref = u._reference_pools[object_id][int(u.ref_index[0])]
+    starts = ref.provenance["phase_starts"]
+    ends = dict(zip(starts, list(starts.values())[1:] + [200]))
+    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: reference replay of synthesized reference "
+          f"{int(u.ref_index[0])} (zero residual)")
     print(f"{'phase':<10} {'steps':>5} {'lift m':>7} {'held steps':>10} {'success':>8}  contact bits")
-    rows, frames = [], []
-    for name, action, steps in top_grasp_plan(u.obj.pose.p[0], u.object_specs[0].size):
+    rows, frames, zero = [], [], torch.zeros(18)
+    for name, end in ends.items():
+        steps = end - int(u.elapsed_steps[0])
         for _ in range(steps):
-            _, _, _, _, info = env.step(action.numpy())
+            _, _, _, _, info = env.step(zero)
         row = dict(phase=name, lift=float(info["lift_height"][0]), held=int(info["hold_steps"][0]),
                    success=bool(info["success"][0]), contact=u.contact_bits[0].int().tolist())
         rows.append(row)

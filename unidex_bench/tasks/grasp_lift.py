@@ -35,7 +35,7 @@ from unidex_bench.tasks.observations.pointcloud import (
 )
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import RobotTableEnv
-from unidex_bench.references.align import align_to_placement
+from unidex_bench.references.align import align_to_placement, augment
 from unidex_bench.references.pool import load_reference_pool
 from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix, rotation_angle
 
@@ -67,7 +67,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
     def __init__(self, *args, object_ids=None, obs_mode=None, pcd_source: str = "raycast",
                  domain_randomization: DomainRandomization | bool | None = None, use_real_ycb: bool = False,
                  reward_config: RewardConfig | None = None, depth_camera: DepthCameraSpec = DepthCameraSpec(),
-                 workspace: WorkspaceCrop = WorkspaceCrop(), reference=None, reference_seed: int = 0, **kwargs):
+                 workspace: WorkspaceCrop = WorkspaceCrop(), reference=None, reference_seed: int = 0,
+                 augment_references: bool = False, **kwargs):
         if object_ids is None:
             raise ValueError(f"UniDexGraspLift-v1 needs object_ids=[...]; valid ids are {OBJECT_IDS}")
         if isinstance(object_ids, str):
@@ -86,6 +87,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.reward_config = reward_config or RewardConfig()
         self.depth_camera, self.workspace = depth_camera, workspace
         self._reference_pools = {o: load_reference_pool(reference, o, reference_seed) for o in object_ids}
+        self.augment_references = augment_references  # training: jitter each episode's reference (align.augment)
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
         base_mode = obs_mode
         if self.custom_obs_mode is not None:
@@ -198,6 +200,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             pool = self._reference_pools[specs[i].object_id]
             k = int(np.asarray(picks).reshape(-1)[j]) % len(pool)
             ref = align_to_placement(pool[k], obj_pos[j].cpu().numpy(), float(yaw[j]))
+            if self.augment_references:  # after alignment: the reference is then off the object a little
+                ref = augment(ref, np.random.default_rng(int(np.asarray(picks).reshape(-1)[j])))
             actions = ref.robot_actions().to(self.device)
             pad = horizon - len(actions)  # shorter references hold their last frame
             self.ref_actions[i] = torch.cat([actions, actions[-1:].expand(pad, -1)])

@@ -68,7 +68,7 @@ class RobotTableEnv(BaseEnv):
 
     @property
     def _default_human_render_camera_configs(self):
-        pose = sapien_utils.look_at([0.35, -0.45, 0.45], [-0.05, 0.0, 0.12])
+        pose = sapien_utils.look_at([0.45, -0.55, 0.55], [-0.08, 0.0, 0.18])
         return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 100)
 
     def _load_agent(self, options: dict):

@@ -1,0 +1,97 @@
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+
+from unidex_bench.cli import main as cli_main
+from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.references.reference import HOIReference
+from unidex_bench.references.synthesize import synthesize_reference
+
+
+def test_reference_replay_lifts_the_soup_can():
+    """The zero residual replays the mapped reference: a seeded episode lifts and holds the can."""
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state",
+                   control_mode="pd_wrist_fingertip_residual", reconfiguration_freq=1)
+    env.reset(seed=1_000_000)
+    ctrl = env.unwrapped.agent.controller
+    success = False
+    for t in range(200):
+        reference = env.unwrapped.reference_targets().clone()
+        _, _, _, _, info = env.step(torch.zeros(18))
+        if t < 3:
+            assert torch.allclose(ctrl.last_target, reference, atol=1e-5)  # zero residual = the reference
+        success |= bool(info["success"][0])
+    assert success
+    env.close()
+
+
+def test_residual_moves_the_target_within_its_bounds():
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", control_mode="pd_wrist_fingertip_residual")
+    env.reset(seed=0)
+    u = env.unwrapped
+    up = torch.zeros(18)
+    up[2] = 1.0  # push the wrist up, saturated
+    for _ in range(40):
+        reference = u.reference_targets().clone()
+        env.step(up)
+    offset = u.agent.controller.last_target[0, 2] - reference[0, 2]
+    assert offset == pytest.approx(0.1, abs=1e-5)  # clipped at the paper's +-0.1 m
+    env.close()
+
+
+def test_reference_argument(tmp_path):
+    ref = synthesize_reference("004_sugar_box", 3)
+    path = ref.save(tmp_path / "box")
+    for given in (ref, path, tmp_path, [path]):
+        env = gym.make("UniDexGraspLift-004_sugar_box-v1", obs_mode="state", reference=given)
+        env.reset(seed=5)
+        assert env.unwrapped.ref_index.item() == 0
+        first = env.unwrapped.reference_targets()[0]
+        assert torch.isfinite(first).all()
+        env.close()
+    with pytest.raises(ValueError, match="no reference for object '005_tomato_soup_can'"):
+        gym.make("UniDexGraspLift-005_tomato_soup_can-v1", reference=ref)
+
+
+def test_default_references_are_drawn_from_the_seed():
+    env = gym.make("UniDexGraspLift-025_mug-v1", obs_mode="state")
+    picks = []
+    for seed in range(12):
+        env.reset(seed=seed)
+        picks.append(env.unwrapped.ref_index.item())
+    again = []
+    for seed in range(12):
+        env.reset(seed=seed)
+        again.append(env.unwrapped.ref_index.item())
+    assert picks == again and len(set(picks)) > 1
+    env.close()
+
+
+def test_wilson_interval_hand_computed():
+    lo, hi = wilson_interval(8, 10)
+    assert lo == pytest.approx(0.4902, abs=1e-4) and hi == pytest.approx(0.9433, abs=1e-4)
+    assert wilson_interval(0, 10)[0] == 0.0 and wilson_interval(10, 10)[1] == pytest.approx(1.0)
+    assert wilson_interval(0, 10)[1] == pytest.approx(0.2775, abs=1e-4)
+    with pytest.raises(ValueError):
+        wilson_interval(11, 10)
+
+
+def test_references_build_cli(tmp_path):
+    assert cli_main(["references", "build", "--out", str(tmp_path), "--objects", "025_mug"]) == 0
+    files = sorted(p.name for p in tmp_path.iterdir())
+    assert files == [f"025_mug_{i}.{ext}" for i in range(5) for ext in ("json", "npz")]
+    assert HOIReference.load(tmp_path / "025_mug_2").provenance["index"] == 2
+
+
+def test_training_augmentation_jitters_the_aligned_reference():
+    plain = gym.make("UniDexGraspLift-025_mug-v1", obs_mode="state")
+    aug = gym.make("UniDexGraspLift-025_mug-v1", obs_mode="state", augment_references=True)
+    plain.reset(seed=3)
+    aug.reset(seed=3)
+    a, b = plain.unwrapped.ref_actions[0], aug.unwrapped.ref_actions[0]
+    assert plain.unwrapped.ref_index.item() == aug.unwrapped.ref_index.item()
+    shift = (a[:, :2] - b[:, :2]).norm(dim=-1)
+    assert 0 < shift.max() < 0.1 and torch.allclose(a[:, 9:], b[:, 9:], atol=1e-5)
+    plain.close()
+    aug.close()
