@@ -1,8 +1,8 @@
 """Retargeting human wrist and fingertips to the robot (paper Sec. "Human-Object Interaction References").
 
 Human wrist frame from keypoints 0 (wrist), 5 (index MCP) and 9 (middle MCP), as dex-retargeting
-does: the palm normal from an SVD plane fit of the wrist and the MCPs (signed to point out of the
-palm), x from the wrist to the middle MCP projected onto the palm plane, z = x cross normal.
+does: the palm normal from an SVD plane fit of those points (signed to point out of the palm), x from
+the wrist to the middle MCP projected onto the palm plane, z = x cross normal.
 Robot wrist frame (the Allegro `wrist` link): x = palm normal, z = finger direction, y = z cross x
 (towards the index finger). Human thumb, index, middle and ring tips (keypoints 4, 8, 12, 16) map to
 the Allegro thumb, index, middle and ring tips; wrist-to-tip vectors are scaled by ``scale`` and the
@@ -17,7 +17,7 @@ import numpy as np
 from scipy.spatial.transform import Rotation
 
 TIP_KEYPOINTS = (4, 8, 12, 16)  # thumb, index, middle, ring
-PALM_KEYPOINTS = (0, 5, 9, 13, 17)
+PALM_KEYPOINTS = (0, 5, 9)
 # Robot frame from human frame: robot x = human y (normal), robot y = human z, robot z = human x.
 HUMAN_TO_ROBOT = np.array([[0.0, 0.0, 1.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0]])
 
@@ -36,8 +36,8 @@ def human_wrist_frame(keypoints: np.ndarray, right_hand: bool = True) -> tuple[n
     palm = kp[:, PALM_KEYPOINTS]
     centred = palm - palm.mean(1, keepdims=True)
     normal = np.linalg.svd(centred)[2][:, -1]  # the plane's normal: the smallest singular direction
-    # Sign: out of the palm. For a right hand (index - wrist) x (ring - wrist) points palm-ward.
-    ref = np.cross(kp[:, 5] - wrist, kp[:, 13] - wrist) * (1.0 if right_hand else -1.0)
+    # Sign: out of the palm. For a right hand (index MCP - wrist) x (middle MCP - wrist) points palm-ward.
+    ref = np.cross(kp[:, 5] - wrist, kp[:, 9] - wrist) * (1.0 if right_hand else -1.0)
     normal *= np.sign(np.einsum("ti,ti->t", normal, ref))[:, None]
     x = kp[:, 9] - wrist
     x -= np.einsum("ti,ti->t", x, normal)[:, None] * normal
