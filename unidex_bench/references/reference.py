@@ -16,6 +16,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unidex_bench.paths import replace_from_temp
 from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 
 CONTROL_HZ = 20
@@ -86,13 +87,13 @@ class HOIReference:
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
         os.close(fd)
         np.savez_compressed(tmp, **{k: getattr(self, k).astype(np.float32) for k in ARRAYS})
-        os.replace(tmp, path.with_suffix(".npz"))
+        replace_from_temp(tmp, path.with_suffix(".npz"))
         meta = dict(format_version=FORMAT_VERSION, object_id=self.object_id, source=self.source,
                     control_hz=CONTROL_HZ, num_steps=len(self), provenance=self.provenance)
         fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
         with os.fdopen(fd, "w") as f:
             json.dump(meta, f, indent=1)
-        os.replace(tmp, path.with_suffix(".json"))
+        replace_from_temp(tmp, path.with_suffix(".json"))
         return path
 
     @classmethod
