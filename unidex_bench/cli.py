@@ -10,10 +10,15 @@ from pathlib import Path
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="unidex-bench", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
-    demo = sub.add_parser("demo", help="the main job on the embedded defaults (a scripted robot rollout for now)")
+    demo = sub.add_parser("demo", help="the main job on the embedded defaults: robot script, references, "
+                          "reference replay and random on the seeded protocol, leaderboard page")
     demo.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where the picture goes")
     demo.add_argument("--seed", type=int, default=0)
     demo.add_argument("--no-render", action="store_true", help="skip the picture (no Vulkan device needed)")
+    demo.add_argument("--seeds", type=int, default=1, help="evaluation seeds (the full protocol: 5)")
+    demo.add_argument("--trials", type=int, default=10, help="trials per seed (the full protocol: 100)")
+    demo.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
+    demo.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2))
     assets = sub.add_parser("assets", help="object assets (procedural YCB proxies)")
     assets.add_argument("action", choices=["build"], help="build every object's proxy and CoACD hulls")
     assets.add_argument("--into", type=Path, default=None,
@@ -33,12 +38,29 @@ def main(argv=None) -> int:
     rep.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
     rep.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
     rep.add_argument("--out", type=Path, default=Path("leaderboards"))
+    ev = sub.add_parser("evaluate", help="the seeded evaluation protocol (5 seeds x 100 trials per object)")
+    ev.add_argument("--policy", default="reference_replay",
+                    help="reference_replay, random, a checkpoint dir, module:factory or ws://host:port")
+    ev.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
+    ev.add_argument("--seeds", type=int, default=5, help="how many of the 5 published evaluation seeds")
+    ev.add_argument("--trials", type=int, default=100, help="trials per seed")
+    ev.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2))
+    ev.add_argument("--run", default=None, help="run name (default: the policy name)")
+    ev.add_argument("--out", type=Path, default=Path("leaderboards"))
+    ev.add_argument("--timeout", type=float, default=30.0, help="remote policy timeout (s)")
+    srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
+    srv.add_argument("--policy", default="reference_replay")
+    srv.add_argument("--host", default="127.0.0.1")
+    srv.add_argument("--port", type=int, default=8765)
+    lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
+    lb.add_argument("--out", type=Path, default=Path("leaderboards"))
     args = parser.parse_args(argv)
 
     if args.command == "demo":
-        from unidex_bench.demo import run_demo
+        from unidex_bench.demo import run_main_job
 
-        run_demo(args.out, seed=args.seed, render=not args.no_render)
+        run_main_job(args.out, seeds=args.seeds, trials=args.trials, objects=args.objects, workers=args.workers,
+                     render=not args.no_render)
     elif args.command == "assets":
         from tqdm import tqdm
 
@@ -51,6 +73,23 @@ def main(argv=None) -> int:
         print(f"assets in {into}")
     elif args.command == "references":
         _references(args)
+    elif args.command == "evaluate":
+        from unidex_bench.evaluation.run import run_evaluation
+
+        run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
+                       timeout=args.timeout)
+    elif args.command == "serve":
+        from unidex_bench.evaluation.remote import serve
+        from unidex_bench.evaluation.submission import load_policy
+
+        policy = load_policy(args.policy)
+        print(f"serving {policy.name} on ws://{args.host}:{args.port}")
+        serve(policy, args.host, args.port)
+    elif args.command == "leaderboard":
+        from unidex_bench.leaderboards.board import rebuild
+
+        readme, page = rebuild(args.out)
+        print(f"wrote {readme} and {page}")
     return 0
 
 
@@ -77,15 +116,11 @@ def _references(args) -> None:
                 ref.save(args.out / f"{object_id}_{i}")
         print(f"references in {args.out}")
     elif args.action == "replay":
-        from unidex_bench.references.replay import replay, summarize, write_results
+        from unidex_bench.evaluation.run import run_evaluation
 
-        records = replay(args.objects or SEEN_OBJECTS, args.trials, workers=args.workers)
-        md, _ = write_results(records, args.out)
-        for row in summarize(records):
-            print(f"{row['object_id']:<24} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
-                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]")
-        rows = summarize(records)
-        print(f"macro-average {100 * sum(r['rate'] for r in rows) / len(rows):.1f}% over {len(rows)} objects; table in {md}")
+        # reference replay is the evaluator's built-in zero-residual policy on the first published seed
+        run_evaluation("reference_replay", args.objects, 1, args.trials, args.workers, args.out,
+                       run=f"reference_replay_1x{args.trials}")
 
 
 if __name__ == "__main__":

@@ -6,8 +6,8 @@
 2. Reference replay on `UniDexGraspLift-005_tomato_soup_can-v1`: the zero residual follows the
    episode's synthesized HOI reference; it prints each phase's lift height, hold time, contact bits
    and the success flag.
-Both save a picture. Later issues grow this into the whole pipeline (references, evaluation,
-leaderboards).
+Both save a picture. `run_main_job` then builds the synthesized references and evaluates reference
+replay and random on the seeded protocol, with tables and a leaderboard page.
 """
 
 from __future__ import annotations
@@ -94,6 +94,25 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
     env.close()
     grasp = run_grasp_demo(out, seed=seed, render=render)
     return dict(phases=results, grasp=grasp)
+
+
+def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True):
+    """The main job on the embedded defaults: the robot script, the synthesized references, then reference
+    replay and random (the floor) on the seeded protocol (smoke scale by default; flags scale it to the
+    full 5 seeds x 100 trials), the per-object tables and the leaderboard page and plot."""
+    from unidex_bench.cli import main as cli
+
+    run_demo(out, render=render)
+    print()
+    cli(["references", "build", "--out", str(out / "references")])
+    board = out / "leaderboard"
+    tables = {}
+    from unidex_bench.evaluation.run import run_evaluation
+
+    for policy in ("reference_replay", "random"):
+        tables[policy] = run_evaluation(policy, objects, seeds, trials, workers, board)
+    print(f"\nleaderboard page: {board / 'index.html'} (plot {board / 'success.png'})")
+    return tables
 
 
 def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str = "005_tomato_soup_can") -> list:

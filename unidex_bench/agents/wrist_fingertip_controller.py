@@ -31,8 +31,11 @@ class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
     wrist_link_name: str = "wrist"
     arm_urdf: str = ""
     hand_urdf: str = ""
-    arm_ik: DLSConfig = field(default_factory=DLSConfig)
-    hand_ik: DLSConfig = field(default_factory=lambda: DLSConfig(damping=0.01, max_iterations=20))
+    # Per control step, warm-started from the last solution: a few iterations track a moving target, and
+    # more do not help a target inside an object (a grasp squeezes by aiming there).
+    arm_ik: DLSConfig = field(default_factory=lambda: DLSConfig(max_iterations=15))
+    hand_ik: DLSConfig = field(default_factory=lambda: DLSConfig(damping=0.01, max_iterations=8, stall_ratio=0.02,
+                                                                 max_damping=0.2))
     # Bounds of the action space (world frame for the wrist, wrist frame for the tips).
     wrist_low: tuple = (-1.5, -1.5, -0.5)
     wrist_high: tuple = (1.5, 1.5, 2.0)

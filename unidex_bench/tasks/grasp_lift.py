@@ -86,6 +86,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.use_real_ycb = use_real_ycb
         self.reward_config = reward_config or RewardConfig()
         self.depth_camera, self.workspace = depth_camera, workspace
+        self._reference_arg, self._reference_seed = reference, reference_seed
         self._reference_pools = {o: load_reference_pool(reference, o, reference_seed) for o in object_ids}
         self.augment_references = augment_references  # training: jitter each episode's reference (align.augment)
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
@@ -94,6 +95,20 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             base_mode = "pointcloud" if (obs_mode == "visuotactile" and pcd_source == "camera") else "state_dict"
         kwargs.setdefault("reconfiguration_freq", 1 if self.domain_randomization else 0)
         super().__init__(*args, obs_mode=base_mode, **kwargs)
+
+    def reset(self, seed=None, options=None):
+        """``options={"object_id": ...}`` switches a single-env task to another object (rebuilding the
+        scene), so one pool of CPU worker processes can evaluate every object."""
+        if options and "object_id" in options:
+            spec = get_spec(options["object_id"])
+            if spec.object_id not in self._reference_pools:
+                self._reference_pools[spec.object_id] = load_reference_pool(
+                    self._reference_arg, spec.object_id, self._reference_seed)
+            options = {k: v for k, v in options.items() if k != "object_id"}
+            if [spec] != self.object_specs:
+                self.object_specs = [spec]
+                options["reconfigure"] = True
+        return super().reset(seed=seed, options=options)
 
     # ------------------------------------------------------------------ scene
     @property

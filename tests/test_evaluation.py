@@ -1,0 +1,193 @@
+import json
+import shutil
+import subprocess
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from unidex_bench.evaluation import results as res
+from unidex_bench.evaluation.policy import Policy, RandomPolicy, ReferenceReplayPolicy
+from unidex_bench.evaluation.protocol import EVAL_SEEDS, TRAIN_SEED_LIMIT, trials
+from unidex_bench.evaluation.remote import RemotePolicy, serve
+from unidex_bench.evaluation.runner import check_action, evaluate, load_records
+from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, load_policy, save_checkpoint
+from unidex_bench.leaderboards.board import rebuild, write_result
+
+GOLDEN = Path(__file__).parent / "golden"
+SEEN = ["002_master_chef_can", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "008_pudding_box",
+        "010_potted_meat_can", "021_bleach_cleanser", "025_mug", "035_power_drill", "036_wood_block"]
+PAPER_SPECIALIST = [98.2, 89.8, 98.0, 99.8, 76.0, 95.8, 97.6, 94.8, 99.4, 93.2]
+PAPER_GENERALIST = [68.0, 56.0, 65.8, 88.0, 48.0, 55.0, 94.0, 48.0, 94.0, 66.0]
+PAPER_TABLE_1 = {  # object: (PCD Only, PCD+Contact) successes out of 10
+    "bleach_cleanser": (10, 9), "mustard_bottle": (7, 7), "power_drill": (7, 8), "potted_meat_can": (4, 7),
+    "tomato_soup_can": (3, 5), "pudding_box": (2, 6), "maxwell_coffee_can": (9, 9), "brown_salt_box": (2, 4),
+    "plastic_wine_cup": (7, 6), "blue_mug": (0, 2), "pringles_bottle": (9, 10),
+}
+
+
+def test_protocol_seeds_are_published_and_disjoint_from_training():
+    t = trials(SEEN)
+    assert len(t) == 10 * 5 * 100 and len({x.seed for x in t if x.object_id == SEEN[0]}) == 500
+    assert min(x.seed for x in t) >= TRAIN_SEED_LIMIT and len(EVAL_SEEDS) == 5
+
+
+def test_tables_reproduce_the_papers_table_4_1_and_table_1():
+    t41 = res.table_4_1({o: v / 100 for o, v in zip(SEEN, PAPER_SPECIALIST)}, {o: v / 100 for o, v in zip(SEEN, PAPER_GENERALIST)})
+    assert t41.iloc[-1].tolist() == ["Macro-average", 94.3, 68.3, 26.0]
+    a = {o: (v[0], 10) for o, v in PAPER_TABLE_1.items()}
+    b = {o: (v[1], 10) for o, v in PAPER_TABLE_1.items()}
+    t1 = res.table_1(a, b, seen=set(list(PAPER_TABLE_1)[:6]))
+    assert t1[t1["Object"] == "Average"].iloc[:, 2:].values.tolist() == [["55.0%", "70.0%"], ["54.0%", "62.0%"], ["54.5%", "66.4%"]]
+    for name, table in (("table_4_1", t41), ("table_1", t1)):
+        assert table.to_markdown(index=False, floatfmt=".1f") + "\n" == (GOLDEN / f"{name}.md").read_text()
+    out = res.write_tables(t41, Path("/tmp") / "unidex_table_4_1")
+    assert [p.suffix for p in out] == [".md", ".csv", ".tex"] and "\\toprule" in out[2].read_text()
+
+
+def test_check_action_reports_shape_and_nan():
+    action, errors = check_action(np.zeros((2, 5)), 2, 18)
+    assert action.shape == (2, 18) and "shape (2, 5)" in errors[0]
+    bad = np.zeros((2, 18))
+    bad[1, 3] = np.nan
+    action, errors = check_action(bad, 2, 18)
+    assert errors == [None, "action contains NaN or inf"] and np.isfinite(action).all()
+
+
+class HalfBrokenPolicy(ReferenceReplayPolicy):
+    """Replays the reference on env 1 but sends NaN on env 0."""
+
+    name = "half_broken"
+
+    def act(self, obs):
+        a = super().act(obs)
+        a[0, 0] = np.nan
+        return a
+
+
+@pytest.fixture(scope="module")
+def replay_runs(tmp_path_factory):
+    """An uninterrupted run, and a run killed after two trials (torn last line) then resumed."""
+    root = tmp_path_factory.mktemp("eval")
+    wanted = trials(["021_bleach_cleanser"], 1, 4)
+    full = evaluate(ReferenceReplayPolicy(), wanted, root / "full.jsonl", workers=2, progress=False)
+    evaluate(ReferenceReplayPolicy(), wanted[:2], root / "resumed.jsonl", workers=2, progress=False)
+    with open(root / "resumed.jsonl", "a") as f:
+        f.write('{"key": "021_bleach_cleanser/1000003/2", "succ')  # killed while writing
+    resumed = evaluate(ReferenceReplayPolicy(), wanted, root / "resumed.jsonl", workers=2, progress=False)
+    return full, resumed, root
+
+
+def test_same_seeds_same_records_and_resume_loses_nothing(replay_runs):
+    full, resumed, root = replay_runs
+    assert set(full) == set(resumed) and len(full) == 4
+    for key in full:
+        assert full[key]["success_once"] == resumed[key]["success_once"]
+        assert full[key]["success_at_end"] == resumed[key]["success_at_end"]
+    assert len(load_records(root / "resumed.jsonl")) == 4
+    assert res.per_object(full).equals(res.per_object(resumed))
+
+
+def test_bad_actions_fail_their_trial_with_the_reason(tmp_path):
+    recs = evaluate(HalfBrokenPolicy(), trials(["005_tomato_soup_can"], 1, 2), tmp_path / "r.jsonl", workers=2, progress=False)
+    by_index = {r["index"]: r for r in recs.values()}
+    assert by_index[0]["error"] == "action contains NaN or inf" and not by_index[0]["success_once"]
+    assert by_index[1]["error"] is None and by_index[1]["success_once"]
+
+
+def _serve_in_thread(policy):
+    box = {}
+    ready = threading.Event()
+
+    def run():
+        serve(policy, "127.0.0.1", 0, ready=lambda s: (box.update(server=s), ready.set()))
+
+    threading.Thread(target=run, daemon=True).start()
+    assert ready.wait(10)
+    port = box["server"].socket.getsockname()[1]
+    return f"ws://127.0.0.1:{port}", box["server"]
+
+
+class RaisingPolicy(ReferenceReplayPolicy):
+    name = "raising"
+
+    def act(self, obs):
+        raise ValueError("no GPU here")
+
+
+class SlowPolicy(ReferenceReplayPolicy):
+    name = "slow"
+
+    def act(self, obs):
+        time.sleep(2.0)
+        return super().act(obs)
+
+
+def test_remote_policy_round_trip_and_failures():
+    uri, server = _serve_in_thread(RandomPolicy(seed=3))
+    remote = load_policy(uri, timeout=5)
+    assert (remote.name, remote.obs_mode, remote.action_dim) == ("random", "state", 18)
+    remote.reset(2, [7, 8])
+    local = RandomPolicy(seed=3)
+    local.reset(2, [7, 8])
+    obs = {"x": np.ones((2, 3), np.float32)}
+    assert np.array_equal(remote.act(obs), local.act(obs))
+    remote.close()
+    server.shutdown()
+    uri, server = _serve_in_thread(RaisingPolicy())
+    remote = RemotePolicy(uri, timeout=5)
+    remote.reset(1)
+    with pytest.raises(RuntimeError, match="reported: ValueError: no GPU here"):
+        remote.act(np.zeros((1, 3)))
+    server.shutdown()
+    uri, server = _serve_in_thread(SlowPolicy())
+    remote = RemotePolicy(uri, timeout=0.5)
+    remote.reset(1)
+    with pytest.raises(TimeoutError, match="did not answer within 0.5 s"):
+        remote.act(np.zeros((1, 3)))
+    server.shutdown()
+    with pytest.raises(ConnectionError, match="cannot reach the policy server"):
+        RemotePolicy("ws://127.0.0.1:9", timeout=1)
+
+
+def test_checkpoints_load_without_pickle_and_malformed_ones_say_why(tmp_path):
+    policy = MLPPolicy(obs_dim=6, action_dim=18, hidden=(8,))
+    save_checkpoint(policy, tmp_path / "ok", obs_dim=6, action_dim=18, hidden=[8])
+    loaded = load_policy(str(tmp_path / "ok"))
+    x = np.random.default_rng(0).normal(size=(2, 6)).astype(np.float32)
+    assert np.allclose(loaded.act(x), policy.act(x)) and len(loaded.checkpoint_sha256) == 64
+    shutil.copytree(tmp_path / "ok", tmp_path / "bad")
+    (tmp_path / "bad" / "config.json").write_text(json.dumps(dict(architecture="mlp", obs_dim=7, action_dim=18, hidden=[8])))
+    with pytest.raises(CheckpointError, match="weights do not fit config.json"):
+        load_checkpoint(tmp_path / "bad")
+    (tmp_path / "bad" / "model.safetensors").unlink()
+    with pytest.raises(CheckpointError, match="model.safetensors: missing"):
+        load_checkpoint(tmp_path / "bad")
+    with pytest.raises(ValueError, match="unknown policy 'nope'"):
+        load_policy("nope")
+
+
+def test_leaderboard_page_in_headless_chromium(tmp_path):
+    chromium = shutil.which("chromium")
+    if chromium is None:
+        pytest.fail("Debian's chromium is required for this test: `make setup` installs it")
+    for name, rates in (("alpha", (10, 7)), ("beta", (3, 9))):
+        recs = {}
+        for o, k in zip(["005_tomato_soup_can", "025_mug"], rates):
+            for i in range(10):
+                recs[f"{o}/1/{i}"] = dict(key=f"{o}/1/{i}", object_id=o, eval_seed=1, index=i, seed=i,
+                                          success_once=i < k, success_at_end=i < k, error=None)
+        write_result(recs, tmp_path, name, dict(name=name), {})
+    readme, page = rebuild(tmp_path)
+    assert "| alpha" in readme.read_text() and (tmp_path / "success.png").stat().st_size > 1000
+    dom = subprocess.run(
+        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync",
+         f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.as_uri()],
+        capture_output=True, text=True, timeout=60,
+    ).stdout
+    assert "<table id=\"board\">" in dom and "alpha" in dom and "beta" in dom
+    assert dom.index("alpha") < dom.index("beta")  # sorted by macro: alpha 85%, beta 60%
+    assert "85.0" in dom and 'src="success.png"' in dom

@@ -1,0 +1,117 @@
+"""Results: pooled per-object success with Wilson 95% intervals, the unweighted macro-average, seen and
+unseen groups, and the paper's table layouts (pandas: markdown, CSV, LaTeX) and Fig. 3-style bars."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
+
+
+def per_object(records) -> pd.DataFrame:
+    """One row per object: successes k, trials n, rate, Wilson CI, success_at_end, failed trials."""
+    recs = list(records.values()) if isinstance(records, dict) else list(records)
+    rows = []
+    for object_id in [o for o in OBJECTS if any(r["object_id"] == o for r in recs)]:
+        mine = [r for r in recs if r["object_id"] == object_id]
+        k, n = sum(bool(r["success_once"]) for r in mine), len(mine)
+        lo, hi = wilson_interval(k, n)
+        rows.append(dict(object_id=object_id, seen=object_id in SEEN_OBJECTS, successes=k, trials=n, rate=k / n,
+                         ci_low=lo, ci_high=hi, success_at_end=sum(bool(r["success_at_end"]) for r in mine) / n,
+                         errors=sum(r.get("error") is not None for r in mine)))
+    return pd.DataFrame(rows)
+
+
+def macro_average(table: pd.DataFrame) -> float:
+    """The unweighted mean of the per-object rates (the paper's headline)."""
+    return float(table["rate"].mean())
+
+
+def groups(table: pd.DataFrame) -> dict[str, float]:
+    out = {"overall": macro_average(table)}
+    for name, flag in (("seen", True), ("unseen", False)):
+        part = table[table["seen"] == flag]
+        if len(part):
+            out[name] = macro_average(part)
+    return out
+
+
+def _short(object_id: str) -> str:
+    return object_id
+
+
+def table_4_1(a: dict[str, float], b: dict[str, float], names=("Specialist RL", "Generalist Policy")) -> pd.DataFrame:
+    """Table 4.1 layout: per-object success (%) of two policies and their gap (points), then the macro row.
+    ``a`` and ``b`` map object id -> rate in [0, 1]."""
+    objects = [o for o in a if o in b]
+    df = pd.DataFrame({"Object": objects, names[0]: [100 * a[o] for o in objects],
+                       names[1]: [100 * b[o] for o in objects]})
+    df["Gap (pp)"] = df[names[0]] - df[names[1]]
+    macro = {"Object": "Macro-average", names[0]: df[names[0]].mean(), names[1]: df[names[1]].mean()}
+    macro["Gap (pp)"] = macro[names[0]] - macro[names[1]]
+    return pd.concat([df, pd.DataFrame([macro])], ignore_index=True).round(1)
+
+
+def table_1(a: dict[str, tuple[int, int]], b: dict[str, tuple[int, int]], names=("PCD Only", "PCD+Contact"),
+            seen: set | None = None) -> pd.DataFrame:
+    """Table 1 layout: k/n per object by category, pooled seen and unseen averages and the overall one.
+    ``a`` and ``b`` map object name -> (successes, trials); ``seen`` names the seen objects."""
+    seen = set(SEEN_OBJECTS) if seen is None else set(seen)
+    rows = []
+
+    def pooled(names_, counts):
+        k = sum(counts[o][0] for o in names_)
+        n = sum(counts[o][1] for o in names_)
+        return f"{100 * k / n:.1f}%"
+
+    for category, members in (("Seen", [o for o in a if o in seen]), ("Unseen", [o for o in a if o not in seen])):
+        if not members:
+            continue
+        for o in members:
+            rows.append({"Category": category, "Object": o, names[0]: f"{a[o][0]}/{a[o][1]}", names[1]: f"{b[o][0]}/{b[o][1]}"})
+        rows.append({"Category": category, "Object": "Average", names[0]: pooled(members, a), names[1]: pooled(members, b)})
+    rows.append({"Category": "Overall", "Object": "Average", names[0]: pooled(list(a), a), names[1]: pooled(list(b), b)})
+    return pd.DataFrame(rows)
+
+
+def write_tables(df: pd.DataFrame, stem: Path) -> list[Path]:
+    """``stem``.md, .csv and .tex."""
+    stem.parent.mkdir(parents=True, exist_ok=True)
+    out = [stem.with_suffix(".md"), stem.with_suffix(".csv"), stem.with_suffix(".tex")]
+    out[0].write_text(df.to_markdown(index=False, floatfmt=".1f") + "\n")
+    df.to_csv(out[1], index=False, float_format="%.1f")
+    out[2].write_text(df.to_latex(index=False, float_format="%.1f"))
+    return out
+
+
+def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success per object") -> Path:
+    """Fig. 3 style: grouped bars per object, one colour per policy, Wilson 95% whiskers."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    objects = [o for o in OBJECTS if all(o in set(t["object_id"]) for t in tables.values())]
+    width = 0.8 / max(1, len(tables))
+    fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(objects) + 2), 4))
+    x = np.arange(len(objects))
+    for i, (name, t) in enumerate(tables.items()):
+        t = t.set_index("object_id").loc[objects]
+        rate = 100 * t["rate"].to_numpy()
+        err = np.clip(np.stack([rate - 100 * t["ci_low"].to_numpy(), 100 * t["ci_high"].to_numpy() - rate]), 0, None)
+        ax.bar(x + (i - (len(tables) - 1) / 2) * width, rate, width, yerr=err, capsize=2,
+               label=f"{name} ({100 * t['rate'].mean():.1f}%)")
+    ax.set_xticks(x, [o.split("_", 1)[1] if o[:3].isdigit() else o for o in objects], rotation=40, ha="right")
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(title)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+    return path

@@ -1,0 +1,43 @@
+"""`unidex-bench evaluate`: run a policy on the protocol, print the per-object table, write the result
+file and rebuild the leaderboard pages."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from unidex_bench.evaluation.protocol import trials as protocol_trials
+from unidex_bench.evaluation.results import groups, per_object
+from unidex_bench.evaluation.runner import evaluate
+from unidex_bench.evaluation.submission import load_policy
+from unidex_bench.leaderboards.board import rebuild, write_result
+from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+
+
+def format_table(table) -> str:
+    lines = [f"{'object':<24} {'success':>9} {'rate %':>7}  Wilson 95% CI"]
+    for _, r in table.iterrows():
+        lines.append(f"{r['object_id']:<24} {r['successes']:>4}/{r['trials']:<4} {100 * r['rate']:>7.1f}  "
+                     f"[{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]" + (f"  ({r['errors']} failed by error)" if r["errors"] else ""))
+    g = groups(table)
+    lines.append("macro-average " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in g.items()))
+    return "\n".join(lines)
+
+
+def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path, run: str | None = None,
+                   timeout: float = 30.0, quiet: bool = False):
+    policy = load_policy(policy_spec, timeout=timeout)
+    objects = objects or SEEN_OBJECTS
+    run = run or f"{policy.name}_{seeds}x{trials}"
+    records_path = Path(out) / "records" / f"{run}.jsonl"
+    records = evaluate(policy, protocol_trials(objects, seeds, trials), records_path, workers=workers)
+    wanted = {t.key for t in protocol_trials(objects, seeds, trials)}
+    records = {k: v for k, v in records.items() if k in wanted}
+    table = per_object(records)
+    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
+    result = write_result(records, out, run, meta, dict(objects=objects, seeds=seeds, trials_per_seed=trials))
+    readme, page = rebuild(out)
+    if not quiet:
+        print(f"\n{policy.name} ({seeds} seed(s) x {trials} trials per object)")
+        print(format_table(table))
+        print(f"result {result}; leaderboard {readme}, {page}")
+    return table

@@ -1,0 +1,142 @@
+"""The seeded evaluator: runs a policy over the protocol's trials in parallel CPU worker processes
+(gymnasium AsyncVectorEnv, as ManiSkill recommends for its CPU backend), one fresh seeded scene per
+trial, fixed-length episodes with terminations ignored. Each finished trial is appended to
+``records.jsonl`` (flushed and fsynced), so an interrupted run resumes where it stopped and loses
+nothing. A policy that raises, returns a wrongly shaped action or NaN/inf fails that trial with the
+reason recorded; the other trials go on.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from pathlib import Path
+
+import numpy as np
+
+from unidex_bench.evaluation.policy import Policy
+from unidex_bench.evaluation.protocol import Trial
+
+EPISODE_STEPS = 200
+
+
+def _make_env(obs_mode: str, control_mode: str, first_object: str):
+    def thunk():
+        import gymnasium as gym
+
+        from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+        import unidex_bench  # noqa: F401
+
+        env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode,
+                       control_mode=control_mode, reconfiguration_freq=1)
+        return CPUGymWrapper(env, ignore_terminations=True)
+
+    return thunk
+
+
+def load_records(path: Path) -> dict[str, dict]:
+    """Finished trials by key; a torn last line (a run killed while writing) is ignored."""
+    out = {}
+    if path.is_file():
+        for line in path.read_text().splitlines():
+            try:
+                rec = json.loads(line)
+            except json.JSONDecodeError:
+                continue
+            out[rec["key"]] = rec
+    return out
+
+
+def _append(path: Path, records: list[dict]) -> None:
+    # A run killed mid-write leaves a torn last line: start on a fresh line so it stays the only loss.
+    torn = False
+    if path.is_file() and path.stat().st_size > 0:
+        with open(path, "rb") as f:
+            f.seek(-1, os.SEEK_END)
+            torn = f.read(1) != b"\n"
+    with open(path, "a") as f:
+        if torn:
+            f.write("\n")
+        for rec in records:
+            f.write(json.dumps(rec) + "\n")
+        f.flush()
+        os.fsync(f.fileno())
+
+
+def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, list[str | None]]:
+    """(a usable action, per-env error or None). Bad rows are replaced by zeros and reported."""
+    try:
+        arr = np.asarray(action, dtype=np.float32)
+    except (TypeError, ValueError) as e:
+        return np.zeros((num_envs, action_dim), np.float32), [f"action is not numeric: {e}"] * num_envs
+    if arr.shape != (num_envs, action_dim):
+        msg = f"action has shape {arr.shape}; expected ({num_envs}, {action_dim})"
+        return np.zeros((num_envs, action_dim), np.float32), [msg] * num_envs
+    errors = [None if np.isfinite(row).all() else "action contains NaN or inf" for row in arr]
+    arr = np.where(np.isfinite(arr).all(-1, keepdims=True), arr, 0.0).astype(np.float32)
+    return arr, errors
+
+
+def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True) -> dict[str, dict]:
+    """Run every trial not yet in ``records_path``; returns all records by key."""
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    records_path = Path(records_path)
+    records_path.parent.mkdir(parents=True, exist_ok=True)
+    done = load_records(records_path)
+    todo = [t for t in trials if t.key not in done]
+    if not todo:
+        return done
+    workers = max(1, min(workers, len(todo)))
+    venv = gym.vector.AsyncVectorEnv(
+        [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)], context="spawn"
+    )
+    bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
+    try:
+        by_object: dict[str, list[Trial]] = {}
+        for t in todo:
+            by_object.setdefault(t.object_id, []).append(t)
+        for object_id, group in by_object.items():
+            for start in range(0, len(group), workers):
+                batch = group[start : start + workers]
+                seeds = [t.seed for t in batch] + [batch[-1].seed] * (workers - len(batch))  # pad the last batch
+                recs = _run_batch(venv, policy, object_id, seeds, workers)[: len(batch)]
+                for t, rec in zip(batch, recs):
+                    rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, seed=t.seed)
+                _append(records_path, recs)
+                for rec in recs:
+                    done[rec["key"]] = rec
+                bar.update(len(batch))
+    finally:
+        bar.close()
+        venv.close()
+    return done
+
+
+def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -> list[dict]:
+    obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
+    success_once = np.zeros(n, bool)
+    success = np.zeros(n, bool)
+    errors: list[str | None] = [None] * n
+    try:
+        policy.reset(n, seeds)
+    except Exception as e:  # a failing policy fails its trials, not the run
+        return [dict(success_once=False, success_at_end=False, error=f"policy reset failed: {e}") for _ in range(n)]
+    for _ in range(EPISODE_STEPS):
+        try:
+            raw = policy.act(obs)
+        except Exception as e:
+            errors = [errors[i] or f"policy act failed: {type(e).__name__}: {e}" for i in range(n)]
+            break
+        action, bad = check_action(raw, n, policy.action_dim)
+        errors = [errors[i] or bad[i] for i in range(n)]
+        obs, _, _, _, info = venv.step(action)
+        success = np.asarray(info["success"], bool)
+        success_once |= success
+    return [
+        dict(success_once=bool(success_once[i]) and errors[i] is None,
+             success_at_end=bool(success[i]) and errors[i] is None, error=errors[i])
+        for i in range(n)
+    ]

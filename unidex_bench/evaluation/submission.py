@@ -1,0 +1,116 @@
+"""Where a policy comes from: a built-in name, a checkpoint directory (config.json + model.safetensors,
+never pickle), a Python entry point ``module:factory``, or a remote server ``ws://host:port``."""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+
+from unidex_bench.evaluation.policy import BUILTIN, Policy
+
+
+class CheckpointError(ValueError):
+    """A checkpoint directory is missing a file, or its config and weights do not fit."""
+
+
+class MLPPolicy(Policy):
+    """An MLP over the flat ``state`` observation with tanh outputs: the architecture of checkpoint
+    directories whose config.json says "architecture": "mlp"."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden=(256, 256), name="mlp", obs_mode="state",
+                 control_mode="pd_wrist_fingertip_residual"):
+        layers, d = [], obs_dim
+        for h in hidden:
+            layers += [nn.Linear(d, h), nn.ELU()]
+            d = h
+        layers.append(nn.Linear(d, action_dim))
+        self.net = nn.Sequential(*layers)
+        self.obs_dim, self.action_dim = obs_dim, action_dim
+        self.name, self.obs_mode, self.control_mode = name, obs_mode, control_mode
+
+    def act(self, obs) -> np.ndarray:
+        x = torch.as_tensor(np.asarray(obs, dtype=np.float32))
+        with torch.no_grad():
+            return torch.tanh(self.net(x)).numpy()
+
+
+ARCHITECTURES = {"mlp": MLPPolicy}
+
+
+def sha256_of(path: Path) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+def load_checkpoint(folder: Path) -> Policy:
+    from safetensors.torch import load_file
+
+    folder = Path(folder)
+    config_path, weights = folder / "config.json", folder / "model.safetensors"
+    for f in (config_path, weights):
+        if not f.is_file():
+            raise CheckpointError(f"{f}: missing; a checkpoint directory holds config.json and model.safetensors")
+    try:
+        config = json.loads(config_path.read_text())
+    except json.JSONDecodeError as e:
+        raise CheckpointError(f"{config_path}: not valid JSON ({e})") from None
+    arch = config.get("architecture")
+    if arch not in ARCHITECTURES:
+        raise CheckpointError(f"{config_path}: key 'architecture' is {arch!r}; known: {sorted(ARCHITECTURES)}")
+    kwargs = {k: v for k, v in config.items() if k not in ("architecture",)}
+    try:
+        policy = ARCHITECTURES[arch](**kwargs)
+    except TypeError as e:
+        raise CheckpointError(f"{config_path}: does not fit architecture {arch!r}: {e}") from None
+    try:
+        state = load_file(str(weights))
+    except Exception as e:
+        raise CheckpointError(f"{weights}: not a readable safetensors file ({e})") from None
+    try:
+        policy.net.load_state_dict(state)
+    except RuntimeError as e:
+        raise CheckpointError(f"{weights}: weights do not fit {config_path.name}: {e}") from None
+    policy.checkpoint_sha256 = sha256_of(weights)
+    return policy
+
+
+def save_checkpoint(policy: MLPPolicy, folder: Path, **config) -> Path:
+    from safetensors.torch import save_file
+
+    folder = Path(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    save_file(policy.net.state_dict(), str(folder / "model.safetensors"))
+    (folder / "config.json").write_text(json.dumps(dict(architecture="mlp", **config), indent=1))
+    return folder
+
+
+def load_policy(spec: str, timeout: float = 30.0) -> Policy:
+    """``spec``: 'reference_replay', 'random', a checkpoint directory, 'module:factory' or 'ws://host:port'."""
+    if spec in BUILTIN:
+        return BUILTIN[spec]()
+    if spec.startswith(("ws://", "wss://")):
+        from unidex_bench.evaluation.remote import RemotePolicy
+
+        return RemotePolicy(spec, timeout=timeout)
+    if Path(spec).is_dir():
+        return load_checkpoint(Path(spec))
+    if ":" in spec:
+        module, _, factory = spec.partition(":")
+        try:
+            policy = getattr(importlib.import_module(module), factory)()
+        except (ImportError, AttributeError) as e:
+            raise ValueError(f"cannot load the entry point {spec!r}: {e}") from None
+        if not callable(getattr(policy, "act", None)):
+            raise ValueError(f"{spec!r} returned {type(policy).__name__}, which has no act(obs)")
+        return policy
+    raise ValueError(f"unknown policy {spec!r}: use {sorted(BUILTIN)}, a checkpoint directory "
+                     "(config.json + model.safetensors), 'module:factory' or 'ws://host:port'")

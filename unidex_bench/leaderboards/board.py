@@ -1,0 +1,117 @@
+"""Result files (one JSON per run in leaderboards/runs/) and the pages rebuilt from them:
+leaderboards/README.md (markdown) and leaderboards/index.html (a static page with a sortable
+per-object table and the bar chart)."""
+
+from __future__ import annotations
+
+import html
+import json
+import subprocess
+from datetime import datetime, timezone
+from pathlib import Path
+
+import pandas as pd
+
+from unidex_bench.evaluation.results import bar_chart, groups, per_object
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.tasks.objects.specs import OBJECTS
+
+
+def code_commit() -> str:
+    try:
+        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
+                              cwd=Path(__file__).resolve().parent).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict, config: dict) -> Path:
+    """One result file with provenance: policy, checkpoint sha256, config, code commit, seeds, counts, date."""
+    table = per_object(records)
+    seeds = sorted({r["eval_seed"] for r in records.values()})
+    result = dict(
+        run=run_name, policy=policy_meta, config=config, code_commit=code_commit(),
+        date=datetime.now(timezone.utc).isoformat(timespec="seconds"), eval_seeds=seeds,
+        trials=int(table["trials"].sum()), groups=groups(table), per_object=table.to_dict(orient="records"),
+    )
+    path = Path(out_dir) / "runs" / f"{run_name}.json"
+    atomic_write_text(path, json.dumps(result, indent=1))
+    return path
+
+
+def load_results(out_dir: Path) -> list[dict]:
+    return [json.loads(p.read_text()) for p in sorted((Path(out_dir) / "runs").glob("*.json"))]
+
+
+def _wide(results: list[dict]) -> pd.DataFrame:
+    rows = []
+    for r in results:
+        row = {"run": r["run"], "policy": r["policy"].get("name", "?"), "trials": r["trials"],
+               "macro %": 100 * r["groups"]["overall"]}
+        for o in r["per_object"]:
+            row[o["object_id"]] = 100 * o["rate"]
+        rows.append(row)
+    df = pd.DataFrame(rows)
+    return df.sort_values("macro %", ascending=False) if len(df) else df
+
+
+def rebuild(out_dir: Path) -> tuple[Path, Path]:
+    """Rebuild README.md, index.html and the bar chart from every result file."""
+    out_dir = Path(out_dir)
+    results = load_results(out_dir)
+    wide = _wide(results)
+    plot = None
+    if results:
+        tables = {r["run"]: pd.DataFrame(r["per_object"]) for r in results}
+        plot = bar_chart(tables, out_dir / "success.png")
+    md = ["# Leaderboards", "",
+          "Per-object lift-and-hold success (%) on the seeded protocol; macro = unweighted mean over objects. "
+          "Each run's file in `runs/` holds its provenance (policy, checkpoint sha256, config, code commit, "
+          "seeds, trial counts, date). Rebuilt by `unidex-bench leaderboard`.", ""]
+    if len(wide):
+        md.append(wide.to_markdown(index=False, floatfmt=".1f"))
+        md += ["", "![success per object](success.png)", ""]
+    else:
+        md.append("No results yet.")
+    readme = out_dir / "README.md"
+    atomic_write_text(readme, "\n".join(md) + "\n")
+    page = out_dir / "index.html"
+    atomic_write_text(page, _html(wide, plot is not None))
+    return readme, page
+
+
+def _html(wide: pd.DataFrame, has_plot: bool) -> str:
+    head = "".join(f"<th onclick=\"sortBy({i})\">{html.escape(str(c))}</th>" for i, c in enumerate(wide.columns))
+    body = []
+    for _, row in wide.iterrows():
+        cells = []
+        for c in wide.columns:
+            v = row[c]
+            text = f"{v:.1f}" if isinstance(v, float) else html.escape(str(v))
+            cells.append(f"<td data-v=\"{v if isinstance(v, (int, float)) else html.escape(str(v))}\">{text}</td>")
+        body.append("<tr>" + "".join(cells) + "</tr>")
+    plot = '<img id="plot" src="success.png" alt="success per object">' if has_plot else ""
+    return f"""<!doctype html>
+<html><head><meta charset="utf-8"><title>unidex-bench leaderboard</title>
+<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}
+td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}th{{cursor:pointer;background:#eee}}</style></head>
+<body><h1>unidex-bench leaderboard</h1>
+<p>Lift-and-hold success (%) per object; click a column to sort.</p>
+<table id="board"><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>
+{plot}
+<script>
+function sortBy(col) {{
+  const tb = document.querySelector('#board tbody');
+  const rows = Array.from(tb.rows);
+  const asc = tb.dataset.col == col && tb.dataset.dir != 'asc';
+  rows.sort((a, b) => {{
+    const x = a.cells[col].dataset.v, y = b.cells[col].dataset.v;
+    const nx = parseFloat(x), ny = parseFloat(y);
+    const c = (isNaN(nx) || isNaN(ny)) ? x.localeCompare(y) : nx - ny;
+    return asc ? c : -c;
+  }});
+  rows.forEach(r => tb.appendChild(r));
+  tb.dataset.col = col; tb.dataset.dir = asc ? 'asc' : 'desc';
+}}
+</script></body></html>
+"""
