@@ -25,3 +25,5 @@ test: setup
 bench: setup
 	$(PY) benchmarks/bench_robot.py
 	$(PY) benchmarks/bench_tasks.py
+	$(PY) benchmarks/bench_physics.py
+	$(PY) benchmarks/bench_evaluate.py

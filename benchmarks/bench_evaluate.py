@@ -2,7 +2,7 @@
 and the projected time of the full protocol (10 objects x 5 seeds x 100 trials), against the 1-hour
 target on 2 cores; the reference is a single-process evaluation of the same trials, measured in the
 same run, so the printed ratio is the parallel speed-up.
-Run: .venv/bin/python benchmarks/bench_evaluate.py [--trials 8] [--workers 2]
+Run: .venv/bin/python benchmarks/bench_evaluate.py [--trials 20] [--workers 2]
 """
 
 from __future__ import annotations
@@ -28,7 +28,7 @@ def rate(workers: int, n: int, objects) -> float:
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--trials", type=int, default=8, help="trials per object")
+    parser.add_argument("--trials", type=int, default=20, help="trials per object")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     objects = ["005_tomato_soup_can", "021_bleach_cleanser"]

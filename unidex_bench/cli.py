@@ -48,6 +48,8 @@ def main(argv=None) -> int:
     ev.add_argument("--run", default=None, help="run name (default: the policy name)")
     ev.add_argument("--out", type=Path, default=Path("leaderboards"))
     ev.add_argument("--timeout", type=float, default=30.0, help="remote policy timeout (s)")
+    ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
+                    help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
@@ -77,7 +79,7 @@ def main(argv=None) -> int:
         from unidex_bench.evaluation.run import run_evaluation
 
         run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
-                       timeout=args.timeout)
+                       timeout=args.timeout, device=args.device)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy

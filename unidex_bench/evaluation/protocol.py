@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-EVAL_SEEDS = (1_000_003, 2_000_003, 3_000_017, 4_000_037, 5_000_011)
+EVAL_SEEDS = (1_000_003, 2_000_003, 3_000_017, 4_000_037, 5_000_011)  # trial seed = EVAL_SEED * 1000 + i
 TRIALS_PER_SEED = 100
 TRAIN_SEED_LIMIT = 1_000_000
 

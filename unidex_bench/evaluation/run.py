@@ -24,12 +24,16 @@ def format_table(table) -> str:
 
 
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path, run: str | None = None,
-                   timeout: float = 30.0, quiet: bool = False):
+                   timeout: float = 30.0, quiet: bool = False, device: str = "auto"):
     policy = load_policy(policy_spec, timeout=timeout)
     objects = objects or SEEN_OBJECTS
     run = run or f"{policy.name}_{seeds}x{trials}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
-    records = evaluate(policy, protocol_trials(objects, seeds, trials), records_path, workers=workers)
+    if device == "auto":
+        import torch
+
+        device = "cuda" if torch.cuda.is_available() else "cpu"
+    records = evaluate(policy, protocol_trials(objects, seeds, trials), records_path, workers=workers, device=device)
     wanted = {t.key for t in protocol_trials(objects, seeds, trials)}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)

@@ -28,8 +28,9 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str):
 
         import unidex_bench  # noqa: F401
 
+        # no reward: the evaluator reads success only (saves ~10% of a step)
         env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode,
-                       control_mode=control_mode, reconfiguration_freq=1)
+                       control_mode=control_mode, reconfiguration_freq=1, reward_mode="none")
         return CPUGymWrapper(env, ignore_terminations=True)
 
     return thunk
@@ -78,8 +79,13 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
     return arr, errors
 
 
-def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True) -> dict[str, dict]:
-    """Run every trial not yet in ``records_path``; returns all records by key."""
+def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
+             device: str = "cpu", gpu_envs: int = 256) -> dict[str, dict]:
+    """Run every trial not yet in ``records_path``; returns all records by key.
+
+    device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
+    ManiSkill's GPU simulation (physx_cuda), one scene per object, reset with the trials' seeds.
+    """
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -89,29 +95,85 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     todo = [t for t in trials if t.key not in done]
     if not todo:
         return done
+    if device == "cuda":
+        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress)
     workers = max(1, min(workers, len(todo)))
     venv = gym.vector.AsyncVectorEnv(
         [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)], context="spawn"
     )
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
-        by_object: dict[str, list[Trial]] = {}
-        for t in todo:
-            by_object.setdefault(t.object_id, []).append(t)
-        for object_id, group in by_object.items():
+        for object_id, group in _by_object(todo).items():
             for start in range(0, len(group), workers):
                 batch = group[start : start + workers]
                 seeds = [t.seed for t in batch] + [batch[-1].seed] * (workers - len(batch))  # pad the last batch
-                recs = _run_batch(venv, policy, object_id, seeds, workers)[: len(batch)]
-                for t, rec in zip(batch, recs):
-                    rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, seed=t.seed)
-                _append(records_path, recs)
-                for rec in recs:
-                    done[rec["key"]] = rec
+                _record(batch, _run_batch(venv, policy, object_id, seeds, workers), records_path, done)
                 bar.update(len(batch))
     finally:
         bar.close()
         venv.close()
+    return done
+
+
+def _by_object(todo: list[Trial]) -> dict[str, list[Trial]]:
+    out: dict[str, list[Trial]] = {}
+    for t in todo:
+        out.setdefault(t.object_id, []).append(t)
+    return out
+
+
+def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict) -> None:
+    recs = recs[: len(batch)]
+    for t, rec in zip(batch, recs):
+        rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, seed=t.seed)
+    _append(records_path, recs)
+    for rec in recs:
+        done[rec["key"]] = rec
+
+
+class _NumpyVectorEnv:
+    """ManiSkill's GPU vector env seen with numpy observations and infos, like AsyncVectorEnv."""
+
+    def __init__(self, env):
+        self.env = env
+
+    def reset(self, seed, options):
+        from mani_skill.utils import common
+
+        options = {k: v for k, v in options.items() if k != "object_id"}  # one scene per object here
+        obs, info = self.env.reset(seed=seed, options=options)
+        return common.to_numpy(obs), common.to_numpy(info)
+
+    def step(self, action):
+        from mani_skill.utils import common
+
+        out = self.env.step(common.to_tensor(action, device=self.env.device))
+        return tuple(common.to_numpy(x) for x in out)
+
+
+def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool):
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    import unidex_bench  # noqa: F401
+
+    bar = tqdm(total=len(todo), desc=f"evaluate {policy.name} (GPU)", disable=not progress)
+    for object_id, group in _by_object(todo).items():
+        n = min(num_envs, len(group))
+        env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], num_envs=n, obs_mode=policy.obs_mode,
+                       control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none")
+        venv = _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
+        try:
+            for start in range(0, len(group), n):
+                batch = group[start : start + n]
+                seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))
+                _record(batch, _run_batch(venv, policy, object_id, seeds, n), records_path, done)
+                bar.update(len(batch))
+        finally:
+            env.close()
+    bar.close()
     return done
 
 

@@ -28,6 +28,7 @@ from unidex_bench.agents.panda_allegro import PandaAllegro
 ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0.0, 0.0])  # the Panda's base on the table top (z = 0)
 SIM_FREQ, CONTROL_FREQ = 100, 20
 CONTACT_OFFSET = 0.005
+GC_EVERY = 25
 
 
 def unidex_sim_config(num_envs: int = 1) -> SimConfig:
@@ -57,6 +58,20 @@ class RobotTableEnv(BaseEnv):
             first = int(np.asarray(seed).reshape(-1)[0])
             self._np_random, self._np_random_seed = gym_seeding.np_random(first)
         return super().reset(seed=seed, options=options)
+
+    def _clear(self):
+        """ManiSkill's _clear, with its gc.collect() (there to free GPU memory) run only every
+        GC_EVERY-th time on the CPU backend: with a fresh scene per evaluation trial it cost 0.16 s of
+        each 1.3 s trial, and reference counting frees the old scene anyway."""
+        self._clear_count = getattr(self, "_clear_count", 0) + 1
+        if self.scene is None or self.gpu_sim_enabled or self._clear_count % GC_EVERY == 0:
+            return super()._clear()
+        self._close_viewer()
+        self.agent = None
+        self._sensors = dict()
+        self._human_render_cameras = dict()
+        self.scene = None
+        self._hidden_objects = []
 
     @property
     def _default_sim_config(self):
