@@ -109,7 +109,7 @@ def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(title)
-    ax.legend(fontsize=8)
+    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
     fig.tight_layout()
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=120)
