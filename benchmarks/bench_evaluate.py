@@ -1,7 +1,8 @@
 """Evaluator throughput: trials per minute of reference replay with state observations on this machine,
 and the projected time of the full protocol (10 objects x 5 seeds x 100 trials), against the 1-hour
-target on 2 cores; the reference is a single-process evaluation of the same trials, measured in the
-same run, so the printed ratio is the parallel speed-up.
+target on 2 cores. The steady-state rate is the slope between a short and a long run (so the worker
+start-up, paid once per protocol, is not counted per trial); the reference is a single process on
+the same trials in the same run, so the printed ratio is the parallel speed-up.
 Run: .venv/bin/python benchmarks/bench_evaluate.py [--trials 20] [--workers 2]
 """
 
@@ -19,11 +20,19 @@ from unidex_bench.evaluation.runner import evaluate
 FULL_PROTOCOL = 10 * 5 * 100
 
 
-def rate(workers: int, n: int, objects) -> float:
+def seconds(workers: int, n: int, objects) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
         evaluate(ReferenceReplayPolicy(), trials(objects, 1, n), Path(tmp) / "r.jsonl", workers=workers, progress=False)
-        return len(objects) * n / (time.perf_counter() - t) * 60
+        return time.perf_counter() - t
+
+
+def rate(workers: int, n: int, objects) -> tuple[float, float]:
+    """(steady-state trials/min, start-up seconds) from a run of n/4 and a run of n trials per object."""
+    short, long_ = max(1, n // 4), n
+    t_short, t_long = seconds(workers, short, objects), seconds(workers, long_, objects)
+    per_trial = (t_long - t_short) / (len(objects) * (long_ - short))
+    return 60.0 / per_trial, t_short - per_trial * len(objects) * short
 
 
 def main():
@@ -32,12 +41,13 @@ def main():
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     objects = ["005_tomato_soup_can", "021_bleach_cleanser"]
-    single = rate(1, args.trials, objects)
-    parallel = rate(args.workers, args.trials, objects)
-    hours = FULL_PROTOCOL / parallel / 60
+    single, _ = rate(1, args.trials, objects)
+    parallel, startup = rate(args.workers, args.trials, objects)
+    minutes = FULL_PROTOCOL / parallel + startup / 60
     print(f"single process (reference): {single:6.1f} trials/min")
-    print(f"{args.workers} workers:                {parallel:6.1f} trials/min  (speed-up {parallel / single:.2f}x)")
-    print(f"projected full protocol ({FULL_PROTOCOL} trials): {hours * 60:.0f} min  (target <= 60 min on 2 cores)")
+    print(f"{args.workers} workers:                {parallel:6.1f} trials/min  (speed-up {parallel / single:.2f}x), "
+          f"start-up {startup:.0f} s")
+    print(f"projected full protocol ({FULL_PROTOCOL} trials): {minutes:.0f} min  (target <= 60 min on 2 cores)")
 
 
 if __name__ == "__main__":
