@@ -21,7 +21,7 @@ import numpy as np
 import torch
 
 from unidex_bench.agents.panda_allegro import FINGER_NAMES
-from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_angle
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix, rotation_angle
 
 
 # A curled hand: each finger flexed at its three flexion joints, the thumb rotated in to oppose them.
@@ -29,7 +29,7 @@ CURLED_HAND_QPOS = torch.tensor([0.0, 0.6, 0.6, 0.6] * 3 + [1.2, 0.3, 0.4, 0.4])
 
 
 def _script(agent, start: torch.Tensor) -> list[tuple[str, torch.Tensor, int]]:
-    R0 = torch.stack([start[3:6], start[6:9], torch.linalg.cross(start[3:6], start[6:9])], -1)
+    R0 = rotation_6d_to_matrix(start[3:9])
     moved = start.clone()
     moved[:3] += torch.tensor([0.08, 0.05, 0.0])
     R1 = R0 @ euler_to_matrix(torch.tensor([0.0, 0.0, math.radians(30)]))
@@ -75,8 +75,7 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
             env.step(target.numpy())
         now = agent.current_target()[0]
         wrist_mm = float((now[:3] - target[:3]).norm()) * 1e3
-        R = lambda a: torch.stack([a[3:6], a[6:9], torch.linalg.cross(a[3:6], a[6:9])], -1)
-        wrist_deg = math.degrees(float(rotation_angle(R(now), R(target))))
+        wrist_deg = math.degrees(float(rotation_angle(rotation_6d_to_matrix(now[3:9]), rotation_6d_to_matrix(target[3:9]))))
         tip_mm = float((now[9:].reshape(4, 3) - target[9:].reshape(4, 3)).norm(dim=-1).max()) * 1e3
         bits = agent.contact_sensor.bits()[0].int().tolist()
         row = dict(phase=name, steps=steps, wrist_mm=wrist_mm, wrist_deg=wrist_deg, tip_mm=tip_mm,

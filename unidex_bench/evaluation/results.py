@@ -40,10 +40,6 @@ def groups(table: pd.DataFrame) -> dict[str, float]:
     return out
 
 
-def _short(object_id: str) -> str:
-    return object_id
-
-
 def table_4_1(a: dict[str, float], b: dict[str, float], names=("Specialist RL", "Generalist Policy")) -> pd.DataFrame:
     """Table 4.1 layout: per-object success (%) of two policies and their gap (points), then the macro row.
     ``a`` and ``b`` map object id -> rate in [0, 1]."""

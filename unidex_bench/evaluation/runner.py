@@ -104,11 +104,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
         for object_id, group in _by_object(todo).items():
-            for start in range(0, len(group), workers):
-                batch = group[start : start + workers]
-                seeds = [t.seed for t in batch] + [batch[-1].seed] * (workers - len(batch))  # pad the last batch
-                _record(batch, _run_batch(venv, policy, object_id, seeds, workers), records_path, done)
-                bar.update(len(batch))
+            _run_group(venv, policy, object_id, group, workers, records_path, done, bar)
     finally:
         bar.close()
         venv.close()
@@ -120,6 +116,15 @@ def _by_object(todo: list[Trial]) -> dict[str, list[Trial]]:
     for t in todo:
         out.setdefault(t.object_id, []).append(t)
     return out
+
+
+def _run_group(venv, policy: Policy, object_id: str, group: list[Trial], n: int, records_path: Path, done: dict, bar):
+    """An object's trials, ``n`` at a time (one per env), each batch recorded as soon as it ends."""
+    for start in range(0, len(group), n):
+        batch = group[start : start + n]
+        seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))  # pad the last batch
+        _record(batch, _run_batch(venv, policy, object_id, seeds, n), records_path, done)
+        bar.update(len(batch))
 
 
 def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict) -> None:
@@ -166,11 +171,7 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
                        control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none")
         venv = _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
         try:
-            for start in range(0, len(group), n):
-                batch = group[start : start + n]
-                seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))
-                _record(batch, _run_batch(venv, policy, object_id, seeds, n), records_path, done)
-                bar.update(len(batch))
+            _run_group(venv, policy, object_id, group, n, records_path, done, bar)
         finally:
             env.close()
     bar.close()

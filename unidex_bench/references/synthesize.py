@@ -20,7 +20,7 @@ import numpy as np
 from unidex_bench.references.reference import HOIReference
 from unidex_bench.references.retarget import RetargetConfig, quat_wxyz, robot_to_human
 from unidex_bench.tasks.objects.specs import ObjectSpec, get_spec
-from unidex_bench.tasks.scripted_grasp import GRASP_CENTRE_IN_WRIST, TOP_GRASP_ROTATION
+from unidex_bench.tasks.scripted_grasp import GRASP_CENTRE_IN_WRIST, TOP_GRASP_ROTATION, grasp_tips
 
 REFERENCES_PER_OBJECT = 5
 NOMINAL_OBJECT_POS = (-0.08, 0.0, 0.0)  # the task's nominal placement; alignment moves it per episode
@@ -69,14 +69,6 @@ def _min_jerk(a: np.ndarray, b: np.ndarray, n: int) -> np.ndarray:
     return a[None] + (b - a)[None] * w.reshape(-1, *([1] * a.ndim))
 
 
-def _tips(centre: np.ndarray, half_width: float, spread: float, Rz: np.ndarray) -> np.ndarray:
-    """Thumb on the near side of the grasp axis, index, middle and ring on the far side, spread."""
-    pts = [np.array([0.0, -half_width, 0.0])]
-    for dx in (-spread, 0.0, spread):
-        pts.append(np.array([dx, np.sqrt(max(half_width**2 - dx**2, 1e-6)), 0.0]))
-    return centre + np.stack(pts) @ Rz.T
-
-
 def _seed(object_id: str, index: int, seed: int) -> int:
     return int.from_bytes(hashlib.sha256(f"{object_id}/{index}/{seed}/{SYNTH_VERSION}".encode()).digest()[:8], "little")
 
@@ -101,8 +93,8 @@ def synthesize_reference(object_id: str, index: int = 0, seed: int = 0, cfg: Ret
 
     # keyframes: (wrist position, tip positions (4, 3) world), and the steps to reach each
     up = np.array([0.0, 0.0, clearance])
-    open_tips = _tips(centre, site.half_width + 0.04, spread, Rz)
-    closed = _tips(centre, site.half_width - squeeze, spread, Rz)
+    open_tips = grasp_tips(centre, site.half_width + 0.04, spread, Rz)
+    closed = grasp_tips(centre, site.half_width - squeeze, spread, Rz)
     lifted = np.array([0.0, 0.0, lift])
     back = Rz @ [0.0, -0.08, 0.08]  # the reach starts behind and above the pre-shape
     start_wrist = wrist_grasp + up + back

@@ -9,8 +9,7 @@ centre sits GRASP_CENTRE_IN_WRIST from the wrist (x along the palm normal, z alo
 
 from __future__ import annotations
 
-import math
-
+import numpy as np
 import torch
 
 from unidex_bench.utils.rotations import matrix_to_rotation_6d
@@ -23,14 +22,22 @@ APPROACH_HEIGHT = 0.15
 LIFT_HEIGHT = 0.30
 
 
-def _tips(centre: torch.Tensor, half_width: float, z: float) -> torch.Tensor:
-    """Thumb on the -y side; index, middle, ring on the +y side spread along x (on a circle of radius
-    half_width, which is also right for boxes up to the spread)."""
-    spread = min(0.03, 0.7 * half_width)
-    pts = [torch.tensor([centre[0], centre[1] - half_width, z])]
+def grasp_tips(centre, half_width: float, spread: float, Rz: np.ndarray | None = None) -> np.ndarray:
+    """(4, 3) fingertip points around a grasp centre (3,): the thumb on the near (-y) side, index, middle
+    and ring on the far side spread along x, on a circle of radius half_width (also right for boxes up
+    to the spread); ``Rz`` turns the pattern about the vertical. Shared with the synthesized references."""
+    pts = [np.array([0.0, -half_width, 0.0])]
     for dx in (-spread, 0.0, spread):
-        pts.append(torch.tensor([centre[0] + dx, centre[1] + math.sqrt(max(half_width**2 - dx**2, 1e-6)), z]))
-    return torch.stack(pts)
+        pts.append(np.array([dx, np.sqrt(max(half_width**2 - dx**2, 1e-6)), 0.0]))
+    pts = np.stack(pts)
+    if Rz is not None:
+        pts = pts @ Rz.T
+    return np.asarray(centre, dtype=np.float64) + pts
+
+
+def _tips(centre: torch.Tensor, half_width: float, z: float) -> torch.Tensor:
+    at = [float(centre[0]), float(centre[1]), z]
+    return torch.as_tensor(grasp_tips(at, half_width, min(0.03, 0.7 * half_width))).float()
 
 
 def _action(wrist: torch.Tensor, tips_world: torch.Tensor) -> torch.Tensor:
