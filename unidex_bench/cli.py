@@ -54,6 +54,34 @@ def main(argv=None) -> int:
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
     srv.add_argument("--port", type=int, default=8765)
+    for name, help_ in (("train-specialist", "PPO residual specialist for one object (TorchRL)"),
+                        ("train-multitask", "the multi-task RL baseline: one PPO policy over several objects")):
+        tr = sub.add_parser(name, help=help_)
+        if name == "train-specialist":
+            tr.add_argument("--object", required=True, help="object id, e.g. 005_tomato_soup_can")
+        else:
+            tr.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
+        tr.add_argument("--out", type=Path, default=None, help="run directory (default outputs/specialists/<name>); "
+                        "an existing one is resumed")
+        tr.add_argument("--gpu", action="store_true", help="ManiSkill physx_cuda with --num-envs sub-scenes "
+                        "(the paper's scale: 8192)")
+        tr.add_argument("--num-envs", type=int, default=None, help="CPU workers or GPU sub-scenes")
+        tr.add_argument("--updates", type=int, default=None, help="policy updates (paper: 1000; multi-task 10000)")
+        tr.add_argument("--time-budget-min", type=float, default=None, help="stop and save after this many minutes")
+        tr.add_argument("--rollout-steps", type=int, default=None, help="control steps per env per update")
+        tr.add_argument("--lr", type=float, default=None)
+        tr.add_argument("--seed", type=int, default=0)
+        tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
+        tr.add_argument("--no-reference-augmentation", action="store_true",
+                        help="references exactly at the placement (no random shift and yaw)")
+    col = sub.add_parser("collect", help="verified demonstrations from specialist rollouts (ManiSkill .h5 + .json)")
+    col.add_argument("--policy", nargs="+", required=True, metavar="OBJECT=POLICY",
+                     help="per object its specialist: 021_bleach_cleanser=outputs/specialists/specialist_021_bleach_cleanser "
+                     "(a checkpoint dir, module:factory, ws://..., or reference_replay)")
+    col.add_argument("--per-object", type=int, default=1000, help="kept trajectories per object (paper: 1000)")
+    col.add_argument("--verification-rollouts", type=int, default=5)
+    col.add_argument("--out", type=Path, default=Path("outputs/dataset"), help="dataset folder (resumed if present)")
+    col.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
     args = parser.parse_args(argv)
@@ -87,12 +115,62 @@ def main(argv=None) -> int:
         policy = load_policy(args.policy)
         print(f"serving {policy.name} on ws://{args.host}:{args.port}")
         serve(policy, args.host, args.port)
+    elif args.command in ("train-specialist", "train-multitask"):
+        _train(args)
+    elif args.command == "collect":
+        _collect(args)
     elif args.command == "leaderboard":
         from unidex_bench.leaderboards.board import rebuild
 
         readme, page = rebuild(args.out)
         print(f"wrote {readme} and {page}")
     return 0
+
+
+def _train(args) -> None:
+    from unidex_bench.specialists.config import SpecialistConfig
+    from unidex_bench.specialists.ppo import train
+    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+
+    objects = [args.object] if args.command == "train-specialist" else (args.objects or SEEN_OBJECTS)
+    cfg = SpecialistConfig(object_ids=objects, updates=10000 if len(objects) > 1 else 1000)
+    if args.gpu:
+        cfg = cfg.for_gpu(args.num_envs or 8192)
+    overrides = dict(num_envs=args.num_envs, updates=args.updates, time_budget_min=args.time_budget_min,
+                     rollout_steps=args.rollout_steps, lr=args.lr, seed=args.seed,
+                     domain_randomization=False if args.no_domain_randomization else None,
+                     augment_references=False if args.no_reference_augmentation else None)
+    cfg = SpecialistConfig.from_dict({**cfg.to_dict(), **{k: v for k, v in overrides.items() if v is not None}})
+    name = f"specialist_{objects[0]}" if args.command == "train-specialist" else "multitask_rl"
+    out = args.out or Path("outputs/specialists") / name
+    train(cfg, out, name=name)
+    print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects {' '.join(objects)})")
+
+
+def _collect(args) -> None:
+    from concurrent.futures import ProcessPoolExecutor
+    import multiprocessing as mp
+
+    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object, write_card
+    from unidex_bench.tasks.objects.specs import get_spec
+
+    jobs = []
+    for item in args.policy:
+        object_id, sep, spec = item.partition("=")
+        if not sep:
+            raise SystemExit(f"--policy {item!r}: write OBJECT=POLICY, e.g. 005_tomato_soup_can=outputs/specialists/"
+                             "specialist_005_tomato_soup_can")
+        get_spec(object_id)
+        jobs.append((object_id, spec))
+    cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts))
+    if args.workers > 1 and len(jobs) > 1:
+        with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            summaries = list(pool.map(collect_object, *zip(*jobs), [args.out] * len(jobs), [cfg] * len(jobs)))
+    else:
+        summaries = [collect_object(o, p, args.out, cfg) for o, p in jobs]
+    card = write_card(args.out, summaries)
+    print((args.out / "README.md").read_text())
+    print(f"dataset card {card}")
 
 
 def _references(args) -> None:

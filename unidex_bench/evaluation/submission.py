@@ -40,7 +40,13 @@ class MLPPolicy(Policy):
             return torch.tanh(self.net(x)).numpy()
 
 
-ARCHITECTURES = {"mlp": MLPPolicy}
+def _specialist(**kwargs):
+    from unidex_bench.specialists.policy import SpecialistPolicy
+
+    return SpecialistPolicy(**kwargs)
+
+
+ARCHITECTURES = {"mlp": MLPPolicy, "specialist": _specialist}
 
 
 def sha256_of(path: Path) -> str:

@@ -156,6 +156,11 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         with torch.device(self.device):
             xy = torch.as_tensor(np.asarray(xy), dtype=torch.float32).reshape(b, 2)
             yaw = torch.as_tensor(np.asarray(yaw), dtype=torch.float32).reshape(b)
+            # The verification rollouts of demonstration collection: the same episode, perturbed a little
+            # (dx, dy in m, dyaw in rad; one triple, or one per reset sub-scene).
+            if options.get("placement_perturbation") is not None:
+                d = torch.as_tensor(np.asarray(options["placement_perturbation"], dtype=np.float32)).reshape(-1, 3)
+                xy, yaw = xy + d[:, :2], yaw + d[:, 2]
             p = torch.zeros(b, 3)
             p[:, 0] = NOMINAL_OBJECT_XY[0] + xy[:, 0]
             p[:, 1] = NOMINAL_OBJECT_XY[1] + xy[:, 1]
@@ -279,6 +284,39 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             obj_scale=self.obj_scale[:, None].clone(),
             obj_pose=obj.pose.raw_pose.clone(),
         )
+
+    def demonstration_obs(self) -> dict[str, torch.Tensor]:
+        """What a demonstration stores per step: the union of the ``visuotactile`` observation (pcd,
+        proprio, contact) and the state baselines' (proprio, object_id, object_pose, contact)."""
+        contact = self.contact_bits.float()
+        return dict(pcd=self.point_cloud(contact), proprio=self.agent.proprioception_vector(), contact=contact,
+                    object_id=self.obj_onehot.clone(), object_pose=self.obj.pose.raw_pose.clone())
+
+    # ------------------------------------------------------------------ states
+    TASK_STATE = ("tip_forces", "body_force", "hold_steps", "init_obj_pos")
+
+    def get_state_dict(self):
+        """ManiSkill's state (actors, articulations, controller) plus what the task keeps between steps:
+        the contact measurement, the hold counter, the initial object position and the step count, so
+        that ``set_state_dict`` restores observations exactly (the episode's reference comes from its
+        reset seed)."""
+        state = super().get_state_dict()
+        state["task"] = {k: getattr(self, k).clone().float() for k in self.TASK_STATE}
+        state["task"]["elapsed_steps"] = self.elapsed_steps.clone().float()
+        return state
+
+    def set_state_dict(self, state: dict, env_idx=None):
+        state = dict(state)
+        task, controller = state.pop("task", None), state.pop("controller", None)
+        super().set_state_dict(state, env_idx)
+        if controller is not None:
+            self.agent.set_controller_state(controller)
+        if task is not None:
+            as_t = lambda v: torch.as_tensor(np.asarray(v) if not torch.is_tensor(v) else v, device=self.device)
+            for k in self.TASK_STATE:
+                old = getattr(self, k)
+                setattr(self, k, as_t(task[k]).to(old.dtype).reshape(old.shape))
+            self._elapsed_steps[:] = as_t(task["elapsed_steps"]).to(self._elapsed_steps.dtype).reshape(-1)
 
     def get_obs(self, info=None, unflattened: bool = False):
         if self.custom_obs_mode is None:

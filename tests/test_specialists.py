@@ -1,0 +1,206 @@
+"""Specialist PPO (TorchRL), the verification filter, demonstration files and the Dataset."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from unidex_bench.baselines.dataset import DemonstrationDataset, split_value
+from unidex_bench.evaluation.submission import load_policy
+from unidex_bench.specialists.collect import (
+    COLLECT_SEED_BASE, CollectConfig, VerificationConfig, collect_object, kept_seeds, verify, write_card,
+)
+from unidex_bench.specialists.config import SpecialistConfig
+from unidex_bench.specialists.ppo import read_progress, train
+from unidex_bench.specialists.trajectory_io import TrajectoryFileError, shards
+
+OBJ = "005_tomato_soup_can"
+
+
+def tiny_config(**kw):
+    return SpecialistConfig(object_ids=[OBJ], num_envs=1, rollout_steps=8, updates=2, hidden=[32, 32],
+                            minibatches=2, epochs=2, save_every=1, critic_warmup_updates=1, **kw)
+
+
+def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
+    out = train(tiny_config(), tmp_path / "run", progress_bar=False)
+    rows = read_progress(out / "progress.csv")
+    assert [int(r["update"]) for r in rows] == [1, 2]
+    for r in rows:
+        assert math.isfinite(float(r["loss_objective"])) and math.isfinite(float(r["loss_critic"]))
+    assert (out / "learning_curve.png").stat().st_size > 0
+    before = load_policy(str(out))
+    obs = np.random.default_rng(0).normal(size=(3, before.obs_dim)).astype(np.float32)
+    a = before.act(obs)
+    assert a.shape == (3, 18) and np.isfinite(a).all() and np.abs(a).max() <= 1.0
+    assert before.checkpoint_sha256 and json.loads((out / "config.json").read_text())["architecture"] == "specialist"
+    # the PPO steps moved the weights away from the zero-initialized output layer
+    assert before.net.body[-1].weight.abs().sum() > 0
+    # resuming with more updates continues the count, from the saved weights
+    cfg3 = SpecialistConfig(**{**tiny_config().to_dict(), "updates": 3})
+    train(cfg3, out, progress_bar=False)
+    assert [int(r["update"]) for r in read_progress(out / "progress.csv")] == [1, 2, 3]
+    # a different configuration is refused, naming the difference
+    with pytest.raises(ValueError, match="lr"):
+        train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)
+
+
+def test_config_errors_are_clear():
+    with pytest.raises(ValueError, match="unknown object id"):
+        SpecialistConfig(object_ids=["no_such_object"])
+    with pytest.raises(ValueError, match="divisible"):
+        SpecialistConfig(num_envs=1, rollout_steps=7, minibatches=2)
+    with pytest.raises(ValueError, match="unknown SpecialistConfig keys"):
+        SpecialistConfig.from_dict({"learning_rate": 1.0})
+
+
+@pytest.mark.parametrize("candidate, outcomes, admitted, run", [
+    (True, [True] * 5, True, 5),
+    (True, [True, True, False, True, True], False, 3),  # stops at the first failure
+    (False, [True] * 5, False, 0),  # a failed candidate is never verified
+    (True, [True] * 4 + [False], False, 5),
+])
+def test_verification_filter_on_scripted_outcomes(candidate, outcomes, admitted, run):
+    calls = []
+
+    def rollout(j):
+        calls.append(j)
+        return outcomes[j]
+
+    r = verify(candidate, rollout, rollouts=5)
+    assert r.admitted is admitted and r.rollouts_run == run == len(calls)
+    assert r.rollouts_succeeded == (run if admitted else max(0, run - 1))
+
+
+def test_verification_perturbations_vary_and_are_seeded():
+    v = VerificationConfig()
+    p = [v.perturbation(123, j) for j in range(5)]
+    assert len(set(p)) == 5 and p == [v.perturbation(123, j) for j in range(5)]
+    assert all(abs(dx) <= 0.01 and abs(dy) <= 0.01 and abs(dyaw) <= math.radians(5) for dx, dy, dyaw in p)
+
+
+class Interrupt(Exception):
+    pass
+
+
+@pytest.fixture(scope="module")
+def dataset_dir(tmp_path_factory):
+    """Two verified trajectories, collected with an interruption after the first."""
+    out = tmp_path_factory.mktemp("dataset")
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1)
+
+    def stop(n):
+        raise Interrupt
+
+    with pytest.raises(Interrupt):
+        collect_object(OBJ, "reference_replay", out, cfg, progress=False, on_kept=stop)
+    first = kept_seeds(out / OBJ)
+    summary = collect_object(OBJ, "reference_replay", out, cfg, progress=False)
+    write_card(out, [summary])
+    return out, first, summary
+
+
+def test_interrupted_collection_resumes_without_duplicates_or_losses(dataset_dir):
+    out, first, summary = dataset_dir
+    seeds = kept_seeds(out / OBJ)
+    assert len(first) == 1 and seeds[:1] == first
+    assert len(seeds) == len(set(seeds)) == 2 and summary["kept"] == 2
+    assert all(s >= COLLECT_SEED_BASE for s in seeds)
+    # every candidate was counted once: kept + rejected = tried
+    assert summary["candidates"] == summary["kept"] + summary["candidate_failures"] + summary["verification_rejections"]
+    card = json.loads((out / "dataset_card.json").read_text())
+    assert card["total_kept"] == 2 and card["objects"][0]["bytes"] > 0
+    # a finished collection asked again does nothing
+    again = collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2), progress=False)
+    assert again["candidates"] == summary["candidates"]
+
+
+def test_episode_restored_through_env_states_reproduces_observations(dataset_dir):
+    import gymnasium as gym
+
+    out, _, _ = dataset_dir
+    shard = shards(out / OBJ)[0]
+    meta, data = shard.read_json(), shard.load(0)
+    ep = meta["episodes"][0]
+    assert meta["env_info"]["env_kwargs"]["control_mode"] == ep["control_mode"] == "pd_wrist_fingertip_target"
+    T = ep["elapsed_steps"]
+    assert data["actions"].shape == (T, 21) and data["obs"]["pcd"].shape == (T + 1, 512, 6)
+    assert data["obs"]["proprio"].shape == (T + 1, 42) and data["obs"]["contact"].shape == (T + 1, 4)
+    env = gym.make(meta["env_info"]["env_id"], **meta["env_info"]["env_kwargs"])
+    try:
+        task = env.unwrapped
+
+        def at(tree, t):
+            return {k: at(v, t) if isinstance(v, dict) else torch.as_tensor(v[t:t + 1]) for k, v in tree.items()}
+
+        env.reset(**ep["reset_kwargs"])
+        for t in (0, T // 2, T - 40, T):
+            task.set_state_dict(at(data["env_states"], t))
+            obs = {k: v[0].numpy() for k, v in task.demonstration_obs().items()}
+            for key in ("proprio", "contact", "object_id", "object_pose"):
+                np.testing.assert_allclose(obs[key], data["obs"][key][t], atol=1e-5, err_msg=f"{key} at step {t}")
+            # the 4 FK fingertip points and every label exactly; the FPS camera points as a set (ties in the
+            # farthest-point order may flip at float precision)
+            np.testing.assert_allclose(obs["pcd"][-4:], data["obs"]["pcd"][t][-4:], atol=1e-5)
+            np.testing.assert_array_equal(obs["pcd"][:, 3:], data["obs"]["pcd"][t][:, 3:])
+            a, b = obs["pcd"][:-4, :3], data["obs"]["pcd"][t][:-4, :3]
+            d = np.linalg.norm(a[:, None] - b[None], axis=-1)
+            assert max(d.min(0).mean(), d.min(1).mean()) < 2e-3, f"camera points at step {t}"
+        # the stored targets replay open loop in pd_wrist_fingertip_target to the same final state
+        env.reset(**ep["reset_kwargs"])
+        for t in range(T):
+            env.step(torch.as_tensor(data["actions"][t:t + 1]))
+        np.testing.assert_allclose(task.obj.pose.raw_pose[0].numpy(), data["env_states"]["actors"]["object-0"][T][:7],
+                                   atol=1e-4)
+    finally:
+        env.close()
+
+
+def test_corrupt_shard_gives_a_clear_error(dataset_dir, tmp_path):
+    import shutil
+
+    out, _, _ = dataset_dir
+    bad = tmp_path / "bad"
+    shutil.copytree(out, bad)
+    h5 = sorted((bad / OBJ).glob("shard_*.h5"))[0]
+    h5.write_bytes(b"not an hdf5 file")
+    with pytest.raises(TrajectoryFileError, match=h5.name + ".*delete the shard"):
+        collect_object(OBJ, "reference_replay", bad, CollectConfig(per_object=3), progress=False)
+    with pytest.raises(TrajectoryFileError, match=h5.name):
+        DemonstrationDataset(bad)
+    bad_json = tmp_path / "bad_json"
+    shutil.copytree(out, bad_json)
+    (sorted((bad_json / OBJ).glob("shard_*.json"))[-1]).write_text("{")
+    with pytest.raises(TrajectoryFileError, match="not a ManiSkill trajectory JSON"):
+        DemonstrationDataset(bad_json)
+
+
+def test_dataset_chunks_split_and_normalization(dataset_dir):
+    out, _, _ = dataset_dir
+    full = DemonstrationDataset(out, split="all", chunk=30, normalize=False)
+    assert len(full) == 2 * 200
+    item = full[199]  # the last step: one real action, 29 padded
+    assert item["action"].shape == (30, 21) and item["action_is_pad"].sum() == 29
+    torch.testing.assert_close(item["action"][0], item["action"][-1])
+    assert item["pcd"].shape == (512, 6) and item["proprio"].shape == (42,) and item["contact"].shape == (4,)
+    assert not full[0]["action_is_pad"].any()
+    # a validation fraction between the two trajectories' split values: one each side
+    values = sorted(split_value(r.object_id, r.seed) for r in full.trajectories)
+    frac = sum(values) / 2
+    train_ds = DemonstrationDataset(out, split="train", val_fraction=frac)
+    val_ds = DemonstrationDataset(out, split="val", val_fraction=frac, stats=train_ds.stats)
+    assert len(train_ds.trajectories) == len(val_ds.trajectories) == 1
+    train_seeds = {r.seed for r in train_ds.trajectories}
+    val_seeds = {r.seed for r in val_ds.trajectories}
+    assert not train_seeds & val_seeds and len(train_seeds | val_seeds) == 2
+    a = torch.stack([train_ds[i]["action"][0] for i in range(len(train_ds))])
+    assert a.mean(0).abs().max() < 1e-3  # z-scored on its own statistics
+    assert val_ds[0]["action"].abs().max() < 1e3 and torch.isfinite(val_ds[0]["proprio"]).all()
+    with pytest.raises(ValueError, match="training split's statistics"):
+        DemonstrationDataset(out, split="val", val_fraction=frac)
+    with pytest.raises(ValueError, match="no trajectories"):
+        DemonstrationDataset(out, split="train", val_fraction=1.0)
+    with pytest.raises(ValueError, match="unknown observation keys"):
+        DemonstrationDataset(out, obs_keys=("rgb",))

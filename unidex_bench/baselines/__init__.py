@@ -1,0 +1,1 @@
+"""The generalist baseline zoo (ACT variants, state ACT, Diffusion Policy, BC-Transformer) and their data."""

@@ -1,0 +1,251 @@
+"""Demonstration collection from specialist rollouts (paper Sec. "Robot Demonstrations from Specialist
+Rollouts"): roll out a candidate episode; admit it only when the specialist then succeeds in all of
+5 verification rollouts of the same episode with varied initial perturbations of the object placement.
+
+Each admitted trajectory stores per step the ``visuotactile`` observation (pcd 512x6, proprio 42,
+contact 4), the state baselines' observation (object one-hot and pose), the action = the final corrected
+21-D target (eq. action), the raw residual, and ManiSkill's env states. Actions replay open loop in the
+control mode ``pd_wrist_fingertip_target``. Collection is balanced per object, resumable (the shards are
+the record of what is kept, ``collection_state.json`` of what was tried), and writes a dataset card.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
+
+COLLECT_SEED_BASE = 500_000  # candidate k of an object uses seed 500_000 + k: a training seed (< 10^6)
+TARGET_CONTROL_MODE = "pd_wrist_fingertip_target"
+EPISODE_STEPS = 200
+
+
+@dataclass
+class VerificationConfig:
+    rollouts: int = 5
+    max_shift: float = 0.01  # m, uniform +- in x and y
+    max_yaw_deg: float = 5.0  # uniform +-
+
+    def perturbation(self, seed: int, j: int) -> tuple[float, float, float]:
+        rng = np.random.default_rng([seed, j])
+        dx, dy = rng.uniform(-self.max_shift, self.max_shift, size=2)
+        return float(dx), float(dy), float(math.radians(rng.uniform(-self.max_yaw_deg, self.max_yaw_deg)))
+
+
+@dataclass
+class VerificationResult:
+    admitted: bool
+    candidate_success: bool
+    rollouts_run: int = 0
+    rollouts_succeeded: int = 0
+
+
+def verify(candidate_success: bool, rollout: Callable[[int], bool], rollouts: int = 5) -> VerificationResult:
+    """The admission filter: a successful candidate, then ``rollouts`` verification successes in a row
+    (``rollout(j)`` runs the j-th; it stops at the first failure, which already decides)."""
+    if not candidate_success:
+        return VerificationResult(False, False)
+    for j in range(rollouts):
+        if not rollout(j):
+            return VerificationResult(False, True, j + 1, j)
+    return VerificationResult(True, True, rollouts, rollouts)
+
+
+@dataclass
+class CollectionState:
+    """What was tried for one object (what was kept is in the shards)."""
+
+    next_candidate: int = 0
+    candidates: int = 0
+    candidate_failures: int = 0
+    verification_rejections: int = 0
+    verification_rollouts: int = 0
+    verification_successes: int = 0
+    wall_s: float = 0.0
+
+    @classmethod
+    def load(cls, path: Path) -> "CollectionState":
+        if not path.is_file():
+            return cls()
+        try:
+            return cls(**json.loads(path.read_text()))
+        except (json.JSONDecodeError, TypeError) as e:
+            raise ValueError(f"{path}: unreadable collection state ({e}); delete it to recount (the kept "
+                             "trajectories in the shards are not affected)") from None
+
+    def save(self, path: Path) -> None:
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text(json.dumps(asdict(self), indent=1))
+        os.replace(tmp, path)
+
+
+@dataclass
+class CollectConfig:
+    per_object: int = 1000  # the paper's balanced dataset: 1,000 per object
+    verification: VerificationConfig = field(default_factory=VerificationConfig)
+    shard_size: int = 50  # episodes per .h5 shard
+    max_candidates: int | None = None  # per object; default 20 x per_object
+
+
+class RolloutEnv:
+    """One CPU env in the specialist's observation and control mode, rolling out whole episodes."""
+
+    def __init__(self, object_id: str):
+        import gymnasium as gym
+
+        import unidex_bench  # noqa: F401
+
+        self.object_id = object_id
+        self.env_kwargs = dict(object_ids=[object_id], obs_mode="state", control_mode="pd_wrist_fingertip_residual",
+                               reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none")
+        self.env = gym.make("UniDexGraspLift-v1", **self.env_kwargs)
+        self.task = self.env.unwrapped
+
+    def run(self, policy, seed: int, perturbation=None, record: bool = False):
+        """One fixed-length episode; returns (success_once, Episode or None)."""
+        import torch
+
+        options = {} if perturbation is None else {"placement_perturbation": perturbation}
+        obs, _ = self.env.reset(seed=seed, options=options)
+        policy.reset(1, [seed])
+        steps_obs, states, actions, residuals, success, fail = [], [], [], [], [], []
+        if record:
+            steps_obs.append(_numpy(self.task.demonstration_obs()))
+            states.append(_numpy(self.task.get_state_dict()))
+        success_once = False
+        for _ in range(EPISODE_STEPS):
+            u = np.asarray(policy.act(obs.cpu().numpy() if torch.is_tensor(obs) else obs), dtype=np.float32)
+            obs, _, _, _, info = self.env.step(torch.as_tensor(u))
+            ok = bool(info["success"][0])
+            success_once |= ok
+            if record:
+                actions.append(self.task.agent.controller.last_target[0].cpu().numpy())
+                residuals.append(u[0])
+                success.append(ok)
+                fail.append(bool(info["fail"][0]))
+                steps_obs.append(_numpy(self.task.demonstration_obs()))
+                states.append(_numpy(self.task.get_state_dict()))
+        if not record:
+            return success_once, None
+        ep = Episode(seed=seed, actions=np.stack(actions), obs=stack_steps(steps_obs), env_states=stack_steps(states),
+                     success=np.array(success), fail=np.array(fail), extras=dict(residuals=np.stack(residuals)),
+                     reset_kwargs=dict(seed=seed, options={}),
+                     info=dict(success=bool(success[-1]), success_once=success_once, reference=int(self.task.ref_index[0])))
+        return success_once, ep
+
+    def close(self):
+        self.env.close()
+
+
+def _numpy(tree):
+    if isinstance(tree, dict):
+        return {k: _numpy(v) for k, v in tree.items()}
+    import torch
+
+    return tree[0].cpu().numpy() if torch.is_tensor(tree) else np.asarray(tree)[0]
+
+
+def env_info(env_kwargs: dict) -> dict:
+    return dict(env_id="UniDexGraspLift-v1", max_episode_steps=EPISODE_STEPS,
+                env_kwargs=dict(env_kwargs, control_mode=TARGET_CONTROL_MODE))
+
+
+def kept_seeds(folder: Path) -> list[int]:
+    return [e["episode_seed"] for s in shards(folder) for e in s.episodes()]
+
+
+def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
+                   progress: bool = True, on_kept: Callable[[int], None] | None = None) -> dict:
+    """Collect until ``cfg.per_object`` trajectories of ``object_id`` are kept; resumes from ``out``."""
+    from tqdm import tqdm
+
+    from unidex_bench.evaluation.submission import load_policy
+
+    folder = Path(out) / object_id
+    folder.mkdir(parents=True, exist_ok=True)
+    for s in shards(folder):
+        s.validate()  # a corrupt shard is named before any work is done
+    state_path = folder / "collection_state.json"
+    state = CollectionState.load(state_path)
+    kept = kept_seeds(folder)
+    if kept:  # a kill after a shard write and before the state write: the shards win
+        state.next_candidate = max(state.next_candidate, max(kept) - COLLECT_SEED_BASE + 1)
+    policy = load_policy(policy_spec)
+    if policy.control_mode != "pd_wrist_fingertip_residual" or policy.obs_mode != "state":
+        raise ValueError(f"{policy_spec!r} is a {policy.obs_mode}/{policy.control_mode} policy; collection rolls out "
+                         "residual specialists (obs_mode 'state', control_mode 'pd_wrist_fingertip_residual')")
+    max_candidates = cfg.max_candidates or 20 * cfg.per_object
+    env = RolloutEnv(object_id)
+    bar = tqdm(total=cfg.per_object, initial=min(len(kept), cfg.per_object), desc=f"collect {object_id}",
+               disable=not progress)
+    source = dict(policy=policy_spec, policy_name=policy.name, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
+    t0, wall0 = time.monotonic(), state.wall_s
+    try:
+        while len(kept) < cfg.per_object and state.next_candidate < max_candidates:
+            seed = COLLECT_SEED_BASE + state.next_candidate
+            ok, ep = env.run(policy, seed, record=True)
+            result = verify(ok, lambda j: env.run(policy, seed, cfg.verification.perturbation(seed, j))[0],
+                            cfg.verification.rollouts)
+            if result.admitted:
+                ep.info.update(verification=asdict(result), source=source)
+                shard = Shard(folder / f"shard_{len(kept) // cfg.shard_size:03d}.h5")
+                shard.append(ep, env_info(env.env_kwargs), "rl", f"verified rollouts of {policy.name} "
+                             f"({cfg.verification.rollouts} verification rollouts)", TARGET_CONTROL_MODE)
+                kept.append(seed)
+                bar.update(1)
+            state.next_candidate += 1
+            state.candidates += 1
+            state.candidate_failures += int(not result.candidate_success)
+            state.verification_rejections += int(result.candidate_success and not result.admitted)
+            state.verification_rollouts += result.rollouts_run
+            state.verification_successes += result.rollouts_succeeded
+            state.wall_s = wall0 + time.monotonic() - t0
+            state.save(state_path)
+            if result.admitted and on_kept is not None:
+                on_kept(len(kept))
+    finally:
+        bar.close()
+        env.close()
+    if len(kept) < cfg.per_object:
+        print(f"{object_id}: only {len(kept)} of {cfg.per_object} kept after {state.candidates} candidates "
+              f"(max_candidates {max_candidates})")
+    return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source)
+
+
+def write_card(out: Path, summaries: list[dict]) -> Path:
+    """dataset_card.json and README.md: counts, verification statistics, source, size, time per kept trajectory."""
+    out = Path(out)
+    rows = []
+    for s in summaries:
+        folder = out / s["object_id"]
+        size = sum(p.stat().st_size for p in folder.glob("shard_*"))
+        rows.append(dict(s, bytes=size, seconds_per_kept=round(s["wall_s"] / s["kept"], 2) if s["kept"] else None,
+                         candidate_success_rate=round(1 - s["candidate_failures"] / max(1, s["candidates"]), 3),
+                         admission_rate=round(s["kept"] / max(1, s["candidates"]), 3)))
+    card = dict(format="ManiSkill trajectory (.h5 + .json per shard); actions: 21-D final corrected targets "
+                "(control mode pd_wrist_fingertip_target); obs: pcd (512, 6), proprio (42), contact (4), "
+                "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
+                total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows))
+    tmp = out / "dataset_card.json.tmp"
+    tmp.write_text(json.dumps(card, indent=1))
+    os.replace(tmp, out / "dataset_card.json")
+    lines = ["# UniDex demonstration dataset", "", "Verified specialist rollouts (paper Sec. \"Robot Demonstrations "
+             "from Specialist Rollouts\"): a candidate is kept only after all verification rollouts succeed.", "",
+             "| object | kept | candidates | candidate success | admitted | verification rollouts (ok/run) | "
+             "MB | s per kept | source |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in rows:
+        lines.append(f"| {r['object_id']} | {r['kept']} | {r['candidates']} | {100 * r['candidate_success_rate']:.1f}% | "
+                     f"{100 * r['admission_rate']:.1f}% | {r['verification_successes']}/{r['verification_rollouts']} | "
+                     f"{r['bytes'] / 1e6:.1f} | {r['seconds_per_kept']} | {r['source']['policy_name']} "
+                     f"({(r['source']['checkpoint_sha256'] or '-')[:12]}) |")
+    lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB.", ""]
+    (out / "README.md").write_text("\n".join(lines))
+    return out / "dataset_card.json"

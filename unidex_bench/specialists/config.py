@@ -1,0 +1,83 @@
+"""One configuration for specialist and multi-task PPO, on CPU workers or ManiSkill's GPU simulation.
+
+Defaults follow the paper ("Object-Specific Residual RL"): actor and critic MLPs [1024, 1024, 512, 256]
+with ELU, domain randomization of references (translation and yaw about the object) and of object mass,
+friction and scale, 1,000 policy updates. ``SpecialistConfig.for_gpu()`` is the paper's scale (8,192
+physx_cuda envs); the CPU default runs ``num_envs`` worker processes.
+"""
+
+from __future__ import annotations
+
+from dataclasses import asdict, dataclass, field, replace
+
+from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
+
+
+@dataclass
+class SpecialistConfig:
+    object_ids: list[str] = field(default_factory=lambda: ["005_tomato_soup_can"])
+    sim_backend: str = "physx_cpu"  # or "physx_cuda"
+    num_envs: int = 2  # CPU: worker processes with one sub-scene each; GPU: sub-scenes of one simulation
+    rollout_steps: int = 400  # control steps per env per update (an episode is 200)
+    updates: int = 1000
+    time_budget_min: float | None = None  # stop (and save) after this many minutes of training
+    hidden: list[int] = field(default_factory=lambda: [1024, 1024, 512, 256])
+    init_log_std: float = -3.0  # std 0.05: the accumulated residual turns noise into a random walk, and at
+    # std 0.3 reference replay on the bleach cleanser falls from 62% to 12-19% (measured): explore gently
+    gamma: float = 0.99
+    gae_lambda: float = 0.95
+    epochs: int = 4
+    minibatches: int = 4
+    clip_epsilon: float = 0.2
+    lr: float = 3e-5  # small: at std 0.05 a loc change of 0.01 is already a KL of ~0.4 (lr 1e-4 drifted)
+    entropy_coeff: float = 0.0
+    critic_coeff: float = 0.5
+    max_grad_norm: float = 1.0
+    target_kl: float | None = 0.02  # stop an update's epochs early past this approximate KL
+    critic_warmup_updates: int = 10  # fit the critic before the actor moves: early advantages are noise
+    domain_randomization: bool = True
+    augment_references: bool = True
+    seed: int = 0
+    save_every: int = 10  # updates between checkpoints
+
+    def __post_init__(self):
+        if not self.object_ids:
+            raise ValueError("SpecialistConfig.object_ids is empty; name at least one object")
+        from unidex_bench.tasks.objects.specs import get_spec
+
+        for object_id in self.object_ids:
+            get_spec(object_id)  # a clear error for an unknown id
+        if self.sim_backend not in ("physx_cpu", "physx_cuda"):
+            raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
+        if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:
+            raise ValueError("num_envs, rollout_steps and updates must be positive")
+        if (self.num_envs * self.rollout_steps) % self.minibatches:
+            raise ValueError(f"num_envs * rollout_steps = {self.num_envs * self.rollout_steps} is not divisible "
+                             f"by minibatches = {self.minibatches}")
+        if not 0 <= self.seed < TRAIN_SEED_LIMIT // 1000:
+            raise ValueError(f"training seed must be in [0, {TRAIN_SEED_LIMIT // 1000}) so that episode seeds "
+                             "stay below the evaluation seeds")
+
+    @property
+    def frames_per_batch(self) -> int:
+        return self.num_envs * self.rollout_steps
+
+    @property
+    def multi_task(self) -> bool:
+        return len(self.object_ids) > 1
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict) -> "SpecialistConfig":
+        known = set(cls.__dataclass_fields__)
+        unknown = set(d) - known
+        if unknown:
+            raise ValueError(f"unknown SpecialistConfig keys {sorted(unknown)}; known: {sorted(known)}")
+        return cls(**d)
+
+    def for_gpu(self, num_envs: int = 8192) -> "SpecialistConfig":
+        """The paper's scale: 8,192 physx_cuda envs; ManiSkill's PPO uses short rollouts per update."""
+        return replace(self, sim_backend="physx_cuda", num_envs=num_envs, rollout_steps=50, minibatches=32,
+                       lr=3e-4)

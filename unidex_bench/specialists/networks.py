@@ -1,0 +1,78 @@
+"""Actor and critic of the specialists ("Privileged observation"): MLPs with hidden sizes
+[1024, 1024, 512, 256] and ELU, over running-normalized observations.
+
+The actor outputs the location and log-scale of a tanh-squashed Gaussian over the 18-D residual; its
+deterministic action is tanh(loc). The last layer starts at zero, so an untrained specialist is
+reference replay and PPO starts from the reference's success rate, not from noise.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+class RunningNorm(nn.Module):
+    """Observation normalization with running mean/variance (Chan et al.'s parallel update); the
+    statistics live in buffers, so they travel with the weights in model.safetensors."""
+
+    def __init__(self, dim: int, clip: float = 5.0, eps: float = 1e-4):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(dim))
+        self.register_buffer("var", torch.ones(dim))
+        self.register_buffer("count", torch.tensor(eps))
+        self.clip = clip
+
+    @torch.no_grad()
+    def update(self, x: torch.Tensor) -> None:
+        x = x.reshape(-1, x.shape[-1]).to(self.mean)
+        n, mean, var = x.shape[0], x.mean(0), x.var(0, unbiased=False)
+        total = self.count + n
+        delta = mean - self.mean
+        self.var.copy_((self.var * self.count + var * n + delta**2 * self.count * n / total) / total)
+        self.mean.add_(delta * n / total)
+        self.count.copy_(total)
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        # constant features (e.g. an object's mass without randomization) have ~0 variance: floor the scale
+        return ((x - self.mean) / self.var.clamp_min(1e-4).sqrt()).clamp(-self.clip, self.clip)
+
+
+def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
+    layers, d = [], in_dim
+    for h in hidden:
+        layers += [nn.Linear(d, h), nn.ELU()]
+        d = h
+    layers.append(nn.Linear(d, out_dim))
+    return nn.Sequential(*layers)
+
+
+class Actor(nn.Module):
+    """obs -> (loc, scale) of the residual distribution; the scale is a learned state-independent vector."""
+
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], init_log_std: float = -1.0):
+        super().__init__()
+        self.norm = RunningNorm(obs_dim)
+        self.body = mlp(obs_dim, hidden, action_dim)
+        nn.init.zeros_(self.body[-1].weight)
+        nn.init.zeros_(self.body[-1].bias)
+        self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+
+    def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        loc = self.body(self.norm(obs))
+        scale = self.log_std.clamp(-5.0, 1.0).exp().expand_as(loc)
+        return loc, scale
+
+    @torch.no_grad()
+    def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
+        return torch.tanh(self.body(self.norm(obs)))
+
+
+class Critic(nn.Module):
+    def __init__(self, obs_dim: int, hidden: list[int]):
+        super().__init__()
+        self.norm = RunningNorm(obs_dim)
+        self.body = mlp(obs_dim, hidden, 1)
+
+    def forward(self, obs: torch.Tensor) -> torch.Tensor:
+        return self.body(self.norm(obs))

@@ -1,0 +1,225 @@
+"""PPO training of residual specialists and of the multi-task RL baseline with TorchRL
+(paper Sec. "Object-Specific Residual RL"; Fig. 7).
+
+The loop is CleanRL-shaped: collect ``frames_per_batch`` transitions with a TorchRL collector, compute
+GAE advantages, run ``epochs`` x ``minibatches`` steps of ClipPPOLoss, log one CSV row, checkpoint
+every ``save_every`` updates. A run directory holds
+
+    config.json + model.safetensors   the actor: a checkpoint the evaluator loads (``architecture: specialist``)
+    trainer_state.safetensors         actor, critic, optimizer and counters, for resuming
+    progress.csv, learning_curve.png  the learning curve (success of finished training episodes)
+
+Running the same command again on the same directory resumes from the last checkpoint.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+import time
+from pathlib import Path
+
+import torch
+from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector
+from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
+from torchrl.objectives import ClipPPOLoss
+from torchrl.objectives.value import GAE
+
+from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
+from unidex_bench.specialists.config import SpecialistConfig
+from unidex_bench.specialists.env import GraspLiftTorchRLEnv
+from unidex_bench.specialists.networks import Actor, Critic
+
+PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
+                   "loss_critic", "approx_kl", "epochs_run", "action_std"]
+
+
+def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv:
+    """``num_envs`` CPU workers, or one batched physx_cuda env of ``num_envs`` sub-scenes."""
+    return GraspLiftTorchRLEnv(cfg.object_ids, num_envs=cfg.num_envs, sim_backend=cfg.sim_backend,
+                               seed=cfg.seed * 1000 + seed_offset, domain_randomization=cfg.domain_randomization,
+                               augment_references=cfg.augment_references)
+
+
+def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_spec):
+    actor_net = Actor(obs_dim, action_dim, cfg.hidden, cfg.init_log_std)
+    critic_net = Critic(obs_dim, cfg.hidden)
+    actor = ProbabilisticActor(
+        TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),
+        in_keys=["loc", "scale"], distribution_class=TanhNormal, return_log_prob=True, spec=action_spec)
+    critic = ValueOperator(critic_net, in_keys=["observation"])
+    return actor_net, critic_net, actor, critic
+
+
+class Progress:
+    """progress.csv, appended one row per update and flushed (a resumed run continues the file)."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        new = not path.is_file()
+        self._f = open(path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=PROGRESS_FIELDS)
+        if new:
+            self._w.writeheader()
+
+    def truncate_after(self, update: int) -> None:
+        """Drop rows past the checkpoint being resumed (they will be recomputed)."""
+        self._f.close()
+        with open(self.path, newline="") as f:
+            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
+        tmp = self.path.with_suffix(".tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
+            w.writeheader()
+            w.writerows(rows)
+        os.replace(tmp, self.path)
+        self._f = open(self.path, "a", newline="")
+        self._w = csv.DictWriter(self._f, fieldnames=PROGRESS_FIELDS)
+
+    def write(self, row: dict) -> None:
+        self._w.writerow({k: row.get(k) for k in PROGRESS_FIELDS})
+        self._f.flush()
+
+    def close(self):
+        self._f.close()
+
+
+def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str | None = None) -> Path:
+    """Train (or resume) into ``out``; returns ``out``."""
+    from tqdm import tqdm
+
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    name = name or ("multitask_rl" if cfg.multi_task else f"specialist_{cfg.object_ids[0]}")
+    state = load_trainer_state(out) if (out / "trainer_state.safetensors").is_file() else None
+    if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
+        raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
+                         "flags to resume it. Differences: " + ", ".join(
+                             f"{k}: {state['config'].get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items()
+                             if state["config"].get(k) != v))
+    start = state["update"] if state else 0
+    torch.manual_seed(cfg.seed + 7919 * start)
+
+    env = make_env(cfg, seed_offset=start * cfg.num_envs)  # a resumed run draws new episodes
+    obs_dim = env.observation_spec["observation"].shape[-1]
+    action_dim = env.action_spec.shape[-1]
+    actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, env.action_spec)
+    optim = torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr)
+    frames, wall = 0, 0.0
+    if state:
+        actor_net.load_state_dict(state["actor"])
+        critic_net.load_state_dict(state["critic"])
+        optim.load_state_dict(state["optim"])
+        frames, wall = state["frames"], state["wall_s"]
+    progress = Progress(out / "progress.csv")
+    if state:
+        progress.truncate_after(start)
+
+    collector = Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
+                          auto_register_policy_transforms=False)
+    gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
+    loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
+                          critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
+    meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name)
+    bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
+    t0, update = time.monotonic(), start
+    try:
+        for batch in collector:
+            if update >= cfg.updates:
+                break
+            row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim,
+                              train_actor=update >= cfg.critic_warmup_updates)
+            update += 1
+            frames += batch.numel()
+            collector.update_policy_weights_()
+            elapsed = wall + time.monotonic() - t0
+            row.update(update=update, frames=frames, wall_s=round(elapsed, 1))
+            progress.write(row)
+            bar.update(1)
+            bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
+            budget_over = cfg.time_budget_min is not None and elapsed >= 60 * cfg.time_budget_min
+            if update % cfg.save_every == 0 or update >= cfg.updates or budget_over:
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed)
+            if budget_over:
+                break
+    finally:
+        bar.close()
+        progress.close()
+        collector.shutdown()
+        if not env.is_closed:
+            env.close()
+    from unidex_bench.specialists.curves import plot_learning_curve
+
+    plot_learning_curve(out / "progress.csv", out / "learning_curve.png", title=name)
+    return out
+
+
+def _fixed(config: dict) -> dict:
+    """The settings a resumed run must share (how long to train may change)."""
+    return {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every")}
+
+
+def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s):
+    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s)
+    save_policy(out, actor_net, dict(meta, training=dict(cfg.to_dict(), updates_done=update, frames=frames)))
+
+
+def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:
+    """One PPO update on a collected batch [envs, time]; returns the CSV row's statistics."""
+    done = batch["next", "done"].squeeze(-1)
+    finished = batch["next", "success_once"].squeeze(-1)[done]
+    row = dict(episodes=int(done.sum()), success_rate=round(finished.float().mean().item(), 4) if done.any() else None,
+               reward_mean=round(batch["next", "reward"].mean().item(), 4),
+               action_std=round(actor_net.log_std.exp().mean().item(), 4))
+    # Normalization statistics move with the data; the old log-probs are recomputed under them so that
+    # the first PPO ratio is exactly 1.
+    actor_net.norm.update(batch["observation"])
+    critic_net.norm.load_state_dict(actor_net.norm.state_dict())
+    with torch.no_grad():
+        dist = actor.get_dist(batch.clone())
+        batch.set(actor.log_prob_key if hasattr(actor, "log_prob_key") else "action_log_prob",
+                  dist.log_prob(batch["action"]))
+        gae(batch)
+    flat = batch.reshape(-1)
+    n = flat.numel()
+    mb = n // cfg.minibatches
+    kls, objectives, critics = [], [], []
+    epochs_run = 0
+    for _ in range(cfg.epochs):
+        perm = torch.randperm(n)
+        epoch_kl = []
+        for k in range(cfg.minibatches):
+            sub = flat[perm[k * mb:(k + 1) * mb]]
+            losses = loss_fn(sub)
+            total = losses["loss_critic"]
+            if train_actor:
+                total = total + losses["loss_objective"] + losses.get("loss_entropy", 0.0)
+            optim.zero_grad()
+            total.backward()
+            torch.nn.utils.clip_grad_norm_([*actor_net.parameters(), *critic_net.parameters()], cfg.max_grad_norm)
+            optim.step()
+            objectives.append(losses["loss_objective"].item())
+            critics.append(losses["loss_critic"].item())
+            epoch_kl.append(losses["kl_approx"].item() if "kl_approx" in losses.keys() else 0.0)
+        epochs_run += 1
+        kls.append(sum(epoch_kl) / len(epoch_kl))
+        if cfg.target_kl is not None and kls[-1] > cfg.target_kl:
+            break
+    for x in objectives + critics:
+        if not torch.isfinite(torch.tensor(x)):
+            raise FloatingPointError("PPO produced a non-finite loss; lower SpecialistConfig.lr")
+    row.update(loss_objective=round(sum(objectives) / len(objectives), 5),
+               loss_critic=round(sum(critics) / len(critics), 5), approx_kl=round(kls[-1], 5),
+               epochs_run=epochs_run)
+    return row
+
+
+def read_progress(path: Path) -> list[dict]:
+    with open(path, newline="") as f:
+        return list(csv.DictReader(f))
+
+
+def dump_config(cfg: SpecialistConfig) -> str:
+    return json.dumps(cfg.to_dict(), indent=1)

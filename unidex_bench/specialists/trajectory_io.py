@@ -1,0 +1,159 @@
+"""Demonstrations in ManiSkill's trajectory format (.h5 + .json), written safely.
+
+A shard is the pair ``shard_NNN.h5`` / ``shard_NNN.json``. The JSON has ManiSkill's ``env_info``
+(env_id, max_episode_steps, env_kwargs), ``episodes`` (episode_id, episode_seed, reset_kwargs,
+control_mode, elapsed_steps, info), ``source_type`` and ``source_desc``; the H5 has one group
+``traj_<episode_id>`` per episode with ``actions [T]``, ``terminated [T]``, ``truncated [T]``,
+``success [T]``, ``fail [T]``, ``env_states`` (nested, ``[T+1]``) and ``obs`` (``[T+1]``), so
+ManiSkill's own tools can replay a shard. Adding an episode writes a new shard file next to the old one
+and renames it over it (the JSON last): a collection killed at any moment leaves only whole shards.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+
+
+class TrajectoryFileError(ValueError):
+    """A shard is unreadable or its .h5 and .json disagree."""
+
+
+@dataclass
+class Episode:
+    """One rollout: per-step arrays (T or T+1 leading dims) and its ManiSkill episode record."""
+
+    seed: int
+    actions: np.ndarray  # (T, 21) the final corrected targets
+    obs: dict[str, np.ndarray]  # each (T+1, ...)
+    env_states: dict  # nested dict of (T+1, ...) arrays
+    success: np.ndarray  # (T,)
+    fail: np.ndarray  # (T,)
+    extras: dict[str, np.ndarray] = field(default_factory=dict)  # e.g. the raw residuals (T, 18)
+    info: dict = field(default_factory=dict)  # JSON-able per-episode facts (verification, reference, ...)
+    reset_kwargs: dict = field(default_factory=dict)
+
+    @property
+    def length(self) -> int:
+        return len(self.actions)
+
+
+def _write_nested(group: h5py.Group, data: dict) -> None:
+    for k, v in data.items():
+        if isinstance(v, dict):
+            _write_nested(group.create_group(k), v)
+        else:
+            v = np.asarray(v)
+            big = v.nbytes > 1 << 16
+            group.create_dataset(k, data=v, compression="lzf" if big else None)
+
+
+def _read_nested(group: h5py.Group) -> dict:
+    return {k: _read_nested(v) if isinstance(v, h5py.Group) else v[()] for k, v in group.items()}
+
+
+def write_episode_group(f: h5py.File, episode_id: int, ep: Episode) -> None:
+    g = f.create_group(f"traj_{episode_id}")
+    g.create_dataset("actions", data=ep.actions.astype(np.float32))
+    T = ep.length
+    terminated = np.asarray(ep.fail, bool)
+    truncated = np.zeros(T, bool)
+    truncated[-1] = not terminated[-1]
+    g.create_dataset("terminated", data=terminated)
+    g.create_dataset("truncated", data=truncated)
+    g.create_dataset("success", data=np.asarray(ep.success, bool))
+    g.create_dataset("fail", data=np.asarray(ep.fail, bool))
+    _write_nested(g.create_group("env_states"), ep.env_states)
+    _write_nested(g.create_group("obs"), ep.obs)
+    for k, v in ep.extras.items():
+        g.create_dataset(k, data=v)
+
+
+def episode_record(episode_id: int, ep: Episode, control_mode: str) -> dict:
+    return dict(episode_id=episode_id, episode_seed=int(ep.seed), reset_kwargs=ep.reset_kwargs,
+                control_mode=control_mode, elapsed_steps=ep.length, info=ep.info)
+
+
+class Shard:
+    """One shard pair; ``append`` adds an episode atomically."""
+
+    def __init__(self, h5_path: Path):
+        self.h5_path = Path(h5_path)
+        self.json_path = self.h5_path.with_suffix(".json")
+
+    def exists(self) -> bool:
+        return self.json_path.is_file() and self.h5_path.is_file()
+
+    def read_json(self) -> dict:
+        try:
+            meta = json.loads(self.json_path.read_text())
+            meta["episodes"]
+        except (OSError, json.JSONDecodeError, KeyError, TypeError) as e:
+            raise TrajectoryFileError(f"{self.json_path}: not a ManiSkill trajectory JSON ({e}); delete the shard "
+                                      "pair and run `unidex-bench collect` again to regenerate it") from None
+        return meta
+
+    def validate(self) -> dict:
+        """The JSON, after checking that the .h5 opens and holds every episode it lists."""
+        meta = self.read_json()
+        try:
+            with h5py.File(self.h5_path, "r") as f:
+                missing = [e["episode_id"] for e in meta["episodes"] if f"traj_{e['episode_id']}" not in f]
+        except OSError as e:
+            raise TrajectoryFileError(f"{self.h5_path}: not a readable HDF5 file ({e}); delete the shard pair and "
+                                      "run `unidex-bench collect` again to regenerate it") from None
+        if missing:
+            raise TrajectoryFileError(f"{self.h5_path}: episodes {missing} listed in {self.json_path.name} are "
+                                      "missing; the pair is inconsistent: delete it and collect again")
+        return meta
+
+    def append(self, ep: Episode, env_info: dict, source_type: str, source_desc: str, control_mode: str) -> int:
+        """Add ``ep``; returns its episode id. Written to temp files, then renamed (.h5 first)."""
+        meta = self.validate() if self.exists() else dict(env_info=env_info, episodes=[], source_type=source_type,
+                                                         source_desc=source_desc)
+        episode_id = len(meta["episodes"])
+        tmp_h5 = self.h5_path.with_name(self.h5_path.name + ".tmp")
+        with h5py.File(tmp_h5, "w") as out:
+            if self.exists():
+                with h5py.File(self.h5_path, "r") as old:
+                    for e in meta["episodes"]:  # the JSON's episodes only (see the note on renames below)
+                        name = f"traj_{e['episode_id']}"
+                        old.copy(old[name], out, name=name)
+            write_episode_group(out, episode_id, ep)
+        meta["episodes"].append(episode_record(episode_id, ep, control_mode))
+        tmp_json = self.json_path.with_name(self.json_path.name + ".tmp")
+        tmp_json.write_text(json.dumps(meta, indent=1))
+        # A kill between the two renames leaves an .h5 with one episode more than its .json lists;
+        # readers go by the JSON, so that episode is simply not there yet (and is collected again).
+        os.replace(tmp_h5, self.h5_path)
+        os.replace(tmp_json, self.json_path)
+        return episode_id
+
+    def episodes(self) -> list[dict]:
+        return self.read_json()["episodes"] if self.json_path.is_file() else []
+
+    def load(self, episode_id: int) -> dict:
+        """One episode's arrays as a nested dict (actions, obs, env_states, success, ...)."""
+        try:
+            with h5py.File(self.h5_path, "r") as f:
+                return _read_nested(f[f"traj_{episode_id}"])
+        except (OSError, KeyError) as e:
+            raise TrajectoryFileError(f"{self.h5_path}: cannot read traj_{episode_id} ({e}); delete the shard pair "
+                                      "and run `unidex-bench collect` again") from None
+
+
+def shards(folder: Path) -> list[Shard]:
+    return [Shard(p.with_suffix(".h5")) for p in sorted(Path(folder).glob("shard_*.json"))]
+
+
+def stack_steps(steps: list[dict]) -> dict:
+    """A list of per-step nested dicts of arrays -> one nested dict of stacked arrays."""
+    first = steps[0]
+    if isinstance(first, dict):
+        return {k: stack_steps([s[k] for s in steps]) for k in first}
+    return np.stack([np.asarray(s) for s in steps])
