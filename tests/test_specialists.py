@@ -204,3 +204,22 @@ def test_dataset_chunks_split_and_normalization(dataset_dir):
         DemonstrationDataset(out, split="train", val_fraction=1.0)
     with pytest.raises(ValueError, match="unknown observation keys"):
         DemonstrationDataset(out, obs_keys=("rgb",))
+
+
+def test_multitask_env_draws_objects_per_episode_and_steps():
+    from unidex_bench.specialists.env import GraspLiftTorchRLEnv
+
+    objects = [OBJ, "025_mug"]
+    env = GraspLiftTorchRLEnv(objects, num_envs=1, seed=3, domain_randomization=False, augment_references=False)
+    try:
+        seen = []
+        for _ in range(4):
+            td = env.reset()
+            seen.append(env._env.envs[0].unwrapped.object_specs[0].object_id)
+        assert set(seen) == set(objects)
+        td["action"] = torch.zeros(1, 18)
+        out = env.step(td)["next"]
+        assert out["observation"].shape == td["observation"].shape and out["reward"].shape == (1, 1)
+        assert not out["done"].any()
+    finally:
+        env.close()

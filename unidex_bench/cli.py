@@ -74,6 +74,10 @@ def main(argv=None) -> int:
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
                         help="references exactly at the placement (no random shift and yaw)")
+    cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
+    cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
+    cur.add_argument("--out", type=Path, default=Path("outputs/specialists/learning_curves.png"))
+    cur.add_argument("--line", type=float, default=None, help="a dashed reference line, in % (paper: 68.3)")
     col = sub.add_parser("collect", help="verified demonstrations from specialist rollouts (ManiSkill .h5 + .json)")
     col.add_argument("--policy", nargs="+", required=True, metavar="OBJECT=POLICY",
                      help="per object its specialist: 021_bleach_cleanser=outputs/specialists/specialist_021_bleach_cleanser "
@@ -117,6 +121,15 @@ def main(argv=None) -> int:
         serve(policy, args.host, args.port)
     elif args.command in ("train-specialist", "train-multitask"):
         _train(args)
+    elif args.command == "curves":
+        from unidex_bench.specialists.curves import plot_learning_curve
+
+        missing = [str(r) for r in args.runs if not (r / "progress.csv").is_file()]
+        if missing:
+            raise SystemExit(f"no progress.csv in {', '.join(missing)}: pass training run directories")
+        args.out.parent.mkdir(parents=True, exist_ok=True)
+        png = plot_learning_curve({r.name: r / "progress.csv" for r in args.runs}, args.out, reference_line=args.line)
+        print(f"wrote {png}")
     elif args.command == "collect":
         _collect(args)
     elif args.command == "leaderboard":

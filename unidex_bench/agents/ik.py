@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Callable
 
+import numpy as np
 import torch
 
 from unidex_bench.agents.kinematics import ChainKinematics
@@ -31,64 +32,89 @@ class DLSConfig:
 ResidualFn = Callable[[torch.Tensor], tuple[torch.Tensor, torch.Tensor, torch.Tensor]]
 
 
-def _dls_step(J: torch.Tensor, e: torch.Tensor, damping: torch.Tensor) -> torch.Tensor:
-    JJt = J @ J.transpose(-1, -2)
-    eye = torch.eye(JJt.shape[-1], dtype=J.dtype, device=J.device)
-    y = torch.linalg.solve(JJt + (damping**2)[:, None, None] * eye, e.unsqueeze(-1))
-    return (J.transpose(-1, -2) @ y).squeeze(-1)
+def _xp(x):
+    """numpy for numpy arrays (the CPU path: one env per process, where torch's per-op overhead on
+    3x3 problems cost more than the math), torch otherwise. The solver below uses only operations the
+    two share, so one implementation serves both."""
+    return np if isinstance(x, np.ndarray) else torch
 
 
-def dls_solve(residual: ResidualFn, q0: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor, cfg: DLSConfig):
+def _dls_step(J, e, damping):
+    xp = _xp(J)
+    Jt = J.swapaxes(-1, -2)
+    m = J.shape[-2]
+    eye = np.eye(m) if xp is np else torch.eye(m, dtype=J.dtype, device=J.device)
+    y = xp.linalg.solve(J @ Jt + (damping**2)[:, None, None] * eye, e[..., None])
+    return (Jt @ y)[..., 0]
+
+
+def dls_solve(residual: ResidualFn, q0, lower, upper, cfg: DLSConfig):
     """Generic projected DLS. ``residual(q)`` returns (error e (B, m), Jacobian (B, m, n), done (B,)).
+    Arrays are all numpy or all torch.
 
     Levenberg-Marquardt damping: a step that does not lower |e| is rejected and the damping raised, so
     the error never grows and an unreachable target settles at a fixed point instead of oscillating.
     """
-    q = torch.minimum(torch.maximum(q0, lower), upper)
+    xp = _xp(q0)
+    q = xp.minimum(xp.maximum(q0, lower), upper)
     e, J, done = residual(q)
     err = (e * e).sum(-1)
-    lam = torch.full_like(err, cfg.damping)
+    lam = xp.full_like(err, cfg.damping)
     for _ in range(cfg.max_iterations):
         if bool(done.all()):
             break
         dq = _dls_step(J, e, lam)
         blocked = ((q <= lower) & (dq < 0)) | ((q >= upper) & (dq > 0))
         if bool(blocked.any()):
-            dq = _dls_step(J * (~blocked).unsqueeze(-2), e, lam)
-        dq = dq.clamp(-cfg.max_step, cfg.max_step) * (~done).unsqueeze(-1)
-        q_new = torch.minimum(torch.maximum(q + dq, lower), upper)
+            dq = _dls_step(J * (~blocked)[..., None, :], e, lam)
+        dq = xp.clip(dq, -cfg.max_step, cfg.max_step) * (~done)[..., None]
+        q_new = xp.minimum(xp.maximum(q + dq, lower), upper)
         e_new, J_new, done_new = residual(q_new)
         err_new = (e_new * e_new).sum(-1)
         better = (err_new < err) & ~done
         # Converged to the nearest reachable point: the error has stopped shrinking.
         stalled = better & (err - err_new < cfg.stall_ratio * err)
         done_new = done_new | stalled
-        keep = better.unsqueeze(-1)
-        q = torch.where(keep, q_new, q)
-        e = torch.where(keep, e_new, e)
-        J = torch.where(keep.unsqueeze(-1), J_new, J)
-        done = torch.where(better, done_new, done)
-        err = torch.where(better, err_new, err)
-        lam = torch.where(better, (lam * 0.5).clamp(min=cfg.damping), lam * 4.0)
+        keep = better[..., None]
+        q = xp.where(keep, q_new, q)
+        e = xp.where(keep, e_new, e)
+        J = xp.where(keep[..., None], J_new, J)
+        done = xp.where(better, done_new, done)
+        err = xp.where(better, err_new, err)
+        lam = xp.where(better, xp.clip(lam * 0.5, cfg.damping, None), lam * 4.0)
         # Nothing left to gain anywhere: damping has grown so large that steps vanish.
         if bool(((lam > cfg.max_damping) | done).all()):
             break
     return q
 
 
-def orientation_error(R: torch.Tensor, R_target: torch.Tensor) -> torch.Tensor:
-    """Rotation error as an axis times a magnitude, in the root frame.
+def orientation_error(R, R_target):
+    """Rotation error as an axis times a magnitude, in the root frame (numpy or torch).
 
     Below 90 deg: the resolved-rate error 1/2 sum_i r_i x r_target_i (Siciliano et al., Robotics, 3.7.3),
     the axis scaled by sin(angle), cheap (no log map). It vanishes again at 180 deg, a saddle the solver
     would stall on, so larger errors take the axis-angle vector of the log map instead."""
-    e = 0.5 * torch.linalg.cross(R, R_target, dim=-2).sum(-1)
-    rel = R_target @ R.transpose(-1, -2)
-    large = rel.diagonal(dim1=-2, dim2=-1).sum(-1) < 1.0  # cos(angle) < 0
+    numpy = isinstance(R, np.ndarray)
+    cross = np.cross(R, R_target, axis=-2) if numpy else torch.linalg.cross(R, R_target, dim=-2)
+    e = 0.5 * cross.sum(-1)
+    rel = R_target @ R.swapaxes(-1, -2)
+    trace = np.trace(rel, axis1=-2, axis2=-1) if numpy else rel.diagonal(dim1=-2, dim2=-1).sum(-1)
+    large = trace < 1.0  # cos(angle) < 0
     if bool(large.any()):
-        e = e.clone()
-        e[large] = matrix_to_rotvec(rel[large])
+        rotvec = matrix_to_rotvec(torch.as_tensor(rel[large]))
+        e = e.copy() if numpy else e.clone()
+        e[large] = rotvec.numpy() if numpy else rotvec
     return e
+
+
+def _backend(kin, q0: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor):
+    """(fk, q0, target, lower, upper) in numpy when the kinematics has a numpy path (Pinocchio on the
+    CPU), else in float64 torch on q0's device."""
+    if callable(getattr(kin, "poses_and_jacobians_np", None)):
+        arrays = (x.detach().cpu().double().numpy() for x in (q0, target, lower, upper))
+        return (kin.poses_and_jacobians_np, *arrays)
+    return (kin.poses_and_jacobians, q0.to(torch.float64), target.to(torch.float64), lower.to(q0.device),
+            upper.to(q0.device))
 
 
 class WristIK:
@@ -100,18 +126,21 @@ class WristIK:
 
     def solve(self, q0: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """q0 (B, 7); target (B, 4, 4) wrist pose in the arm's root frame. Returns q (B, 7)."""
-        target = target.to(torch.float64)
-        lower, upper = self.lower.to(q0.device), self.upper.to(q0.device)
+        cfg = self.cfg
+        fk, q0_, target_, lower, upper = _backend(self.kin, q0, target, self.lower, self.upper)
 
         def residual(q):
-            T, J = self.kin.poses_and_jacobians(q)
+            T, J = fk(q)
             T, J = T[:, 0], J[:, 0]
-            e_pos = target[:, :3, 3] - T[:, :3, 3]
-            e_rot = orientation_error(T[:, :3, :3], target[:, :3, :3])
-            done = (e_pos.norm(dim=-1) < self.cfg.pos_tolerance) & (e_rot.norm(dim=-1) < self.cfg.rot_tolerance)
-            return torch.cat([e_pos, e_rot], -1), J, done
+            e_pos = target_[:, :3, 3] - T[:, :3, 3]
+            e_rot = orientation_error(T[:, :3, :3], target_[:, :3, :3])
+            norm = lambda v: (v * v).sum(-1) ** 0.5
+            done = (norm(e_pos) < cfg.pos_tolerance) & (norm(e_rot) < cfg.rot_tolerance)
+            cat = np.concatenate if isinstance(e_pos, np.ndarray) else torch.cat
+            return cat([e_pos, e_rot], -1), J, done
 
-        return dls_solve(residual, q0.to(torch.float64), lower, upper, self.cfg).to(q0.dtype)
+        q = dls_solve(residual, q0_, lower, upper, cfg)
+        return torch.as_tensor(q, device=q0.device).to(q0.dtype)
 
     def error(self, q: torch.Tensor, target: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Position (m) and rotation (rad) error of the wrist at q against target."""
@@ -134,17 +163,18 @@ class FingertipIK:
 
     def solve(self, q0: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """q0 (B, 16); targets (B, 4, 3). Returns q (B, 16)."""
-        targets = targets.to(torch.float64)
-        lower, upper = self.lower.to(q0.device), self.upper.to(q0.device)
+        cfg = self.cfg
         batch = q0.shape[0]
+        fk, q0_, targets_, lower, upper = _backend(self.kin, q0, targets, self.lower, self.upper)
 
         def residual(q):
-            T, J = self.kin.poses_and_jacobians(q)
-            e = targets - T[:, :, :3, 3]
-            done = (e.norm(dim=-1) < self.cfg.pos_tolerance).all(-1)
+            T, J = fk(q)
+            e = targets_ - T[:, :, :3, 3]
+            done = (((e * e).sum(-1) ** 0.5) < cfg.pos_tolerance).all(-1)
             return e.reshape(batch, -1), J[:, :, :3].reshape(batch, -1, q.shape[-1]), done
 
-        return dls_solve(residual, q0.to(torch.float64), lower, upper, self.cfg).to(q0.dtype)
+        q = dls_solve(residual, q0_, lower, upper, cfg)
+        return torch.as_tensor(q, device=q0.device).to(q0.dtype)
 
     def tip_positions(self, q: torch.Tensor) -> torch.Tensor:
         T, _ = self.kin.poses_and_jacobians(q.to(torch.float64))

@@ -38,7 +38,14 @@ class PinocchioKinematics:
         self.model.set_link_order(self.link_names + [l for l in all_links if l not in self.link_names])
 
     def poses_and_jacobians(self, q: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        q_np = q.detach().cpu().double().numpy()
+        poses, jacs = self.poses_and_jacobians_np(q.detach().cpu().double().numpy())
+        return (
+            torch.from_numpy(poses).to(q.device, torch.float64),
+            torch.from_numpy(jacs).to(q.device, torch.float64),
+        )
+
+    def poses_and_jacobians_np(self, q_np: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The same in numpy (float64), for the IK's numpy path."""
         batch, n, num_links = q_np.shape[0], q_np.shape[1], len(self.link_names)
         poses = np.zeros((batch, num_links, 4, 4))
         jacs = np.zeros((batch, num_links, 6, n))
@@ -51,10 +58,7 @@ class PinocchioKinematics:
                 poses[b, i] = T
                 jacs[b, i, :3] = R @ J_local[:3]
                 jacs[b, i, 3:] = R @ J_local[3:]
-        return (
-            torch.from_numpy(poses).to(q.device, torch.float64),
-            torch.from_numpy(jacs).to(q.device, torch.float64),
-        )
+        return poses, jacs
 
 
 class TorchKinematics:

@@ -106,11 +106,12 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_dim = env.action_spec.shape[-1]
     actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, env.action_spec)
+    actor.to(env.device), critic.to(env.device)  # physx_cuda: the policy runs where the simulation is
     optim = torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr)
     frames, wall = 0, 0.0
     if state:
-        actor_net.load_state_dict(state["actor"])
-        critic_net.load_state_dict(state["critic"])
+        actor_net.load_state_dict({k: v.to(env.device) for k, v in state["actor"].items()})
+        critic_net.load_state_dict({k: v.to(env.device) for k, v in state["critic"].items()})
         optim.load_state_dict(state["optim"])
         frames, wall = state["frames"], state["wall_s"]
     progress = Progress(out / "progress.csv")
@@ -188,7 +189,7 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
     kls, objectives, critics = [], [], []
     epochs_run = 0
     for _ in range(cfg.epochs):
-        perm = torch.randperm(n)
+        perm = torch.randperm(n, device=flat.device)
         epoch_kl = []
         for k in range(cfg.minibatches):
             sub = flat[perm[k * mb:(k + 1) * mb]]
