@@ -198,6 +198,8 @@ def test_dataset_chunks_split_and_normalization(dataset_dir):
     a = torch.stack([train_ds[i]["action"][0] for i in range(len(train_ds))])
     assert a.mean(0).abs().max() < 1e-3  # z-scored on its own statistics
     assert val_ds[0]["action"].abs().max() < 1e3 and torch.isfinite(val_ds[0]["proprio"]).all()
+    batch = next(iter(torch.utils.data.DataLoader(train_ds, batch_size=4, shuffle=True)))
+    assert batch["pcd"].shape == (4, 512, 6) and batch["action"].shape == (4, 30, 21)
     with pytest.raises(ValueError, match="training split's statistics"):
         DemonstrationDataset(out, split="val", val_fraction=frac)
     with pytest.raises(ValueError, match="no trajectories"):

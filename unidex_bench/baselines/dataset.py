@@ -11,6 +11,7 @@ training split) are z-score, as in ACT.
 from __future__ import annotations
 
 import hashlib
+import os
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -76,7 +77,7 @@ class DemonstrationDataset(Dataset):
         else:
             want_val = split == "val"
             self.trajectories = [r for r in every if is_validation(r.object_id, r.seed, val_fraction) == want_val]
-        self._cache: dict[int, dict] = {}
+        self._files: dict = {}
         self.index = [(i, t) for i, r in enumerate(self.trajectories) for t in range(r.length)]
         self.normalize = normalize
         if normalize:
@@ -92,39 +93,51 @@ class DemonstrationDataset(Dataset):
         else:
             self.stats = stats
 
-    def _load(self, i: int) -> dict:
-        """One trajectory's arrays (kept: a trajectory is about 1.4 MB)."""
-        if i not in self._cache:
-            ref = self.trajectories[i]
-            try:
-                with h5py.File(ref.h5_path, "r") as f:
-                    g = f[f"traj_{ref.episode_id}"]
-                    self._cache[i] = dict(actions=g["actions"][()], **{k: g["obs"][k][()] for k in self.obs_keys})
-            except (OSError, KeyError) as e:
-                raise TrajectoryFileError(f"{ref.h5_path}: cannot read traj_{ref.episode_id} ({e}); delete the shard "
-                                          "pair and run `unidex-bench collect` again") from None
-        return self._cache[i]
+    def _group(self, i: int) -> h5py.Group:
+        """The trajectory's HDF5 group; files stay open per process (h5py handles do not survive fork, so
+        DataLoader workers open their own)."""
+        ref = self.trajectories[i]
+        try:
+            key = (os.getpid(), ref.h5_path)
+            if key not in self._files:
+                self._files[key] = h5py.File(ref.h5_path, "r")
+            return self._files[key][f"traj_{ref.episode_id}"]
+        except (OSError, KeyError) as e:
+            raise TrajectoryFileError(f"{ref.h5_path}: cannot read traj_{ref.episode_id} ({e}); delete the shard "
+                                      "pair and run `unidex-bench collect` again") from None
+
+    def _load(self, i: int, keys=("actions",)) -> dict:
+        g = self._group(i)
+        return {k: g[k][()] if k == "actions" else g["obs"][k][()] for k in keys}
 
     def compute_stats(self) -> dict[str, np.ndarray]:
         """Mean and std of actions (and proprio, when used) over this split, std floored at 1e-2."""
         acts = np.concatenate([self._load(i)["actions"] for i in range(len(self.trajectories))])
         stats = dict(action_mean=acts.mean(0), action_std=np.maximum(acts.std(0), 1e-2))
         if "proprio" in self.obs_keys:
-            pro = np.concatenate([self._load(i)["proprio"] for i in range(len(self.trajectories))])
+            pro = np.concatenate([self._load(i, ("proprio",))["proprio"] for i in range(len(self.trajectories))])
             stats.update(proprio_mean=pro.mean(0), proprio_std=np.maximum(pro.std(0), 1e-2))
         return stats
+
+    def __getstate__(self):  # DataLoader workers pickle the dataset: without the open files
+        state = dict(self.__dict__)
+        state["_files"] = {}
+        return state
 
     def __len__(self) -> int:
         return len(self.index)
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i, t = self.index[k]
-        d = self._load(i)
-        T = len(d["actions"])
+        g = self._group(i)
+        T = self.trajectories[i].length
         steps = np.arange(t, t + self.chunk)
         pad = steps >= T
-        action = torch.as_tensor(d["actions"][np.minimum(steps, T - 1)], dtype=torch.float32)
-        item = {key: torch.as_tensor(d[key][t], dtype=torch.float32) for key in self.obs_keys}
+        # only the rows this item needs: step t's observation and the chunk's actions (a full trajectory
+        # is ~2.5 MB uncompressed, the paper's dataset 10,000 of them)
+        actions = g["actions"][t:min(t + self.chunk, T)]
+        action = torch.as_tensor(actions[np.minimum(steps - t, len(actions) - 1)], dtype=torch.float32)
+        item = {key: torch.as_tensor(g["obs"][key][t], dtype=torch.float32) for key in self.obs_keys}
         if self.normalize:
             action = (action - self.stats["action_mean"]) / self.stats["action_std"]
             if "proprio" in item:
