@@ -225,3 +225,12 @@ def test_multitask_env_draws_objects_per_episode_and_steps():
         assert not out["done"].any()
     finally:
         env.close()
+
+
+def test_tiny_multitask_run(tmp_path):
+    cfg = SpecialistConfig(object_ids=[OBJ, "025_mug"], num_envs=1, rollout_steps=8, updates=1, hidden=[16],
+                           minibatches=2, epochs=1, critic_warmup_updates=0, domain_randomization=False)
+    assert cfg.multi_task
+    out = train(cfg, tmp_path / "mt", progress_bar=False)
+    policy = load_policy(str(out))
+    assert policy.name == "multitask_rl" and json.loads((out / "config.json").read_text())["training"]["object_ids"] == cfg.object_ids
