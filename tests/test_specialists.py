@@ -21,7 +21,7 @@ OBJ = "005_tomato_soup_can"
 
 def tiny_config(**kw):
     return SpecialistConfig(object_ids=[OBJ], num_envs=1, rollout_steps=8, updates=2, hidden=[32, 32],
-                            minibatches=2, epochs=2, save_every=1, critic_warmup_updates=1, **kw)
+                            minibatches=2, epochs=2, save_every=1, snapshot_every=2, critic_warmup_updates=1, **kw)
 
 
 def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
@@ -31,6 +31,7 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     for r in rows:
         assert math.isfinite(float(r["loss_objective"])) and math.isfinite(float(r["loss_critic"]))
     assert (out / "learning_curve.png").stat().st_size > 0
+    assert load_policy(str(out / "snapshots" / "update_0002")).obs_dim > 0
     before = load_policy(str(out))
     obs = np.random.default_rng(0).normal(size=(3, before.obs_dim)).astype(np.float32)
     a = before.act(obs)

@@ -39,6 +39,7 @@ class SpecialistConfig:
     augment_references: bool = True
     seed: int = 0
     save_every: int = 10  # updates between checkpoints
+    snapshot_every: int = 50  # updates between kept copies of the actor (snapshots/update_NNNN), for model selection
 
     def __post_init__(self):
         if not self.object_ids:

@@ -6,6 +6,7 @@ GAE advantages, run ``epochs`` x ``minibatches`` steps of ClipPPOLoss, log one C
 every ``save_every`` updates. A run directory holds
 
     config.json + model.safetensors   the actor: a checkpoint the evaluator loads (``architecture: specialist``)
+    snapshots/update_NNNN/            copies of it every ``snapshot_every`` updates
     trainer_state.safetensors         actor, critic, optimizer and counters, for resuming
     progress.csv, learning_curve.png  the learning curve (success of finished training episodes)
 
@@ -159,12 +160,17 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
 
 def _fixed(config: dict) -> dict:
     """The settings a resumed run must share (how long to train may change)."""
-    return {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every")}
+    return {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
 
 
 def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s):
     save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s)
-    save_policy(out, actor_net, dict(meta, training=dict(cfg.to_dict(), updates_done=update, frames=frames)))
+    policy_meta = dict(meta, training=dict(cfg.to_dict(), updates_done=update, frames=frames))
+    save_policy(out, actor_net, policy_meta)
+    if cfg.snapshot_every and update % cfg.snapshot_every == 0:
+        snap = out / "snapshots" / f"update_{update:04d}"
+        snap.mkdir(parents=True, exist_ok=True)
+        save_policy(snap, actor_net, policy_meta)
 
 
 def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:
