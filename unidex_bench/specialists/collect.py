@@ -169,6 +169,11 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
 
     from unidex_bench.evaluation.submission import load_policy
 
+    import torch
+
+    # One process rolls out one object: torch's intra-op threads would only spin against the simulation
+    # (measured: 6.6 s per episode with the default 2 threads in each of 2 processes on 2 cores).
+    torch.set_num_threads(1)
     folder = Path(out) / object_id
     folder.mkdir(parents=True, exist_ok=True)
     for s in shards(folder):
