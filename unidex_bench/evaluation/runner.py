@@ -16,8 +16,7 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
-
-EPISODE_STEPS = 200
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
 
 def _make_env(obs_mode: str, control_mode: str, first_object: str):

@@ -1,8 +1,8 @@
 """Specialist checkpoints without pickle.
 
 ``config.json`` + ``model.safetensors`` (the actor) form a submission directory the evaluator loads.
-``trainer_state.safetensors`` holds everything a resumed run needs (actor, critic, Adam moments, torch's
-RNG, counters) in one file, replaced atomically, so a run killed mid-save resumes from the previous one.
+``trainer_state.safetensors`` holds everything a resumed run needs (actor, critic, Adam moments,
+counters) in one file, replaced atomically, so a run killed mid-save resumes from the previous one.
 """
 
 from __future__ import annotations
@@ -50,7 +50,6 @@ def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim,
     tensors.update({f"critic.{k}": v for k, v in critic_net.state_dict().items()})
     opt_tensors, opt_meta = _flatten_optim(optim)
     tensors.update(opt_tensors)
-    tensors["torch_rng"] = torch.get_rng_state()
     meta = dict(config=json.dumps(config), optim=json.dumps(opt_meta), update=str(update), frames=str(frames),
                 wall_s=str(wall_s))
     _atomic_save(tensors, Path(folder) / "trainer_state.safetensors", meta)
@@ -73,7 +72,6 @@ def load_trainer_state(folder: Path) -> dict:
         if k.startswith("optim."):
             _, idx, name = k.split(".", 2)
             state.setdefault(int(idx), {})[name] = v
-    torch.set_rng_state(tensors["torch_rng"])
     return dict(
         config=config,
         actor={k[6:]: v for k, v in tensors.items() if k.startswith("actor.")},

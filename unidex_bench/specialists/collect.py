@@ -22,10 +22,10 @@ from typing import Callable
 import numpy as np
 
 from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
 COLLECT_SEED_BASE = 500_000  # candidate k of an object uses seed 500_000 + k: a training seed (< 10^6)
 TARGET_CONTROL_MODE = "pd_wrist_fingertip_target"
-EPISODE_STEPS = 200
 
 
 @dataclass

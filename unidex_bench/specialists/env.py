@@ -20,9 +20,9 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
 CONTROL_MODE = "pd_wrist_fingertip_residual"
-EPISODE_STEPS = 200
 
 
 def _task_kwargs(domain_randomization, augment_references, reference):
@@ -107,10 +107,8 @@ class GraspLiftTorchRLEnv(EnvBase):
             truncated=Unbounded(shape=(*b, 1), dtype=torch.bool, device=device),
             shape=b, device=device)
         self._seed = seed
-        self._rng = np.random.default_rng(seed)
         self._seeded_once = False
         self._success_once = torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
-        self.max_steps = EPISODE_STEPS
 
     # -------------------------------------------------------------- helpers
     def _obs(self, obs) -> TensorDict:
@@ -152,7 +150,7 @@ class GraspLiftTorchRLEnv(EnvBase):
         self._elapsed += 1
         self._success_once |= as_col(info["success"], torch.bool)
         terminated = as_col(info["fail"], torch.bool)  # success does not end a training episode
-        truncated = (self._elapsed >= self.max_steps).reshape(-1, 1).to(self.device) & ~terminated
+        truncated = (self._elapsed >= EPISODE_STEPS).reshape(-1, 1).to(self.device) & ~terminated
         out = self._obs(obs)
         out.update(dict(reward=as_col(reward, torch.float32), terminated=terminated, truncated=truncated,
                         done=terminated | truncated))
@@ -161,7 +159,6 @@ class GraspLiftTorchRLEnv(EnvBase):
     def _set_seed(self, seed: int | None) -> None:
         if seed is not None:
             self._seed = int(seed)
-            self._rng = np.random.default_rng(self._seed)
             self._seeded_once = False
 
     def close(self, *, raise_if_closed: bool = True):

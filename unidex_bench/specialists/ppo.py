@@ -16,7 +16,7 @@ Running the same command again on the same directory resumes from the last check
 from __future__ import annotations
 
 import csv
-import json
+import math
 import os
 import time
 from pathlib import Path
@@ -186,8 +186,7 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
     critic_net.norm.load_state_dict(actor_net.norm.state_dict())
     with torch.no_grad():
         dist = actor.get_dist(batch.clone())
-        batch.set(actor.log_prob_key if hasattr(actor, "log_prob_key") else "action_log_prob",
-                  dist.log_prob(batch["action"]))
+        batch.set(loss_fn.tensor_keys.sample_log_prob, dist.log_prob(batch["action"]))
         gae(batch)
     flat = batch.reshape(-1)
     n = flat.numel()
@@ -214,9 +213,8 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
         kls.append(sum(epoch_kl) / len(epoch_kl))
         if cfg.target_kl is not None and kls[-1] > cfg.target_kl:
             break
-    for x in objectives + critics:
-        if not torch.isfinite(torch.tensor(x)):
-            raise FloatingPointError("PPO produced a non-finite loss; lower SpecialistConfig.lr")
+    if not all(math.isfinite(x) for x in objectives + critics):
+        raise FloatingPointError("PPO produced a non-finite loss; lower SpecialistConfig.lr")
     row.update(loss_objective=round(sum(objectives) / len(objectives), 5),
                loss_critic=round(sum(critics) / len(critics), 5), approx_kl=round(kls[-1], 5),
                epochs_run=epochs_run)
@@ -226,7 +224,3 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
 def read_progress(path: Path) -> list[dict]:
     with open(path, newline="") as f:
         return list(csv.DictReader(f))
-
-
-def dump_config(cfg: SpecialistConfig) -> str:
-    return json.dumps(cfg.to_dict(), indent=1)
