@@ -48,6 +48,12 @@ def main(argv=None) -> int:
     ev.add_argument("--run", default=None, help="run name (default: the policy name)")
     ev.add_argument("--out", type=Path, default=Path("leaderboards"))
     ev.add_argument("--timeout", type=float, default=30.0, help="remote policy timeout (s)")
+    te = ev.add_mutually_exclusive_group()
+    te.add_argument("--temporal-ensemble", dest="temporal_ensemble", action="store_true", default=None,
+                    help="ACT checkpoints: temporal ensembling on (the default of ACT checkpoints)")
+    te.add_argument("--no-temporal-ensemble", dest="temporal_ensemble", action="store_false",
+                    help="ACT checkpoints: execute each predicted chunk open loop instead")
+    ev.add_argument("--videos", type=int, default=0, help="record the first K trials per object as MP4")
     ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                     help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
@@ -86,6 +92,20 @@ def main(argv=None) -> int:
     col.add_argument("--verification-rollouts", type=int, default=5)
     col.add_argument("--out", type=Path, default=Path("outputs/dataset"), help="dataset folder (resumed if present)")
     col.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
+    tb = sub.add_parser("train-baseline", help="train a generalist of the baseline zoo on collected demonstrations")
+    which = tb.add_mutually_exclusive_group(required=True)
+    which.add_argument("--baseline", help="a zoo name: act_pcd_contact, act_pcd_only, act_onehot_only, act_token_only, "
+                       "act_state, act_state_contact, diffusion_policy, bc_transformer")
+    which.add_argument("--config", type=Path, help="a configuration file (see baselines/configs/)")
+    tb.add_argument("--scale", choices=["cpu", "paper"], default="cpu", help="with --baseline: which configuration")
+    tb.add_argument("--data", type=Path, required=True, help="a dataset folder written by `unidex-bench collect`")
+    tb.add_argument("--out", type=Path, default=None, help="run directory (default outputs/baselines/<name>_<scale>); "
+                    "an existing one is resumed")
+    tb.add_argument("--steps", type=int, default=None, help="override the configuration's gradient steps")
+    tb.add_argument("--time-budget-min", type=float, default=None, help="stop and save after this many minutes "
+                    "(the same command resumes)")
+    tb.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
+    tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
     args = parser.parse_args(argv)
@@ -111,7 +131,8 @@ def main(argv=None) -> int:
         from unidex_bench.evaluation.run import run_evaluation
 
         run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
-                       timeout=args.timeout, device=args.device)
+                       timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
+                       videos=args.videos)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy
@@ -132,6 +153,8 @@ def main(argv=None) -> int:
         print(f"wrote {png}")
     elif args.command == "collect":
         _collect(args)
+    elif args.command == "train-baseline":
+        _train_baseline(args)
     elif args.command == "leaderboard":
         from unidex_bench.leaderboards.board import rebuild
 
@@ -158,6 +181,21 @@ def _train(args) -> None:
     out = args.out or Path("outputs/specialists") / name
     train(cfg, out, name=name)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects {' '.join(objects)})")
+
+
+def _train_baseline(args) -> None:
+    from unidex_bench.baselines.common import BaselineConfig
+    from unidex_bench.baselines.train import train
+    from unidex_bench.paths import baseline_config_path
+
+    cfg = BaselineConfig.load(args.config or baseline_config_path(args.baseline, args.scale))
+    overrides = dict(steps=args.steps, time_budget_min=args.time_budget_min, num_workers=args.workers)
+    for k, v in overrides.items():
+        if v is not None:
+            setattr(cfg.train, k, v)
+    out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}"
+    train(cfg, args.data, out, logger=args.logger)
+    print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects ...)")
 
 
 def _collect(args) -> None:

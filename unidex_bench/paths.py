@@ -15,6 +15,18 @@ def cache_dir(*parts: str) -> Path:
     return path
 
 
+REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def baseline_config_path(name: str, scale: str) -> Path:
+    """``baselines/configs/<name>_<scale>.json`` of the zoo."""
+    path = REPO_ROOT / "baselines" / "configs" / f"{name}_{scale}.json"
+    if not path.is_file():
+        known = sorted({p.stem.rsplit("_", 1)[0] for p in path.parent.glob("*.json")})
+        raise FileNotFoundError(f"no configuration {path.name} in {path.parent}; baselines: {known}; scales: cpu, paper")
+    return path
+
+
 def _umask_mode() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -27,16 +39,24 @@ def replace_from_temp(tmp: str, path: Path) -> None:
     os.replace(tmp, path)
 
 
-def atomic_write_text(path: Path, text: str) -> None:
-    """Write ``text`` to ``path`` through a temporary file and a rename, so readers never see half a file."""
+def atomic_write(path: Path, write) -> None:
+    """The one atomic-write helper: ``write(tmp_path)`` fills a temporary file beside ``path``, which is
+    then fsynced and renamed over ``path``, so readers (and a resumed run) never see half a file."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
     try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
+        write(tmp)
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
         replace_from_temp(tmp, path)
     except BaseException:
         if os.path.exists(tmp):
             os.unlink(tmp)
         raise
+
+
+def atomic_write_text(path: Path, text: str) -> None:
+    """Write ``text`` to ``path`` atomically (see ``atomic_write``)."""
+    atomic_write(path, lambda tmp: Path(tmp).write_text(text))

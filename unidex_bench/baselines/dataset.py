@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+from collections import OrderedDict
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -60,16 +61,31 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
 
 
 class DemonstrationDataset(Dataset):
+    """Items of collected demonstrations for every baseline family.
+
+    ``chunk`` actions starting at step ``t + action_offset`` (ACT: offset 0, chunk 30; Diffusion Policy:
+    offset -(obs_horizon - 1), chunk 16; BC-Transformer: offset 0, chunk 1); steps before the episode's
+    start repeat its first action, steps past its end repeat its last and are flagged in ``action_is_pad``.
+    ``obs_horizon`` > 1 gives each observation key a leading history axis (steps t-H+1..t, the first frame
+    repeated before the start, as the frame stacks of DP and robomimic do at rollout time).
+
+    Reading: a trajectory's arrays are read whole on first use and kept in a per-process LRU cache of at
+    most ``cache_bytes`` (the paper's 10,000 trajectories do not fit in memory; a CPU-scale set does);
+    beyond it, items are read row by row from HDF5.
+    """
+
     def __init__(self, root: Path, split: str = "train", val_fraction: float = 0.1, chunk: int = 30,
-                 obs_keys=("pcd", "proprio", "contact"), normalize: bool = True, stats: dict | None = None):
+                 obs_keys=("pcd", "proprio", "contact"), normalize: bool = True, stats: dict | None = None,
+                 obs_horizon: int = 1, action_offset: int = 0, cache_bytes: int = 2 << 30):
         if split not in ("train", "val", "all"):
             raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
         unknown = set(obs_keys) - set(OBS_KEYS)
         if unknown:
             raise ValueError(f"unknown observation keys {sorted(unknown)}; stored keys are {OBS_KEYS}")
-        if chunk < 1:
-            raise ValueError(f"chunk must be >= 1, got {chunk}")
+        if chunk < 1 or obs_horizon < 1:
+            raise ValueError(f"chunk and obs_horizon must be >= 1, got {chunk} and {obs_horizon}")
         self.root, self.split, self.chunk, self.obs_keys = Path(root), split, chunk, tuple(obs_keys)
+        self.obs_horizon, self.action_offset, self.cache_bytes = obs_horizon, action_offset, cache_bytes
         every = index_trajectories(self.root)
         self.val_fraction = val_fraction
         if split == "all":
@@ -78,6 +94,8 @@ class DemonstrationDataset(Dataset):
             want_val = split == "val"
             self.trajectories = [r for r in every if is_validation(r.object_id, r.seed, val_fraction) == want_val]
         self._files: dict = {}
+        self._cache: OrderedDict = OrderedDict()
+        self._cached_bytes = 0
         self.index = [(i, t) for i, r in enumerate(self.trajectories) for t in range(r.length)]
         self.normalize = normalize
         if normalize:
@@ -110,18 +128,41 @@ class DemonstrationDataset(Dataset):
         g = self._group(i)
         return {k: g[k][()] if k == "actions" else g["obs"][k][()] for k in keys}
 
+    def _arrays(self, i: int):
+        """The trajectory's arrays (whole, from the cache) or its HDF5 group (read row by row)."""
+        key = (os.getpid(), i)
+        if key in self._cache:
+            self._cache.move_to_end(key)
+            return self._cache[key]
+        g = self._group(i)
+        size = g["actions"].nbytes + sum(g["obs"][k].nbytes for k in self.obs_keys)
+        if size > self.cache_bytes:
+            return dict(actions=g["actions"], **{k: g["obs"][k] for k in self.obs_keys})
+        arrays = self._load(i, ("actions", *self.obs_keys))
+        while self._cache and self._cached_bytes + size > self.cache_bytes:
+            _, old = self._cache.popitem(last=False)
+            self._cached_bytes -= sum(a.nbytes for a in old.values())
+        self._cache[key] = arrays
+        self._cached_bytes += size
+        return arrays
+
     def compute_stats(self) -> dict[str, np.ndarray]:
-        """Mean and std of actions (and proprio, when used) over this split, std floored at 1e-2."""
-        acts = np.concatenate([self._load(i)["actions"] for i in range(len(self.trajectories))])
-        stats = dict(action_mean=acts.mean(0), action_std=np.maximum(acts.std(0), 1e-2))
-        if "proprio" in self.obs_keys:
-            pro = np.concatenate([self._load(i, ("proprio",))["proprio"] for i in range(len(self.trajectories))])
-            stats.update(proprio_mean=pro.mean(0), proprio_std=np.maximum(pro.std(0), 1e-2))
+        """Over this split: mean and std (floored at 1e-2) and min and max of the actions and of every
+        continuous observation key used (proprio, object_pose), for z-score or min-max scaling."""
+        n = len(self.trajectories)
+        columns = {"action": np.concatenate([self._load(i)["actions"] for i in range(n)])}
+        for key in ("proprio", "object_pose"):
+            if key in self.obs_keys:
+                columns[key] = np.concatenate([self._load(i, (key,))[key] for i in range(n)])
+        stats = {}
+        for key, x in columns.items():
+            stats.update({f"{key}_mean": x.mean(0), f"{key}_std": np.maximum(x.std(0), 1e-2),
+                          f"{key}_min": x.min(0), f"{key}_max": x.max(0)})
         return stats
 
-    def __getstate__(self):  # DataLoader workers pickle the dataset: without the open files
+    def __getstate__(self):  # DataLoader workers pickle the dataset: without the open files and the cache
         state = dict(self.__dict__)
-        state["_files"] = {}
+        state["_files"], state["_cache"], state["_cached_bytes"] = {}, OrderedDict(), 0
         return state
 
     def __len__(self) -> int:
@@ -129,15 +170,20 @@ class DemonstrationDataset(Dataset):
 
     def __getitem__(self, k: int) -> dict[str, torch.Tensor]:
         i, t = self.index[k]
-        g = self._group(i)
+        data = self._arrays(i)
         T = self.trajectories[i].length
-        steps = np.arange(t, t + self.chunk)
+        steps = np.arange(t + self.action_offset, t + self.action_offset + self.chunk)
         pad = steps >= T
-        # only the rows this item needs: step t's observation and the chunk's actions (a full trajectory
-        # is ~2.5 MB uncompressed, the paper's dataset 10,000 of them)
-        actions = g["actions"][t:min(t + self.chunk, T)]
-        action = torch.as_tensor(actions[np.minimum(steps - t, len(actions) - 1)], dtype=torch.float32)
-        item = {key: torch.as_tensor(g["obs"][key][t], dtype=torch.float32) for key in self.obs_keys}
+        lo, hi = max(0, steps[0]), min(T - 1, steps[-1])
+        actions = np.asarray(data["actions"][lo:hi + 1])  # only the rows this item needs
+        action = torch.as_tensor(actions[np.clip(steps, lo, hi) - lo], dtype=torch.float32)
+        if self.obs_horizon == 1:
+            item = {key: torch.as_tensor(np.asarray(data[key][t]), dtype=torch.float32) for key in self.obs_keys}
+        else:
+            rows = np.clip(np.arange(t - self.obs_horizon + 1, t + 1), 0, None)
+            first = rows[0]
+            item = {key: torch.as_tensor(np.asarray(data[key][first:t + 1])[rows - first], dtype=torch.float32)
+                    for key in self.obs_keys}
         if self.normalize:
             action = (action - self.stats["action_mean"]) / self.stats["action_std"]
             if "proprio" in item:

@@ -9,6 +9,9 @@ import numpy as np
 import pandas as pd
 
 from unidex_bench.evaluation.stats import wilson_interval
+
+# How a failed trial failed (records made before failure modes were recorded count in none of them)
+FAILURE_MODES = ("never_touched", "touched_not_lifted", "lifted_below_0.20m", "dropped_before_3s", "error")
 from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
 
@@ -22,8 +25,14 @@ def per_object(records) -> pd.DataFrame:
         lo, hi = wilson_interval(k, n)
         rows.append(dict(object_id=object_id, seen=object_id in SEEN_OBJECTS, successes=k, trials=n, rate=k / n,
                          ci_low=lo, ci_high=hi, success_at_end=sum(bool(r["success_at_end"]) for r in mine) / n,
-                         errors=sum(r.get("error") is not None for r in mine)))
+                         errors=sum(r.get("error") is not None for r in mine),
+                         **{f"fail_{m}": sum(r.get("failure") == m for r in mine) for m in FAILURE_MODES}))
     return pd.DataFrame(rows)
+
+
+def failure_counts(table: pd.DataFrame) -> dict[str, int]:
+    """Failed trials per failure mode, summed over objects."""
+    return {m: int(table[f"fail_{m}"].sum()) for m in FAILURE_MODES if f"fail_{m}" in table}
 
 
 def macro_average(table: pd.DataFrame) -> float:

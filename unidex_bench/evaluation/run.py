@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import trials as protocol_trials
-from unidex_bench.evaluation.results import groups, per_object
+from unidex_bench.evaluation.results import failure_counts, groups, per_object
 from unidex_bench.evaluation.runner import evaluate
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
@@ -20,14 +20,26 @@ def format_table(table) -> str:
                      f"[{100 * r['ci_low']:.1f}, {100 * r['ci_high']:.1f}]" + (f"  ({r['errors']} failed by error)" if r["errors"] else ""))
     g = groups(table)
     lines.append("macro-average " + ", ".join(f"{k} {100 * v:.1f}%" for k, v in g.items()))
+    fails = {k: v for k, v in failure_counts(table).items() if v}
+    if fails:
+        lines.append("failed trials by mode: " + ", ".join(f"{k} {v}" for k, v in fails.items()))
     return "\n".join(lines)
 
 
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path, run: str | None = None,
-                   timeout: float = 30.0, quiet: bool = False, device: str = "auto"):
+                   timeout: float = 30.0, quiet: bool = False, device: str = "auto",
+                   temporal_ensemble: bool | None = None, videos: int = 0):
+    """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
+    the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
+    when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``."""
     policy = load_policy(policy_spec, timeout=timeout)
+    if temporal_ensemble is not None:
+        if not hasattr(policy, "temporal_ensemble") or policy.temporal_ensemble is None:
+            raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
+        policy.temporal_ensemble = temporal_ensemble
     objects = objects or SEEN_OBJECTS
-    run = run or f"{policy.name}_{seeds}x{trials}"
+    te_off = getattr(policy, "temporal_ensemble", None) is False
+    run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "")
     records_path = Path(out) / "records" / f"{run}.jsonl"
     if device == "auto":
         import torch
@@ -39,6 +51,10 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     table = per_object(records)
     meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
     result = write_result(records, out, run, meta, dict(objects=objects, seeds=seeds, trials_per_seed=trials))
+    if videos:
+        from unidex_bench.evaluation.videos import record_videos
+
+        record_videos(policy, protocol_trials(objects, seeds, trials), Path(out) / "videos" / run, per_object=videos)
     readme, page = rebuild(out)
     if not quiet:
         print(f"\n{policy.name} ({seeds} seed(s) x {trials} trials per object)")

@@ -16,7 +16,25 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
+from unidex_bench.evaluation.results import FAILURE_MODES  # noqa: F401  (the modes failure_mode returns)
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS
+
+LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
+
+
+def failure_mode(success: bool, error: str | None, touched: bool, max_lift: float) -> str | None:
+    """How a trial failed (None when it succeeded): an error, never touched (no fingertip contact bit in
+    the episode), touched but never lifted above LIFT_DETECT, lifted but never to LIFT_SUCCESS, or lifted
+    to LIFT_SUCCESS and not held for the 3 s."""
+    if error is not None:
+        return "error"
+    if success:
+        return None
+    if max_lift >= LIFT_SUCCESS:
+        return "dropped_before_3s"
+    if max_lift >= LIFT_DETECT:
+        return "lifted_below_0.20m"
+    return "touched_not_lifted" if touched else "never_touched"
 
 
 def _make_env(obs_mode: str, control_mode: str, first_object: str):
@@ -181,6 +199,8 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
     success_once = np.zeros(n, bool)
     success = np.zeros(n, bool)
+    touched = np.zeros(n, bool)
+    max_lift = np.full(n, -np.inf)
     errors: list[str | None] = [None] * n
     try:
         policy.reset(n, seeds)
@@ -197,8 +217,13 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -
         obs, _, _, _, info = venv.step(action)
         success = np.asarray(info["success"], bool)
         success_once |= success
-    return [
-        dict(success_once=bool(success_once[i]) and errors[i] is None,
-             success_at_end=bool(success[i]) and errors[i] is None, error=errors[i])
-        for i in range(n)
-    ]
+        touched |= np.asarray(info["num_contacts"]).reshape(n) > 0
+        max_lift = np.maximum(max_lift, np.asarray(info["lift_height"], dtype=float).reshape(n))
+    out = []
+    for i in range(n):
+        ok = bool(success_once[i]) and errors[i] is None
+        out.append(dict(success_once=ok, success_at_end=bool(success[i]) and errors[i] is None, error=errors[i],
+                        failure=failure_mode(ok, errors[i], bool(touched[i]), float(max_lift[i])),
+                        max_lift_m=round(float(max_lift[i]), 4) if np.isfinite(max_lift[i]) else None,
+                        touched=bool(touched[i])))
+    return out

@@ -46,7 +46,13 @@ def _specialist(**kwargs):
     return SpecialistPolicy(**kwargs)
 
 
-ARCHITECTURES = {"mlp": MLPPolicy, "specialist": _specialist}
+def _baseline(**kwargs):
+    from unidex_bench.baselines.policy import BaselinePolicy
+
+    return BaselinePolicy(**kwargs)
+
+
+ARCHITECTURES = {"mlp": MLPPolicy, "specialist": _specialist, "baseline": _baseline}
 
 
 def sha256_of(path: Path) -> str:

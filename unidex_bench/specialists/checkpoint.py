@@ -8,23 +8,20 @@ counters) in one file, replaced atomically, so a run killed mid-save resumes fro
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
-import torch
-from safetensors.torch import load_file, save_file
+from safetensors.torch import load_file
+
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
 
 
 def _atomic_save(tensors: dict, path: Path, metadata: dict | None = None) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    save_file({k: v.detach().contiguous().cpu() for k, v in tensors.items()}, str(tmp), metadata=metadata)
-    os.replace(tmp, path)
+    save_tensors(tensors, path, metadata)
 
 
 def _atomic_text(text: str, path: Path) -> None:
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(text)
-    os.replace(tmp, path)
+    atomic_write_text(path, text)
 
 
 def save_policy(folder: Path, actor_net, meta: dict) -> None:
@@ -35,20 +32,11 @@ def save_policy(folder: Path, actor_net, meta: dict) -> None:
     _atomic_text(json.dumps(config, indent=1), folder / "config.json")
 
 
-def _flatten_optim(optim: torch.optim.Optimizer) -> tuple[dict, dict]:
-    sd = optim.state_dict()
-    tensors = {}
-    for idx, st in sd["state"].items():
-        for k, v in st.items():
-            tensors[f"optim.{idx}.{k}"] = torch.as_tensor(v)
-    return tensors, dict(param_groups=sd["param_groups"])
-
-
 def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim, update: int, frames: int,
                        wall_s: float) -> None:
     tensors = {f"actor.{k}": v for k, v in actor_net.state_dict().items()}
     tensors.update({f"critic.{k}": v for k, v in critic_net.state_dict().items()})
-    opt_tensors, opt_meta = _flatten_optim(optim)
+    opt_tensors, opt_meta = flatten_optimizer(optim)
     tensors.update(opt_tensors)
     meta = dict(config=json.dumps(config), optim=json.dumps(opt_meta), update=str(update), frames=str(frames),
                 wall_s=str(wall_s))
@@ -67,15 +55,10 @@ def load_trainer_state(folder: Path) -> dict:
         opt_meta = json.loads(meta["optim"])
     except Exception as e:
         raise ValueError(f"{path}: not a readable trainer state ({e}); delete it to start the run afresh") from None
-    state: dict[int, dict] = {}
-    for k, v in tensors.items():
-        if k.startswith("optim."):
-            _, idx, name = k.split(".", 2)
-            state.setdefault(int(idx), {})[name] = v
     return dict(
         config=config,
         actor={k[6:]: v for k, v in tensors.items() if k.startswith("actor.")},
         critic={k[7:]: v for k, v in tensors.items() if k.startswith("critic.")},
-        optim=dict(state=state, param_groups=opt_meta["param_groups"]),
+        optim=unflatten_optimizer(tensors, opt_meta),
         update=int(meta["update"]), frames=int(meta["frames"]), wall_s=float(meta["wall_s"]),
     )

@@ -1,0 +1,276 @@
+"""The baseline zoo: models on the real observation shapes, PointNet++, masked loss, temporal
+ensembling, exact resume, checkpoints through the evaluator, and a closed-loop overfit check."""
+
+import json
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from unidex_bench.baselines.act.configuration_act import ACTConfig, SetAbstractionConfig
+from unidex_bench.baselines.act.modeling_act import ACTModel
+from unidex_bench.baselines.act.pointnet2 import PointNet2Encoder, farthest_point_sample
+from unidex_bench.baselines.common import BaselineConfig, LayoutError, TrainConfig
+from unidex_bench.baselines.dataset import DemonstrationDataset
+from unidex_bench.baselines.policy import temporal_ensemble
+from unidex_bench.baselines.registry import ZOO, build_model, family
+from unidex_bench.baselines.train import train
+from unidex_bench.evaluation.runner import failure_mode
+from unidex_bench.evaluation.submission import load_policy
+from unidex_bench.paths import baseline_config_path
+from unidex_bench.baselines.dataset import split_value
+from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object, kept_seeds
+
+OBJ = "005_tomato_soup_can"
+
+
+@pytest.fixture(scope="module")
+def demos(tmp_path_factory):
+    """Two verified reference-replay demonstrations of the soup can, in the real format."""
+    out = tmp_path_factory.mktemp("demos")
+    collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1)),
+                   progress=False)
+    global VAL_FRACTION  # one trajectory each side of the train/validation split
+    VAL_FRACTION = float(np.mean([split_value(OBJ, s) for s in kept_seeds(out / OBJ)]))
+    return out
+
+
+VAL_FRACTION = 0.5
+
+
+def tiny(name: str, steps: int = 6, **model) -> BaselineConfig:
+    """A zoo baseline's cpu configuration shrunk to test size."""
+    cfg = BaselineConfig.load(baseline_config_path(name, "cpu"))
+    fam = cfg.family
+    small = dict(act=dict(d_model=32, nhead=2, dim_feedforward=64, enc_layers=1, vae_enc_layers=1,
+                          pointnet=[dict(npoint=16, radius=0.05, nsample=8, mlp=[16]), dict(npoint=None, radius=0.0,
+                                                                                           nsample=0, mlp=[32])]),
+                 diffusion=dict(down_dims=[16, 32], diffusion_step_embed_dim=16, n_groups=4, num_inference_steps=4,
+                                inference_scheduler="ddim"),
+                 bct=dict(embed_dim=32, num_layers=1, num_heads=2))[fam]
+    if not cfg.model.get("use_pcd", True) or fam != "act":
+        small.pop("pointnet", None)
+    cfg.model.update(small, **model)
+    cfg.train = TrainConfig(steps=steps, batch_size=8, warmup_steps=2, val_every=3, save_every=3, val_batches=1,
+                            val_fraction=VAL_FRACTION)
+    return cfg
+
+
+def test_zoo_configs_load_at_both_scales():
+    for name in ZOO:
+        for scale in ("cpu", "paper"):
+            cfg = BaselineConfig.load(baseline_config_path(name, scale))
+            assert cfg.name == name and cfg.scale == scale and "epoch" in cfg.epoch_note
+            model_cfg, net = build_model(cfg.family, cfg.model)
+            assert sum(p.numel() for p in net.parameters()) > 0
+    # the paper's epochs, counted one sample per trajectory over 10,000 trajectories
+    vt = BaselineConfig.load(baseline_config_path("act_pcd_contact", "paper"))
+    assert vt.train.steps == 1500 * 10_000 // vt.train.batch_size
+    assert BaselineConfig.load(baseline_config_path("act_state", "paper")).train.steps == 5000 * 10_000 // 64
+    with pytest.raises(FileNotFoundError, match="baselines: .*act_pcd_contact"):
+        baseline_config_path("act_pcd_contakt", "cpu")
+
+
+@pytest.mark.parametrize("name", list(ZOO))
+def test_every_baseline_trains_on_the_real_observation_shapes(name, demos):
+    cfg = tiny(name)
+    model_cfg, net = build_model(cfg.family, cfg.model)
+    view = family(cfg.family).dataset_view(model_cfg)
+    ds = DemonstrationDataset(demos, "all", normalize=False, **view)
+    net.normalizer = type(net.normalizer)(ds.compute_stats())
+    batch = next(iter(torch.utils.data.DataLoader(ds, batch_size=3, shuffle=True)))
+    loss, parts = net.compute_loss(batch)
+    loss.backward()
+    assert torch.isfinite(loss) and parts
+    grads = [p.grad for p in net.parameters() if p.requires_grad]
+    assert sum(g is not None and bool(g.abs().sum() > 0) for g in grads) > 0.8 * len(grads)
+
+
+def test_act_variants_see_what_the_paper_defines():
+    pcd = torch.rand(2, 512, 6)
+    pcd[:, 508:, 3:] = torch.tensor([0.0, 0.0, 1.0])  # every fingertip in contact
+    variants = {n: ACTModel(ACTConfig(**{**f, "d_model": 16, "nhead": 2})) for n, (fam, f) in ZOO.items()
+                if fam == "act" and f.get("use_pcd", True)}
+    assert variants["act_pcd_only"].point_cloud(pcd).shape == (2, 508, 6)
+    assert torch.equal(variants["act_pcd_contact"].point_cloud(pcd), pcd)
+    assert torch.equal(variants["act_onehot_only"].point_cloud(pcd), pcd)
+    token_only = variants["act_token_only"].point_cloud(pcd)
+    assert token_only.shape == (2, 512, 6) and (token_only[:, 508:, 3:] == torch.tensor([0.0, 1.0, 0.0])).all()
+    assert hasattr(variants["act_pcd_contact"], "contact_mlp") and hasattr(variants["act_token_only"], "contact_mlp")
+    assert not hasattr(variants["act_onehot_only"], "contact_mlp") and not hasattr(variants["act_pcd_only"], "contact_mlp")
+    assert ACTConfig(**ZOO["act_state_contact"][1]).obs_mode == "state_baseline_contact"
+    with pytest.raises(ValueError, match="pcd_contact_labels needs pcd_fingertips"):
+        ACTConfig(pcd_fingertips=False)
+
+
+def test_pointnet_is_invariant_to_point_order():
+    torch.manual_seed(0)
+    levels = [SetAbstractionConfig(64, 0.05, 16, [32, 32, 64]), SetAbstractionConfig(16, 0.1, 16, [64, 128]),
+              SetAbstractionConfig(None, 0.0, 0, [128])]
+    enc = PointNet2Encoder(levels, in_features=3, out_dim=32).eval()
+    pts = torch.cat([torch.rand(2, 512, 3) * 0.3, torch.rand(2, 512, 3)], -1)
+    perm = torch.randperm(512)
+    with torch.no_grad():
+        a, b = enc(pts), enc(pts[:, perm])
+    torch.testing.assert_close(a, b, atol=1e-5, rtol=1e-5)
+    # the first centroid is the point farthest from the centroid, whatever the order
+    i, j = farthest_point_sample(pts[..., :3], 4), farthest_point_sample(pts[:, perm, :3], 4)
+    torch.testing.assert_close(pts[0, i[0], :3], pts[0, perm][j[0], :3])
+
+
+def test_masked_l1_ignores_padded_steps():
+    cfg = ACTConfig(use_pcd=False, pcd_fingertips=False, pcd_contact_labels=False, contact_token=False,
+                    state_object=True, d_model=16, nhead=2, dim_feedforward=32, enc_layers=1, vae_enc_layers=1,
+                    dropout=0.0, kl_weight=0.0)
+    net = ACTModel(cfg).eval()
+    batch = dict(proprio=torch.rand(2, 42), object_id=torch.eye(15)[:2], object_pose=torch.rand(2, 7),
+                 action=torch.rand(2, 30, 21), action_is_pad=torch.zeros(2, 30, dtype=torch.bool))
+    batch["action_is_pad"][:, 20:] = True
+    other = dict(batch, action=batch["action"].clone())
+    other["action"][:, 20:] += 100.0  # only padded steps change
+    torch.manual_seed(0)
+    la = net.compute_loss(batch)[1]["l1"]
+    torch.manual_seed(0)
+    lb = net.compute_loss(other)[1]["l1"]
+    assert la == pytest.approx(lb, abs=1e-6)
+    other["action"][:, 19] += 1.0  # a real step changes the loss
+    torch.manual_seed(0)
+    assert net.compute_loss(other)[1]["l1"] > la + 1e-3
+
+
+def test_temporal_ensembling_matches_a_hand_worked_example():
+    k = 0.5
+    # chunks of 3 steps, predicted at steps 0, 1, 2 (one env, 1-D actions): value = 10 * made_at + index
+    preds = [torch.tensor([[[10.0 * s + i] for i in range(3)]]) for s in range(3)]
+    # at step 2: step-0 chunk gives its element 2 (2.0), step-1 gives element 1 (11.0), step-2 element 0 (20.0)
+    w = np.exp(-k * np.arange(3))
+    expected = (w * np.array([2.0, 11.0, 20.0])).sum() / w.sum()
+    assert float(temporal_ensemble(preds, k)[0, 0]) == pytest.approx(expected)
+    assert float(temporal_ensemble(preds[:1], k)[0, 0]) == 0.0  # one prediction: its first step
+
+
+def test_failure_modes():
+    assert failure_mode(True, None, True, 0.3) is None
+    assert failure_mode(False, "policy act failed", True, 0.3) == "error"
+    assert failure_mode(False, None, False, 0.0) == "never_touched"
+    assert failure_mode(False, None, True, 0.01) == "touched_not_lifted"
+    assert failure_mode(False, None, True, 0.1) == "lifted_below_0.20m"
+    assert failure_mode(False, None, True, 0.25) == "dropped_before_3s"
+
+
+def _weights(path):
+    from safetensors.torch import load_file
+
+    return load_file(str(path / "model.safetensors"))
+
+
+@pytest.mark.parametrize("name", ["act_state", "diffusion_policy"])
+def test_training_resumes_to_the_same_result(name, demos, tmp_path):
+    cfg = tiny(name, steps=6)
+    whole = train(cfg, demos, tmp_path / "whole", progress=False)
+    part = tmp_path / "part"
+    train(cfg, demos, part, progress=False, max_steps=3)  # as if killed after the step-3 checkpoint
+    assert json.loads((part / "config.json").read_text())["training"]["step"] == 3
+    train(cfg, demos, part, progress=False)
+    a, b = _weights(whole), _weights(part)
+    assert a.keys() == b.keys()
+    for key in a:
+        torch.testing.assert_close(a[key], b[key], atol=0, rtol=0, msg=key)
+    rows = (part / "logs" / "scalars" / "train_loss.csv").read_text().splitlines()
+    assert [int(r.split(",")[0]) for r in rows] == [3, 6]  # every 10th step and at each stop, once each
+    assert (part / "loss_curve.png").is_file()
+    other = tiny(name, steps=7)
+    with pytest.raises(ValueError, match="another configuration.*steps"):
+        train(other, demos, part, progress=False)
+
+
+def test_checkpoints_keep_their_statistics_and_refuse_other_layouts(demos, tmp_path):
+    out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
+    policy = load_policy(str(out))
+    config = json.loads((out / "config.json").read_text())
+    assert config["layout"] == {"pcd": [512, 6], "proprio": [42], "contact": [4]}
+    ds = DemonstrationDataset(demos, "train", VAL_FRACTION, normalize=False)
+    torch.testing.assert_close(policy.net.normalizer.action_mean, torch.as_tensor(ds.compute_stats()["action_mean"]))
+    policy.reset(2, [1, 2])
+    obs = dict(pcd=np.zeros((2, 512, 6), np.float32), proprio=np.zeros((2, 42), np.float32),
+               contact=np.zeros((2, 4), np.float32))
+    assert policy.act(obs).shape == (2, 21)
+    with pytest.raises(LayoutError, match="pcd.*\\(508, 6\\).*visuotactile"):
+        policy.act(dict(obs, pcd=np.zeros((2, 508, 6), np.float32)))
+    with pytest.raises(LayoutError, match="no key 'pcd'.*obs_mode='visuotactile'"):
+        policy.act(dict(proprio=obs["proprio"], object_id=np.zeros((2, 15)), object_pose=np.zeros((2, 7))))
+    assert policy.metadata()["temporal_ensemble"] is True
+
+
+def test_act_chunks_are_executed_open_loop_without_ensembling(demos, tmp_path):
+    out = train(tiny("act_state", steps=2), demos, tmp_path / "ckpt", progress=False)
+    policy = load_policy(str(out))
+    policy.temporal_ensemble = False
+    calls = []
+    predict = policy.net.predict_chunk
+    policy.net.predict_chunk = lambda x: calls.append(1) or predict(x)
+    obs = dict(proprio=np.zeros((1, 42), np.float32), object_id=np.eye(15, dtype=np.float32)[:1],
+               object_pose=np.zeros((1, 7), np.float32))
+    policy.reset(1, [0])
+    for _ in range(31):
+        policy.act(obs)
+    assert len(calls) == 2  # steps 0 and 30
+    policy.temporal_ensemble = True
+    policy.reset(1, [0])
+    calls.clear()
+    for _ in range(5):
+        policy.act(obs)
+    assert len(calls) == 5
+
+
+def test_diffusion_and_bct_rollouts_are_per_trial(demos, tmp_path):
+    for name in ("diffusion_policy", "bc_transformer"):
+        policy = load_policy(str(train(tiny(name, steps=2), demos, tmp_path / name, progress=False)))
+        obs = dict(proprio=np.random.default_rng(0).normal(size=(2, 42)).astype(np.float32),
+                   object_id=np.eye(15, dtype=np.float32)[[2, 2]], object_pose=np.zeros((2, 7), np.float32))
+        policy.reset(2, [11, 12])
+        both = [policy.act(obs) for _ in range(3)]
+        policy.reset(1, [12])  # the second trial alone gives its actions from the batch of two
+        alone = [policy.act({k: v[1:] for k, v in obs.items()}) for _ in range(3)]
+        for a, b in zip(both, alone):
+            np.testing.assert_allclose(a[1:], b, atol=1e-4)
+
+
+def test_a_tiny_checkpoint_runs_through_the_evaluator(demos, tmp_path):
+    from unidex_bench.evaluation.run import run_evaluation
+
+    out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
+    table = run_evaluation(str(out), [OBJ], 1, 2, 1, tmp_path / "lb", quiet=True, device="cpu")
+    assert int(table["trials"].sum()) == 2
+    result = json.loads((tmp_path / "lb" / "runs" / "act_pcd_contact_1x2.json").read_text())
+    assert result["policy"]["temporal_ensemble"] is True and result["policy"]["obs_mode"] == "visuotactile"
+    records = [json.loads(l) for l in (tmp_path / "lb" / "records" / "act_pcd_contact_1x2.jsonl").read_text().splitlines()]
+    assert all(r["error"] is None for r in records)
+    assert all((r["failure"] is None) == r["success_once"] for r in records)
+    run_evaluation(str(out), [OBJ], 1, 1, 1, tmp_path / "lb", quiet=True, device="cpu", temporal_ensemble=False)
+    assert (tmp_path / "lb" / "runs" / "act_pcd_contact_1x1_no_te.json").is_file()
+
+
+def test_a_small_act_overfit_on_demonstrations_reproduces_one_closed_loop(demos, tmp_path):
+    """State ACT trained on two demonstrations, then rolled out in simulation on one episode's seed."""
+    import gymnasium as gym
+
+    cfg = tiny("act_state", steps=400, d_model=64, nhead=4, dim_feedforward=128, dropout=0.0)
+    cfg.train = TrainConfig(steps=400, batch_size=32, lr=1e-3, warmup_steps=20, val_every=400, save_every=400,
+                            val_fraction=0.0, ema_power=0.5)
+    policy = load_policy(str(train(cfg, demos, tmp_path / "overfit", progress=False)))
+    seed = json.loads(next((demos / OBJ).glob("shard_*.json")).read_text())["episodes"][0]["episode_seed"]
+    env = gym.make("UniDexGraspLift-v1", object_ids=[OBJ], obs_mode="state_baseline",
+                   control_mode="pd_wrist_fingertip_target", reconfiguration_freq=1, reward_mode="none")
+    try:
+        obs, _ = env.reset(seed=seed)
+        policy.reset(1, [seed])
+        success = False
+        for _ in range(200):
+            action = policy.act({k: v.numpy() for k, v in obs.items()})
+            obs, _, _, _, info = env.step(torch.as_tensor(action))
+            success |= bool(info["success"][0])
+        assert success, f"lift {float(info['lift_height'][0]):.3f} m"
+    finally:
+        env.close()

@@ -1,0 +1,97 @@
+"""PointNet++ set abstraction (Qi et al. 2017) in pure PyTorch, for the labeled 512 x 6 cloud.
+
+Written here because the maintained implementations need compiled CUDA/C++ ops (pointnet2_ops,
+torch-cluster, pytorch3d) with no usable CPU wheels. Choices:
+- Farthest-point sampling starts from the point farthest from the cloud's centroid, not from index 0,
+  so the sampled centroids (and the encoder's output) do not depend on the order of the points; it is
+  vectorized over the batch (one loop step per centroid).
+- The ball query takes the ``nsample`` nearest points within the radius by top-k (2x faster than
+  sorting); groups with fewer points repeat the nearest (the centroid itself), as the original does.
+- Radii are in metres (the cloud is metric, in the scene frame); grouped offsets are divided by the
+  radius so every level sees offsets of order one.
+- LayerNorm instead of BatchNorm: deployment runs batches of one.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+from unidex_bench.baselines.common import mlp
+
+
+@torch.no_grad()
+def farthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
+    """(B, N, 3) -> (B, npoint) indices; the first is the point farthest from the centroid."""
+    B, N, _ = xyz.shape
+    batch = torch.arange(B, device=xyz.device)
+    dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
+    farthest = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1)
+    idx = torch.empty(B, npoint, dtype=torch.long, device=xyz.device)
+    for i in range(npoint):
+        idx[:, i] = farthest
+        d = ((xyz - xyz[batch, farthest][:, None]) ** 2).sum(-1)
+        dist = torch.minimum(dist, d)
+        farthest = dist.argmax(-1)
+    return idx
+
+
+@torch.no_grad()
+def ball_query(xyz: torch.Tensor, centroids: torch.Tensor, radius: float, nsample: int) -> torch.Tensor:
+    """(B, N, 3), (B, S, 3) -> (B, S, nsample) indices of the nearest points within ``radius``."""
+    d2 = ((centroids[:, :, None] - xyz[:, None]) ** 2).sum(-1)  # (B, S, N)
+    k = min(nsample, xyz.shape[1])
+    d2k, idx = d2.topk(k, dim=-1, largest=False)
+    idx = torch.where(d2k > radius * radius, idx[..., :1], idx)
+    if k < nsample:
+        idx = torch.cat([idx, idx[..., :1].expand(-1, -1, nsample - k)], -1)
+    return idx
+
+
+def gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
+    """points (B, N, C), idx (B, ...) -> (B, ..., C)."""
+    B = points.shape[0]
+    batch = torch.arange(B, device=points.device).view(B, *([1] * (idx.dim() - 1)))
+    return points[batch, idx]
+
+
+class SetAbstraction(nn.Module):
+    def __init__(self, npoint: int | None, radius: float, nsample: int, in_features: int, widths: list[int]):
+        super().__init__()
+        self.npoint, self.radius, self.nsample = npoint, radius, nsample
+        self.mlp = mlp([in_features + 3, *widths])
+
+    def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
+        """(B, N, 3), (B, N, C) -> centroids (B, S, 3) and their features (B, S, widths[-1]); the group of
+        all points gives (None, (B, 1, widths[-1]))."""
+        if self.npoint is None:
+            h = self.mlp(torch.cat([xyz, features], -1))
+            return None, h.max(dim=1, keepdim=True).values
+        centroids = gather(xyz, farthest_point_sample(xyz, self.npoint))
+        nbrs = ball_query(xyz, centroids, self.radius, self.nsample)
+        offsets = (gather(xyz, nbrs) - centroids[:, :, None]) / self.radius
+        h = self.mlp(torch.cat([offsets, gather(features, nbrs)], -1))  # (B, S, K, C')
+        return centroids, h.max(dim=2).values
+
+
+class PointNet2Encoder(nn.Module):
+    """Set abstraction levels, the last a group of all points, max-pooled to one token of ``out_dim``."""
+
+    def __init__(self, levels, in_features: int, out_dim: int):
+        super().__init__()
+        mods, c = [], in_features
+        for lv in levels:
+            mods.append(SetAbstraction(lv.npoint, lv.radius, lv.nsample, c, lv.mlp))
+            c = lv.mlp[-1]
+        if levels[-1].npoint is not None:
+            mods.append(SetAbstraction(None, 0.0, 0, c, [c]))
+        self.levels = nn.ModuleList(mods)
+        self.out = nn.Linear(c, out_dim)
+
+    def forward(self, points: torch.Tensor) -> torch.Tensor:
+        """(B, N, 3 + F) -> (B, out_dim)."""
+        xyz, feats = points[..., :3].contiguous(), points[..., 3:]
+        for level in self.levels:
+            new_xyz, feats = level(xyz, feats)
+            xyz = new_xyz if new_xyz is not None else xyz
+        return self.out(feats[:, 0])

@@ -1,0 +1,126 @@
+"""Baseline checkpoints as evaluator policies, batched over the evaluator's environments.
+
+One adapter per family keeps the per-environment state a rollout needs, reset per trial so that
+outcomes do not depend on how trials are batched:
+- ACT: one chunk prediction per control step combined by temporal ensembling (weights exp(-k i),
+  i = 0 the oldest prediction, k = 0.01; Zhao et al. 2023), or, with ensembling off, each chunk
+  executed open loop before the next query.
+- Diffusion Policy: the last ``obs_horizon`` observations; a plan of ``horizon`` actions is sampled
+  and its ``action_horizon`` actions from the current step on are executed before replanning.
+- BC-Transformer: the frame stack of the last ``context`` observations (the first repeated at reset).
+The same adapters run under the deployment loop on hardware.
+"""
+
+from __future__ import annotations
+
+from collections import deque
+
+import numpy as np
+import torch
+
+from unidex_bench.baselines.common import ACTION_DIM, CONTROL_MODE, check_layout, layout_of
+from unidex_bench.baselines.registry import build_model
+from unidex_bench.evaluation.policy import Policy
+
+
+def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor:
+    """The current action from the chunks predicted at the last ``len(predictions)`` steps.
+
+    ``predictions`` are (B, chunk, D), oldest first, one per control step, the last made now: the one
+    made j steps ago contributes its element j. Weights exp(-k i) with i = 0 the oldest, normalized."""
+    m = len(predictions)
+    acts = torch.stack([p[:, m - 1 - j] for j, p in enumerate(predictions)])  # (m, B, D), oldest first
+    w = torch.exp(-k * torch.arange(m, dtype=acts.dtype))
+    w = w / w.sum()
+    return (w[:, None, None] * acts).sum(0)
+
+
+def _obs_tensors(obs: dict, keys) -> dict[str, torch.Tensor]:
+    return {k: torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32) for k in keys}
+
+
+def _generators(seeds, n: int) -> list[torch.Generator]:
+    seeds = list(seeds) if seeds is not None else list(range(n))
+    return [torch.Generator().manual_seed(int(s) % (2**63)) for s in seeds]
+
+
+class BaselinePolicy(Policy):
+    """A trained baseline (``config.json`` says ``architecture: baseline``) on absolute 21-D targets."""
+
+    control_mode = CONTROL_MODE
+    action_dim = ACTION_DIM
+
+    def __init__(self, family: str, name: str, model: dict, obs_mode: str, layout: dict | None = None,
+                 control_mode: str = CONTROL_MODE, temporal_ensemble: bool | None = None, **provenance):
+        self.family, self.name, self.obs_mode = family, name, obs_mode
+        if control_mode != CONTROL_MODE:
+            raise ValueError(f"baselines act in {CONTROL_MODE!r}, the checkpoint says {control_mode!r}")
+        self.layout = layout or layout_of(obs_mode)
+        self.cfg, self.net = build_model(family, model)
+        self.net.eval()
+        self.provenance = provenance
+        if temporal_ensemble is not None and family == "act":
+            self.cfg.temporal_ensemble = bool(temporal_ensemble)
+        self._n = 0
+
+    @property
+    def temporal_ensemble(self) -> bool | None:
+        return self.cfg.temporal_ensemble if self.family == "act" else None
+
+    @temporal_ensemble.setter
+    def temporal_ensemble(self, on: bool) -> None:
+        if self.family != "act":
+            raise ValueError(f"temporal ensembling is an ACT setting; {self.name} is a {self.family} policy")
+        self.cfg.temporal_ensemble = bool(on)
+
+    def metadata(self) -> dict:
+        meta = super().metadata()
+        meta.update(family=self.family, layout=self.layout)
+        if self.family == "act":
+            meta.update(temporal_ensemble=self.cfg.temporal_ensemble,
+                        temporal_ensemble_k=self.cfg.temporal_ensemble_k if self.cfg.temporal_ensemble else None)
+        return meta
+
+    def reset(self, num_envs: int, seeds=None) -> None:
+        self._n, self._t = num_envs, 0
+        self._generators = _generators(seeds, num_envs)
+        self._chunks: deque = deque(maxlen=getattr(self.cfg, "chunk", 1))  # ACT: predictions, oldest first
+        self._queue: list[torch.Tensor] = []  # open-loop actions still to execute
+        self._history: deque | None = None  # DP / BC-T observation frames
+
+    def _frames(self, obs: dict[str, torch.Tensor], length: int) -> dict[str, torch.Tensor]:
+        if self._history is None:
+            self._history = deque([obs] * length, maxlen=length)  # the first frame repeated (as at training)
+        else:
+            self._history.append(obs)
+        return {k: torch.stack([f[k] for f in self._history], 1) for k in obs}
+
+    def act(self, obs) -> np.ndarray:
+        check_layout(obs, self.layout, self.obs_mode)
+        n = np.shape(obs[next(iter(self.layout))])[0]
+        if n != self._n:
+            raise ValueError(f"observations for {n} envs; reset() was called for {self._n}")
+        x = _obs_tensors(obs, self.cfg.obs_keys)
+        with torch.inference_mode():
+            action = getattr(self, f"_act_{self.family}")(x)
+        self._t += 1
+        return action.numpy().astype(np.float32)
+
+    def _act_act(self, x):
+        if self.cfg.temporal_ensemble:
+            self._chunks.append(self.net.predict_chunk(x))
+            return temporal_ensemble(list(self._chunks), self.cfg.temporal_ensemble_k)
+        if not self._queue:
+            self._queue = list(self.net.predict_chunk(x).unbind(1))
+        return self._queue.pop(0)
+
+    def _act_diffusion(self, x):
+        frames = self._frames(x, self.cfg.obs_horizon)
+        if not self._queue:
+            plan = self.net.sample_actions(frames, self._generators)
+            start = self.cfg.obs_horizon - 1  # the plan starts at the oldest observation step
+            self._queue = list(plan[:, start:start + self.cfg.action_horizon].unbind(1))
+        return self._queue.pop(0)
+
+    def _act_bct(self, x):
+        return self.net.act(self._frames(x, self.cfg.context), self._generators)

@@ -1,0 +1,52 @@
+"""The baseline families: each one's configuration class, model class and the Dataset view it trains on."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Callable
+
+from torch import nn
+
+from unidex_bench.baselines.act.configuration_act import VARIANTS as ACT_VARIANTS
+from unidex_bench.baselines.act.configuration_act import ACTConfig
+from unidex_bench.baselines.act.modeling_act import ACTModel
+from unidex_bench.baselines.bct.configuration_bct import BCTConfig
+from unidex_bench.baselines.bct.modeling_bct import BCTModel
+from unidex_bench.baselines.common import typed_config
+from unidex_bench.baselines.diffusion.configuration_diffusion import DiffusionConfig
+from unidex_bench.baselines.diffusion.modeling_diffusion import DiffusionModel
+
+
+@dataclass(frozen=True)
+class Family:
+    config_cls: type
+    model_cls: type
+    dataset_view: Callable  # model config -> DemonstrationDataset keyword arguments
+
+
+FAMILIES = {
+    "act": Family(ACTConfig, ACTModel, lambda c: dict(chunk=c.chunk, obs_horizon=1, action_offset=0, obs_keys=c.obs_keys)),
+    "diffusion": Family(DiffusionConfig, DiffusionModel, lambda c: dict(
+        chunk=c.horizon, obs_horizon=c.obs_horizon, action_offset=-(c.obs_horizon - 1), obs_keys=c.obs_keys)),
+    "bct": Family(BCTConfig, BCTModel, lambda c: dict(
+        chunk=c.context if c.supervise_all_steps else 1, obs_horizon=c.context,
+        action_offset=-(c.context - 1) if c.supervise_all_steps else 0, obs_keys=c.obs_keys)),
+}
+
+# The zoo's eight baselines: name -> (family, model settings beyond the family's defaults)
+ZOO = {**{name: ("act", flags) for name, flags in ACT_VARIANTS.items()},
+       "diffusion_policy": ("diffusion", {}), "bc_transformer": ("bct", {})}
+
+
+def family(name: str) -> Family:
+    if name not in FAMILIES:
+        raise ValueError(f"unknown baseline family {name!r}; known: {sorted(FAMILIES)}")
+    return FAMILIES[name]
+
+
+def build_model(family_name: str, model: dict, stats: dict | None = None):
+    """(typed model config, nn.Module)."""
+    fam = family(family_name)
+    cfg = typed_config(fam.config_cls, model)
+    net: nn.Module = fam.model_cls(cfg, stats)
+    return cfg, net

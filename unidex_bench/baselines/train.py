@@ -1,0 +1,306 @@
+"""One training loop for every baseline family (CleanRL-shaped: read it top to bottom).
+
+AdamW with linear warm-up then cosine decay (diffusers' ``get_scheduler``), EMA weights (diffusers'
+``EMAModel``), gradient clipping, a validation loss on the Dataset's trajectory split, tqdm progress,
+TorchRL's logger (CSV by default; TensorBoard or W&B when installed) and a PNG loss curve. The unit of
+training is gradient steps x batch size. A run directory holds
+
+    config.json + model.safetensors   the EMA weights and normalization statistics: an evaluator checkpoint
+    trainer_state.safetensors         weights, EMA, AdamW moments, schedule and step, for resuming
+    snapshots/step_NNNNNN/            deployable copies every ``snapshot_every`` steps (model selection)
+    logs/scalars/*.csv, loss_curve.png
+
+Running the same command on the same directory resumes; a resumed run gives the same weights as an
+uninterrupted one, because every step's batch and random draws come from (seed, step) alone.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import shutil
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+from safetensors import safe_open
+from safetensors.torch import load_file
+
+from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_of
+from unidex_bench.baselines.dataset import DemonstrationDataset
+from unidex_bench.baselines.registry import build_model, family
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
+
+SCALARS = ("train_loss", "val_loss", "lr", "grad_norm")
+
+
+class StepBatches(torch.utils.data.Sampler):
+    """Batch indices for steps ``start`` .. ``steps - 1``: step s takes positions s*B .. (s+1)*B - 1 of the
+    concatenated per-epoch permutations drawn from (seed, epoch), so any step's batch is known without
+    replaying the ones before it (exact resume)."""
+
+    def __init__(self, n: int, batch_size: int, seed: int, start: int, steps: int):
+        self.n, self.batch_size, self.seed, self.start, self.steps = n, batch_size, seed, start, steps
+        self._perms: dict[int, np.ndarray] = {}
+
+    def _perm(self, epoch: int) -> np.ndarray:
+        if epoch not in self._perms:
+            self._perms = {epoch: np.random.default_rng([self.seed, epoch]).permutation(self.n)}
+        return self._perms[epoch]
+
+    def batch(self, step: int) -> list[int]:
+        pos = np.arange(step * self.batch_size, (step + 1) * self.batch_size)
+        return [int(self._perm(int(p // self.n))[p % self.n]) for p in pos]
+
+    def __iter__(self):
+        for s in range(self.start, self.steps):
+            yield self.batch(s)
+
+    def __len__(self):
+        return max(0, self.steps - self.start)
+
+
+def datasets(cfg: BaselineConfig, data: Path, model_cfg) -> tuple[DemonstrationDataset, DemonstrationDataset | None]:
+    view = family(cfg.family).dataset_view(model_cfg)
+    train = DemonstrationDataset(data, "train", cfg.train.val_fraction, normalize=False, **view)
+    try:
+        val = DemonstrationDataset(data, "val", cfg.train.val_fraction, normalize=False, **view)
+        val = val if len(val) else None
+    except FileNotFoundError:
+        val = None
+    return train, val
+
+
+def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
+    """Which trajectories a run trained on (recorded in checkpoints and checked on resume)."""
+    import hashlib
+
+    ids = sorted(f"{t.object_id}/{t.seed}/{t.length}" for t in ds.trajectories)
+    return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds),
+                objects=sorted({t.object_id for t in ds.trajectories}),
+                sha256=hashlib.sha256("\n".join(ids).encode()).hexdigest())
+
+
+def _seed_step(seed: int, step: int) -> None:
+    torch.manual_seed((seed * 1_000_003 + step) % (2**63))
+
+
+def _logger(kind: str, out: Path):
+    from torchrl.record.loggers import get_logger
+
+    return get_logger(kind, logger_name=str(out), experiment_name="logs")
+
+
+def _trim_csv_logs(out: Path, step: int) -> None:
+    """Drop logged rows past the step being resumed (they will be logged again)."""
+    for f in (out / "logs" / "scalars").glob("*.csv"):
+        rows = [r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
+        atomic_write_text(f, "".join(r + "\n" for r in rows))
+
+
+def read_scalar(out: Path, name: str) -> list[tuple[int, float]]:
+    f = Path(out) / "logs" / "scalars" / f"{name}.csv"
+    if not f.is_file():
+        return []
+    return [(int(float(a)), float(b)) for a, b in (r.split(",") for r in f.read_text().splitlines() if r)]
+
+
+def plot_loss_curve(out: Path) -> Path:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6, 3.6))
+    for name in ("train_loss", "val_loss"):
+        pts = read_scalar(out, name)
+        if pts:
+            ax.plot(*zip(*pts), label=name.replace("_", " "), marker="o" if name == "val_loss" else None, ms=3)
+    ax.set_xlabel("gradient step")
+    ax.set_ylabel("loss")
+    ax.set_title(Path(out).name)
+    ax.legend()
+    fig.tight_layout()
+    png = Path(out) / "loss_curve.png"
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+    return png
+
+
+def save_deployable(folder: Path, cfg: BaselineConfig, model_cfg, net, meta: dict) -> None:
+    """config.json + model.safetensors: what ``unidex-bench evaluate --policy <folder>`` loads."""
+    import dataclasses
+
+    folder.mkdir(parents=True, exist_ok=True)
+    save_tensors(net.state_dict(), folder / "model.safetensors")
+    config = dict(architecture="baseline", family=cfg.family, name=cfg.name, model=dataclasses.asdict(model_cfg),
+                  obs_mode=model_cfg.obs_mode, layout=layout_of(model_cfg.obs_mode), control_mode=CONTROL_MODE,
+                  **meta)
+    atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
+
+
+def _fixed(d: dict) -> dict:
+    """The configuration a resume must match (the time budget may change between runs)."""
+    d = json.loads(json.dumps(d))
+    d["train"].pop("time_budget_min", None)
+    d["train"].pop("num_workers", None)
+    return d
+
+
+def _evaluate_val(net, val, cfg: BaselineConfig, ema) -> float | None:
+    if val is None:
+        return None
+    ema.store(net.parameters())
+    ema.copy_to(net.parameters())
+    net.eval()
+    losses = []
+    loader = torch.utils.data.DataLoader(val, batch_size=cfg.train.batch_size, shuffle=False)
+    with torch.no_grad():
+        torch.manual_seed(cfg.train.seed)
+        for i, batch in enumerate(loader):
+            if i >= cfg.train.val_batches:
+                break
+            losses.append(float(net.compute_loss(batch)[0]))
+    ema.restore(net.parameters())
+    net.train()
+    return float(np.mean(losses))
+
+
+def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, logger: str = "csv",
+          max_steps: int | None = None) -> Path:
+    """Train (or resume) ``cfg`` on the demonstrations under ``data`` into ``out``; returns ``out``.
+    ``max_steps`` stops early (as an interruption would) without changing the schedule."""
+    from diffusers.optimization import get_scheduler
+    from diffusers.training_utils import EMAModel
+    from tqdm import tqdm
+
+    tc = cfg.train
+    out = Path(out)
+    out.mkdir(parents=True, exist_ok=True)
+    state_path = out / "trainer_state.safetensors"
+    saved = None
+    if state_path.is_file():
+        try:
+            with safe_open(str(state_path), "pt") as f:
+                saved = f.metadata()
+        except Exception as e:
+            raise ValueError(f"{state_path}: not a readable trainer state ({e}); delete it to start afresh") from None
+        old = json.loads(saved["config"])
+        if _fixed(old) != _fixed(cfg.to_dict()):
+            diffs = [f"{k}: {old.get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items() if _fixed(old).get(k) != v]
+            raise ValueError(f"{out} holds a run with another configuration; use another --out, or the same "
+                             f"configuration to resume it. Differences: {'; '.join(diffs)}")
+
+    model_cfg, _ = build_model(cfg.family, cfg.model)
+    train_ds, val_ds = datasets(cfg, data, model_cfg)
+    fingerprint = dataset_fingerprint(train_ds)
+    if saved is not None and json.loads(saved["dataset"])["sha256"] != fingerprint["sha256"]:
+        raise ValueError(f"{out} was trained on other trajectories than {data} holds now "
+                         f"({json.loads(saved['dataset'])['trajectories']} then, {fingerprint['trajectories']} now); "
+                         "train into a new --out")
+    stats = train_ds.compute_stats()
+    torch.manual_seed(tc.seed)
+    model_cfg, net = build_model(cfg.family, cfg.model, stats)
+    params = [p for p in net.parameters() if p.requires_grad]
+    optim = torch.optim.AdamW(params, lr=tc.lr, weight_decay=tc.weight_decay)
+    sched = get_scheduler("cosine", optim, num_warmup_steps=tc.warmup_steps, num_training_steps=tc.steps)
+    ema = EMAModel(params, decay=tc.ema_decay, use_ema_warmup=True, power=tc.ema_power)
+    start, wall = 0, 0.0
+    if saved is not None:
+        tensors = load_file(str(state_path))
+        net.load_state_dict({k[6:]: v for k, v in tensors.items() if k.startswith("model.")})
+        optim.load_state_dict(unflatten_optimizer(tensors, saved["optim"]))
+        sched.load_state_dict(json.loads(saved["scheduler"]))
+        ema_state = json.loads(saved["ema"])
+        ema_state["shadow_params"] = [tensors[f"ema.{i}"] for i in range(len(params))]
+        ema.load_state_dict(ema_state)
+        start, wall = int(saved["step"]), float(saved["wall_s"])
+        if logger == "csv":
+            _trim_csv_logs(out, start)
+    log = _logger(logger, out)
+    meta = dict(training=dict(config=cfg.to_dict(), dataset=fingerprint, samples_per_step=tc.batch_size,
+                              torch=torch.__version__))
+
+    def checkpoint(step: int, elapsed: float) -> None:
+        tensors = {f"model.{k}": v for k, v in net.state_dict().items()}
+        tensors.update({f"ema.{i}": p for i, p in enumerate(ema.shadow_params)})
+        opt_tensors, opt_meta = flatten_optimizer(optim)
+        tensors.update(opt_tensors)
+        ema_meta = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
+        save_tensors(tensors, state_path, dict(
+            config=json.dumps(cfg.to_dict()), dataset=json.dumps(fingerprint), optim=json.dumps(opt_meta),
+            scheduler=json.dumps(sched.state_dict()), ema=json.dumps(ema_meta), step=str(step), wall_s=str(elapsed)))
+        # the deployable weights are the EMA's
+        ema.store(net.parameters())
+        ema.copy_to(net.parameters())
+        info = dict(meta["training"], step=step, samples=step * tc.batch_size, wall_s=round(elapsed, 1))
+        save_deployable(out, cfg, model_cfg, net, dict(training=info))
+        if tc.snapshot_every and step % tc.snapshot_every == 0:
+            snap = out / "snapshots" / f"step_{step:06d}"
+            shutil.rmtree(snap, ignore_errors=True)
+            save_deployable(snap, cfg, model_cfg, net, dict(training=info))
+        ema.restore(net.parameters())
+
+    end = tc.steps if max_steps is None else min(tc.steps, max_steps)
+    sampler = StepBatches(len(train_ds), tc.batch_size, tc.seed, start, end)
+    loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=tc.num_workers,
+                                         persistent_workers=False)
+    bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", disable=not progress)
+    t0 = time.monotonic()
+    step = start
+    net.train()
+    try:
+        for step, batch in enumerate(loader, start=start + 1):
+            _seed_step(tc.seed, step)
+            loss, parts = net.compute_loss(batch)
+            optim.zero_grad(set_to_none=True)
+            loss.backward()
+            grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)
+            optim.step()
+            sched.step()
+            ema.step(params)
+            if step % 10 == 0 or step == end:
+                log.log_scalar("train_loss", loss.item(), step=step)
+                log.log_scalar("lr", sched.get_last_lr()[0], step=step)
+                log.log_scalar("grad_norm", float(grad_norm), step=step)
+                bar.set_postfix(loss=f"{loss.item():.4f}", **{k: f"{v:.4f}" for k, v in parts.items()})
+            if step % tc.val_every == 0 or step == end:
+                v = _evaluate_val(net, val_ds, cfg, ema)
+                if v is not None:
+                    log.log_scalar("val_loss", v, step=step)
+            bar.update(1)
+            elapsed = wall + time.monotonic() - t0
+            budget_over = tc.time_budget_min is not None and elapsed > 60 * tc.time_budget_min
+            if step % tc.save_every == 0 or step == end or budget_over:
+                checkpoint(step, elapsed)
+            if budget_over:
+                break
+    finally:
+        bar.close()
+    if step == start and not (out / "model.safetensors").is_file():
+        checkpoint(step, wall)
+    plot_loss_curve(out)
+    return out
+
+
+def samples_per_second(cfg: BaselineConfig, batch: dict, steps: int = 5) -> float:
+    """Training throughput of ``cfg``'s model on one prepared batch (for benchmarks)."""
+    model_cfg, net = build_model(cfg.family, cfg.model)
+    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
+    net.train()
+    loss = net.compute_loss(batch)[0]
+    loss.backward()
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        loss = net.compute_loss(batch)[0]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    return steps * len(batch["action"]) / (time.perf_counter() - t0)
+
+
+def steps_for_epochs(epochs: int, trajectories: int, batch_size: int) -> int:
+    """Gradient steps for ``epochs`` under ACT's episodic sampler (one sample per trajectory per epoch)."""
+    return math.ceil(epochs * trajectories / batch_size)
