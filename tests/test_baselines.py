@@ -274,3 +274,13 @@ def test_a_small_act_overfit_on_demonstrations_reproduces_one_closed_loop(demos,
         assert success, f"lift {float(info['lift_height'][0]):.3f} m"
     finally:
         env.close()
+
+
+def test_deployment_fps_equals_the_batched_torch_fps():
+    from unidex_bench.baselines.act.pointnet2 import _fps_torch
+
+    xyz = torch.rand(3, 512, 3)
+    start = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1)
+    torch.testing.assert_close(farthest_point_sample(xyz, 64), _fps_torch(xyz, 64, start))
+    big = torch.rand(9, 512, 3)  # the batched path
+    assert farthest_point_sample(big, 64)[:, 0].tolist() == ((big - big.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1).tolist()

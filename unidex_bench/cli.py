@@ -202,6 +202,7 @@ def _collect(args) -> None:
     from concurrent.futures import ProcessPoolExecutor
     import multiprocessing as mp
 
+    from unidex_bench.evaluation.submission import load_policy
     from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object, write_card
     from unidex_bench.tasks.objects.specs import get_spec
 
@@ -216,9 +217,10 @@ def _collect(args) -> None:
     cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts))
     if args.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-            summaries = list(pool.map(collect_object, *zip(*jobs), [args.out] * len(jobs), [cfg] * len(jobs)))
+            summaries = list(pool.map(collect_object, *zip(*jobs), [args.out] * len(jobs), [cfg] * len(jobs),
+                                      [True] * len(jobs), [None] * len(jobs), [load_policy] * len(jobs)))
     else:
-        summaries = [collect_object(o, p, args.out, cfg) for o, p in jobs]
+        summaries = [collect_object(o, p, args.out, cfg, load_policy=load_policy) for o, p in jobs]
     card = write_card(args.out, summaries)
     print((args.out / "README.md").read_text())
     print(f"dataset card {card}")

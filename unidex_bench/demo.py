@@ -7,11 +7,13 @@
    episode's synthesized HOI reference; it prints each phase's lift height, hold time, contact bits
    and the success flag.
 Both save a picture. `run_main_job` then builds the synthesized references and evaluates reference
-replay and random on the seeded protocol, with tables and a leaderboard page.
+replay, random and the shipped visuo-tactile ACT generalist (PCD+Contact) on the seeded protocol, with
+tables and a leaderboard page.
 """
 
 from __future__ import annotations
 
+import json
 import math
 import time
 from pathlib import Path
@@ -21,6 +23,7 @@ import numpy as np
 import torch
 
 from unidex_bench.agents.panda_allegro import FINGER_NAMES
+from unidex_bench.paths import REPO_ROOT
 from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix, rotation_angle
 
 
@@ -95,6 +98,10 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
     return dict(phases=results, grasp=grasp)
 
 
+# A small visuo-tactile ACT (PCD+Contact) trained at the cpu scale, weights in float16 (see its config.json)
+SHIPPED_GENERALIST = REPO_ROOT / "assets" / "checkpoints" / "act_pcd_contact_cpu"
+
+
 def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True):
     """The main job on the embedded defaults: the robot script, the synthesized references, then reference
     replay and random (the floor) on the seeded protocol (smoke scale by default; flags scale it to the
@@ -110,6 +117,11 @@ def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, work
 
     for policy in ("reference_replay", "random"):
         tables[policy] = run_evaluation(policy, objects, seeds, trials, workers, board)
+    # the shipped generalist (visuo-tactile ACT, PCD+Contact), on the objects it was trained on
+    trained_on = json.loads((SHIPPED_GENERALIST / "config.json").read_text())["training"]["dataset"]["objects"]
+    mine = [o for o in (objects or trained_on) if o in trained_on] or trained_on
+    tables["act_pcd_contact"] = run_evaluation(str(SHIPPED_GENERALIST), mine, seeds, trials, workers, board,
+                                               run=f"act_pcd_contact_shipped_{seeds}x{trials}")
     print(f"\nleaderboard page: {board / 'index.html'} (plot {board / 'success.png'})")
     return tables
 

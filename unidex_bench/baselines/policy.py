@@ -35,6 +35,11 @@ def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor
     return (w[:, None, None] * acts).sum(0)
 
 
+def inference_features() -> str:
+    """The CPU's vector and matrix features that torch's kernels use here (for benchmarks and records)."""
+    return torch.backends.cpu.get_cpu_capability()
+
+
 def _obs_tensors(obs: dict, keys) -> dict[str, torch.Tensor]:
     return {k: torch.as_tensor(np.asarray(obs[k]), dtype=torch.float32) for k in keys}
 

@@ -304,3 +304,22 @@ def samples_per_second(cfg: BaselineConfig, batch: dict, steps: int = 5) -> floa
 def steps_for_epochs(epochs: int, trajectories: int, batch_size: int) -> int:
     """Gradient steps for ``epochs`` under ACT's episodic sampler (one sample per trajectory per epoch)."""
     return math.ceil(epochs * trajectories / batch_size)
+
+
+def export_deployable(src: Path, dst: Path, half: bool = True) -> Path:
+    """A copy of a run's deployable checkpoint (config.json + model.safetensors), with weight matrices in
+    float16 when ``half`` (half the size; normalization statistics and vectors stay float32). The
+    evaluator loads either into the float32 model."""
+    from safetensors.torch import load_file
+
+    src, dst = Path(src), Path(dst)
+    state = load_file(str(src / "model.safetensors"))
+    if half:
+        state = {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
+    dst.mkdir(parents=True, exist_ok=True)
+    save_tensors(state, dst / "model.safetensors")
+    config = json.loads((src / "config.json").read_text())
+    config["training"]["exported_from"] = str(src)
+    config["training"]["weights_dtype"] = "float16 matrices" if half else "float32"
+    atomic_write_text(dst / "config.json", json.dumps(config, indent=1))
+    return dst

@@ -115,6 +115,12 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     if device == "cuda":
         return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress)
     workers = max(1, min(workers, len(todo)))
+    import torch
+
+    # The policy runs here, beside `workers` simulation processes: one torch thread, or its intra-op
+    # threads spin against the simulation (measured 5x slower for specialists during collection).
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     venv = gym.vector.AsyncVectorEnv(
         [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)], context="spawn"
     )
@@ -125,6 +131,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     finally:
         bar.close()
         venv.close()
+        torch.set_num_threads(threads)
     return done
 
 

@@ -163,11 +163,22 @@ def kept_seeds(folder: Path) -> list[int]:
 
 
 def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
-                   progress: bool = True, on_kept: Callable[[int], None] | None = None) -> dict:
-    """Collect until ``cfg.per_object`` trajectories of ``object_id`` are kept; resumes from ``out``."""
+                   progress: bool = True, on_kept: Callable[[int], None] | None = None,
+                   load_policy: Callable | None = None) -> dict:
+    """Collect until ``cfg.per_object`` trajectories of ``object_id`` are kept; resumes from ``out``.
+
+    ``load_policy(spec)`` turns the spec into a policy (the command line passes the evaluator's loader,
+    which knows checkpoints, entry points and servers); without it only built-in names are known."""
     from tqdm import tqdm
 
-    from unidex_bench.evaluation.submission import load_policy
+    from unidex_bench.evaluation.policy import BUILTIN
+
+    if load_policy is None:
+        def load_policy(spec):
+            if spec not in BUILTIN:
+                raise ValueError(f"{spec!r}: pass load_policy= (unidex_bench.evaluation.submission.load_policy) "
+                                 f"to collect from checkpoints; built-in policies are {sorted(BUILTIN)}")
+            return BUILTIN[spec]()
 
     import torch
 

@@ -114,5 +114,5 @@ class ACTModel(nn.Module):
     def predict_chunk(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, chunk, action_dim) absolute targets, with z at the prior mean."""
         B = obs["proprio"].shape[0]
-        z = torch.zeros(B, self.cfg.latent_dim, device=obs["proprio"].device)
+        z = torch.zeros(B, self.cfg.latent_dim, device=obs["proprio"].device, dtype=obs["proprio"].dtype)
         return self.normalizer.unzscore("action", self.decode(self.observation_tokens(obs), z))

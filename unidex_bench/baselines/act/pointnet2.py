@@ -14,6 +14,7 @@ torch-cluster, pytorch3d) with no usable CPU wheels. Choices:
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -22,11 +23,26 @@ from unidex_bench.baselines.common import mlp
 
 @torch.no_grad()
 def farthest_point_sample(xyz: torch.Tensor, npoint: int) -> torch.Tensor:
-    """(B, N, 3) -> (B, npoint) indices; the first is the point farthest from the centroid."""
+    """(B, N, 3) -> (B, npoint) indices; the first is the point farthest from the centroid.
+
+    Small CPU batches (deployment) use fpsample's C++ vanilla FPS from the same start, which gives the
+    same indices; large (training) batches use the batched torch loop, whose per-centroid step (~30 us)
+    is shared by the whole batch."""
+    B, N, _ = xyz.shape
+    start = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1)
+    if xyz.device.type == "cpu" and B <= 8:
+        import fpsample
+
+        pts = xyz.detach().float().cpu().numpy()
+        idx = [fpsample.fps_sampling(p, npoint, start_idx=int(s)).astype(np.int64) for p, s in zip(pts, start.tolist())]
+        return torch.as_tensor(np.stack(idx), device=xyz.device)
+    return _fps_torch(xyz, npoint, start)
+
+
+def _fps_torch(xyz: torch.Tensor, npoint: int, farthest: torch.Tensor) -> torch.Tensor:
     B, N, _ = xyz.shape
     batch = torch.arange(B, device=xyz.device)
     dist = torch.full((B, N), float("inf"), device=xyz.device, dtype=xyz.dtype)
-    farthest = ((xyz - xyz.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1)
     idx = torch.empty(B, npoint, dtype=torch.long, device=xyz.device)
     for i in range(npoint):
         idx[:, i] = farthest

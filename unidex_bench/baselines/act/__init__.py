@@ -1,0 +1,1 @@
+"""act baseline family: configuration and modeling modules."""

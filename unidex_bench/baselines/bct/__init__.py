@@ -1,0 +1,1 @@
+"""bct baseline family: configuration and modeling modules."""

@@ -1,0 +1,1 @@
+"""diffusion baseline family: configuration and modeling modules."""

@@ -1,0 +1,1 @@
+"""Object specs, procedural YCB proxies and their loader."""
