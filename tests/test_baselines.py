@@ -284,3 +284,13 @@ def test_deployment_fps_equals_the_batched_torch_fps():
     torch.testing.assert_close(farthest_point_sample(xyz, 64), _fps_torch(xyz, 64, start))
     big = torch.rand(9, 512, 3)  # the batched path
     assert farthest_point_sample(big, 64)[:, 0].tolist() == ((big - big.mean(1, keepdim=True)) ** 2).sum(-1).argmax(-1).tolist()
+
+
+def test_videos_of_the_first_trials_are_recorded(demos, tmp_path):
+    from unidex_bench.evaluation.protocol import trials
+    from unidex_bench.evaluation.videos import record_videos
+
+    policy = load_policy(str(train(tiny("act_state", steps=2), demos, tmp_path / "ckpt", progress=False)))
+    written = record_videos(policy, trials([OBJ], 1, 3), tmp_path / "videos", per_object=1)
+    assert len(written) == 1 and written[0].is_file() and written[0].stat().st_size > 1000
+    assert written[0].name.startswith(f"{OBJ}_") and written[0].suffix == ".mp4"

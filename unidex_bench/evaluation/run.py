@@ -3,6 +3,7 @@ file and rebuild the leaderboard pages."""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import trials as protocol_trials
@@ -50,7 +51,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)
     meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
-    result = write_result(records, out, run, meta, dict(objects=objects, seeds=seeds, trials_per_seed=trials))
+    result = write_result(records, out, run, meta, dict(objects=objects, seeds=seeds, trials_per_seed=trials,
+                                                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu",
+                                                   command=" ".join(sys.argv)))
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 

@@ -25,12 +25,35 @@ def code_commit() -> str:
         return "unknown"
 
 
+def code_dirty() -> bool | None:
+    """Whether the working tree differs from the commit (None outside a git checkout)."""
+    try:
+        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
+                             check=True, cwd=Path(__file__).resolve().parent).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+    return bool(out.strip())
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in ("mani-skill", "sapien", "torch", "torchrl", "diffusers", "numpy"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
 def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict, config: dict) -> Path:
     """One result file with provenance: policy, checkpoint sha256, config, code commit, seeds, counts, date."""
     table = per_object(records)
     seeds = sorted({r["eval_seed"] for r in records.values()})
     result = dict(
-        run=run_name, policy=policy_meta, config=config, code_commit=code_commit(),
+        run=run_name, policy=policy_meta, config=config, code_commit=code_commit(), code_dirty=code_dirty(),
+        versions=versions(),
         date=datetime.now(timezone.utc).isoformat(timespec="seconds"), eval_seeds=seeds,
         trials=int(table["trials"].sum()), groups=groups(table), per_object=table.to_dict(orient="records"),
     )
@@ -55,6 +78,20 @@ def _wide(results: list[dict]) -> pd.DataFrame:
     return df.sort_values("macro %", ascending=False) if len(df) else df
 
 
+def _failures(results: list[dict]) -> pd.DataFrame:
+    from unidex_bench.evaluation.results import FAILURE_MODES
+
+    rows = []
+    for r in results:
+        objs = r["per_object"]
+        if not objs or f"fail_{FAILURE_MODES[0]}" not in objs[0]:
+            continue
+        row = {"run": r["run"], "trials": r["trials"], "successes": sum(o["successes"] for o in objs)}
+        row.update({m: sum(o.get(f"fail_{m}", 0) for o in objs) for m in FAILURE_MODES})
+        rows.append(row)
+    return pd.DataFrame(rows)
+
+
 def rebuild(out_dir: Path) -> tuple[Path, Path]:
     """Rebuild README.md, index.html and the bar chart from every result file."""
     out_dir = Path(out_dir)
@@ -71,6 +108,10 @@ def rebuild(out_dir: Path) -> tuple[Path, Path]:
     if len(wide):
         md.append(wide.to_markdown(index=False, floatfmt=".1f"))
         md += ["", "![success per object](success.png)", ""]
+        fails = _failures(results)
+        if len(fails):
+            md += ["Failed trials by how they failed (summed over objects; runs recorded before failure modes were "
+                   "kept are left out):", "", fails.to_markdown(index=False), ""]
     else:
         md.append("No results yet.")
     readme = out_dir / "README.md"
