@@ -31,6 +31,21 @@ OBS_MODE_KEYS = {
 }
 
 
+class StateInputs:
+    """The inputs of the state-based baselines (paper Sec. "Compared configurations"): proprioception,
+    one-hot object id and ground-truth object pose, plus the 4 contact bits when ``contact``."""
+
+    contact: bool
+
+    @property
+    def obs_mode(self) -> str:
+        return "state_baseline_contact" if self.contact else "state_baseline"
+
+    @property
+    def obs_keys(self) -> tuple[str, ...]:
+        return OBS_MODE_KEYS[self.obs_mode]
+
+
 def layout_of(obs_mode: str) -> dict[str, list[int]]:
     return {k: list(KEY_SHAPES[k]) for k in OBS_MODE_KEYS[obs_mode]}
 

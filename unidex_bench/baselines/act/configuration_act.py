@@ -56,6 +56,10 @@ class ACTConfig:
     kl_weight: float = 10.0
     dropout: float = 0.1
     pointnet: list[SetAbstractionConfig] = field(default_factory=_pointnet_lite)
+    # absolute point positions seen by every PointNet++ level: (p - center) / scale, in m (the object's
+    # nominal place; placements vary +-0.15 m)
+    xyz_center: tuple[float, float, float] = (-0.08, 0.0, 0.10)
+    xyz_scale: float = 0.15
     # deployment: temporal ensembling weights exp(-k i), i = 0 the oldest prediction
     temporal_ensemble: bool = True
     temporal_ensemble_k: float = 0.01

@@ -35,7 +35,8 @@ class ACTModel(nn.Module):
         self.proprio_proj = nn.Linear(42, d)
         n_tokens = 2  # latent, proprio
         if cfg.use_pcd:
-            self.pointnet = PointNet2Encoder(cfg.pointnet, in_features=3, out_dim=d)
+            self.pointnet = PointNet2Encoder(cfg.pointnet, in_features=3, out_dim=d, xyz_center=cfg.xyz_center,
+                                             xyz_scale=cfg.xyz_scale)
             n_tokens += 1
         if cfg.state_object:
             self.object_proj = nn.Linear(len(OBJECT_IDS) + 7, d)

@@ -9,6 +9,11 @@ torch-cluster, pytorch3d) with no usable CPU wheels. Choices:
   sorting); groups with fewer points repeat the nearest (the centroid itself), as the original does.
 - Radii are in metres (the cloud is metric, in the scene frame); grouped offsets are divided by the
   radius so every level sees offsets of order one.
+- Every level also sees where its centroid is: the absolute position, centred on the workspace and
+  scaled to order one (``xyz_center``, ``xyz_scale``). With relative offsets alone the object's place
+  reached only the last level at centimetre scale, and a trained ACT ignored it, predicting the same
+  approach for every placement (its action spread at the first step was 0.2 cm against the
+  demonstrations' 12.8 cm) and relying on proprioception, which gives the way only once on it.
 - LayerNorm instead of BatchNorm: deployment runs batches of one.
 """
 
@@ -72,35 +77,42 @@ def gather(points: torch.Tensor, idx: torch.Tensor) -> torch.Tensor:
 
 
 class SetAbstraction(nn.Module):
-    def __init__(self, npoint: int | None, radius: float, nsample: int, in_features: int, widths: list[int]):
+    def __init__(self, npoint: int | None, radius: float, nsample: int, in_features: int, widths: list[int],
+                 xyz_center=(0.0, 0.0, 0.0), xyz_scale: float = 1.0):
         super().__init__()
         self.npoint, self.radius, self.nsample = npoint, radius, nsample
-        self.mlp = mlp([in_features + 3, *widths])
+        self.register_buffer("xyz_center", torch.tensor(xyz_center, dtype=torch.float32), persistent=False)
+        self.xyz_scale = xyz_scale
+        self.mlp = mlp([in_features + (3 if npoint is None else 6), *widths])
+
+    def place(self, xyz: torch.Tensor) -> torch.Tensor:
+        return (xyz - self.xyz_center.to(xyz.dtype)) / self.xyz_scale
 
     def forward(self, xyz: torch.Tensor, features: torch.Tensor) -> tuple[torch.Tensor | None, torch.Tensor]:
         """(B, N, 3), (B, N, C) -> centroids (B, S, 3) and their features (B, S, widths[-1]); the group of
         all points gives (None, (B, 1, widths[-1]))."""
         if self.npoint is None:
-            h = self.mlp(torch.cat([xyz, features], -1))
+            h = self.mlp(torch.cat([self.place(xyz), features.to(xyz.dtype)], -1))
             return None, h.max(dim=1, keepdim=True).values
         centroids = gather(xyz, farthest_point_sample(xyz, self.npoint))
         nbrs = ball_query(xyz, centroids, self.radius, self.nsample)
         offsets = (gather(xyz, nbrs) - centroids[:, :, None]) / self.radius
-        h = self.mlp(torch.cat([offsets, gather(features, nbrs)], -1))  # (B, S, K, C')
+        where = self.place(centroids)[:, :, None].expand(-1, -1, self.nsample, -1)
+        h = self.mlp(torch.cat([offsets, where, gather(features, nbrs)], -1))  # (B, S, K, C')
         return centroids, h.max(dim=2).values
 
 
 class PointNet2Encoder(nn.Module):
     """Set abstraction levels, the last a group of all points, max-pooled to one token of ``out_dim``."""
 
-    def __init__(self, levels, in_features: int, out_dim: int):
+    def __init__(self, levels, in_features: int, out_dim: int, xyz_center=(0.0, 0.0, 0.0), xyz_scale: float = 1.0):
         super().__init__()
         mods, c = [], in_features
         for lv in levels:
-            mods.append(SetAbstraction(lv.npoint, lv.radius, lv.nsample, c, lv.mlp))
+            mods.append(SetAbstraction(lv.npoint, lv.radius, lv.nsample, c, lv.mlp, xyz_center, xyz_scale))
             c = lv.mlp[-1]
         if levels[-1].npoint is not None:
-            mods.append(SetAbstraction(None, 0.0, 0, c, [c]))
+            mods.append(SetAbstraction(None, 0.0, 0, c, [c], xyz_center, xyz_scale))
         self.levels = nn.ModuleList(mods)
         self.out = nn.Linear(c, out_dim)
 

@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+from unidex_bench.baselines.common import StateInputs
+
 
 @dataclass
-class BCTConfig:
+class BCTConfig(StateInputs):
     context: int = 10  # observation frames in the causal context (robomimic: frame_stack 10)
     action_dim: int = 21
     contact: bool = False
@@ -19,11 +21,3 @@ class BCTConfig:
     min_std: float = 1e-4
     low_noise_eval: bool = True  # robomimic: component stds set to min_std at evaluation
     supervise_all_steps: bool = False  # robomimic's default: only the last step's action is supervised
-
-    @property
-    def obs_mode(self) -> str:
-        return "state_baseline_contact" if self.contact else "state_baseline"
-
-    @property
-    def obs_keys(self) -> tuple[str, ...]:
-        return ("proprio", "object_id", "object_pose") + (("contact",) if self.contact else ())

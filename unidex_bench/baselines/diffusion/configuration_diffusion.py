@@ -5,9 +5,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
+from unidex_bench.baselines.common import StateInputs
+
 
 @dataclass
-class DiffusionConfig:
+class DiffusionConfig(StateInputs):
     obs_horizon: int = 2
     action_horizon: int = 8  # actions executed per plan
     horizon: int = 16  # predicted; the window starts at the oldest observation step, as in DP
@@ -32,11 +34,3 @@ class DiffusionConfig:
             raise ValueError("obs_horizon - 1 + action_horizon must fit in horizon")
         if self.horizon % (2 ** (len(self.down_dims) - 1)):
             raise ValueError(f"horizon {self.horizon} must be divisible by 2^(len(down_dims) - 1)")
-
-    @property
-    def obs_mode(self) -> str:
-        return "state_baseline_contact" if self.contact else "state_baseline"
-
-    @property
-    def obs_keys(self) -> tuple[str, ...]:
-        return ("proprio", "object_id", "object_pose") + (("contact",) if self.contact else ())
