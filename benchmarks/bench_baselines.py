@@ -21,7 +21,7 @@ import torch
 
 from unidex_bench.baselines.common import BaselineConfig, layout_of
 from unidex_bench.baselines.policy import BaselinePolicy, inference_features
-from unidex_bench.baselines.registry import ZOO, build_model, family
+from unidex_bench.baselines.registry import ZOO, build_model, family, model_config
 from unidex_bench.paths import baseline_config_path
 
 
@@ -40,7 +40,7 @@ def fake_obs(layout: dict, n: int, rng) -> dict:
 
 
 def fake_batch(cfg: BaselineConfig, batch_size: int, rng) -> dict:
-    model_cfg, _ = build_model(cfg.family, cfg.model)
+    model_cfg = model_config(cfg.family, cfg.model)
     view = family(cfg.family).dataset_view(model_cfg)
     layout = layout_of(model_cfg.obs_mode)
     b = {}
@@ -97,7 +97,7 @@ def eager_ms(cfg: BaselineConfig, n: int, rng, reps: int) -> float:
 
 
 def shipped_ms(cfg: BaselineConfig, n: int, rng, reps: int) -> float:
-    model_cfg, _ = build_model(cfg.family, cfg.model)
+    model_cfg = model_config(cfg.family, cfg.model)
     policy = BaselinePolicy(cfg.family, cfg.name, dict(cfg.model), model_cfg.obs_mode)
     obs = fake_obs(layout_of(model_cfg.obs_mode), n, rng)
     policy.reset(n, list(range(n)))

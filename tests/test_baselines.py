@@ -2,7 +2,6 @@
 ensembling, exact resume, checkpoints through the evaluator, and a closed-loop overfit check."""
 
 import json
-import math
 
 import numpy as np
 import pytest

@@ -54,7 +54,7 @@ class LayoutError(ValueError):
     """Observations that do not match the layout a checkpoint was trained on."""
 
 
-def check_layout(obs: dict, layout: dict[str, list[int]], obs_mode: str, history: bool = False) -> None:
+def check_layout(obs: dict, layout: dict[str, list[int]], obs_mode: str) -> None:
     """Raise a LayoutError naming the first key that is missing or shaped differently."""
     if not isinstance(obs, dict):
         raise LayoutError(f"this policy takes the dict observation of obs_mode {obs_mode!r} ({layout}); got a "
@@ -63,7 +63,7 @@ def check_layout(obs: dict, layout: dict[str, list[int]], obs_mode: str, history
         if key not in obs:
             raise LayoutError(f"observation has no key {key!r} (it has {sorted(obs)}); this checkpoint was trained on "
                               f"{layout}: evaluate it with obs_mode={obs_mode!r}")
-        got = tuple(np.shape(obs[key]))[1 + int(history):]
+        got = tuple(np.shape(obs[key]))[1:]
         if got != tuple(shape):
             raise LayoutError(f"observation {key!r} has per-env shape {got}; this checkpoint was trained on {key} "
                               f"{tuple(shape)} (layout {layout}, obs_mode {obs_mode!r})")
@@ -74,8 +74,6 @@ class Normalizer(nn.Module):
 
     ``zscore`` for ACT and BC-T (as ACT does), ``minmax`` to [-1, 1] for Diffusion Policy (its sample
     clipping assumes that range)."""
-
-    KEYS = ("action", "proprio", "object_pose")
 
     def __init__(self, stats: dict | None = None, dims: dict[str, int] | None = None):
         super().__init__()

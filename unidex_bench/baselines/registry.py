@@ -44,9 +44,13 @@ def family(name: str) -> Family:
     return FAMILIES[name]
 
 
+def model_config(family_name: str, model: dict):
+    """The family's typed model configuration (no network is built)."""
+    return typed_config(family(family_name).config_cls, model)
+
+
 def build_model(family_name: str, model: dict, stats: dict | None = None):
     """(typed model config, nn.Module)."""
-    fam = family(family_name)
-    cfg = typed_config(fam.config_cls, model)
-    net: nn.Module = fam.model_cls(cfg, stats)
+    cfg = model_config(family_name, model)
+    net: nn.Module = family(family_name).model_cls(cfg, stats)
     return cfg, net

@@ -17,7 +17,6 @@ uninterrupted one, because every step's batch and random draws come from (seed, 
 from __future__ import annotations
 
 import json
-import math
 import shutil
 import time
 from pathlib import Path
@@ -29,12 +28,9 @@ from safetensors.torch import load_file
 
 from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_of
 from unidex_bench.baselines.dataset import DemonstrationDataset
-from unidex_bench.baselines.registry import build_model, family
+from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
-
-SCALARS = ("train_loss", "val_loss", "lr", "grad_norm")
-
 
 class StepBatches(torch.utils.data.Sampler):
     """Batch indices for steps ``start`` .. ``steps - 1``: step s takes positions s*B .. (s+1)*B - 1 of the
@@ -65,12 +61,8 @@ class StepBatches(torch.utils.data.Sampler):
 def datasets(cfg: BaselineConfig, data: Path, model_cfg) -> tuple[DemonstrationDataset, DemonstrationDataset | None]:
     view = family(cfg.family).dataset_view(model_cfg)
     train = DemonstrationDataset(data, "train", cfg.train.val_fraction, normalize=False, **view)
-    try:
-        val = DemonstrationDataset(data, "val", cfg.train.val_fraction, normalize=False, **view)
-        val = val if len(val) else None
-    except FileNotFoundError:
-        val = None
-    return train, val
+    val = DemonstrationDataset(data, "val", cfg.train.val_fraction, normalize=False, **view)
+    return train, (val if len(val) else None)
 
 
 def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
@@ -193,8 +185,7 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
             raise ValueError(f"{out} holds a run with another configuration; use another --out, or the same "
                              f"configuration to resume it. Differences: {'; '.join(diffs)}")
 
-    model_cfg, _ = build_model(cfg.family, cfg.model)
-    train_ds, val_ds = datasets(cfg, data, model_cfg)
+    train_ds, val_ds = datasets(cfg, data, model_config(cfg.family, cfg.model))
     fingerprint = dataset_fingerprint(train_ds)
     if saved is not None and json.loads(saved["dataset"])["sha256"] != fingerprint["sha256"]:
         raise ValueError(f"{out} was trained on other trajectories than {data} holds now "
@@ -283,27 +274,6 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
         checkpoint(step, wall)
     plot_loss_curve(out)
     return out
-
-
-def samples_per_second(cfg: BaselineConfig, batch: dict, steps: int = 5) -> float:
-    """Training throughput of ``cfg``'s model on one prepared batch (for benchmarks)."""
-    model_cfg, net = build_model(cfg.family, cfg.model)
-    opt = torch.optim.AdamW(net.parameters(), lr=1e-4)
-    net.train()
-    loss = net.compute_loss(batch)[0]
-    loss.backward()
-    t0 = time.perf_counter()
-    for _ in range(steps):
-        loss = net.compute_loss(batch)[0]
-        opt.zero_grad()
-        loss.backward()
-        opt.step()
-    return steps * len(batch["action"]) / (time.perf_counter() - t0)
-
-
-def steps_for_epochs(epochs: int, trajectories: int, batch_size: int) -> int:
-    """Gradient steps for ``epochs`` under ACT's episodic sampler (one sample per trajectory per epoch)."""
-    return math.ceil(epochs * trajectories / batch_size)
 
 
 def export_deployable(src: Path, dst: Path, half: bool = True) -> Path:

@@ -9,10 +9,10 @@ import numpy as np
 import pandas as pd
 
 from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
 # How a failed trial failed (records made before failure modes were recorded count in none of them)
 FAILURE_MODES = ("never_touched", "touched_not_lifted", "lifted_below_0.20m", "dropped_before_3s", "error")
-from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
 
 def per_object(records) -> pd.DataFrame:

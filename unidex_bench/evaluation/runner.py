@@ -16,7 +16,6 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
-from unidex_bench.evaluation.results import FAILURE_MODES  # noqa: F401  (the modes failure_mode returns)
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
@@ -35,6 +34,34 @@ def failure_mode(success: bool, error: str | None, touched: bool, max_lift: floa
     if max_lift >= LIFT_DETECT:
         return "lifted_below_0.20m"
     return "touched_not_lifted" if touched else "never_touched"
+
+
+class EpisodeOutcome:
+    """What one batch of ``n`` episodes did, step by step from the task's info: success now and once,
+    any fingertip contact, the highest lift; ``records`` turns it into per-trial records."""
+
+    def __init__(self, n: int):
+        self.n = n
+        self.success_once = np.zeros(n, bool)
+        self.success = np.zeros(n, bool)
+        self.touched = np.zeros(n, bool)
+        self.max_lift = np.full(n, -np.inf)
+
+    def update(self, info: dict) -> None:
+        self.success = np.asarray(info["success"], bool).reshape(self.n)
+        self.success_once |= self.success
+        self.touched |= np.asarray(info["num_contacts"]).reshape(self.n) > 0
+        self.max_lift = np.maximum(self.max_lift, np.asarray(info["lift_height"], dtype=float).reshape(self.n))
+
+    def records(self, errors: list[str | None]) -> list[dict]:
+        out = []
+        for i in range(self.n):
+            ok = bool(self.success_once[i]) and errors[i] is None
+            lift = float(self.max_lift[i])
+            out.append(dict(success_once=ok, success_at_end=bool(self.success[i]) and errors[i] is None,
+                            error=errors[i], failure=failure_mode(ok, errors[i], bool(self.touched[i]), lift),
+                            max_lift_m=round(lift, 4) if np.isfinite(lift) else None, touched=bool(self.touched[i])))
+        return out
 
 
 def _make_env(obs_mode: str, control_mode: str, first_object: str):
@@ -204,10 +231,7 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
 
 def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -> list[dict]:
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
-    success_once = np.zeros(n, bool)
-    success = np.zeros(n, bool)
-    touched = np.zeros(n, bool)
-    max_lift = np.full(n, -np.inf)
+    outcome = EpisodeOutcome(n)
     errors: list[str | None] = [None] * n
     try:
         policy.reset(n, seeds)
@@ -222,15 +246,5 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -
         action, bad = check_action(raw, n, policy.action_dim)
         errors = [errors[i] or bad[i] for i in range(n)]
         obs, _, _, _, info = venv.step(action)
-        success = np.asarray(info["success"], bool)
-        success_once |= success
-        touched |= np.asarray(info["num_contacts"]).reshape(n) > 0
-        max_lift = np.maximum(max_lift, np.asarray(info["lift_height"], dtype=float).reshape(n))
-    out = []
-    for i in range(n):
-        ok = bool(success_once[i]) and errors[i] is None
-        out.append(dict(success_once=ok, success_at_end=bool(success[i]) and errors[i] is None, error=errors[i],
-                        failure=failure_mode(ok, errors[i], bool(touched[i]), float(max_lift[i])),
-                        max_lift_m=round(float(max_lift[i]), 4) if np.isfinite(max_lift[i]) else None,
-                        touched=bool(touched[i])))
-    return out
+        outcome.update(info)
+    return outcome.records(errors)

@@ -18,7 +18,7 @@ def record_videos(policy, trials, out_dir: Path, per_object: int) -> list[Path]:
     from mani_skill.utils.wrappers.record import RecordEpisode
 
     import unidex_bench  # noqa: F401
-    from unidex_bench.evaluation.runner import failure_mode
+    from unidex_bench.evaluation.runner import EpisodeOutcome
     from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
     out_dir = Path(out_dir)
@@ -37,15 +37,13 @@ def record_videos(policy, trials, out_dir: Path, per_object: int) -> list[Path]:
             for t in tqdm(group, desc=f"videos {object_id}"):
                 obs, _ = env.reset(seed=t.seed)
                 policy.reset(1, [t.seed])
-                ok, touched, max_lift = False, False, -np.inf
+                outcome = EpisodeOutcome(1)
                 for _ in range(EPISODE_STEPS):
                     action = np.asarray(policy.act(common.to_numpy(obs)), dtype=np.float32)
                     obs, _, _, _, info = env.step(torch.as_tensor(action))
-                    ok |= bool(info["success"][0])
-                    touched |= bool(info["num_contacts"][0] > 0)
-                    max_lift = max(max_lift, float(info["lift_height"][0]))
-                outcome = "success" if ok else failure_mode(False, None, touched, max_lift)
-                name = f"{object_id}_{t.seed}_{outcome}"
+                    outcome.update(common.to_numpy(info))
+                record = outcome.records([None])[0]
+                name = f"{object_id}_{t.seed}_{'success' if record['success_once'] else record['failure']}"
                 env.flush_video(name=name)
                 written.append(out_dir / f"{name}.mp4")
         finally:

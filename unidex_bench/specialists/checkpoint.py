@@ -16,20 +16,12 @@ from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
 
 
-def _atomic_save(tensors: dict, path: Path, metadata: dict | None = None) -> None:
-    save_tensors(tensors, path, metadata)
-
-
-def _atomic_text(text: str, path: Path) -> None:
-    atomic_write_text(path, text)
-
-
 def save_policy(folder: Path, actor_net, meta: dict) -> None:
     """The evaluator's view of a specialist: architecture 'specialist', flat ``state`` observation."""
     folder = Path(folder)
-    _atomic_save(actor_net.state_dict(), folder / "model.safetensors")
+    save_tensors(actor_net.state_dict(), folder / "model.safetensors")
     config = dict(architecture="specialist", obs_mode="state", control_mode="pd_wrist_fingertip_residual", **meta)
-    _atomic_text(json.dumps(config, indent=1), folder / "config.json")
+    atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
 
 
 def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim, update: int, frames: int,
@@ -40,7 +32,7 @@ def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim,
     tensors.update(opt_tensors)
     meta = dict(config=json.dumps(config), optim=json.dumps(opt_meta), update=str(update), frames=str(frames),
                 wall_s=str(wall_s))
-    _atomic_save(tensors, Path(folder) / "trainer_state.safetensors", meta)
+    save_tensors(tensors, Path(folder) / "trainer_state.safetensors", meta)
 
 
 def load_trainer_state(folder: Path) -> dict:

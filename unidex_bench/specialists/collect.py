@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -21,6 +20,7 @@ from typing import Callable
 
 import numpy as np
 
+from unidex_bench.paths import atomic_write_text
 from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
@@ -82,9 +82,7 @@ class CollectionState:
                              "trajectories in the shards are not affected)") from None
 
     def save(self, path: Path) -> None:
-        tmp = path.with_name(path.name + ".tmp")
-        tmp.write_text(json.dumps(asdict(self), indent=1))
-        os.replace(tmp, path)
+        atomic_write_text(path, json.dumps(asdict(self), indent=1))
 
 
 @dataclass
@@ -250,9 +248,7 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
                 "(control mode pd_wrist_fingertip_target); obs: pcd (512, 6), proprio (42), contact (4), "
                 "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
                 total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows))
-    tmp = out / "dataset_card.json.tmp"
-    tmp.write_text(json.dumps(card, indent=1))
-    os.replace(tmp, out / "dataset_card.json")
+    atomic_write_text(out / "dataset_card.json", json.dumps(card, indent=1))
     lines = ["# UniDex demonstration dataset", "", "Verified specialist rollouts (paper Sec. \"Robot Demonstrations "
              "from Specialist Rollouts\"): a candidate is kept only after all verification rollouts succeed.", "",
              "| object | kept | candidates | candidate success | admitted | verification rollouts (ok/run) | "
@@ -263,5 +259,5 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
                      f"{r['bytes'] / 1e6:.1f} | {r['seconds_per_kept']} | {r['source']['policy_name']} "
                      f"({(r['source']['checkpoint_sha256'] or '-')[:12]}) |")
     lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB.", ""]
-    (out / "README.md").write_text("\n".join(lines))
+    atomic_write_text(out / "README.md", "\n".join(lines))
     return out / "dataset_card.json"

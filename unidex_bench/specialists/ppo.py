@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import csv
 import math
-import os
 import time
 from pathlib import Path
 
@@ -28,6 +27,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
+from unidex_bench.paths import atomic_write
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.env import GraspLiftTorchRLEnv
@@ -70,12 +70,13 @@ class Progress:
         self._f.close()
         with open(self.path, newline="") as f:
             rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
-        tmp = self.path.with_suffix(".tmp")
-        with open(tmp, "w", newline="") as f:
-            w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
-            w.writeheader()
-            w.writerows(rows)
-        os.replace(tmp, self.path)
+        def write(tmp):
+            with open(tmp, "w", newline="") as f:
+                w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
+                w.writeheader()
+                w.writerows(rows)
+
+        atomic_write(self.path, write)
         self._f = open(self.path, "a", newline="")
         self._w = csv.DictWriter(self._f, fieldnames=PROGRESS_FIELDS)
 

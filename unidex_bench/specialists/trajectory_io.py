@@ -12,12 +12,13 @@ and renames it over it (the JSON last): a collection killed at any moment leaves
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import h5py
 import numpy as np
+
+from unidex_bench.paths import atomic_write, atomic_write_text
 
 
 class TrajectoryFileError(ValueError):
@@ -117,21 +118,20 @@ class Shard:
         meta = self.validate() if self.exists() else dict(env_info=env_info, episodes=[], source_type=source_type,
                                                          source_desc=source_desc)
         episode_id = len(meta["episodes"])
-        tmp_h5 = self.h5_path.with_name(self.h5_path.name + ".tmp")
-        with h5py.File(tmp_h5, "w") as out:
-            if self.exists():
-                with h5py.File(self.h5_path, "r") as old:
-                    for e in meta["episodes"]:  # the JSON's episodes only (see the note on renames below)
-                        name = f"traj_{e['episode_id']}"
-                        old.copy(old[name], out, name=name)
-            write_episode_group(out, episode_id, ep)
-        meta["episodes"].append(episode_record(episode_id, ep, control_mode))
-        tmp_json = self.json_path.with_name(self.json_path.name + ".tmp")
-        tmp_json.write_text(json.dumps(meta, indent=1))
-        # A kill between the two renames leaves an .h5 with one episode more than its .json lists;
+        def write_h5(tmp):
+            with h5py.File(tmp, "w") as out:
+                if self.exists():
+                    with h5py.File(self.h5_path, "r") as old:
+                        for e in meta["episodes"]:  # the JSON's episodes only (see the note on renames below)
+                            name = f"traj_{e['episode_id']}"
+                            old.copy(old[name], out, name=name)
+                write_episode_group(out, episode_id, ep)
+
+        # A kill between the two replacements leaves an .h5 with one episode more than its .json lists;
         # readers go by the JSON, so that episode is simply not there yet (and is collected again).
-        os.replace(tmp_h5, self.h5_path)
-        os.replace(tmp_json, self.json_path)
+        atomic_write(self.h5_path, write_h5)
+        meta["episodes"].append(episode_record(episode_id, ep, control_mode))
+        atomic_write_text(self.json_path, json.dumps(meta, indent=1))
         return episode_id
 
     def episodes(self) -> list[dict]:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from unidex_bench.paths import atomic_write_text, cache_dir
+from unidex_bench.paths import atomic_write, atomic_write_text, cache_dir
 from unidex_bench.tasks.objects.proxies import build_proxy
 from unidex_bench.tasks.objects.specs import ObjectSpec, get_spec
 
@@ -50,9 +50,7 @@ def _key(spec: ObjectSpec) -> str:
 
 
 def _write_mesh(mesh: trimesh.Trimesh, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp.obj")
-    mesh.export(tmp)
-    os.replace(tmp, path)
+    atomic_write(path, lambda tmp: mesh.export(tmp, file_type="obj"))
 
 
 def _convex_parts(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
