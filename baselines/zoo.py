@@ -21,12 +21,16 @@ from unidex_bench.baselines.registry import ZOO
 from unidex_bench.paths import baseline_config_path
 
 
-def finished(run: Path) -> bool:
+def finished(run: Path, stop_at: int | None = None) -> bool:
+    """Whether the run reached its configured steps (or ``stop_at``, when given and smaller)."""
     cfg = run / "config.json"
     if not cfg.is_file():
         return False
     training = json.loads(cfg.read_text()).get("training", {})
-    return training.get("step") == training.get("config", {}).get("train", {}).get("steps")
+    steps = training.get("config", {}).get("train", {}).get("steps")
+    if stop_at is not None and steps is not None:
+        steps = min(steps, stop_at)
+    return training.get("step") == steps
 
 
 def main() -> None:
@@ -36,6 +40,8 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None, help=f"baselines (default: all of {list(ZOO)})")
     ap.add_argument("--runs", type=Path, default=Path("outputs/baselines"), help="training run directories")
     ap.add_argument("--data", type=Path, default=None, help="train: the demonstration dataset")
+    ap.add_argument("--stop-at", type=int, default=None, help="train: stop and save at this step (schedule unchanged; "
+                    "the same command without it resumes to the configured steps)")
     ap.add_argument("--objects", nargs="*", default=None, help="evaluate: object ids (default: the 10 seen)")
     ap.add_argument("--seeds", type=int, default=1)
     ap.add_argument("--trials", type=int, default=50)
@@ -50,10 +56,10 @@ def main() -> None:
 
             if args.data is None:
                 raise SystemExit("train needs --data (a folder written by `unidex-bench collect`)")
-            if finished(run):
+            if finished(run, args.stop_at):
                 print(f"{name}: finished in {run}")
                 continue
-            train(BaselineConfig.load(baseline_config_path(name, args.scale)), args.data, run)
+            train(BaselineConfig.load(baseline_config_path(name, args.scale)), args.data, run, max_steps=args.stop_at)
         else:
             from unidex_bench.evaluation.run import run_evaluation
 

@@ -104,6 +104,8 @@ def main(argv=None) -> int:
     tb.add_argument("--steps", type=int, default=None, help="override the configuration's gradient steps")
     tb.add_argument("--time-budget-min", type=float, default=None, help="stop and save after this many minutes "
                     "(the same command resumes)")
+    tb.add_argument("--stop-at", type=int, default=None, help="stop and save at this step without changing the "
+                    "schedule (the run stays resumable to the configured steps)")
     tb.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
     tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
@@ -194,7 +196,7 @@ def _train_baseline(args) -> None:
         if v is not None:
             setattr(cfg.train, k, v)
     out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}"
-    train(cfg, args.data, out, logger=args.logger)
+    train(cfg, args.data, out, logger=args.logger, max_steps=args.stop_at)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects ...)")
 
 

@@ -30,6 +30,7 @@ from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_o
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.utils.provenance import provenance
 from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
 
 class StepBatches(torch.utils.data.Sampler):
@@ -211,8 +212,15 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
         if logger == "csv":
             _trim_csv_logs(out, start)
     log = _logger(logger, out)
+    # one entry per training session (a resumed run may span commits): which code trained which steps
+    segments = json.loads(saved.get("segments", "[]")) if saved is not None else []
+    if start > 0 and not segments:  # a state written before segments were recorded
+        segments = [dict(from_step=0, code_commit="unrecorded")]
+    here = provenance()
+    segments.append(dict(from_step=start, code_commit=here["code_commit"], code_dirty=here["code_dirty"],
+                         code_diff_sha256=here["code_diff_sha256"]))
     meta = dict(training=dict(config=cfg.to_dict(), dataset=fingerprint, samples_per_step=tc.batch_size,
-                              torch=torch.__version__))
+                              versions=here["versions"], segments=segments, torch=torch.__version__))
 
     def checkpoint(step: int, elapsed: float) -> None:
         tensors = {f"model.{k}": v for k, v in net.state_dict().items()}
@@ -222,7 +230,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
         ema_meta = {k: v for k, v in ema.state_dict().items() if k != "shadow_params"}
         save_tensors(tensors, state_path, dict(
             config=json.dumps(cfg.to_dict()), dataset=json.dumps(fingerprint), optim=json.dumps(opt_meta),
-            scheduler=json.dumps(sched.state_dict()), ema=json.dumps(ema_meta), step=str(step), wall_s=str(elapsed)))
+            scheduler=json.dumps(sched.state_dict()), ema=json.dumps(ema_meta), step=str(step), wall_s=str(elapsed),
+            segments=json.dumps(segments)))
         # the deployable weights are the EMA's
         ema.store(net.parameters())
         ema.copy_to(net.parameters())

@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import html
 import json
-import subprocess
 from datetime import datetime, timezone
 from pathlib import Path
 
@@ -15,36 +14,7 @@ import pandas as pd
 from unidex_bench.evaluation.results import bar_chart, groups, per_object
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.tasks.objects.specs import OBJECTS
-
-
-def code_commit() -> str:
-    try:
-        return subprocess.run(["git", "rev-parse", "HEAD"], capture_output=True, text=True, check=True,
-                              cwd=Path(__file__).resolve().parent).stdout.strip()
-    except (OSError, subprocess.CalledProcessError):
-        return "unknown"
-
-
-def code_dirty() -> bool | None:
-    """Whether the working tree differs from the commit (None outside a git checkout)."""
-    try:
-        out = subprocess.run(["git", "status", "--porcelain", "--untracked-files=no"], capture_output=True, text=True,
-                             check=True, cwd=Path(__file__).resolve().parent).stdout
-    except (OSError, subprocess.CalledProcessError):
-        return None
-    return bool(out.strip())
-
-
-def versions() -> dict[str, str]:
-    from importlib.metadata import PackageNotFoundError, version
-
-    out = {}
-    for name in ("mani-skill", "sapien", "torch", "torchrl", "diffusers", "numpy"):
-        try:
-            out[name] = version(name)
-        except PackageNotFoundError:
-            out[name] = "absent"
-    return out
+from unidex_bench.utils.provenance import provenance
 
 
 def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict, config: dict) -> Path:
@@ -52,8 +22,7 @@ def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict,
     table = per_object(records)
     seeds = sorted({r["eval_seed"] for r in records.values()})
     result = dict(
-        run=run_name, policy=policy_meta, config=config, code_commit=code_commit(), code_dirty=code_dirty(),
-        versions=versions(),
+        run=run_name, policy=policy_meta, config=config, **provenance(),
         date=datetime.now(timezone.utc).isoformat(timespec="seconds"), eval_seeds=seeds,
         trials=int(table["trials"].sum()), groups=groups(table), per_object=table.to_dict(orient="records"),
     )

@@ -1,0 +1,54 @@
+"""Where a result or a checkpoint came from: the code commit, whether the working tree differed from it
+(and a hash of that difference), and the versions of the packages outcomes depend on."""
+
+from __future__ import annotations
+
+import hashlib
+import subprocess
+from pathlib import Path
+
+_PACKAGE_DIR = Path(__file__).resolve().parents[1]
+PACKAGES = ("mani-skill", "sapien", "torch", "torchrl", "diffusers", "numpy", "gymnasium")
+
+
+def _git(*args: str) -> str | None:
+    try:
+        return subprocess.run(["git", *args], capture_output=True, text=True, check=True, cwd=_PACKAGE_DIR).stdout
+    except (OSError, subprocess.CalledProcessError):
+        return None
+
+
+def code_commit() -> str:
+    out = _git("rev-parse", "HEAD")
+    return out.strip() if out else "unknown"
+
+
+def code_dirty() -> bool | None:
+    """Whether tracked files differ from the commit (None outside a git checkout)."""
+    out = _git("status", "--porcelain", "--untracked-files=no")
+    return None if out is None else bool(out.strip())
+
+
+def diff_sha256() -> str | None:
+    """sha256 of ``git diff HEAD`` (tracked files), so a dirty run names exactly which edits it ran with;
+    None when the tree is clean or not a checkout."""
+    out = _git("diff", "HEAD", "--binary")
+    return hashlib.sha256(out.encode()).hexdigest() if out else None
+
+
+def versions() -> dict[str, str]:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {}
+    for name in PACKAGES:
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = "absent"
+    return out
+
+
+def provenance() -> dict:
+    """The code and package fields every run file and checkpoint records."""
+    return dict(code_commit=code_commit(), code_dirty=code_dirty(), code_diff_sha256=diff_sha256(),
+                versions=versions())
