@@ -67,8 +67,10 @@ def main() -> None:
                 print(f"{name}: no checkpoint in {run}; train it first")
                 continue
             settings = [True, False] if ZOO[name][0] == "act" else [None]
+            step = json.loads((run / "config.json").read_text())["training"]["step"]
             for te in settings:
-                label = f"{name}_{args.scale}_{args.seeds}x{args.trials}" + ("_no_te" if te is False else "")
+                # the training step is part of the name: a later checkpoint of the run is another evaluation
+                label = f"{name}_{args.scale}_step{step}_{args.seeds}x{args.trials}" + ("_no_te" if te is False else "")
                 run_evaluation(str(run), args.objects, args.seeds, args.trials, args.workers, args.out, run=label,
                                temporal_ensemble=te, device="cpu")
 

@@ -242,13 +242,15 @@ def test_a_tiny_checkpoint_runs_through_the_evaluator(demos, tmp_path):
     out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
     table = run_evaluation(str(out), [OBJ], 1, 2, 1, tmp_path / "lb", quiet=True, device="cpu")
     assert int(table["trials"].sum()) == 2
-    result = json.loads((tmp_path / "lb" / "runs" / "act_pcd_contact_1x2.json").read_text())
+    (run_file,) = (tmp_path / "lb" / "runs").glob("act_pcd_contact_1x2_*.json")  # ends in the identity hash
+    result = json.loads(run_file.read_text())
     assert result["policy"]["temporal_ensemble"] is True and result["policy"]["obs_mode"] == "visuotactile"
-    records = [json.loads(l) for l in (tmp_path / "lb" / "records" / "act_pcd_contact_1x2.jsonl").read_text().splitlines()]
+    records = [json.loads(l) for l in (tmp_path / "lb" / "records" / f"{run_file.stem}.jsonl").read_text().splitlines()]
     assert all(r["error"] is None for r in records)
     assert all((r["failure"] is None) == r["success_once"] for r in records)
     run_evaluation(str(out), [OBJ], 1, 1, 1, tmp_path / "lb", quiet=True, device="cpu", temporal_ensemble=False)
-    assert (tmp_path / "lb" / "runs" / "act_pcd_contact_1x1_no_te.json").is_file()
+    (no_te,) = (tmp_path / "lb" / "runs").glob("act_pcd_contact_1x1_no_te_*.json")
+    assert json.loads(no_te.read_text())["policy"]["temporal_ensemble"] is False
 
 
 def test_a_small_act_overfit_on_demonstrations_reproduces_one_closed_loop(demos, tmp_path):

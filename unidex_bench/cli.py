@@ -1,24 +1,65 @@
-"""``unidex-bench`` command line."""
+"""``unidex-bench`` command line.
+
+User mistakes (an unknown object, a missing file, an unreachable server) end in one
+``unidex-bench: error: ...`` line and exit status 2; ``--debug`` shows the traceback instead.
+"""
 
 from __future__ import annotations
 
 import argparse
 import os
+import sys
 from pathlib import Path
 
 
+def _number(kind, low, what: str):
+    def parse(text: str):
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text!r}") from None
+        if value < low or (kind is float and value != value):
+            raise argparse.ArgumentTypeError(f"must be {what}, got {text}")
+        return value
+
+    return parse
+
+
+POSITIVE = _number(int, 1, "a positive integer")
+NON_NEGATIVE = _number(int, 0, "an integer >= 0")
+POSITIVE_FLOAT = _number(float, 1e-12, "a positive number")
+
+
+def _port(text: str) -> int:
+    port = POSITIVE(text)
+    if port > 65535:
+        raise argparse.ArgumentTypeError(f"must be a port number (1-65535), got {port}")
+    return port
+
+
+class UserError(Exception):
+    """A mistake in what the user asked for; the command line prints it as one line."""
+
+
+# Errors that mean "the input was wrong", not "the program is broken": printed as one line, exit 2.
+USER_ERRORS = (UserError, ValueError, FileNotFoundError, NotADirectoryError, PermissionError, ConnectionError,
+               TimeoutError)
+
+
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="unidex-bench", description=__doc__)
+    parser = argparse.ArgumentParser(prog="unidex-bench", description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--debug", action="store_true", help="show Python tracebacks for errors")
     sub = parser.add_subparsers(dest="command", required=True)
     demo = sub.add_parser("demo", help="the main job on the embedded defaults: robot script, references, "
                           "reference replay and random on the seeded protocol, leaderboard page")
     demo.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where the picture goes")
-    demo.add_argument("--seed", type=int, default=0)
+    demo.add_argument("--seed", type=NON_NEGATIVE, default=0)
     demo.add_argument("--no-render", action="store_true", help="skip the picture (no Vulkan device needed)")
-    demo.add_argument("--seeds", type=int, default=1, help="evaluation seeds (the full protocol: 5)")
-    demo.add_argument("--trials", type=int, default=10, help="trials per seed (the full protocol: 100)")
+    demo.add_argument("--seeds", type=POSITIVE, default=1, help="evaluation seeds (the full protocol: 5)")
+    demo.add_argument("--trials", type=POSITIVE, default=10, help="trials per seed (the full protocol: 100)")
     demo.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
-    demo.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2))
+    demo.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
     assets = sub.add_parser("assets", help="object assets (procedural YCB proxies)")
     assets.add_argument("action", choices=["build"], help="build every object's proxy and CoACD hulls")
     assets.add_argument("--into", type=Path, default=None,
@@ -28,38 +69,40 @@ def main(argv=None) -> int:
     build = refs_sub.add_parser("build", help="write the synthesized default references (npz + json)")
     build.add_argument("--out", type=Path, default=None, help="folder (default: the cache's references/)")
     build.add_argument("--objects", nargs="*", default=None, help="object ids (default: all)")
-    build.add_argument("--seed", type=int, default=0)
+    build.add_argument("--seed", type=NON_NEGATIVE, default=0)
     dex = refs_sub.add_parser("dexycb", help="read a DexYCB root into references (npz + json)")
     dex.add_argument("root", type=Path)
     dex.add_argument("--out", type=Path, required=True)
     dex.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
     rep = refs_sub.add_parser("replay", help="evaluate reference replay (zero residual)")
-    rep.add_argument("--trials", type=int, default=100, help="seeded trials per object")
+    rep.add_argument("--trials", type=POSITIVE, default=100, help="seeded trials per object")
     rep.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
-    rep.add_argument("--workers", type=int, default=max(1, (os.cpu_count() or 2)))
-    rep.add_argument("--out", type=Path, default=Path("leaderboards"))
+    rep.add_argument("--workers", type=POSITIVE, default=max(1, (os.cpu_count() or 2)))
+    rep.add_argument("--out", type=Path, default=Path("outputs/leaderboard"))
     ev = sub.add_parser("evaluate", help="the seeded evaluation protocol (5 seeds x 100 trials per object)")
     ev.add_argument("--policy", default="reference_replay",
                     help="reference_replay, random, a checkpoint dir, module:factory or ws://host:port")
     ev.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
-    ev.add_argument("--seeds", type=int, default=5, help="how many of the 5 published evaluation seeds")
-    ev.add_argument("--trials", type=int, default=100, help="trials per seed")
-    ev.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2))
-    ev.add_argument("--run", default=None, help="run name (default: the policy name)")
-    ev.add_argument("--out", type=Path, default=Path("leaderboards"))
-    ev.add_argument("--timeout", type=float, default=30.0, help="remote policy timeout (s)")
+    ev.add_argument("--seeds", type=POSITIVE, default=5, help="how many of the 5 published evaluation seeds")
+    ev.add_argument("--trials", type=POSITIVE, default=100, help="trials per seed")
+    ev.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
+    ev.add_argument("--run", default=None, help="run name (default: the policy name, seeds x trials and the first "
+                    "8 hex digits of the evaluation's identity hash)")
+    ev.add_argument("--out", type=Path, default=Path("outputs/leaderboard"),
+                    help="results folder (records/, runs/, pages); `unidex-bench publish` copies a run into leaderboards/")
+    ev.add_argument("--timeout", type=POSITIVE_FLOAT, default=30.0, help="remote policy timeout (s)")
     te = ev.add_mutually_exclusive_group()
     te.add_argument("--temporal-ensemble", dest="temporal_ensemble", action="store_true", default=None,
                     help="ACT checkpoints: temporal ensembling on (the default of ACT checkpoints)")
     te.add_argument("--no-temporal-ensemble", dest="temporal_ensemble", action="store_false",
                     help="ACT checkpoints: execute each predicted chunk open loop instead")
-    ev.add_argument("--videos", type=int, default=0, help="record the first K trials per object as MP4")
+    ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
     ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                     help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
-    srv.add_argument("--port", type=int, default=8765)
+    srv.add_argument("--port", type=_port, default=8765)
     for name, help_ in (("train-specialist", "PPO residual specialist for one object (TorchRL)"),
                         ("train-multitask", "the multi-task RL baseline: one PPO policy over several objects")):
         tr = sub.add_parser(name, help=help_)
@@ -71,12 +114,12 @@ def main(argv=None) -> int:
                         "an existing one is resumed")
         tr.add_argument("--gpu", action="store_true", help="ManiSkill physx_cuda with --num-envs sub-scenes "
                         "(the paper's scale: 8192)")
-        tr.add_argument("--num-envs", type=int, default=None, help="CPU workers or GPU sub-scenes")
-        tr.add_argument("--updates", type=int, default=None, help="policy updates (paper: 1000; multi-task 10000)")
-        tr.add_argument("--time-budget-min", type=float, default=None, help="stop and save after this many minutes")
-        tr.add_argument("--rollout-steps", type=int, default=None, help="control steps per env per update")
-        tr.add_argument("--lr", type=float, default=None)
-        tr.add_argument("--seed", type=int, default=0)
+        tr.add_argument("--num-envs", type=POSITIVE, default=None, help="CPU workers or GPU sub-scenes")
+        tr.add_argument("--updates", type=POSITIVE, default=None, help="policy updates (paper: 1000; multi-task 10000)")
+        tr.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes")
+        tr.add_argument("--rollout-steps", type=POSITIVE, default=None, help="control steps per env per update")
+        tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None)
+        tr.add_argument("--seed", type=NON_NEGATIVE, default=0)
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
                         help="references exactly at the placement (no random shift and yaw)")
@@ -88,10 +131,10 @@ def main(argv=None) -> int:
     col.add_argument("--policy", nargs="+", required=True, metavar="OBJECT=POLICY",
                      help="per object its specialist: 021_bleach_cleanser=outputs/specialists/specialist_021_bleach_cleanser "
                      "(a checkpoint dir, module:factory, ws://..., or reference_replay)")
-    col.add_argument("--per-object", type=int, default=1000, help="kept trajectories per object (paper: 1000)")
-    col.add_argument("--verification-rollouts", type=int, default=5)
+    col.add_argument("--per-object", type=POSITIVE, default=1000, help="kept trajectories per object (paper: 1000)")
+    col.add_argument("--verification-rollouts", type=POSITIVE, default=5)
     col.add_argument("--out", type=Path, default=Path("outputs/dataset"), help="dataset folder (resumed if present)")
-    col.add_argument("--workers", type=int, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
+    col.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
     tb = sub.add_parser("train-baseline", help="train a generalist of the baseline zoo on collected demonstrations")
     which = tb.add_mutually_exclusive_group(required=True)
     which.add_argument("--baseline", help="a zoo name: act_pcd_contact, act_pcd_only, act_onehot_only, act_token_only, "
@@ -101,17 +144,31 @@ def main(argv=None) -> int:
     tb.add_argument("--data", type=Path, required=True, help="a dataset folder written by `unidex-bench collect`")
     tb.add_argument("--out", type=Path, default=None, help="run directory (default outputs/baselines/<name>_<scale>); "
                     "an existing one is resumed")
-    tb.add_argument("--steps", type=int, default=None, help="override the configuration's gradient steps")
-    tb.add_argument("--time-budget-min", type=float, default=None, help="stop and save after this many minutes "
+    tb.add_argument("--steps", type=POSITIVE, default=None, help="override the configuration's gradient steps")
+    tb.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes "
                     "(the same command resumes)")
-    tb.add_argument("--stop-at", type=int, default=None, help="stop and save at this step without changing the "
+    tb.add_argument("--stop-at", type=POSITIVE, default=None, help="stop and save at this step without changing the "
                     "schedule (the run stays resumable to the configured steps)")
-    tb.add_argument("--workers", type=int, default=None, help="DataLoader worker processes")
+    tb.add_argument("--workers", type=NON_NEGATIVE, default=None, help="DataLoader worker processes")
     tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
+    pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
+                         "leaderboard and rebuild its pages; only runs made from a clean commit")
+    pub.add_argument("run", help="the run name (a file runs/<run>.json under --from)")
+    pub.add_argument("--from", dest="source", type=Path, default=Path("outputs/leaderboard"))
+    pub.add_argument("--to", type=Path, default=Path("leaderboards"))
     args = parser.parse_args(argv)
+    try:
+        return _dispatch(args)
+    except USER_ERRORS as e:
+        if args.debug:
+            raise
+        print(f"unidex-bench: error: {e}", file=sys.stderr)
+        return 2
 
+
+def _dispatch(args) -> int:
     if args.command == "demo":
         from unidex_bench.demo import run_main_job
 
@@ -149,7 +206,7 @@ def main(argv=None) -> int:
 
         missing = [str(r) for r in args.runs if not (r / "progress.csv").is_file()]
         if missing:
-            raise SystemExit(f"no progress.csv in {', '.join(missing)}: pass training run directories")
+            raise UserError(f"no progress.csv in {', '.join(missing)}: pass training run directories")
         args.out.parent.mkdir(parents=True, exist_ok=True)
         png = plot_learning_curve({r.name: r / "progress.csv" for r in args.runs}, args.out, reference_line=args.line)
         print(f"wrote {png}")
@@ -162,6 +219,11 @@ def main(argv=None) -> int:
 
         readme, page = rebuild(args.out)
         print(f"wrote {readme} and {page}")
+    elif args.command == "publish":
+        from unidex_bench.leaderboards.board import publish
+
+        readme, _ = publish(args.source, args.run, args.to)
+        print(f"published {args.run} into {args.to} ({readme})")
     return 0
 
 
@@ -212,7 +274,7 @@ def _collect(args) -> None:
     for item in args.policy:
         object_id, sep, spec = item.partition("=")
         if not sep:
-            raise SystemExit(f"--policy {item!r}: write OBJECT=POLICY, e.g. 005_tomato_soup_can=outputs/specialists/"
+            raise UserError(f"--policy {item!r}: write OBJECT=POLICY, e.g. 005_tomato_soup_can=outputs/specialists/"
                              "specialist_005_tomato_soup_can")
         get_spec(object_id)
         jobs.append((object_id, spec))

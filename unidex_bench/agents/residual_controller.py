@@ -1,7 +1,9 @@
 """The bounded residual controller of the specialists (paper eq. residual, Sec. "Object-Specific Residual RL").
 
-Per control step the policy emits a raw residual u_t in R^18: wrist translation (3), wrist Euler angles
-(3), wrist-frame fingertip positions (12). Then
+Per control step the policy emits a raw residual u_t in [-1, 1]^18: wrist translation (3), wrist Euler
+angles (3), wrist-frame fingertip positions (12); components outside [-1, 1] are clipped to it first, as
+ManiSkill's normalized controllers clip their actions (so no command moves faster than the action scale
+allows). Then
     u~_t    = alpha u_t + (1 - alpha) u~_{t-1}                      (EMA)
     Delta_t = clip(Delta_{t-1} + s * u~_t * dt, Delta_min, Delta_max)   (eq. residual, dt = 0.05 s)
 and the corrected target is the reference plus Delta_t in task-space coordinates, the wrist rotation
@@ -77,6 +79,7 @@ class ResidualController:
             raise ValueError(f"residual has shape {tuple(u.shape)}; expected ({self.num_envs}, {RESIDUAL_DIM})")
         if not torch.isfinite(u).all():
             raise ValueError("residual contains NaN or inf; every component must be finite")
+        u = torch.clamp(u, -1.0, 1.0)
         a = self.config.alpha
         self.smoothed = a * u + (1.0 - a) * self.smoothed
         step = self.scale * self.smoothed * self.config.dt

@@ -3,15 +3,21 @@ file and rebuild the leaderboard pages."""
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 
+from unidex_bench.evaluation.protocol import protocol_info
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
-from unidex_bench.evaluation.runner import evaluate
+from unidex_bench.evaluation.runner import evaluate, identity_hash
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+from unidex_bench.references.pool import reference_set_info
+from unidex_bench.tasks.grasp_lift import task_info
+from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
+
+DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
 
 
 def format_table(table) -> str:
@@ -27,33 +33,48 @@ def format_table(table) -> str:
     return "\n".join(lines)
 
 
-def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path, run: str | None = None,
+def evaluation_identity(policy, policy_spec: str, objects, seeds: int, trials: int) -> dict:
+    """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
+    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set."""
+    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
+    return dict(policy=meta, protocol=dict(version=protocol_info(objects, seeds, trials)["version"]),
+                task=task_info(policy.obs_mode, policy.control_mode), references=reference_set_info(objects))
+
+
+def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
+                   run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "auto",
                    temporal_ensemble: bool | None = None, videos: int = 0):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``."""
+    objects = list(objects or SEEN_OBJECTS)
+    for object_id in objects:
+        get_spec(object_id)  # an unknown id fails here, before any worker starts
     policy = load_policy(policy_spec, timeout=timeout)
     if temporal_ensemble is not None:
         if not hasattr(policy, "temporal_ensemble") or policy.temporal_ensemble is None:
             raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
         policy.temporal_ensemble = temporal_ensemble
-    objects = objects or SEEN_OBJECTS
     te_off = getattr(policy, "temporal_ensemble", None) is False
-    run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "")
+    identity = evaluation_identity(policy, policy_spec, objects, seeds, trials)
+    # the identity's hash ends the default name: two checkpoints of one policy name get two runs
+    run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "") + f"_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
     if device == "auto":
         import torch
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
-    records = evaluate(policy, protocol_trials(objects, seeds, trials), records_path, workers=workers, device=device)
-    wanted = {t.key for t in protocol_trials(objects, seeds, trials)}
+    all_trials = protocol_trials(objects, seeds, trials)
+    records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity)
+    wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)
-    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
-    result = write_result(records, out, run, meta, dict(objects=objects, seeds=seeds, trials_per_seed=trials,
-                                                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu",
-                                                   command=" ".join(sys.argv)))
+    config = dict(objects=objects, seeds=seeds, trials_per_seed=trials, protocol=protocol_info(objects, seeds, trials),
+                  task=identity["task"], references=identity["references"], device=_device_name(device),
+                  sim_backend="physx_cuda" if device == "cuda" else "physx_cpu", workers=workers,
+                  identity_sha256=identity_hash(identity), command=" ".join(sys.argv))
+    result = write_result(records, out, run, identity["policy"], config)
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 
@@ -64,3 +85,21 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         print(format_table(table))
         print(f"result {result}; leaderboard {readme}, {page}")
     return table
+
+
+def _device_name(device: str) -> str:
+    import platform
+
+    if device == "cuda":
+        import torch
+
+        return f"cuda: {torch.cuda.get_device_name(0)}"
+    model = platform.machine()
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"cpu: {model}, {os.cpu_count()} cores"

@@ -3,11 +3,18 @@
 trial, fixed-length episodes with terminations ignored. Each finished trial is appended to
 ``records.jsonl`` (flushed and fsynced), so an interrupted run resumes where it stopped and loses
 nothing. A policy that raises, returns a wrongly shaped action or NaN/inf fails that trial with the
-reason recorded; the other trials go on.
+reason recorded; the other trials go on. A simulation that fails (a worker that raises or dies) is
+restarted and the batch's trials are rerun one at a time, so an error fails only its own trial and a
+trial's outcome never depends on the trials batched with it.
+
+A records file is keyed by an identity (the policy and its checkpoint hash or server metadata, the
+protocol, task and reference-set versions): ``<run>.identity.json`` beside it. Resuming under another
+identity is refused with the differences named, so two policies never share one set of records.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -19,6 +26,49 @@ from unidex_bench.evaluation.protocol import Trial
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
+
+
+class RecordsMismatch(ValueError):
+    """Existing records were made under another identity (another policy, protocol, task or references)."""
+
+
+def identity_hash(identity: dict) -> str:
+    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()
+
+
+def _flatten(d, prefix: str = "") -> dict:
+    out = {}
+    for k, v in (d.items() if isinstance(d, dict) else []):
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flatten(v, key + "."))
+        else:
+            out[key] = v
+    return out
+
+
+def identity_path(records_path: Path) -> Path:
+    return Path(records_path).with_suffix(".identity.json")
+
+
+def check_identity(records_path: Path, identity: dict) -> None:
+    """Write the identity of a new records file, or refuse to resume one made under another identity."""
+    from unidex_bench.paths import atomic_write_text
+
+    records_path, ident_path = Path(records_path), identity_path(records_path)
+    normal = json.loads(json.dumps(identity, default=str))
+    if ident_path.is_file():
+        old = json.loads(ident_path.read_text())
+        if old != normal:
+            a, b = _flatten(old), _flatten(normal)
+            diffs = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+            raise RecordsMismatch(f"{records_path} holds trials of another evaluation; refusing to mix them. "
+                                  f"Differences: {'; '.join(diffs[:12])}. Use another run name (--run) or --out.")
+        return
+    if records_path.is_file() and records_path.stat().st_size > 0:
+        raise RecordsMismatch(f"{records_path} holds trials without an identity file (an older version wrote "
+                              "them), so nothing says which policy made them; move them away or use another --run")
+    atomic_write_text(ident_path, json.dumps(normal, indent=1, sort_keys=True))
 
 
 def failure_mode(success: bool, error: str | None, touched: bool, max_lift: float) -> str | None:
@@ -46,6 +96,12 @@ class EpisodeOutcome:
         self.success = np.zeros(n, bool)
         self.touched = np.zeros(n, bool)
         self.max_lift = np.full(n, -np.inf)
+        self.out_of_range = np.zeros(n, int)
+
+    def count_out_of_range(self, action: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
+        """Count steps whose action leaves the action space (a residual controller clips them to it)."""
+        if action.shape[-1] == low.shape[-1]:
+            self.out_of_range += ((action < low - 1e-6) | (action > high + 1e-6)).any(-1)
 
     def update(self, info: dict) -> None:
         self.success = np.asarray(info["success"], bool).reshape(self.n)
@@ -60,7 +116,8 @@ class EpisodeOutcome:
             lift = float(self.max_lift[i])
             out.append(dict(success_once=ok, success_at_end=bool(self.success[i]) and errors[i] is None,
                             error=errors[i], failure=failure_mode(ok, errors[i], bool(self.touched[i]), lift),
-                            max_lift_m=round(lift, 4) if np.isfinite(lift) else None, touched=bool(self.touched[i])))
+                            max_lift_m=round(lift, 4) if np.isfinite(lift) else None, touched=bool(self.touched[i]),
+                            out_of_range_actions=int(self.out_of_range[i])))
         return out
 
 
@@ -124,17 +181,20 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
 
 
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
-             device: str = "cpu", gpu_envs: int = 256) -> dict[str, dict]:
+             device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
     ManiSkill's GPU simulation (physx_cuda), one scene per object, reset with the trials' seeds.
+    ``identity``: what made these records (see ``check_identity``); resuming under another is refused.
     """
     import gymnasium as gym
     from tqdm import tqdm
 
     records_path = Path(records_path)
     records_path.parent.mkdir(parents=True, exist_ok=True)
+    if identity is not None:
+        check_identity(records_path, identity)
     done = load_records(records_path)
     todo = [t for t in trials if t.key not in done]
     if not todo:
@@ -148,18 +208,40 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     # threads spin against the simulation (measured 5x slower for specialists during collection).
     threads = torch.get_num_threads()
     torch.set_num_threads(1)
-    venv = gym.vector.AsyncVectorEnv(
-        [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)], context="spawn"
-    )
+
+    def make_venv():
+        return gym.vector.AsyncVectorEnv(
+            [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)],
+            context="spawn")
+
+    sim = _Simulation(make_venv)
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
         for object_id, group in _by_object(todo).items():
-            _run_group(venv, policy, object_id, group, workers, records_path, done, bar)
+            _run_group(sim, policy, object_id, group, workers, records_path, done, bar)
     finally:
         bar.close()
-        venv.close()
+        sim.close()
         torch.set_num_threads(threads)
     return done
+
+
+class _Simulation:
+    """The vector env the trials run in; ``restart()`` replaces it after the simulation failed."""
+
+    def __init__(self, make):
+        self._make = make
+        self.venv = make()
+
+    def restart(self) -> None:
+        try:
+            self.venv.close(terminate=True)
+        except Exception:  # a broken pool may not close cleanly; it is replaced either way
+            pass
+        self.venv = self._make()
+
+    def close(self) -> None:
+        self.venv.close()
 
 
 def _by_object(todo: list[Trial]) -> dict[str, list[Trial]]:
@@ -169,13 +251,29 @@ def _by_object(todo: list[Trial]) -> dict[str, list[Trial]]:
     return out
 
 
-def _run_group(venv, policy: Policy, object_id: str, group: list[Trial], n: int, records_path: Path, done: dict, bar):
-    """An object's trials, ``n`` at a time (one per env), each batch recorded as soon as it ends."""
+def _run_group(sim: _Simulation, policy: Policy, object_id: str, group: list[Trial], n: int, records_path: Path,
+               done: dict, bar):
+    """An object's trials, ``n`` at a time (one per env), each batch recorded as soon as it ends. When the
+    simulation fails, it is restarted and each trial of the batch runs alone (the other envs repeat its
+    seed), so only a trial that fails by itself is recorded as failed, with the error."""
     for start in range(0, len(group), n):
         batch = group[start : start + n]
         seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))  # pad the last batch
-        _record(batch, _run_batch(venv, policy, object_id, seeds, n), records_path, done)
+        try:
+            recs = _run_batch(sim.venv, policy, object_id, seeds, n)
+        except Exception:
+            sim.restart()
+            recs = [_run_alone(sim, policy, object_id, t, n) for t in batch]
+        _record(batch, recs, records_path, done)
         bar.update(len(batch))
+
+
+def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n: int) -> dict:
+    try:
+        return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, n)[0]
+    except Exception as e:
+        sim.restart()
+        return dict(EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0])
 
 
 def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict) -> None:
@@ -206,6 +304,13 @@ class _NumpyVectorEnv:
         out = self.env.step(common.to_tensor(action, device=self.env.device))
         return tuple(common.to_numpy(x) for x in out)
 
+    @property
+    def single_action_space(self):
+        return self.env.single_action_space
+
+    def close(self, **kwargs):
+        self.env.close()
+
 
 def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool):
     import gymnasium as gym
@@ -218,25 +323,31 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
     bar = tqdm(total=len(todo), desc=f"evaluate {policy.name} (GPU)", disable=not progress)
     for object_id, group in _by_object(todo).items():
         n = min(num_envs, len(group))
-        env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], num_envs=n, obs_mode=policy.obs_mode,
-                       control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none")
-        venv = _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
+
+        def make_venv(object_id=object_id, n=n):
+            env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], num_envs=n, obs_mode=policy.obs_mode,
+                           control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none")
+            return _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
+
+        sim = _Simulation(make_venv)
         try:
-            _run_group(venv, policy, object_id, group, n, records_path, done, bar)
+            _run_group(sim, policy, object_id, group, n, records_path, done, bar)
         finally:
-            env.close()
+            sim.close()
     bar.close()
     return done
 
 
 def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -> list[dict]:
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
+    space = venv.single_action_space
+    low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     outcome = EpisodeOutcome(n)
     errors: list[str | None] = [None] * n
     try:
         policy.reset(n, seeds)
     except Exception as e:  # a failing policy fails its trials, not the run
-        return [dict(success_once=False, success_at_end=False, error=f"policy reset failed: {e}") for _ in range(n)]
+        return outcome.records([f"policy reset failed: {type(e).__name__}: {e}"] * n)
     for _ in range(EPISODE_STEPS):
         try:
             raw = policy.act(obs)
@@ -245,6 +356,7 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -
             break
         action, bad = check_action(raw, n, policy.action_dim)
         errors = [errors[i] or bad[i] for i in range(n)]
+        outcome.count_out_of_range(action, low, high)
         obs, _, _, _, info = venv.step(action)
         outcome.update(info)
     return outcome.records(errors)

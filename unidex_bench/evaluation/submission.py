@@ -75,14 +75,18 @@ def load_checkpoint(folder: Path) -> Policy:
         config = json.loads(config_path.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{config_path}: not valid JSON ({e})") from None
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
     arch = config.get("architecture")
     if arch not in ARCHITECTURES:
         raise CheckpointError(f"{config_path}: key 'architecture' is {arch!r}; known: {sorted(ARCHITECTURES)}")
     kwargs = {k: v for k, v in config.items() if k not in ("architecture",)}
     try:
         policy = ARCHITECTURES[arch](**kwargs)
-    except TypeError as e:
-        raise CheckpointError(f"{config_path}: does not fit architecture {arch!r}: {e}") from None
+    except CheckpointError:
+        raise
+    except (TypeError, ValueError, KeyError, AttributeError, IndexError) as e:  # a wrong-typed or missing value
+        raise CheckpointError(f"{config_path}: does not fit architecture {arch!r}: {type(e).__name__}: {e}") from None
     try:
         state = load_file(str(weights))
     except Exception as e:

@@ -12,7 +12,7 @@ from pathlib import Path
 import pandas as pd
 
 from unidex_bench.evaluation.results import bar_chart, groups, per_object
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.paths import atomic_write_bytes, atomic_write_text
 from unidex_bench.tasks.objects.specs import OBJECTS
 from unidex_bench.utils.provenance import provenance
 
@@ -38,13 +38,29 @@ def load_results(out_dir: Path) -> list[dict]:
 def _wide(results: list[dict]) -> pd.DataFrame:
     rows = []
     for r in results:
-        row = {"run": r["run"], "policy": r["policy"].get("name", "?"), "trials": r["trials"],
+        row = {"run": r["run"], "policy": r["policy"].get("name", "?"), "protocol": protocol_label(r),
+               "references": r["config"].get("references", {}).get("id", "synthesized-v1"), "trials": r["trials"],
                "macro %": 100 * r["groups"]["overall"]}
         for o in r["per_object"]:
             row[o["object_id"]] = 100 * o["rate"]
         rows.append(row)
     df = pd.DataFrame(rows)
     return df.sort_values("macro %", ascending=False) if len(df) else df
+
+
+def protocol_label(result: dict) -> str:
+    """e.g. "5x100 v2": evaluation seeds x trials per seed and the protocol version (runs written before
+    versions were recorded are version 1)."""
+    c = result["config"]
+    version = c.get("protocol", {}).get("version", 1)
+    return f"{c.get('seeds', len(result.get('eval_seeds', [])))}x{c.get('trials_per_seed', '?')} v{version}"
+
+
+def is_full_protocol(result: dict) -> bool:
+    from unidex_bench.evaluation.protocol import TRIALS_PER_SEED, EVAL_SEEDS
+
+    c = result["config"]
+    return c.get("seeds") == len(EVAL_SEEDS) and c.get("trials_per_seed") == TRIALS_PER_SEED
 
 
 def _failures(results: list[dict]) -> pd.DataFrame:
@@ -75,8 +91,13 @@ def rebuild(out_dir: Path) -> tuple[Path, Path]:
           "Each run's file in `runs/` holds its provenance (policy, checkpoint sha256, config, code commit, "
           "seeds, trial counts, date). Rebuilt by `unidex-bench leaderboard`.", ""]
     if len(wide):
-        md.append(wide.to_markdown(index=False, floatfmt=".1f"))
-        md += ["", "![success per object](success.png)", ""]
+        full = {r["run"] for r in results if is_full_protocol(r)}
+        for title, part in (("Full protocol (5 evaluation seeds x 100 trials per object)", wide[wide.run.isin(full)]),
+                            ("Smaller runs (fewer seeds or trials: wider intervals, not the published protocol)",
+                             wide[~wide.run.isin(full)])):
+            if len(part):
+                md += [f"## {title}", "", part.to_markdown(index=False, floatfmt=".1f"), ""]
+        md += ["![success per object](success.png)", ""]
         fails = _failures(results)
         if len(fails):
             md += ["Failed trials by how they failed (summed over objects; runs recorded before failure modes were "
@@ -125,3 +146,28 @@ function sortBy(col) {{
 }}
 </script></body></html>
 """
+
+
+def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
+    """Copy one evaluated run (its run file, records and records identity) from ``source`` into the published
+    leaderboard ``dest`` and rebuild its pages. Refused for a run made from a tree that differed from its
+    commit, and for a name ``dest`` already holds with other contents."""
+    source, dest = Path(source), Path(dest)
+    run_file = source / "runs" / f"{run}.json"
+    if not run_file.is_file():
+        have = sorted(p.stem for p in (source / "runs").glob("*.json"))
+        raise FileNotFoundError(f"{run_file}: no such run; runs under {source}: {have or 'none'}")
+    result = json.loads(run_file.read_text())
+    if result.get("code_dirty") is not False:
+        raise ValueError(f"{run}: made from a working tree that differed from commit {result.get('code_commit')} "
+                         "(or outside a checkout); commit, evaluate again, then publish")
+    files = [(run_file, dest / "runs" / run_file.name)]
+    for name in (f"{run}.jsonl", f"{run}.identity.json"):
+        if (source / "records" / name).is_file():
+            files.append((source / "records" / name, dest / "records" / name))
+    for src, dst in files:
+        if dst.is_file() and dst.read_bytes() != src.read_bytes():
+            raise ValueError(f"{dst} exists with other contents; publish under another run name")
+    for src, dst in files:
+        atomic_write_bytes(dst, src.read_bytes())
+    return rebuild(dest)

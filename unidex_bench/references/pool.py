@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import hashlib
 from pathlib import Path
+
+import numpy as np
 
 from unidex_bench.references.reference import HOIReference
 
@@ -20,7 +23,8 @@ def load_reference_pool(reference, object_id: str, seed: int = 0) -> list[HOIRef
         if isinstance(item, HOIReference):
             refs.append(item)
         elif Path(item).is_dir():
-            refs.extend(HOIReference.load(p) for p in sorted(Path(item).glob("*.json")))
+            # a reference is a .json beside a .npz of one name; other JSON files in the folder are not ones
+            refs.extend(HOIReference.load(p) for p in sorted(Path(item).glob("*.json")) if p.with_suffix(".npz").is_file())
         else:
             refs.append(HOIReference.load(item))
     mine = [r for r in refs if r.object_id == object_id]
@@ -29,3 +33,20 @@ def load_reference_pool(reference, object_id: str, seed: int = 0) -> list[HOIRef
         raise ValueError(f"no reference for object {object_id!r} among the {len(refs)} given (objects: {have}); "
                          "pass references of this object or reference=None for the synthesized defaults")
     return mine
+
+
+def reference_set_info(object_ids, reference=None, seed: int = 0) -> dict:
+    """The identity of the references a run drew from: an id (the synthesized set's generator version, or
+    the source) and a sha256 over every reference's arrays, object by object."""
+    from unidex_bench.references.reference import ARRAYS
+    from unidex_bench.references.synthesize import SYNTH_VERSION
+
+    h, sources = hashlib.sha256(), set()
+    for object_id in sorted(object_ids):
+        for ref in load_reference_pool(reference, object_id, seed):
+            sources.add(ref.source)
+            h.update(object_id.encode())
+            for name in ARRAYS:
+                h.update(np.ascontiguousarray(getattr(ref, name), dtype=np.float32).tobytes())
+    set_id = f"synthesized-v{SYNTH_VERSION}" if reference is None else "+".join(sorted(sources))
+    return dict(id=set_id, seed=seed, sha256=h.hexdigest())

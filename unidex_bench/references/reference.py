@@ -8,15 +8,13 @@ All poses are in the task's world (table) frame; quaternions are (w, x, y, z).
 from __future__ import annotations
 
 import json
-import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from unidex_bench.paths import replace_from_temp
+from unidex_bench.paths import atomic_write, atomic_write_text
 from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 
 CONTROL_HZ = 20
@@ -83,17 +81,16 @@ class HOIReference:
         """Write ``path``.npz and ``path``.json (each through a temporary file and a rename)."""
         self.validate()
         path = Path(path).with_suffix("")
-        path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".npz")
-        os.close(fd)
-        np.savez_compressed(tmp, **{k: getattr(self, k).astype(np.float32) for k in ARRAYS})
-        replace_from_temp(tmp, path.with_suffix(".npz"))
+        arrays = {k: getattr(self, k).astype(np.float32) for k in ARRAYS}
+
+        def write_npz(tmp: str) -> None:
+            with open(tmp, "wb") as f:  # a file object: numpy would append ".npz" to a temporary name
+                np.savez_compressed(f, **arrays)
+
+        atomic_write(path.with_suffix(".npz"), write_npz)
         meta = dict(format_version=FORMAT_VERSION, object_id=self.object_id, source=self.source,
                     control_hz=CONTROL_HZ, num_steps=len(self), provenance=self.provenance)
-        fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-        with os.fdopen(fd, "w") as f:
-            json.dump(meta, f, indent=1)
-        replace_from_temp(tmp, path.with_suffix(".json"))
+        atomic_write_text(path.with_suffix(".json"), json.dumps(meta, indent=1))
         return path
 
     @classmethod
@@ -107,16 +104,24 @@ class HOIReference:
             meta = json.loads(js.read_text())
         except json.JSONDecodeError as e:
             raise ReferenceFormatError(f"{js}: not valid JSON ({e})") from None
+        if not isinstance(meta, dict):
+            raise ReferenceFormatError(f"{js}: expected a JSON object, got {type(meta).__name__}")
         for key in ("object_id", "source", "control_hz"):
             if key not in meta:
                 raise ReferenceFormatError(f"{js}: missing key {key!r}")
         if meta["control_hz"] != CONTROL_HZ:
             raise ReferenceFormatError(f"{js}: key 'control_hz' is {meta['control_hz']}; references are {CONTROL_HZ} Hz")
-        with np.load(npz) as data:
-            missing = [k for k in ARRAYS if k not in data]
-            if missing:
-                raise ReferenceFormatError(f"{npz}: missing key(s) {missing}")
-            arrays = {k: data[k].astype(np.float64) for k in ARRAYS}
+        try:
+            with np.load(npz) as data:
+                missing = [k for k in ARRAYS if k not in data]
+                if missing:
+                    raise ReferenceFormatError(f"{npz}: missing key(s) {missing}")
+                arrays = {k: data[k].astype(np.float64) for k in ARRAYS}
+        except ReferenceFormatError:
+            raise
+        except Exception as e:  # a truncated or foreign file: zipfile.BadZipFile, ValueError, OSError, EOFError
+            raise ReferenceFormatError(f"{npz}: not a readable .npz archive ({type(e).__name__}: {e}); "
+                                       "write it again with HOIReference.save") from None
         ref = cls(object_id=meta["object_id"], source=meta["source"], provenance=meta.get("provenance", {}), **arrays)
         ref.validate(where=str(npz))
         return ref

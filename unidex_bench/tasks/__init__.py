@@ -1,4 +1,10 @@
-"""ManiSkill tasks of unidex-bench, registered on import."""
+"""ManiSkill tasks of unidex-bench. Importing ``tasks.grasp_lift`` or ``tasks.robot_table_scene``
+registers them with ManiSkill (``unidex_bench.registration.load()`` imports both)."""
 
-from unidex_bench.tasks.robot_table_scene import RobotTableEnv  # noqa: F401
-from unidex_bench.tasks.grasp_lift import UniDexGraspLiftEnv  # noqa: F401,E402
+
+def __getattr__(name: str):
+    if name in ("RobotTableEnv", "UniDexGraspLiftEnv"):
+        from unidex_bench.tasks import grasp_lift, robot_table_scene
+
+        return getattr(grasp_lift if name == "UniDexGraspLiftEnv" else robot_table_scene, name)
+    raise AttributeError(f"module 'unidex_bench.tasks' has no attribute {name!r}")

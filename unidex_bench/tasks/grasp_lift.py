@@ -49,6 +49,22 @@ EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
 # A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
 CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
 CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
+# The version of what trial outcomes depend on here (task, controllers, success): recorded by every run
+# file; records of different versions are never pooled. CHANGELOG.md says what each version changed.
+# 2: residual actions are clipped to [-1, 1] before the EMA (version 1 passed them through unbounded).
+TASK_VERSION = 2
+
+
+def task_info(obs_mode: str, control_mode: str) -> dict:
+    """The task configuration an evaluation ran (what its run file and records identity record)."""
+    from dataclasses import asdict
+
+    from unidex_bench.agents.residual_controller import ResidualConfig
+
+    return dict(env_id="UniDexGraspLift-v1", version=TASK_VERSION, obs_mode=obs_mode, control_mode=control_mode,
+                episode_steps=EPISODE_STEPS, lift_success_m=LIFT_SUCCESS, hold_steps=HOLD_STEPS,
+                placement_xy_m=PLACEMENT_XY, placement_yaw_rad=PLACEMENT_YAW, pcd_source="raycast",
+                reward_mode="none", residual=asdict(ResidualConfig()), reward=asdict(RewardConfig()))
 
 
 @dataclass

@@ -1,8 +1,8 @@
 """The benchmark's objects: the paper's 10 seen YCB objects and its 5 unseen real-robot objects.
 
 Dimensions are the bounding boxes of the YCB meshes (ManiSkill's mani_skill2_ycb info_pick_v0.json)
-and masses the YCB masses (../shared/NOTES.md sec. 5); the unseen objects are estimates of the
-everyday items of the paper's real-robot study. x is the object's long horizontal axis, z is up.
+and masses those the YCB object set publishes (Calli et al., "The YCB object and model set", 2015);
+the unseen objects are estimates of the everyday items of the paper's real-robot study. x is the object's long horizontal axis, z is up.
 """
 
 from __future__ import annotations

@@ -1,0 +1,179 @@
+"""Results integrity: every published trial seed is valid, a simulation error fails only its own trial,
+records are keyed by what made them, run files carry their provenance, residuals are clipped, user
+mistakes get one-line errors, and malformed inputs raise the format's own error."""
+
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualController
+from unidex_bench.cli import main
+from unidex_bench.evaluation.policy import ReferenceReplayPolicy
+from unidex_bench.evaluation.protocol import EVAL_SEEDS, MAX_SEED, TRAIN_SEED_LIMIT, Trial, trials
+from unidex_bench.evaluation.run import run_evaluation
+from unidex_bench.evaluation.runner import EpisodeOutcome, RecordsMismatch, check_identity, evaluate
+from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, save_checkpoint
+from unidex_bench.leaderboards.board import publish, write_result
+from unidex_bench.references.pool import load_reference_pool
+from unidex_bench.references.reference import HOIReference, ReferenceFormatError
+from unidex_bench.references.synthesize import synthesize_reference
+from unidex_bench.tasks.objects.specs import OBJECTS
+
+OBJ = "005_tomato_soup_can"
+
+
+def test_every_trial_seed_of_the_full_protocol_is_valid_and_resets():
+    import gymnasium as gym
+
+    seeds = [t.seed for t in trials(list(OBJECTS))]
+    per_object = [t.seed for t in trials([OBJ])]
+    assert len(set(per_object)) == 500 and min(per_object) >= TRAIN_SEED_LIMIT and max(per_object) <= MAX_SEED
+    for s in sorted(set(seeds)):
+        np.random.RandomState(s)  # what ManiSkill seeds each episode with; raises above 2**32 - 1
+    env = gym.make("UniDexGraspLift-v1", object_ids=[OBJ], obs_mode="state", reward_mode="none")
+    try:
+        for s in (min(per_object), max(per_object)):
+            env.reset(seed=s)
+    finally:
+        env.close()
+    assert EVAL_SEEDS[4] * 1000 + 99 <= MAX_SEED
+
+
+def test_a_failing_simulation_fails_only_its_own_trial(tmp_path):
+    good, bad = Trial(OBJ, EVAL_SEEDS[0], 0), Trial(OBJ, 5_000_011, 0)  # the old fifth seed: > 2**32 - 1
+    recs = evaluate(ReferenceReplayPolicy(), [good, bad], tmp_path / "r.jsonl", workers=2, progress=False)
+    assert recs[bad.key]["failure"] == "error" and "simulation failed" in recs[bad.key]["error"]
+    assert recs[good.key]["error"] is None and recs[good.key]["success_once"]
+    assert recs[good.key]["out_of_range_actions"] == 0
+
+
+def test_records_are_keyed_by_identity(tmp_path):
+    path = tmp_path / "records" / "run.jsonl"
+    ident = dict(policy=dict(name="mlp", checkpoint_sha256="a" * 64), protocol=dict(version=2))
+    check_identity(path, ident)
+    path.write_text('{"key": "x"}\n')
+    check_identity(path, ident)  # the same identity resumes
+    other = dict(policy=dict(name="mlp", checkpoint_sha256="b" * 64), protocol=dict(version=2))
+    with pytest.raises(RecordsMismatch, match="policy.checkpoint_sha256"):
+        check_identity(path, other)
+    (tmp_path / "records" / "old.jsonl").write_text('{"key": "x"}\n')
+    with pytest.raises(RecordsMismatch, match="without an identity file"):
+        check_identity(tmp_path / "records" / "old.jsonl", ident)
+
+
+def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
+    runs = []
+    for i in range(2):
+        torch.manual_seed(i)
+        ckpt = save_checkpoint(MLPPolicy(obs_dim=1, action_dim=RESIDUAL_DIM, hidden=(4,)), tmp_path / f"c{i}",
+                               obs_dim=1, action_dim=RESIDUAL_DIM, hidden=[4], name="same_name")
+        runs.append(ckpt)
+    # the state observation is wider than 1: both fail by error, which is enough to write their results
+    for ckpt in runs:
+        run_evaluation(str(ckpt), [OBJ], 1, 1, 1, tmp_path / "lb", quiet=True, device="cpu")
+    files = sorted((tmp_path / "lb" / "runs").glob("same_name_1x1_*.json"))
+    assert len(files) == 2
+    results = [json.loads(f.read_text()) for f in files]
+    assert results[0]["policy"]["checkpoint_sha256"] != results[1]["policy"]["checkpoint_sha256"]
+    r = results[0]
+    assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == 2
+    assert r["config"]["references"]["id"] == "synthesized-v1" and len(r["config"]["references"]["sha256"]) == 64
+    assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
+    assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r
+    assert len(list((tmp_path / "lb" / "records").glob("*.identity.json"))) == 2
+
+
+def test_publish_refuses_a_dirty_run_and_copies_a_clean_one(tmp_path):
+    src = tmp_path / "out"
+    recs = {f"{OBJ}/1/{i}": dict(key=f"{OBJ}/1/{i}", object_id=OBJ, eval_seed=1, index=i, seed=i, success_once=i < 3,
+                                 success_at_end=i < 3, error=None) for i in range(4)}
+    run_file = write_result(recs, src, "r", dict(name="p"), dict(seeds=1, trials_per_seed=4))
+    (src / "records").mkdir()
+    (src / "records" / "r.jsonl").write_text("".join(json.dumps(r) + "\n" for r in recs.values()))
+    result = json.loads(run_file.read_text())
+    run_file.write_text(json.dumps(dict(result, code_dirty=True, code_commit="abc")))
+    with pytest.raises(ValueError, match="differed from commit abc"):
+        publish(src, "r", tmp_path / "pub")
+    run_file.write_text(json.dumps(dict(result, code_dirty=False)))
+    readme, _ = publish(src, "r", tmp_path / "pub")
+    assert (tmp_path / "pub" / "records" / "r.jsonl").is_file()
+    assert "Smaller runs" in readme.read_text() and "1x4 v1" in readme.read_text()
+    with pytest.raises(FileNotFoundError, match="runs under"):
+        publish(src, "missing", tmp_path / "pub")
+
+
+def test_residuals_beyond_the_action_space_are_clipped_and_counted():
+    a, b = ResidualController(1), ResidualController(1)
+    for _ in range(3):
+        a.update(torch.full((1, RESIDUAL_DIM), 50.0))
+        b.update(torch.ones(1, RESIDUAL_DIM))
+    assert torch.equal(a.accumulated, b.accumulated)
+    out = EpisodeOutcome(2)
+    low, high = -np.ones(RESIDUAL_DIM, np.float32), np.ones(RESIDUAL_DIM, np.float32)
+    act = np.zeros((2, RESIDUAL_DIM), np.float32)
+    act[1, 4] = 1.5
+    out.count_out_of_range(act, low, high)
+    out.count_out_of_range(act, low, high)
+    assert out.out_of_range.tolist() == [0, 2]
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["evaluate", "--trials", "-3"], "--trials: must be a positive integer, got -3"),
+    (["evaluate", "--seeds", "0"], "--seeds: must be a positive integer, got 0"),
+    (["evaluate", "--objects", "999_nothing", "--trials", "1"], "unknown object id '999_nothing'"),
+    (["evaluate", "--policy", "no/such/dir", "--trials", "1"], "unknown policy 'no/such/dir'"),
+    (["evaluate", "--policy", "ws://127.0.0.1:9", "--trials", "1", "--timeout", "1"], "cannot reach the policy server"),
+    (["references", "dexycb", "/no/dexycb/root", "--out", "/tmp/unused_refs"], "/no/dexycb/root"),
+])
+def test_command_line_mistakes_end_in_one_error_line(argv, message, capsys):
+    try:
+        code = main(argv)
+    except SystemExit as e:  # argparse's own errors exit 2 with the usage line
+        code = e.code
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+    assert err.strip().splitlines()[-1].startswith(("unidex-bench: error:", "unidex-bench evaluate: error:"))
+
+
+def test_malformed_references_and_checkpoints_raise_their_format_errors(tmp_path):
+    ref = synthesize_reference(OBJ, 0, 0)
+    ref.save(tmp_path / "refs" / "a")
+    (tmp_path / "refs" / "notes.json").write_text("{}")  # not a reference: no .npz beside it
+    assert len(load_reference_pool(tmp_path / "refs", OBJ)) == 1
+    (tmp_path / "refs" / "a.npz").write_bytes(b"PK\x03\x04 truncated")
+    with pytest.raises(ReferenceFormatError, match="not a readable .npz"):
+        HOIReference.load(tmp_path / "refs" / "a")
+    save_checkpoint(MLPPolicy(obs_dim=2, action_dim=3, hidden=(4,)), tmp_path / "ck", obs_dim=2, action_dim=3, hidden=[4])
+    cfg = tmp_path / "ck" / "config.json"
+    cfg.write_text("[1, 2]")
+    with pytest.raises(CheckpointError, match="expected a JSON object"):
+        load_checkpoint(tmp_path / "ck")
+    cfg.write_text(json.dumps(dict(architecture="mlp", obs_dim="two", action_dim=3, hidden=[4])))
+    with pytest.raises(CheckpointError, match="does not fit architecture 'mlp'"):
+        load_checkpoint(tmp_path / "ck")
+
+
+def test_command_line_starts_without_torch_and_lazy_specs_match_maniskills():
+    import subprocess
+    import sys
+
+    probe = "import sys, unidex_bench.cli; print('torch' in sys.modules, 'mani_skill' in sys.modules)"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, check=True).stdout
+    assert out.split() == ["False", "False"]
+    compare = (
+        "import gymnasium as gym, unidex_bench\n"
+        "from unidex_bench.registration import task_ids, load\n"
+        "def specs():\n"
+        "    return {i: (gym.spec(i).max_episode_steps, gym.spec(i).kwargs, gym.spec(i).disable_env_checker,\n"
+        "                [(w.name, w.entry_point, w.kwargs) for w in gym.spec(i).additional_wrappers]) for i in task_ids()}\n"
+        "lazy = specs(); load(); real = specs()\n"
+        "from mani_skill.utils.registration import REGISTERED_ENVS\n"
+        "from unidex_bench.tasks.grasp_lift import EPISODE_STEPS\n"
+        "from unidex_bench.registration import GRASP_LIFT_STEPS\n"
+        "print(lazy == real, set(task_ids()) <= set(REGISTERED_ENVS), EPISODE_STEPS == GRASP_LIFT_STEPS)\n"
+    )
+    out = subprocess.run([sys.executable, "-c", compare], capture_output=True, text=True, check=True)
+    assert out.stdout.split() == ["True", "True", "True"], out.stderr[-2000:]
+    assert "Overriding environment" not in out.stderr
