@@ -169,25 +169,55 @@ def test_checkpoints_load_without_pickle_and_malformed_ones_say_why(tmp_path):
         load_policy("nope")
 
 
+def _chromium_dom(chromium: str, page: Path, profile: Path, width: int = 1280) -> str:
+    return subprocess.run(
+        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+         "--disable-background-networking", "--disable-component-update", "--disable-sync", "--hide-scrollbars",
+         f"--window-size={width},800", "--virtual-time-budget=5000", f"--user-data-dir={profile}", "--dump-dom",
+         page.as_uri()],
+        capture_output=True, text=True, timeout=90,
+    ).stdout
+
+
 def test_leaderboard_page_in_headless_chromium(tmp_path):
     chromium = shutil.which("chromium")
     if chromium is None:
         pytest.fail("Debian's chromium is required for this test: `make setup` installs it")
-    for name, rates in (("alpha", (10, 7)), ("beta", (3, 9))):
+    from unidex_bench.tasks.objects.specs import OBJECTS
+
+    # a full board: every object, seen and unseen, and six runs with long names
+    names = ["alpha", "beta"] + [f"act_pcd_contact_cpu_step5000_1x50_no_te_{i}" for i in range(4)]
+    for j, name in enumerate(names):
         recs = {}
-        for o, k in zip(["005_tomato_soup_can", "025_mug"], rates):
+        for n, o in enumerate(OBJECTS):
+            k = (7 + 3 * j + n) % 11 if j else 10 - n % 2
             for i in range(10):
                 recs[f"{o}/1/{i}"] = dict(key=f"{o}/1/{i}", object_id=o, eval_seed=1, index=i, seed=i,
                                           success_once=i < k, success_at_end=i < k, error=None)
-        write_result(recs, tmp_path, name, dict(name=name), {})
+        write_result(recs, tmp_path, name, dict(name=name), dict(seeds=1, trials_per_seed=10))
     readme, page = rebuild(tmp_path)
     assert "| alpha" in readme.read_text() and (tmp_path / "success.png").stat().st_size > 1000
-    dom = subprocess.run(
-        [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-         "--disable-background-networking", "--disable-component-update", "--disable-sync",
-         f"--user-data-dir={tmp_path / 'profile'}", "--dump-dom", page.as_uri()],
-        capture_output=True, text=True, timeout=60,
-    ).stdout
+    dom = _chromium_dom(chromium, page, tmp_path / "profile")
     assert "<table id=\"board\">" in dom and "alpha" in dom and "beta" in dom
-    assert dom.index("alpha") < dom.index("beta")  # sorted by macro: alpha 85%, beta 60%
-    assert "85.0" in dom and 'src="success.png"' in dom
+    assert dom.index("alpha") < dom.index("beta")  # sorted by macro
+    assert 'href="runs/alpha.json"' in dom and "seen objects" in dom and "unseen objects" in dom
+    assert "sugar box" in dom and "004_sugar_box" not in dom  # short names
+    # measured in the page at 1280 px: nothing scrolls sideways and the plot (its legend inside) fits
+    probe = page.with_name("probe.html")
+    probe.write_text(page.read_text().replace("</body>", """<script>
+window.addEventListener('load', () => {
+  const r = document.getElementById('plot').getBoundingClientRect();
+  document.body.setAttribute('data-fit', JSON.stringify({sw: document.documentElement.scrollWidth,
+    iw: window.innerWidth, right: r.right, width: r.width, natural: document.getElementById('plot').naturalWidth}));
+});
+</script></body>"""))
+    dom = _chromium_dom(chromium, probe, tmp_path / "profile2")
+    fit = json.loads(html_unescape(dom.split("data-fit=\"", 1)[1].split("\"", 1)[0]))
+    assert fit["iw"] == 1280 and fit["sw"] <= fit["iw"], fit
+    assert fit["natural"] > 0 and 0 < fit["right"] <= fit["iw"], fit
+
+
+def html_unescape(text: str) -> str:
+    import html
+
+    return html.unescape(text)

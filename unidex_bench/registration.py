@@ -35,17 +35,22 @@ def load() -> None:
     global _loaded
     if _loaded:
         return
-    import gymnasium as gym
-
-    for env_id in task_ids():  # ManiSkill registers each again; gymnasium would warn of overriding
-        spec = gym.registry.get(env_id)
-        if spec is not None and isinstance(spec.entry_point, partial) and spec.entry_point.func is _make:
-            del gym.registry[env_id]
     import unidex_bench.agents  # noqa: F401
     import unidex_bench.tasks.grasp_lift  # noqa: F401
     import unidex_bench.tasks.robot_table_scene  # noqa: F401
 
     _loaded = True
+
+
+def drop_placeholders() -> None:
+    """Remove the placeholder specs (the task modules call this just before ManiSkill registers them for
+    real, which gymnasium would otherwise report as overriding)."""
+    import gymnasium as gym
+
+    for env_id in task_ids():
+        spec = gym.registry.get(env_id)
+        if spec is not None and isinstance(spec.entry_point, partial) and spec.entry_point.func is _make:
+            del gym.registry[env_id]
 
 
 def _make(env_id: str, **kwargs):

@@ -114,9 +114,10 @@ def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(title)
-    ax.legend(fontsize=8, loc="center left", bbox_to_anchor=(1.0, 0.5))
-    fig.tight_layout()
+    # the legend goes below the axes and the saved figure grows to hold it (one outside the axes, saved
+    # without bbox_inches="tight", was cut off)
+    ax.legend(fontsize=8, loc="upper center", bbox_to_anchor=(0.5, -0.32), ncol=2 if len(tables) > 3 else 1)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=120)
+    fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
     return path

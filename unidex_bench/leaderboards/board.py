@@ -107,30 +107,68 @@ def rebuild(out_dir: Path) -> tuple[Path, Path]:
     readme = out_dir / "README.md"
     atomic_write_text(readme, "\n".join(md) + "\n")
     page = out_dir / "index.html"
-    atomic_write_text(page, _html(wide, plot is not None))
+    atomic_write_text(page, _html(results, plot is not None))
     return readme, page
 
 
-def _html(wide: pd.DataFrame, has_plot: bool) -> str:
-    head = "".join(f"<th onclick=\"sortBy({i})\">{html.escape(str(c))}</th>" for i, c in enumerate(wide.columns))
+def short_name(object_id: str) -> str:
+    """'004_sugar_box' -> 'sugar box': the page's column headers."""
+    name = object_id.split("_", 1)[1] if object_id[:3].isdigit() else object_id
+    return name.replace("_", " ")
+
+
+def _html(results: list[dict], has_plot: bool) -> str:
+    """A page that fits a laptop screen (1280 px): short object names under seen/unseen headers, each
+    rate with its Wilson 95% interval, macro columns, and each run's name linking to its run file."""
+    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+
+    present = {o["object_id"] for r in results for o in r["per_object"]}
+    seen = [o for o in SEEN_OBJECTS if o in present]
+    unseen = [o for o in UNSEEN_OBJECTS if o in present]
+    macros = ["overall"] + [g for g in ("seen", "unseen") if any(g in r["groups"] for r in results)]
+    fixed = ["run", "protocol", "trials"]
+    head1 = "".join(f'<th rowspan="2" data-col="{i}">{c}</th>' for i, c in enumerate(fixed))
+    head1 += f'<th colspan="{len(macros)}">macro %</th>'
+    head1 += f'<th colspan="{len(seen)}">seen objects</th>' if seen else ""
+    head1 += f'<th colspan="{len(unseen)}">unseen objects</th>' if unseen else ""
+    head2 = "".join(f'<th data-col="{len(fixed) + i}">{html.escape(c)}</th>'
+                    for i, c in enumerate(macros + [short_name(o) for o in seen + unseen]))
     body = []
-    for _, row in wide.iterrows():
-        cells = []
-        for c in wide.columns:
-            v = row[c]
-            text = f"{v:.1f}" if isinstance(v, float) else html.escape(str(v))
-            cells.append(f"<td data-v=\"{v if isinstance(v, (int, float)) else html.escape(str(v))}\">{text}</td>")
+    order = sorted(results, key=lambda r: -r["groups"]["overall"])
+    for r in order:
+        objs = {o["object_id"]: o for o in r["per_object"]}
+        cells = [f'<td class="run" data-v="{html.escape(r["run"])}"><a href="runs/{html.escape(r["run"])}.json">'
+                 f'{html.escape(r["run"])}</a></td>',
+                 f'<td data-v="{html.escape(protocol_label(r))}">{html.escape(protocol_label(r))}</td>',
+                 f'<td data-v="{r["trials"]}">{r["trials"]}</td>']
+        for m in macros:
+            v = r["groups"].get(m)
+            cells.append(f'<td data-v="{-1 if v is None else 100 * v}">{"" if v is None else f"{100 * v:.1f}"}</td>')
+        for o in seen + unseen:
+            if o not in objs:
+                cells.append('<td data-v="-1"></td>')
+                continue
+            x = objs[o]
+            cells.append(f'<td data-v="{100 * x["rate"]}">{100 * x["rate"]:.1f}<br><small>'
+                         f'{100 * x["ci_low"]:.0f}-{100 * x["ci_high"]:.0f}</small></td>')
         body.append("<tr>" + "".join(cells) + "</tr>")
     plot = '<img id="plot" src="success.png" alt="success per object">' if has_plot else ""
     return f"""<!doctype html>
-<html><head><meta charset="utf-8"><title>unidex-bench leaderboard</title>
-<style>body{{font-family:sans-serif;margin:2em}}table{{border-collapse:collapse}}
-td,th{{border:1px solid #ccc;padding:4px 8px;text-align:right}}th{{cursor:pointer;background:#eee}}</style></head>
+<html><head><meta charset="utf-8"><meta name="viewport" content="width=device-width">
+<title>unidex-bench leaderboard</title>
+<style>body{{font-family:sans-serif;margin:1em;max-width:1260px}}table{{border-collapse:collapse;font-size:13px}}
+td,th{{border:1px solid #ccc;padding:3px 5px;text-align:right}}th{{background:#eee}}th[data-col]{{cursor:pointer}}
+td.run{{text-align:left;max-width:190px;word-break:break-all}}small{{color:#666}}
+#plot{{max-width:100%;height:auto;display:block;margin-top:1em}}</style></head>
 <body><h1>unidex-bench leaderboard</h1>
-<p>Lift-and-hold success (%) per object; click a column to sort.</p>
-<table id="board"><thead><tr>{head}</tr></thead><tbody>{''.join(body)}</tbody></table>
+<p>Lift-and-hold success (%) per object with its Wilson 95% interval below; macro = unweighted mean over
+objects; protocol = evaluation seeds x trials per seed and the protocol version (the full protocol is
+5x100). Each run links to its run file (policy, checkpoint hash, commit, configuration). Click a column
+to sort.</p>
+<table id="board"><thead><tr>{head1}</tr><tr>{head2}</tr></thead><tbody>{''.join(body)}</tbody></table>
 {plot}
 <script>
+document.querySelectorAll('#board th[data-col]').forEach(th => th.onclick = () => sortBy(+th.dataset.col));
 function sortBy(col) {{
   const tb = document.querySelector('#board tbody');
   const rows = Array.from(tb.rows);

@@ -387,6 +387,9 @@ class UniDexGraspLiftEnv(RobotTableEnv):
 
 
 def _register():
+    from unidex_bench.registration import drop_placeholders
+
+    drop_placeholders()
     register_env("UniDexGraspLift-v1", max_episode_steps=EPISODE_STEPS)(UniDexGraspLiftEnv)
     for object_id in OBJECT_IDS:
         # one class per registered id keeps ManiSkill's registry (which keys on the class) unambiguous

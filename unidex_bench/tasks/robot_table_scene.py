@@ -24,6 +24,7 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.types import GPUMemoryConfig, SceneConfig, SimConfig
 
 from unidex_bench.agents.panda_allegro import PandaAllegro
+from unidex_bench.registration import drop_placeholders
 
 ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0.0, 0.0])  # the Panda's base on the table top (z = 0)
 SIM_FREQ, CONTROL_FREQ = 100, 20
@@ -40,6 +41,9 @@ def unidex_sim_config(num_envs: int = 1) -> SimConfig:
             max_rigid_contact_count=num_envs * 1024 * 4, max_rigid_patch_count=num_envs * 1024
         ),
     )
+
+
+drop_placeholders()  # the lazy placeholder of this id (see unidex_bench.registration)
 
 
 @register_env("UniDexRobotTable-v1", max_episode_steps=100)
