@@ -235,3 +235,30 @@ def test_tiny_multitask_run(tmp_path):
     out = train(cfg, tmp_path / "mt", progress_bar=False)
     policy = load_policy(str(out))
     assert policy.name == "multitask_rl" and json.loads((out / "config.json").read_text())["training"]["object_ids"] == cfg.object_ids
+
+
+def test_maniskill_replay_converts_a_collected_shard(dataset_dir, tmp_path):
+    """ManiSkill's trajectory tool, through `unidex-bench replay-trajectory`, turns a collected episode into
+    another observation mode; the restored first state gives back the recorded proprioception."""
+    import shutil
+    import subprocess
+    import sys
+
+    import h5py
+
+    out, _, _ = dataset_dir
+    shard = shards(out / OBJ)[0]
+    traj = tmp_path / "shard.h5"
+    shutil.copy(shard.h5_path, traj)
+    shutil.copy(shard.json_path, traj.with_suffix(".json"))
+    cmd = [sys.executable, "-m", "unidex_bench.cli", "replay-trajectory", "--traj-path", str(traj), "--use-env-states",
+           "-o", "state_baseline_contact", "--save-traj", "--allow-failure", "--count", "1", "-b", "physx_cpu"]
+    run = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-3000:]
+    # the file is named after ManiSkill's obs_mode underneath our custom one (state_dict)
+    (converted,) = [p for p in tmp_path.glob("shard.*.h5") if p != traj]
+    with h5py.File(traj) as src, h5py.File(converted) as dst:
+        name = next(iter(dst.keys()))
+        T = src[f"{name}/actions"].shape[0]
+        assert dst[f"{name}/obs/proprio"].shape == (T + 1, 42) and dst[f"{name}/obs/contact"].shape == (T + 1, 4)
+        np.testing.assert_allclose(dst[f"{name}/obs/proprio"][0], src[f"{name}/obs/proprio"][0], atol=1e-6)

@@ -46,7 +46,25 @@ USER_ERRORS = (UserError, ValueError, FileNotFoundError, NotADirectoryError, Per
                TimeoutError)
 
 
+def replay_trajectory(tool_args: list[str]) -> int:
+    """ManiSkill's trajectory replay tool (``mani_skill.trajectory.replay_trajectory``, same arguments) with
+    the tasks registered first, e.g. to convert recorded episodes to another observation mode:
+    ``unidex-bench replay-trajectory --traj-path shard_000.h5 --use-env-states -o visuotactile --save-traj``."""
+    import tyro
+
+    from mani_skill.trajectory import replay_trajectory as tool
+
+    from unidex_bench.registration import load
+
+    load()
+    tool.main(tyro.cli(tool.Args, args=tool_args, prog="unidex-bench replay-trajectory"))
+    return 0
+
+
 def main(argv=None) -> int:
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if argv[:1] == ["replay-trajectory"]:  # its arguments are ManiSkill's tool's own
+        return replay_trajectory(argv[1:])
     parser = argparse.ArgumentParser(prog="unidex-bench", description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--debug", action="store_true", help="show Python tracebacks for errors")
@@ -153,6 +171,8 @@ def main(argv=None) -> int:
     tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
+    sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
+                   "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
     pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
                          "leaderboard and rebuild its pages; only runs made from a clean commit")
     pub.add_argument("run", help="the run name (a file runs/<run>.json under --from)")

@@ -99,8 +99,10 @@ class ResidualController:
         return {"smoothed": self.smoothed.clone(), "accumulated": self.accumulated.clone()}
 
     def set_state(self, state: dict) -> None:
-        self.smoothed = state["smoothed"].to(self.device).clone()
-        self.accumulated = state["accumulated"].to(self.device).clone()
+        """Accepts tensors or numpy arrays (ManiSkill's trajectory replay passes numpy), batched or one env's."""
+        for key in ("smoothed", "accumulated"):
+            value = torch.as_tensor(state[key], dtype=torch.float32, device=self.device)
+            setattr(self, key, value.reshape(self.num_envs, RESIDUAL_DIM).clone())
 
 
 def apply_residual(reference: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:

@@ -102,7 +102,9 @@ class PDWristFingertipController(PDJointPosController):
 
     def set_state(self, state: dict):
         if state is not None and "ik_qpos" in state:
-            self._ik_qpos = state["ik_qpos"]
+            # tensors or numpy arrays (ManiSkill's trajectory replay passes numpy), batched or one env's
+            q = torch.as_tensor(state["ik_qpos"], dtype=torch.float64, device=self.device)
+            self._ik_qpos = q.reshape(-1, q.shape[-1]).clone()
 
 
 PDWristFingertipControllerConfig.controller_cls = PDWristFingertipController

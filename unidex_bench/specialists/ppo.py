@@ -166,7 +166,10 @@ def _fixed(config: dict) -> dict:
 
 def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s):
     save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s)
-    policy_meta = dict(meta, training=dict(cfg.to_dict(), updates_done=update, frames=frames))
+    from unidex_bench.tasks.grasp_lift import state_layout
+
+    policy_meta = dict(meta, obs_layout=state_layout(meta.get("control_mode", "pd_wrist_fingertip_residual")),
+                       training=dict(cfg.to_dict(), updates_done=update, frames=frames))
     save_policy(out, actor_net, policy_meta)
     if cfg.snapshot_every and update % cfg.snapshot_every == 0:
         snap = out / "snapshots" / f"update_{update:04d}"

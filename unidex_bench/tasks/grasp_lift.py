@@ -55,6 +55,23 @@ CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
 TASK_VERSION = 2
 
 
+def state_layout(control_mode: str) -> list[list]:
+    """[key, size] of the flat ``state`` observation, in order (ManiSkill flattens the state dict: the
+    agent's joints, its controller's state and proprioception, then the task's extras). What a specialist
+    checkpoint records and checks; a test keeps it equal to the task's actual observation."""
+    controller = [["agent/controller/ik_qpos", 23]]
+    if control_mode == "pd_wrist_fingertip_residual":
+        controller += [["agent/controller/residual_smoothed", 18], ["agent/controller/residual_accumulated", 18]]
+    elif control_mode != "pd_wrist_fingertip_target":
+        raise ValueError(f"no state layout for control mode {control_mode!r}; the specialists' modes are "
+                         "'pd_wrist_fingertip_residual' and 'pd_wrist_fingertip_target'")
+    extra = [("joint_torque", 23), ("joint_vel", 23), ("obj_linear_vel", 3), ("obj_angular_vel", 3), ("tip_vel", 12),
+             ("proprio", 42), ("contact", 4), ("contact_force", 4), ("reference", 24), ("obj_mass", 1),
+             ("obj_friction", 1), ("obj_scale", 1), ("obj_pose", 7)]
+    return ([["agent/qpos", 23], ["agent/qvel", 23]] + controller + [["agent/proprio", 42]]
+            + [[f"extra/{k}", n] for k, n in extra])
+
+
 def task_info(obs_mode: str, control_mode: str) -> dict:
     """The task configuration an evaluation ran (what its run file and records identity record)."""
     from dataclasses import asdict
@@ -190,16 +207,22 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                 self.hold_steps = torch.zeros(self.num_envs, dtype=torch.int32)
                 self.tip_forces = torch.zeros(self.num_envs, 4)
                 self.body_force = torch.zeros(self.num_envs)
+                self.tip_vel = torch.zeros(self.num_envs, 12)
             self.init_obj_pos[env_idx] = p
             self._choose_references(env_idx, p, yaw)
             self.hold_steps[env_idx] = 0
             self.tip_forces[env_idx] = 0.0
             self.body_force[env_idx] = 0.0
+            self.tip_vel[env_idx] = 0.0  # the robot starts at rest
 
     # ------------------------------------------------------------------ per step
     def _after_control_step(self):
         # Contacts once per control step: the bits, the info, the reward and the observations share them.
         self.tip_forces, self.body_force = self.agent.contact_sensor.measure()
+        # Fingertip velocities are measured here and kept as task state: the simulator refreshes link
+        # velocities only when it steps, so reading them after a restored state would not reproduce the
+        # observation.
+        self.tip_vel = torch.stack([l.linear_velocity for l in self.agent.tip_links], 1).reshape(self.num_envs, 12)
         lifted = self.obj.pose.p[:, 2] - self.init_obj_pos[:, 2] >= LIFT_SUCCESS
         self.hold_steps = torch.where(lifted, self.hold_steps + 1, torch.zeros_like(self.hold_steps))
 
@@ -282,14 +305,13 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         """The privileged observation o_spec = (s_priv, p, b, F, tau_hat, e) of "Privileged observation"."""
         agent = self.agent
         obj = self.obj
-        tip_vel = torch.stack([l.linear_velocity for l in agent.tip_links], 1).reshape(self.num_envs, 12)
         goals = self.goals()
         return dict(
             joint_torque=agent.robot.get_qf(),
             joint_vel=agent.robot.get_qvel(),
             obj_linear_vel=obj.linear_velocity,
             obj_angular_vel=obj.angular_velocity,
-            tip_vel=tip_vel,
+            tip_vel=self.tip_vel.clone(),
             proprio=agent.proprioception_vector(),
             contact=self.contact_bits.float(),
             contact_force=self.tip_forces.clone(),
@@ -309,7 +331,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                     object_id=self.obj_onehot.clone(), object_pose=self.obj.pose.raw_pose.clone())
 
     # ------------------------------------------------------------------ states
-    TASK_STATE = ("tip_forces", "body_force", "hold_steps", "init_obj_pos")
+    TASK_STATE = ("tip_forces", "body_force", "hold_steps", "init_obj_pos", "tip_vel")
 
     def get_state_dict(self):
         """ManiSkill's state (actors, articulations, controller) plus what the task keeps between steps:
@@ -317,8 +339,9 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         that ``set_state_dict`` restores observations exactly (the episode's reference comes from its
         reset seed)."""
         state = super().get_state_dict()
-        state["task"] = {k: getattr(self, k).clone().float() for k in self.TASK_STATE}
-        state["task"]["elapsed_steps"] = self.elapsed_steps.clone().float()
+        # every leaf (N, d), as ManiSkill's state leaves are (its trajectory tools index them so)
+        state["task"] = {k: getattr(self, k).clone().float().reshape(self.num_envs, -1) for k in self.TASK_STATE}
+        state["task"]["elapsed_steps"] = self.elapsed_steps.clone().float().reshape(self.num_envs, 1)
         return state
 
     def set_state_dict(self, state: dict, env_idx=None):
@@ -333,6 +356,21 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                 old = getattr(self, k)
                 setattr(self, k, as_t(task[k]).to(old.dtype).reshape(old.shape))
             self._elapsed_steps[:] = as_t(task["elapsed_steps"]).to(self._elapsed_steps.dtype).reshape(-1)
+
+    def set_state(self, state, env_idx=None):
+        """The flat state vector of ``get_state()`` restored in full: ManiSkill's ``set_state`` reads only
+        actors and articulations from it, so the controller's IK and residual state and the task's state
+        (reference progress, hold counter, contacts) would be lost. The vector is split following the
+        layout of ``get_state_dict()``, which ``get_state()`` flattens in order."""
+        state = torch.as_tensor(np.asarray(state) if not torch.is_tensor(state) else state, device=self.device)
+        if state.ndim == 1:
+            state = state[None]
+        template = self.get_state_dict()
+        size = sum(_width(v) for v in _leaves(template))
+        if state.shape[-1] != size:
+            raise ValueError(f"state vector has {state.shape[-1]} values; this task's get_state() has {size} "
+                             "(was it recorded with another object set or control mode?)")
+        self.set_state_dict(_unflatten_like(template, state), env_idx)
 
     def get_obs(self, info=None, unflattened: bool = False):
         if self.custom_obs_mode is None:
@@ -384,6 +422,37 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         sampled = np.stack([farthest_point_sample(p, NUM_CAMERA_POINTS) for p in self.camera_points()])
         cam = torch.as_tensor(sampled, device=self.device)
         return labeled_point_cloud(cam, self.agent.tip_positions, contact)
+
+
+def _leaves(d: dict):
+    for v in d.values():
+        if isinstance(v, dict):
+            yield from _leaves(v)
+        else:
+            yield v
+
+
+def _width(v) -> int:
+    return 1 if v.ndim == 1 else v.shape[-1]
+
+
+def _unflatten_like(template: dict, flat: torch.Tensor, start: int = 0) -> dict:
+    """The nested dict of ``template``'s layout cut from ``flat`` (N, D), as flatten_state_dict orders it."""
+
+    def cut(t: dict) -> dict:
+        nonlocal start
+        out = {}
+        for k, v in t.items():
+            if isinstance(v, dict):
+                out[k] = cut(v)
+                continue
+            w = _width(v)
+            piece = flat[:, start : start + w]
+            out[k] = (piece[:, 0] if v.ndim == 1 else piece).to(v.dtype)
+            start += w
+        return out
+
+    return cut(template)
 
 
 def _register():
