@@ -177,3 +177,34 @@ def test_command_line_starts_without_torch_and_lazy_specs_match_maniskills():
     out = subprocess.run([sys.executable, "-c", compare], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "True", "True"], out.stderr[-2000:]
     assert "Overriding environment" not in out.stderr
+
+
+def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(tmp_path):
+    from unidex_bench.evaluation.select import select_checkpoint
+    from unidex_bench.tasks.grasp_lift import state_layout
+
+    obs_dim = sum(n for _, n in state_layout("pd_wrist_fingertip_residual"))
+
+    def save(folder, zero: bool):
+        torch.manual_seed(3)
+        policy = MLPPolicy(obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=(8,))
+        if zero:  # tanh(0) = 0: the zero residual, i.e. reference replay
+            for p in policy.net.parameters():
+                torch.nn.init.zeros_(p)
+        else:  # saturated residuals
+            for p in policy.net.parameters():
+                torch.nn.init.constant_(p, 1.0)
+        save_checkpoint(policy, folder, obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=[8])
+
+    run = tmp_path / "run"
+    save(run / "snapshots" / "update_0010", zero=True)
+    save(run / "snapshots" / "update_0020", zero=False)
+    save(run, zero=True)
+    summary = select_checkpoint(run, [OBJ], trials=2, workers=1, progress=False)
+    by = {r["checkpoint"]: r for r in summary["checkpoints"]}
+    assert list(by) == ["update_0010", "update_0020", "last"]
+    assert by["update_0010"]["successes"] == by["last"]["successes"] > by["update_0020"]["successes"]
+    assert summary["chosen"] == "last" and summary["last"] == "last"  # a tie goes to the later checkpoint
+    recs = [json.loads(l) for l in (run / "selection" / "records" / "update_0010.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in recs) == [700000, 700001]  # training seeds, never evaluation seeds
+    assert json.loads((run / "selection" / "selection.json").read_text())["chosen"] == "last"

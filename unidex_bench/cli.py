@@ -171,6 +171,12 @@ def main(argv=None) -> int:
     tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
+    sel = sub.add_parser("select", help="choose a training run's checkpoint on training seeds (never evaluation "
+                         "seeds): every snapshot and the last checkpoint, records kept in <run>/selection/")
+    sel.add_argument("run", type=Path, help="a training run directory (with snapshots/)")
+    sel.add_argument("--objects", nargs="+", required=True, help="object ids to select on")
+    sel.add_argument("--trials", type=POSITIVE, default=50, help="selection trials per object (seeds 700000 + i)")
+    sel.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
     sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
                    "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
     pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
@@ -239,6 +245,18 @@ def _dispatch(args) -> int:
 
         readme, page = rebuild(args.out)
         print(f"wrote {readme} and {page}")
+    elif args.command == "select":
+        from unidex_bench.evaluation.select import select_checkpoint
+        from unidex_bench.tasks.objects.specs import get_spec
+
+        for object_id in args.objects:
+            get_spec(object_id)
+        summary = select_checkpoint(args.run, args.objects, args.trials, args.workers)
+        for row in summary["checkpoints"]:
+            mark = " <- chosen" if row["checkpoint"] == summary["chosen"] else ""
+            print(f"{row['checkpoint']:<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
+                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]{mark}")
+        print(f"selection {args.run / 'selection' / 'selection.json'}")
     elif args.command == "publish":
         from unidex_bench.leaderboards.board import publish
 

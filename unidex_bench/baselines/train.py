@@ -29,7 +29,7 @@ from safetensors.torch import load_file
 from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_of
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.utils.provenance import provenance
 from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
 
@@ -128,9 +128,11 @@ def save_deployable(folder: Path, cfg: BaselineConfig, model_cfg, net, meta: dic
 
     folder.mkdir(parents=True, exist_ok=True)
     save_tensors(net.state_dict(), folder / "model.safetensors")
+    # the config is written last and names its weights' hash: a save interrupted between the two files
+    # leaves a pair the loader recognizes as torn
     config = dict(architecture="baseline", family=cfg.family, name=cfg.name, model=dataclasses.asdict(model_cfg),
                   obs_mode=model_cfg.obs_mode, layout=layout_of(model_cfg.obs_mode), control_mode=CONTROL_MODE,
-                  **meta)
+                  **meta, weights_sha256=file_sha256(folder / "model.safetensors"))
     atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
 
 
@@ -300,5 +302,6 @@ def export_deployable(src: Path, dst: Path, half: bool = True) -> Path:
     config = json.loads((src / "config.json").read_text())
     config["training"]["exported_from"] = str(src)
     config["training"]["weights_dtype"] = "float16 matrices" if half else "float32"
+    config["weights_sha256"] = file_sha256(dst / "model.safetensors")
     atomic_write_text(dst / "config.json", json.dumps(config, indent=1))
     return dst

@@ -10,11 +10,9 @@ from pathlib import Path
 from unidex_bench.evaluation.protocol import protocol_info
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
-from unidex_bench.evaluation.runner import evaluate, identity_hash
+from unidex_bench.evaluation.runner import evaluate, evaluation_identity, identity_hash
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
-from unidex_bench.references.pool import reference_set_info
-from unidex_bench.tasks.grasp_lift import task_info
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
 
 DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
@@ -33,14 +31,6 @@ def format_table(table) -> str:
     return "\n".join(lines)
 
 
-def evaluation_identity(policy, policy_spec: str, objects, seeds: int, trials: int) -> dict:
-    """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
-    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set."""
-    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
-    return dict(policy=meta, protocol=dict(version=protocol_info(objects, seeds, trials)["version"]),
-                task=task_info(policy.obs_mode, policy.control_mode), references=reference_set_info(objects))
-
-
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
                    run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "auto",
@@ -57,7 +47,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
             raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
         policy.temporal_ensemble = temporal_ensemble
     te_off = getattr(policy, "temporal_ensemble", None) is False
-    identity = evaluation_identity(policy, policy_spec, objects, seeds, trials)
+    identity = evaluation_identity(policy, policy_spec, objects)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "") + f"_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"

@@ -22,8 +22,9 @@ from pathlib import Path
 import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
-from unidex_bench.evaluation.protocol import Trial
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS
+from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial
+from unidex_bench.references.pool import reference_set_info
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, task_info
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
 
@@ -45,6 +46,14 @@ def _flatten(d, prefix: str = "") -> dict:
         else:
             out[key] = v
     return out
+
+
+def evaluation_identity(policy, policy_spec: str, objects) -> dict:
+    """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
+    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set."""
+    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
+    return dict(policy=meta, protocol=dict(version=PROTOCOL_VERSION),
+                task=task_info(policy.obs_mode, policy.control_mode), references=reference_set_info(objects))
 
 
 def identity_path(records_path: Path) -> Path:

@@ -3,7 +3,6 @@ never pickle), a Python entry point ``module:factory``, or a remote server ``ws:
 
 from __future__ import annotations
 
-import hashlib
 import importlib
 import json
 from pathlib import Path
@@ -13,6 +12,7 @@ import torch
 from torch import nn
 
 from unidex_bench.evaluation.policy import BUILTIN, Policy
+from unidex_bench.paths import atomic_write_text, file_sha256
 
 
 class CheckpointError(ValueError):
@@ -55,12 +55,7 @@ def _baseline(**kwargs):
 ARCHITECTURES = {"mlp": MLPPolicy, "specialist": _specialist, "baseline": _baseline}
 
 
-def sha256_of(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
+sha256_of = file_sha256
 
 
 def load_checkpoint(folder: Path) -> Policy:
@@ -80,7 +75,13 @@ def load_checkpoint(folder: Path) -> Policy:
     arch = config.get("architecture")
     if arch not in ARCHITECTURES:
         raise CheckpointError(f"{config_path}: key 'architecture' is {arch!r}; known: {sorted(ARCHITECTURES)}")
-    kwargs = {k: v for k, v in config.items() if k not in ("architecture",)}
+    recorded = config.get("weights_sha256")
+    actual = file_sha256(weights)
+    if recorded is not None and recorded != actual:
+        raise CheckpointError(f"{folder}: config.json names weights with sha256 {str(recorded)[:12]}..., but "
+                              f"model.safetensors has {actual[:12]}...: the pair is torn (a save was interrupted, "
+                              "or one file was replaced); save the checkpoint again")
+    kwargs = {k: v for k, v in config.items() if k not in ("architecture", "weights_sha256")}
     try:
         policy = ARCHITECTURES[arch](**kwargs)
     except CheckpointError:
@@ -95,17 +96,17 @@ def load_checkpoint(folder: Path) -> Policy:
         policy.net.load_state_dict(state)
     except RuntimeError as e:
         raise CheckpointError(f"{weights}: weights do not fit {config_path.name}: {e}") from None
-    policy.checkpoint_sha256 = sha256_of(weights)
+    policy.checkpoint_sha256 = actual
     return policy
 
 
 def save_checkpoint(policy: MLPPolicy, folder: Path, **config) -> Path:
-    from safetensors.torch import save_file
+    from unidex_bench.utils.torch_state import save_tensors
 
     folder = Path(folder)
-    folder.mkdir(parents=True, exist_ok=True)
-    save_file(policy.net.state_dict(), str(folder / "model.safetensors"))
-    (folder / "config.json").write_text(json.dumps(dict(architecture="mlp", **config), indent=1))
+    save_tensors(policy.net.state_dict(), folder / "model.safetensors")
+    atomic_write_text(folder / "config.json", json.dumps(
+        dict(architecture="mlp", **config, weights_sha256=file_sha256(folder / "model.safetensors")), indent=1))
     return folder
 
 

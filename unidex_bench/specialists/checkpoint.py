@@ -12,7 +12,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file
 
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
 
 
@@ -20,7 +20,9 @@ def save_policy(folder: Path, actor_net, meta: dict) -> None:
     """The evaluator's view of a specialist: architecture 'specialist', flat ``state`` observation."""
     folder = Path(folder)
     save_tensors(actor_net.state_dict(), folder / "model.safetensors")
-    config = dict(architecture="specialist", obs_mode="state", control_mode="pd_wrist_fingertip_residual", **meta)
+    # written last, naming its weights' hash: an interrupted save leaves a pair the loader calls torn
+    config = dict(architecture="specialist", obs_mode="state", control_mode="pd_wrist_fingertip_residual", **meta,
+                  weights_sha256=file_sha256(folder / "model.safetensors"))
     atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
 
 

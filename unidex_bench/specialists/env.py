@@ -20,6 +20,7 @@ from torchrl.data import Bounded, Composite, Unbounded
 from torchrl.envs import EnvBase
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
+from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
 CONTROL_MODE = "pd_wrist_fingertip_residual"
@@ -52,7 +53,9 @@ class _CPUWorker:
 
 
 class ObjectSampler(gym.Wrapper):
-    """Draws each episode's object from the worker's own generator (multi-task RL on CPU workers)."""
+    """Draws each episode's object and seed from the worker's own generator (multi-task RL on CPU
+    workers). Seeds are drawn explicitly below TRAIN_SEED_LIMIT: left to itself, ManiSkill draws the next
+    episode's seed below 2**31, a range that holds the evaluation seeds."""
 
     def __init__(self, env, object_ids: list[str], seed: int):
         super().__init__(env)
@@ -63,6 +66,8 @@ class ObjectSampler(gym.Wrapper):
         options = dict(options or {})
         if len(self.object_ids) > 1:
             options["object_id"] = self.object_ids[int(self.rng.integers(len(self.object_ids)))]
+        if seed is None:
+            seed = int(self.rng.integers(TRAIN_SEED_LIMIT))
         return self.env.reset(seed=seed, options=options)
 
 

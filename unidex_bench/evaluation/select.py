@@ -1,0 +1,67 @@
+"""`unidex-bench select`: choose a training run's checkpoint on training seeds, never on the published
+evaluation seeds, and keep the records that chose it.
+
+Every snapshot of the run (``snapshots/update_NNNN`` of a specialist, ``snapshots/step_NNNNNN`` of a
+baseline) and its last checkpoint are evaluated on the same selection trials: seeds SELECTION_BLOCK *
+1000 + i, below the training-seed limit, so they are seeds no evaluation uses. Records go to
+``<run>/selection/records/<checkpoint>.jsonl`` (resumable, keyed by identity like every evaluation), and
+``<run>/selection/selection.json`` names the chosen checkpoint (the most successes; ties go to the
+later one) beside the last one, which is reported too.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT, Trial
+from unidex_bench.evaluation.results import per_object
+from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+from unidex_bench.evaluation.submission import load_policy
+from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.paths import atomic_write_text
+
+SELECTION_BLOCK = 700  # trial seeds 700000 + i
+
+
+def selection_trials(objects, trials: int, block: int = SELECTION_BLOCK) -> list[Trial]:
+    if not 1 <= trials <= 1000:
+        raise ValueError(f"selection trials per object must be between 1 and 1000, got {trials}")
+    if (block + 1) * 1000 > TRAIN_SEED_LIMIT:
+        raise ValueError(f"selection block {block} gives seeds at or above the training-seed limit {TRAIN_SEED_LIMIT}")
+    return [Trial(o, block, i) for o in objects for i in range(trials)]
+
+
+def checkpoints(run: Path) -> list[Path]:
+    """The run's snapshots in training order, then its last checkpoint."""
+    run = Path(run)
+    snaps = sorted(p for p in (run / "snapshots").glob("*") if (p / "model.safetensors").is_file())
+    if not (run / "model.safetensors").is_file() and not snaps:
+        raise FileNotFoundError(f"{run}: no checkpoint (model.safetensors) and no snapshots/ to select from")
+    return snaps + ([run] if (run / "model.safetensors").is_file() else [])
+
+
+def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True) -> dict:
+    """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json."""
+    run, objects = Path(run), list(objects)
+    out = run / "selection"
+    rows = []
+    for ckpt in checkpoints(run):
+        label = "last" if ckpt == run else ckpt.name
+        policy = load_policy(str(ckpt))
+        identity = dict(evaluation_identity(policy, str(ckpt), objects), selection_block=SELECTION_BLOCK)
+        recs = evaluate(policy, selection_trials(objects, trials), out / "records" / f"{label}.jsonl", workers=workers,
+                        progress=progress, identity=identity)
+        k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
+        lo, hi = wilson_interval(k, n)
+        table = per_object(recs)
+        rows.append(dict(checkpoint=label, path=str(ckpt), checkpoint_sha256=policy.checkpoint_sha256, successes=k,
+                         trials=n, rate=k / n, ci_low=lo, ci_high=hi,
+                         per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()}))
+    best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
+    summary = dict(objects=objects, trials_per_object=trials,
+                   seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],
+                   chosen=rows[best]["checkpoint"], last=rows[-1]["checkpoint"], checkpoints=rows,
+                   rule="most successes on the selection seeds; ties go to the later checkpoint")
+    atomic_write_text(out / "selection.json", json.dumps(summary, indent=1))
+    return summary
