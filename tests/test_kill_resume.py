@@ -85,3 +85,33 @@ def test_a_torn_checkpoint_pair_is_refused(tmp_path):
     (tmp_path / "a" / "model.safetensors").write_bytes((tmp_path / "b" / "model.safetensors").read_bytes())
     with pytest.raises(CheckpointError, match="the pair is torn"):
         load_checkpoint(tmp_path / "a")
+
+
+def test_an_open_shard_appends_parts_and_seals_once(tmp_path):
+    import h5py
+    import numpy as np
+
+    from unidex_bench.specialists.trajectory_io import Episode, Shard
+
+    def episode(seed):
+        T = 3
+        return Episode(seed=seed, actions=np.full((T, 21), seed, np.float32), obs={"proprio": np.zeros((T + 1, 42))},
+                       env_states={"actors": {"a": np.zeros((T + 1, 13))}}, success=np.zeros(T, bool),
+                       fail=np.zeros(T, bool))
+
+    shard = Shard(tmp_path / "shard_000.h5")
+    info = dict(env_id="UniDexGraspLift-v1", max_episode_steps=200, env_kwargs={})
+    for seed in (5, 6):
+        shard.append(episode(seed), info, "rl", "test", "pd_wrist_fingertip_target")
+    assert not shard.h5_path.exists() and len(list(shard.parts_dir.glob("*.h5"))) == 2  # nothing copied yet
+    assert shard.load(1)["actions"][0, 0] == 6
+    # a kill after writing a part and before listing it: the stray part is replaced by the next append
+    (shard.parts_dir / "traj_2.h5").write_bytes(b"torn")
+    shard.append(episode(7), info, "rl", "test", "pd_wrist_fingertip_target")
+    shard.seal()
+    meta = shard.validate()
+    assert meta["sealed"] and not shard.parts_dir.exists() and [e["episode_seed"] for e in meta["episodes"]] == [5, 6, 7]
+    with h5py.File(shard.h5_path) as f:
+        assert sorted(f) == ["traj_0", "traj_1", "traj_2"] and f["traj_2/actions"][0, 0] == 7
+    with pytest.raises(ValueError, match="sealed"):
+        shard.append(episode(8), info, "rl", "test", "pd_wrist_fingertip_target")

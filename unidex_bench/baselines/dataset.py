@@ -53,8 +53,8 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         for shard in shards(folder):
             for e in shard.validate()["episodes"]:
-                refs.append(TrajectoryRef(shard.h5_path, e["episode_id"], folder.name, e["episode_seed"],
-                                          e["elapsed_steps"]))
+                path, _ = shard.episode_location(e)  # its part while the shard is open
+                refs.append(TrajectoryRef(path, e["episode_id"], folder.name, e["episode_seed"], e["elapsed_steps"]))
     if not refs:
         raise FileNotFoundError(f"{root}: no trajectories (shard_*.h5 + .json under one folder per object)")
     return refs

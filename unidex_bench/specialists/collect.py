@@ -214,6 +214,8 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
                 shard.append(ep, env_info(env.env_kwargs), "rl", f"verified rollouts of {policy.name} "
                              f"({cfg.verification.rollouts} verification rollouts)", TARGET_CONTROL_MODE)
                 kept.append(seed)
+                if len(kept) % cfg.shard_size == 0:
+                    shard.seal()  # full: its parts become the one ManiSkill .h5
                 bar.update(1)
             state.next_candidate += 1
             state.candidates += 1
@@ -228,6 +230,8 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     finally:
         bar.close()
         env.close()
+    for s in shards(folder):  # a finished (or resumed and finished) collection leaves only sealed shards
+        s.seal()
     if len(kept) < cfg.per_object:
         print(f"{object_id}: only {len(kept)} of {cfg.per_object} kept after {state.candidates} candidates "
               f"(max_candidates {max_candidates})")

@@ -5,8 +5,14 @@ A shard is the pair ``shard_NNN.h5`` / ``shard_NNN.json``. The JSON has ManiSkil
 control_mode, elapsed_steps, info), ``source_type`` and ``source_desc``; the H5 has one group
 ``traj_<episode_id>`` per episode with ``actions [T]``, ``terminated [T]``, ``truncated [T]``,
 ``success [T]``, ``fail [T]``, ``env_states`` (nested, ``[T+1]``) and ``obs`` (``[T+1]``), so
-ManiSkill's own tools can replay a shard. Adding an episode writes a new shard file next to the old one
-and renames it over it (the JSON last): a collection killed at any moment leaves only whole shards.
+ManiSkill's own tools can replay a shard.
+
+Writing is append-only and linear: an episode added to an open shard goes into its own part file
+(``shard_NNN.parts/traj_K.h5``, written atomically) and the shard's JSON lists it with that part;
+``seal()`` copies the parts once into ``shard_NNN.h5`` (atomically, then the JSON, then the parts go).
+Every write is a whole file renamed into place (the JSON last), so a collection killed at any moment
+leaves every listed episode readable, and readers (``load``, ``episode_location``) find an episode
+in its part or in the sealed file alike.
 """
 
 from __future__ import annotations
@@ -86,9 +92,16 @@ class Shard:
     def __init__(self, h5_path: Path):
         self.h5_path = Path(h5_path)
         self.json_path = self.h5_path.with_suffix(".json")
+        self.parts_dir = self.h5_path.with_suffix(".parts")
 
     def exists(self) -> bool:
-        return self.json_path.is_file() and self.h5_path.is_file()
+        return self.json_path.is_file()
+
+    def episode_location(self, episode: dict) -> tuple[Path, str]:
+        """(file, group) holding an episode the JSON lists: its part while the shard is open, else the shard."""
+        if episode.get("part"):
+            return self.json_path.parent / episode["part"], f"traj_{episode['episode_id']}"
+        return self.h5_path, f"traj_{episode['episode_id']}"
 
     def read_json(self) -> dict:
         try:
@@ -100,51 +113,84 @@ class Shard:
         return meta
 
     def validate(self) -> dict:
-        """The JSON, after checking that the .h5 opens and holds every episode it lists."""
+        """The JSON, after checking that every episode it lists is in a readable file."""
         meta = self.read_json()
-        try:
-            with h5py.File(self.h5_path, "r") as f:
-                missing = [e["episode_id"] for e in meta["episodes"] if f"traj_{e['episode_id']}" not in f]
-        except OSError as e:
-            raise TrajectoryFileError(f"{self.h5_path}: not a readable HDF5 file ({e}); delete the shard pair and "
-                                      "run `unidex-bench collect` again to regenerate it") from None
-        if missing:
-            raise TrajectoryFileError(f"{self.h5_path}: episodes {missing} listed in {self.json_path.name} are "
-                                      "missing; the pair is inconsistent: delete it and collect again")
+        files: dict[Path, list[str]] = {}
+        for e in meta["episodes"]:
+            path, group = self.episode_location(e)
+            files.setdefault(path, []).append(group)
+        for path, groups in files.items():
+            try:
+                with h5py.File(path, "r") as f:
+                    missing = [g for g in groups if g not in f]
+            except OSError as e:
+                raise TrajectoryFileError(f"{path}: not a readable HDF5 file ({e}); delete the shard (its .json, "
+                                          ".h5 and .parts) and run `unidex-bench collect` again to regenerate it") from None
+            if missing:
+                raise TrajectoryFileError(f"{path}: episodes {missing} listed in {self.json_path.name} are "
+                                          "missing; the shard is inconsistent: delete it and collect again")
         return meta
 
     def append(self, ep: Episode, env_info: dict, source_type: str, source_desc: str, control_mode: str) -> int:
-        """Add ``ep``; returns its episode id. Written to temp files, then renamed (.h5 first)."""
+        """Add ``ep`` to this (open) shard as a part file; returns its episode id. The part is written
+        first and the JSON after it, each atomically, so a kill in between leaves an unlisted part that
+        the next append of that id replaces."""
         meta = self.validate() if self.exists() else dict(env_info=env_info, episodes=[], source_type=source_type,
                                                          source_desc=source_desc)
+        if meta.get("sealed"):
+            raise ValueError(f"{self.json_path}: the shard is sealed; add episodes to a new shard")
         episode_id = len(meta["episodes"])
-        def write_h5(tmp):
+        part = self.parts_dir / f"traj_{episode_id}.h5"
+
+        def write_part(tmp):
             with h5py.File(tmp, "w") as out:
-                if self.exists():
-                    with h5py.File(self.h5_path, "r") as old:
-                        for e in meta["episodes"]:  # the JSON's episodes only (see the note on renames below)
-                            name = f"traj_{e['episode_id']}"
-                            old.copy(old[name], out, name=name)
                 write_episode_group(out, episode_id, ep)
 
-        # A kill between the two replacements leaves an .h5 with one episode more than its .json lists;
-        # readers go by the JSON, so that episode is simply not there yet (and is collected again).
-        atomic_write(self.h5_path, write_h5)
-        meta["episodes"].append(episode_record(episode_id, ep, control_mode))
+        atomic_write(part, write_part)
+        meta["episodes"].append(dict(episode_record(episode_id, ep, control_mode),
+                                     part=str(part.relative_to(self.json_path.parent))))
         atomic_write_text(self.json_path, json.dumps(meta, indent=1))
         return episode_id
+
+    def seal(self) -> None:
+        """Copy the parts into ``shard_NNN.h5`` once (the final ManiSkill file), then list the episodes
+        there and remove the parts. A kill at any point leaves the JSON naming files that exist."""
+        if not self.exists():
+            return
+        meta = self.validate()
+        if not any(e.get("part") for e in meta["episodes"]):
+            return
+
+        def write_h5(tmp):
+            with h5py.File(tmp, "w") as out:
+                for e in meta["episodes"]:
+                    path, group = self.episode_location(e)
+                    with h5py.File(path, "r") as src:
+                        src.copy(src[group], out, name=group)
+
+        atomic_write(self.h5_path, write_h5)
+        for e in meta["episodes"]:
+            e.pop("part", None)
+        meta["sealed"] = True
+        atomic_write_text(self.json_path, json.dumps(meta, indent=1))
+        for p in self.parts_dir.glob("*.h5"):
+            p.unlink()
+        if self.parts_dir.is_dir() and not any(self.parts_dir.iterdir()):
+            self.parts_dir.rmdir()
 
     def episodes(self) -> list[dict]:
         return self.read_json()["episodes"] if self.json_path.is_file() else []
 
     def load(self, episode_id: int) -> dict:
         """One episode's arrays as a nested dict (actions, obs, env_states, success, ...)."""
+        listed = [e for e in self.episodes() if e["episode_id"] == episode_id]
+        path, group = self.episode_location(listed[0]) if listed else (self.h5_path, f"traj_{episode_id}")
         try:
-            with h5py.File(self.h5_path, "r") as f:
-                return _read_nested(f[f"traj_{episode_id}"])
+            with h5py.File(path, "r") as f:
+                return _read_nested(f[group])
         except (OSError, KeyError) as e:
-            raise TrajectoryFileError(f"{self.h5_path}: cannot read traj_{episode_id} ({e}); delete the shard pair "
-                                      "and run `unidex-bench collect` again") from None
+            raise TrajectoryFileError(f"{path}: cannot read {group} ({e}); delete the shard and run "
+                                      "`unidex-bench collect` again") from None
 
 
 def shards(folder: Path) -> list[Shard]:
