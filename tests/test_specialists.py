@@ -39,6 +39,12 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     assert before.checkpoint_sha256 and json.loads((out / "config.json").read_text())["architecture"] == "specialist"
     # the PPO steps moved the weights away from the zero-initialized output layer
     assert before.net.body[-1].weight.abs().sum() > 0
+    # the saved state holds the random streams, so a resumed run continues them instead of reseeding
+    from unidex_bench.specialists.checkpoint import load_trainer_state
+
+    saved = load_trainer_state(out)
+    assert saved["torch_rng"] is not None and len(saved["env_rng"]) == tiny_config().num_envs
+    assert saved["env_rng"][0]["bit_generator"] == "PCG64"
     # resuming with more updates continues the count, from the saved weights
     cfg3 = SpecialistConfig(**{**tiny_config().to_dict(), "updates": 3})
     train(cfg3, out, progress_bar=False)
@@ -262,3 +268,32 @@ def test_maniskill_replay_converts_a_collected_shard(dataset_dir, tmp_path):
         T = src[f"{name}/actions"].shape[0]
         assert dst[f"{name}/obs/proprio"].shape == (T + 1, 42) and dst[f"{name}/obs/contact"].shape == (T + 1, 4)
         np.testing.assert_allclose(dst[f"{name}/obs/proprio"][0], src[f"{name}/obs/proprio"][0], atol=1e-6)
+
+
+def test_episode_seeds_are_drawn_below_the_training_limit_and_their_generator_resumes():
+    import gymnasium as gym
+
+    from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
+    from unidex_bench.specialists.env import ObjectSampler
+
+    class Seeds(gym.Env):
+        observation_space = gym.spaces.Box(-1, 1, (1,))
+        action_space = gym.spaces.Box(-1, 1, (1,))
+
+        def reset(self, *, seed=None, options=None):
+            self.last = (seed, (options or {}).get("object_id"))
+            return np.zeros(1, np.float32), {}
+
+    a = ObjectSampler(Seeds(), ["004_sugar_box", "025_mug"], seed=3)
+    draws = []
+    for _ in range(20):
+        a.reset()
+        draws.append(a.unwrapped.last)
+    assert all(0 <= s < TRAIN_SEED_LIMIT for s, _ in draws) and {o for _, o in draws} == {"004_sugar_box", "025_mug"}
+    saved = a.rng_state
+    a.reset()
+    expected = a.unwrapped.last
+    b = ObjectSampler(Seeds(), ["004_sugar_box", "025_mug"], seed=99)
+    b.rng_state = saved
+    b.reset()
+    assert b.unwrapped.last == expected

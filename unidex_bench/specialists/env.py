@@ -70,6 +70,15 @@ class ObjectSampler(gym.Wrapper):
             seed = int(self.rng.integers(TRAIN_SEED_LIMIT))
         return self.env.reset(seed=seed, options=options)
 
+    @property
+    def rng_state(self) -> dict:
+        """The generator's state (JSON-able): a resumed training run continues from it."""
+        return self.rng.bit_generator.state
+
+    @rng_state.setter
+    def rng_state(self, state: dict) -> None:
+        self.rng.bit_generator.state = state
+
 
 class GraspLiftTorchRLEnv(EnvBase):
     """``object_ids``: one object (a specialist) or several (multi-task RL). Several objects on the CPU
@@ -114,6 +123,24 @@ class GraspLiftTorchRLEnv(EnvBase):
         self._seed = seed
         self._seeded_once = False
         self._success_once = torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
+
+    # -------------------------------------------------------------- resuming
+    def rng_states(self) -> list[dict] | None:
+        """Each CPU worker's episode generator state (None on the GPU backend, whose episodes ManiSkill
+        seeds itself)."""
+        if self.gpu:
+            return None
+        return list(self._env.get_attr("rng_state"))
+
+    def set_rng_states(self, states: list[dict]) -> None:
+        """Continue the workers' generators where a saved run left them: the next episodes are the ones an
+        uninterrupted run would have drawn next (the episodes in flight at the save start over)."""
+        if self.gpu or states is None:
+            return
+        if len(states) != self._num:
+            raise ValueError(f"saved generator states of {len(states)} workers; this run has {self._num}")
+        self._env.set_attr("rng_state", list(states))
+        self._seeded_once = True  # the first reset draws from the restored generators, not the initial seeds
 
     # -------------------------------------------------------------- helpers
     def _obs(self, obs) -> TensorDict:

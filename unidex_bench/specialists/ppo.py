@@ -102,9 +102,13 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
                              f"{k}: {state['config'].get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items()
                              if state["config"].get(k) != v))
     start = state["update"] if state else 0
-    torch.manual_seed(cfg.seed + 7919 * start)
-
-    env = make_env(cfg, seed_offset=start * cfg.num_envs)  # a resumed run draws new episodes
+    continued = state is not None and state.get("torch_rng") is not None and state.get("env_rng") is not None
+    if continued:  # the random streams go on where the saved run left them
+        env = make_env(cfg)
+        env.set_rng_states(state["env_rng"])
+    else:  # a fresh run, or a state saved before generator states were kept: new seeds for the episodes
+        torch.manual_seed(cfg.seed + 7919 * start)
+        env = make_env(cfg, seed_offset=start * cfg.num_envs)
     obs_dim = env.observation_spec["observation"].shape[-1]
     action_dim = env.action_spec.shape[-1]
     actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, env.action_spec)
@@ -116,6 +120,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         critic_net.load_state_dict({k: v.to(env.device) for k, v in state["critic"].items()})
         optim.load_state_dict(state["optim"])
         frames, wall = state["frames"], state["wall_s"]
+    if continued:
+        torch.set_rng_state(state["torch_rng"])  # after the networks are built, which drew from it
     progress = Progress(out / "progress.csv")
     if state:
         progress.truncate_after(start)
@@ -144,7 +150,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
             budget_over = cfg.time_budget_min is not None and elapsed >= 60 * cfg.time_budget_min
             if update % cfg.save_every == 0 or update >= cfg.updates or budget_over:
-                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed)
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, env.rng_states())
             if budget_over:
                 break
     finally:
@@ -164,8 +170,8 @@ def _fixed(config: dict) -> dict:
     return {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
 
 
-def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s):
-    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s)
+def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
+    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states)
     from unidex_bench.tasks.grasp_lift import state_layout
 
     policy_meta = dict(meta, obs_layout=state_layout(meta.get("control_mode", "pd_wrist_fingertip_residual")),
