@@ -297,3 +297,15 @@ def test_episode_seeds_are_drawn_below_the_training_limit_and_their_generator_re
     b.rng_state = saved
     b.reset()
     assert b.unwrapped.last == expected
+
+
+def test_gpu_partial_resets_draw_seeds_below_the_training_limit():
+    from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
+    from unidex_bench.specialists.env import next_seeds
+
+    rng = np.random.default_rng(0)
+    current = np.array([10, 11, 12, 13])
+    mask = np.array([False, True, False, True])
+    out = next_seeds(current, mask, rng)
+    assert out[0] == 10 and out[2] == 12 and (out[mask] != current[mask]).all()
+    assert ((0 <= out) & (out < TRAIN_SEED_LIMIT)).all()

@@ -80,6 +80,14 @@ class ObjectSampler(gym.Wrapper):
         self.rng.bit_generator.state = state
 
 
+def next_seeds(current: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """The sub-scenes' episode seeds after a reset of those in ``mask``: new draws below TRAIN_SEED_LIMIT
+    there, the current seeds elsewhere."""
+    out = np.array(current, dtype=np.int64)
+    out[mask] = rng.integers(TRAIN_SEED_LIMIT, size=int(mask.sum()))
+    return out
+
+
 class GraspLiftTorchRLEnv(EnvBase):
     """``object_ids``: one object (a specialist) or several (multi-task RL). Several objects on the CPU
     backend are drawn per episode from the worker's seed; on the GPU backend sub-scene i holds
@@ -122,6 +130,8 @@ class GraspLiftTorchRLEnv(EnvBase):
             shape=b, device=device)
         self._seed = seed
         self._seeded_once = False
+        self._gpu_rng = np.random.default_rng(seed)
+        self._gpu_seeds = np.arange(num_envs, dtype=np.int64) + seed
         self._success_once = torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
 
     # -------------------------------------------------------------- resuming
@@ -158,9 +168,14 @@ class GraspLiftTorchRLEnv(EnvBase):
             self._seeded_once, mask = True, None
         if self.gpu:
             if mask is not None:
-                obs, _ = self._env.reset(options={"env_idx": mask.nonzero().reshape(-1)})
+                # explicit seeds below the training limit (left to itself ManiSkill draws them below 2**31);
+                # ManiSkill takes the whole list, so the other sub-scenes keep theirs
+                self._gpu_seeds = next_seeds(self._gpu_seeds, mask.cpu().numpy(), self._gpu_rng)
+                obs, _ = self._env.reset(seed=self._gpu_seeds.tolist(), options={"env_idx": mask.nonzero().reshape(-1)})
             else:
-                obs, _ = self._env.reset(seed=seeds)
+                self._gpu_seeds = np.asarray(seeds if seeds is not None else
+                                             next_seeds(self._gpu_seeds, np.ones(self._num, bool), self._gpu_rng))
+                obs, _ = self._env.reset(seed=self._gpu_seeds.tolist())
         else:
             options = {} if mask is None else {"reset_mask": mask.cpu().numpy()}
             obs, _ = self._env.reset(seed=seeds, options=options)
