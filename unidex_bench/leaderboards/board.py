@@ -39,7 +39,7 @@ def _wide(results: list[dict]) -> pd.DataFrame:
     rows = []
     for r in results:
         row = {"run": r["run"], "policy": r["policy"].get("name", "?"), "protocol": protocol_label(r),
-               "references": r["config"].get("references", {}).get("id", "synthesized-v1"), "trials": r["trials"],
+               "references": reference_label(r), "trials": r["trials"],
                "macro %": 100 * r["groups"]["overall"]}
         for o in r["per_object"]:
             row[o["object_id"]] = 100 * o["rate"]
@@ -54,6 +54,11 @@ def protocol_label(result: dict) -> str:
     c = result["config"]
     version = c.get("protocol", {}).get("version", 1)
     return f"{c.get('seeds', len(result.get('eval_seeds', [])))}x{c.get('trials_per_seed', '?')} v{version}"
+
+
+def reference_label(result: dict) -> str:
+    """The reference set a run drew from (runs written before it was recorded used synthesized-v1)."""
+    return result["config"].get("references", {}).get("id", "synthesized-v1")
 
 
 def is_full_protocol(result: dict) -> bool:
@@ -139,7 +144,8 @@ def _html(results: list[dict], has_plot: bool) -> str:
         objs = {o["object_id"]: o for o in r["per_object"]}
         cells = [f'<td class="run" data-v="{html.escape(r["run"])}"><a href="runs/{html.escape(r["run"])}.json">'
                  f'{html.escape(r["run"])}</a></td>',
-                 f'<td data-v="{html.escape(protocol_label(r))}">{html.escape(protocol_label(r))}</td>',
+                 f'<td data-v="{html.escape(protocol_label(r))}">{html.escape(protocol_label(r))}<br><small>'
+                 f'{html.escape(reference_label(r))}</small></td>',
                  f'<td data-v="{r["trials"]}">{r["trials"]}</td>']
         for m in macros:
             v = r["groups"].get(m)
@@ -163,7 +169,7 @@ td.run{{text-align:left;max-width:190px;word-break:break-all}}small{{color:#666}
 <body><h1>unidex-bench leaderboard</h1>
 <p>Lift-and-hold success (%) per object with its Wilson 95% interval below; macro = unweighted mean over
 objects; protocol = evaluation seeds x trials per seed and the protocol version (the full protocol is
-5x100). Each run links to its run file (policy, checkpoint hash, commit, configuration). Click a column
+5x100), with the reference set below it. Each run links to its run file (policy, checkpoint hash, commit, configuration). Click a column
 to sort.</p>
 <table id="board"><thead><tr>{head1}</tr><tr>{head2}</tr></thead><tbody>{''.join(body)}</tbody></table>
 {plot}
