@@ -120,8 +120,8 @@ def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, work
     # the shipped generalist (visuo-tactile ACT, PCD+Contact), on the objects it was trained on
     trained_on = json.loads((SHIPPED_GENERALIST / "config.json").read_text())["training"]["dataset"]["objects"]
     mine = [o for o in (objects or trained_on) if o in trained_on] or trained_on
-    tables["act_pcd_contact"] = run_evaluation(str(SHIPPED_GENERALIST), mine, seeds, trials, workers, board,
-                                               run=f"act_pcd_contact_shipped_{seeds}x{trials}")
+    # the default run name ends in the evaluation's identity hash: a new shipped checkpoint is a new run
+    tables["act_pcd_contact"] = run_evaluation(str(SHIPPED_GENERALIST), mine, seeds, trials, workers, board)
     print(f"\nleaderboard page: {board / 'index.html'} (plot {board / 'success.png'})")
     return tables
 
