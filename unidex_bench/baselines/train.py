@@ -112,7 +112,8 @@ def plot_loss_curve(out: Path) -> Path:
         if pts:
             ax.plot(*zip(*pts), label=name.replace("_", " "), marker="o" if name == "val_loss" else None, ms=3)
     ax.set_xlabel("gradient step")
-    ax.set_ylabel("loss")
+    ax.set_ylabel("loss (log scale)")
+    ax.set_yscale("log")  # the first steps' KL term is 1000x the later loss: a linear axis hides the rest
     ax.set_title(Path(out).name)
     ax.legend()
     fig.tight_layout()
