@@ -29,9 +29,9 @@ from safetensors.torch import load_file
 from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_of
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
-from unidex_bench.paths import atomic_write_text, file_sha256
+from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.provenance import provenance
-from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
+from unidex_bench.utils.torch_state import flatten_optimizer, save_checkpoint_pair, save_tensors, unflatten_optimizer
 
 class StepBatches(torch.utils.data.Sampler):
     """Batch indices for steps ``start`` .. ``steps - 1``: step s takes positions s*B .. (s+1)*B - 1 of the
@@ -127,14 +127,9 @@ def save_deployable(folder: Path, cfg: BaselineConfig, model_cfg, net, meta: dic
     """config.json + model.safetensors: what ``unidex-bench evaluate --policy <folder>`` loads."""
     import dataclasses
 
-    folder.mkdir(parents=True, exist_ok=True)
-    save_tensors(net.state_dict(), folder / "model.safetensors")
-    # the config is written last and names its weights' hash: a save interrupted between the two files
-    # leaves a pair the loader recognizes as torn
-    config = dict(architecture="baseline", family=cfg.family, name=cfg.name, model=dataclasses.asdict(model_cfg),
-                  obs_mode=model_cfg.obs_mode, layout=layout_of(model_cfg.obs_mode), control_mode=CONTROL_MODE,
-                  **meta, weights_sha256=file_sha256(folder / "model.safetensors"))
-    atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
+    save_checkpoint_pair(folder, net.state_dict(), dict(
+        architecture="baseline", family=cfg.family, name=cfg.name, model=dataclasses.asdict(model_cfg),
+        obs_mode=model_cfg.obs_mode, layout=layout_of(model_cfg.obs_mode), control_mode=CONTROL_MODE, **meta))
 
 
 def _fixed(d: dict) -> dict:
@@ -298,11 +293,8 @@ def export_deployable(src: Path, dst: Path, half: bool = True) -> Path:
     state = load_file(str(src / "model.safetensors"))
     if half:
         state = {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
-    dst.mkdir(parents=True, exist_ok=True)
-    save_tensors(state, dst / "model.safetensors")
     config = json.loads((src / "config.json").read_text())
     config["training"]["exported_from"] = str(src)
     config["training"]["weights_dtype"] = "float16 matrices" if half else "float32"
-    config["weights_sha256"] = file_sha256(dst / "model.safetensors")
-    atomic_write_text(dst / "config.json", json.dumps(config, indent=1))
+    save_checkpoint_pair(dst, state, config)
     return dst

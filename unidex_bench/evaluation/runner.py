@@ -282,7 +282,7 @@ def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n
         return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, n)[0]
     except Exception as e:
         sim.restart()
-        return dict(EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0])
+        return EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0]
 
 
 def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict) -> None:

@@ -14,7 +14,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT, Trial
+from unidex_bench.evaluation.protocol import MAX_TRIALS_PER_SEED, TRAIN_SEED_LIMIT, Trial
 from unidex_bench.evaluation.results import per_object
 from unidex_bench.evaluation.runner import evaluate, evaluation_identity
 from unidex_bench.evaluation.submission import load_policy
@@ -25,8 +25,8 @@ SELECTION_BLOCK = 700  # trial seeds 700000 + i
 
 
 def selection_trials(objects, trials: int, block: int = SELECTION_BLOCK) -> list[Trial]:
-    if not 1 <= trials <= 1000:
-        raise ValueError(f"selection trials per object must be between 1 and 1000, got {trials}")
+    if not 1 <= trials <= MAX_TRIALS_PER_SEED:
+        raise ValueError(f"selection trials per object must be between 1 and {MAX_TRIALS_PER_SEED}, got {trials}")
     if (block + 1) * 1000 > TRAIN_SEED_LIMIT:
         raise ValueError(f"selection block {block} gives seeds at or above the training-seed limit {TRAIN_SEED_LIMIT}")
     return [Trial(o, block, i) for o in objects for i in range(trials)]

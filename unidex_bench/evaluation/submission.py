@@ -12,7 +12,7 @@ import torch
 from torch import nn
 
 from unidex_bench.evaluation.policy import BUILTIN, Policy
-from unidex_bench.paths import atomic_write_text, file_sha256
+from unidex_bench.paths import file_sha256
 
 
 class CheckpointError(ValueError):
@@ -53,9 +53,6 @@ def _baseline(**kwargs):
 
 
 ARCHITECTURES = {"mlp": MLPPolicy, "specialist": _specialist, "baseline": _baseline}
-
-
-sha256_of = file_sha256
 
 
 def load_checkpoint(folder: Path) -> Policy:
@@ -101,12 +98,10 @@ def load_checkpoint(folder: Path) -> Policy:
 
 
 def save_checkpoint(policy: MLPPolicy, folder: Path, **config) -> Path:
-    from unidex_bench.utils.torch_state import save_tensors
+    from unidex_bench.utils.torch_state import save_checkpoint_pair
 
     folder = Path(folder)
-    save_tensors(policy.net.state_dict(), folder / "model.safetensors")
-    atomic_write_text(folder / "config.json", json.dumps(
-        dict(architecture="mlp", **config, weights_sha256=file_sha256(folder / "model.safetensors")), indent=1))
+    save_checkpoint_pair(folder, policy.net.state_dict(), dict(architecture="mlp", **config))
     return folder
 
 

@@ -12,18 +12,13 @@ from pathlib import Path
 
 from safetensors.torch import load_file
 
-from unidex_bench.paths import atomic_write_text, file_sha256
-from unidex_bench.utils.torch_state import flatten_optimizer, save_tensors, unflatten_optimizer
+from unidex_bench.utils.torch_state import flatten_optimizer, save_checkpoint_pair, save_tensors, unflatten_optimizer
 
 
 def save_policy(folder: Path, actor_net, meta: dict) -> None:
     """The evaluator's view of a specialist: architecture 'specialist', flat ``state`` observation."""
-    folder = Path(folder)
-    save_tensors(actor_net.state_dict(), folder / "model.safetensors")
-    # written last, naming its weights' hash: an interrupted save leaves a pair the loader calls torn
-    config = dict(architecture="specialist", obs_mode="state", control_mode="pd_wrist_fingertip_residual", **meta,
-                  weights_sha256=file_sha256(folder / "model.safetensors"))
-    atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
+    save_checkpoint_pair(folder, actor_net.state_dict(), dict(
+        architecture="specialist", obs_mode="state", control_mode="pd_wrist_fingertip_residual", **meta))
 
 
 def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim, update: int, frames: int,

@@ -8,13 +8,23 @@ from pathlib import Path
 import torch
 from safetensors.torch import save_file
 
-from unidex_bench.paths import atomic_write
+from unidex_bench.paths import atomic_write, atomic_write_text, file_sha256
 
 
 def save_tensors(tensors: dict, path: Path, metadata: dict | None = None) -> None:
     """A safetensors file through the atomic-write helper (temp file, fsync, rename)."""
     cpu = {k: v.detach().contiguous().cpu() for k, v in tensors.items()}
     atomic_write(Path(path), lambda tmp: save_file(cpu, tmp, metadata=metadata))
+
+
+def save_checkpoint_pair(folder: Path, tensors: dict, config: dict) -> None:
+    """An evaluator checkpoint: ``model.safetensors``, then ``config.json`` naming the weights' sha256. The
+    config is written last, so a save interrupted between the two files leaves a pair the loader
+    recognizes as torn."""
+    folder = Path(folder)
+    save_tensors(tensors, folder / "model.safetensors")
+    config = dict(config, weights_sha256=file_sha256(folder / "model.safetensors"))
+    atomic_write_text(folder / "config.json", json.dumps(config, indent=1))
 
 
 def flatten_optimizer(optim: torch.optim.Optimizer) -> tuple[dict, dict]:
