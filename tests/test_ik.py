@@ -13,7 +13,7 @@ from conftest import current_target, random_qpos
 @pytest.fixture(scope="module")
 def solvers(robot_env):
     ctrl = robot_env.unwrapped.agent.controller
-    return ctrl, ctrl.arm_ik, ctrl.hand_ik
+    return ctrl, ctrl.ik.arm_ik, ctrl.ik.hand_ik
 
 
 def test_jacobians_match_finite_differences_and_backends_agree(robot_env):

@@ -42,12 +42,13 @@ def load() -> None:
     _loaded = True
 
 
-def drop_placeholders() -> None:
-    """Remove the placeholder specs (the task modules call this just before ManiSkill registers them for
-    real, which gymnasium would otherwise report as overriding)."""
+def drop_placeholders(env_ids=None) -> None:
+    """Remove the placeholder specs of ``env_ids`` (default: all); a task module calls this for its own ids
+    just before ManiSkill registers them for real, which gymnasium would otherwise report as overriding.
+    Only its own: a module imported on its own must leave the other tasks' placeholders in place."""
     import gymnasium as gym
 
-    for env_id in task_ids():
+    for env_id in env_ids if env_ids is not None else task_ids():
         spec = gym.registry.get(env_id)
         if spec is not None and isinstance(spec.entry_point, partial) and spec.entry_point.func is _make:
             del gym.registry[env_id]

@@ -14,6 +14,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 from lxml import etree as ET
 
 from mani_skill import PACKAGE_ASSET_DIR
@@ -164,3 +165,19 @@ def build_robot_description(mount: MountConfig = MountConfig()) -> RobotDescript
         atomic_write_text(paths.hand_urdf, hand)
         atomic_write_text(paths.urdf, full)  # last: its presence marks a complete set
     return paths
+
+
+def joint_limits(urdf: str, joint_names) -> tuple[np.ndarray, np.ndarray]:
+    """(lower, upper) position limits (rad) of the named joints, read from the URDF: the limits the
+    simulator's articulation has, for code that runs without a simulator (the real robot's IK)."""
+    root = ET.fromstring(urdf.encode())
+    limits = {}
+    for joint in root.iter("joint"):
+        limit = joint.find("limit")
+        if limit is not None and joint.get("type") in ("revolute", "prismatic"):
+            limits[joint.get("name")] = (float(limit.get("lower")), float(limit.get("upper")))
+    missing = [n for n in joint_names if n not in limits]
+    if missing:
+        raise ValueError(f"the URDF has no position limits for joints {missing}")
+    lower, upper = zip(*(limits[n] for n in joint_names))
+    return np.array(lower), np.array(upper)

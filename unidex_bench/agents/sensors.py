@@ -31,18 +31,20 @@ if TYPE_CHECKING:
 PROPRIO_DIM = 42
 
 
+def proprio_vector(hand_qpos, arm_qpos, wrist_pose, tip_positions) -> torch.Tensor:
+    """p_t of eq. (proprio_state): hand qpos (N, 16), arm qpos (N, 7), wrist pose (N, 7: position and
+    quaternion wxyz), fingertip world positions (N, 4, 3) -> (N, 42). The one assembly for simulation
+    and hardware (where the poses come from forward kinematics of the measured joints)."""
+    hand_qpos, arm_qpos, wrist_pose, tip_positions = (
+        torch.as_tensor(x, dtype=torch.float32) for x in (hand_qpos, arm_qpos, wrist_pose, tip_positions))
+    return torch.cat([hand_qpos, arm_qpos, wrist_pose, tip_positions.reshape(hand_qpos.shape[0], -1)], dim=-1)
+
+
 def proprioception(agent: "PandaAllegro") -> torch.Tensor:
-    """p_t = (hand qpos 16, arm qpos 7, wrist pose 7 (p, q wxyz), fingertip world positions 12): (N, 42)."""
+    """p_t of the simulated agent: (N, 42)."""
     qpos = agent.robot.get_qpos()
-    return torch.cat(
-        [
-            qpos[:, agent.hand_qpos_index],
-            qpos[:, agent.arm_qpos_index],
-            agent.wrist_pose,
-            agent.tip_positions.reshape(qpos.shape[0], -1),
-        ],
-        dim=-1,
-    )
+    return proprio_vector(qpos[:, agent.hand_qpos_index], qpos[:, agent.arm_qpos_index], agent.wrist_pose,
+                          agent.tip_positions)
 
 
 class FingertipContactSensor:

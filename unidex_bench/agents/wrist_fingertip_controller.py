@@ -44,21 +44,53 @@ class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
     controller_cls = None  # set below
 
 
+class TaskSpaceIK:
+    """The 21-D target -> 23 joint targets map of eq. (action): DLS arm IK for the wrist pose, per-finger
+    IK for the fingertips. One object for the simulated controller and the real robot's deployment loop,
+    so that both turn a policy's action into the same joint targets."""
+
+    def __init__(self, kinematics: ArmHandKinematics, lower, upper, arm_ik: DLSConfig, hand_ik: DLSConfig, n_arm: int = 7):
+        lower, upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
+        self.kinematics, self.n_arm = kinematics, n_arm
+        self.lower, self.upper = lower, upper
+        self.arm_ik = WristIK(kinematics.arm, lower[:n_arm], upper[:n_arm], arm_ik)
+        self.hand_ik = FingertipIK(kinematics.hand, lower[n_arm:], upper[n_arm:], hand_ik)
+
+    @classmethod
+    def from_config(cls, cfg: "PDWristFingertipControllerConfig", lower, upper, device="cpu") -> "TaskSpaceIK":
+        kinematics = ArmHandKinematics(
+            open(cfg.arm_urdf).read(), open(cfg.hand_urdf).read(), cfg.arm_joint_names, cfg.hand_joint_names,
+            cfg.tip_link_names, cfg.wrist_link_name, device,
+        )
+        return cls(kinematics, lower, upper, cfg.arm_ik, cfg.hand_ik, len(cfg.arm_joint_names))
+
+    def solve(self, action: torch.Tensor, q0: torch.Tensor, root_world: torch.Tensor) -> torch.Tensor:
+        """Joint targets (B, 23) for 21-D actions (B, 21), warm-started from q0 (B, 23); ``root_world``
+        (B or 1, 4, 4) is the arm base's pose in the world frame of the actions."""
+        action = torch.as_tensor(action).to(torch.float64)
+        batch = action.shape[0]
+        wrist_world = torch.eye(4, dtype=torch.float64, device=action.device).repeat(batch, 1, 1)
+        wrist_world[:, :3, :3] = rotation_6d_to_matrix(action[:, WRIST_ROT6D])
+        wrist_world[:, :3, 3] = action[:, WRIST_POS]
+        root_world = torch.as_tensor(root_world).to(action.device, torch.float64)
+        if root_world.shape[0] != batch:
+            root_world = root_world.expand(batch, 4, 4)
+        wrist_root = torch.linalg.inv(root_world) @ wrist_world
+        q_arm = self.arm_ik.solve(q0[:, : self.n_arm], wrist_root)
+        tips_hand = self.kinematics.wrist_to_hand(action[:, TIPS].reshape(batch, 4, 3))
+        q_hand = self.hand_ik.solve(q0[:, self.n_arm :], tips_hand)
+        return torch.cat([q_arm, q_hand], dim=-1)
+
+
 class PDWristFingertipController(PDJointPosController):
     config: PDWristFingertipControllerConfig
 
     def _initialize_joints(self):
         super()._initialize_joints()
         cfg = self.config
-        n_arm = len(cfg.arm_joint_names)
         limits = self.articulation.get_qlimits()[0, self.active_joint_indices].cpu().double()
-        self.kinematics = ArmHandKinematics(
-            open(cfg.arm_urdf).read(), open(cfg.hand_urdf).read(), cfg.arm_joint_names, cfg.hand_joint_names,
-            cfg.tip_link_names, cfg.wrist_link_name, self.device,
-        )
-        self.arm_ik = WristIK(self.kinematics.arm, limits[:n_arm, 0], limits[:n_arm, 1], cfg.arm_ik)
-        self.hand_ik = FingertipIK(self.kinematics.hand, limits[n_arm:, 0], limits[n_arm:, 1], cfg.hand_ik)
-        self._n_arm = n_arm
+        self.ik = TaskSpaceIK.from_config(cfg, limits[:, 0], limits[:, 1], self.device)
+        self.kinematics = self.ik.kinematics
 
     def _initialize_action_space(self):
         cfg = self.config
@@ -73,20 +105,8 @@ class PDWristFingertipController(PDJointPosController):
 
     def solve(self, action: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
         """Joint targets (B, 23) for a batch of 21-D actions, warm-started from q0 (B, 23)."""
-        action = action.to(torch.float64)
-        batch = action.shape[0]
-        wrist_world = torch.eye(4, dtype=torch.float64, device=action.device).repeat(batch, 1, 1)
-        wrist_world[:, :3, :3] = rotation_6d_to_matrix(action[:, WRIST_ROT6D])
-        wrist_world[:, :3, 3] = action[:, WRIST_POS]
-        root_world = self.articulation.pose.to_transformation_matrix().to(action.device, torch.float64)
-        if root_world.shape[0] != batch:
-            root_world = root_world.expand(batch, 4, 4)
-        wrist_root = torch.linalg.inv(root_world) @ wrist_world
-        q_arm = self.arm_ik.solve(q0[:, : self._n_arm], wrist_root)
-
-        tips_hand = self.kinematics.wrist_to_hand(action[:, TIPS].reshape(batch, 4, 3))
-        q_hand = self.hand_ik.solve(q0[:, self._n_arm :], tips_hand)
-        return torch.cat([q_arm, q_hand], dim=-1)
+        root_world = self.articulation.pose.to_transformation_matrix()
+        return self.ik.solve(action, q0, root_world)
 
     def set_action(self, action: torch.Tensor):
         action = self._preprocess_action(action)

@@ -92,6 +92,7 @@ class BaselinePolicy(Policy):
         self._chunks: deque = deque(maxlen=getattr(self.cfg, "chunk", 1))  # ACT: predictions, oldest first
         self._queue: list[torch.Tensor] = []  # open-loop actions still to execute
         self._history: deque | None = None  # DP / BC-T observation frames
+        self.last_chunk = None  # ACT: the newest predicted chunk (B, chunk, 21)
 
     def _frames(self, obs: dict[str, torch.Tensor], length: int) -> dict[str, torch.Tensor]:
         if self._history is None:
@@ -113,10 +114,14 @@ class BaselinePolicy(Policy):
 
     def _act_act(self, x):
         if self.cfg.temporal_ensemble:
-            self._chunks.append(self.net.predict_chunk(x))
+            chunk = self.net.predict_chunk(x)
+            self.last_chunk = chunk.numpy()  # the deployment loop logs it
+            self._chunks.append(chunk)
             return temporal_ensemble(list(self._chunks), self.cfg.temporal_ensemble_k)
         if not self._queue:
-            self._queue = list(self.net.predict_chunk(x).unbind(1))
+            chunk = self.net.predict_chunk(x)
+            self.last_chunk = chunk.numpy()
+            self._queue = list(chunk.unbind(1))
         return self._queue.pop(0)
 
     def _act_diffusion(self, x):

@@ -159,7 +159,7 @@ def load_records(path: Path) -> dict[str, dict]:
     return out
 
 
-def _append(path: Path, records: list[dict]) -> None:
+def append_records(path: Path, records: list[dict]) -> None:
     # A run killed mid-write leaves a torn last line: start on a fresh line so it stays the only loss.
     torn = False
     if path.is_file() and path.stat().st_size > 0:
@@ -289,7 +289,7 @@ def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict
     recs = recs[: len(batch)]
     for t, rec in zip(batch, recs):
         rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, seed=t.seed)
-    _append(records_path, recs)
+    append_records(records_path, recs)
     for rec in recs:
         done[rec["key"]] = rec
 

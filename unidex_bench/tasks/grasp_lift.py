@@ -55,6 +55,17 @@ CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
 TASK_VERSION = 2
 
 
+def placement_from_seed(seed: int) -> tuple[float, float, float]:
+    """The object placement (dx, dy in m from the nominal position, yaw in rad) that a reset with ``seed``
+    draws: the same draws, in the same order, from the same generator as ``_initialize_episode``
+    (ManiSkill seeds each episode's generator with ``RandomState(seed)``). The hardware trial protocol
+    places objects by it, so the twin, the simulator and the robot share placements."""
+    rng = np.random.RandomState(seed)
+    xy = rng.uniform(-PLACEMENT_XY, PLACEMENT_XY, size=(2,))
+    yaw = rng.uniform(-PLACEMENT_YAW, PLACEMENT_YAW, size=(1,))
+    return float(xy[0]), float(xy[1]), float(yaw[0])
+
+
 def state_layout(control_mode: str) -> list[list]:
     """[key, size] of the flat ``state`` observation, in order (ManiSkill flattens the state dict: the
     agent's joints, its controller's state and proprioception, then the task's extras). What a specialist
@@ -404,9 +415,20 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             out.append(pts[self.workspace.mask(pts)])
         return out
 
+    def depth_images(self) -> list[np.ndarray]:
+        """Per sub-scene, the (H, W) depth image in metres of the task's depth camera (0: no return), as
+        a real depth camera at ``depth_camera_pose()`` would see the robot and the object."""
+        if self._raycasters is None:
+            self._raycasters = self._build_raycasters()
+        return [caster.depth_image() for caster in self._raycasters]
+
+    @staticmethod
+    def depth_camera_pose() -> np.ndarray:
+        """The depth camera's pose (4, 4) in the world frame, SAPIEN's camera convention."""
+        return sapien_utils.look_at(CAMERA_EYE, CAMERA_TARGET).sp.to_transformation_matrix()
+
     def _build_raycasters(self) -> list[RaycastCamera]:
-        pose = sapien_utils.look_at(CAMERA_EYE, CAMERA_TARGET)
-        cam_T = pose.sp.to_transformation_matrix()
+        cam_T = self.depth_camera_pose()
         casters = []
         for i in range(self.num_envs):
             # The table is left out: everything it hides lies below its top, which the crop drops anyway,
@@ -456,9 +478,9 @@ def _unflatten_like(template: dict, flat: torch.Tensor, start: int = 0) -> dict:
 
 
 def _register():
-    from unidex_bench.registration import drop_placeholders
+    from unidex_bench.registration import drop_placeholders, task_ids
 
-    drop_placeholders()
+    drop_placeholders([i for i in task_ids() if i.startswith("UniDexGraspLift")])
     register_env("UniDexGraspLift-v1", max_episode_steps=EPISODE_STEPS)(UniDexGraspLiftEnv)
     for object_id in OBJECT_IDS:
         # one class per registered id keeps ManiSkill's registry (which keys on the class) unambiguous

@@ -43,7 +43,7 @@ def unidex_sim_config(num_envs: int = 1) -> SimConfig:
     )
 
 
-drop_placeholders()  # the lazy placeholder of this id (see unidex_bench.registration)
+drop_placeholders(["UniDexRobotTable-v1"])  # the lazy placeholder of this id (see unidex_bench.registration)
 
 
 @register_env("UniDexRobotTable-v1", max_episode_steps=100)

@@ -85,17 +85,48 @@ class RaycastCamera:
             offset += len(v)
         self.triangles = o3d.core.Tensor(np.concatenate(triangles).astype(np.uint32))
 
-    def points(self) -> np.ndarray:
-        """(M, 3) world points of the pixels that hit something between near and far."""
+    def _cast(self) -> np.ndarray:
+        """(H*W,) ray distance of every pixel; inf where the ray hits nothing."""
         posed = []
         for body, v in zip(self.bodies, self.local_vertices):
             T = body.entity_pose.to_transformation_matrix().astype(np.float32)
             posed.append(v @ T[:3, :3].T + T[:3, 3])
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.concatenate(posed)), self.triangles)
-        t_hit = scene.cast_rays(self.rays)["t_hit"].numpy()
+        return scene.cast_rays(self.rays)["t_hit"].numpy()
+
+    def points(self) -> np.ndarray:
+        """(M, 3) world points of the pixels that hit something between near and far."""
+        t_hit = self._cast()
         hit = (t_hit > self.spec.near) & (t_hit < self.spec.far)
         return self.origin + self.dirs[hit] * t_hit[hit, None]
+
+    def depth_image(self) -> np.ndarray:
+        """(H, W) float32 depth along the optical axis in metres, 0 where nothing is hit between near and
+        far: what a depth camera at this pose would report (the digital twin's camera)."""
+        t_hit = self._cast()
+        hit = (t_hit > self.spec.near) & (t_hit < self.spec.far)
+        # z-depth = ray length x cos(angle to the optical axis); SAPIEN's camera looks along its x axis
+        cos = camera_ray_directions(self.spec)[:, 0]
+        depth = np.where(hit, t_hit * cos, 0.0).astype(np.float32)
+        return depth.reshape(self.spec.height, self.spec.width)
+
+
+def camera_intrinsics(spec: DepthCameraSpec) -> tuple[float, float, float, float]:
+    """(fx, fy, cx, cy) of ``spec`` in the OpenCV convention (pixel centres at integer coordinates), the
+    pinhole that ``camera_ray_directions`` casts."""
+    f = (spec.height / 2) / np.tan(spec.fovy / 2)
+    return float(f), float(f), spec.width / 2 - 0.5, spec.height / 2 - 0.5
+
+
+def sapien_to_opencv_camera(pose: np.ndarray) -> np.ndarray:
+    """A camera pose (4, 4) in SAPIEN's convention (x forward, y left, z up) -> the OpenCV optical frame
+    (x right, y down, z forward) at the same place."""
+    # columns: OpenCV x = -SAPIEN y, OpenCV y = -SAPIEN z, OpenCV z = SAPIEN x
+    R = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])
+    out = np.array(pose, dtype=np.float64).copy()
+    out[:3, :3] = out[:3, :3] @ R
+    return out
 
 
 def farthest_point_sample(points: np.ndarray, n: int = NUM_CAMERA_POINTS) -> np.ndarray:

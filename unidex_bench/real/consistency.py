@@ -1,0 +1,154 @@
+"""The twin-versus-simulator consistency check: one policy through the twin's full hardware path (depth
+image -> deprojection -> crop -> FPS, FK proprioception, tactile counts -> calibrated bits, the loop, its
+IK and safety filter, the virtual clock) and through the simulation evaluator, on the same placements
+(the evaluator's trial seeds), compared placement by placement.
+
+Settings of the twin (each a separate column of the comparison):
+- ``ideal``: no sensor noise, no latency, float depth; safety checks that do not bind
+  (``SafetyConfig.simulation_bounds``). What remains between the two paths is floating-point rounding
+  (depth -> points, FK vs the simulator's link poses).
+- ``sensors``: an L515-like camera and noisy, late tactile counts (``TwinSensors.realistic``), the same
+  non-binding safety checks: what the sensors alone change.
+- ``hardware_safety``: ideal sensors with the hardware safety defaults (limit margins, step and velocity
+  caps): what the safety layer alone changes.
+Results are resumable records per setting, a comparison table and a run file with provenance.
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
+from unidex_bench.evaluation.runner import append_records, check_identity, evaluate, evaluation_identity, load_records
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.real.clock import VirtualClock
+from unidex_bench.real.loop import DeploymentLoop, LoopConfig
+from unidex_bench.real.observation import ObservationBuilder
+from unidex_bench.real.safety import SafetyConfig
+from unidex_bench.real.tactile import TactileCalibration, calibrate
+from unidex_bench.real.trial_log import read_trial_log
+from unidex_bench.real.twin import DigitalTwin, TwinSensors
+
+SETTINGS = {
+    "ideal": (TwinSensors.ideal, SafetyConfig.simulation_bounds),
+    "sensors": (TwinSensors.realistic, SafetyConfig.simulation_bounds),
+    "hardware_safety": (TwinSensors.ideal, SafetyConfig),
+}
+# The twin's clock is virtual, so the policy's wall-clock time is not the 20 Hz budget here; a generous
+# timeout keeps a slow shared CPU from tripping it.
+TWIN_POLICY_TIMEOUT_S = 120.0
+
+
+def twin_calibration(twin: DigitalTwin, clock: VirtualClock) -> TactileCalibration:
+    """Run the paper's calibration routine on the twin, the twin playing the operator with the weight."""
+    twin.physics = False
+
+    def operator(message: str):
+        if message.startswith("Apply"):
+            sensor = next(i for i, s in enumerate(twin.tactile.sensor_ids) if f"sensor {s} " in message)
+            twin.tactile.apply_load(sensor, 1.0)
+        else:
+            twin.tactile.release()
+
+    try:
+        return calibrate(twin.tactile, clock, operator, rig="digital twin", progress=lambda _: None)
+    finally:
+        twin.tactile.release()
+        twin.physics = True
+
+
+def run_twin(policy, trials: list[Trial], setting: str, records_path: Path, logs: Path, identity: dict,
+             progress: bool = True) -> dict[str, dict]:
+    """Each trial through the twin's hardware path under ``setting``; records appended as they finish."""
+    from tqdm import tqdm
+
+    sensors_fn, safety_fn = SETTINGS[setting]
+    check_identity(records_path, dict(identity, twin_setting=setting))
+    done = load_records(records_path)
+    todo = [t for t in trials if t.key not in done]
+    if not todo:
+        return done
+    clock = VirtualClock()
+    twin = DigitalTwin(clock, sensors_fn(), object_id=todo[0].object_id)
+    rig = twin.rig()
+    rig.connect()
+    calibration = twin_calibration(twin, clock)
+    observer = ObservationBuilder(rig.camera_calibration, calibration)
+    loop = DeploymentLoop(rig, policy, observer, clock, LoopConfig(safety=safety_fn(policy_timeout_s=TWIN_POLICY_TIMEOUT_S)))
+    for trial in tqdm(todo, desc=f"twin ({setting})", disable=not progress):
+        twin.reset(trial.object_id, trial.seed)
+        log = logs / f"{setting}_{trial.object_id}_{trial.eval_seed}_{trial.index}.h5"
+        if log.exists():
+            log.unlink()  # an interrupted trial's partial log: its trial reruns from the start
+        result = loop.run_trial(log, meta=dict(trial=trial.key, setting=setting), seed=trial.seed)
+        rec = dict(twin.outcome(), key=trial.key, object_id=trial.object_id, eval_seed=trial.eval_seed, index=trial.index,
+                   seed=trial.seed, stop_reason=result.stop_reason, stop_detail=result.stop_detail,
+                   rejected_ticks=result.rejected_ticks, limited_ticks=result.limited_ticks, log=log.name)
+        append_records(records_path, [rec])
+        done[trial.key] = rec
+    twin.close()
+    return done
+
+
+def _first_divergence(log_a: Path, log_b: Path, tol: float = 1e-3) -> int | None:
+    a, b = read_trial_log(log_a)["steps"]["action"], read_trial_log(log_b)["steps"]["action"]
+    n = min(len(a), len(b))
+    diff = np.abs(a[:n] - b[:n]).max(-1)
+    over = np.flatnonzero(diff > tol)
+    return int(over[0]) if len(over) else None
+
+
+def consistency_check(policy, policy_spec: str, objects, per_object: int, out: Path, settings=tuple(SETTINGS),
+                      workers: int = 2, progress: bool = True) -> dict:
+    """Evaluator and twin on the first ``per_object`` trials of the first evaluation seed per object."""
+    from unidex_bench.utils.provenance import provenance
+
+    out = Path(out)
+    trials = [Trial(o, EVAL_SEEDS[0], i) for o in objects for i in range(per_object)]
+    identity = evaluation_identity(policy, policy_spec, objects)
+    t0 = time.time()
+    sim = evaluate(policy, trials, out / "records" / "simulator.jsonl", workers=workers, progress=progress,
+                   identity=identity)
+    twins = {s: run_twin(policy, trials, s, out / "records" / f"twin_{s}.jsonl", out / "logs", identity, progress)
+             for s in settings}
+    rows, summary = [], {}
+    for s, recs in twins.items():
+        differ = [t.key for t in trials if bool(recs[t.key]["success_once"]) != bool(sim[t.key]["success_once"])]
+        summary[s] = dict(placements=len(trials), differ=len(differ), differing=differ,
+                          twin_successes=sum(bool(recs[t.key]["success_once"]) for t in trials),
+                          stops={r: sum(1 for t in trials if recs[t.key]["stop_reason"] == r)
+                                 for r in sorted({recs[t.key]["stop_reason"] for t in trials} - {None})},
+                          ticks_bounded=sum(recs[t.key]["limited_ticks"] for t in trials),
+                          ticks_rejected=sum(recs[t.key]["rejected_ticks"] for t in trials))
+    summary["simulator"] = dict(successes=sum(bool(sim[t.key]["success_once"]) for t in trials))
+    for t in trials:
+        row = dict(placement=t.key, simulator=bool(sim[t.key]["success_once"]),
+                   simulator_max_lift_m=sim[t.key]["max_lift_m"])
+        for s, recs in twins.items():
+            r = recs[t.key]
+            row[s] = bool(r["success_once"])
+            row[f"{s}_max_lift_m"] = r["max_lift_m"]
+            if r["stop_reason"]:
+                row[f"{s}_stop"] = r["stop_reason"]
+        if "ideal" in twins and len(twins) > 1:
+            for s in twins:
+                if s != "ideal":
+                    row[f"{s}_diverges_at_tick"] = _first_divergence(out / "logs" / twins["ideal"][t.key]["log"],
+                                                                     out / "logs" / twins[s][t.key]["log"])
+        rows.append(row)
+    import pandas as pd
+
+    table = pd.DataFrame(rows)
+    atomic_write_text(out / "comparison.csv", table.to_csv(index=False))
+    run = dict(policy=identity["policy"], objects=list(objects), per_object=per_object, eval_seed=EVAL_SEEDS[0],
+               settings={s: dict(sensors=SETTINGS[s][0]().to_dict(),
+                                 safety=SETTINGS[s][1](policy_timeout_s=TWIN_POLICY_TIMEOUT_S).to_dict()) for s in settings},
+               summary=summary, task=identity["task"], references=identity["references"], wall_s=round(time.time() - t0, 1),
+               command=" ".join(sys.argv), **provenance())
+    atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str))
+    return dict(summary=summary, table=table, run=run)

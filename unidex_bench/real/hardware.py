@@ -1,0 +1,906 @@
+"""Drivers for the real rig: Franka Panda arm, Allegro hand, RealSense L515 depth camera, tactile array.
+
+Each class implements one interface of ``drivers.py`` on top of a vendor or community library. The
+libraries are imported inside ``connect()`` only, so this module (and the digital twin, and the tests)
+import without any of them; a missing one raises ``DeviceError`` saying what to install. Constructor
+arguments are plain values so that a rig file (JSON) can describe the devices, see ``build_driver``.
+``docs/real_robot_drivers.md`` says how to install and connect each device.
+
+Timestamps are ``time.monotonic()`` taken when a sample reaches this process: that is the loop's wall
+clock on hardware. Device clocks are kept next to them where a library exposes one.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import threading
+import time
+from collections.abc import Mapping
+
+import numpy as np
+
+from unidex_bench.real.drivers import (
+    TACTILE_MAX_COUNT,
+    ArmDriver,
+    CameraIntrinsics,
+    DepthCameraDriver,
+    DepthFrame,
+    Device,
+    DeviceError,
+    HandDriver,
+    JointState,
+    TactileDriver,
+    TactileFrame,
+)
+
+PANDA_JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
+# allegro_hand_ros's order: index 0-3, middle 4-7, ring 8-11, thumb 12-15 (also the twin's).
+ALLEGRO_JOINT_NAMES = [f"joint_{i}.0" for i in range(16)]
+
+# The Panda's joint speed limits (rad/s, datasheet; panda-py plans its moves with these).
+_PANDA_MAX_JOINT_SPEED = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+
+_REAL_EXTRA = "pip install 'unidex-bench[real]'"
+_DOCS = "docs/real_robot_drivers.md"
+
+
+def _import_library(module: str, install: str):
+    """Import ``module`` for a driver, or raise a DeviceError saying how to install it."""
+    try:
+        return importlib.import_module(module)
+    except ImportError as e:
+        raise DeviceError(
+            f"the Python module {module!r} is not available ({e}): install it with `{install}` "
+            f"(or every real-robot driver with `{_REAL_EXTRA}`); see {_DOCS}"
+        ) from e
+
+
+def _checked_vector(q, n: int, what: str) -> np.ndarray:
+    """``q`` as a float64 vector of length ``n``, or a DeviceError naming what is wrong with it."""
+    try:
+        v = np.asarray(q, dtype=np.float64)
+    except (TypeError, ValueError) as e:
+        raise DeviceError(f"{what} must be {n} numbers, got {q!r}") from e
+    if v.shape != (n,):
+        raise DeviceError(f"{what} must have shape ({n},), got {v.shape}")
+    bad = np.flatnonzero(~np.isfinite(v))
+    if bad.size:
+        raise DeviceError(f"{what} has non-finite values at joints {bad.tolist()}: {v.tolist()}")
+    return v
+
+
+def _checked_speed(max_speed) -> float:
+    try:
+        speed = float(max_speed)
+    except (TypeError, ValueError):
+        speed = float("nan")
+    if not np.isfinite(speed) or speed <= 0:
+        raise DeviceError(f"max_speed must be a positive number of rad/s, got {max_speed!r}")
+    return speed
+
+
+# ------------------------------------------------------------------------------------------- arms
+class PandaPyArm(ArmDriver):
+    """Franka Panda (FER) or FR3 through panda-py (``panda-python``), a torque controller at 1 kHz.
+
+    Install: ``pip install panda-python`` (its PyPI wheels bundle libfranka 0.9.2, the one for a Panda
+    with system version >= 4.2.1; an FR3 needs the wheel for its libfranka from panda-py's releases).
+    Connect: the workstation is cabled to the Control's FCI port (e.g. robot ``172.16.0.2``, PC
+    ``172.16.0.1/24``); in Desk (``https://<robot>``) open the brakes and activate FCI. That can
+    be scripted with ``panda_py.Desk(hostname, username, password)``, ``.unlock()``,
+    ``.activate_fci()``, or the ``panda-unlock <host> <user> <password>`` command (both steps); this
+    driver does not touch Desk.
+
+    Streaming: ``connect()`` starts a ``panda_py.controllers.JointPosition`` (joint PD) holding the
+    current position; ``send_target`` only updates its target (``set_control``), so it never blocks.
+    ``filter_coeff`` is the controller's per-millisecond low-pass on the target: 0.05 smooths the
+    20 Hz steps over about 20 ms. ``move_to`` runs panda-py's ``move_to_joint_position`` (a
+    time-optimal trajectory) and then resumes streaming. ``hold`` sets the target to the measured
+    position. After a reflex the control loop stops: commands raise DeviceError until ``recover()``.
+    Note that panda-py itself runs libfranka's automatic error recovery whenever it starts a
+    controller.
+    """
+
+    joint_names = list(PANDA_JOINT_NAMES)
+
+    def __init__(
+        self,
+        hostname: str,
+        filter_coeff: float = 0.05,
+        stiffness: list | None = None,
+        damping: list | None = None,
+        realtime: bool = False,
+        move_tolerance: float = 0.05,
+    ):
+        if not hostname:
+            raise ValueError("PandaPyArm needs the robot's FCI hostname or IP address")
+        if not 0.0 < float(filter_coeff) <= 1.0:
+            raise ValueError(f"filter_coeff must be in (0, 1], got {filter_coeff}")
+        self.hostname = str(hostname)
+        self.filter_coeff = float(filter_coeff)
+        self.stiffness = None if stiffness is None else [float(k) for k in stiffness]
+        self.damping = None if damping is None else [float(d) for d in damping]
+        self.realtime = bool(realtime)  # libfranka's RealtimeConfig: Enforce needs a PREEMPT_RT kernel
+        self.move_tolerance = float(move_tolerance)
+        self._panda = None
+        self._controllers = None
+        self._ctrl = None  # the running JointPosition controller; None while not streaming
+        self._fault: str | None = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self._panda is not None
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        panda_py = _import_library("panda_py", "pip install panda-python")
+        controllers = _import_library("panda_py.controllers", "pip install panda-python")
+        libfranka = _import_library("panda_py.libfranka", "pip install panda-python")
+        rt = libfranka.RealtimeConfig.kEnforce if self.realtime else libfranka.RealtimeConfig.kIgnore
+        try:
+            panda = panda_py.Panda(self.hostname, realtime_config=rt)
+        except Exception as e:
+            raise DeviceError(
+                f"cannot connect to the Panda at {self.hostname}: {e}. Check the cable to the FCI port, "
+                "that the brakes are open and FCI is active in Desk, and that the wheel's libfranka "
+                "matches the robot's system version"
+            ) from e
+        self._panda, self._controllers, self._fault = panda, controllers, None
+        try:
+            self._start_streaming()
+        except DeviceError:
+            self.disconnect()
+            raise
+
+    def disconnect(self) -> None:
+        if self._panda is not None:
+            try:
+                self._panda.stop_controller()
+            except Exception:  # the loop may already have died; nothing left to stop
+                pass
+        self._panda = self._ctrl = None
+
+    def _start_streaming(self) -> None:
+        kwargs = {"filter_coeff": self.filter_coeff}
+        if self.stiffness is not None:
+            kwargs["stiffness"] = _checked_vector(self.stiffness, 7, "stiffness")
+        if self.damping is not None:
+            kwargs["damping"] = _checked_vector(self.damping, 7, "damping")
+        try:
+            ctrl = self._controllers.JointPosition(**kwargs)
+            self._panda.start_controller(ctrl)  # its target starts at the measured position
+        except Exception as e:
+            raise DeviceError(f"cannot start panda-py's JointPosition controller: {e}") from e
+        self._ctrl = ctrl
+
+    def _check_fault(self) -> None:
+        # The 1 kHz loop runs in panda-py's thread: its errors surface only through raise_error().
+        try:
+            self._panda.raise_error()
+        except Exception as e:
+            self._ctrl = None
+            self._fault = str(e)
+        if self._fault is not None:
+            raise DeviceError(f"the Panda's control loop stopped ({self._fault}): call recover() first")
+
+    def get_state(self) -> JointState:
+        self._require_connected()
+        state = self._panda.get_state()
+        return JointState(
+            position=np.array(state.q, dtype=np.float64),
+            velocity=np.array(state.dq, dtype=np.float64),
+            timestamp=time.monotonic(),
+        )
+
+    def send_target(self, q: np.ndarray) -> None:
+        self._require_connected()
+        q = _checked_vector(q, 7, "arm target")
+        self._check_fault()
+        if self._ctrl is None:
+            raise DeviceError("the Panda is not streaming: call recover() first")
+        self._ctrl.set_control(q, np.zeros(7))
+
+    def move_to(self, q: np.ndarray, max_speed: float) -> None:
+        self._require_connected()
+        q = _checked_vector(q, 7, "arm target")
+        speed = _checked_speed(max_speed)
+        self._check_fault()
+        # panda-py scales every joint's limit by speed_factor, so the fastest limit bounds them all.
+        speed_factor = min(1.0, speed / float(_PANDA_MAX_JOINT_SPEED.max()))
+        self._ctrl = None  # move_to_joint_position stops the streaming controller first
+        try:
+            self._panda.move_to_joint_position(q, speed_factor=speed_factor)
+        except Exception as e:
+            self._fault = str(e)
+            raise DeviceError(f"the Panda's move_to failed: {e}") from e
+        self._start_streaming()
+        error = float(np.max(np.abs(self.get_state().position - q)))
+        if error > self.move_tolerance:
+            raise DeviceError(f"the Panda stopped {error:.3f} rad from the move_to target "
+                              f"(tolerance {self.move_tolerance} rad)")
+
+    def hold(self) -> None:
+        self._require_connected()
+        try:
+            self._check_fault()
+        except DeviceError:
+            return  # after a reflex the robot has already stopped and holds itself
+        if self._ctrl is not None:
+            self._ctrl.set_control(self.get_state().position, np.zeros(7))
+
+    def recover(self) -> None:
+        self._require_connected()
+        try:
+            self._panda.stop_controller()  # libfranka cannot recover while a control loop runs
+        except Exception:
+            pass
+        self._ctrl = None
+        try:
+            self._panda.raise_error()  # drop the stored error of the stopped loop
+        except Exception:
+            pass
+        try:
+            self._panda.recover()
+        except Exception as e:
+            raise DeviceError(f"the Panda's error recovery failed: {e}") from e
+        self._fault = None
+        self._start_streaming()
+
+
+class FrankyArm(ArmDriver):
+    """Franka Panda or FR3 through franky (``franky-control``), libfranka's joint position interface.
+
+    Install: ``pip install franky-control``. Its default wheel bundles libfranka 0.21.x, which only
+    talks to an FR3 with system >= 5.9; a Panda (FER, system >= 4.2.1, robot server version 5) needs
+    the wheel for its server version: ``pip install franky-control --extra-index-url
+    https://timschneider42.github.io/franky/whl/by-robot-server-version/5/``. franky wants a
+    PREEMPT_RT kernel and rtprio rights (``realtime=True``, its default); ``realtime=False`` passes
+    ``RealtimeConfig.Ignore``. Connect as for panda-py: FCI port, brakes open, FCI active in Desk
+    (from Python: ``franky.Desk(host, user, password)``, ``take_control()``, ``unlock_brakes()``,
+    ``enable_fci()``; on older system versions ``franky.DeskWebSession``).
+
+    Streaming: each ``send_target`` hands franky a new ``JointMotion`` with
+    ``return_when_finished=False`` asynchronously; franky preempts the running one (same control
+    mode), so the 1 kHz loop keeps running and the motion is smoothed by Ruckig within
+    ``relative_dynamics_factor`` (the robot-wide scale of velocity, acceleration and jerk limits).
+    ``move_to`` runs one blocking ``JointMotion`` with its velocity factor set from ``max_speed``.
+    ``hold`` runs a ``JointStopMotion`` (decelerate and stop; the robot then holds itself).
+    Asynchronous errors are raised by franky on the next ``move``: commands then raise DeviceError
+    until ``recover()`` (``recover_from_errors``).
+    """
+
+    joint_names = list(PANDA_JOINT_NAMES)
+
+    def __init__(
+        self,
+        hostname: str,
+        relative_dynamics_factor: float = 0.2,
+        realtime: bool = True,
+        move_tolerance: float = 0.05,
+    ):
+        if not hostname:
+            raise ValueError("FrankyArm needs the robot's FCI hostname or IP address")
+        if not 0.0 < float(relative_dynamics_factor) <= 1.0:
+            raise ValueError(f"relative_dynamics_factor must be in (0, 1], got {relative_dynamics_factor}")
+        self.hostname = str(hostname)
+        self.relative_dynamics_factor = float(relative_dynamics_factor)
+        self.realtime = bool(realtime)
+        self.move_tolerance = float(move_tolerance)
+        self._franky = None
+        self._robot = None
+        self._fault: str | None = None
+
+    @property
+    def is_connected(self) -> bool:
+        return self._robot is not None
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        franky = _import_library("franky", "pip install franky-control")
+        rt = franky.RealtimeConfig.Enforce if self.realtime else franky.RealtimeConfig.Ignore
+        try:
+            robot = franky.Robot(self.hostname, realtime_config=rt)
+            robot.relative_dynamics_factor = self.relative_dynamics_factor
+        except Exception as e:
+            raise DeviceError(
+                f"cannot connect to the Franka at {self.hostname} through franky: {e}. Check the FCI "
+                "cable, brakes and FCI in Desk, the wheel's libfranka against the robot's server "
+                "version, and (with realtime=True) the PREEMPT_RT kernel and rtprio limits"
+            ) from e
+        self._franky, self._robot, self._fault = franky, robot, None
+
+    def disconnect(self) -> None:
+        if self._robot is not None:
+            try:
+                self.hold()
+            except Exception:
+                pass
+        self._robot = None
+
+    def _move(self, motion, asynchronous: bool) -> None:
+        if self._fault is not None:
+            raise DeviceError(f"the Franka stopped with an error ({self._fault}): call recover() first")
+        try:
+            self._robot.move(motion, asynchronous=asynchronous)
+        except Exception as e:  # franky re-raises here what went wrong in its control thread
+            self._fault = str(e)
+            raise DeviceError(f"the Franka refused or aborted a motion: {e}; call recover()") from e
+
+    def get_state(self) -> JointState:
+        self._require_connected()
+        js = self._robot.current_joint_state
+        return JointState(
+            position=np.array(js.position, dtype=np.float64),
+            velocity=np.array(js.velocity, dtype=np.float64),
+            timestamp=time.monotonic(),
+        )
+
+    def send_target(self, q: np.ndarray) -> None:
+        self._require_connected()
+        q = _checked_vector(q, 7, "arm target")
+        f = self._franky
+        self._move(f.JointMotion(f.JointState(q), return_when_finished=False), asynchronous=True)
+
+    def move_to(self, q: np.ndarray, max_speed: float) -> None:
+        self._require_connected()
+        q = _checked_vector(q, 7, "arm target")
+        speed = _checked_speed(max_speed)
+        f = self._franky
+        # Factors multiply (robot x motion): the motion's share that keeps every joint under max_speed.
+        v_max = float(np.max(np.asarray(self._robot.joint_velocity_limit.max, dtype=np.float64)))
+        robot_factor = float(self._robot.relative_dynamics_factor.velocity)
+        factor = float(min(1.0, speed / (v_max * robot_factor)))
+        limits = f.RelativeDynamicsFactor(factor, factor, factor)  # velocity, acceleration, jerk
+        motion = f.JointMotion(f.JointState(q), relative_dynamics_factor=limits)
+        self._move(motion, asynchronous=False)  # preempts the streaming motion and blocks until done
+        error = float(np.max(np.abs(self.get_state().position - q)))
+        if error > self.move_tolerance:
+            raise DeviceError(f"the Franka stopped {error:.3f} rad from the move_to target "
+                              f"(tolerance {self.move_tolerance} rad)")
+
+    def hold(self) -> None:
+        self._require_connected()
+        if self._fault is None and self._robot.is_in_control:
+            self._move(self._franky.JointStopMotion(), asynchronous=False)
+
+    def recover(self) -> None:
+        self._require_connected()
+        try:
+            if self._robot.is_in_control:
+                self._robot.stop()
+            self._robot.join_motion()  # collects (and drops) the error of the aborted motion
+        except Exception:
+            pass
+        try:
+            ok = self._robot.recover_from_errors()
+        except Exception as e:
+            raise DeviceError(f"the Franka's error recovery failed: {e}") from e
+        if not ok:
+            raise DeviceError("the Franka still reports errors after recovery: check Desk and the E-stop")
+        self._fault = None
+
+
+# ----------------------------------------------------------------------------------------- camera
+class RealSenseCamera(DepthCameraDriver):
+    """Intel RealSense depth camera (the rig's L515) through ``pyrealsense2``.
+
+    Install: ``pip install pyrealsense2==2.54.2.5684``: librealsense 2.54.x is the last line that
+    supports the L515 (later releases dropped it). On Linux, install librealsense's udev rules
+    (``config/99-realsense-libusb.rules`` of the v2.54.2 sources) to use it without root.
+    Connect: a USB 3 port and cable (``usb_type`` after connect is the link librealsense reports,
+    e.g. "3.2"); ``serial`` picks one camera when several are attached. The L515's depth modes are
+    320x240, 640x480 and 1024x768 at 30 fps.
+
+    A z16 depth stream is started with ``pipeline.start``; ``depth_scale`` comes from the depth
+    sensor and the intrinsics from the stream profile (L515 depth has no distortion; librealsense's
+    pixel convention is OpenCV's). A background thread keeps the newest frame, stamped with
+    ``time.monotonic()`` at arrival, so ``latest()`` never blocks; ``device_timestamp_ms`` and
+    ``frame_number`` keep the camera's own stamps of that frame. ``options`` sets ``rs.option``
+    values by name after start, e.g. ``{"visual_preset": "short_range", "laser_power": 100}`` (a
+    string value of ``visual_preset`` names an ``rs.l500_visual_preset``).
+    """
+
+    def __init__(
+        self,
+        serial: str | None = None,
+        width: int = 640,
+        height: int = 480,
+        fps: int = 30,
+        options: dict | None = None,
+        frame_timeout_ms: int = 1000,
+        first_frame_timeout: float = 5.0,
+    ):
+        self.serial = None if serial in (None, "") else str(serial)
+        self.width, self.height, self.fps = int(width), int(height), int(fps)
+        if min(self.width, self.height, self.fps) <= 0:
+            raise ValueError(f"width, height and fps must be positive, got {width}x{height} at {fps}")
+        self.options = dict(options or {})
+        self.frame_timeout_ms = int(frame_timeout_ms)
+        self.first_frame_timeout = float(first_frame_timeout)
+        self._pipeline = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._latest: DepthFrame | None = None
+        self._intrinsics: CameraIntrinsics | None = None
+        self._depth_scale = 0.0
+        self.device_serial = ""
+        self.usb_type = ""
+        self.device_timestamp_ms = float("nan")  # the newest frame's stamp on the camera's clock
+        self.frame_number = -1
+        self.frames_received = 0
+        self.frame_errors = 0
+        self.last_error = ""
+
+    @property
+    def is_connected(self) -> bool:
+        return self._pipeline is not None
+
+    @property
+    def features(self) -> dict[str, tuple]:
+        return {"depth": ((self.height, self.width), "uint16")}
+
+    @property
+    def intrinsics(self) -> CameraIntrinsics:
+        self._require_connected()
+        return self._intrinsics
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        rs = _import_library("pyrealsense2", "pip install pyrealsense2==2.54.2.5684")
+        pipeline, config = rs.pipeline(), rs.config()
+        if self.serial:
+            config.enable_device(self.serial)
+        config.enable_stream(rs.stream.depth, self.width, self.height, rs.format.z16, self.fps)
+        mode = f"z16 depth {self.width}x{self.height} at {self.fps} fps from camera {self.serial or '(any)'}"
+        try:
+            profile = pipeline.start(config)
+        except RuntimeError as e:
+            raise DeviceError(f"cannot start the RealSense pipeline ({mode}): {e}. Is the camera on a USB 3 "
+                              "port, the udev rules installed, and the mode one the camera has?") from e
+        try:
+            device = profile.get_device()
+            sensor = device.first_depth_sensor()
+            self._apply_options(rs, sensor)
+            self._depth_scale = float(sensor.get_depth_scale())
+            intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
+            self._intrinsics = CameraIntrinsics(width=int(intr.width), height=int(intr.height), fx=float(intr.fx),
+                                                fy=float(intr.fy), cx=float(intr.ppx), cy=float(intr.ppy))
+            self.device_serial = str(device.get_info(rs.camera_info.serial_number))
+            if device.supports(rs.camera_info.usb_type_descriptor):
+                self.usb_type = str(device.get_info(rs.camera_info.usb_type_descriptor))
+        except Exception as e:
+            pipeline.stop()
+            if isinstance(e, DeviceError):
+                raise
+            raise DeviceError(f"the RealSense started but could not be configured ({mode}): {e}") from e
+        self._pipeline = pipeline
+        self._latest, self.last_error = None, ""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, args=(pipeline,), name="realsense-depth", daemon=True)
+        self._thread.start()
+        deadline = time.monotonic() + self.first_frame_timeout
+        while self._latest is None and time.monotonic() < deadline:
+            time.sleep(0.01)
+        if self._latest is None:
+            error = self.last_error
+            self.disconnect()
+            raise DeviceError(f"no depth frame from the RealSense within {self.first_frame_timeout} s ({mode})"
+                              + (f": {error}" if error else ""))
+
+    def _apply_options(self, rs, sensor) -> None:
+        for name, value in self.options.items():
+            option = getattr(rs.option, str(name), None)
+            if option is None:
+                raise DeviceError(f"pyrealsense2 has no option {name!r} (see rs.option)")
+            if name == "visual_preset" and isinstance(value, str):
+                preset = getattr(rs.l500_visual_preset, value, None)
+                if preset is None:
+                    raise DeviceError(f"unknown L500 visual preset {value!r} (see rs.l500_visual_preset)")
+                value = int(preset)
+            if not sensor.supports(option):
+                raise DeviceError(f"this camera's depth sensor does not support the option {name!r}")
+            sensor.set_option(option, float(value))
+
+    def _run(self, pipeline) -> None:
+        while not self._stop.is_set():
+            try:
+                frames = pipeline.wait_for_frames(self.frame_timeout_ms)
+            except Exception as e:  # a timeout or a lost device: keep trying until disconnect()
+                if not self._stop.is_set():
+                    self.frame_errors += 1
+                    self.last_error = str(e) or type(e).__name__
+                    time.sleep(0.01)  # an unplugged camera fails at once: don't spin
+                continue
+            arrival = time.monotonic()
+            depth = frames.get_depth_frame()
+            if not depth:
+                continue
+            # Copy: the frame's memory goes back to librealsense's pool when `depth` is released.
+            image = np.asanyarray(depth.get_data()).copy()
+            image.flags.writeable = False
+            frame = DepthFrame(depth=image, depth_scale=self._depth_scale, timestamp=arrival,
+                               intrinsics=self._intrinsics)
+            with self._lock:
+                self._latest = frame
+                self.device_timestamp_ms = float(depth.get_timestamp())
+                self.frame_number = int(depth.get_frame_number())
+                self.frames_received += 1
+
+    def latest(self) -> DepthFrame:
+        self._require_connected()
+        with self._lock:
+            frame = self._latest
+        if frame is None:
+            raise DeviceError("no depth frame from the RealSense yet"
+                              + (f" (last error: {self.last_error})" if self.last_error else ""))
+        return frame
+
+    def disconnect(self) -> None:
+        pipeline, self._pipeline = self._pipeline, None
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=self.frame_timeout_ms / 1000 + 1.0)
+            self._thread = None
+        if pipeline is not None:
+            try:
+                pipeline.stop()
+            except RuntimeError:
+                pass
+
+
+# ------------------------------------------------------------------------------------------- hand
+def _joint_message_to_order(names, position, velocity, joint_names: list[str]):
+    """Positions and velocities of a sensor_msgs/JointState in the order of ``joint_names``.
+
+    By name when the message names its joints, by index otherwise. Returns ``(q, dq)`` or a string
+    saying why the message cannot be used.
+    """
+    position = np.asarray(position, dtype=np.float64)
+    velocity = np.asarray(velocity, dtype=np.float64)
+    n = len(joint_names)
+    if len(names):
+        if len(names) != len(position):
+            return f"the message has {len(names)} names but {len(position)} positions"
+        index = {str(name): i for i, name in enumerate(names)}
+        missing = [j for j in joint_names if j not in index]
+        if missing:
+            return f"the message lacks the joints {missing}"
+        order = [index[j] for j in joint_names]
+    elif len(position) == n:
+        order = list(range(n))
+    else:
+        return f"the message has {len(position)} unnamed positions, expected {n}"
+    q = position[order]
+    dq = velocity[order] if len(velocity) == len(position) else np.zeros(n)
+    return q, dq
+
+
+class AllegroRosHand(HandDriver):
+    """Allegro hand (v4, 16 joints) through ROS 1 (``rospy``) and the allegro_hand_ros controller nodes.
+
+    Install: on the machine with the hand's PCAN-USB adapter, ROS Noetic (``ros-noetic-ros-base``),
+    the PEAK PCAN driver, and allegro_hand_ros v4 (``allegro_hand_controllers``) built in a catkin
+    workspace. This process needs ``rospy`` and ``sensor_msgs`` (not on PyPI: ROS's apt packages
+    ``ros-noetic-rospy ros-noetic-sensor-msgs`` are for Ubuntu 20.04's Python 3.8, so for this
+    project's Python use RoboStack's conda packages of the same names; see the docs).
+    Connect: start ``roscore`` and ``roslaunch allegro_hand_controllers allegro_hand.launch HAND:=right
+    CONTROLLER:=pd KEYBOARD:=false`` (JSP_GUI must stay false: it publishes on the same command topic);
+    set ``ROS_MASTER_URI`` (and ``ROS_IP``) here.
+
+    Topics (``topic_prefix`` is ``/allegroHand_<NUM>``): ``<prefix>/joint_states`` in,
+    ``<prefix>/joint_cmd`` out, both sensor_msgs/JointState. The controllers read the command's
+    ``position`` by index (all 16, no ``effort``), in allegro_hand_ros's order, which is
+    ``joint_names``. ``move_to`` interpolates targets at ``command_rate`` Hz at a bounded joint speed
+    (blocking); ``hold`` re-sends the measured position.
+    """
+
+    joint_names = list(ALLEGRO_JOINT_NAMES)
+
+    def __init__(
+        self,
+        topic_prefix: str = "/allegroHand_0",
+        node_name: str = "unidex_bench",
+        connect_timeout: float = 5.0,
+        command_rate: float = 50.0,
+    ):
+        self.topic_prefix = "/" + str(topic_prefix).strip("/")
+        self.node_name = str(node_name)
+        self.connect_timeout = float(connect_timeout)
+        if float(command_rate) <= 0:
+            raise ValueError(f"command_rate must be positive, got {command_rate}")
+        self.command_rate = float(command_rate)
+        self._rospy = None
+        self._msg_type = None
+        self._pub = None
+        self._sub = None
+        self._lock = threading.Lock()
+        self._state: JointState | None = None
+        self._state_error = ""
+        self._last_target: np.ndarray | None = None
+
+    @property
+    def state_topic(self) -> str:
+        return f"{self.topic_prefix}/joint_states"
+
+    @property
+    def command_topic(self) -> str:
+        return f"{self.topic_prefix}/joint_cmd"
+
+    @property
+    def is_connected(self) -> bool:
+        return self._pub is not None
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        install = "ROS Noetic's ros-noetic-rospy and ros-noetic-sensor-msgs (apt or RoboStack conda)"
+        rospy = _import_library("rospy", install)
+        rosgraph = _import_library("rosgraph", install)
+        msg = _import_library("sensor_msgs.msg", install)
+        if not rosgraph.Master(f"/{self.node_name}").is_online():
+            raise DeviceError("no ROS master is reachable: start roscore and set ROS_MASTER_URI (and ROS_IP)")
+        if not rospy.core.is_initialized():
+            # disable_signals: the deployment loop keeps its own Ctrl-C handling.
+            rospy.init_node(self.node_name, anonymous=True, disable_signals=True)
+        self._rospy, self._msg_type = rospy, msg.JointState
+        self._state, self._state_error = None, ""
+        self._pub = rospy.Publisher(self.command_topic, msg.JointState, queue_size=1)
+        self._sub = rospy.Subscriber(self.state_topic, msg.JointState, self._on_state, queue_size=1)
+        # Wait for the first state and for the controller to subscribe, else the first commands are lost.
+        deadline = time.monotonic() + self.connect_timeout
+        while time.monotonic() < deadline and (self._state is None or self._pub.get_num_connections() == 0):
+            time.sleep(0.02)
+        problem = ""
+        if self._state is None:
+            problem = f"no message on {self.state_topic}" + (f" ({self._state_error})" if self._state_error else "")
+        elif self._pub.get_num_connections() == 0:
+            problem = f"nobody subscribes to {self.command_topic}"
+        if problem:
+            self.disconnect()
+            raise DeviceError(f"the Allegro hand is not answering within {self.connect_timeout} s: {problem}. "
+                              "Is allegro_hand.launch running with this NUM (topic_prefix)?")
+
+    def _on_state(self, msg) -> None:
+        # Runs in rospy's receive thread.
+        arrival = time.monotonic()
+        result = _joint_message_to_order(msg.name, msg.position, msg.velocity, self.joint_names)
+        with self._lock:
+            if isinstance(result, str):
+                self._state_error = f"{self.state_topic}: {result}"
+            else:
+                self._state = JointState(position=result[0], velocity=result[1], timestamp=arrival)
+                self._state_error = ""
+
+    def disconnect(self) -> None:
+        # rospy cannot shut its node down and init again in one process: only drop the topics.
+        for handle in (self._sub, self._pub):
+            if handle is not None:
+                try:
+                    handle.unregister()
+                except Exception:
+                    pass
+        self._pub = self._sub = None
+
+    def get_state(self) -> JointState:
+        self._require_connected()
+        with self._lock:
+            state, error = self._state, self._state_error
+        if error:
+            raise DeviceError(f"unusable Allegro joint state: {error}")
+        if state is None:
+            raise DeviceError(f"no Allegro joint state received on {self.state_topic}")
+        return state
+
+    def _publish(self, q: np.ndarray) -> None:
+        self._last_target = np.array(q, dtype=np.float64)
+        msg = self._msg_type()
+        msg.header.stamp = self._rospy.Time.now()
+        msg.name = list(self.joint_names)
+        msg.position = [float(x) for x in q]  # no velocity/effort: the PD node rejects position + effort
+        self._pub.publish(msg)
+
+    def send_target(self, q: np.ndarray) -> None:
+        self._require_connected()
+        self._publish(_checked_vector(q, 16, "hand target"))
+
+    def move_to(self, q: np.ndarray, max_speed: float) -> None:
+        self._require_connected()
+        q = _checked_vector(q, 16, "hand target")
+        speed = _checked_speed(max_speed)
+        start = self.get_state().position
+        duration = float(np.max(np.abs(q - start))) / speed
+        steps = max(1, int(np.ceil(duration * self.command_rate)))
+        for k in range(1, steps + 1):
+            self._publish(start + (q - start) * (k / steps))
+            time.sleep(1.0 / self.command_rate)
+
+    def hold(self) -> None:
+        # Keep the last target, not the measured position: a grasp squeezes by aiming inside the object,
+        # so re-sending where the fingers are would let a held object slip out.
+        self._require_connected()
+        self._publish(self._last_target if self._last_target is not None else self.get_state().position)
+
+
+# ---------------------------------------------------------------------------------------- tactile
+def parse_tactile_line(line: bytes, num_sensors: int) -> np.ndarray | None:
+    """One line of the tactile board, ``c0,c1,...\\n`` with raw counts in 0..TACTILE_MAX_COUNT.
+
+    Returns an int32 array of ``num_sensors`` counts, or None for anything else (empty lines, text,
+    signs, decimals, counts out of range, too few or too many values).
+    """
+    if num_sensors < 1:
+        raise ValueError(f"num_sensors must be at least 1, got {num_sensors}")
+    if isinstance(line, str):
+        line = line.encode("ascii", "replace")
+    fields = bytes(line).strip().split(b",")
+    if len(fields) != num_sensors:
+        return None
+    counts = np.empty(num_sensors, dtype=np.int32)
+    for i, field in enumerate(fields):
+        field = field.strip()
+        # bytes.isdigit is ASCII-only and rejects signs; int() alone would also take "+5" and "1_0".
+        if not field.isdigit() or len(field) > 10:
+            return None
+        value = int(field)
+        if value > TACTILE_MAX_COUNT:
+            return None
+        counts[i] = value
+    return counts
+
+
+class SerialTactileArray(TactileDriver):
+    """Barometric fingertip sensors read by a microcontroller that streams them over a serial port.
+
+    Install: ``pip install pyserial`` (3.5). Connect: the board's USB serial device, e.g.
+    ``/dev/ttyACM0`` or a stable ``/dev/serial/by-id/...`` path; the user needs the ``dialout``
+    group (``sudo usermod -aG dialout $USER``, then log in again) or a udev rule.
+
+    Protocol: one ASCII line per sample, the raw counts (0..8192) of every sensor separated by
+    commas, in the order of ``sensor_ids``; ``sensor_fingers`` gives each sensor's finger (0 thumb,
+    1 index, 2 middle, 3 ring). A background thread parses lines and keeps the newest sample with its
+    ``time.monotonic()`` arrival time; malformed lines (including wrong sensor counts) are counted in
+    ``malformed_lines`` and skipped. The first line after opening may start mid-sample and is dropped.
+    """
+
+    _MAX_LINE = 4096  # bytes without a newline before the buffer is dropped as garbage
+
+    def __init__(
+        self,
+        port: str,
+        sensor_ids: list,
+        sensor_fingers: list,
+        baudrate: int = 115200,
+        read_timeout: float = 0.1,
+    ):
+        if not port:
+            raise ValueError("SerialTactileArray needs the serial port, e.g. /dev/ttyACM0")
+        ids, fingers = [str(s) for s in sensor_ids], [int(f) for f in sensor_fingers]
+        if not ids:
+            raise ValueError("sensor_ids is empty: list the board's sensors in the order it sends them")
+        if len(ids) != len(fingers):
+            raise ValueError(f"{len(ids)} sensor_ids but {len(fingers)} sensor_fingers: give one finger per sensor")
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"sensor_ids are not unique: {ids}")
+        if any(f not in (0, 1, 2, 3) for f in fingers):
+            raise ValueError(f"sensor_fingers must be 0 thumb, 1 index, 2 middle or 3 ring, got {fingers}")
+        self.port = str(port)
+        self.sensor_ids, self.sensor_fingers = ids, fingers
+        self.baudrate = int(baudrate)
+        self.read_timeout = float(read_timeout)
+        self._serial = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._latest: TactileFrame | None = None
+        self.malformed_lines = 0
+        self.samples_received = 0
+        self.last_error = ""
+
+    @property
+    def is_connected(self) -> bool:
+        return self._serial is not None
+
+    def connect(self) -> None:
+        if self.is_connected:
+            return
+        serial = _import_library("serial", "pip install pyserial")
+        try:
+            port = serial.Serial(self.port, baudrate=self.baudrate, timeout=self.read_timeout)
+            port.reset_input_buffer()  # drop what piled up before we listened
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise DeviceError(f"cannot open the tactile board on {self.port} at {self.baudrate} baud: {e}. "
+                              "Is it plugged in, and is this user in the dialout group?") from e
+        self._serial = port
+        self._latest, self.last_error = None, ""
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, args=(port,), name="tactile-serial", daemon=True)
+        self._thread.start()
+
+    def _run(self, port) -> None:
+        partial, first = b"", True
+        n = len(self.sensor_ids)
+        while not self._stop.is_set():
+            try:
+                chunk = port.readline()
+            except Exception as e:  # unplugged (SerialException, OSError), or closed by disconnect()
+                if not self._stop.is_set():
+                    self.last_error = str(e) or type(e).__name__
+                return
+            if not chunk:
+                continue
+            if not chunk.endswith(b"\n"):  # the read timed out mid-line: keep the piece
+                partial += chunk
+                if len(partial) > self._MAX_LINE:
+                    partial = b""
+                    self.malformed_lines += 1
+                continue
+            line, partial = partial + chunk, b""
+            if first:
+                first = False
+                continue
+            counts = parse_tactile_line(line, n)
+            if counts is None:
+                self.malformed_lines += 1
+                continue
+            frame = TactileFrame(counts=counts, timestamp=time.monotonic())
+            with self._lock:
+                self._latest = frame
+                self.samples_received += 1
+
+    def read(self) -> TactileFrame:
+        self._require_connected()
+        with self._lock:
+            frame = self._latest
+        if self.last_error:
+            raise DeviceError(f"the tactile board on {self.port} stopped: {self.last_error}")
+        if frame is None:
+            raise DeviceError(f"no tactile sample from {self.port} yet ({self.malformed_lines} malformed lines)")
+        return frame
+
+    def disconnect(self) -> None:
+        port, self._serial = self._serial, None
+        self._stop.set()
+        if port is not None:
+            try:
+                port.close()  # also ends a readline() in progress
+            except Exception:
+                pass
+        if self._thread is not None:
+            self._thread.join(timeout=self.read_timeout + 1.0)
+            self._thread = None
+
+
+# --------------------------------------------------------------------------------------- registry
+HARDWARE_DRIVERS: dict[str, type[Device]] = {
+    "panda_py": PandaPyArm,
+    "franky": FrankyArm,
+    "realsense": RealSenseCamera,
+    "allegro_ros": AllegroRosHand,
+    "serial_tactile": SerialTactileArray,
+}
+
+
+def build_driver(spec: Mapping) -> Device:
+    """A driver from a rig-file entry ``{"type": name, **constructor arguments}`` (not connected yet)."""
+    known = ", ".join(sorted(HARDWARE_DRIVERS))
+    if not isinstance(spec, Mapping) or "type" not in spec:
+        raise ValueError(f"a driver spec is a dict with a 'type' key (one of {known}), got {spec!r}")
+    kwargs = dict(spec)
+    kind = kwargs.pop("type")
+    cls = HARDWARE_DRIVERS.get(kind)
+    if cls is None:
+        raise ValueError(f"unknown driver type {kind!r}; known types: {known}")
+    params = {name: p for name, p in inspect.signature(cls.__init__).parameters.items() if name != "self"}
+    accepted = ", ".join(params)
+    unknown = sorted(set(kwargs) - set(params))
+    if unknown:
+        raise ValueError(f"driver type {kind!r} ({cls.__name__}) has no argument(s) {unknown}; it takes: {accepted}")
+    missing = [name for name, p in params.items() if p.default is inspect.Parameter.empty and name not in kwargs]
+    if missing:
+        raise ValueError(f"driver type {kind!r} ({cls.__name__}) needs {missing}; it takes: {accepted}")
+    return cls(**kwargs)

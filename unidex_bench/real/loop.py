@@ -1,0 +1,314 @@
+"""The deployment loop: any evaluator policy on the robot at 20 Hz, through the same ``Policy`` interface
+and adapters as the evaluator (ACT's temporal ensembling lives in its adapter), the same observation
+functions and the same task-space IK as the simulator (``TaskSpaceIK``), with the safety filter between
+the IK and the motors and a watchdog on every input.
+
+Why not ManiSkill's ``Sim2RealEnv``: it builds observations before the real joint positions are copied
+in, assumes RGB cameras (its default preprocessing resizes images), does not reset ``_elapsed_steps``,
+and its agent's ``__getattr__`` falls back silently to the simulated agent, so a missing real reading
+would come from the simulator unnoticed. The loop here reads every input from the drivers, stamps it on
+its clock, and has nothing to fall back to. ``agent.py`` still offers the rig as a ``BaseRealAgent``.
+
+One tick (period 1/20 s): check the operator stop and the tick's lateness; read the joints, the newest
+depth frame and tactile sample and check their age; build the observation; ask the policy (within a
+timeout); IK; safety filter; send; log; sleep to the next tick. Any watchdog fault, operator stop or
+exception holds the robot and ends the trial; the log keeps every tick that ran.
+"""
+
+from __future__ import annotations
+
+import signal
+import threading
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS, TIP_LINKS
+from unidex_bench.agents.robot_description import build_robot_description, joint_limits
+from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, PDWristFingertipControllerConfig, TaskSpaceIK
+from unidex_bench.evaluation.policy import Policy
+from unidex_bench.real.drivers import DeviceError, Rig
+from unidex_bench.real.observation import ObservationBuilder, base_to_world
+from unidex_bench.real.safety import SafetyConfig, SafetyFilter, SafetyStop
+from unidex_bench.real.trial_log import TrialLog
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
+
+CONTROL_HZ = 20.0
+DEPLOYABLE_OBS_MODE = "visuotactile"
+DEPLOYABLE_CONTROL_MODE = "pd_wrist_fingertip_target"
+LOG_CLOUD_POINTS = 128  # the camera points kept per tick in the log (every 4th of the 508, and the 4 tips)
+
+
+class StopSignal:
+    """Set by Ctrl-C (while ``sigint()`` is active), by the keyboard thread or by anyone holding it."""
+
+    def __init__(self):
+        self._event = threading.Event()
+        self.reason = ""
+
+    def set(self, reason: str = "operator stop") -> None:
+        self.reason = self.reason or reason
+        self._event.set()
+
+    def clear(self) -> None:
+        self.reason = ""
+        self._event.clear()
+
+    def is_set(self) -> bool:
+        return self._event.is_set()
+
+    @contextmanager
+    def sigint(self):
+        """Ctrl-C sets the stop (the loop then holds the robot) instead of raising mid-command."""
+        if threading.current_thread() is not threading.main_thread():
+            yield
+            return
+        previous = signal.signal(signal.SIGINT, lambda *_: self.set("operator stop (Ctrl-C)"))
+        try:
+            yield
+        finally:
+            signal.signal(signal.SIGINT, previous)
+
+    def watch_keyboard(self, stream=None) -> threading.Thread:
+        """A daemon thread that sets the stop when the operator types 's' (or 'stop') and Enter."""
+        import sys
+
+        stream = stream or sys.stdin
+
+        def run():
+            for line in stream:
+                if line.strip().lower() in ("s", "stop"):
+                    self.set("operator stop (keyboard)")
+                    return
+
+        thread = threading.Thread(target=run, daemon=True, name="keyboard-stop")
+        thread.start()
+        return thread
+
+
+@dataclass
+class LoopConfig:
+    rate_hz: float = CONTROL_HZ
+    max_steps: int = EPISODE_STEPS  # 10 s: the simulated episode's length
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
+
+    @property
+    def period(self) -> float:
+        return 1.0 / self.rate_hz
+
+
+@dataclass
+class TrialResult:
+    steps: int
+    stop_reason: str | None  # None: the trial ran its full length
+    stop_detail: str = ""
+    rejected_ticks: int = 0
+    limited_ticks: int = 0
+    max_lift_estimate_m: float = 0.0
+    first_contact_step: int | None = None
+    log_path: str | None = None
+    wall_s: float = 0.0
+    extras: dict = field(default_factory=dict)
+
+    def to_dict(self) -> dict:
+        return dict(self.__dict__)
+
+
+def check_deployable(policy: Policy) -> None:
+    """Hardware runs policies that see what the robot sees and act in the 21-D task space."""
+    if policy.control_mode != DEPLOYABLE_CONTROL_MODE or policy.action_dim != ACTION_DIM:
+        raise ValueError(
+            f"{policy.name} acts in {policy.control_mode!r} ({policy.action_dim}-D); the robot takes the 21-D "
+            f"{DEPLOYABLE_CONTROL_MODE!r} targets (residual specialists need the human reference of their episode)")
+    if policy.obs_mode != DEPLOYABLE_OBS_MODE:
+        raise ValueError(
+            f"{policy.name} observes {policy.obs_mode!r}; the robot provides {DEPLOYABLE_OBS_MODE!r} (point cloud, "
+            "proprioception, contact bits). State baselines need the object's ground-truth pose, which hardware "
+            "does not have; deploy a visuo-tactile generalist")
+
+
+def task_space_ik() -> TaskSpaceIK:
+    """The simulator's IK with its configuration and the URDF's joint limits."""
+    d = build_robot_description()
+    cfg = PDWristFingertipControllerConfig(
+        ARM_JOINTS + HAND_JOINTS, None, None, 0.0, 0.0, arm_joint_names=ARM_JOINTS, hand_joint_names=HAND_JOINTS,
+        tip_link_names=TIP_LINKS, arm_urdf=str(d.arm_urdf), hand_urdf=str(d.hand_urdf))
+    lower, upper = joint_limits(d.urdf.read_text(), ARM_JOINTS + HAND_JOINTS)
+    return TaskSpaceIK.from_config(cfg, lower, upper, "cpu")
+
+
+def _call_with_timeout(fn, timeout: float):
+    """Run ``fn()`` on a daemon thread; (value, None) or (None, exception); raises TimeoutError if it has
+    not returned within ``timeout`` wall seconds (a hung policy thread is abandoned, never joined)."""
+    box: dict = {}
+    done = threading.Event()
+
+    def run():
+        try:
+            box["value"] = fn()
+        except BaseException as e:  # noqa: BLE001 - reported to the loop, which holds the robot
+            box["error"] = e
+        done.set()
+
+    threading.Thread(target=run, daemon=True, name="policy-call").start()
+    if not done.wait(timeout):
+        raise TimeoutError(f"the policy did not answer within {timeout:g} s")
+    return box.get("value"), box.get("error")
+
+
+class DeploymentLoop:
+    def __init__(self, rig: Rig, policy: Policy, observer: ObservationBuilder, clock, config: LoopConfig = LoopConfig(),
+                 stop: StopSignal | None = None, ik: TaskSpaceIK | None = None):
+        check_deployable(policy)
+        self.rig, self.policy, self.observer, self.clock, self.config = rig, policy, observer, clock, config
+        self.stop = stop or StopSignal()
+        self.ik = ik or task_space_ik()
+        self.root_world = torch.as_tensor(base_to_world())[None]
+        self.safety = SafetyFilter(config.safety, self.ik.lower.numpy(), self.ik.upper.numpy(),
+                                   observer.forward_kinematics, n_arm=len(ARM_JOINTS))
+
+    def _joint_states(self):
+        arm, hand = self.rig.arm.get_state(), self.rig.hand.get_state()
+        for device, state, n in ((self.rig.arm, arm, len(ARM_JOINTS)), (self.rig.hand, hand, len(HAND_JOINTS))):
+            if np.shape(state.position) != (n,) or not np.isfinite(state.position).all():
+                raise SafetyStop("device_fault", f"{device.name} reported joint positions {np.shape(state.position)} "
+                                 "that are not finite or not of its joint count")
+        return arm, hand
+
+    def _inputs(self, now: float):
+        """The newest depth frame and tactile sample, each checked for age."""
+        cfg = self.config.safety
+        frame = self._fresh(self.rig.camera.latest, now, cfg.max_frame_age_s, "stale_frame", "depth frame")
+        tactile = self._fresh(self.rig.tactile.read, now, cfg.max_tactile_age_s, "tactile_dropout", "tactile sample")
+        return frame, tactile
+
+    @staticmethod
+    def _fresh(read, now: float, max_age: float, reason: str, what: str):
+        try:
+            sample = read()
+        except DeviceError as e:
+            raise SafetyStop(reason, str(e)) from None
+        if now - sample.timestamp > max_age:
+            raise SafetyStop(reason, f"newest {what} is {1e3 * (now - sample.timestamp):.0f} ms old "
+                             f"(limit {1e3 * max_age:.0f} ms)")
+        return sample
+
+    def _policy_action(self, obs: dict) -> tuple[np.ndarray, np.ndarray | None]:
+        try:
+            action, error = _call_with_timeout(lambda: self.policy.act(obs), self.config.safety.policy_timeout_s)
+        except TimeoutError as e:
+            raise SafetyStop("policy_timeout", str(e)) from None
+        if error is not None:
+            raise SafetyStop("policy_error", f"{type(error).__name__}: {error}")
+        chunk = getattr(self.policy, "last_chunk", None)
+        return np.asarray(action, dtype=np.float64), (None if chunk is None else np.asarray(chunk)[0])
+
+    def hold(self) -> None:
+        for device in (self.rig.arm, self.rig.hand):
+            try:
+                device.hold()
+            except Exception:  # hold every device we can
+                pass
+
+    def run_trial(self, log_path: Path | None = None, meta: dict | None = None, seed: int = 0) -> TrialResult:
+        """One trial from the robot's current (reset) configuration; the robot holds at its end."""
+        cfg, clock, period = self.config, self.clock, self.config.period
+        wall0 = time.monotonic()
+        log = TrialLog(log_path, dict(meta or {}, policy=self.policy.metadata(), loop=dict(
+            rate_hz=cfg.rate_hz, max_steps=cfg.max_steps, safety=cfg.safety.to_dict()))) if log_path else None
+        result = TrialResult(steps=0, stop_reason=None, log_path=str(log_path) if log_path else None)
+        self.policy.reset(1, [seed])
+        self.observer.reset()
+        arm, hand = self._joint_states()
+        q_now = np.concatenate([arm.position, hand.position])
+        self.safety.reset(q_now)
+        ik_q = torch.as_tensor(q_now, dtype=torch.float64)[None]  # warm start, as the simulated controller
+        contact_wrist_z = None
+        t0 = clock.now()
+        try:
+            with self.stop.sigint():
+                for k in range(cfg.max_steps):
+                    scheduled = t0 + k * period
+                    now = clock.now()
+                    if self.stop.is_set():
+                        raise SafetyStop("operator_stop", self.stop.reason)
+                    if now - scheduled > cfg.safety.max_overrun * period:
+                        raise SafetyStop("overrun", f"tick {k} started {1e3 * (now - scheduled):.0f} ms late "
+                                         f"(limit {1e3 * cfg.safety.max_overrun * period:.0f} ms)")
+                    arm, hand = self._joint_states() if k else (arm, hand)
+                    fast = self.safety.check_velocity(np.concatenate([arm.velocity, hand.velocity]))
+                    if fast:
+                        raise SafetyStop("velocity", fast)
+                    frame, tactile = self._inputs(now)
+                    ro = self.observer.build(arm, hand, frame, tactile)
+                    t_policy = time.monotonic()
+                    action, chunk = self._policy_action(ro.obs)
+                    policy_ms = 1e3 * (time.monotonic() - t_policy)
+                    if action.shape != (1, ACTION_DIM) or not np.isfinite(action).all():
+                        q_ik = np.full(len(q_now), np.nan)  # the filter rejects it: the robot holds
+                    else:
+                        ik_q = self.ik.solve(torch.as_tensor(action), ik_q, self.root_world)
+                        q_ik = ik_q[0].numpy()
+                    check = self.safety.check(q_ik)
+                    self.rig.arm.send_target(check.sent[: len(ARM_JOINTS)])
+                    self.rig.hand.send_target(check.sent[len(ARM_JOINTS):])
+                    result.rejected_ticks += bool(check.rejected)
+                    result.limited_ticks += bool(check.limited)
+                    # Lift estimate for the operator's record: the wrist's rise since two fingertips first
+                    # touched, while at least two still do.
+                    if ro.bits.sum() >= 2 and contact_wrist_z is None:
+                        contact_wrist_z, result.first_contact_step = float(ro.wrist_world[2, 3]), k
+                    lift = float(ro.wrist_world[2, 3]) - contact_wrist_z if (contact_wrist_z is not None and ro.bits.sum() >= 2) else 0.0
+                    result.max_lift_estimate_m = max(result.max_lift_estimate_m, lift)
+                    if log is not None:
+                        pcd = ro.obs["pcd"][0]
+                        row = dict(
+                            t=now, tick_ms=1e3 * (clock.now() - now), policy_ms=policy_ms,
+                            frame_age_ms=1e3 * (now - frame.timestamp), tactile_age_ms=1e3 * (now - tactile.timestamp),
+                            arm_q=arm.position, arm_dq=arm.velocity, hand_q=hand.position, hand_dq=hand.velocity,
+                            action=action.reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else np.full(ACTION_DIM, np.nan),
+                            target_ik=q_ik, target_sent=check.sent, rejected=bool(check.rejected), limited=bool(check.limited),
+                            safety_events="; ".join(check.rejected + check.limited),
+                            tactile_counts=ro.counts, contact_bits=ro.bits,
+                            cloud=np.concatenate([pcd[:-4][:: max(1, (len(pcd) - 4) // LOG_CLOUD_POINTS)][:LOG_CLOUD_POINTS], pcd[-4:]]),
+                            num_camera_points=ro.num_camera_points, lift_estimate_m=lift,
+                        )
+                        if chunk is not None:
+                            row["chunk"] = chunk
+                        log.append(row)
+                    result.steps = k + 1
+                    if self.safety.too_many_rejections():
+                        raise SafetyStop("rejected_targets", f"{cfg.safety.max_rejected_ticks} targets in a row failed the "
+                                         f"safety checks (last: {check.rejected[-1]})")
+                    clock.sleep_until(t0 + (k + 1) * period)
+        except SafetyStop as stop:
+            result.stop_reason, result.stop_detail = stop.reason, stop.detail
+        except DeviceError as e:
+            result.stop_reason, result.stop_detail = "device_fault", str(e)
+        except BaseException as e:
+            result.stop_reason, result.stop_detail = "error", f"{type(e).__name__}: {e}"
+            self.hold()
+            if log is not None:
+                log.close(result.to_dict())
+            raise
+        finally:
+            self.hold()  # after a stop, and at the end of every run: the operator judges the hold
+        result.wall_s = time.monotonic() - wall0
+        if log is not None:
+            log.close(result.to_dict())
+        return result
+
+
+def reset_robot(rig: Rig, arm_q: np.ndarray, hand_q: np.ndarray, confirm, max_speed: float = 0.3) -> bool:
+    """The slow, confirmed reset: the operator confirms, the hand opens, then the arm moves home, no joint
+    faster than ``max_speed`` rad/s. Returns False when the operator declines (the robot stays held)."""
+    if not confirm(f"Reset the robot to its start pose at {max_speed:g} rad/s? The hand opens first. [y/N] "):
+        return False
+    rig.hand.move_to(np.asarray(hand_q, dtype=float), max_speed=3 * max_speed)
+    rig.arm.recover()
+    rig.arm.move_to(np.asarray(arm_q, dtype=float), max_speed=max_speed)
+    return True
