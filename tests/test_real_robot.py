@@ -386,3 +386,18 @@ def test_cli_check_and_table_on_the_twin(tmp_path, capsys):
     assert main(["hardware", "table", str(records)]) == 0
     assert "2/4" in capsys.readouterr().out
     assert main(["hardware", "trial", "--twin", "--policy", "random"]) == 2  # LABEL=SPEC required
+
+
+def test_consistency_check_compares_placement_by_placement(tmp_path):
+    from unidex_bench.real.consistency import consistency_check
+
+    result = consistency_check(HoldStill(), "tests:HoldStill", [OBJECT], 1, tmp_path, settings=("ideal", "jitter"),
+                               workers=1, progress=False)
+    summary = result["summary"]
+    # a policy that never moves fails the same way on every path
+    assert summary["ideal"]["differ"] == 0 and summary["jitter"]["differ"] == 0
+    assert summary["simulator"]["successes"] == 0
+    run = json.loads((tmp_path / "run.json").read_text())
+    assert run["code_commit"] and run["settings"]["ideal"]["safety"]["arm_max_step"] > 1e6
+    assert (tmp_path / "comparison.csv").read_text().count("\n") == 2
+    assert len(load_records(tmp_path / "records" / "twin_ideal.jsonl")) == 1

@@ -11,7 +11,10 @@ Settings of the twin (each a separate column of the comparison):
   non-binding safety checks: what the sensors alone change.
 - ``hardware_safety``: ideal sensors with the hardware safety defaults (limit margins, step and velocity
   caps): what the safety layer alone changes.
-Results are resumable records per setting, a comparison table and a run file with provenance.
+And a control on the simulator itself: ``jitter`` re-runs the evaluator with every camera point moved
+by Gaussian noise of 0.1 micrometre (the size of the rounding differences between the two paths), so
+the table shows how many outcomes the simulator flips on its own at that level. Results are resumable
+records per setting, a comparison table and a run file with provenance.
 """
 
 from __future__ import annotations
@@ -23,6 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
+from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
 from unidex_bench.evaluation.runner import append_records, check_identity, evaluate, evaluation_identity, load_records
 from unidex_bench.paths import atomic_write_text
@@ -42,6 +46,33 @@ SETTINGS = {
 # The twin's clock is virtual, so the policy's wall-clock time is not the 20 Hz budget here; a generous
 # timeout keeps a slow shared CPU from tripping it.
 TWIN_POLICY_TIMEOUT_S = 120.0
+JITTER_M = 1e-7
+
+
+class JitteredPoints(Policy):
+    """``policy`` with its camera points moved by N(0, ``std``) per coordinate, seeded per trial."""
+
+    def __init__(self, policy: Policy, std: float = JITTER_M):
+        self.policy, self.std = policy, float(std)
+        self.name, self.obs_mode = policy.name, policy.obs_mode
+        self.control_mode, self.action_dim = policy.control_mode, policy.action_dim
+        self.checkpoint_sha256 = getattr(policy, "checkpoint_sha256", None)
+
+    def metadata(self) -> dict:
+        return dict(self.policy.metadata(), camera_point_jitter_m=self.std)
+
+    def reset(self, num_envs: int, seeds=None) -> None:
+        seeds = list(seeds) if seeds is not None else list(range(num_envs))
+        self._rngs = [np.random.default_rng([int(s), 23]) for s in seeds]
+        self.policy.reset(num_envs, seeds)
+
+    def act(self, obs):
+        obs = dict(obs)
+        pcd = np.array(obs["pcd"], dtype=np.float32, copy=True)
+        for i, rng in enumerate(self._rngs):
+            pcd[i, :-4, :3] += rng.normal(0.0, self.std, pcd[i, :-4, :3].shape).astype(np.float32)
+        obs["pcd"] = pcd
+        return self.policy.act(obs)
 
 
 def twin_calibration(twin: DigitalTwin, clock: VirtualClock) -> TactileCalibration:
@@ -103,7 +134,7 @@ def _first_divergence(log_a: Path, log_b: Path, tol: float = 1e-3) -> int | None
     return int(over[0]) if len(over) else None
 
 
-def consistency_check(policy, policy_spec: str, objects, per_object: int, out: Path, settings=tuple(SETTINGS),
+def consistency_check(policy, policy_spec: str, objects, per_object: int, out: Path, settings=(*SETTINGS, "jitter"),
                       workers: int = 2, progress: bool = True) -> dict:
     """Evaluator and twin on the first ``per_object`` trials of the first evaluation seed per object."""
     from unidex_bench.utils.provenance import provenance
@@ -115,16 +146,20 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
     sim = evaluate(policy, trials, out / "records" / "simulator.jsonl", workers=workers, progress=progress,
                    identity=identity)
     twins = {s: run_twin(policy, trials, s, out / "records" / f"twin_{s}.jsonl", out / "logs", identity, progress)
-             for s in settings}
+             for s in settings if s in SETTINGS}
+    if "jitter" in settings:
+        jittered = JitteredPoints(policy)
+        twins["jitter"] = evaluate(jittered, trials, out / "records" / "simulator_jitter.jsonl", workers=workers,
+                                   progress=progress, identity=evaluation_identity(jittered, policy_spec, objects))
     rows, summary = [], {}
     for s, recs in twins.items():
         differ = [t.key for t in trials if bool(recs[t.key]["success_once"]) != bool(sim[t.key]["success_once"])]
         summary[s] = dict(placements=len(trials), differ=len(differ), differing=differ,
                           twin_successes=sum(bool(recs[t.key]["success_once"]) for t in trials),
-                          stops={r: sum(1 for t in trials if recs[t.key]["stop_reason"] == r)
-                                 for r in sorted({recs[t.key]["stop_reason"] for t in trials} - {None})},
-                          ticks_bounded=sum(recs[t.key]["limited_ticks"] for t in trials),
-                          ticks_rejected=sum(recs[t.key]["rejected_ticks"] for t in trials))
+                          stops={r: sum(1 for t in trials if recs[t.key].get("stop_reason") == r)
+                                 for r in sorted({recs[t.key].get("stop_reason") for t in trials} - {None})},
+                          ticks_bounded=sum(recs[t.key].get("limited_ticks", 0) for t in trials),
+                          ticks_rejected=sum(recs[t.key].get("rejected_ticks", 0) for t in trials))
     summary["simulator"] = dict(successes=sum(bool(sim[t.key]["success_once"]) for t in trials))
     for t in trials:
         row = dict(placement=t.key, simulator=bool(sim[t.key]["success_once"]),
@@ -133,11 +168,11 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
             r = recs[t.key]
             row[s] = bool(r["success_once"])
             row[f"{s}_max_lift_m"] = r["max_lift_m"]
-            if r["stop_reason"]:
+            if r.get("stop_reason"):
                 row[f"{s}_stop"] = r["stop_reason"]
-        if "ideal" in twins and len(twins) > 1:
+        if "ideal" in twins:
             for s in twins:
-                if s != "ideal":
+                if s not in ("ideal", "jitter"):
                     row[f"{s}_diverges_at_tick"] = _first_divergence(out / "logs" / twins["ideal"][t.key]["log"],
                                                                      out / "logs" / twins[s][t.key]["log"])
         rows.append(row)
@@ -146,8 +181,9 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
     table = pd.DataFrame(rows)
     atomic_write_text(out / "comparison.csv", table.to_csv(index=False))
     run = dict(policy=identity["policy"], objects=list(objects), per_object=per_object, eval_seed=EVAL_SEEDS[0],
-               settings={s: dict(sensors=SETTINGS[s][0]().to_dict(),
-                                 safety=SETTINGS[s][1](policy_timeout_s=TWIN_POLICY_TIMEOUT_S).to_dict()) for s in settings},
+               settings={s: (dict(sensors=SETTINGS[s][0]().to_dict(),
+                                  safety=SETTINGS[s][1](policy_timeout_s=TWIN_POLICY_TIMEOUT_S).to_dict())
+                             if s in SETTINGS else dict(simulator=True, camera_point_jitter_m=JITTER_M)) for s in settings},
                summary=summary, task=identity["task"], references=identity["references"], wall_s=round(time.time() - t0, 1),
                command=" ".join(sys.argv), **provenance())
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str))
