@@ -391,11 +391,11 @@ def test_cli_check_and_table_on_the_twin(tmp_path, capsys):
 def test_consistency_check_compares_placement_by_placement(tmp_path):
     from unidex_bench.real.consistency import consistency_check
 
-    result = consistency_check(HoldStill(), "tests:HoldStill", [OBJECT], 1, tmp_path, settings=("ideal", "jitter"),
+    result = consistency_check(HoldStill(), "tests:HoldStill", [OBJECT], 1, tmp_path, settings=("ideal", "batch1", "jitter"),
                                workers=1, progress=False)
     summary = result["summary"]
     # a policy that never moves fails the same way on every path
-    assert summary["ideal"]["differ"] == 0 and summary["jitter"]["differ"] == 0
+    assert summary["ideal"]["differ"] == 0 and summary["jitter"]["differ"] == 0 and summary["ideal"]["differ_from_batch1"] == 0
     assert summary["simulator"]["successes"] == 0
     run = json.loads((tmp_path / "run.json").read_text())
     assert run["code_commit"] and run["settings"]["ideal"]["safety"]["arm_max_step"] > 1e6

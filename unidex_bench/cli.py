@@ -312,9 +312,10 @@ def _hardware_parser(sub) -> None:
     con.add_argument("--policy", required=True)
     con.add_argument("--objects", nargs="+", default=["005_tomato_soup_can", "004_sugar_box", "025_mug"])
     con.add_argument("--per-object", type=POSITIVE, default=10)
-    con.add_argument("--settings", nargs="+", default=["ideal", "sensors", "hardware_safety", "jitter"],
-                     choices=["ideal", "sensors", "hardware_safety", "jitter"],
-                     help="twin settings (ideal, sensors, hardware_safety) and the simulator's own control (jitter)")
+    con.add_argument("--settings", nargs="+", default=["ideal", "sensors", "hardware_safety", "batch1", "jitter"],
+                     choices=["ideal", "sensors", "hardware_safety", "batch1", "jitter"],
+                     help="twin settings (ideal, sensors, hardware_safety) and the simulator's own controls "
+                          "(batch1: one worker; jitter: camera points moved by 0.1 um)")
     con.add_argument("--out", type=Path, default=Path("outputs/hardware/consistency"))
     con.add_argument("--workers", type=POSITIVE, default=2)
 

@@ -11,9 +11,11 @@ Settings of the twin (each a separate column of the comparison):
   non-binding safety checks: what the sensors alone change.
 - ``hardware_safety``: ideal sensors with the hardware safety defaults (limit margins, step and velocity
   caps): what the safety layer alone changes.
-And a control on the simulator itself: ``jitter`` re-runs the evaluator with every camera point moved
-by Gaussian noise of 0.1 micrometre (the size of the rounding differences between the two paths), so
-the table shows how many outcomes the simulator flips on its own at that level. Results are resumable
+And two controls on the simulator itself, which show how many outcomes it flips on its own under
+differences of the size of floating-point rounding: ``batch1`` re-runs the evaluator with one worker
+(the policy then sees one trial per call instead of a batch of two, which rounds differently), and
+``jitter`` re-runs it with every camera point moved by Gaussian noise of 0.1 micrometre (the size of
+the rounding between the twin's depth path and the simulator's points). Results are resumable
 records per setting, a comparison table and a run file with provenance.
 """
 
@@ -98,12 +100,18 @@ def run_twin(policy, trials: list[Trial], setting: str, records_path: Path, logs
     """Each trial through the twin's hardware path under ``setting``; records appended as they finish."""
     from tqdm import tqdm
 
+    import torch
+
     sensors_fn, safety_fn = SETTINGS[setting]
     check_identity(records_path, dict(identity, twin_setting=setting))
     done = load_records(records_path)
     todo = [t for t in trials if t.key not in done]
     if not todo:
         return done
+    # One torch thread, as the evaluator runs its policy: another thread count changes the network's
+    # floating-point rounding, which alone can flip a marginal grasp.
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
     clock = VirtualClock()
     twin = DigitalTwin(clock, sensors_fn(), object_id=todo[0].object_id)
     rig = twin.rig()
@@ -123,6 +131,7 @@ def run_twin(policy, trials: list[Trial], setting: str, records_path: Path, logs
         append_records(records_path, [rec])
         done[trial.key] = rec
     twin.close()
+    torch.set_num_threads(threads)
     return done
 
 
@@ -134,7 +143,8 @@ def _first_divergence(log_a: Path, log_b: Path, tol: float = 1e-3) -> int | None
     return int(over[0]) if len(over) else None
 
 
-def consistency_check(policy, policy_spec: str, objects, per_object: int, out: Path, settings=(*SETTINGS, "jitter"),
+def consistency_check(policy, policy_spec: str, objects, per_object: int, out: Path,
+                      settings=(*SETTINGS, "batch1", "jitter"),
                       workers: int = 2, progress: bool = True) -> dict:
     """Evaluator and twin on the first ``per_object`` trials of the first evaluation seed per object."""
     from unidex_bench.utils.provenance import provenance
@@ -147,6 +157,9 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
                    identity=identity)
     twins = {s: run_twin(policy, trials, s, out / "records" / f"twin_{s}.jsonl", out / "logs", identity, progress)
              for s in settings if s in SETTINGS}
+    if "batch1" in settings:  # the evaluator again, one trial per policy call as on the twin
+        twins["batch1"] = evaluate(policy, trials, out / "records" / "simulator_batch1.jsonl", workers=1,
+                                   progress=progress, identity=identity)
     if "jitter" in settings:
         jittered = JitteredPoints(policy)
         twins["jitter"] = evaluate(jittered, trials, out / "records" / "simulator_jitter.jsonl", workers=workers,
@@ -160,6 +173,12 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
                                  for r in sorted({recs[t.key].get("stop_reason") for t in trials} - {None})},
                           ticks_bounded=sum(recs[t.key].get("limited_ticks", 0) for t in trials),
                           ticks_rejected=sum(recs[t.key].get("rejected_ticks", 0) for t in trials))
+    if "batch1" in twins:  # the like-for-like reference of the twin, which calls its policy one trial at a time
+        b1 = twins["batch1"]
+        for s in twins:
+            if s in SETTINGS:
+                differ = [t.key for t in trials if bool(twins[s][t.key]["success_once"]) != bool(b1[t.key]["success_once"])]
+                summary[s].update(differ_from_batch1=len(differ), differing_from_batch1=differ)
     summary["simulator"] = dict(successes=sum(bool(sim[t.key]["success_once"]) for t in trials))
     for t in trials:
         row = dict(placement=t.key, simulator=bool(sim[t.key]["success_once"]),
@@ -172,7 +191,7 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
                 row[f"{s}_stop"] = r["stop_reason"]
         if "ideal" in twins:
             for s in twins:
-                if s not in ("ideal", "jitter"):
+                if s in SETTINGS and s != "ideal":
                     row[f"{s}_diverges_at_tick"] = _first_divergence(out / "logs" / twins["ideal"][t.key]["log"],
                                                                      out / "logs" / twins[s][t.key]["log"])
         rows.append(row)
@@ -183,7 +202,8 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
     run = dict(policy=identity["policy"], objects=list(objects), per_object=per_object, eval_seed=EVAL_SEEDS[0],
                settings={s: (dict(sensors=SETTINGS[s][0]().to_dict(),
                                   safety=SETTINGS[s][1](policy_timeout_s=TWIN_POLICY_TIMEOUT_S).to_dict())
-                             if s in SETTINGS else dict(simulator=True, camera_point_jitter_m=JITTER_M)) for s in settings},
+                             if s in SETTINGS else dict(simulator=True, workers=1) if s == "batch1"
+                             else dict(simulator=True, camera_point_jitter_m=JITTER_M)) for s in settings},
                summary=summary, task=identity["task"], references=identity["references"], wall_s=round(time.time() - t0, 1),
                command=" ".join(sys.argv), **provenance())
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str))
