@@ -401,3 +401,22 @@ def test_consistency_check_compares_placement_by_placement(tmp_path):
     assert run["code_commit"] and run["settings"]["ideal"]["safety"]["arm_max_step"] > 1e6
     assert (tmp_path / "comparison.csv").read_text().count("\n") == 2
     assert len(load_records(tmp_path / "records" / "twin_ideal.jsonl")) == 1
+
+
+def test_published_consistency_numbers_follow_from_their_records():
+    from pathlib import Path
+
+    folder = Path("leaderboards/hardware_twin")
+    run = json.loads((folder / "run.json").read_text())
+    sim = load_records(folder / "records" / "simulator.jsonl")
+    files = {"ideal": "twin_ideal", "sensors": "twin_sensors", "hardware_safety": "twin_hardware_safety",
+             "batch1": "simulator_batch1", "jitter": "simulator_jitter"}
+    assert len(sim) == 30 and run["summary"]["simulator"]["successes"] == sum(r["success_once"] for r in sim.values())
+    for setting, name in files.items():
+        recs = load_records(folder / "records" / f"{name}.jsonl")
+        assert sorted(recs) == sorted(sim)
+        differ = sorted(k for k in sim if recs[k]["success_once"] != sim[k]["success_once"])
+        assert run["summary"][setting]["differ"] == len(differ)
+        assert sorted(run["summary"][setting]["differing"]) == differ
+        assert run["summary"][setting]["twin_successes"] == sum(r["success_once"] for r in recs.values())
+    assert run["code_dirty"] is False and run["policy"]["spec"] == CHECKPOINT

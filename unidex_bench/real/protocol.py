@@ -55,8 +55,18 @@ class Placement:
         return f"{self.object_id}/{self.index}"
 
     def describe(self) -> str:
+        """The operator's instruction. The marked centre is the task's nominal object position, in the
+        robot base frame; yaw is about the vertical from the object's reference orientation."""
+        cx, cy = nominal_position_in_base()
         return (f"{self.object_id} #{self.index}: {100 * self.dx:+.1f} cm x, {100 * self.dy:+.1f} cm y from the "
-                f"marked centre, yaw {math.degrees(self.yaw):+.1f} deg")
+                f"marked centre ({cx:.3f} m, {cy:.3f} m in the robot base frame), yaw {math.degrees(self.yaw):+.1f} deg")
+
+
+def nominal_position_in_base() -> tuple[float, float]:
+    from unidex_bench.tasks.grasp_lift import NOMINAL_OBJECT_XY
+    from unidex_bench.tasks.robot_table_scene import ROBOT_BASE_POSE
+
+    return NOMINAL_OBJECT_XY[0] - float(ROBOT_BASE_POSE.p[0]), NOMINAL_OBJECT_XY[1] - float(ROBOT_BASE_POSE.p[1])
 
 
 def placement_schedule(objects, trials: int, labels, schedule_seed: int = 0) -> list[Placement]:
