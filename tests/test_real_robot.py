@@ -386,6 +386,8 @@ def test_cli_check_and_table_on_the_twin(tmp_path, capsys):
     assert main(["hardware", "table", str(records)]) == 0
     assert "2/4" in capsys.readouterr().out
     assert main(["hardware", "trial", "--twin", "--policy", "random"]) == 2  # LABEL=SPEC required
+    assert main(["hardware", "trial", "--rig", "rig.json", "--policy", "a=b", "--twin-simulation-bounds"]) == 2
+    assert "digital twin (--twin) only" in capsys.readouterr().err
 
 
 def test_consistency_check_compares_placement_by_placement(tmp_path):

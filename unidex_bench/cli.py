@@ -303,6 +303,9 @@ def _hardware_parser(sub) -> None:
     tri.add_argument("--max-steps", type=POSITIVE, default=200, help="ticks per run at 20 Hz (200: 10 s)")
     tri.add_argument("--twin-realistic-sensors", action="store_true",
                      help="twin only: L515-like depth noise and latency, noisy tactile counts")
+    tri.add_argument("--twin-simulation-bounds", action="store_true",
+                     help="twin only: safety checks that do not bind (no limit margins, step or velocity caps), so "
+                          "the twin moves as the simulator does; never for a robot")
     tab = hws.add_parser("table", help="Table 1 from a session's records: k/n per object, seen/unseen/overall, "
                          "Wilson intervals, paired test")
     tab.add_argument("session", type=Path)
@@ -330,7 +333,8 @@ def _hardware(args) -> int:
         return commands.cmd_check(args.rig, args.twin, args.tactile_calibration, args.seconds)
     elif c == "trial":
         commands.cmd_trial(args.rig, args.twin, args.policy, args.objects, args.trials, args.schedule_seed, args.out,
-                           args.tactile_calibration, args.max_steps, args.twin_realistic_sensors)
+                           args.tactile_calibration, args.max_steps, args.twin_realistic_sensors,
+                           args.twin_simulation_bounds)
         commands.cmd_table(args.out, None)
     elif c == "table":
         commands.cmd_table(args.session, args.out)

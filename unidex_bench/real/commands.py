@@ -130,13 +130,17 @@ def parse_policies(specs: list[str]) -> dict[str, str]:
 
 
 def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: int, schedule_seed: int, out: Path,
-              tactile_calibration: Path | None, max_steps: int, twin_realistic: bool = False) -> dict:
+              tactile_calibration: Path | None, max_steps: int, twin_realistic: bool = False,
+              simulation_bounds: bool = False) -> dict:
     from unidex_bench.evaluation.submission import load_policy
     from unidex_bench.real.loop import LoopConfig, check_deployable
     from unidex_bench.real.observation import ObservationBuilder
     from unidex_bench.real.protocol import HardwareSession, TerminalOperator, TwinOperator, placement_schedule
     from unidex_bench.real.safety import SafetyConfig
 
+    if not twin and (twin_realistic or simulation_bounds):
+        raise ValueError("--twin-realistic-sensors and --twin-simulation-bounds are for the digital twin (--twin) only; "
+                         "a robot always runs the hardware safety defaults")
     specs = parse_policies(policy_specs)
     policies = {label: load_policy(spec) for label, spec in specs.items()}
     for p in policies.values():
@@ -146,9 +150,13 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
     try:
         cal = load_tactile_calibration(tactile_calibration, rig, sim, clock)
         observer = ObservationBuilder(rig.camera_calibration, cal)
-        safety = SafetyConfig(policy_timeout_s=120.0) if sim is not None else SafetyConfig()
+        if sim is None:
+            safety = SafetyConfig()
+        else:  # the twin's clock is virtual: the wall-clock policy budget does not apply
+            safety = (SafetyConfig.simulation_bounds if simulation_bounds else SafetyConfig)(policy_timeout_s=120.0)
         operator = TwinOperator(sim) if sim is not None else TerminalOperator()
         identity = dict(rig=rig.extra.get("name", "digital twin" if sim else ""), specs=specs,
+                        simulation_bounds=simulation_bounds,
                         twin_sensors=sim.sensors.to_dict() if sim else None,
                         tactile_calibration=dict(sensor_ids=cal.sensor_ids, thresholds=cal.thresholds, date=cal.date),
                         camera_calibration=rig.camera_calibration.camera_to_base)
