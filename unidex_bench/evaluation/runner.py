@@ -5,7 +5,11 @@ trial, fixed-length episodes with terminations ignored. Each finished trial is a
 nothing. A policy that raises, returns a wrongly shaped action or NaN/inf fails that trial with the
 reason recorded; the other trials go on. A simulation that fails (a worker that raises or dies) is
 restarted and the batch's trials are rerun one at a time, so an error fails only its own trial and a
-trial's outcome never depends on the trials batched with it.
+trial's scene, seed and policy state never depend on the trials batched with it. The numbers can: a
+neural policy's forward pass over a batch of 2 rounds differently from one over a batch of 1, and
+rounding-size differences flip marginal grasps (3 of 30 trials of the shipped generalist between 1 and
+2 workers, `leaderboards/hardware_twin/HOW.md`). Run files record the worker count; compare runs made
+with the same count.
 
 A records file is keyed by an identity (the policy and its checkpoint hash or server metadata, the
 protocol, task and reference-set versions): ``<run>.identity.json`` beside it. Resuming under another
