@@ -244,8 +244,11 @@ def test_overrun_holds_the_robot(rig, twin, calibration):
         twin.clock.advance(0.1)  # the policy took two periods
         return action
 
-    result = _faulty_run(rig, twin, calibration, slow)
-    assert result.stop_reason == "overrun" and result.steps == 4
+    policy = HoldStill(slow)
+    loop = make_loop(rig, twin, calibration, policy, steps=30)
+    result = loop.run_trial()
+    # the late tick's target is never sent: the check runs again after the policy call
+    assert result.stop_reason == "overrun" and result.steps == 3 and twin.arm.held
 
 
 def test_nan_targets_are_never_sent(rig, twin, calibration):
@@ -279,11 +282,17 @@ def test_hung_policy_holds_the_robot(rig, twin, calibration):
         release.wait(30)
         return action
 
+    loop = make_loop(rig, twin, calibration, HoldStill(hang), steps=30, policy_timeout_s=0.3)
     try:
-        result = _faulty_run(rig, twin, calibration, hang, policy_timeout_s=0.3)
+        result = loop.run_trial()
+        assert result.stop_reason == "policy_timeout" and twin.arm.held and twin.hand.held
+        # the abandoned call would write into the next run's policy state: the loop refuses to start one
+        again = loop.run_trial()
+        assert again.stop_reason == "policy_timeout" and "still busy" in again.stop_detail and again.steps == 0
     finally:
         release.set()
-    assert result.stop_reason == "policy_timeout"
+    loop.policy.fault = None
+    assert loop.run_trial().stop_reason is None  # once the call has returned, runs go on
 
 
 def test_operator_stop_and_ctrl_c_hold_the_robot(rig, twin, calibration):
@@ -292,6 +301,8 @@ def test_operator_stop_and_ctrl_c_hold_the_robot(rig, twin, calibration):
     loop = make_loop(rig, twin, calibration, policy, steps=20)
     loop.stop = stop
     assert loop.run_trial().stop_reason == "operator_stop" and twin.arm.held
+    policy.fault = None
+    assert loop.run_trial().stop_reason is None  # a stop belongs to its run: the next one runs
 
     twin.reset(OBJECT, 124)
     result = _faulty_run(rig, twin, calibration, lambda p, a: (signal.raise_signal(signal.SIGINT), a)[1])
@@ -308,6 +319,44 @@ def test_schedule_is_seeded_shared_and_blind():
     assert all(abs(p.dx) <= 0.15 and abs(p.dy) <= 0.15 and abs(p.yaw) <= np.radians(15) for p in a)
     with pytest.raises(ValueError, match="unknown object"):
         placement_schedule(["no_such_object"], 2, ["a"])
+
+
+def test_console_input_answers_prompts_and_stops_runs(capsys):
+    import queue
+
+    from unidex_bench.real.loop import ConsoleInput
+
+    lines: queue.Queue = queue.Queue()
+    stream = iter(lines.get, None)
+    stop = StopSignal()
+    console = ConsoleInput(stop, stream)
+    lines.put("y\n")
+    assert console.input("Reset? ") == "y" and "Reset? " in capsys.readouterr().out
+    with stop.during_run():
+        lines.put("maybe\n")  # typed during a run: dropped, never answers a later prompt
+        lines.put("s\n")
+        for _ in range(200):
+            if stop.is_set():
+                break
+            threading.Event().wait(0.01)
+    assert stop.is_set() and "keyboard" in stop.reason
+    lines.put("n\n")
+    assert console.input() == "n"
+
+
+def test_terminal_prompts_never_name_the_policy():
+    from unidex_bench.real.loop import TrialResult
+    from unidex_bench.real.protocol import TerminalOperator
+
+    shown = []
+    answers = iter(["", "n", "2", ""])
+    operator = TerminalOperator(input_fn=lambda p: (shown.append(p), next(answers))[1], print_fn=shown.append)
+    placement = placement_schedule([OBJECT], 1, ["pcd_only", "pcd_contact"])[0]
+    operator.place(placement, 1, 2)
+    verdict = operator.judge(placement, TrialResult(steps=10, stop_reason="policy_error",
+                                                    stop_detail="pcd_only crashed: ValueError"))
+    assert verdict == dict(success=False, failure="slip", note="")
+    assert not any("pcd_only" in m or "pcd_contact" in m for m in shown)
 
 
 class InterruptingOperator(TwinOperator):
@@ -342,6 +391,7 @@ def test_trial_protocol_resumes_after_an_interruption(twin, calibration, tmp_pat
     assert sorted(done) == sorted(f"{OBJECT}/{i}/{lab}" for i in range(2) for lab in policies)
     lines = (tmp_path / "records.jsonl").read_text().splitlines()
     assert len(lines) == 4 and all((tmp_path / json.loads(l)["log"]).is_file() for l in lines)
+    assert all("_run" in json.loads(l)["log"] and "still" not in json.loads(l)["log"] for l in lines)  # blind names
     other = placement_schedule([OBJECT], 2, sorted(policies), schedule_seed=2)
     with pytest.raises(RecordsMismatch, match="schedule"):
         session(TwinOperator(twin), other).run(progress=False)

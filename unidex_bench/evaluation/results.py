@@ -71,7 +71,7 @@ def table_1(a: dict[str, tuple[int, int]], b: dict[str, tuple[int, int]], names=
     def pooled(names_, counts):
         k = sum(counts[o][0] for o in names_)
         n = sum(counts[o][1] for o in names_)
-        return f"{100 * k / n:.1f}%"
+        return f"{100 * k / n:.1f}%" if n else "n/a"  # a session in progress: no trials here yet
 
     for category, members in (("Seen", [o for o in a if o in seen]), ("Unseen", [o for o in a if o not in seen])):
         if not members:

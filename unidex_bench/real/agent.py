@@ -3,7 +3,9 @@ robot. Joint vectors are in the simulated articulation's order (``SIM_JOINT_ORDE
 with its fingers interleaved, as SAPIEN loads the URDF), so ``get_qpos()`` lines up with the simulated
 agent's; the depth camera is reported in ManiSkill's camera format.
 
-The deployment loop itself does not go through this class (see ``loop.py`` for why).
+The deployment loop itself does not go through this class (see ``loop.py`` for why). Nor do this
+class's targets go through its safety filter and watchdog: ``set_target_qpos`` streams straight to
+the drivers, for users' own loops; deploy policies with the deployment loop.
 """
 
 from __future__ import annotations

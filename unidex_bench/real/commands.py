@@ -133,7 +133,7 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
               tactile_calibration: Path | None, max_steps: int, twin_realistic: bool = False,
               simulation_bounds: bool = False) -> dict:
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.real.loop import LoopConfig, check_deployable
+    from unidex_bench.real.loop import ConsoleInput, LoopConfig, StopSignal, check_deployable
     from unidex_bench.real.observation import ObservationBuilder
     from unidex_bench.real.protocol import HardwareSession, TerminalOperator, TwinOperator, placement_schedule
     from unidex_bench.real.safety import SafetyConfig
@@ -154,18 +154,22 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
             safety = SafetyConfig()
         else:  # the twin's clock is virtual: the wall-clock policy budget does not apply
             safety = (SafetyConfig.simulation_bounds if simulation_bounds else SafetyConfig)(policy_timeout_s=120.0)
-        operator = TwinOperator(sim) if sim is not None else TerminalOperator()
+        stop = StopSignal()
+        console = None
+        if sim is None:  # one reader of the terminal: prompts' answers, and 's' as a stop during a run
+            console = ConsoleInput(stop)
+        operator = TwinOperator(sim) if sim is not None else TerminalOperator(input_fn=console.input)
         identity = dict(rig=rig.extra.get("name", "digital twin" if sim else ""), specs=specs,
                         simulation_bounds=simulation_bounds,
                         twin_sensors=sim.sensors.to_dict() if sim else None,
-                        tactile_calibration=dict(sensor_ids=cal.sensor_ids, thresholds=cal.thresholds, date=cal.date),
+                        # the twin recalibrates on every start (same thresholds): its date must not block a resume
+                        tactile_calibration=dict(sensor_ids=cal.sensor_ids, thresholds=cal.thresholds,
+                                                 date=None if sim is not None else cal.date),
                         camera_calibration=rig.camera_calibration.camera_to_base)
         session = HardwareSession(out, policies, rig, clock, observer, operator, schedule, (REST_ARM_QPOS, REST_HAND_QPOS),
-                                  LoopConfig(max_steps=max_steps, safety=safety), identity=identity)
+                                  LoopConfig(max_steps=max_steps, safety=safety), identity=identity, stop=stop)
         if sim is None:
-            for loop in session.loops.values():
-                loop.stop.watch_keyboard()
-            print("Type s + Enter (or Ctrl-C) at any time to stop a run; the robot then holds.")
+            print("Type s + Enter (or Ctrl-C) during a run to stop it; the robot then holds.")
         done = session.run()
     finally:
         rig.disconnect()

@@ -114,24 +114,27 @@ def run_twin(policy, trials: list[Trial], setting: str, records_path: Path, logs
     torch.set_num_threads(1)
     clock = VirtualClock()
     twin = DigitalTwin(clock, sensors_fn(), object_id=todo[0].object_id)
-    rig = twin.rig()
-    rig.connect()
-    calibration = twin_calibration(twin, clock)
-    observer = ObservationBuilder(rig.camera_calibration, calibration)
-    loop = DeploymentLoop(rig, policy, observer, clock, LoopConfig(safety=safety_fn(policy_timeout_s=TWIN_POLICY_TIMEOUT_S)))
-    for trial in tqdm(todo, desc=f"twin ({setting})", disable=not progress):
-        twin.reset(trial.object_id, trial.seed)
-        log = logs / f"{setting}_{trial.object_id}_{trial.eval_seed}_{trial.index}.h5"
-        if log.exists():
-            log.unlink()  # an interrupted trial's partial log: its trial reruns from the start
-        result = loop.run_trial(log, meta=dict(trial=trial.key, setting=setting), seed=trial.seed)
-        rec = dict(twin.outcome(), key=trial.key, object_id=trial.object_id, eval_seed=trial.eval_seed, index=trial.index,
-                   seed=trial.seed, stop_reason=result.stop_reason, stop_detail=result.stop_detail,
-                   rejected_ticks=result.rejected_ticks, limited_ticks=result.limited_ticks, log=log.name)
-        append_records(records_path, [rec])
-        done[trial.key] = rec
-    twin.close()
-    torch.set_num_threads(threads)
+    try:
+        rig = twin.rig()
+        rig.connect()
+        calibration = twin_calibration(twin, clock)
+        observer = ObservationBuilder(rig.camera_calibration, calibration)
+        loop = DeploymentLoop(rig, policy, observer, clock,
+                              LoopConfig(safety=safety_fn(policy_timeout_s=TWIN_POLICY_TIMEOUT_S)))
+        for trial in tqdm(todo, desc=f"twin ({setting})", disable=not progress):
+            twin.reset(trial.object_id, trial.seed)
+            log = logs / f"{setting}_{trial.object_id}_{trial.eval_seed}_{trial.index}.h5"
+            if log.exists():
+                log.unlink()  # an interrupted trial's partial log: its trial reruns from the start
+            result = loop.run_trial(log, meta=dict(trial=trial.key, setting=setting), seed=trial.seed)
+            rec = dict(twin.outcome(), key=trial.key, object_id=trial.object_id, eval_seed=trial.eval_seed,
+                       index=trial.index, seed=trial.seed, stop_reason=result.stop_reason, stop_detail=result.stop_detail,
+                       rejected_ticks=result.rejected_ticks, limited_ticks=result.limited_ticks, log=log.name)
+            append_records(records_path, [rec])
+            done[trial.key] = rec
+    finally:
+        twin.close()
+        torch.set_num_threads(threads)
     return done
 
 

@@ -44,11 +44,13 @@ LOG_CLOUD_POINTS = 128  # the camera points kept per tick in the log (every 4th 
 
 
 class StopSignal:
-    """Set by Ctrl-C (while ``sigint()`` is active), by the keyboard thread or by anyone holding it."""
+    """The operator's stop: set by Ctrl-C or by ``s`` + Enter (``ConsoleInput``) while a run is active
+    (``during_run()``), or by anyone holding it. ``armed`` says whether a run is active."""
 
     def __init__(self):
         self._event = threading.Event()
         self.reason = ""
+        self.armed = False
 
     def set(self, reason: str = "operator stop") -> None:
         self.reason = self.reason or reason
@@ -62,32 +64,50 @@ class StopSignal:
         return self._event.is_set()
 
     @contextmanager
-    def sigint(self):
-        """Ctrl-C sets the stop (the loop then holds the robot) instead of raising mid-command."""
-        if threading.current_thread() is not threading.main_thread():
-            yield
-            return
-        previous = signal.signal(signal.SIGINT, lambda *_: self.set("operator stop (Ctrl-C)"))
+    def during_run(self):
+        """Arm the stop for one run: Ctrl-C sets it (the loop then holds the robot) instead of raising
+        in the middle of a command."""
+        self.armed = True
+        main = threading.current_thread() is threading.main_thread()
+        previous = signal.signal(signal.SIGINT, lambda *_: self.set("operator stop (Ctrl-C)")) if main else None
         try:
             yield
         finally:
-            signal.signal(signal.SIGINT, previous)
+            self.armed = False
+            if main:
+                signal.signal(signal.SIGINT, previous)
 
-    def watch_keyboard(self, stream=None) -> threading.Thread:
-        """A daemon thread that sets the stop when the operator types 's' (or 'stop') and Enter."""
+
+class ConsoleInput:
+    """The one reader of the terminal, so that a stop key and the operator's answers never compete for
+    a line: while a run is active, ``s`` (or ``stop``) sets the stop and other lines are dropped;
+    between runs, lines answer the pending prompt (``input``)."""
+
+    STOP_WORDS = ("s", "stop")
+
+    def __init__(self, stop: StopSignal, stream=None):
+        import queue
         import sys
 
-        stream = stream or sys.stdin
+        self.stop, self.stream = stop, stream or sys.stdin
+        self._lines: "queue.Queue[str | None]" = queue.Queue()
+        threading.Thread(target=self._read, daemon=True, name="console").start()
 
-        def run():
-            for line in stream:
-                if line.strip().lower() in ("s", "stop"):
-                    self.set("operator stop (keyboard)")
-                    return
+    def _read(self) -> None:
+        for line in self.stream:
+            if self.stop.armed:
+                if line.strip().lower() in self.STOP_WORDS:
+                    self.stop.set("operator stop (keyboard)")
+                continue
+            self._lines.put(line.rstrip("\n"))
+        self._lines.put(None)
 
-        thread = threading.Thread(target=run, daemon=True, name="keyboard-stop")
-        thread.start()
-        return thread
+    def input(self, prompt: str = "") -> str:
+        print(prompt, end="", flush=True)
+        line = self._lines.get()
+        if line is None:
+            raise EOFError("the terminal closed")
+        return line
 
 
 @dataclass
@@ -141,9 +161,10 @@ def task_space_ik() -> TaskSpaceIK:
     return TaskSpaceIK.from_config(cfg, lower, upper, "cpu")
 
 
-def _call_with_timeout(fn, timeout: float):
-    """Run ``fn()`` on a daemon thread; (value, None) or (None, exception); raises TimeoutError if it has
-    not returned within ``timeout`` wall seconds (a hung policy thread is abandoned, never joined)."""
+def _call_with_timeout(fn, timeout: float, threads: list):
+    """Run ``fn()`` on a daemon thread (appended to ``threads``); (value, None) or (None, exception);
+    raises TimeoutError if it has not returned within ``timeout`` wall seconds (the thread is then left
+    to finish, and the loop refuses to start another run while it has not)."""
     box: dict = {}
     done = threading.Event()
 
@@ -154,7 +175,9 @@ def _call_with_timeout(fn, timeout: float):
             box["error"] = e
         done.set()
 
-    threading.Thread(target=run, daemon=True, name="policy-call").start()
+    thread = threading.Thread(target=run, daemon=True, name="policy-call")
+    threads.append(thread)
+    thread.start()
     if not done.wait(timeout):
         raise TimeoutError(f"the policy did not answer within {timeout:g} s")
     return box.get("value"), box.get("error")
@@ -170,13 +193,19 @@ class DeploymentLoop:
         self.root_world = torch.as_tensor(base_to_world())[None]
         self.safety = SafetyFilter(config.safety, self.ik.lower.numpy(), self.ik.upper.numpy(),
                                    observer.forward_kinematics, n_arm=len(ARM_JOINTS))
+        self._calls: list[threading.Thread] = []
+        self._pending_call: threading.Thread | None = None
 
-    def _joint_states(self):
+    def _joint_states(self, now: float):
         arm, hand = self.rig.arm.get_state(), self.rig.hand.get_state()
+        limit = self.config.safety.max_joint_age_s
         for device, state, n in ((self.rig.arm, arm, len(ARM_JOINTS)), (self.rig.hand, hand, len(HAND_JOINTS))):
             if np.shape(state.position) != (n,) or not np.isfinite(state.position).all():
                 raise SafetyStop("device_fault", f"{device.name} reported joint positions {np.shape(state.position)} "
                                  "that are not finite or not of its joint count")
+            if now - state.timestamp > limit:
+                raise SafetyStop("device_fault", f"{device.name}'s newest joint state is {1e3 * (now - state.timestamp):.0f} "
+                                 f"ms old (limit {1e3 * limit:.0f} ms): is its driver still running?")
         return arm, hand
 
     def _inputs(self, now: float):
@@ -199,9 +228,12 @@ class DeploymentLoop:
 
     def _policy_action(self, obs: dict) -> tuple[np.ndarray, np.ndarray | None]:
         try:
-            action, error = _call_with_timeout(lambda: self.policy.act(obs), self.config.safety.policy_timeout_s)
+            action, error = _call_with_timeout(lambda: self.policy.act(obs), self.config.safety.policy_timeout_s,
+                                               self._calls)
         except TimeoutError as e:
+            self._pending_call = self._calls[-1]
             raise SafetyStop("policy_timeout", str(e)) from None
+        self._calls.clear()
         if error is not None:
             raise SafetyStop("policy_error", f"{type(error).__name__}: {error}")
         chunk = getattr(self.policy, "last_chunk", None)
@@ -221,25 +253,23 @@ class DeploymentLoop:
         log = TrialLog(log_path, dict(meta or {}, policy=self.policy.metadata(), loop=dict(
             rate_hz=cfg.rate_hz, max_steps=cfg.max_steps, safety=cfg.safety.to_dict()))) if log_path else None
         result = TrialResult(steps=0, stop_reason=None, log_path=str(log_path) if log_path else None)
-        self.policy.reset(1, [seed])
-        self.observer.reset()
-        arm, hand = self._joint_states()
-        q_now = np.concatenate([arm.position, hand.position])
-        self.safety.reset(q_now)
-        ik_q = torch.as_tensor(q_now, dtype=torch.float64)[None]  # warm start, as the simulated controller
+        self.stop.clear()  # a stop belongs to the run it was given in
         contact_wrist_z = None
-        t0 = clock.now()
         try:
-            with self.stop.sigint():
+            with self.stop.during_run():
+                self._check_policy_idle()
+                self.policy.reset(1, [seed])
+                self.observer.reset()
+                arm, hand = self._joint_states(clock.now())
+                q_now = np.concatenate([arm.position, hand.position])
+                self.safety.reset(q_now)
+                ik_q = torch.as_tensor(q_now, dtype=torch.float64)[None]  # warm start, as the simulated controller
+                t0 = clock.now()
                 for k in range(cfg.max_steps):
                     scheduled = t0 + k * period
                     now = clock.now()
-                    if self.stop.is_set():
-                        raise SafetyStop("operator_stop", self.stop.reason)
-                    if now - scheduled > cfg.safety.max_overrun * period:
-                        raise SafetyStop("overrun", f"tick {k} started {1e3 * (now - scheduled):.0f} ms late "
-                                         f"(limit {1e3 * cfg.safety.max_overrun * period:.0f} ms)")
-                    arm, hand = self._joint_states() if k else (arm, hand)
+                    self._check_in_time(scheduled, k)
+                    arm, hand = self._joint_states(now) if k else (arm, hand)
                     fast = self.safety.check_velocity(np.concatenate([arm.velocity, hand.velocity]))
                     if fast:
                         raise SafetyStop("velocity", fast)
@@ -254,6 +284,10 @@ class DeploymentLoop:
                         ik_q = self.ik.solve(torch.as_tensor(action), ik_q, self.root_world)
                         q_ik = ik_q[0].numpy()
                     check = self.safety.check(q_ik)
+                    # The inputs were fresh when read; a slow policy or a stop during its call must not let a
+                    # target computed from them out late.
+                    self._check_in_time(scheduled, k)
+                    self._inputs(clock.now())
                     self.rig.arm.send_target(check.sent[: len(ARM_JOINTS)])
                     self.rig.hand.send_target(check.sent[len(ARM_JOINTS):])
                     result.rejected_ticks += bool(check.rejected)
@@ -265,21 +299,8 @@ class DeploymentLoop:
                     lift = float(ro.wrist_world[2, 3]) - contact_wrist_z if (contact_wrist_z is not None and ro.bits.sum() >= 2) else 0.0
                     result.max_lift_estimate_m = max(result.max_lift_estimate_m, lift)
                     if log is not None:
-                        pcd = ro.obs["pcd"][0]
-                        row = dict(
-                            t=now, tick_ms=1e3 * (clock.now() - now), policy_ms=policy_ms,
-                            frame_age_ms=1e3 * (now - frame.timestamp), tactile_age_ms=1e3 * (now - tactile.timestamp),
-                            arm_q=arm.position, arm_dq=arm.velocity, hand_q=hand.position, hand_dq=hand.velocity,
-                            action=action.reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else np.full(ACTION_DIM, np.nan),
-                            target_ik=q_ik, target_sent=check.sent, rejected=bool(check.rejected), limited=bool(check.limited),
-                            safety_events="; ".join(check.rejected + check.limited),
-                            tactile_counts=ro.counts, contact_bits=ro.bits,
-                            cloud=np.concatenate([pcd[:-4][:: max(1, (len(pcd) - 4) // LOG_CLOUD_POINTS)][:LOG_CLOUD_POINTS], pcd[-4:]]),
-                            num_camera_points=ro.num_camera_points, lift_estimate_m=lift,
-                        )
-                        if chunk is not None:
-                            row["chunk"] = chunk
-                        log.append(row)
+                        log.append(self._log_row(now, clock, policy_ms, frame, tactile, arm, hand, action, q_ik, check, ro,
+                                                 chunk, lift))
                     result.steps = k + 1
                     if self.safety.too_many_rejections():
                         raise SafetyStop("rejected_targets", f"{cfg.safety.max_rejected_ticks} targets in a row failed the "
@@ -292,8 +313,9 @@ class DeploymentLoop:
         except BaseException as e:
             result.stop_reason, result.stop_detail = "error", f"{type(e).__name__}: {e}"
             self.hold()
+            result.wall_s = time.monotonic() - wall0
             if log is not None:
-                log.close(result.to_dict())
+                log.close(result.to_dict(), complete=False)
             raise
         finally:
             self.hold()  # after a stop, and at the end of every run: the operator judges the hold
@@ -301,6 +323,41 @@ class DeploymentLoop:
         if log is not None:
             log.close(result.to_dict())
         return result
+
+    def _check_in_time(self, scheduled: float, k: int) -> None:
+        if self.stop.is_set():
+            raise SafetyStop("operator_stop", self.stop.reason)
+        late = self.clock.now() - scheduled
+        limit = self.config.safety.max_overrun * self.config.period
+        if late > limit:
+            raise SafetyStop("overrun", f"tick {k} is {1e3 * late:.0f} ms behind its schedule (limit {1e3 * limit:.0f} ms)")
+
+    def _check_policy_idle(self) -> None:
+        """A policy call that timed out may still be running; it would write into the next trial's state."""
+        pending = self._pending_call
+        if pending is not None and pending.is_alive():
+            pending.join(1.0)
+            if pending.is_alive():
+                raise SafetyStop("policy_timeout", "the policy is still busy with a call that timed out; restart it "
+                                 "(or its server) before the next run")
+        self._pending_call = None
+
+    @staticmethod
+    def _log_row(now, clock, policy_ms, frame, tactile, arm, hand, action, q_ik, check, ro, chunk, lift) -> dict:
+        pcd = ro.obs["pcd"][0]
+        keep = np.linspace(0, len(pcd) - 5, LOG_CLOUD_POINTS).round().astype(int)  # spread over all camera points
+        row = dict(
+            t=now, tick_ms=1e3 * (clock.now() - now), policy_ms=policy_ms,
+            frame_age_ms=1e3 * (now - frame.timestamp), tactile_age_ms=1e3 * (now - tactile.timestamp),
+            arm_q=arm.position, arm_dq=arm.velocity, hand_q=hand.position, hand_dq=hand.velocity,
+            action=action.reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else np.full(ACTION_DIM, np.nan),
+            target_ik=q_ik, target_sent=check.sent, rejected=bool(check.rejected), limited=bool(check.limited),
+            safety_events="; ".join(check.rejected + check.limited), tactile_counts=ro.counts, contact_bits=ro.bits,
+            cloud=np.concatenate([pcd[keep], pcd[-4:]]), num_camera_points=ro.num_camera_points, lift_estimate_m=lift,
+        )
+        if chunk is not None:
+            row["chunk"] = chunk
+        return row
 
 
 def reset_robot(rig: Rig, arm_q: np.ndarray, hand_q: np.ndarray, confirm, max_speed: float = 0.3) -> bool:

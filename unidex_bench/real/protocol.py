@@ -105,8 +105,8 @@ class TerminalOperator:
         self.input(f"[run {run} of {runs} at this placement] Place {placement.describe()}; press Enter when done ")
 
     def judge(self, placement: Placement, result: TrialResult) -> dict:
-        self.print(f"the loop ran {result.steps} ticks" + (f", stopped: {result.stop_reason} ({result.stop_detail})"
-                                                            if result.stop_reason else "")
+        # the stop's reason only, never its detail: a policy's error text could tell which policy ran
+        self.print(f"the loop ran {result.steps} ticks" + (f", stopped: {result.stop_reason}" if result.stop_reason else "")
                    + f"; lift estimate {100 * result.max_lift_estimate_m:.1f} cm")
         success = self.confirm("Lifted >= 20 cm and held >= 3 s? [y/N] ")
         failure = None
@@ -156,8 +156,9 @@ def twin_failure_mode(sim_failure: str | None, stop_reason: str | None) -> str:
             "dropped_before_3s": "drop"}.get(sim_failure, "timeout")
 
 
-def _log_path(folder: Path, placement: Placement, label: str) -> Path:
-    stem = f"{placement.object_id}_{placement.index:02d}_{label}"
+def _log_path(folder: Path, placement: Placement, run: int) -> Path:
+    # named by the run's place in the order, not the policy: the operator sees these files
+    stem = f"{placement.object_id}_{placement.index:02d}_run{run}"
     path, attempt = folder / f"{stem}.h5", 1
     while path.exists():  # an interrupted attempt keeps its log; the rerun gets a new one
         attempt += 1
@@ -169,7 +170,7 @@ class HardwareSession:
     """One session of the protocol in ``out``: ``records.jsonl`` (+ its identity) and ``logs/*.h5``."""
 
     def __init__(self, out: Path, policies: dict, rig, clock, observer, operator, schedule: list[Placement],
-                 start_q: tuple, loop_config: LoopConfig = LoopConfig(), identity: dict | None = None):
+                 start_q: tuple, loop_config: LoopConfig = LoopConfig(), identity: dict | None = None, stop=None):
         self.out, self.policies, self.rig, self.clock = Path(out), dict(policies), rig, clock
         self.observer, self.operator, self.schedule = observer, operator, schedule
         self.start_arm_q, self.start_hand_q = (np.asarray(q, dtype=float) for q in start_q)
@@ -181,7 +182,8 @@ class HardwareSession:
             schedule=[dict(key=p.key, seed=p.seed, order=list(p.order)) for p in schedule],
             loop=dict(rate_hz=loop_config.rate_hz, max_steps=loop_config.max_steps, safety=loop_config.safety.to_dict()),
             **(identity or {}))
-        self.loops = {k: DeploymentLoop(rig, p, observer, clock, loop_config) for k, p in self.policies.items()}
+        # one stop signal for the session: the operator's stop reaches whichever policy is running
+        self.loops = {k: DeploymentLoop(rig, p, observer, clock, loop_config, stop=stop) for k, p in self.policies.items()}
 
     def run(self, progress: bool = True) -> dict[str, dict]:
         from tqdm import tqdm
@@ -201,7 +203,7 @@ class HardwareSession:
                     self.operator.info("reset declined: the session stops here and resumes at this run")
                     break
                 self.operator.place(placement, i + 1, len(placement.order))
-                log = _log_path(self.out / "logs", placement, label)
+                log = _log_path(self.out / "logs", placement, i + 1)
                 started = time.time()
                 result = self.loops[label].run_trial(log, meta=dict(placement=placement.__dict__, key=key), seed=placement.seed)
                 judged = self.operator.judge(placement, result)

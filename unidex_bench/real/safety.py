@@ -48,6 +48,7 @@ class SafetyConfig:
     max_rejected_ticks: int = 10
     # watchdog
     max_frame_age_s: float = 0.10
+    max_joint_age_s: float = 0.10  # a joint driver that stopped updating (e.g. the hand's ROS node died)
     max_tactile_age_s: float = 0.10
     max_overrun: float = 0.5  # a tick may run up to 1.5 periods
     policy_timeout_s: float = 0.5

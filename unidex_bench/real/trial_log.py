@@ -41,14 +41,15 @@ class TrialLog:
         if self.n % self.FLUSH_EVERY == 0:
             self.file.flush()
 
-    def close(self, outcome: dict) -> None:
+    def close(self, outcome: dict, complete: bool = True) -> None:
+        """Write the outcome; ``complete`` False marks a run that ended in an exception."""
         if self.file is None:
             return
         for key in self.steps:  # every column as long as the log
             if self.steps[key].shape[0] < self.n:
                 self.steps[key].resize(self.n, axis=0)
         self.file.attrs["outcome"] = json.dumps(outcome, default=str)
-        self.file.attrs["complete"] = True
+        self.file.attrs["complete"] = bool(complete)
         self.file.attrs["num_steps"] = self.n
         self.file.close()
         self.file = None

@@ -205,7 +205,7 @@ class TwinTactile(_TwinDevice, TactileDriver):
         twin = self.twin
         if self.dead:
             t = twin.dead_since if twin.dead_since is not None else twin.state_time
-            forces = twin.forces[-1][1]
+            forces = twin.forces[-1][1] if twin.forces else np.zeros(4)
         else:
             t, forces = twin.forces[0] if len(twin.forces) > twin.sensors.tactile_latency_steps else twin.forces[-1]
             if not twin.physics:
@@ -314,7 +314,7 @@ class DigitalTwin:
             self.forces.append((self.state_time, forces))
             self.dead_since = None
         elif self.dead_since is None:
-            self.dead_since = self.forces[-1][0]
+            self.dead_since = self.forces[-1][0] if self.forces else self.state_time
 
     def _on_advance(self, t: float) -> None:
         while self.physics and t >= self._next_step - 1e-9:
