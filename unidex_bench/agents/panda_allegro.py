@@ -43,6 +43,13 @@ REST_ARM_QPOS = np.array([0.0, -0.1406, 0.0, -2.0519, 0.0, 1.9114, 0.785])
 REST_HAND_QPOS = np.array([0.0] * 12 + [0.263, -0.105, -0.189, -0.162])
 
 
+def robot_kinematics(description=None, device="cpu") -> ArmHandKinematics:
+    """FK of the robot from joint positions alone (the simulated agent's, and the real robot's)."""
+    d = description or build_robot_description()
+    return ArmHandKinematics(d.arm_urdf.read_text(), d.hand_urdf.read_text(), ARM_JOINTS, HAND_JOINTS, TIP_LINKS,
+                             WRIST_LINK, device)
+
+
 @register_agent()
 class PandaAllegro(BaseAgent):
     uid = "panda_allegro"
@@ -139,11 +146,7 @@ class PandaAllegro(BaseAgent):
         self.arm_qpos_index = torch.tensor([names.index(j) for j in self.arm_joint_names], device=self.device)
         self.hand_qpos_index = torch.tensor([names.index(j) for j in self.hand_joint_names], device=self.device)
         self.contact_sensor = FingertipContactSensor(self, threshold=self.contact_threshold)
-        d = self.description
-        self.kinematics = ArmHandKinematics(
-            d.arm_urdf.read_text(), d.hand_urdf.read_text(), self.arm_joint_names, self.hand_joint_names,
-            self.tip_link_names, self.wrist_link_name, self.device,
-        )
+        self.kinematics = robot_kinematics(self.description, self.device)
 
     @property
     def tip_positions(self) -> torch.Tensor:

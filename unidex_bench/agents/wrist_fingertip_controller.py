@@ -23,6 +23,16 @@ ACTION_DIM = 21
 WRIST_POS, WRIST_ROT6D, TIPS = slice(0, 3), slice(3, 9), slice(9, 21)
 
 
+# Per control step, warm-started from the last solution: a few iterations track a moving target, and
+# more do not help a target inside an object (a grasp squeezes by aiming there).
+def default_arm_ik() -> DLSConfig:
+    return DLSConfig(max_iterations=15)
+
+
+def default_hand_ik() -> DLSConfig:
+    return DLSConfig(damping=0.01, max_iterations=8, stall_ratio=0.02, max_damping=0.2)
+
+
 @dataclass
 class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
     arm_joint_names: list[str] = field(default_factory=list)
@@ -31,11 +41,8 @@ class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
     wrist_link_name: str = "wrist"
     arm_urdf: str = ""
     hand_urdf: str = ""
-    # Per control step, warm-started from the last solution: a few iterations track a moving target, and
-    # more do not help a target inside an object (a grasp squeezes by aiming there).
-    arm_ik: DLSConfig = field(default_factory=lambda: DLSConfig(max_iterations=15))
-    hand_ik: DLSConfig = field(default_factory=lambda: DLSConfig(damping=0.01, max_iterations=8, stall_ratio=0.02,
-                                                                 max_damping=0.2))
+    arm_ik: DLSConfig = field(default_factory=default_arm_ik)
+    hand_ik: DLSConfig = field(default_factory=default_hand_ik)
     # Bounds of the action space (world frame for the wrist, wrist frame for the tips).
     wrist_low: tuple = (-1.5, -1.5, -0.5)
     wrist_high: tuple = (1.5, 1.5, 2.0)

@@ -27,9 +27,10 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS, TIP_LINKS
+from unidex_bench.agents.kinematics import ArmHandKinematics
+from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS
 from unidex_bench.agents.robot_description import build_robot_description, joint_limits
-from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, PDWristFingertipControllerConfig, TaskSpaceIK
+from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpaceIK, default_arm_ik, default_hand_ik
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.real.drivers import DeviceError, Rig
 from unidex_bench.real.observation import ObservationBuilder, base_to_world
@@ -151,20 +152,24 @@ def check_deployable(policy: Policy) -> None:
             "does not have; deploy a visuo-tactile generalist")
 
 
-def task_space_ik() -> TaskSpaceIK:
-    """The simulator's IK with its configuration and the URDF's joint limits."""
-    d = build_robot_description()
-    cfg = PDWristFingertipControllerConfig(
-        ARM_JOINTS + HAND_JOINTS, None, None, 0.0, 0.0, arm_joint_names=ARM_JOINTS, hand_joint_names=HAND_JOINTS,
-        tip_link_names=TIP_LINKS, arm_urdf=str(d.arm_urdf), hand_urdf=str(d.hand_urdf))
-    lower, upper = joint_limits(d.urdf.read_text(), ARM_JOINTS + HAND_JOINTS)
-    return TaskSpaceIK.from_config(cfg, lower, upper, "cpu")
+def task_space_ik(kinematics: ArmHandKinematics) -> TaskSpaceIK:
+    """The simulator's IK (its solver settings) with the URDF's joint limits."""
+    lower, upper = joint_limits(build_robot_description().urdf.read_text(), ARM_JOINTS + HAND_JOINTS)
+    return TaskSpaceIK(kinematics, lower, upper, default_arm_ik(), default_hand_ik(), len(ARM_JOINTS))
 
 
-def _call_with_timeout(fn, timeout: float, threads: list):
-    """Run ``fn()`` on a daemon thread (appended to ``threads``); (value, None) or (None, exception);
-    raises TimeoutError if it has not returned within ``timeout`` wall seconds (the thread is then left
-    to finish, and the loop refuses to start another run while it has not)."""
+class PolicyTimeout(TimeoutError):
+    """The policy did not answer in time; ``thread`` is its call, still running."""
+
+    def __init__(self, message: str, thread: threading.Thread):
+        super().__init__(message)
+        self.thread = thread
+
+
+def _call_with_timeout(fn, timeout: float):
+    """Run ``fn()`` on a daemon thread; (value, None) or (None, exception); raises PolicyTimeout if it has
+    not returned within ``timeout`` wall seconds (the thread is then left to finish, and the loop refuses
+    to start another run while it has not)."""
     box: dict = {}
     done = threading.Event()
 
@@ -176,10 +181,9 @@ def _call_with_timeout(fn, timeout: float, threads: list):
         done.set()
 
     thread = threading.Thread(target=run, daemon=True, name="policy-call")
-    threads.append(thread)
     thread.start()
     if not done.wait(timeout):
-        raise TimeoutError(f"the policy did not answer within {timeout:g} s")
+        raise PolicyTimeout(f"the policy did not answer within {timeout:g} s", thread)
     return box.get("value"), box.get("error")
 
 
@@ -189,12 +193,11 @@ class DeploymentLoop:
         check_deployable(policy)
         self.rig, self.policy, self.observer, self.clock, self.config = rig, policy, observer, clock, config
         self.stop = stop or StopSignal()
-        self.ik = ik or task_space_ik()
+        self.ik = ik or task_space_ik(observer.kinematics)
         self.root_world = torch.as_tensor(base_to_world())[None]
         self.safety = SafetyFilter(config.safety, self.ik.lower.numpy(), self.ik.upper.numpy(),
                                    observer.forward_kinematics, n_arm=len(ARM_JOINTS))
-        self._calls: list[threading.Thread] = []
-        self._pending_call: threading.Thread | None = None
+        self._pending_call: threading.Thread | None = None  # a timed-out policy call still running
 
     def _joint_states(self, now: float):
         arm, hand = self.rig.arm.get_state(), self.rig.hand.get_state()
@@ -228,12 +231,10 @@ class DeploymentLoop:
 
     def _policy_action(self, obs: dict) -> tuple[np.ndarray, np.ndarray | None]:
         try:
-            action, error = _call_with_timeout(lambda: self.policy.act(obs), self.config.safety.policy_timeout_s,
-                                               self._calls)
-        except TimeoutError as e:
-            self._pending_call = self._calls[-1]
+            action, error = _call_with_timeout(lambda: self.policy.act(obs), self.config.safety.policy_timeout_s)
+        except PolicyTimeout as e:
+            self._pending_call = e.thread
             raise SafetyStop("policy_timeout", str(e)) from None
-        self._calls.clear()
         if error is not None:
             raise SafetyStop("policy_error", f"{type(error).__name__}: {error}")
         chunk = getattr(self.policy, "last_chunk", None)

@@ -17,8 +17,7 @@ import numpy as np
 import torch
 
 from unidex_bench.agents.kinematics import ArmHandKinematics
-from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS, TIP_LINKS
-from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
+from unidex_bench.agents.panda_allegro import robot_kinematics
 from unidex_bench.agents.sensors import proprio_vector
 from unidex_bench.real.drivers import CameraCalibration, CameraIntrinsics, DepthFrame, JointState, TactileFrame
 from unidex_bench.real.tactile import TactileCalibration
@@ -50,12 +49,6 @@ def deproject(depth_m: np.ndarray, intrinsics: CameraIntrinsics) -> np.ndarray:
     return np.stack([x, y, z], -1)
 
 
-def make_kinematics() -> ArmHandKinematics:
-    d = build_robot_description()
-    return ArmHandKinematics(d.arm_urdf.read_text(), d.hand_urdf.read_text(), ARM_JOINTS, HAND_JOINTS, TIP_LINKS,
-                             WRIST_LINK, "cpu")
-
-
 @dataclass
 class RobotObservation:
     """What the loop passes to the policy (``obs``, batched by one) and logs beside it."""
@@ -75,7 +68,7 @@ class ObservationBuilder:
         self.camera_to_world = base_to_world() @ camera.matrix()
         self.tactile = tactile
         self.workspace = workspace
-        self.kinematics = kinematics or make_kinematics()
+        self.kinematics = kinematics or robot_kinematics()
         self.root_world = torch.as_tensor(base_to_world())[None]
         self._last_quat: np.ndarray | None = None
 

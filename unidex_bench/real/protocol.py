@@ -31,7 +31,7 @@ from unidex_bench.evaluation.results import table_1
 from unidex_bench.evaluation.runner import append_records, check_identity, load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.real.table1 import TABLE1_SEEN, TABLE1_UNSEEN, TRIALS_PER_OBJECT  # noqa: F401 (re-exported)
-from unidex_bench.real.loop import DeploymentLoop, LoopConfig, TrialResult, reset_robot
+from unidex_bench.real.loop import DeploymentLoop, LoopConfig, StopSignal, TrialResult, reset_robot, task_space_ik
 from unidex_bench.tasks.grasp_lift import placement_from_seed
 from unidex_bench.tasks.objects.specs import get_spec
 
@@ -182,8 +182,11 @@ class HardwareSession:
             schedule=[dict(key=p.key, seed=p.seed, order=list(p.order)) for p in schedule],
             loop=dict(rate_hz=loop_config.rate_hz, max_steps=loop_config.max_steps, safety=loop_config.safety.to_dict()),
             **(identity or {}))
-        # one stop signal for the session: the operator's stop reaches whichever policy is running
-        self.loops = {k: DeploymentLoop(rig, p, observer, clock, loop_config, stop=stop) for k, p in self.policies.items()}
+        # one stop signal and one IK for the session: the operator's stop reaches whichever policy is running
+        stop = stop or StopSignal()
+        ik = task_space_ik(observer.kinematics)
+        self.loops = {k: DeploymentLoop(rig, p, observer, clock, loop_config, stop=stop, ik=ik)
+                      for k, p in self.policies.items()}
 
     def run(self, progress: bool = True) -> dict[str, dict]:
         from tqdm import tqdm

@@ -61,6 +61,11 @@ class TwinSensors:
         return asdict(self)
 
 
+def _delayed(samples: deque, steps: int):
+    """The sample ``steps`` control steps old (the queue keeps steps + 1); the newest until that many exist."""
+    return samples[0] if len(samples) > steps else samples[-1]
+
+
 class _TwinDevice:
     """Connection state of a twin device (there is nothing to open: the simulation is in-process)."""
 
@@ -157,7 +162,7 @@ class TwinCamera(_TwinDevice, DepthCameraDriver):
         self._require_connected()
         if not self.twin.frames:
             raise DeviceError("camera: no frame has arrived yet")
-        t, depth = self.twin.frames[0] if len(self.twin.frames) > self.twin.sensors.camera_latency_steps else self.twin.frames[-1]
+        t, depth = _delayed(self.twin.frames, self.twin.sensors.camera_latency_steps)
         s = self.twin.sensors
         if s.depth_z16:
             return DepthFrame(np.round(depth / L515_DEPTH_UNIT).clip(0, 65535).astype(np.uint16), L515_DEPTH_UNIT, t,
@@ -207,7 +212,7 @@ class TwinTactile(_TwinDevice, TactileDriver):
             t = twin.dead_since if twin.dead_since is not None else twin.state_time
             forces = twin.forces[-1][1] if twin.forces else np.zeros(4)
         else:
-            t, forces = twin.forces[0] if len(twin.forces) > twin.sensors.tactile_latency_steps else twin.forces[-1]
+            t, forces = _delayed(twin.forces, twin.sensors.tactile_latency_steps)
             if not twin.physics:
                 t = twin.clock.now()  # at rest (calibration): a fresh sample at every read
         force = forces[self.sensor_fingers] + self.loads

@@ -48,7 +48,7 @@ class WorkspaceCrop:
 
 def camera_ray_directions(spec: DepthCameraSpec) -> np.ndarray:
     """(H*W, 3) unit ray directions in SAPIEN's camera frame (x forward, y left, z up)."""
-    f = (spec.height / 2) / np.tan(spec.fovy / 2)
+    f, _, _, _ = camera_intrinsics(spec)
     u, v = np.meshgrid(np.arange(spec.width) + 0.5, np.arange(spec.height) + 0.5)
     d = np.stack([np.ones_like(u) * f, -(u - spec.width / 2), -(v - spec.height / 2)], -1).reshape(-1, 3)
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
@@ -64,7 +64,9 @@ class RaycastCamera:
     def __init__(self, camera_pose: np.ndarray, spec: DepthCameraSpec, bodies: list):
         self.spec = spec
         R, t = camera_pose[:3, :3], camera_pose[:3, 3]
-        dirs = camera_ray_directions(spec) @ R.T.astype(np.float32)
+        cam_dirs = camera_ray_directions(spec)
+        self.cos_to_axis = cam_dirs[:, 0]  # SAPIEN's camera looks along its x axis
+        dirs = cam_dirs @ R.T.astype(np.float32)
         self.rays = o3d.core.Tensor(np.concatenate([np.broadcast_to(t, dirs.shape), dirs], -1).astype(np.float32))
         self.origin, self.dirs = t.astype(np.float32), dirs
         self.bodies, self.local_vertices, triangles = [], [], []
@@ -85,30 +87,28 @@ class RaycastCamera:
             offset += len(v)
         self.triangles = o3d.core.Tensor(np.concatenate(triangles).astype(np.uint32))
 
-    def _cast(self) -> np.ndarray:
-        """(H*W,) ray distance of every pixel; inf where the ray hits nothing."""
+    def _cast(self) -> tuple[np.ndarray, np.ndarray]:
+        """(H*W,) ray distance of every pixel and whether it hit something between near and far."""
         posed = []
         for body, v in zip(self.bodies, self.local_vertices):
             T = body.entity_pose.to_transformation_matrix().astype(np.float32)
             posed.append(v @ T[:3, :3].T + T[:3, 3])
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.concatenate(posed)), self.triangles)
-        return scene.cast_rays(self.rays)["t_hit"].numpy()
+        t_hit = scene.cast_rays(self.rays)["t_hit"].numpy()
+        return t_hit, (t_hit > self.spec.near) & (t_hit < self.spec.far)
 
     def points(self) -> np.ndarray:
         """(M, 3) world points of the pixels that hit something between near and far."""
-        t_hit = self._cast()
-        hit = (t_hit > self.spec.near) & (t_hit < self.spec.far)
+        t_hit, hit = self._cast()
         return self.origin + self.dirs[hit] * t_hit[hit, None]
 
     def depth_image(self) -> np.ndarray:
         """(H, W) float32 depth along the optical axis in metres, 0 where nothing is hit between near and
         far: what a depth camera at this pose would report (the digital twin's camera)."""
-        t_hit = self._cast()
-        hit = (t_hit > self.spec.near) & (t_hit < self.spec.far)
-        # z-depth = ray length x cos(angle to the optical axis); SAPIEN's camera looks along its x axis
-        cos = camera_ray_directions(self.spec)[:, 0]
-        depth = np.where(hit, t_hit * cos, 0.0).astype(np.float32)
+        t_hit, hit = self._cast()
+        # z-depth = ray length x cos(angle to the optical axis)
+        depth = np.where(hit, t_hit * self.cos_to_axis, 0.0).astype(np.float32)
         return depth.reshape(self.spec.height, self.spec.width)
 
 
