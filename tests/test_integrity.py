@@ -79,7 +79,7 @@ def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
     assert results[0]["policy"]["checkpoint_sha256"] != results[1]["policy"]["checkpoint_sha256"]
     r = results[0]
     assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == 2
-    assert r["config"]["references"]["id"] == "synthesized-v1" and len(r["config"]["references"]["sha256"]) == 64
+    assert r["config"]["references"]["id"] == "scripted-v1" and len(r["config"]["references"]["sha256"]) == 64
     assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
     assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r
     assert len(list((tmp_path / "lb" / "records").glob("*.identity.json"))) == 2

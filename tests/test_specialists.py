@@ -36,7 +36,11 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     obs = np.random.default_rng(0).normal(size=(3, before.obs_dim)).astype(np.float32)
     a = before.act(obs)
     assert a.shape == (3, 18) and np.isfinite(a).all() and np.abs(a).max() <= 1.0
-    assert before.checkpoint_sha256 and json.loads((out / "config.json").read_text())["architecture"] == "specialist"
+    config = json.loads((out / "config.json").read_text())
+    assert before.checkpoint_sha256 and config["architecture"] == "specialist"
+    # the checkpoint names the reference set it was trained on and records its identity
+    assert config["training"]["references"] == "scripted-v1" == before.trained_reference_set
+    assert config["reference_set"]["id"] == "scripted-v1" and len(config["reference_set"]["sha256"]) == 64
     # the PPO steps moved the weights away from the zero-initialized output layer
     assert before.net.body[-1].weight.abs().sum() > 0
     # the saved state holds the random streams, so a resumed run continues them instead of reseeding

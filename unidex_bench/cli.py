@@ -61,7 +61,17 @@ def replay_trajectory(tool_args: list[str]) -> int:
     return 0
 
 
+def _references_option(parser, default_help: str) -> None:
+    from unidex_bench.references.sets import describe_reference_sets
+
+    parser.add_argument("--references", default=None, metavar="NAME|FOLDER",
+                        help=f"the reference set: {describe_reference_sets()}, or a folder of references "
+                        f"(.npz + .json, e.g. from `references dexycb`); default: {default_help}")
+
+
 def main(argv=None) -> int:
+    from unidex_bench.references.sets import DEFAULT_REFERENCE_SET
+
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["replay-trajectory"]:  # its arguments are ManiSkill's tool's own
         return replay_trajectory(argv[1:])
@@ -84,8 +94,10 @@ def main(argv=None) -> int:
                         help="folder to write (default: the repository's assets/objects, which is shipped)")
     refs = sub.add_parser("references", help="HOI references")
     refs_sub = refs.add_subparsers(dest="action", required=True)
-    build = refs_sub.add_parser("build", help="write the synthesized default references (npz + json)")
-    build.add_argument("--out", type=Path, default=None, help="folder (default: the cache's references/)")
+    build = refs_sub.add_parser("build", help="write a generated reference set's references (npz + json)")
+    build.add_argument("--set", dest="reference_set", default=DEFAULT_REFERENCE_SET,
+                       help=f"which generated set (default {DEFAULT_REFERENCE_SET})")
+    build.add_argument("--out", type=Path, default=None, help="folder (default: the cache's references/<set>)")
     build.add_argument("--objects", nargs="*", default=None, help="object ids (default: all)")
     build.add_argument("--seed", type=NON_NEGATIVE, default=0)
     dex = refs_sub.add_parser("dexycb", help="read a DexYCB root into references (npz + json)")
@@ -97,6 +109,7 @@ def main(argv=None) -> int:
     rep.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
     rep.add_argument("--workers", type=POSITIVE, default=max(1, (os.cpu_count() or 2)))
     rep.add_argument("--out", type=Path, default=Path("outputs/leaderboard"))
+    _references_option(rep, DEFAULT_REFERENCE_SET)
     ev = sub.add_parser("evaluate", help="the seeded evaluation protocol (5 seeds x 100 trials per object)")
     ev.add_argument("--policy", default="reference_replay",
                     help="reference_replay, random, a checkpoint dir, module:factory or ws://host:port")
@@ -117,6 +130,7 @@ def main(argv=None) -> int:
     ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
     ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                     help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
+    _references_option(ev, f"the set a specialist checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
@@ -141,6 +155,7 @@ def main(argv=None) -> int:
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
                         help="references exactly at the placement (no random shift and yaw)")
+        _references_option(tr, DEFAULT_REFERENCE_SET)
     cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
     cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
     cur.add_argument("--out", type=Path, default=Path("outputs/specialists/learning_curves.png"))
@@ -153,6 +168,7 @@ def main(argv=None) -> int:
     col.add_argument("--verification-rollouts", type=POSITIVE, default=5)
     col.add_argument("--out", type=Path, default=Path("outputs/dataset"), help="dataset folder (resumed if present)")
     col.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
+    _references_option(col, f"the set each specialist was trained on, else {DEFAULT_REFERENCE_SET}")
     tb = sub.add_parser("train-baseline", help="train a generalist of the baseline zoo on collected demonstrations")
     which = tb.add_mutually_exclusive_group(required=True)
     which.add_argument("--baseline", help="a zoo name: act_pcd_contact, act_pcd_only, act_onehot_only, act_token_only, "
@@ -218,7 +234,7 @@ def _dispatch(args) -> int:
 
         run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
                        timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
-                       videos=args.videos)
+                       videos=args.videos, references=args.references)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy
@@ -355,7 +371,8 @@ def _train(args) -> None:
     overrides = dict(num_envs=args.num_envs, updates=args.updates, time_budget_min=args.time_budget_min,
                      rollout_steps=args.rollout_steps, lr=args.lr, seed=args.seed,
                      domain_randomization=False if args.no_domain_randomization else None,
-                     augment_references=False if args.no_reference_augmentation else None)
+                     augment_references=False if args.no_reference_augmentation else None,
+                     references=args.references)
     cfg = SpecialistConfig.from_dict({**cfg.to_dict(), **{k: v for k, v in overrides.items() if v is not None}})
     name = f"specialist_{objects[0]}" if args.command == "train-specialist" else "multitask_rl"
     out = args.out or Path("outputs/specialists") / name
@@ -394,7 +411,8 @@ def _collect(args) -> None:
                              "specialist_005_tomato_soup_can")
         get_spec(object_id)
         jobs.append((object_id, spec))
-    cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts))
+    cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts),
+                        references=args.references)
     if args.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             summaries = list(pool.map(collect_object, *zip(*jobs), [args.out] * len(jobs), [cfg] * len(jobs),
@@ -413,14 +431,20 @@ def _references(args) -> None:
 
     if args.action == "build":
         from unidex_bench.paths import cache_dir
-        from unidex_bench.references.synthesize import REFERENCES_PER_OBJECT, synthesize_reference
+        from unidex_bench.references.sets import describe_reference_sets, is_named_set, resolve_reference_set
 
-        out = args.out or cache_dir("references", "synthesized")
+        if not is_named_set(args.reference_set):
+            raise UserError(f"--set {args.reference_set!r}: not a generated reference set; the registered sets are "
+                            f"{describe_reference_sets()}")
+        refs = resolve_reference_set(args.reference_set)
+        out = args.out or cache_dir("references", refs.id)
         objects = args.objects or list(OBJECTS)
-        for object_id in tqdm(objects, desc="synthesized references"):
-            for i in range(REFERENCES_PER_OBJECT):
-                synthesize_reference(object_id, i, args.seed).save(out / f"{object_id}_{i}")
-        print(f"{len(objects) * REFERENCES_PER_OBJECT} references in {out}")
+        written = 0
+        for object_id in tqdm(objects, desc=f"{refs.id} references"):
+            for i, ref in enumerate(refs.pool(object_id, args.seed)):
+                ref.save(out / f"{object_id}_{i}")
+                written += 1
+        print(f"{written} references of {refs.id} in {out}")
     elif args.action == "dexycb":
         from unidex_bench.references.dexycb import load_references
 
@@ -431,9 +455,10 @@ def _references(args) -> None:
     elif args.action == "replay":
         from unidex_bench.evaluation.run import run_evaluation
 
-        # reference replay is the evaluator's built-in zero-residual policy on the first published seed
+        # reference replay is the evaluator's built-in zero-residual policy on the first published seed; on
+        # another set the run name ends in the identity's hash, as evaluate's do (one records file per set)
         run_evaluation("reference_replay", args.objects, 1, args.trials, args.workers, args.out,
-                       run=f"reference_replay_1x{args.trials}")
+                       run=None if args.references else f"reference_replay_1x{args.trials}", references=args.references)
 
 
 if __name__ == "__main__":

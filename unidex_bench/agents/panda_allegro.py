@@ -36,6 +36,9 @@ ARM_FORCE_LIMIT = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 ARM_STIFFNESS, ARM_DAMPING = 1e3, 1e2
 HAND_STIFFNESS, HAND_DAMPING, HAND_FORCE_LIMIT = 2e2, 1e1, 5.0
 
+# The Panda's base on the table top (z = 0) of the task's world; where the arm's reach is measured from.
+ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0.0, 0.0])
+
 # Arm joints for the wrist 0.5 m above the table and 0.515 m in front of the base, fingers pointing down
 # with their tips 0.27 m up, above the tallest object; the hand open with the thumb at its lower limits
 # (its zero pose is outside them).

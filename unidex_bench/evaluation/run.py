@@ -13,6 +13,7 @@ from unidex_bench.evaluation.results import failure_counts, groups, per_object
 from unidex_bench.evaluation.runner import evaluate, evaluation_identity, identity_hash
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
+from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
 
 DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
@@ -34,10 +35,12 @@ def format_table(table) -> str:
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
                    run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "auto",
-                   temporal_ensemble: bool | None = None, videos: int = 0):
+                   temporal_ensemble: bool | None = None, videos: int = 0, references=None):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
-    when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``."""
+    when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
+    ``references``: the reference set (a name or folder); None: the set a specialist was trained on, else
+    the default set."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
@@ -47,7 +50,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
             raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
         policy.temporal_ensemble = temporal_ensemble
     te_off = getattr(policy, "temporal_ensemble", None) is False
-    identity = evaluation_identity(policy, policy_spec, objects)
+    references = reference_set_for_policy(policy, references)
+    identity = evaluation_identity(policy, policy_spec, objects, references)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "") + f"_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
@@ -56,7 +60,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
 
         device = "cuda" if torch.cuda.is_available() else "cpu"
     all_trials = protocol_trials(objects, seeds, trials)
-    records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity)
+    records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
+                       references=references)
     wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)
@@ -68,7 +73,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 
-        record_videos(policy, protocol_trials(objects, seeds, trials), Path(out) / "videos" / run, per_object=videos)
+        record_videos(policy, protocol_trials(objects, seeds, trials), Path(out) / "videos" / run, per_object=videos,
+                      references=references)
     readme, page = rebuild(out)
     if not quiet:
         print(f"\n{policy.name} ({seeds} seed(s) x {trials} trials per object)")

@@ -28,6 +28,7 @@ import numpy as np
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial
 from unidex_bench.references.pool import reference_set_info
+from unidex_bench.references.sets import canonical_name
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, task_info
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
@@ -52,12 +53,14 @@ def _flatten(d, prefix: str = "") -> dict:
     return out
 
 
-def evaluation_identity(policy, policy_spec: str, objects) -> dict:
+def evaluation_identity(policy, policy_spec: str, objects, references=None) -> dict:
     """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
-    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set."""
+    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set the
+    trials draw from (``references``: a set name or folder; None: the default set)."""
     meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
     return dict(policy=meta, protocol=dict(version=PROTOCOL_VERSION),
-                task=task_info(policy.obs_mode, policy.control_mode), references=reference_set_info(objects))
+                task=task_info(policy.obs_mode, policy.control_mode),
+                references=reference_set_info(objects, references))
 
 
 def identity_path(records_path: Path) -> Path:
@@ -72,6 +75,8 @@ def check_identity(records_path: Path, identity: dict) -> None:
     normal = json.loads(json.dumps(identity, default=str))
     if ident_path.is_file():
         old = json.loads(ident_path.read_text())
+        if isinstance(old.get("references"), dict) and "id" in old["references"]:  # synthesized-v1 is scripted-v1
+            old["references"]["id"] = canonical_name(old["references"]["id"])
         if old != normal:
             a, b = _flatten(old), _flatten(normal)
             diffs = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
@@ -134,7 +139,7 @@ class EpisodeOutcome:
         return out
 
 
-def _make_env(obs_mode: str, control_mode: str, first_object: str):
+def _make_env(obs_mode: str, control_mode: str, first_object: str, references=None):
     def thunk():
         import gymnasium as gym
 
@@ -144,7 +149,7 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str):
 
         # no reward: the evaluator reads success only (saves ~10% of a step)
         env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode,
-                       control_mode=control_mode, reconfiguration_freq=1, reward_mode="none")
+                       control_mode=control_mode, reconfiguration_freq=1, reward_mode="none", reference=references)
         return CPUGymWrapper(env, ignore_terminations=True)
 
     return thunk
@@ -194,12 +199,15 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
 
 
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
-             device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None) -> dict[str, dict]:
+             device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
+             references=None) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
     ManiSkill's GPU simulation (physx_cuda), one scene per object, reset with the trials' seeds.
     ``identity``: what made these records (see ``check_identity``); resuming under another is refused.
+    ``references``: the reference set the trials draw from (a set name or folder; None: the default set),
+    the one ``identity`` records.
     """
     import gymnasium as gym
     from tqdm import tqdm
@@ -213,7 +221,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     if not todo:
         return done
     if device == "cuda":
-        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress)
+        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress, references)
     workers = max(1, min(workers, len(todo)))
     import torch
 
@@ -224,7 +232,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
 
     def make_venv():
         return gym.vector.AsyncVectorEnv(
-            [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id) for _ in range(workers)],
+            [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id, references) for _ in range(workers)],
             context="spawn")
 
     sim = _Simulation(make_venv)
@@ -325,7 +333,8 @@ class _NumpyVectorEnv:
         self.env.close()
 
 
-def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool):
+def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool,
+                  references=None):
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -339,7 +348,8 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
 
         def make_venv(object_id=object_id, n=n):
             env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], num_envs=n, obs_mode=policy.obs_mode,
-                           control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none")
+                           control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none",
+                           reference=references)
             return _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
 
         sim = _Simulation(make_venv)

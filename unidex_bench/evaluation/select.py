@@ -20,6 +20,7 @@ from unidex_bench.evaluation.runner import evaluate, evaluation_identity
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.references.sets import reference_set_for_policy
 
 SELECTION_BLOCK = 700  # trial seeds 700000 + i
 
@@ -49,9 +50,10 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
     for ckpt in checkpoints(run):
         label = "last" if ckpt == run else ckpt.name
         policy = load_policy(str(ckpt))
-        identity = dict(evaluation_identity(policy, str(ckpt), objects), selection_block=SELECTION_BLOCK)
+        references = reference_set_for_policy(policy)  # the set it was trained on
+        identity = dict(evaluation_identity(policy, str(ckpt), objects, references), selection_block=SELECTION_BLOCK)
         recs = evaluate(policy, selection_trials(objects, trials), out / "records" / f"{label}.jsonl", workers=workers,
-                        progress=progress, identity=identity)
+                        progress=progress, identity=identity, references=references)
         k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
         lo, hi = wilson_interval(k, n)
         table = per_object(recs)

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 
 
-def record_videos(policy, trials, out_dir: Path, per_object: int) -> list[Path]:
+def record_videos(policy, trials, out_dir: Path, per_object: int, references=None) -> list[Path]:
     import gymnasium as gym
     import torch
     from tqdm import tqdm
@@ -30,7 +30,7 @@ def record_videos(policy, trials, out_dir: Path, per_object: int) -> list[Path]:
     for object_id, group in chosen.items():
         env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], obs_mode=policy.obs_mode,
                        control_mode=policy.control_mode, reconfiguration_freq=1, reward_mode="none",
-                       render_mode="rgb_array")
+                       render_mode="rgb_array", reference=references)
         env = RecordEpisode(env, str(out_dir), save_trajectory=False, save_on_reset=False, video_fps=20,
                             record_reward=False)
         try:

@@ -13,6 +13,7 @@ import pandas as pd
 
 from unidex_bench.evaluation.results import bar_chart, groups, per_object
 from unidex_bench.paths import atomic_write_bytes, atomic_write_text
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, canonical_name
 from unidex_bench.tasks.objects.specs import OBJECTS
 from unidex_bench.utils.provenance import provenance
 
@@ -57,8 +58,9 @@ def protocol_label(result: dict) -> str:
 
 
 def reference_label(result: dict) -> str:
-    """The reference set a run drew from (runs written before it was recorded used synthesized-v1)."""
-    return result["config"].get("references", {}).get("id", "synthesized-v1")
+    """The reference set a run drew from, by its canonical name (legacy aliases name the same set; runs
+    written before it was recorded used UNRECORDED_REFERENCE_SET)."""
+    return canonical_name(result["config"].get("references", {}).get("id", UNRECORDED_REFERENCE_SET))
 
 
 def is_full_protocol(result: dict) -> bool:
@@ -195,7 +197,8 @@ function sortBy(col) {{
 def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
     """Copy one evaluated run (its run file, records and records identity) from ``source`` into the published
     leaderboard ``dest`` and rebuild its pages. Refused for a run made from a tree that differed from its
-    commit, and for a name ``dest`` already holds with other contents."""
+    commit, for a name ``dest`` already holds with other contents, and for a run on another reference set
+    than the runs ``dest`` holds (records of different reference sets are never pooled)."""
     source, dest = Path(source), Path(dest)
     run_file = source / "runs" / f"{run}.json"
     if not run_file.is_file():
@@ -205,6 +208,11 @@ def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
     if result.get("code_dirty") is not False:
         raise ValueError(f"{run}: made from a working tree that differed from commit {result.get('code_commit')} "
                          "(or outside a checkout); commit, evaluate again, then publish")
+    others = [r for r in load_results(dest) if r["run"] != run and reference_label(r) != reference_label(result)]
+    if others:
+        raise ValueError(f"{run} drew from the reference set {reference_label(result)!r}, but {dest} holds runs on "
+                         f"{reference_label(others[0])!r} ({', '.join(r['run'] for r in others[:3])}); records of "
+                         "different reference sets are never pooled: publish it into another leaderboard (--to)")
     files = [(run_file, dest / "runs" / run_file.name)]
     for name in (f"{run}.jsonl", f"{run}.identity.json"):
         if (source / "records" / name).is_file():

@@ -21,6 +21,8 @@ from typing import Callable
 import numpy as np
 
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.references.pool import reference_set_info
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, reference_set_for_policy, same_reference_set
 from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
@@ -91,19 +93,20 @@ class CollectConfig:
     verification: VerificationConfig = field(default_factory=VerificationConfig)
     shard_size: int = 50  # episodes per .h5 shard
     max_candidates: int | None = None  # per object; default 20 x per_object
+    references: str | None = None  # a reference set name or folder; None: the one the specialist was trained on
 
 
 class RolloutEnv:
     """One CPU env in the specialist's observation and control mode, rolling out whole episodes."""
 
-    def __init__(self, object_id: str):
+    def __init__(self, object_id: str, references: str):
         import gymnasium as gym
 
         import unidex_bench  # noqa: F401
 
         self.object_id = object_id
         self.env_kwargs = dict(object_ids=[object_id], obs_mode="state", control_mode="pd_wrist_fingertip_residual",
-                               reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none")
+                               reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none", reference=references)
         self.env = gym.make("UniDexGraspLift-v1", **self.env_kwargs)
         self.task = self.env.unwrapped
 
@@ -185,8 +188,7 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     torch.set_num_threads(1)
     folder = Path(out) / object_id
     folder.mkdir(parents=True, exist_ok=True)
-    for s in shards(folder):
-        s.validate()  # a corrupt shard is named before any work is done
+    metas = [s.validate() for s in shards(folder)]  # a corrupt shard is named before any work is done
     state_path = folder / "collection_state.json"
     state = CollectionState.load(state_path)
     kept = kept_seeds(folder)
@@ -196,8 +198,15 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     if policy.control_mode != "pd_wrist_fingertip_residual" or policy.obs_mode != "state":
         raise ValueError(f"{policy_spec!r} is a {policy.obs_mode}/{policy.control_mode} policy; collection rolls out "
                          "residual specialists (obs_mode 'state', control_mode 'pd_wrist_fingertip_residual')")
+    references = str(reference_set_for_policy(policy, cfg.references))
+    for meta in metas:  # an object's trajectories all come from one reference set
+        made_with = meta["env_info"]["env_kwargs"].get("reference", UNRECORDED_REFERENCE_SET)
+        if not same_reference_set(made_with, references):
+            raise ValueError(f"{folder} holds trajectories collected on the reference set {made_with!r}, not "
+                             f"{references!r}; collect into another --out, or pass --references {made_with}")
+    references_info = reference_set_info([object_id], references)
     max_candidates = cfg.max_candidates or 20 * cfg.per_object
-    env = RolloutEnv(object_id)
+    env = RolloutEnv(object_id, references)
     bar = tqdm(total=cfg.per_object, initial=min(len(kept), cfg.per_object), desc=f"collect {object_id}",
                disable=not progress)
     source = dict(policy=policy_spec, policy_name=policy.name, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
@@ -235,12 +244,17 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     if len(kept) < cfg.per_object:
         print(f"{object_id}: only {len(kept)} of {cfg.per_object} kept after {state.candidates} candidates "
               f"(max_candidates {max_candidates})")
-    return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source)
+    return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source, references=references_info)
 
 
 def write_card(out: Path, summaries: list[dict]) -> Path:
-    """dataset_card.json and README.md: counts, verification statistics, source, size, time per kept trajectory."""
+    """dataset_card.json and README.md: counts, verification statistics, source, reference set, size, time
+    per kept trajectory. A dataset holds one reference set: objects collected on different ones are refused."""
     out = Path(out)
+    set_ids = {s["object_id"]: s["references"]["id"] for s in summaries}
+    if len(set(set_ids.values())) > 1:
+        raise ValueError(f"{out}: the objects were collected on different reference sets ({set_ids}); a dataset "
+                         "holds one set: collect each set into its own --out, or pass one --references")
     rows = []
     for s in summaries:
         folder = out / s["object_id"]
@@ -251,6 +265,7 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
     card = dict(format="ManiSkill trajectory (.h5 + .json per shard); actions: 21-D final corrected targets "
                 "(control mode pd_wrist_fingertip_target); obs: pcd (512, 6), proprio (42), contact (4), "
                 "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
+                reference_set=next(iter(set_ids.values()), None),
                 total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows))
     atomic_write_text(out / "dataset_card.json", json.dumps(card, indent=1))
     lines = ["# UniDex demonstration dataset", "", "Verified specialist rollouts (paper Sec. \"Robot Demonstrations "
@@ -262,6 +277,7 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
                      f"{100 * r['admission_rate']:.1f}% | {r['verification_successes']}/{r['verification_rollouts']} | "
                      f"{r['bytes'] / 1e6:.1f} | {r['seconds_per_kept']} | {r['source']['policy_name']} "
                      f"({(r['source']['checkpoint_sha256'] or '-')[:12]}) |")
-    lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB.", ""]
+    lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB. Reference set: "
+              f"{card['reference_set']} (its sha256 per object in dataset_card.json).", ""]
     atomic_write_text(out / "README.md", "\n".join(lines))
     return out / "dataset_card.json"

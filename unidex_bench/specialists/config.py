@@ -11,6 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
+from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, canonical_name
 
 
 @dataclass
@@ -37,6 +38,7 @@ class SpecialistConfig:
     critic_warmup_updates: int = 10  # fit the critic before the actor moves: early advantages are noise
     domain_randomization: bool = True
     augment_references: bool = True
+    references: str = DEFAULT_REFERENCE_SET  # the reference set: a name or a folder (references.sets)
     seed: int = 0
     save_every: int = 10  # updates between checkpoints
     snapshot_every: int = 50  # updates between kept copies of the actor (snapshots/update_NNNN), for model selection
@@ -48,6 +50,7 @@ class SpecialistConfig:
 
         for object_id in self.object_ids:
             get_spec(object_id)  # a clear error for an unknown id
+        self.references = canonical_name(str(self.references))
         if self.sim_backend not in ("physx_cpu", "physx_cuda"):
             raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:

@@ -6,13 +6,14 @@ import numpy as np
 import torch
 
 from unidex_bench.evaluation.policy import Policy
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.specialists.networks import Actor
 
 
 class SpecialistPolicy(Policy):
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], name: str = "specialist",
                  obs_mode: str = "state", control_mode: str = "pd_wrist_fingertip_residual", training: dict | None = None,
-                 obs_layout: list | None = None):
+                 obs_layout: list | None = None, reference_set: dict | None = None):
         check_state_layout(obs_layout, obs_dim, control_mode)
         self.obs_layout = obs_layout
         self.net = Actor(obs_dim, action_dim, hidden)
@@ -20,6 +21,12 @@ class SpecialistPolicy(Policy):
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.name, self.obs_mode, self.control_mode = name, obs_mode, control_mode
         self.training = training or {}
+        self.reference_set = reference_set  # the identity (id, seed, sha256) of the set it was trained on
+
+    @property
+    def trained_reference_set(self) -> str:
+        """The reference set (a name or folder) it was trained on: the evaluator's default for it."""
+        return self.training.get("references", UNRECORDED_REFERENCE_SET)
 
     def metadata(self) -> dict:
         return dict(super().metadata(), obs_layout=self.obs_layout or "unrecorded")

@@ -28,6 +28,8 @@ from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
 from unidex_bench.paths import atomic_write
+from unidex_bench.references.pool import reference_set_info
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.env import GraspLiftTorchRLEnv
@@ -41,7 +43,7 @@ def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv
     """``num_envs`` CPU workers, or one batched physx_cuda env of ``num_envs`` sub-scenes."""
     return GraspLiftTorchRLEnv(cfg.object_ids, num_envs=cfg.num_envs, sim_backend=cfg.sim_backend,
                                seed=cfg.seed * 1000 + seed_offset, domain_randomization=cfg.domain_randomization,
-                               augment_references=cfg.augment_references)
+                               augment_references=cfg.augment_references, reference=cfg.references)
 
 
 def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_spec):
@@ -96,12 +98,16 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     out.mkdir(parents=True, exist_ok=True)
     name = name or ("multitask_rl" if cfg.multi_task else f"specialist_{cfg.object_ids[0]}")
     state = load_trainer_state(out) if (out / "trainer_state.safetensors").is_file() else None
+    if state is not None:  # runs saved before configs named their reference set trained on this one
+        state["config"].setdefault("references", UNRECORDED_REFERENCE_SET)
     if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
         raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
                          "flags to resume it. Differences: " + ", ".join(
                              f"{k}: {state['config'].get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items()
                              if state["config"].get(k) != v))
     start = state["update"] if state else 0
+    # the checkpoints record the set's identity; resolving it here names a wrong set before workers start
+    reference_set = reference_set_info(cfg.object_ids, cfg.references)
     continued = state is not None and state.get("torch_rng") is not None and state.get("env_rng") is not None
     if continued:  # the random streams go on where the saved run left them
         env = make_env(cfg)
@@ -131,7 +137,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
-    meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name)
+    meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name, reference_set=reference_set)
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
     t0, update = time.monotonic(), start
     try:

@@ -36,7 +36,7 @@ from unidex_bench.tasks.observations.pointcloud import (
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import RobotTableEnv
 from unidex_bench.references.align import align_to_placement, augment
-from unidex_bench.references.pool import load_reference_pool
+from unidex_bench.references.sets import resolve_reference_set
 from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix, rotation_angle
 
 OBJECT_IDS = list(OBJECTS)  # the one-hot identity order
@@ -130,8 +130,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.use_real_ycb = use_real_ycb
         self.reward_config = reward_config or RewardConfig()
         self.depth_camera, self.workspace = depth_camera, workspace
-        self._reference_arg, self._reference_seed = reference, reference_seed
-        self._reference_pools = {o: load_reference_pool(reference, o, reference_seed) for o in object_ids}
+        self.reference_set, self._reference_seed = resolve_reference_set(reference), reference_seed
+        self._reference_pools = {o: self.reference_set.pool(o, reference_seed) for o in object_ids}
         self.augment_references = augment_references  # training: jitter each episode's reference (align.augment)
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
         base_mode = obs_mode
@@ -146,8 +146,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         if options and "object_id" in options:
             spec = get_spec(options["object_id"])
             if spec.object_id not in self._reference_pools:
-                self._reference_pools[spec.object_id] = load_reference_pool(
-                    self._reference_arg, spec.object_id, self._reference_seed)
+                self._reference_pools[spec.object_id] = self.reference_set.pool(spec.object_id, self._reference_seed)
             options = {k: v for k, v in options.items() if k != "object_id"}
             if [spec] != self.object_specs:
                 self.object_specs = [spec]

@@ -12,7 +12,6 @@ with the same objects succeeding, and 164 vs 123 control steps/s (1.33x).
 from __future__ import annotations
 
 import numpy as np
-import sapien
 from gymnasium.utils import seeding as gym_seeding
 import torch
 
@@ -23,10 +22,9 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.types import GPUMemoryConfig, SceneConfig, SimConfig
 
-from unidex_bench.agents.panda_allegro import PandaAllegro
+from unidex_bench.agents.panda_allegro import ROBOT_BASE_POSE, PandaAllegro
 from unidex_bench.registration import drop_placeholders
 
-ROBOT_BASE_POSE = sapien.Pose(p=[-0.615, 0.0, 0.0])  # the Panda's base on the table top (z = 0)
 SIM_FREQ, CONTROL_FREQ = 100, 20
 CONTACT_OFFSET = 0.005
 GC_EVERY = 25

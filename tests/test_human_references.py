@@ -1,0 +1,112 @@
+"""The human-hand references (synthesized-v2): the hand model, the retargeting path, the grasp
+families, the error model and the reachability check."""
+
+import math
+
+import numpy as np
+import pytest
+
+from unidex_bench.references import human_grasps as hg
+from unidex_bench.references.human_hand import FINGERS, HandShape, pose_hand, solve_finger
+from unidex_bench.references.retarget import TIP_KEYPOINTS, human_to_robot, human_wrist_frame, matrix_from_wxyz
+from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
+from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+
+OBJ = "005_tomato_soup_can"
+
+
+def test_fingers_reach_their_tips_and_refuse_what_a_hand_cannot():
+    shape = HandShape(1.0)
+    tips = np.array([[0.05, 0.06, 0.03], [0.10, 0.05, 0.03], [0.11, 0.05, 0.0], [0.10, 0.05, -0.02]])
+    kp, feasible = pose_hand(shape, tips)
+    assert feasible
+    np.testing.assert_allclose(kp[list(TIP_KEYPOINTS)], tips, atol=1e-9)
+    # segment lengths are kept between the joints the solver placed
+    for finger in FINGERS:
+        first = dict(thumb=1, index=5, middle=9, ring=13, little=17)[finger]
+        lengths = np.linalg.norm(np.diff(kp[first:first + 4], axis=0), axis=-1)
+        np.testing.assert_allclose(lengths[:2], shape.segments(finger)[:2], atol=1e-6)
+    _, ok = solve_finger(shape, "index", shape.base("index") + [0.2, 0.0, 0.0])  # beyond the finger's length
+    assert not ok
+    # batched solves agree with single ones
+    batch, ok_batch = pose_hand(shape, np.stack([tips, tips]))
+    np.testing.assert_allclose(batch[1], kp)
+    assert ok_batch.all()
+
+
+def test_the_wrist_frame_of_the_posed_hand_is_the_hand_frame():
+    shape = HandShape(0.95)
+    tips = np.array([[0.05, 0.06, 0.03], [0.10, 0.05, 0.03], [0.11, 0.05, 0.0], [0.10, 0.05, -0.02]])
+    kp, _ = pose_hand(shape, tips)
+    R = hg.hand_rotation(math.radians(60), math.radians(20))
+    world = kp @ R.T + [0.1, 0.2, 0.3]
+    pos, rot = human_wrist_frame(world[None])
+    np.testing.assert_allclose(pos[0], [0.1, 0.2, 0.3], atol=1e-9)
+    np.testing.assert_allclose(rot[0], R, atol=1e-9)
+
+
+def test_the_reach_check_covers_the_task_placement_range():
+    assert hg.REACH_CHECK_PLACEMENT == (PLACEMENT_XY, PLACEMENT_YAW)
+
+
+def test_every_seen_object_has_families_and_its_references_use_them():
+    for object_id in SEEN_OBJECTS:
+        families = hg.families_of(object_id)
+        assert families, object_id
+        # the five references cycle through the families, so every family appears
+        names = {families[i % len(families)].name for i in range(5)}
+        assert names == {f.name for f in families}
+    multi = [o for o in SEEN_OBJECTS if len(hg.families_of(o)) >= 2]
+    assert len(multi) >= 8  # the flat pudding box allows a top grasp only
+
+
+@pytest.fixture(scope="module")
+def soup_references():
+    return hg.default_references(OBJ), hg.clean_references(OBJ)
+
+
+def test_references_go_through_the_retargeting_of_dexycb(soup_references):
+    refs, _ = soup_references
+    for ref in refs:
+        pos, quat = ref.human_wrist[:, :3], ref.human_wrist[:, 3:]
+        robot_pos, robot_rot, rel = human_to_robot(pos, matrix_from_wxyz(quat), ref.human_tips, hg.HUMAN_TO_ALLEGRO)
+        np.testing.assert_allclose(robot_pos, ref.robot_wrist_pos, atol=1e-6)
+        np.testing.assert_allclose(rel, ref.robot_tips_rel, atol=1e-6)
+        assert ref.provenance["retarget"]["mount_offset"] != (0.0, 0.0, 0.0)
+        assert ref.source == "synthesized" and ref.provenance["version"] == hg.GENERATOR_VERSION
+
+
+def test_references_are_seeded_and_their_families_vary(soup_references):
+    refs, clean = soup_references
+    again = hg.human_reference(OBJ, 1, 0)
+    np.testing.assert_array_equal(again.robot_wrist_pos, refs[1].robot_wrist_pos)
+    assert len({r.provenance["family"] for r in refs}) >= 2
+    other_seed = hg.human_reference(OBJ, 1, 1)
+    assert not np.allclose(other_seed.robot_wrist_pos, refs[1].robot_wrist_pos)
+    # the clean reference is the same grasp without the error model
+    for noisy, plain in zip(refs, clean):
+        assert noisy.provenance["grasp"] == plain.provenance["grasp"]
+        assert plain.provenance["errors"] is None and plain.provenance["lift"] == hg.CLEAN_LIFT
+        assert not np.allclose(noisy.robot_wrist_pos, plain.robot_wrist_pos)
+
+
+def test_errors_stay_within_their_caps(soup_references):
+    refs, clean = soup_references
+    e = hg.ErrorModel()
+    for noisy, plain in zip(refs, clean):
+        lift = noisy.provenance["lift"]
+        assert e.lift[0] <= lift <= e.lift[1]
+        # the wrist bias is a rigid offset of the hand: the wrist keypoint moves by at most the cap
+        # (plus the tip noise's effect on the palm frame, which is nil: the palm keypoints are rigid)
+        before_lift = noisy.provenance["phase_starts"]["close"]
+        shift = np.linalg.norm(noisy.human_wrist[:before_lift, :3] - plain.human_wrist[:before_lift, :3], axis=-1)
+        assert shift.max() <= e.wrist_pos_cap + 1e-9
+        offsets = np.asarray(noisy.provenance["errors"]["closing_offset"])
+        assert ((offsets >= e.closing_offset[0]) & (offsets <= e.closing_offset[1])).all()
+
+
+def test_references_are_reachable_by_the_controller_ik(soup_references):
+    refs, _ = soup_references
+    for ref in refs:
+        err = ref.provenance["reach_ik_error"]
+        assert err["wrist_pos"] < hg.MAX_WRIST_ERROR[0] and err["tips"] < hg.MAX_TIP_ERROR

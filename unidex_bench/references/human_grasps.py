@@ -1,0 +1,526 @@
+"""Synthesized human references, version 2 (the reference set ``synthesized-v2``).
+
+Each reference is made the way a DexYCB reference is: a human right hand (`human_hand`, 21 keypoints)
+grasps and lifts the object, and the keypoints go through the retargeting a DexYCB sequence takes
+(`retarget.human_wrist_frame` on keypoints 0/5/9, tips 4/8/12/16, `retarget.human_to_robot` with the
+human-to-Allegro mapping `HUMAN_TO_ALLEGRO`). Nothing is tuned by replaying in the simulator.
+
+Per reference, drawn from a seed:
+- a grasp family of the object (`FAMILIES`: top, side and oblique grasps, grips on the mug handle, the
+  bleach neck and the drill grip), its approach heading, palm tilt, height, finger spread and palm
+  clearance, and a subject's hand size;
+- fingertip contacts found by casting rays onto the object's mesh across the grasp (thumb opposing
+  index, middle and ring), the pad's tip keypoint placed beyond each contact (`PAD_TO_TIP_KEYPOINT`);
+  draws a human finger cannot reach, or the robot cannot reach by IK at every corner of the task's
+  placement range, are redrawn;
+- human timing (minimum-jerk reach, approach, closing and lift over ~3-4 s, then a held last frame);
+- the errors of mapped human data (`ErrorModel`): a per-sequence wrist bias, temporally correlated
+  fingertip noise, closing pads between a few mm inside and ~1 cm outside the surface, a jittered
+  closing onset and a lift of 0.15-0.30 m. ``clean=True`` leaves them out: the human grasp each
+  reference was drawn from, used to show that every object is learnable.
+"""
+
+from __future__ import annotations
+
+import collections
+import functools
+import hashlib
+import math
+from dataclasses import asdict, dataclass, field
+
+import numpy as np
+import torch
+from scipy.spatial.transform import Rotation, Slerp
+
+from unidex_bench.references.human_hand import FINGERS, MAX_REACH, PAD_COMPRESSION, HandShape, open_hand, pose_hand, solve_finger
+from unidex_bench.references.reference import CONTROL_HZ, HOIReference
+from unidex_bench.references.retarget import (
+    TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz, robot_to_human,
+)
+from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, REFERENCES_PER_OBJECT
+from unidex_bench.tasks.objects.specs import get_spec
+
+GENERATOR_VERSION = 2
+NUM_STEPS = 200  # the task's episode: a held last frame after the human motion
+
+# Human wrist -> Allegro wrist (robot wrist frame: x palm normal, y towards the index, z along the
+# fingers). Fingertip positions keep their world places (scale 1: offline position retargeting, as
+# DexMV does); the Allegro, about 1.5x a human hand, sits further back and further off the palm than
+# the human wrist: with the fingers half flexed, an Allegro's fingertips lie ~3-3.5 cm further along its
+# palm normal and along its fingers from its wrist than a human's do from theirs (FK of both hands).
+HUMAN_TO_ALLEGRO = RetargetConfig(scale=1.0, mount_offset=(-0.035, 0.0, -0.035))
+
+
+@dataclass(frozen=True)
+class ErrorModel:
+    """What separates a mapped human reference from a grasp the robot can execute, with magnitudes:
+    - wrist bias: annotation and registration error of the hand against the object, constant over a
+      sequence; 3-D joint errors of hand-object datasets are of the order of 1-2 cm. Capped at a
+      third of the residual's bounds (0.10 m, 40 deg) so that a specialist can correct it.
+    - fingertip noise: MANO fits jitter smoothly; an AR(1) process per tip and axis.
+    - closing offset: where the pad ends up relative to the surface (depth error of the annotation; a
+      human does not aim inside the object): uniform between a few mm inside and ~1 cm outside.
+    - closing onset: humans close while still arriving, or after a pause.
+    - lift: humans lift to a comfortable height, sometimes short of the task's 0.20 m line."""
+
+    wrist_pos_sd: float = 0.012  # m per axis
+    wrist_pos_cap: float = 0.033  # m (a third of 0.10)
+    wrist_rot_sd_deg: float = 6.0  # per axis (rotation vector)
+    wrist_rot_cap_deg: float = 13.0  # a third of 40
+    tip_noise_sd: float = 0.003  # m, stationary sd
+    tip_noise_time: float = 0.4  # s, correlation time
+    closing_offset: tuple[float, float] = (-0.003, 0.010)  # m along the surface's outward normal
+    onset_jitter: tuple[float, float] = (-0.15, 0.25)  # s, closing start relative to arrival
+    lift: tuple[float, float] = (0.15, 0.30)  # m
+
+
+CLEAN_LIFT = 0.30  # m: the lift of the clean grasps, clear of the success line
+PALM_HALF_THICKNESS = 0.012  # m: from the wrist keypoints' plane to the palm's surface
+
+
+@dataclass(frozen=True)
+class GraspFamily:
+    """A way humans grasp an object, as ranges the generator draws from.
+
+    The hand's orientation is heading `heading_deg` about the vertical and tilt `tilt_deg` of the
+    palm: tilt 0 is a side grasp (palm vertical, thumb up, fingers horizontal), 90 a top grasp (palm
+    down); at heading 0 the fingers point away from the robot, the palm facing +y (the hand on the
+    object's right as the robot sees it). The grasp centre is at `centre_xy` (object frame) and height
+    `height` (m above the table)."""
+
+    name: str
+    tilt_deg: tuple[float, float]
+    heading_deg: tuple[float, float]
+    height: tuple[float, float]
+    centre_xy: tuple[float, float] = (0.0, 0.0)
+    spread: tuple[float, float] = (0.020, 0.028)  # m between neighbouring fingertips (scale 1)
+    palm_gap: tuple[float, float] = (0.005, 0.025)  # m from the palm to the object
+    # m from the wrist to the grasp's near side along the fingers (the thumb's side of the object)
+    reach_along_fingers: tuple[float, float] = (0.025, 0.045)
+    # where the fingertips touch between the palm's side (0) and the grasp centre (1): side grasps
+    # touch the object short of its middle, top grasps at the drawn height
+    contact_depth: tuple[float, float] = (1.0, 1.0)
+
+
+def _top(h: float, depth: tuple[float, float] = (0.025, 0.045), **kw) -> GraspFamily:
+    """Palm down, fingers across the object, the grasp `depth` below the top (or mid-height when short)."""
+    lo, hi = (h - depth[1], h - depth[0]) if h > 0.10 else (0.45 * h, 0.62 * h)
+    return GraspFamily(kw.pop("name", "top"), (82.0, 90.0), kw.pop("heading_deg", (75.0, 105.0)), (lo, hi), **kw)
+
+
+def _side(lo: float, hi: float, name: str = "side", **kw) -> GraspFamily:
+    kw.setdefault("contact_depth", (0.35, 0.75))
+    return GraspFamily(name, (0.0, 15.0), kw.pop("heading_deg", (-30.0, 5.0)), (lo, hi), **kw)
+
+
+def _oblique(lo: float, hi: float, **kw) -> GraspFamily:
+    return GraspFamily("oblique", (35.0, 55.0), kw.pop("heading_deg", (-20.0, 10.0)), (lo, hi), **kw)
+
+
+def _families() -> dict[str, tuple[GraspFamily, ...]]:
+    h = {o: get_spec(o).size[2] for o in ("002_master_chef_can", "004_sugar_box", "005_tomato_soup_can",
+                                           "006_mustard_bottle", "008_pudding_box", "010_potted_meat_can",
+                                           "021_bleach_cleanser", "025_mug", "035_power_drill", "036_wood_block")}
+    return {
+        "002_master_chef_can": (_top(h["002_master_chef_can"], spread=(0.026, 0.034)), _side(0.07, 0.10, spread=(0.024, 0.030))),
+        "004_sugar_box": (_top(h["004_sugar_box"]), _side(0.09, 0.14)),
+        "005_tomato_soup_can": (_top(h["005_tomato_soup_can"]), _side(0.065, 0.08)),
+        # the cap and shoulder stand over the body: no top grasp of the body; the side, from two directions
+        "006_mustard_bottle": (_side(0.07, 0.11), _side(0.07, 0.11, "side_front", heading_deg=(-60.0, -35.0))),
+        # a flat box: from the top across its short side (turned, the span exceeds a human hand's)
+        "008_pudding_box": (_top(h["008_pudding_box"]),),
+        "010_potted_meat_can": (_top(h["010_potted_meat_can"]), _side(0.048, 0.055)),
+        # the upper body below the shoulder, and the neck
+        "021_bleach_cleanser": (GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.205, 0.215), centre_xy=(-0.0115, 0.0),
+                                            spread=(0.014, 0.018), palm_gap=(0.005, 0.015)),
+                                _side(0.13, 0.17, centre_xy=(-0.0115, 0.0)),
+                                _side(0.13, 0.17, "side_front", centre_xy=(-0.0115, 0.0), heading_deg=(-60.0, -35.0))),
+        # the body from above, across and turned (the handle, 6 mm thick, is thinner than a fingertip pad)
+        "025_mug": (_top(h["025_mug"], centre_xy=(-0.011, 0.0)),
+                    _top(h["025_mug"], centre_xy=(-0.011, 0.0), heading_deg=(40.0, 60.0), name="top_turned")),
+        # lying on its side: the grip from above, the hand turned along it, and tilted
+        "035_power_drill": (GraspFamily("grip", (82.0, 90.0), (-15.0, 15.0), (0.025, 0.035), centre_xy=(-0.02, 0.0),
+                                        spread=(0.016, 0.022)),
+                            GraspFamily("grip_oblique", (55.0, 70.0), (-15.0, 15.0), (0.025, 0.035), centre_xy=(-0.02, 0.0),
+                                        spread=(0.016, 0.022))),
+        "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _side(0.09, 0.15, spread=(0.024, 0.030))),
+    }
+
+
+FAMILIES = _families()
+
+
+def families_of(object_id: str) -> tuple[GraspFamily, ...]:
+    """The object's grasp families; objects without their own (the unseen ones) get top and side grasps."""
+    if object_id in FAMILIES:
+        return FAMILIES[object_id]
+    h = get_spec(object_id).size[2]
+    return (_top(h), _side(0.065, max(0.066, 0.6 * h))) if h > 0.10 else (_top(h),)
+
+
+# ---------------------------------------------------------------------------------------- geometry
+@functools.lru_cache(maxsize=None)
+def _raycaster(object_id: str):
+    """The object's proxy mesh (object frame: bottom on z = 0, centred in x and y) as an Open3D
+    raycasting scene."""
+    import open3d as o3d
+    import trimesh
+
+    from unidex_bench.tasks.objects.library import object_asset
+
+    mesh = trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
+                        o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
+    return scene
+
+
+def cast(object_id: str, origins: np.ndarray, directions: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """First hits (n, 3) of rays on the object's mesh (object frame) and the outward normals there; NaN
+    where a ray misses."""
+    import open3d as o3d
+
+    d = directions / np.linalg.norm(directions, axis=-1, keepdims=True)
+    rays = o3d.core.Tensor(np.concatenate([origins, d], -1).astype(np.float32))
+    ans = _raycaster(object_id).cast_rays(rays)
+    t = ans["t_hit"].numpy().astype(np.float64)
+    normals = ans["primitive_normals"].numpy().astype(np.float64)
+    normals *= -np.sign(np.einsum("ij,ij->i", normals, d))[:, None]  # facing the ray: outward
+    missed = ~np.isfinite(t)
+    hits = origins + d * np.where(missed, 0.0, t)[:, None]
+    hits[missed] = np.nan
+    return hits, normals
+
+
+PALM_FOOTPRINT = 0.04  # m: the radius about the palm's normal axis that the palm must clear
+
+
+@functools.lru_cache(maxsize=None)
+def _surface_points(object_id: str) -> np.ndarray:
+    """Points spread evenly over the object's surface (object frame), seeded."""
+    import trimesh
+
+    from unidex_bench.tasks.objects.library import object_asset
+
+    mesh = trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
+    points, _ = trimesh.sample.sample_surface_even(mesh, 6000, seed=0)
+    return np.asarray(points, dtype=np.float64)
+
+
+def hand_rotation(tilt: float, heading: float) -> np.ndarray:
+    """Hand frame columns (fingers, palm normal, thumb side) in the world for tilt and heading (rad)."""
+    return Rotation.from_euler("ZX", [heading, -tilt]).as_matrix()  # Rz(heading) @ Rx(-tilt)
+
+
+@dataclass
+class HumanGrasp:
+    """One drawn human grasp at the nominal placement (world frame)."""
+
+    family: str
+    shape: HandShape
+    wrist: np.ndarray  # (3,)
+    rotation: np.ndarray  # (3, 3) hand frame columns
+    contacts: np.ndarray  # (4, 3) pad contacts: thumb, index, middle, ring
+    normals: np.ndarray  # (4, 3) outward surface normals at the contacts
+    tips: np.ndarray  # (4, 3) tip keypoints of the closed hand
+    draws: dict = field(default_factory=dict)
+
+
+def _uniform(rng: np.random.Generator, bounds) -> float:
+    return float(rng.uniform(*bounds))
+
+
+def draw_grasp(object_id: str, family: GraspFamily, rng: np.random.Generator, shape: HandShape,
+               rejected: collections.Counter | None = None) -> HumanGrasp | None:
+    """A human grasp of ``family``, or None when the draw is not one a human hand can make (the reason
+    counted in ``rejected``)."""
+    rejected = collections.Counter() if rejected is None else rejected
+    obj = np.asarray(NOMINAL_OBJECT_POS)
+    tilt, heading = math.radians(_uniform(rng, family.tilt_deg)), math.radians(_uniform(rng, family.heading_deg))
+    R = hand_rotation(tilt, heading)
+    d, n, r = R[:, 0], R[:, 1], R[:, 2]
+    centre = np.array([*family.centre_xy, _uniform(rng, family.height)])
+    spread = shape.scale * _uniform(rng, family.spread)
+    far = 0.4
+    # the palm clears everything of the object under it: the surface nearest the palm over its
+    # footprint (a rim, a cap), not only the surface on the grasp's axis
+    rel = _surface_points(object_id) - centre
+    under = np.linalg.norm(rel - np.outer(rel @ n, n), axis=-1) < PALM_FOOTPRINT
+    if not under.any():
+        rejected["nothing of the object under the palm"] += 1
+        return None
+    depth = float(-(rel[under] @ n).min())  # from the nearest surface to the centre along the normal
+    level = centre - n * depth * (1.0 - _uniform(rng, family.contact_depth))
+    # thumb opposite the fingers across the grasp, between the index and the middle finger
+    lateral = np.array([0.5, 1.0, 0.0, -1.0]) * spread
+    origins = level + lateral[:, None] * r + np.array([-far, far, far, far])[:, None] * d
+    directions = np.array([1.0, -1.0, -1.0, -1.0])[:, None] * d
+    contacts, normals = cast(object_id, origins, directions)
+    if not np.isfinite(contacts).all():
+        rejected["a fingertip ray misses the object"] += 1
+        return None
+    gap = _uniform(rng, family.palm_gap)
+    near_side = float(((contacts[0] - centre) @ d))  # the thumb's contact, behind the centre along d
+    along = shape.scale * _uniform(rng, family.reach_along_fingers) - near_side
+    wrist_obj = centre - n * (depth + PALM_HALF_THICKNESS + gap) - d * along
+    pad_distal, pad_out = shape.pad_to_tip()
+    tips_obj = contacts + normals * (pad_out - PAD_COMPRESSION) + n * pad_distal
+    tips_hand = (tips_obj - wrist_obj) @ R
+    if (tips_hand[:, 1] < 0.0).any():
+        rejected["a fingertip behind the palm"] += 1
+        return None
+    for finger, tip in zip(FINGERS, tips_hand):
+        _, feasible = solve_finger(shape, finger, tip)
+        if not bool(feasible):
+            far = np.linalg.norm(tip - shape.base(finger)) > MAX_REACH * shape.length(finger)
+            rejected[f"the {finger} {'cannot reach' if far else 'folds too tight or bends back'}"] += 1
+            return None
+    draws = dict(tilt_deg=math.degrees(tilt), heading_deg=math.degrees(heading), centre=centre.tolist(),
+                 spread=spread, palm_gap=gap, reach_along_fingers=along, hand_scale=shape.scale)
+    return HumanGrasp(family.name, shape, wrist_obj + obj, R, contacts + obj, normals, tips_obj + obj, draws)
+
+
+# ---------------------------------------------------------------------------------------- reachability
+# The corners of the task's placement range (tasks.grasp_lift: +-0.15 m, +-15 deg): a reference must be
+# reachable wherever the evaluator may put the object (a test checks these equal the task's).
+REACH_CHECK_PLACEMENT = (0.15, math.radians(15.0))
+MAX_WRIST_ERROR = (0.01, math.radians(4.0))  # m, rad
+MAX_TIP_ERROR = 0.015  # m, the largest fingertip IK error at the grasp
+
+
+@functools.lru_cache(maxsize=None)
+def _robot():
+    """The robot's kinematics and the task-space IK its controller runs (its solver settings)."""
+    from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS, robot_kinematics
+    from unidex_bench.agents.robot_description import build_robot_description, joint_limits
+    from unidex_bench.agents.wrist_fingertip_controller import TaskSpaceIK, default_arm_ik, default_hand_ik
+
+    description = build_robot_description()
+    kin = robot_kinematics(description)
+    lower, upper = joint_limits(description.urdf.read_text(), ARM_JOINTS + HAND_JOINTS)
+    return kin, TaskSpaceIK(kin, lower, upper, default_arm_ik(), default_hand_ik(), len(ARM_JOINTS))
+
+
+def _placements() -> list[tuple[float, float, float]]:
+    xy, yaw = REACH_CHECK_PLACEMENT
+    return [(0.0, 0.0, 0.0)] + [(sx * xy, sy * xy, sy * sx * yaw) for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def reach_errors(ref: HOIReference, check_steps: list[int]) -> dict:
+    """Track the reference's robot targets from the robot's rest pose with the controller's own IK
+    (warm-started step to step, as the controller is), at the nominal placement and every corner of
+    the placement range; the largest wrist position, rotation and fingertip errors at ``check_steps``."""
+    from unidex_bench.agents.panda_allegro import REST_ARM_QPOS, REST_HAND_QPOS, ROBOT_BASE_POSE
+    from unidex_bench.references.align import rigid_transform
+    from unidex_bench.utils.rotations import rotation_6d_to_matrix, rotation_angle
+
+    kin, ik = _robot()
+    actions = torch.stack([rigid_transform(ref, (dx, dy, 0.0), yaw).robot_actions().double()
+                           for dx, dy, yaw in _placements()])  # (P, T, 21)
+    root = torch.as_tensor(ROBOT_BASE_POSE.to_transformation_matrix(), dtype=torch.float64)[None]
+    q = torch.as_tensor(np.concatenate([REST_ARM_QPOS, REST_HAND_QPOS]), dtype=torch.float64).expand(len(actions), 23)
+    worst = dict(wrist_pos=0.0, wrist_rot=0.0, tips=0.0)
+    for t in range(max(check_steps) + 1):
+        q = ik.solve(actions[:, t], q, root)
+        if t not in check_steps:
+            continue
+        W = root @ kin.wrist_pose(q[:, :7])
+        target_R = rotation_6d_to_matrix(actions[:, t, 3:9])
+        tips = kin.tips_in_wrist(q[:, 7:])
+        worst["wrist_pos"] = max(worst["wrist_pos"], float((W[:, :3, 3] - actions[:, t, :3]).norm(dim=-1).max()))
+        worst["wrist_rot"] = max(worst["wrist_rot"], float(rotation_angle(W[:, :3, :3], target_R).max()))
+        worst["tips"] = max(worst["tips"], float((tips - actions[:, t, 9:].reshape(-1, 4, 3)).norm(dim=-1).max()))
+    return worst
+
+
+def reachable(ref: HOIReference, check_steps: list[int]) -> tuple[bool, dict]:
+    err = reach_errors(ref, check_steps)
+    ok = err["wrist_pos"] < MAX_WRIST_ERROR[0] and err["wrist_rot"] < MAX_WRIST_ERROR[1] and err["tips"] < MAX_TIP_ERROR
+    return ok, err
+
+
+# ---------------------------------------------------------------------------------------- motion
+def _min_jerk(s: np.ndarray) -> np.ndarray:
+    s = np.clip(s, 0.0, 1.0)
+    return 10 * s**3 - 15 * s**4 + 6 * s**5
+
+
+def _track(times: np.ndarray, keys: list[tuple[float, np.ndarray]]) -> np.ndarray:
+    """Values at ``times`` moving between (time, value) keyframes with minimum-jerk profiles (Flash &
+    Hogan 1985, the usual model of human reaching), held before the first and after the last."""
+    out = np.repeat(keys[0][1][None], len(times), 0).astype(np.float64)
+    for (t0, v0), (t1, v1) in zip(keys[:-1], keys[1:]):
+        w = _min_jerk((times - t0) / max(t1 - t0, 1e-6)).reshape(-1, *([1] * np.ndim(v0)))
+        seg = times >= t0
+        out[seg] = (v0 + (v1 - v0) * w)[seg]
+    return out
+
+
+def _rotation_track(times: np.ndarray, t0: float, t1: float, R0: np.ndarray, R1: np.ndarray) -> np.ndarray:
+    slerp = Slerp([0.0, 1.0], Rotation.from_matrix(np.stack([R0, R1])))
+    return slerp(_min_jerk((times - t0) / (t1 - t0))).as_matrix()
+
+
+def _ar1(rng: np.random.Generator, steps: int, sd: float, corr_time: float, shape) -> np.ndarray:
+    """Stationary AR(1) noise at the control rate: sd ``sd``, correlation time ``corr_time`` s."""
+    phi = math.exp(-1.0 / (CONTROL_HZ * corr_time))
+    out = np.zeros((steps, *shape))
+    out[0] = rng.normal(0.0, sd, shape)
+    for t in range(1, steps):
+        out[t] = phi * out[t - 1] + rng.normal(0.0, sd * math.sqrt(1 - phi**2), shape)
+    return out
+
+
+def _bias(rng: np.random.Generator, errors: ErrorModel) -> tuple[np.ndarray, np.ndarray]:
+    dp = rng.normal(0.0, errors.wrist_pos_sd, 3)
+    dp *= min(1.0, errors.wrist_pos_cap / max(np.linalg.norm(dp), 1e-9))
+    rv = rng.normal(0.0, math.radians(errors.wrist_rot_sd_deg), 3)
+    rv *= min(1.0, math.radians(errors.wrist_rot_cap_deg) / max(np.linalg.norm(rv), 1e-9))
+    return dp, Rotation.from_rotvec(rv).as_matrix()
+
+
+def _seed(object_id: str, index: int, seed: int) -> int:
+    blob = f"{object_id}/{index}/{seed}/human-v{GENERATOR_VERSION}".encode()
+    return int.from_bytes(hashlib.sha256(blob).digest()[:8], "little")
+
+
+MAX_DRAWS = 100
+
+
+@dataclass(frozen=True)
+class Timing:
+    """Phase durations (s) of the human motion: reach the pre-grasp, approach, close, settle, lift."""
+
+    reach: float
+    approach: float
+    close: float
+    settle: float
+    lift: float
+
+    @classmethod
+    def draw(cls, rng: np.random.Generator) -> "Timing":
+        return cls(rng.uniform(0.9, 1.4), rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.7), rng.uniform(0.1, 0.3),
+                   rng.uniform(0.8, 1.3))
+
+
+def _rest_human_wrist(cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
+    """The human wrist pose that retargets to the robot's resting wrist."""
+    from unidex_bench.agents.panda_allegro import REST_ARM_QPOS, ROBOT_BASE_POSE
+
+    rest = _robot()[0].wrist_pose(torch.as_tensor(REST_ARM_QPOS)[None])[0].numpy()
+    pos, rot, _ = robot_to_human((rest[:3, 3] + np.asarray(ROBOT_BASE_POSE.p))[None], rest[None, :3, :3],
+                                 np.zeros((1, 4, 3)), cfg)
+    return pos[0], rot[0]
+
+
+def _motion(object_id: str, grasp: HumanGrasp, timing: Timing, start_offset: np.ndarray, lift: float, onset: float,
+            closing_offset: np.ndarray, err_rng: np.random.Generator | None, errors: ErrorModel,
+            cfg: RetargetConfig) -> tuple[HOIReference, dict]:
+    """The reference of one drawn grasp and timing; the error model applies when ``err_rng`` is given."""
+    t_pre = timing.reach
+    t_grasp = t_pre + timing.approach
+    t_close0 = t_grasp + onset
+    t_closed = t_close0 + timing.close
+    t_lift0 = max(t_closed, t_grasp) + timing.settle
+    t_lifted = t_lift0 + timing.lift
+    times = np.arange(NUM_STEPS) / CONTROL_HZ
+    R, n, shape = grasp.rotation, grasp.rotation[:, 1], grasp.shape
+
+    # from where the robot's resting hand is, to a pre-grasp backed off the object, to the grasp, up
+    start_wrist, start_rot = _rest_human_wrist(cfg)
+    pre_wrist = grasp.wrist - n * 0.06 + [0.0, 0.0, 0.05]
+    wrist = _track(times, [(0.0, start_wrist + start_offset), (t_pre, pre_wrist), (t_grasp, grasp.wrist),
+                           (t_lift0, grasp.wrist), (t_lifted, grasp.wrist + [0.0, 0.0, lift])])
+    rot = _rotation_track(times, 0.0, t_pre, start_rot, R)
+
+    # fingertip keypoints (hand frame): open -> pre-shaped 3.5 cm off the contacts -> closed
+    pad_distal, pad_out = shape.pad_to_tip()
+    closed_obj = grasp.contacts + grasp.normals * (pad_out - PAD_COMPRESSION + closing_offset)[:, None] + n * pad_distal
+    preshape_obj = closed_obj + grasp.normals * 0.035
+    to_hand = lambda p: (p - grasp.wrist) @ R  # noqa: E731
+    tips_hand = _track(times, [(0.0, open_hand(shape)), (t_pre, to_hand(preshape_obj)),
+                               (t_close0, to_hand(preshape_obj)), (t_closed, to_hand(closed_obj))])
+    if err_rng is not None:
+        tips_hand = tips_hand + _ar1(err_rng, NUM_STEPS, errors.tip_noise_sd, errors.tip_noise_time, (4, 3))
+    keypoints, _ = pose_hand(shape, tips_hand)  # (T, 21, 3) hand frame
+    keypoints = np.einsum("tij,tkj->tki", rot, keypoints) + wrist[:, None]
+    if err_rng is not None:  # the hand's registration error against the object: a rigid motion about the wrist
+        dp, dR = _bias(err_rng, errors)
+        keypoints = np.einsum("ij,tkj->tki", dR, keypoints - wrist[:, None]) + wrist[:, None] + dp
+
+    # the object rests until the lift starts, then rises with the hand
+    obj_pos = np.repeat(np.asarray(NOMINAL_OBJECT_POS)[None], NUM_STEPS, 0)
+    lifting = times >= t_lift0
+    obj_pos[lifting] += wrist[lifting] - grasp.wrist
+    object_pose = np.concatenate([obj_pos, np.tile([1.0, 0.0, 0.0, 0.0], (NUM_STEPS, 1))], -1)
+
+    human_pos, human_rot = human_wrist_frame(keypoints)
+    human_tips = keypoints[:, list(TIP_KEYPOINTS)]
+    robot_pos, robot_rot, tips_rel = human_to_robot(human_pos, human_rot, human_tips, cfg)
+    step = lambda t: min(int(round(t * CONTROL_HZ)), NUM_STEPS - 1)  # noqa: E731
+    phases = dict(reach=0, approach=step(t_pre), close=step(t_close0), lift=step(t_lift0), hold=step(t_lifted))
+    ref = HOIReference(
+        object_id=object_id, source="synthesized",
+        human_wrist=np.concatenate([human_pos, quat_wxyz(human_rot)], -1), human_tips=human_tips,
+        object_pose=object_pose, robot_wrist_pos=robot_pos, robot_wrist_quat=quat_wxyz(robot_rot),
+        robot_tips_rel=tips_rel,
+        provenance=dict(phase_starts=phases, human_keypoints_at_grasp=keypoints[phases["lift"]].round(5).tolist()),
+    )
+    return ref, phases
+
+
+def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool = False,
+                    errors: ErrorModel = ErrorModel(), cfg: RetargetConfig = HUMAN_TO_ALLEGRO) -> HOIReference:
+    """Reference ``index`` of an object: a human grasp-and-lift, retargeted. ``clean`` drops the error
+    model: the same grasp, hand and timing."""
+    rng = np.random.default_rng(_seed(object_id, index, seed))
+    families = families_of(object_id)
+    family = families[index % len(families)]  # every family of the object among its references
+    shape = HandShape(scale=float(rng.uniform(0.90, 1.08)))
+    timing = Timing.draw(rng)
+    start_offset = rng.normal(0.0, 0.02, 3)
+    # the error model draws from its own stream, so the clean grasp is the same grasp
+    err_rng = np.random.default_rng(_seed(object_id, index, seed) ^ 0x5EED)
+    lift = float(err_rng.uniform(*errors.lift))
+    onset = float(err_rng.uniform(*errors.onset_jitter))
+    closing_offset = err_rng.uniform(*errors.closing_offset, 4)
+    attempts, rejected = 0, collections.Counter()
+    for attempts in range(1, MAX_DRAWS + 1):
+        grasp = draw_grasp(object_id, family, rng, shape, rejected)
+        if grasp is None:
+            continue
+        # reachability of the clean grasp, lifted to the clean height
+        ref, phases = _motion(object_id, grasp, timing, start_offset, CLEAN_LIFT, 0.0, np.zeros(4), None, errors, cfg)
+        ok, reach = reachable(ref, [phases["lift"], phases["hold"]])
+        if ok:
+            break
+        rejected["the robot cannot reach it (IK)"] += 1
+    else:
+        raise RuntimeError(f"no reachable {family.name} grasp of {object_id} in {MAX_DRAWS} draws (rejected: "
+                           f"{dict(rejected.most_common())}); its ranges in references.human_grasps.FAMILIES do "
+                           "not fit a human hand or the robot")
+    if not clean:
+        ref, phases = _motion(object_id, grasp, timing, start_offset, lift, onset, closing_offset, err_rng, errors, cfg)
+    ref.provenance.update(
+        generator="unidex_bench.references.human_grasps", version=GENERATOR_VERSION, index=index, seed=seed,
+        clean=clean, family=family.name, grasp=grasp.draws, timing_s=asdict(timing), draws=attempts,
+        reach_ik_error=reach, lift=CLEAN_LIFT if clean else lift,
+        errors=None if clean else dict(asdict(errors), closing_onset_s=onset, closing_offset=closing_offset.tolist()),
+        retarget=asdict(cfg))
+    ref.validate()
+    return ref
+
+
+@functools.lru_cache(maxsize=64)
+def _cached(object_id: str, seed: int, clean: bool) -> tuple[HOIReference, ...]:
+    return tuple(human_reference(object_id, i, seed, clean) for i in range(REFERENCES_PER_OBJECT))
+
+
+def default_references(object_id: str, seed: int = 0) -> list[HOIReference]:
+    """The five references of an object in the ``synthesized-v2`` set."""
+    return list(_cached(object_id, seed, False))
+
+
+def clean_references(object_id: str, seed: int = 0) -> list[HOIReference]:
+    """The same five grasps without the error model (``synthesized-v2-clean``)."""
+    return list(_cached(object_id, seed, True))

@@ -1,0 +1,203 @@
+"""Reference sets: named, versioned sets of generated references, and the folders or files a user passes.
+
+A set gives each object its pool of references (``pool(object_id, seed)``) and has an identity
+(``info(object_ids, seed)``): an id and a sha256 over every reference's arrays, object by object. Run
+files, records identities, checkpoint configs and dataset cards record it; records of different sets are
+never pooled.
+
+Named sets (``--references <name>``):
+- ``scripted-v1``: robot top grasps designed from the object geometry (``references.synthesize``).
+- ``synthesized-v2``: human-like grasps (``references.human_grasps``, imported when first used).
+- ``synthesized``: the latest synthesized version.
+Anything else is a path: a folder of ``.npz`` + ``.json`` references (what ``unidex-bench references
+dexycb`` and ``references build`` write), id ``folder:<folder name>:<sources inside>``, or one reference.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import re
+import sys
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+# This module only names things at import: the command line reads it without importing torch, so the
+# reference type (which needs torch) is imported where references are read.
+
+DEFAULT_REFERENCE_SET = "scripted-v1"  # becomes "synthesized" when synthesized-v2 lands
+UNRECORDED_REFERENCE_SET = "scripted-v1"  # what runs and checkpoints made before sets were recorded used
+
+# name -> a function (object_id, seed) -> list[HOIReference], or the module exposing one as
+# `default_references`, imported when the set is first used
+_GENERATORS: dict[str, Callable | str] = {}
+ALIASES = {
+    # records made before sets had names call scripted-v1 "synthesized-v1": the same references, same sha256
+    "synthesized-v1": "scripted-v1",
+    "synthesized": "synthesized-v2",  # the latest synthesized version
+}
+VERSIONED_NAME = re.compile(r"[a-z][a-z0-9_-]*-v(\d+)")
+
+
+def register_reference_set(name: str, generator: Callable | str) -> None:
+    """Register a generated set under a versioned name ``<name>-v<N>``. ``generator`` is a function
+    ``(object_id, seed) -> list[HOIReference]`` or the name of a module exposing
+    ``default_references(object_id, seed=0)`` and optionally ``GENERATOR_VERSION`` (which must be N)."""
+    if not VERSIONED_NAME.fullmatch(name):
+        raise ValueError(f"reference set name {name!r} has no version: name it <name>-v<N>, e.g. 'mine-v1'")
+    if name in _GENERATORS or name in ALIASES:
+        raise ValueError(f"reference set {name!r} is already registered; a changed generator gets a new version")
+    _GENERATORS[name] = generator
+
+
+register_reference_set("scripted-v1", "unidex_bench.references.synthesize")
+register_reference_set("synthesized-v2", "unidex_bench.references.human_grasps")
+
+
+def _synthesized_clean_v2(object_id: str, seed: int = 0) -> list:
+    """synthesized-v2's grasps without their error model: the check that every object is learnable."""
+    from unidex_bench.references.human_grasps import clean_references
+
+    return clean_references(object_id, seed)
+
+
+register_reference_set("synthesized-clean-v2", _synthesized_clean_v2)
+
+
+def canonical_name(name: str) -> str:
+    """A registered name for an alias (``synthesized-v1`` -> ``scripted-v1``); anything else unchanged."""
+    return ALIASES.get(name, name)
+
+
+def describe_reference_sets() -> str:
+    """The names ``--references`` takes, for help and error texts."""
+    return ", ".join(sorted(_GENERATORS) + [f"{a} (= {n})" for a, n in sorted(ALIASES.items())])
+
+
+def is_named_set(spec) -> bool:
+    return isinstance(spec, str) and canonical_name(spec) in _GENERATORS
+
+
+class ReferenceSet:
+    """One set of references: the pool of each object and the set's identity."""
+
+    def __init__(self, set_id: str, pool: Callable[[str, int], list]):
+        self.id = set_id
+        self._pool = pool
+
+    def pool(self, object_id: str, seed: int = 0) -> list:
+        """The object's references (a list of HOIReference); ``seed`` varies generated sets only."""
+        return self._pool(object_id, seed)
+
+    def info(self, object_ids, seed: int = 0) -> dict:
+        """dict(id, seed, sha256): the sha256 runs over every reference's arrays, object by object in
+        sorted order, as float32 (a set saved to a folder and read back hashes the same)."""
+        from unidex_bench.references.reference import ARRAYS
+
+        h = hashlib.sha256()
+        for object_id in sorted(object_ids):
+            for ref in self.pool(object_id, seed):
+                h.update(object_id.encode())
+                for name in ARRAYS:
+                    h.update(np.ascontiguousarray(getattr(ref, name), dtype=np.float32).tobytes())
+        return dict(id=self.id, seed=seed, sha256=h.hexdigest())
+
+
+def resolve_reference_set(spec=None) -> ReferenceSet:
+    """``spec``: None (DEFAULT_REFERENCE_SET), a registered name or alias, a folder of references, one
+    reference file (``.npz``/``.json``), an HOIReference, a list of these, or a ReferenceSet."""
+    if isinstance(spec, ReferenceSet):
+        return spec
+    spec = DEFAULT_REFERENCE_SET if spec is None else spec
+    if is_named_set(spec):
+        name = canonical_name(spec)
+        return ReferenceSet(name, _generator(name))
+    return _given_references(spec)
+
+
+def _generator(name: str) -> Callable:
+    generator = _GENERATORS[name]
+    if callable(generator):
+        return generator
+    try:
+        module = importlib.import_module(generator)
+    except ModuleNotFoundError as e:
+        if e.name != generator:  # the module is there and fails to import something else: show that
+            raise
+        raise ValueError(f"reference set {name!r} is generated by the module {generator}, which this checkout "
+                         f"does not have; use another set ({describe_reference_sets()}) or a folder of "
+                         "references") from None
+    version = getattr(module, "GENERATOR_VERSION", None)
+    if version is not None and version != int(VERSIONED_NAME.fullmatch(name).group(1)):
+        raise ValueError(f"{generator} is generator version {version}, but it is registered as {name!r}: register "
+                         f"the new version under its own name in {__name__}")
+    return module.default_references
+
+
+def _is_reference_file(path: Path) -> bool:
+    base = path.with_suffix("")  # as HOIReference.load reads it: <name>.npz beside <name>.json
+    return base.with_suffix(".npz").is_file() or base.with_suffix(".json").is_file()
+
+
+def _given_references(spec) -> ReferenceSet:
+    """References the user gave: a folder, files, HOIReferences or a list of them."""
+    from unidex_bench.references.reference import HOIReference
+
+    items = spec if isinstance(spec, (list, tuple)) else [spec]
+    refs: list[HOIReference] = []
+    for item in items:
+        if isinstance(item, HOIReference):
+            refs.append(item)
+        elif Path(item).is_dir():
+            # a reference is a .json beside a .npz of one name; other JSON files in the folder are not ones
+            found = [HOIReference.load(p) for p in sorted(Path(item).glob("*.json")) if p.with_suffix(".npz").is_file()]
+            if not found:
+                raise ValueError(f"{item}: the folder holds no references (pairs <name>.npz + <name>.json); write "
+                                 "some with `unidex-bench references build --out` or `references dexycb --out`")
+            refs.extend(found)
+        elif _is_reference_file(Path(item)):
+            refs.append(HOIReference.load(item))
+        else:
+            raise ValueError(f"unknown reference set {str(item)!r} (and no folder or reference file of that name): "
+                             f"the registered sets are {describe_reference_sets()}; a folder of references "
+                             "(.npz + .json) or one reference file is also accepted")
+    if not refs:
+        raise ValueError("no references given: pass a reference set name, a folder or reference files")
+    sources = "+".join(sorted({r.source for r in refs}))
+    single_folder = isinstance(spec, (str, Path)) and Path(spec).is_dir()
+    set_id = f"folder:{Path(spec).resolve().name}:{sources}" if single_folder else sources
+
+    def pool(object_id: str, seed: int) -> list[HOIReference]:
+        mine = [r for r in refs if r.object_id == object_id]
+        if not mine:
+            have = sorted({r.object_id for r in refs})
+            raise ValueError(f"no reference for object {object_id!r} among the {len(refs)} given (objects: {have}); "
+                             f"pass references of this object or a reference set name ({DEFAULT_REFERENCE_SET})")
+        return mine
+
+    return ReferenceSet(set_id, pool)
+
+
+def reference_set_for_policy(policy, requested=None):
+    """The reference set to run ``policy`` on: ``requested`` when given, else the set it was trained on
+    (a specialist's ``trained_reference_set``), else DEFAULT_REFERENCE_SET. A requested set other than the
+    trained one is used, with a warning."""
+    trained = getattr(policy, "trained_reference_set", None)
+    if requested is None:
+        return trained or DEFAULT_REFERENCE_SET
+    if trained is not None and not same_reference_set(requested, trained):
+        print(f"warning: {policy.name} was trained on the reference set {trained!r}; running it on {requested!r} "
+              "as --references asks", file=sys.stderr)
+    return requested
+
+
+def same_reference_set(a, b) -> bool:
+    """Whether two specs name one set: aliases of one name, or paths to one folder or file."""
+    def key(spec):
+        if is_named_set(spec):
+            return canonical_name(spec)
+        return str(Path(spec).resolve()) if isinstance(spec, (str, Path)) else spec
+
+    return key(a) == key(b)
