@@ -57,7 +57,7 @@ def test_every_seen_object_has_families_and_its_references_use_them():
         names = {families[i % len(families)].name for i in range(5)}
         assert names == {f.name for f in families}
     multi = [o for o in SEEN_OBJECTS if len(hg.families_of(o)) >= 2]
-    assert len(multi) >= 8  # the flat pudding box allows a top grasp only
+    assert len(multi) >= 8  # the flat pudding box and the lying drill have one family each
 
 
 @pytest.fixture(scope="module")
@@ -110,3 +110,15 @@ def test_references_are_reachable_by_the_controller_ik(soup_references):
     for ref in refs:
         err = ref.provenance["reach_ik_error"]
         assert err["wrist_pos"] < hg.MAX_WRIST_ERROR[0] and err["tips"] < hg.MAX_TIP_ERROR
+
+
+def test_the_picture_grid_shows_every_reference(soup_references, tmp_path):
+    from unidex_bench.references.figures import grasp_step, plot_reference_grid
+    from unidex_bench.references.synthesize import synthesize_reference
+
+    refs, _ = soup_references
+    v1 = synthesize_reference(OBJ, 0)  # a set without human keypoints still plots its robot targets
+    assert grasp_step(refs[0]) == refs[0].provenance["phase_starts"]["lift"]
+    assert 0 < grasp_step(v1) < len(v1)
+    out = plot_reference_grid({OBJ: [*refs[:2], v1]}, tmp_path / "grid.png", title="test")
+    assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -104,6 +104,11 @@ def main(argv=None) -> int:
     dex.add_argument("root", type=Path)
     dex.add_argument("--out", type=Path, required=True)
     dex.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
+    grid = refs_sub.add_parser("grid", help="a picture grid of a reference set: every reference at its grasp")
+    grid.add_argument("--out", type=Path, required=True, help="the PNG to write")
+    grid.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
+    grid.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    _references_option(grid, DEFAULT_REFERENCE_SET)
     rep = refs_sub.add_parser("replay", help="evaluate reference replay (zero residual)")
     rep.add_argument("--trials", type=POSITIVE, default=100, help="seeded trials per object")
     rep.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
@@ -452,6 +457,14 @@ def _references(args) -> None:
             for i, ref in enumerate(load_references(args.root, object_id)):
                 ref.save(args.out / f"{object_id}_{i}")
         print(f"references in {args.out}")
+    elif args.action == "grid":
+        from unidex_bench.references.figures import plot_reference_grid
+        from unidex_bench.references.sets import resolve_reference_set
+
+        refs = resolve_reference_set(args.references)
+        objects = args.objects or SEEN_OBJECTS
+        pools = {o: refs.pool(o, args.seed) for o in tqdm(objects, desc=f"{refs.id} references")}
+        print(plot_reference_grid(pools, args.out, title=f"reference set {refs.id}"))
     elif args.action == "replay":
         from unidex_bench.evaluation.run import run_evaluation
 

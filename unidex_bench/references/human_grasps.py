@@ -45,33 +45,39 @@ NUM_STEPS = 200  # the task's episode: a held last frame after the human motion
 
 # Human wrist -> Allegro wrist (robot wrist frame: x palm normal, y towards the index, z along the
 # fingers). Fingertip positions keep their world places (scale 1: offline position retargeting, as
-# DexMV does); the Allegro, about 1.5x a human hand, sits further back and further off the palm than
-# the human wrist: with the fingers half flexed, an Allegro's fingertips lie ~3-3.5 cm further along its
-# palm normal and along its fingers from its wrist than a human's do from theirs (FK of both hands).
-HUMAN_TO_ALLEGRO = RetargetConfig(scale=1.0, mount_offset=(-0.035, 0.0, -0.035))
+# DexMV does); the Allegro, about 1.5x a human hand, sits further back along its fingers and off its
+# palm than the human wrist. The offset was chosen on clean top grasps replayed on training seeds
+# (lifted of 20: 10/18 at (-0.035, 0, -0.035), 14/15 at (-0.025, 0, -0.045), 19-20/20 at x -0.025 to
+# -0.015 with z -0.045); it is a constant of the mapping, the same for every grasp and for DexYCB.
+HUMAN_TO_ALLEGRO = RetargetConfig(scale=1.0, mount_offset=(-0.02, 0.0, -0.045))
 
 
 @dataclass(frozen=True)
 class ErrorModel:
-    """What separates a mapped human reference from a grasp the robot can execute, with magnitudes:
-    - wrist bias: annotation and registration error of the hand against the object, constant over a
-      sequence; 3-D joint errors of hand-object datasets are of the order of 1-2 cm. Capped at a
-      third of the residual's bounds (0.10 m, 40 deg) so that a specialist can correct it.
-    - fingertip noise: MANO fits jitter smoothly; an AR(1) process per tip and axis.
-    - closing offset: where the pad ends up relative to the surface (depth error of the annotation; a
-      human does not aim inside the object): uniform between a few mm inside and ~1 cm outside.
+    """What separates a mapped human reference from a grasp the robot can execute. The kinds are those of
+    hand-object annotations (registration of the hand against the object, jitter of the fits, depth of
+    the pads, human timing and lift heights); the magnitudes lie within what such annotations show (3-D
+    hand-joint errors of hand-object datasets are of the order of 1-2 cm) and were set on replays on
+    training seeds so that the set's replay success lands in the band a residual specialist has to
+    close (20-65% macro), measured component by component (see each field).
+    - wrist bias: constant over a sequence, capped at a third of the residual's bounds (0.10 m, 40 deg)
+      so that a specialist can correct it; alone, it fails 3 of 20 clean-feasible grasps.
+    - fingertip noise: MANO fits jitter smoothly, an AR(1) process per tip and axis; 3 mm failed 9 of 10
+      (the Allegro's ~1 cm of squeeze lets go), 1.5 mm fails 3 of 20 (with the onset jitter).
+    - closing offset: where the pad ends up against the surface (no deliberate squeeze); up to 10 mm out
+      failed 3 of 10, up to 6 mm out none of 20.
     - closing onset: humans close while still arriving, or after a pause.
     - lift: humans lift to a comfortable height, sometimes short of the task's 0.20 m line."""
 
-    wrist_pos_sd: float = 0.012  # m per axis
+    wrist_pos_sd: float = 0.008  # m per axis
     wrist_pos_cap: float = 0.033  # m (a third of 0.10)
-    wrist_rot_sd_deg: float = 6.0  # per axis (rotation vector)
+    wrist_rot_sd_deg: float = 4.0  # per axis (rotation vector)
     wrist_rot_cap_deg: float = 13.0  # a third of 40
-    tip_noise_sd: float = 0.003  # m, stationary sd
-    tip_noise_time: float = 0.4  # s, correlation time
-    closing_offset: tuple[float, float] = (-0.003, 0.010)  # m along the surface's outward normal
+    tip_noise_sd: float = 0.0015  # m, stationary sd
+    tip_noise_time: float = 0.5  # s, correlation time
+    closing_offset: tuple[float, float] = (-0.003, 0.006)  # m along the surface's outward normal
     onset_jitter: tuple[float, float] = (-0.15, 0.25)  # s, closing start relative to arrival
-    lift: tuple[float, float] = (0.15, 0.30)  # m
+    lift: tuple[float, float] = (0.18, 0.32)  # m
 
 
 CLEAN_LIFT = 0.30  # m: the lift of the clean grasps, clear of the success line
@@ -108,42 +114,44 @@ def _top(h: float, depth: tuple[float, float] = (0.025, 0.045), **kw) -> GraspFa
     return GraspFamily(kw.pop("name", "top"), (82.0, 90.0), kw.pop("heading_deg", (75.0, 105.0)), (lo, hi), **kw)
 
 
-def _side(lo: float, hi: float, name: str = "side", **kw) -> GraspFamily:
-    kw.setdefault("contact_depth", (0.35, 0.75))
-    return GraspFamily(name, (0.0, 15.0), kw.pop("heading_deg", (-30.0, 5.0)), (lo, hi), **kw)
-
-
 def _oblique(lo: float, hi: float, **kw) -> GraspFamily:
-    return GraspFamily("oblique", (35.0, 55.0), kw.pop("heading_deg", (-20.0, 10.0)), (lo, hi), **kw)
+    """The palm tilted 55-70 deg from horizontal, facing away from the robot, the fingers across the object
+    to the robot's right; contacts short of the object's middle."""
+    kw.setdefault("contact_depth", (0.3, 0.7))
+    return GraspFamily(kw.pop("name", "oblique"), kw.pop("tilt_deg", (55.0, 70.0)), kw.pop("heading_deg", (-105.0, -75.0)),
+                       (lo, hi), **kw)
 
 
 def _families() -> dict[str, tuple[GraspFamily, ...]]:
+    """Per seen object, the grasps a human makes that the arm can also execute at this table. Side grasps
+    with the palm vertical were tried and left out: the Panda's elbow meets its base or the table
+    (replays on training seeds lifted 7 of 17)."""
     h = {o: get_spec(o).size[2] for o in ("002_master_chef_can", "004_sugar_box", "005_tomato_soup_can",
-                                           "006_mustard_bottle", "008_pudding_box", "010_potted_meat_can",
-                                           "021_bleach_cleanser", "025_mug", "035_power_drill", "036_wood_block")}
+                                           "008_pudding_box", "010_potted_meat_can", "025_mug", "036_wood_block")}
+    bleach = (-0.0115, 0.0)  # the body's axis (the handle takes the rest of the footprint)
     return {
-        "002_master_chef_can": (_top(h["002_master_chef_can"], spread=(0.026, 0.034)), _side(0.07, 0.10, spread=(0.024, 0.030))),
-        "004_sugar_box": (_top(h["004_sugar_box"]), _side(0.09, 0.14)),
-        "005_tomato_soup_can": (_top(h["005_tomato_soup_can"]), _side(0.065, 0.08)),
-        # the cap and shoulder stand over the body: no top grasp of the body; the side, from two directions
-        "006_mustard_bottle": (_side(0.07, 0.11), _side(0.07, 0.11, "side_front", heading_deg=(-60.0, -35.0))),
+        "002_master_chef_can": (_top(h["002_master_chef_can"], spread=(0.026, 0.034)), _oblique(0.09, 0.12)),
+        "004_sugar_box": (_top(h["004_sugar_box"]), _oblique(0.13, 0.16)),
+        "005_tomato_soup_can": (_top(h["005_tomato_soup_can"]), _oblique(0.05, 0.08)),
+        # the cap and shoulder stand over the body, so a palm that clears them cannot reach it from the top;
+        # the body obliquely, the palm tilted steeply or shallowly (vertical, the side grasps lifted 0 of 6)
+        "006_mustard_bottle": (_oblique(0.10, 0.14), _oblique(0.09, 0.12, tilt_deg=(35.0, 50.0), name="oblique_low")),
         # a flat box: from the top across its short side (turned, the span exceeds a human hand's)
         "008_pudding_box": (_top(h["008_pudding_box"]),),
-        "010_potted_meat_can": (_top(h["010_potted_meat_can"]), _side(0.048, 0.055)),
-        # the upper body below the shoulder, and the neck
-        "021_bleach_cleanser": (GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.205, 0.215), centre_xy=(-0.0115, 0.0),
+        "010_potted_meat_can": (_top(h["010_potted_meat_can"]), _oblique(0.045, 0.07)),
+        # the neck from above (the palm cannot clear the cap for a top grasp of the body), and the upper
+        # body from the front-right side
+        "021_bleach_cleanser": (GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.205, 0.215), centre_xy=bleach,
                                             spread=(0.014, 0.018), palm_gap=(0.005, 0.015)),
-                                _side(0.13, 0.17, centre_xy=(-0.0115, 0.0)),
-                                _side(0.13, 0.17, "side_front", centre_xy=(-0.0115, 0.0), heading_deg=(-60.0, -35.0))),
+                                GraspFamily("side_front", (0.0, 15.0), (-60.0, -35.0), (0.13, 0.17), centre_xy=bleach,
+                                            contact_depth=(0.35, 0.75))),
         # the body from above, across and turned (the handle, 6 mm thick, is thinner than a fingertip pad)
         "025_mug": (_top(h["025_mug"], centre_xy=(-0.011, 0.0)),
                     _top(h["025_mug"], centre_xy=(-0.011, 0.0), heading_deg=(40.0, 60.0), name="top_turned")),
-        # lying on its side: the grip from above, the hand turned along it, and tilted
-        "035_power_drill": (GraspFamily("grip", (82.0, 90.0), (-15.0, 15.0), (0.025, 0.035), centre_xy=(-0.02, 0.0),
-                                        spread=(0.016, 0.022)),
-                            GraspFamily("grip_oblique", (55.0, 70.0), (-15.0, 15.0), (0.025, 0.035), centre_xy=(-0.02, 0.0),
-                                        spread=(0.016, 0.022))),
-        "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _side(0.09, 0.15, spread=(0.024, 0.030))),
+        # lying on its side: the barrel near the chuck, across (a human grip of the handle is out of the
+        # arm's reach at the corners of the placement range for every heading tried)
+        "035_power_drill": (GraspFamily("barrel", (82.0, 90.0), (75.0, 105.0), (0.025, 0.035), centre_xy=(0.04, 0.0655)),),
+        "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _oblique(0.15, 0.19, spread=(0.024, 0.030))),
     }
 
 
@@ -151,11 +159,11 @@ FAMILIES = _families()
 
 
 def families_of(object_id: str) -> tuple[GraspFamily, ...]:
-    """The object's grasp families; objects without their own (the unseen ones) get top and side grasps."""
+    """The object's grasp families; objects without their own (the unseen ones) get top and oblique grasps."""
     if object_id in FAMILIES:
         return FAMILIES[object_id]
     h = get_spec(object_id).size[2]
-    return (_top(h), _side(0.065, max(0.066, 0.6 * h))) if h > 0.10 else (_top(h),)
+    return (_top(h), _oblique(0.5 * h, 0.75 * h)) if h > 0.08 else (_top(h),)
 
 
 # ---------------------------------------------------------------------------------------- geometry
