@@ -19,6 +19,7 @@ from unidex_bench.leaderboards.board import publish, write_result
 from unidex_bench.references.pool import load_reference_pool
 from unidex_bench.references.reference import HOIReference, ReferenceFormatError
 from unidex_bench.references.synthesize import synthesize_reference
+from unidex_bench.tasks.grasp_lift import TASK_VERSION
 from unidex_bench.tasks.objects.specs import OBJECTS
 
 OBJ = "005_tomato_soup_can"
@@ -78,7 +79,7 @@ def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
     results = [json.loads(f.read_text()) for f in files]
     assert results[0]["policy"]["checkpoint_sha256"] != results[1]["policy"]["checkpoint_sha256"]
     r = results[0]
-    assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == 2
+    assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == TASK_VERSION
     assert r["config"]["references"]["id"] == "scripted-v1" and len(r["config"]["references"]["sha256"]) == 64
     assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
     assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r

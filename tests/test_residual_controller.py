@@ -7,7 +7,7 @@ from hypothesis import given, settings, strategies as st
 from hypothesis.extra.numpy import arrays
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualConfig, ResidualController
-from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_euler, matrix_to_rotation_6d
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix, rotation_angle
 
 
 residual_sequences = arrays(
@@ -48,12 +48,11 @@ def test_bounds_are_the_papers():
     assert torch.allclose(b[6:], torch.tensor(0.05))
 
 
-def test_corrected_target_adds_in_task_space_with_euler_rotation():
+def test_corrected_target_adds_positions_and_turns_the_reference_frame():
     ctrl = ResidualController(1)
     ref_euler = torch.tensor([[0.2, -0.3, 0.5]])
-    reference = torch.cat(
-        [torch.tensor([[0.1, 0.2, 0.3]]), matrix_to_rotation_6d(euler_to_matrix(ref_euler)), torch.rand(1, 12) * 0.1], -1
-    )
+    R_ref = euler_to_matrix(ref_euler)
+    reference = torch.cat([torch.tensor([[0.1, 0.2, 0.3]]), matrix_to_rotation_6d(R_ref), torch.rand(1, 12) * 0.1], -1)
     delta = torch.zeros(1, RESIDUAL_DIM)
     delta[0, :3] = torch.tensor([0.01, -0.02, 0.03])
     delta[0, 3:6] = torch.tensor([0.1, 0.0, -0.2])
@@ -61,9 +60,21 @@ def test_corrected_target_adds_in_task_space_with_euler_rotation():
     out = ctrl.apply(reference, delta)
     assert torch.allclose(out[:, :3], reference[:, :3] + delta[:, :3])
     assert torch.allclose(out[:, 9:], reference[:, 9:] + 0.004)
-    assert torch.allclose(out[:, 3:9], matrix_to_rotation_6d(euler_to_matrix(ref_euler + delta[:, 3:6])), atol=1e-6)
+    assert torch.allclose(out[:, 3:9], matrix_to_rotation_6d(R_ref @ euler_to_matrix(delta[:, 3:6])), atol=1e-6)
     # zero residual gives the reference back
     assert torch.allclose(ctrl.apply(reference, torch.zeros(1, RESIDUAL_DIM)), reference, atol=1e-6)
+
+
+def test_a_small_rotation_residual_stays_small_at_the_euler_singularity():
+    """At 90 deg of pitch the absolute Euler angles are degenerate; the correction turns the reference's
+    own frame, so 0.05 rad of residual turns the wrist by 0.05 rad, whatever the reference."""
+    ctrl = ResidualController(1)
+    R_ref = euler_to_matrix(torch.tensor([[0.3, math.pi / 2, -0.4]]))
+    reference = torch.cat([torch.zeros(1, 3), matrix_to_rotation_6d(R_ref), torch.zeros(1, 12)], -1)
+    delta = torch.zeros(1, RESIDUAL_DIM)
+    delta[0, 3] = 0.05
+    R = rotation_6d_to_matrix(ctrl.apply(reference, delta)[:, 3:9])
+    assert torch.allclose(rotation_angle(R, R_ref), torch.tensor([0.05]), atol=1e-4)
 
 
 def test_reset_per_env_and_bad_input():

@@ -29,13 +29,15 @@ def test_set_state_of_get_state_reproduces_the_observation(control_mode):
         for _ in range(4):  # move away: the controller, the reference progress and the contacts all change
             env.step(env.action_space.sample())
         base.set_state(flat)
-        assert torch.equal(base.get_obs(), obs)
+        # link poses that PhysX recomputes from the restored joints can differ from the stepped ones in the
+        # last bit of float32 (seen: 6e-8 in the wrist quaternion)
+        torch.testing.assert_close(base.get_obs(), obs, rtol=0, atol=1e-6)
         for k, v in controller.items():  # ManiSkill's flat vector is float32: the float64 IK state rounds
             torch.testing.assert_close(base.agent.controller.get_state()[k].to(v.dtype), v, rtol=0, atol=1e-6)
         for _ in range(4):
             env.step(env.action_space.sample())
         base.set_state_dict(nested)
-        assert torch.equal(base.get_obs(), obs)
+        torch.testing.assert_close(base.get_obs(), obs, rtol=0, atol=1e-6)
         for k, v in controller.items():
             assert torch.equal(base.agent.controller.get_state()[k], v), k
         with pytest.raises(ValueError, match="state vector has 3 values"):

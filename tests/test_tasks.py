@@ -12,6 +12,7 @@ from unidex_bench.tasks.grasp_lift import (
 )
 from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+from unidex_bench.utils.rotations import quaternion_to_matrix
 
 OBS_MODES = ["state", "state_dict", *CUSTOM_OBS_MODES]
 TASK_IDS = [f"UniDexGraspLift-{o}-v1" for o in OBJECT_IDS]
@@ -158,6 +159,27 @@ def test_reward_terms_and_normalized_reward():
     assert (n <= 1.0).all() and torch.isfinite(n).all()
     assert torch.allclose(n, r)
     assert torch.allclose(u.compute_dense_reward(None, None, None), n * u.reward_config.max_reward)
+    env.close()
+
+
+def test_object_tracking_counts_orientation():
+    from unidex_bench.tasks.reward import RewardConfig, tracking_reward
+
+    cfg = RewardConfig()
+    n = 2
+    args = dict(obj_pos=torch.zeros(n, 3), obj_goal=torch.zeros(n, 3), tips=torch.zeros(n, 4, 3),
+                tips_goal=torch.zeros(n, 4, 3), wrist_pos=torch.zeros(n, 3), wrist_goal=torch.zeros(n, 3),
+                wrist_rot_err=torch.zeros(n), contact_bits=torch.zeros(n, 4), tip_forces=torch.zeros(n, 4),
+                body_force=torch.zeros(n), qvel=torch.zeros(n, 23))
+    r = tracking_reward(cfg, obj_rot_err=torch.tensor([0.0, 0.5]), **args)["r_obj"]
+    assert torch.allclose(r, torch.exp(torch.tensor([0.0, -0.5 * cfg.k_obj_rot])))
+    # in the task: the goal's orientation is the reference's object orientation at the current step
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
+    env.reset(seed=3)
+    u = env.unwrapped
+    g = u.goals()
+    yaw = u.obj.pose.q[0]
+    assert torch.allclose(g["obj_rot"][0], quaternion_to_matrix(yaw[None])[0], atol=1e-4)  # at rest on its placement
     env.close()
 
 

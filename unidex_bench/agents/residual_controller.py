@@ -6,8 +6,11 @@ ManiSkill's normalized controllers clip their actions (so no command moves faste
 allows). Then
     u~_t    = alpha u_t + (1 - alpha) u~_{t-1}                      (EMA)
     Delta_t = clip(Delta_{t-1} + s * u~_t * dt, Delta_min, Delta_max)   (eq. residual, dt = 0.05 s)
-and the corrected target is the reference plus Delta_t in task-space coordinates, the wrist rotation
-being accumulated in Euler angles: R = euler_to_matrix(euler(R_ref) + Delta_rot). The result is the
+and the corrected target is the reference plus Delta_t in task-space coordinates (eq. action): the wrist
+and fingertip positions add, and the wrist rotation's three components, accumulated as Euler angles as
+the paper states, turn the reference's own frame: R = R_ref euler_to_matrix(Delta_rot). Adding them to
+the absolute Euler angles of R_ref instead (task version 2 and before) went through the decomposition's
+90-degree singularity, where a small correction turned a grasp across (the drill's). The result is the
 final corrected 21-D target of eq. (action), the action that demonstrations store.
 """
 
@@ -19,7 +22,7 @@ from dataclasses import dataclass
 import torch
 
 from unidex_bench.agents.wrist_fingertip_controller import TIPS, WRIST_POS, WRIST_ROT6D
-from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_euler, matrix_to_rotation_6d, rotation_6d_to_matrix
+from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix
 
 RESIDUAL_DIM = 18
 
@@ -87,7 +90,7 @@ class ResidualController:
         return self.accumulated
 
     def apply(self, reference: torch.Tensor, delta: torch.Tensor | None = None) -> torch.Tensor:
-        """Corrected 21-D target = reference (N, 21) + Delta in task space (rotation via Euler angles)."""
+        """Corrected 21-D target = reference (N, 21) + Delta in task space (rotation in the reference's frame)."""
         delta = self.accumulated if delta is None else delta
         return apply_residual(reference.to(self.device), delta)
 
@@ -106,9 +109,10 @@ class ResidualController:
 
 
 def apply_residual(reference: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
+    """The corrected target: positions add; the rotation residual turns the reference's wrist frame."""
     out = reference.clone().to(torch.float32)
     out[:, WRIST_POS] = reference[:, WRIST_POS] + delta[:, 0:3]
-    euler = matrix_to_euler(rotation_6d_to_matrix(reference[:, WRIST_ROT6D].to(torch.float32)))
-    out[:, WRIST_ROT6D] = matrix_to_rotation_6d(euler_to_matrix(euler + delta[:, 3:6]))
+    R_ref = rotation_6d_to_matrix(reference[:, WRIST_ROT6D].to(torch.float32))
+    out[:, WRIST_ROT6D] = matrix_to_rotation_6d(R_ref @ euler_to_matrix(delta[:, 3:6].to(torch.float32)))
     out[:, TIPS] = reference[:, TIPS] + delta[:, 6:18]
     return out

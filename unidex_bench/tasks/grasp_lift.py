@@ -52,7 +52,9 @@ CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
 # The version of what trial outcomes depend on here (task, controllers, success): recorded by every run
 # file; records of different versions are never pooled. CHANGELOG.md says what each version changed.
 # 2: residual actions are clipped to [-1, 1] before the EMA (version 1 passed them through unbounded).
-TASK_VERSION = 2
+# 3: the wrist-rotation residual turns the reference's own frame (version 2 added it to absolute Euler
+#    angles); the reward tracks the object's orientation too.
+TASK_VERSION = 3
 
 
 def placement_from_seed(seed: int) -> tuple[float, float, float]:
@@ -263,6 +265,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         if not hasattr(self, "ref_actions") or self.ref_actions.shape[:2] != (n, horizon):
             self.ref_actions = torch.zeros(n, horizon, 21, device=self.device)
             self.ref_object_pos = torch.zeros(n, horizon, 3, device=self.device)
+            self.ref_object_quat = torch.zeros(n, horizon, 4, device=self.device)
             self.ref_index = torch.zeros(n, dtype=torch.long, device=self.device)
         picks = self._batched_episode_rng[env_idx].randint(0, 2**31, size=())
         for j, i in enumerate(env_idx.tolist()):
@@ -276,6 +279,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             self.ref_actions[i] = torch.cat([actions, actions[-1:].expand(pad, -1)])
             pos = torch.as_tensor(ref.object_pose[:, :3], dtype=torch.float32, device=self.device)
             self.ref_object_pos[i] = torch.cat([pos, pos[-1:].expand(pad, -1)])
+            quat = torch.as_tensor(ref.object_pose[:, 3:], dtype=torch.float32, device=self.device)
+            self.ref_object_quat[i] = torch.cat([quat, quat[-1:].expand(pad, -1)])
             self.ref_index[i] = k
         if hasattr(self.agent.controller, "attach_reference"):
             self.agent.controller.attach_reference(self.reference_targets)
@@ -293,7 +298,9 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         target = self.reference_targets()
         R = rotation_6d_to_matrix(target[:, 3:9])
         tips = target[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + target[:, None, :3]
-        return dict(obj=self.ref_object_pos[rows, self._ref_step()], wrist=target[:, :3], wrist_rot=R, tips=tips)
+        step = self._ref_step()
+        return dict(obj=self.ref_object_pos[rows, step], obj_rot=quaternion_to_matrix(self.ref_object_quat[rows, step]),
+                    wrist=target[:, :3], wrist_rot=R, tips=tips)
 
     def compute_dense_reward(self, obs, action, info):
         return self.reward_terms()["reward"]
@@ -302,8 +309,9 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         g = self.goals()
         wrist = self.agent.wrist_pose
         rot_err = rotation_angle(quaternion_to_matrix(wrist[:, 3:]), g["wrist_rot"])
+        obj_rot_err = rotation_angle(quaternion_to_matrix(self.obj.pose.q), g["obj_rot"])
         return tracking_reward(
-            self.reward_config, self.obj.pose.p, g["obj"], self.agent.tip_positions, g["tips"], wrist[:, :3],
+            self.reward_config, self.obj.pose.p, g["obj"], obj_rot_err, self.agent.tip_positions, g["tips"], wrist[:, :3],
             g["wrist"], rot_err, self.contact_bits, self.tip_forces, self.body_force, self.agent.robot.get_qvel(),
         )
 
@@ -346,8 +354,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
     def get_state_dict(self):
         """ManiSkill's state (actors, articulations, controller) plus what the task keeps between steps:
         the contact measurement, the hold counter, the initial object position and the step count, so
-        that ``set_state_dict`` restores observations exactly (the episode's reference comes from its
-        reset seed)."""
+        that ``set_state_dict`` restores observations (up to the last float32 bit of link poses that PhysX
+        recomputes from the joints; the episode's reference comes from its reset seed)."""
         state = super().get_state_dict()
         # every leaf (N, d), as ManiSkill's state leaves are (its trajectory tools index them so)
         state["task"] = {k: getattr(self, k).clone().float().reshape(self.num_envs, -1) for k in self.TASK_STATE}
