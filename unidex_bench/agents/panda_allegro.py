@@ -30,8 +30,11 @@ HAND_JOINTS = [f"joint_{i}.0" for i in range(16)]
 TIP_LINKS = ["link_15.0_tip", "link_3.0_tip", "link_7.0_tip", "link_11.0_tip"]
 FINGER_NAMES = ["thumb", "index", "middle", "ring"]
 
-# Franka Panda joint torque limits (Nm) from its datasheet; Allegro joints are ~0.7 Nm continuous on
-# the real hand; 5 Nm leaves headroom for the simulator's stiffer contacts.
+# Franka Panda joint torque limits (Nm) from its datasheet. Allegro joints give ~0.7 Nm continuous on
+# the real hand; the simulation allows 5 Nm, headroom for the simulator's stiffer, point-like contacts
+# where the real hand's soft pads spread the load. Measured with reference replay of scripted-v1 on
+# training seeds (3 per seen object): 29/30 at 5 Nm, 26/30 at 0.7 Nm, the difference being the heaviest
+# objects (power drill 0/3, bleach cleanser 2/3). The hardware loop keeps the real hand's own limits.
 ARM_FORCE_LIMIT = [87.0, 87.0, 87.0, 87.0, 12.0, 12.0, 12.0]
 ARM_STIFFNESS, ARM_DAMPING = 1e3, 1e2
 HAND_STIFFNESS, HAND_DAMPING, HAND_FORCE_LIMIT = 2e2, 1e1, 5.0
