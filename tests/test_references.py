@@ -9,7 +9,7 @@ from unidex_bench.references import dexycb
 from unidex_bench.references.align import align_to_placement, augment, rigid_transform, yaw_of
 from unidex_bench.references.reference import HOIReference, ReferenceFormatError
 from unidex_bench.references.retarget import (
-    HUMAN_TO_ROBOT, RetargetConfig, human_to_robot, human_wrist_frame, robot_to_human,
+    HUMAN_TO_ALLEGRO, HUMAN_TO_ROBOT, RetargetConfig, human_to_robot, human_wrist_frame, robot_to_human,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, default_references, synthesize_reference
 from unidex_bench.tasks.objects.specs import OBJECTS
@@ -172,7 +172,8 @@ def test_dexycb_reader_recovers_known_geometry(tmp_path):
         assert np.allclose(ref.human_wrist[k, :3], expected, atol=1e-6)
     # the object's yaw survives (0.3 rad about z in the table frame) and the hand mapping is consistent
     assert yaw_of(ref.object_pose[0, 3:]) == pytest.approx(0.3, abs=1e-6)
-    pos, rot, rel = human_to_robot(ref.human_wrist[:, :3], Rotation.from_quat(ref.human_wrist[:, 3:], scalar_first=True).as_matrix(), ref.human_tips)
+    pos, rot, rel = human_to_robot(ref.human_wrist[:, :3], Rotation.from_quat(ref.human_wrist[:, 3:], scalar_first=True).as_matrix(),
+                                   ref.human_tips, HUMAN_TO_ALLEGRO)  # the DexYCB default: the calibrated human-to-Allegro map
     assert np.allclose(rel, ref.robot_tips_rel, atol=1e-6)
     refs = dexycb.load_references(tmp_path, "005_tomato_soup_can")
     assert len(refs) == 1

@@ -25,7 +25,9 @@ import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
 from unidex_bench.references.reference import CONTROL_HZ, HOIReference
-from unidex_bench.references.retarget import TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz
+from unidex_bench.references.retarget import (
+    HUMAN_TO_ALLEGRO, TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz,
+)
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS
 from unidex_bench.tasks.objects.specs import OBJECTS, get_spec
 
@@ -93,7 +95,7 @@ def find_sequences(root: Path, object_id: str) -> list[Path]:
     return out
 
 
-def load_sequence(seq: Path, root: Path, object_id: str, cfg: RetargetConfig = RetargetConfig(),
+def load_sequence(seq: Path, root: Path, object_id: str, cfg: RetargetConfig = HUMAN_TO_ALLEGRO,
                   rules: PlacementRules = PlacementRules()) -> HOIReference | None:
     """One sequence as a reference in the task's frame, or None (with the reason logged) if rejected."""
     seq, root = Path(seq), Path(root)

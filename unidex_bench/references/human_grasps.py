@@ -3,7 +3,8 @@
 Each reference is made the way a DexYCB reference is: a human right hand (`human_hand`, 21 keypoints)
 grasps and lifts the object, and the keypoints go through the retargeting a DexYCB sequence takes
 (`retarget.human_wrist_frame` on keypoints 0/5/9, tips 4/8/12/16, `retarget.human_to_robot` with the
-human-to-Allegro mapping `HUMAN_TO_ALLEGRO`). Nothing is tuned by replaying in the simulator.
+human-to-Allegro mapping `HUMAN_TO_ALLEGRO`). The mapping's offset, the families and the error
+model's magnitudes were set on replays on training seeds, never on evaluation seeds.
 
 Per reference, drawn from a seed:
 - a grasp family of the object (`FAMILIES`: top, side and oblique grasps, grips on the mug handle, the
@@ -35,7 +36,7 @@ from scipy.spatial.transform import Rotation, Slerp
 from unidex_bench.references.human_hand import FINGERS, MAX_REACH, PAD_COMPRESSION, HandShape, open_hand, pose_hand, solve_finger
 from unidex_bench.references.reference import CONTROL_HZ, HOIReference
 from unidex_bench.references.retarget import (
-    TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz, robot_to_human,
+    HUMAN_TO_ALLEGRO, TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz, robot_to_human,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, REFERENCES_PER_OBJECT
 from unidex_bench.tasks.objects.specs import get_spec
@@ -43,13 +44,6 @@ from unidex_bench.tasks.objects.specs import get_spec
 GENERATOR_VERSION = 2
 NUM_STEPS = 200  # the task's episode: a held last frame after the human motion
 
-# Human wrist -> Allegro wrist (robot wrist frame: x palm normal, y towards the index, z along the
-# fingers). Fingertip positions keep their world places (scale 1: offline position retargeting, as
-# DexMV does); the Allegro, about 1.5x a human hand, sits further back along its fingers and off its
-# palm than the human wrist. The offset was chosen on clean top grasps replayed on training seeds
-# (lifted of 20: 10/18 at (-0.035, 0, -0.035), 14/15 at (-0.025, 0, -0.045), 19-20/20 at x -0.025 to
-# -0.015 with z -0.045); it is a constant of the mapping, the same for every grasp and for DexYCB.
-HUMAN_TO_ALLEGRO = RetargetConfig(scale=1.0, mount_offset=(-0.02, 0.0, -0.045))
 
 
 @dataclass(frozen=True)
@@ -125,7 +119,7 @@ def _oblique(lo: float, hi: float, **kw) -> GraspFamily:
 def _families() -> dict[str, tuple[GraspFamily, ...]]:
     """Per seen object, the grasps a human makes that the arm can also execute at this table. Side grasps
     with the palm vertical were tried and left out: the Panda's elbow meets its base or the table
-    (replays on training seeds lifted 7 of 17)."""
+    (clean replays on training seeds lifted 4 of 14)."""
     h = {o: get_spec(o).size[2] for o in ("002_master_chef_can", "004_sugar_box", "005_tomato_soup_can",
                                            "008_pudding_box", "010_potted_meat_can", "025_mug", "036_wood_block")}
     bleach = (-0.0115, 0.0)  # the body's axis (the handle takes the rest of the footprint)

@@ -29,6 +29,16 @@ class RetargetConfig:
     right_hand: bool = True
 
 
+# Human wrist -> Allegro wrist (robot wrist frame: x palm normal, y towards the index, z along the
+# fingers). Fingertip positions keep their world places (scale 1: offline position retargeting, as
+# DexMV does); the Allegro, about 1.5x a human hand, sits further back along its fingers and off its
+# palm than the human wrist. The offset was chosen on clean top grasps replayed on training seeds
+# (lifted: 10 of 18 at (-0.035, 0, -0.035), 14 of 15 at (-0.025, 0, -0.045), 19-20 of 20 from x = -0.025
+# to -0.015 with z = -0.045). It is a constant of the mapping: the same for every synthesized grasp and
+# the default for DexYCB sequences (`dexycb.load_sequence`).
+HUMAN_TO_ALLEGRO = RetargetConfig(scale=1.0, mount_offset=(-0.02, 0.0, -0.045))
+
+
 def human_wrist_frame(keypoints: np.ndarray, right_hand: bool = True) -> tuple[np.ndarray, np.ndarray]:
     """(T, 21, 3) keypoints -> wrist positions (T, 3) and rotations (T, 3, 3) with columns x, normal, z."""
     kp = np.asarray(keypoints, dtype=np.float64)
