@@ -7,8 +7,8 @@ human-to-Allegro mapping `HUMAN_TO_ALLEGRO`). The mapping's offset, the families
 model's magnitudes were set on replays on training seeds, never on evaluation seeds.
 
 Per reference, drawn from a seed:
-- a grasp family of the object (`FAMILIES`: top, side and oblique grasps, grips on the mug handle, the
-  bleach neck and the drill grip), its approach heading, palm tilt, height, finger spread and palm
+- a grasp family of the object (`FAMILIES`: top and oblique grasps, the bleach neck and front side,
+  the mug turned, the drill's barrel), its approach heading, palm tilt, height, finger spread and palm
   clearance, and a subject's hand size;
 - fingertip contacts found by casting rays onto the object's mesh across the grasp (thumb opposing
   index, middle and ring), the pad's tip keypoint placed beyond each contact (`PAD_TO_TIP_KEYPOINT`);
@@ -16,8 +16,8 @@ Per reference, drawn from a seed:
   placement range, are redrawn;
 - human timing (minimum-jerk reach, approach, closing and lift over ~3-4 s, then a held last frame);
 - the errors of mapped human data (`ErrorModel`): a per-sequence wrist bias, temporally correlated
-  fingertip noise, closing pads between a few mm inside and ~1 cm outside the surface, a jittered
-  closing onset and a lift of 0.15-0.30 m. ``clean=True`` leaves them out: the human grasp each
+  fingertip noise, closing pads between a few mm inside and a few mm outside the surface, a jittered
+  closing onset and a lift of 0.18-0.32 m. ``clean=True`` leaves them out: the human grasp each
   reference was drawn from, used to show that every object is learnable.
 """
 
@@ -162,15 +162,21 @@ def families_of(object_id: str) -> tuple[GraspFamily, ...]:
 
 # ---------------------------------------------------------------------------------------- geometry
 @functools.lru_cache(maxsize=None)
-def _raycaster(object_id: str):
-    """The object's proxy mesh (object frame: bottom on z = 0, centred in x and y) as an Open3D
-    raycasting scene."""
-    import open3d as o3d
+def _mesh(object_id: str):
+    """The object's proxy mesh, object frame: bottom on z = 0, centred in x and y."""
     import trimesh
 
     from unidex_bench.tasks.objects.library import object_asset
 
-    mesh = trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
+    return trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
+
+
+@functools.lru_cache(maxsize=None)
+def _raycaster(object_id: str):
+    """The object's mesh as an Open3D raycasting scene."""
+    import open3d as o3d
+
+    mesh = _mesh(object_id)
     scene = o3d.t.geometry.RaycastingScene()
     scene.add_triangles(o3d.core.Tensor(np.asarray(mesh.vertices, np.float32)),
                         o3d.core.Tensor(np.asarray(mesh.faces, np.uint32)))
@@ -202,10 +208,7 @@ def _surface_points(object_id: str) -> np.ndarray:
     """Points spread evenly over the object's surface (object frame), seeded."""
     import trimesh
 
-    from unidex_bench.tasks.objects.library import object_asset
-
-    mesh = trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
-    points, _ = trimesh.sample.sample_surface_even(mesh, 6000, seed=0)
+    points, _ = trimesh.sample.sample_surface_even(_mesh(object_id), 6000, seed=0)
     return np.asarray(points, dtype=np.float64)
 
 
@@ -224,8 +227,14 @@ class HumanGrasp:
     rotation: np.ndarray  # (3, 3) hand frame columns
     contacts: np.ndarray  # (4, 3) pad contacts: thumb, index, middle, ring
     normals: np.ndarray  # (4, 3) outward surface normals at the contacts
-    tips: np.ndarray  # (4, 3) tip keypoints of the closed hand
     draws: dict = field(default_factory=dict)
+
+    def closed_tips(self, closing_offset=0.0) -> np.ndarray:
+        """(4, 3) tip keypoints of the closed hand: beyond each compressed pad (`PAD_TO_TIP_KEYPOINT`,
+        `PAD_COMPRESSION`), moved out of the surface by ``closing_offset`` (m, scalar or per finger)."""
+        pad_distal, pad_out = self.shape.pad_to_tip()
+        out = pad_out - PAD_COMPRESSION + np.broadcast_to(np.asarray(closing_offset, dtype=np.float64), (4,))
+        return self.contacts + self.normals * out[:, None] + self.rotation[:, 1] * pad_distal
 
 
 def _uniform(rng: np.random.Generator, bounds) -> float:
@@ -265,9 +274,8 @@ def draw_grasp(object_id: str, family: GraspFamily, rng: np.random.Generator, sh
     near_side = float(((contacts[0] - centre) @ d))  # the thumb's contact, behind the centre along d
     along = shape.scale * _uniform(rng, family.reach_along_fingers) - near_side
     wrist_obj = centre - n * (depth + PALM_HALF_THICKNESS + gap) - d * along
-    pad_distal, pad_out = shape.pad_to_tip()
-    tips_obj = contacts + normals * (pad_out - PAD_COMPRESSION) + n * pad_distal
-    tips_hand = (tips_obj - wrist_obj) @ R
+    grasp = HumanGrasp(family.name, shape, wrist_obj + obj, R, contacts + obj, normals)
+    tips_hand = (grasp.closed_tips() - grasp.wrist) @ R
     if (tips_hand[:, 1] < 0.0).any():
         rejected["a fingertip behind the palm"] += 1
         return None
@@ -279,7 +287,8 @@ def draw_grasp(object_id: str, family: GraspFamily, rng: np.random.Generator, sh
             return None
     draws = dict(tilt_deg=math.degrees(tilt), heading_deg=math.degrees(heading), centre=centre.tolist(),
                  spread=spread, palm_gap=gap, reach_along_fingers=along, hand_scale=shape.scale)
-    return HumanGrasp(family.name, shape, wrist_obj + obj, R, contacts + obj, normals, tips_obj + obj, draws)
+    grasp.draws = draws
+    return grasp
 
 
 # ---------------------------------------------------------------------------------------- reachability
@@ -436,8 +445,7 @@ def _motion(object_id: str, grasp: HumanGrasp, timing: Timing, start_offset: np.
     rot = _rotation_track(times, 0.0, t_pre, start_rot, R)
 
     # fingertip keypoints (hand frame): open -> pre-shaped 3.5 cm off the contacts -> closed
-    pad_distal, pad_out = shape.pad_to_tip()
-    closed_obj = grasp.contacts + grasp.normals * (pad_out - PAD_COMPRESSION + closing_offset)[:, None] + n * pad_distal
+    closed_obj = grasp.closed_tips(closing_offset)
     preshape_obj = closed_obj + grasp.normals * 0.035
     to_hand = lambda p: (p - grasp.wrist) @ R  # noqa: E731
     tips_hand = _track(times, [(0.0, open_hand(shape)), (t_pre, to_hand(preshape_obj)),
