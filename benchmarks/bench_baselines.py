@@ -5,10 +5,15 @@ Inference is timed as the evaluator calls it: ``BaselinePolicy.act`` on one obse
 control step, ACT with temporal ensembling on (one chunk prediction per step). The reference, measured
 in the same run, is the eager path: the plain fp32 model's prediction in ``torch.no_grad`` (for ACT its
 ``predict_chunk``; for DP one plan sampled every ``action_horizon`` steps, averaged per step; for BC-T
-one forward), on one core. The ratio printed is eager ms / shipped ms. Goal: the shipped path of
-PCD+Contact at paper size >= 1.5x the eager reference and <= 25 ms per step on one core.
+one forward), on one core. Three paths are timed against it: ``fp32`` (the evaluator's default:
+``BaselinePolicy.act`` in inference mode), and for the ACT baselines named by ``--fast`` ``bf16``
+(weights cast to bf16, ``evaluate --precision bf16``) and ``bf16+compile`` (also the dense blocks
+compiled, ``evaluate --precision bf16 --compile``; its compile time is printed, not timed). Ratios are
+eager ms / path ms. Goal: the fast path of PCD+Contact at paper size >= 1.5x the eager reference and
+<= 25 ms per step on one core, batch 1. bf16 is fast only where the CPU has bf16 matrix units (AMX or
+AVX512-BF16); the first line says which features this CPU has.
 
-    .venv/bin/python benchmarks/bench_baselines.py [--scales cpu paper] [--only act_pcd_contact ...]
+    .venv/bin/python benchmarks/bench_baselines.py [--scales cpu paper] [--only act_pcd_contact ...] [--fast ...]
 """
 
 from __future__ import annotations
@@ -96,34 +101,58 @@ def eager_ms(cfg: BaselineConfig, n: int, rng, reps: int) -> float:
         return _ms(lambda: net.act(hist), reps)
 
 
-def shipped_ms(cfg: BaselineConfig, n: int, rng, reps: int) -> float:
+def shipped_ms(cfg: BaselineConfig, n: int, rng, reps: int, precision: str = "fp32",
+               compile: bool = False) -> tuple[float, float]:
+    """(ms per control step, seconds of the first call, which compiles when ``compile``)."""
     model_cfg = model_config(cfg.family, cfg.model)
     policy = BaselinePolicy(cfg.family, cfg.name, dict(cfg.model), model_cfg.obs_mode)
+    policy.configure_inference(precision, compile)
     obs = fake_obs(layout_of(model_cfg.obs_mode), n, rng)
     policy.reset(n, list(range(n)))
+    t0 = time.perf_counter()
+    policy.act(obs)
+    first = time.perf_counter() - t0
     steps = reps * (model_cfg.action_horizon if cfg.family == "diffusion" else 1)
-    return _ms(lambda: policy.act(obs), steps)
+    return _ms(lambda: policy.act(obs), steps), first
 
 
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--scales", nargs="+", default=["cpu", "paper"])
     ap.add_argument("--only", nargs="*", default=None)
+    ap.add_argument("--fast", nargs="*", default=["act_pcd_contact"],
+                    help="ACT baselines whose bf16 and bf16+compile paths are timed too")
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2, help="the evaluator's batch")
     args = ap.parse_args()
     rng = np.random.default_rng(0)
-    print(f"torch {torch.__version__}; CPU features used: {inference_features()}")
-    print(f"{'baseline':<20} {'scale':<6} {'train samples/s':>15}  {'batch':>5} {'eager ms':>9} {'shipped ms':>10} {'ratio':>6}")
+    print(f"torch {torch.__version__}; CPU features: {inference_features()}")
+    print(f"{'baseline':<18} {'scale':<6} {'train samples/s':>15} {'batch':>5} {'eager ms':>9}  "
+          f"{'path':<13} {'ms':>7} {'ratio':>6}")
+    goal = None
     for name in args.only or list(ZOO):
         for scale in args.scales:
             cfg = BaselineConfig.load(baseline_config_path(name, scale))
             torch.set_num_threads(2)
             rate = train_rate(cfg, rng)
             torch.set_num_threads(1)  # inference: one core (the simulation needs the other)
+            paths = [("fp32", "fp32", False)]
+            if name in args.fast and cfg.family == "act":
+                paths += [("bf16", "bf16", False), ("bf16+compile", "bf16", True)]
             for n in (1, args.workers):
-                e, s = eager_ms(cfg, n, rng, args.reps), shipped_ms(cfg, n, rng, args.reps)
-                print(f"{name:<20} {scale:<6} {rate:>15.1f}  {n:>5} {e:>9.2f} {s:>10.2f} {e / s:>5.2f}x", flush=True)
+                e = eager_ms(cfg, n, rng, args.reps)
+                for label, precision, compile in paths:
+                    ms, first = shipped_ms(cfg, n, rng, args.reps, precision, compile)
+                    note = f"  (first call {first:.0f} s: compiles)" if compile else ""
+                    print(f"{name:<18} {scale:<6} {rate:>15.1f} {n:>5} {e:>9.2f}  {label:<13} {ms:>7.2f} "
+                          f"{e / ms:>5.2f}x{note}", flush=True)
+                    if (name, scale, n, label) == ("act_pcd_contact", "paper", 1, "bf16+compile"):
+                        goal = (e / ms, ms)
+    if goal is not None:
+        ratio, ms = goal
+        met = ratio >= 1.5 and ms <= 25.0
+        print(f"goal (PCD+Contact, paper size, batch 1, bf16+compile: >= 1.5x eager and <= 25 ms): "
+              f"{ratio:.2f}x, {ms:.1f} ms -> {'met' if met else 'NOT met'}")
 
 
 if __name__ == "__main__":

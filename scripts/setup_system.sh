@@ -5,6 +5,7 @@
 #   (bookworm's own Mesa 22.3 fails with "failed to find a rendering device").
 # - libusb-1.0-0: open3d's wheel links against it.
 # - chromium: the leaderboard page's test opens it headless.
+# - g++: torch.compile's CPU backend (inductor) builds its kernels with it (`evaluate --compile`).
 # Idempotent: installs nothing when everything is already present.
 set -euo pipefail
 
@@ -31,7 +32,7 @@ apt_update_once() {
 }
 
 missing=()
-for p in libvulkan1 libusb-1.0-0 chromium; do have_pkg "$p" || missing+=("$p"); done
+for p in libvulkan1 libusb-1.0-0 chromium g++; do have_pkg "$p" || missing+=("$p"); done
 
 if [ -z "$(gpu_vulkan_icd)" ] && ! mesa_ok; then
   if ! command -v apt-get >/dev/null; then

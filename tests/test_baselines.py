@@ -295,3 +295,37 @@ def test_videos_of_the_first_trials_are_recorded(demos, tmp_path):
     written = record_videos(policy, trials([OBJ], 1, 3), tmp_path / "videos", per_object=1)
     assert len(written) == 1 and written[0].is_file() and written[0].stat().st_size > 1000
     assert written[0].name.startswith(f"{OBJ}_") and written[0].suffix == ".mp4"
+
+
+def test_act_inference_in_bf16_and_compiled_stays_close_and_is_recorded(demos, tmp_path):
+    out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
+    rng = np.random.default_rng(3)
+    pcd = np.zeros((2, 512, 6), np.float32)
+    pcd[..., :3] = rng.uniform(-0.2, 0.2, size=(2, 512, 3))
+    pcd[:, :508, 3], pcd[:, 508:, 4] = 1.0, 1.0
+    obs = dict(pcd=pcd, proprio=rng.normal(size=(2, 42)).astype(np.float32), contact=np.eye(4, dtype=np.float32)[:2])
+
+    def first_actions(policy):
+        policy.reset(2, [1, 2])
+        return np.stack([policy.act(obs) for _ in range(3)])
+
+    reference = load_policy(str(out))
+    expected = first_actions(reference)
+    fast = load_policy(str(out))
+    fast.configure_inference("bf16")
+    assert fast.net.queries.dtype == torch.bfloat16
+    assert fast.net.normalizer.action_mean.dtype == torch.float32  # statistics keep fp32
+    got = first_actions(fast)
+    assert got.dtype == np.float32
+    # bf16 keeps 8 mantissa bits: a few mm on targets of order 0.1-1 m, far below the demos' spread
+    np.testing.assert_allclose(got, expected, atol=0.02)
+    assert fast.metadata()["inference_precision"] == "bf16" and "inference_precision" not in reference.metadata()
+    with pytest.raises(ValueError, match="load the checkpoint again"):
+        fast.configure_inference("fp32")
+    compiled = load_policy(str(out))
+    compiled.configure_inference("fp32", compile=True)
+    np.testing.assert_allclose(first_actions(compiled), expected, atol=1e-4)
+    assert compiled.metadata()["compiled"] is True
+    dp = load_policy(str(train(tiny("diffusion_policy", steps=2), demos, tmp_path / "dp", progress=False)))
+    with pytest.raises(ValueError, match="ACT settings.*diffusion"):
+        dp.configure_inference("bf16")

@@ -132,6 +132,9 @@ def main(argv=None) -> int:
                     help="ACT checkpoints: temporal ensembling on (the default of ACT checkpoints)")
     te.add_argument("--no-temporal-ensemble", dest="temporal_ensemble", action="store_false",
                     help="ACT checkpoints: execute each predicted chunk open loop instead")
+    ev.add_argument("--precision", choices=["fp32", "bf16"], default="fp32",
+                    help="ACT checkpoints: the weights' dtype at inference (bf16 uses the CPU's AMX/AVX512-BF16 units)")
+    ev.add_argument("--compile", action="store_true", help="ACT checkpoints: torch.compile the dense blocks")
     ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
     ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
                     help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
@@ -239,7 +242,8 @@ def _dispatch(args) -> int:
 
         run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
                        timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
-                       videos=args.videos, references=args.references)
+                       videos=args.videos, references=args.references, precision=args.precision,
+                       compile=args.compile)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy

@@ -107,6 +107,16 @@ class Normalizer(nn.Module):
         return (x + 1.0) / 2.0 * span + lo
 
 
+def cast_weights(net: nn.Module, dtype: torch.dtype) -> nn.Module:
+    """Cast ``net``'s parameters to ``dtype`` in place, keeping every buffer (the normalization statistics,
+    fixed constants) in its own dtype, for reduced-precision inference."""
+    buffers = {name: b.detach().clone() for name, b in net.named_buffers()}
+    net.to(dtype)
+    for name, b in net.named_buffers():
+        b.data = buffers[name]
+    return net
+
+
 def mlp(sizes: list[int], norm: bool = True, final_act: bool = True) -> nn.Sequential:
     """Linear layers with LayerNorm + ReLU between them (no BatchNorm: batches of one at deployment)."""
     layers: list[nn.Module] = []

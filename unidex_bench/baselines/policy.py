@@ -9,6 +9,11 @@ outcomes do not depend on how trials are batched:
   and its ``action_horizon`` actions from the current step on are executed before replanning.
 - BC-Transformer: the frame stack of the last ``context`` observations (the first repeated at reset).
 The same adapters run under the deployment loop on hardware.
+
+ACT policies can run faster (``configure_inference``): weights in bf16 (the CPU's AMX / AVX512-BF16
+matrix units; normalization and the returned targets stay fp32) and the dense blocks compiled by
+torch.compile. Both change float rounding, so they are recorded in the policy's metadata and an
+evaluation with them is its own run.
 """
 
 from __future__ import annotations
@@ -18,7 +23,7 @@ from collections import deque
 import numpy as np
 import torch
 
-from unidex_bench.baselines.common import ACTION_DIM, CONTROL_MODE, check_layout, layout_of
+from unidex_bench.baselines.common import ACTION_DIM, CONTROL_MODE, cast_weights, check_layout, layout_of
 from unidex_bench.baselines.registry import build_model
 from unidex_bench.evaluation.policy import Policy
 
@@ -35,9 +40,14 @@ def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor
     return (w[:, None, None] * acts).sum(0)
 
 
+PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
+
+
 def inference_features() -> str:
     """The CPU's vector and matrix features that torch's kernels use here (for benchmarks and records)."""
-    return torch.backends.cpu.get_cpu_capability()
+    extra = [name for name, has in (("AMX", torch.cpu._is_amx_tile_supported()),
+                                    ("AVX512_BF16", torch.cpu._is_avx512_bf16_supported())) if has]
+    return "+".join([torch.backends.cpu.get_cpu_capability(), *extra])
 
 
 def _obs_tensors(obs: dict, keys) -> dict[str, torch.Tensor]:
@@ -66,6 +76,7 @@ class BaselinePolicy(Policy):
         self.provenance = provenance
         if temporal_ensemble is not None and family == "act":
             self.cfg.temporal_ensemble = bool(temporal_ensemble)
+        self.precision, self.compiled = "fp32", False
         self._n = 0
 
     @property
@@ -78,9 +89,30 @@ class BaselinePolicy(Policy):
             raise ValueError(f"temporal ensembling is an ACT setting; {self.name} is a {self.family} policy")
         self.cfg.temporal_ensemble = bool(on)
 
+    def configure_inference(self, precision: str = "fp32", compile: bool = False) -> None:
+        """ACT only: cast the weights to ``precision`` ("fp32" or "bf16"; one way, after the weights are
+        loaded) and/or torch.compile the dense blocks."""
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision {precision!r}: choose one of {sorted(PRECISIONS)}")
+        if (precision != "fp32" or compile) and self.family != "act":
+            raise ValueError(f"reduced precision and compilation are ACT settings; {self.name} is a {self.family} "
+                             "policy: evaluate it in fp32, uncompiled")
+        if precision == "fp32" and self.precision != "fp32":
+            raise ValueError(f"the weights were cast to {self.precision}; load the checkpoint again for fp32")
+        if precision != self.precision:
+            cast_weights(self.net, PRECISIONS[precision])
+            self.precision = precision
+        if compile and not self.compiled:
+            self.net.compile_dense_blocks()
+            self.compiled = True
+
     def metadata(self) -> dict:
         meta = super().metadata()
         meta.update(family=self.family, layout=self.layout)
+        if self.precision != "fp32":  # absent: fp32 (the records made before this setting existed)
+            meta.update(inference_precision=self.precision)
+        if self.compiled:
+            meta.update(compiled=True)
         if self.family == "act":
             meta.update(temporal_ensemble=self.cfg.temporal_ensemble,
                         temporal_ensemble_k=self.cfg.temporal_ensemble_k if self.cfg.temporal_ensemble else None)

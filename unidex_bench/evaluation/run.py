@@ -35,12 +35,15 @@ def format_table(table) -> str:
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
                    run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "auto",
-                   temporal_ensemble: bool | None = None, videos: int = 0, references=None):
+                   temporal_ensemble: bool | None = None, videos: int = 0, references=None,
+                   precision: str = "fp32", compile: bool = False):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
     ``references``: the reference set (a name or folder); None: the set a specialist was trained on, else
-    the default set."""
+    the default set. ``precision`` ("fp32" or "bf16") and ``compile``: an ACT checkpoint's inference
+    path (``BaselinePolicy.configure_inference``); recorded in the policy's metadata, and "_bf16" /
+    "_compiled" end the default run name."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
@@ -49,11 +52,16 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         if not hasattr(policy, "temporal_ensemble") or policy.temporal_ensemble is None:
             raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
         policy.temporal_ensemble = temporal_ensemble
+    if precision != "fp32" or compile:
+        if not hasattr(policy, "configure_inference"):
+            raise ValueError(f"{policy_spec}: reduced precision and compilation apply to ACT checkpoints only")
+        policy.configure_inference(precision, compile)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
     identity = evaluation_identity(policy, policy_spec, objects, references)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
-    run = run or f"{policy.name}_{seeds}x{trials}" + ("_no_te" if te_off else "") + f"_{identity_hash(identity)[:8]}"
+    tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
+    run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
     if device == "auto":
         import torch

@@ -7,6 +7,10 @@ the CVAE latent z they form the encoder's input; a transformer decoder with one 
 future step predicts the 30-step chunk of the 21-D action. Training: L1 on the z-scored actions over
 the non-padded steps plus ``kl_weight`` x KL(q(z | p_t, a_{t:t+30}) || N(0, I)); the CVAE encoder sees
 proprioception and the demonstrated chunk (its padded steps masked). Deployment: z = 0, the prior mean.
+
+Inference may run with the weights in bf16 (``common.cast_weights``): inputs are normalized in fp32 by
+the checkpoint's statistics and cast to the weights' dtype at each token's projection; the chunk is
+returned to fp32 before it is un-normalized, so targets keep fp32 precision.
 """
 
 from __future__ import annotations
@@ -71,16 +75,21 @@ class ACTModel(nn.Module):
         tips[..., 3:] = torch.tensor(LABEL_TIP, dtype=pcd.dtype, device=pcd.device)
         return torch.cat([pcd[:, :NUM_CAMERA_POINTS], tips], 1)
 
+    @property
+    def dtype(self) -> torch.dtype:
+        """The weights' dtype (fp32 in training; bf16 when cast for inference)."""
+        return self.queries.dtype
+
     def observation_tokens(self, obs: dict[str, torch.Tensor]) -> list[torch.Tensor]:
-        cfg = self.cfg
-        tokens = [self.proprio_proj(self.normalizer.zscore("proprio", obs["proprio"]))]
+        cfg, dt = self.cfg, self.dtype
+        tokens = [self.proprio_proj(self.normalizer.zscore("proprio", obs["proprio"]).to(dt))]
         if cfg.use_pcd:
             tokens.append(self.pointnet(self.point_cloud(obs["pcd"])))
         if cfg.state_object:
             pose = self.normalizer.zscore("object_pose", obs["object_pose"])
-            tokens.append(self.object_proj(torch.cat([obs["object_id"], pose], -1)))
+            tokens.append(self.object_proj(torch.cat([obs["object_id"], pose], -1).to(dt)))
         if cfg.contact_token:
-            tokens.append(self.contact_mlp(obs["contact"]))
+            tokens.append(self.contact_mlp(obs["contact"].to(dt)))
         return tokens
 
     # ------------------------------------------------------------------ model
@@ -111,9 +120,19 @@ class ACTModel(nn.Module):
         loss = l1 + self.cfg.kl_weight * kl
         return loss, dict(l1=l1.item(), kl=kl.item())
 
+    def compile_dense_blocks(self) -> None:
+        """torch.compile (inductor, static shapes) the dense blocks: each PointNet++ level's shared MLP, the
+        encoder and the decoder. Sampling and grouping stay eager (farthest-point sampling calls fpsample's
+        C++). The first call per batch size compiles (about 15-30 s on 2 cores)."""
+        if self.cfg.use_pcd:
+            for level in self.pointnet.levels:
+                level.mlp.compile(dynamic=False)
+        self.encoder.compile(dynamic=False)
+        self.decoder.compile(dynamic=False)
+
     @torch.no_grad()
     def predict_chunk(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
         """(B, chunk, action_dim) absolute targets, with z at the prior mean."""
         B = obs["proprio"].shape[0]
-        z = torch.zeros(B, self.cfg.latent_dim, device=obs["proprio"].device, dtype=obs["proprio"].dtype)
-        return self.normalizer.unzscore("action", self.decode(self.observation_tokens(obs), z))
+        z = torch.zeros(B, self.cfg.latent_dim, device=obs["proprio"].device, dtype=self.dtype)
+        return self.normalizer.unzscore("action", self.decode(self.observation_tokens(obs), z).float())

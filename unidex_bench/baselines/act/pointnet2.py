@@ -15,6 +15,8 @@ torch-cluster, pytorch3d) with no usable CPU wheels. Choices:
   approach for every placement (its action spread at the first step was 0.2 cm against the
   demonstrations' 12.8 cm) and relying on proprioception, which gives the way only once on it.
 - LayerNorm instead of BatchNorm: deployment runs batches of one.
+- Positions stay fp32 (sampling, grouping, offsets); each level's MLP input is cast to the MLP's own
+  weight dtype, so a model whose weights were cast to bf16 for inference runs its MLPs in bf16.
 """
 
 from __future__ import annotations
@@ -85,6 +87,10 @@ class SetAbstraction(nn.Module):
         self.xyz_scale = xyz_scale
         self.mlp = mlp([in_features + (3 if npoint is None else 6), *widths])
 
+    @property
+    def dtype(self) -> torch.dtype:
+        return self.mlp[0].weight.dtype
+
     def place(self, xyz: torch.Tensor) -> torch.Tensor:
         return (xyz - self.xyz_center.to(xyz.dtype)) / self.xyz_scale
 
@@ -92,13 +98,14 @@ class SetAbstraction(nn.Module):
         """(B, N, 3), (B, N, C) -> centroids (B, S, 3) and their features (B, S, widths[-1]); the group of
         all points gives (None, (B, 1, widths[-1]))."""
         if self.npoint is None:
-            h = self.mlp(torch.cat([self.place(xyz), features.to(xyz.dtype)], -1))
+            h = self.mlp(torch.cat([self.place(xyz), features.to(xyz.dtype)], -1).to(self.dtype))
             return None, h.max(dim=1, keepdim=True).values
         centroids = gather(xyz, farthest_point_sample(xyz, self.npoint))
         nbrs = ball_query(xyz, centroids, self.radius, self.nsample)
         offsets = (gather(xyz, nbrs) - centroids[:, :, None]) / self.radius
         where = self.place(centroids)[:, :, None].expand(-1, -1, self.nsample, -1)
-        h = self.mlp(torch.cat([offsets, where, gather(features, nbrs)], -1))  # (B, S, K, C')
+        grouped = torch.cat([offsets, where, gather(features, nbrs).to(xyz.dtype)], -1)
+        h = self.mlp(grouped.to(self.dtype))  # (B, S, K, C')
         return centroids, h.max(dim=2).values
 
 
