@@ -7,8 +7,8 @@ human-to-Allegro mapping `HUMAN_TO_ALLEGRO`). The mapping's offset, the families
 model's magnitudes were set on replays on training seeds, never on evaluation seeds.
 
 Per reference, drawn from a seed:
-- a grasp family of the object (`FAMILIES`: top and oblique grasps, the bleach neck and front side,
-  the mug turned, the drill's barrel), its approach heading, palm tilt, height, finger spread and palm
+- a grasp family of the object (`FAMILIES`: top and oblique grasps, the necks of the bleach and the
+  mustard from above and obliquely, the mug turned, the drill's barrel), its approach heading, palm tilt, height, finger spread and palm
   clearance, and a subject's hand size;
 - fingertip contacts found by casting rays onto the object's mesh across the grasp (thumb opposing
   index, middle and ring), the pad's tip keypoint placed beyond each contact (`PAD_TO_TIP_KEYPOINT`);
@@ -123,27 +123,34 @@ def _families() -> dict[str, tuple[GraspFamily, ...]]:
     h = {o: get_spec(o).size[2] for o in ("002_master_chef_can", "004_sugar_box", "005_tomato_soup_can",
                                            "008_pudding_box", "010_potted_meat_can", "025_mug", "036_wood_block")}
     bleach = (-0.0115, 0.0)  # the body's axis (the handle takes the rest of the footprint)
+    neck = dict(spread=(0.014, 0.018), palm_gap=(0.005, 0.015))  # fingers close together round a neck
     return {
         "002_master_chef_can": (_top(h["002_master_chef_can"], spread=(0.026, 0.034)), _oblique(0.09, 0.12)),
         "004_sugar_box": (_top(h["004_sugar_box"]), _oblique(0.13, 0.16)),
         "005_tomato_soup_can": (_top(h["005_tomato_soup_can"]), _oblique(0.05, 0.08)),
-        # the cap and shoulder stand over the body, so a palm that clears them cannot reach it from the top;
-        # the body obliquely, the palm tilted steeply or shallowly (vertical, the side grasps lifted 0 of 6)
-        "006_mustard_bottle": (_oblique(0.10, 0.14), _oblique(0.09, 0.12, tilt_deg=(35.0, 50.0), name="oblique_low")),
+        # the neck just above the shoulder, from the top and obliquely: lifted, the shoulder bears on the
+        # fingers. (Clean replays on training seeds: the body obliquely lifted 2 of 6, the neck 8 of 10;
+        # vertical, the side grasps lifted 0 of 6.)
+        "006_mustard_bottle": (_oblique(0.178, 0.186, name="neck_oblique", **neck, contact_depth=(0.9, 1.0)),
+                               GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.178, 0.186), **neck)),
         # a flat box: from the top across its short side (turned, the span exceeds a human hand's)
         "008_pudding_box": (_top(h["008_pudding_box"]),),
         "010_potted_meat_can": (_top(h["010_potted_meat_can"]), _oblique(0.045, 0.07)),
-        # the neck from above (the palm cannot clear the cap for a top grasp of the body), and the upper
-        # body from the front-right side
-        "021_bleach_cleanser": (GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.205, 0.215), centre_xy=bleach,
-                                            spread=(0.014, 0.018), palm_gap=(0.005, 0.015)),
-                                GraspFamily("side_front", (0.0, 15.0), (-60.0, -35.0), (0.13, 0.17), centre_xy=bleach,
-                                            contact_depth=(0.35, 0.75))),
+        # the neck just above the shoulder (the palm cannot clear the cap for a top grasp of the body), from
+        # above and obliquely. (Clean replays on training seeds: on the shoulder's taper, 0.205-0.215 m, the
+        # fingers slid off, 1 of 6; above it 6 of 6, obliquely 3 of 4; the upper body from the front side
+        # lifted 0 of 4.)
+        "021_bleach_cleanser": (GraspFamily("neck", (80.0, 90.0), (70.0, 100.0), (0.222, 0.232), centre_xy=bleach,
+                                            **neck),
+                                _oblique(0.222, 0.232, name="neck_oblique", centre_xy=bleach, **neck)),
         # the body from above, across and turned (the handle, 6 mm thick, is thinner than a fingertip pad)
         "025_mug": (_top(h["025_mug"], centre_xy=(-0.011, 0.0)),
                     _top(h["025_mug"], centre_xy=(-0.011, 0.0), heading_deg=(40.0, 60.0), name="top_turned")),
         # lying on its side: the barrel near the chuck, across (a human grip of the handle is out of the
-        # arm's reach at the corners of the placement range for every heading tried)
+        # arm's reach at the corners of the placement range for every heading tried). Not yet feasible:
+        # clean replays lift 0 of 10, because the Allegro's thumb base (link 15) lands on the barrel's top
+        # and pushes it down while the fingertips never touch; a grasp 1.5 cm higher lifts 0 of 10 too,
+        # and a palm 3-4.5 cm above the barrel is beyond a human finger's reach.
         "035_power_drill": (GraspFamily("barrel", (82.0, 90.0), (75.0, 105.0), (0.025, 0.035), centre_xy=(0.04, 0.0655)),),
         "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _oblique(0.15, 0.19, spread=(0.024, 0.030))),
     }
