@@ -184,6 +184,23 @@ def test_training_resumes_to_the_same_result(name, demos, tmp_path):
         train(other, demos, part, progress=False)
 
 
+def test_time_budget_counts_the_minutes_of_each_run(demos, tmp_path):
+    """A resumed run gets its own budget: an earlier run's hour must not stop it after one step."""
+    from safetensors import safe_open
+    from safetensors.torch import save_file
+
+    cfg = tiny("act_state", steps=4)
+    out = train(cfg, demos, tmp_path / "run", progress=False, max_steps=2)
+    state = out / "trainer_state.safetensors"
+    with safe_open(str(state), "pt") as f:  # as if the first run had trained for an hour
+        meta, tensors = f.metadata(), {k: f.get_tensor(k) for k in f.keys()}
+    save_file(tensors, str(state), dict(meta, wall_s="3600.0"))
+    cfg.train.time_budget_min = 5.0
+    train(cfg, demos, out, progress=False)
+    info = json.loads((out / "config.json").read_text())["training"]
+    assert info["step"] == 4 and info["wall_s"] > 3600
+
+
 def test_checkpoints_keep_their_statistics_and_refuse_other_layouts(demos, tmp_path):
     out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
     policy = load_policy(str(out))

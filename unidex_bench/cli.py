@@ -156,7 +156,7 @@ def main(argv=None) -> int:
                         "(the paper's scale: 8192)")
         tr.add_argument("--num-envs", type=POSITIVE, default=None, help="CPU workers or GPU sub-scenes")
         tr.add_argument("--updates", type=POSITIVE, default=None, help="policy updates (paper: 1000; multi-task 10000)")
-        tr.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes")
+        tr.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes of this run (the same command resumes)")
         tr.add_argument("--rollout-steps", type=POSITIVE, default=None, help="control steps per env per update")
         tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None)
         tr.add_argument("--seed", type=NON_NEGATIVE, default=0)
@@ -188,7 +188,7 @@ def main(argv=None) -> int:
                     "an existing one is resumed")
     tb.add_argument("--steps", type=POSITIVE, default=None, help="override the configuration's gradient steps")
     tb.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes "
-                    "(the same command resumes)")
+                    "of this run (the same command resumes)")
     tb.add_argument("--stop-at", type=POSITIVE, default=None, help="stop and save at this step without changing the "
                     "schedule (the run stays resumable to the configured steps)")
     tb.add_argument("--workers", type=NON_NEGATIVE, default=None, help="DataLoader worker processes")

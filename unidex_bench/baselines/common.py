@@ -149,7 +149,7 @@ class TrainConfig:
     num_workers: int = 0
     seed: int = 0
     val_fraction: float = 0.1
-    time_budget_min: float | None = None  # stop (and save) after this many minutes; resume continues
+    time_budget_min: float | None = None  # stop (and save) after this many minutes of one run; resume continues
 
 
 @dataclasses.dataclass

@@ -270,7 +270,9 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
                     log.log_scalar("val_loss", v, step=step)
             bar.update(1)
             elapsed = wall + time.monotonic() - t0
-            budget_over = tc.time_budget_min is not None and elapsed > 60 * tc.time_budget_min
+            # the budget is this run's: a resumed run gets its own minutes (a total across runs would
+            # stop every resume after one step once the first run had used the budget)
+            budget_over = tc.time_budget_min is not None and time.monotonic() - t0 > 60 * tc.time_budget_min
             if step % tc.save_every == 0 or step == end or budget_over:
                 checkpoint(step, elapsed)
             if budget_over:

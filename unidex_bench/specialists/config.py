@@ -21,7 +21,7 @@ class SpecialistConfig:
     num_envs: int = 2  # CPU: worker processes with one sub-scene each; GPU: sub-scenes of one simulation
     rollout_steps: int = 400  # control steps per env per update (an episode is 200)
     updates: int = 1000
-    time_budget_min: float | None = None  # stop (and save) after this many minutes of training
+    time_budget_min: float | None = None  # stop (and save) after this many minutes of one run's training
     hidden: list[int] = field(default_factory=lambda: [1024, 1024, 512, 256])
     init_log_std: float = -3.0  # std 0.05: the accumulated residual turns noise into a random walk, and at
     # std 0.3 reference replay on the bleach cleanser falls from 62% to 12-19% (measured): explore gently

@@ -154,7 +154,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             progress.write(row)
             bar.update(1)
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
-            budget_over = cfg.time_budget_min is not None and elapsed >= 60 * cfg.time_budget_min
+            # this run's minutes, not the total across resumed runs (which would stop each resume at once)
+            budget_over = cfg.time_budget_min is not None and time.monotonic() - t0 >= 60 * cfg.time_budget_min
             if update % cfg.save_every == 0 or update >= cfg.updates or budget_over:
                 _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, env.rng_states())
             if budget_over:
