@@ -341,7 +341,12 @@ def test_act_inference_in_bf16_and_compiled_stays_close_and_is_recorded(demos, t
         fast.configure_inference("fp32")
     compiled = load_policy(str(out))
     compiled.configure_inference("fp32", compile=True)
+    graphs = torch._dynamo.utils.counters["stats"]["unique_graphs"]
     np.testing.assert_allclose(first_actions(compiled), expected, atol=1e-4)
+    # dynamo really captured the blocks (each PointNet++ level's MLP + pool, encoder, decoder): a
+    # compile that silently captures nothing must not pass for a compiled run
+    blocks = len(compiled.net.pointnet.levels) + 2
+    assert torch._dynamo.utils.counters["stats"]["unique_graphs"] - graphs >= blocks
     assert compiled.metadata()["compiled"] is True
     dp = load_policy(str(train(tiny("diffusion_policy", steps=2), demos, tmp_path / "dp", progress=False)))
     with pytest.raises(ValueError, match="ACT settings.*diffusion"):

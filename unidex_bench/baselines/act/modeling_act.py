@@ -121,14 +121,20 @@ class ACTModel(nn.Module):
         return loss, dict(l1=l1.item(), kl=kl.item())
 
     def compile_dense_blocks(self) -> None:
-        """torch.compile (inductor, static shapes) the dense blocks: each PointNet++ level's shared MLP, the
-        encoder and the decoder. Sampling and grouping stay eager (farthest-point sampling calls fpsample's
-        C++). The first call per batch size compiles (about 15-30 s on 2 cores)."""
-        if self.cfg.use_pcd:
-            for level in self.pointnet.levels:
-                level.mlp.compile(dynamic=False)
-        self.encoder.compile(dynamic=False)
-        self.decoder.compile(dynamic=False)
+        """torch.compile (inductor, static shapes) the dense blocks: each PointNet++ level's shared MLP with
+        its max-pool, the encoder and the decoder. Sampling and grouping stay eager (farthest-point
+        sampling calls fpsample's C++). The first call per batch size compiles (about 15-30 s on 2 cores).
+
+        The bound methods are compiled and set on the instances (``nn.Module.compile()`` captured nothing
+        with torch 2.13 here: it compiles ``Module._call_impl``, whose frame dynamo skips), so the state
+        dict keeps its keys."""
+        blocks = [*(self.pointnet.levels if self.cfg.use_pcd else []), self.encoder, self.decoder]
+        # one method's code serves every level and every loaded policy: past dynamo's default of 8
+        # compiled versions per code object it would fall back to eager without saying so
+        torch._dynamo.config.recompile_limit = max(torch._dynamo.config.recompile_limit, 64)
+        for block in blocks:
+            name = "pool" if hasattr(block, "pool") else "forward"
+            setattr(block, name, torch.compile(getattr(block, name), dynamic=False))
 
     @torch.no_grad()
     def predict_chunk(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:

@@ -15,6 +15,9 @@ torch-cluster, pytorch3d) with no usable CPU wheels. Choices:
   approach for every placement (its action spread at the first step was 0.2 cm against the
   demonstrations' 12.8 cm) and relying on proprioception, which gives the way only once on it.
 - LayerNorm instead of BatchNorm: deployment runs batches of one.
+- Pooling is ``amax``, not ``max(dim).values``: the same values without computing the argmax indices,
+  which made ``max`` about 8x slower on CPU. Its gradient splits evenly between tied maxima (the
+  repeated centroid rows of an under-full group), whose sum is the gradient ``max`` gives one of them.
 - Positions stay fp32 (sampling, grouping, offsets); each level's MLP input is cast to the MLP's own
   weight dtype, so a model whose weights were cast to bf16 for inference runs its MLPs in bf16.
 """
@@ -98,15 +101,17 @@ class SetAbstraction(nn.Module):
         """(B, N, 3), (B, N, C) -> centroids (B, S, 3) and their features (B, S, widths[-1]); the group of
         all points gives (None, (B, 1, widths[-1]))."""
         if self.npoint is None:
-            h = self.mlp(torch.cat([self.place(xyz), features.to(xyz.dtype)], -1).to(self.dtype))
-            return None, h.max(dim=1, keepdim=True).values
+            return None, self.pool(torch.cat([self.place(xyz), features.to(xyz.dtype)], -1)[:, None])
         centroids = gather(xyz, farthest_point_sample(xyz, self.npoint))
         nbrs = ball_query(xyz, centroids, self.radius, self.nsample)
         offsets = (gather(xyz, nbrs) - centroids[:, :, None]) / self.radius
         where = self.place(centroids)[:, :, None].expand(-1, -1, self.nsample, -1)
         grouped = torch.cat([offsets, where, gather(features, nbrs).to(xyz.dtype)], -1)
-        h = self.mlp(grouped.to(self.dtype))  # (B, S, K, C')
-        return centroids, h.max(dim=2).values
+        return centroids, self.pool(grouped)
+
+    def pool(self, grouped: torch.Tensor) -> torch.Tensor:
+        """The shared MLP over each group's points, max-pooled: (B, S, K, C) -> (B, S, C')."""
+        return self.mlp(grouped.to(self.dtype)).amax(dim=2)
 
 
 class PointNet2Encoder(nn.Module):
