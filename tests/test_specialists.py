@@ -128,6 +128,60 @@ def test_interrupted_collection_resumes_without_duplicates_or_losses(dataset_dir
     assert again["candidates"] == summary["candidates"]
 
 
+class _CountingPolicy:
+    """Reference replay plus a constant residual, counting the control steps it is asked for."""
+
+    obs_mode, control_mode, name = "state", "pd_wrist_fingertip_residual", "counting"
+
+    def __init__(self, residual):
+        self.residual, self.steps = np.asarray(residual, np.float32), 0
+
+    def reset(self, num_envs, seeds=None):
+        self.n = num_envs
+
+    def act(self, obs):
+        self.steps += 1
+        return np.tile(self.residual, (self.n, 1))
+
+
+def test_rollouts_stop_once_decided_with_the_same_outcomes():
+    from unidex_bench.evaluation.policy import ReferenceReplayPolicy
+    from unidex_bench.references.sets import reference_set_for_policy
+    from unidex_bench.specialists.collect import RolloutEnv
+
+    env = RolloutEnv(OBJ, str(reference_set_for_policy(ReferenceReplayPolicy(), None)))
+    lifted_away = np.zeros(18, np.float32)
+    lifted_away[2] = 1.0  # the wrist 10 cm above the reference: it never closes on the object
+    try:
+        for residual, succeeds in [(np.zeros(18), True), (lifted_away, False)]:
+            for record in (False, True):
+                full, stopped = _CountingPolicy(residual), _CountingPolicy(residual)
+                assert env.run(full, COLLECT_SEED_BASE, record=record)[0] is succeeds
+                assert env.run(stopped, COLLECT_SEED_BASE, record=record, stop_when_decided=True)[0] is succeeds
+                assert full.steps == 200
+                if not succeeds:  # never lifted: out of reach once fewer than 60 steps are left
+                    assert stopped.steps == 141
+                elif record:  # a recorded success runs on, to be kept whole
+                    assert stopped.steps == 200
+                else:  # a verification rollout ends at its first success
+                    assert 60 <= stopped.steps < 200
+    finally:
+        env.close()
+
+
+def test_collection_keeps_the_same_trajectories_with_every_rollout_run_to_the_end(dataset_dir, tmp_path):
+    out, _, summary = dataset_dir
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, stop_when_decided=False)
+    full = collect_object(OBJ, "reference_replay", tmp_path, cfg, progress=False)
+    counts = ("kept", "candidates", "candidate_failures", "verification_rejections", "verification_rollouts",
+              "verification_successes")
+    assert {k: full[k] for k in counts} == {k: summary[k] for k in counts}
+    assert kept_seeds(tmp_path / OBJ) == kept_seeds(out / OBJ)
+    for a, b in zip(shards(tmp_path / OBJ), shards(out / OBJ)):
+        for ea, eb in zip(a.episodes(), b.episodes()):
+            np.testing.assert_array_equal(a.load(ea["episode_id"])["actions"], b.load(eb["episode_id"])["actions"])
+
+
 def test_episode_restored_through_env_states_reproduces_observations(dataset_dir):
     import gymnasium as gym
 

@@ -24,7 +24,7 @@ from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, reference_set_for_policy, same_reference_set
 from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, can_still_succeed
 
 COLLECT_SEED_BASE = 500_000  # candidate k of an object uses seed 500_000 + k: a training seed (< 10^6)
 TARGET_CONTROL_MODE = "pd_wrist_fingertip_target"
@@ -94,6 +94,10 @@ class CollectConfig:
     shard_size: int = 50  # episodes per .h5 shard
     max_candidates: int | None = None  # per object; default 20 x per_object
     references: str | None = None  # a reference set name or folder; None: the one the specialist was trained on
+    # End a rollout once its outcome is decided: a verification rollout at its first success, any rollout
+    # once success is out of reach. The kept set is the same either way (``False``: every rollout runs
+    # its 200 steps, the reference path of ``benchmarks/bench_pipeline.py``).
+    stop_when_decided: bool = True
 
 
 class RolloutEnv:
@@ -110,8 +114,12 @@ class RolloutEnv:
         self.env = gym.make("UniDexGraspLift-v1", **self.env_kwargs)
         self.task = self.env.unwrapped
 
-    def run(self, policy, seed: int, perturbation=None, record: bool = False):
-        """One fixed-length episode; returns (success_once, Episode or None)."""
+    def run(self, policy, seed: int, perturbation=None, record: bool = False, stop_when_decided: bool = False):
+        """One episode; returns (success_once, Episode or None).
+
+        ``stop_when_decided``: stop once success_once is decided (a success, or success out of reach),
+        except that a recorded episode that succeeds runs its full length (it may be kept). An episode
+        stopped short of success returns no Episode: it is never kept."""
         import torch
 
         options = {} if perturbation is None else {"placement_perturbation": perturbation}
@@ -122,11 +130,16 @@ class RolloutEnv:
             steps_obs.append(_numpy(self.task.demonstration_obs()))
             states.append(_numpy(self.task.get_state_dict()))
         success_once = False
-        for _ in range(EPISODE_STEPS):
+        for t in range(1, EPISODE_STEPS + 1):
             u = np.asarray(policy.act(obs.cpu().numpy() if torch.is_tensor(obs) else obs), dtype=np.float32)
             obs, _, _, _, info = self.env.step(torch.as_tensor(u))
             ok = bool(info["success"][0])
             success_once |= ok
+            if stop_when_decided:
+                if success_once and not record:
+                    return True, None
+                if not success_once and not can_still_succeed(int(info["hold_steps"][0]), t):
+                    return False, None
             if record:
                 actions.append(self.task.agent.controller.last_target[0].cpu().numpy())
                 residuals.append(u[0])
@@ -214,8 +227,9 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     try:
         while len(kept) < cfg.per_object and state.next_candidate < max_candidates:
             seed = COLLECT_SEED_BASE + state.next_candidate
-            ok, ep = env.run(policy, seed, record=True)
-            result = verify(ok, lambda j: env.run(policy, seed, cfg.verification.perturbation(seed, j))[0],
+            ok, ep = env.run(policy, seed, record=True, stop_when_decided=cfg.stop_when_decided)
+            result = verify(ok, lambda j: env.run(policy, seed, cfg.verification.perturbation(seed, j),
+                                                  stop_when_decided=cfg.stop_when_decided)[0],
                             cfg.verification.rollouts)
             if result.admitted:
                 ep.info.update(verification=asdict(result), source=source)

@@ -46,6 +46,12 @@ PLACEMENT_YAW = math.radians(15.0)  # +- uniform
 LIFT_SUCCESS = 0.20  # m
 HOLD_STEPS = 60  # 3 s at 20 Hz
 EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
+
+
+def can_still_succeed(hold_steps: int, steps_done: int) -> bool:
+    """Whether an episode that has not succeeded yet still can: success needs HOLD_STEPS consecutive
+    lifted steps, and each of the episode's remaining steps adds at most one to the count."""
+    return hold_steps + (EPISODE_STEPS - steps_done) >= HOLD_STEPS
 # A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
 CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
 CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
@@ -323,7 +329,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         """The privileged observation o_spec = (s_priv, p, b, F, tau_hat, e) of "Privileged observation"."""
         agent = self.agent
         obj = self.obj
-        goals = self.goals()
+        # the reference's object position now (goals()["obj"], without the rotations the reward also needs)
+        ref_obj = self.ref_object_pos[torch.arange(self.num_envs, device=self.device), self._ref_step()]
         return dict(
             joint_torque=agent.robot.get_qf(),
             joint_vel=agent.robot.get_qvel(),
@@ -333,7 +340,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             proprio=agent.proprioception_vector(),
             contact=self.contact_bits.float(),
             contact_force=self.tip_forces.clone(),
-            reference=torch.cat([self.reference_targets(), goals["obj"]], -1),
+            reference=torch.cat([self.reference_targets(), ref_obj], -1),
             # fresh tensors: observations must not share memory from one call to the next
             obj_mass=self.obj_mass[:, None].clone(),
             obj_friction=self.obj_friction[:, None].clone(),
