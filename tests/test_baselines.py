@@ -201,6 +201,22 @@ def test_time_budget_counts_the_minutes_of_each_run(demos, tmp_path):
     assert info["step"] == 4 and info["wall_s"] > 3600
 
 
+def test_train_baseline_takes_a_training_seed_into_its_own_run(demos, tmp_path, monkeypatch):
+    from unidex_bench.cli import main
+
+    cfg = tiny("act_state", steps=2)
+    path = tmp_path / "tiny.json"
+    path.write_text(json.dumps(cfg.to_dict()))
+    monkeypatch.chdir(tmp_path)
+    for seed in ([], ["--seed", "3"]):
+        assert main(["train-baseline", "--config", str(path), "--data", str(demos), *seed]) in (0, None)
+    first, second = tmp_path / "outputs/baselines/act_state_cpu", tmp_path / "outputs/baselines/act_state_cpu_seed3"
+    assert json.loads((first / "config.json").read_text())["training"]["config"]["train"]["seed"] == 0
+    assert json.loads((second / "config.json").read_text())["training"]["config"]["train"]["seed"] == 3
+    a, b = _weights(first), _weights(second)
+    assert any(not torch.equal(a[k], b[k]) for k in a)  # another initialization and batch order
+
+
 def test_checkpoints_keep_their_statistics_and_refuse_other_layouts(demos, tmp_path):
     out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "ckpt", progress=False)
     policy = load_policy(str(out))

@@ -192,6 +192,9 @@ def main(argv=None) -> int:
     tb.add_argument("--stop-at", type=POSITIVE, default=None, help="stop and save at this step without changing the "
                     "schedule (the run stays resumable to the configured steps)")
     tb.add_argument("--workers", type=NON_NEGATIVE, default=None, help="DataLoader worker processes")
+    tb.add_argument("--seed", type=NON_NEGATIVE, default=None, help="training seed (initialization, batch order, "
+                    "noise; the validation split is fixed by the trajectories); a seed other than the "
+                    "configuration's trains into <name>_<scale>_seed<N> by default")
     tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
     lb = sub.add_parser("leaderboard", help="rebuild leaderboards/README.md and index.html")
     lb.add_argument("--out", type=Path, default=Path("leaderboards"))
@@ -395,11 +398,13 @@ def _train_baseline(args) -> None:
     from unidex_bench.paths import baseline_config_path
 
     cfg = BaselineConfig.load(args.config or baseline_config_path(args.baseline, args.scale))
-    overrides = dict(steps=args.steps, time_budget_min=args.time_budget_min, num_workers=args.workers)
+    default_seed = cfg.train.seed
+    overrides = dict(steps=args.steps, time_budget_min=args.time_budget_min, num_workers=args.workers, seed=args.seed)
     for k, v in overrides.items():
         if v is not None:
             setattr(cfg.train, k, v)
-    out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}"
+    seed_tag = "" if cfg.train.seed == default_seed else f"_seed{cfg.train.seed}"
+    out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}{seed_tag}"
     train(cfg, args.data, out, logger=args.logger, max_steps=args.stop_at)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects ...)")
 
