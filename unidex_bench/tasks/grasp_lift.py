@@ -325,19 +325,27 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         return self.compute_dense_reward(obs, action, info) / self.reward_config.max_reward
 
     # ------------------------------------------------------------------ observations
-    def _get_obs_extra(self, info: dict):
+    def _get_obs_state_dict(self, info: dict):
+        """ManiSkill's (agent, extra) state dict, with the agent's joint velocities and proprioception
+        read once for both parts (the same values; each was assembled twice per step)."""
+        agent = self._get_obs_agent()
+        return dict(agent=agent, extra=self._get_obs_extra(info, agent_obs=agent))
+
+    def _get_obs_extra(self, info: dict, agent_obs: dict | None = None):
         """The privileged observation o_spec = (s_priv, p, b, F, tau_hat, e) of "Privileged observation"."""
         agent = self.agent
         obj = self.obj
+        if agent_obs is None:
+            agent_obs = dict(qvel=agent.robot.get_qvel(), proprio=agent.proprioception_vector())
         # the reference's object position now (goals()["obj"], without the rotations the reward also needs)
         ref_obj = self.ref_object_pos[torch.arange(self.num_envs, device=self.device), self._ref_step()]
         return dict(
             joint_torque=agent.robot.get_qf(),
-            joint_vel=agent.robot.get_qvel(),
+            joint_vel=agent_obs["qvel"].clone(),
             obj_linear_vel=obj.linear_velocity,
             obj_angular_vel=obj.angular_velocity,
             tip_vel=self.tip_vel.clone(),
-            proprio=agent.proprioception_vector(),
+            proprio=agent_obs["proprio"].clone(),
             contact=self.contact_bits.float(),
             contact_force=self.tip_forces.clone(),
             reference=torch.cat([self.reference_targets(), ref_obj], -1),
