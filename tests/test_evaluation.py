@@ -221,3 +221,18 @@ def html_unescape(text: str) -> str:
     import html
 
     return html.unescape(text)
+
+
+def test_the_simulation_backend_is_an_explicit_choice(tmp_path):
+    """No silent GPU: 'auto' is refused, and the default is the published CPU protocol."""
+    import inspect
+
+    from unidex_bench.cli import main
+    from unidex_bench.evaluation.run import run_evaluation
+
+    with pytest.raises(ValueError, match="choose 'cpu'.*'cuda'"):
+        run_evaluation("reference_replay", ["005_tomato_soup_can"], 1, 1, 1, tmp_path, quiet=True, device="auto")
+    assert inspect.signature(run_evaluation).parameters["device"].default == "cpu"
+    with pytest.raises(SystemExit) as exit_:
+        main(["evaluate", "--policy", "reference_replay", "--objects", "005_tomato_soup_can", "--device", "auto"])
+    assert exit_.value.code == 2

@@ -88,3 +88,26 @@ def test_reset_per_env_and_bad_input():
         ctrl.update(torch.full((2, RESIDUAL_DIM), float("nan")))
     with pytest.raises(ValueError, match="alpha"):
         ResidualConfig(alpha=0.0)
+
+
+def test_a_partial_reset_resets_only_its_sub_scenes_controller_state():
+    """ManiSkill resets controllers under an all-ones reset mask; the task names the sub-scenes instead,
+    and only theirs lose the accumulated residual and the IK warm start (batched GPU scenes)."""
+    from types import SimpleNamespace
+
+    from unidex_bench.agents.wrist_fingertip_controller import PDWristFingertipResidualController
+
+    n, dof = 3, 23
+    ctrl = PDWristFingertipResidualController.__new__(PDWristFingertipResidualController)  # no simulator
+    ctrl.residual = ResidualController(n)
+    ctrl.active_joint_indices = torch.arange(dof)
+    reset_qpos = torch.full((n, dof), 0.5)
+    ctrl.articulation = SimpleNamespace(get_qpos=lambda: reset_qpos)
+    ctrl._ik_qpos = torch.ones(n, dof, dtype=torch.float64)
+    ctrl.residual.update(torch.ones(n, RESIDUAL_DIM))
+    before = ctrl.residual.accumulated.clone()
+    ctrl.reset_subscenes(torch.tensor([1]))
+    assert torch.equal(ctrl.residual.accumulated[[0, 2]], before[[0, 2]]) and not ctrl.residual.accumulated[1].any()
+    assert torch.equal(ctrl._ik_qpos[:, 0], torch.tensor([1.0, 0.5, 1.0], dtype=torch.float64))
+    ctrl.reset_subscenes(None)  # a full reset: every sub-scene
+    assert not ctrl.residual.accumulated.any() and torch.equal(ctrl._ik_qpos, reset_qpos.double())

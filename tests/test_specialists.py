@@ -359,7 +359,7 @@ def test_episode_seeds_are_drawn_below_the_training_limit_and_their_generator_re
 
 def test_gpu_partial_resets_draw_seeds_below_the_training_limit():
     from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
-    from unidex_bench.specialists.env import next_seeds
+    from unidex_bench.specialists.env import first_seeds, next_seeds
 
     rng = np.random.default_rng(0)
     current = np.array([10, 11, 12, 13])
@@ -367,3 +367,6 @@ def test_gpu_partial_resets_draw_seeds_below_the_training_limit():
     out = next_seeds(current, mask, rng)
     assert out[0] == 10 and out[2] == 12 and (out[mask] != current[mask]).all()
     assert ((0 <= out) & (out < TRAIN_SEED_LIMIT)).all()
+    # a resumed GPU run starts from seed + updates x sub-scenes: still training seeds, all distinct
+    first = first_seeds(3 * 1000 + 120 * 8192, 8192)
+    assert ((0 <= first) & (first < TRAIN_SEED_LIMIT)).all() and len(set(first.tolist())) == 8192

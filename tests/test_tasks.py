@@ -210,3 +210,16 @@ def test_scripted_top_grasp_lifts_and_holds_the_soup_can():
     assert info["success"].item() and info["lift_height"].item() > 0.25
     assert info["num_contacts"].item() >= 2  # the thumb and at least one finger press the can
     env.close()
+
+
+def test_domain_randomization_reconfigures_single_scene_envs_only():
+    """Batched envs restart by partial resets, which ManiSkill cannot combine with reconfiguring: their
+    draws are made per sub-scene when the scene is built."""
+    from unidex_bench.tasks.grasp_lift import default_reconfiguration_freq
+
+    assert default_reconfiguration_freq(True, 1) == 1
+    assert default_reconfiguration_freq(True, 8192) == 0
+    assert default_reconfiguration_freq(None, 1) == 0
+    env = gym.make("UniDexGraspLift-v1", object_ids=["005_tomato_soup_can"], domain_randomization=True)
+    assert env.unwrapped.reconfiguration_freq == 1
+    env.close()

@@ -136,8 +136,9 @@ def main(argv=None) -> int:
                     help="ACT checkpoints: the weights' dtype at inference (bf16 uses the CPU's AMX/AVX512-BF16 units)")
     ev.add_argument("--compile", action="store_true", help="ACT checkpoints: torch.compile the dense blocks")
     ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
-    ev.add_argument("--device", choices=["auto", "cpu", "cuda"], default="auto",
-                    help="cpu: AsyncVectorEnv workers; cuda: batched GPU simulation (auto: cuda when present)")
+    ev.add_argument("--device", choices=["cpu", "cuda"], default="cpu",
+                    help="cpu: AsyncVectorEnv workers, a fresh scene per trial (the published protocol); cuda: "
+                    "batched GPU simulation, recorded as another backend (GPU and CPU PhysX are not bit-equal)")
     _references_option(ev, f"the set a specialist checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")

@@ -91,6 +91,11 @@ class TaskSpaceIK:
 
 class PDWristFingertipController(PDJointPosController):
     config: PDWristFingertipControllerConfig
+    # The sub-scenes the next reset() is for. ManiSkill sets scene._reset_mask back to all ones before it
+    # resets controllers, so on a partial reset of a batched (GPU) scene the mask would reset every
+    # sub-scene's controller state; the task sets this from its episode initialization instead. None:
+    # every sub-scene (a full reset, or a reset to recorded env states).
+    pending_reset_idx: torch.Tensor | None = None
 
     def _initialize_joints(self):
         super()._initialize_joints()
@@ -107,8 +112,18 @@ class PDWristFingertipController(PDJointPosController):
 
     def reset(self):
         super().reset()
-        # Warm-start IK from the configuration the robot was reset to.
-        self._ik_qpos = self.qpos.clone().double()
+        idx, self.pending_reset_idx = self.pending_reset_idx, None
+        self.reset_subscenes(idx)
+
+    def reset_subscenes(self, env_idx: torch.Tensor | None) -> None:
+        """Reset the controller state of the sub-scenes ``env_idx`` (None: all) and no other: the IK warm
+        start becomes the configuration those robots were reset to."""
+        q = self.qpos.clone().double()
+        current = getattr(self, "_ik_qpos", None)
+        if env_idx is None or current is None or current.shape != q.shape:
+            self._ik_qpos = q
+        else:
+            current[env_idx] = q[env_idx].to(current.device)
 
     def solve(self, action: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
         """Joint targets (B, 23) for a batch of 21-D actions, warm-started from q0 (B, 23)."""
@@ -174,9 +189,9 @@ class PDWristFingertipResidualController(PDWristFingertipController):
         """``source()`` returns the current reference targets (N, 21) of every sub-scene."""
         self.reference_source = source
 
-    def reset(self):
-        super().reset()
-        self.residual.reset(torch.nonzero(self.scene._reset_mask).flatten())
+    def reset_subscenes(self, env_idx: torch.Tensor | None) -> None:
+        super().reset_subscenes(env_idx)
+        self.residual.reset(env_idx)
 
     def set_action(self, action: torch.Tensor):
         if self.reference_source is None:

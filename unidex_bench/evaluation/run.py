@@ -34,7 +34,7 @@ def format_table(table) -> str:
 
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
                    run: str | None = None,
-                   timeout: float = 30.0, quiet: bool = False, device: str = "auto",
+                   timeout: float = 30.0, quiet: bool = False, device: str = "cpu",
                    temporal_ensemble: bool | None = None, videos: int = 0, references=None,
                    precision: str = "fp32", compile: bool = False):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
@@ -58,15 +58,16 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         policy.configure_inference(precision, compile)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r}: choose 'cpu' (a fresh CPU scene per trial) or 'cuda' (batched GPU "
+                         "simulation); the two are not bit-equal, so the choice is explicit and recorded")
     identity = evaluation_identity(policy, policy_spec, objects, references)
+    if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
+        identity["sim_backend"] = "physx_cuda"
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
     run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
-    if device == "auto":
-        import torch
-
-        device = "cuda" if torch.cuda.is_available() else "cpu"
     all_trials = protocol_trials(objects, seeds, trials)
     records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
                        references=references)

@@ -80,6 +80,13 @@ class ObjectSampler(gym.Wrapper):
         self.rng.bit_generator.state = state
 
 
+def first_seeds(seed: int, num_envs: int) -> np.ndarray:
+    """The first episode seeds of ``num_envs`` sub-scenes or workers: consecutive from ``seed``, wrapped
+    below TRAIN_SEED_LIMIT (a resumed run's ``seed`` grows with updates x num_envs, which at thousands of
+    GPU sub-scenes would reach the evaluation seeds)."""
+    return (int(seed) + np.arange(num_envs, dtype=np.int64)) % TRAIN_SEED_LIMIT
+
+
 def next_seeds(current: np.ndarray, mask: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """The sub-scenes' episode seeds after a reset of those in ``mask``: new draws below TRAIN_SEED_LIMIT
     there, the current seeds elsewhere."""
@@ -131,7 +138,7 @@ class GraspLiftTorchRLEnv(EnvBase):
         self._seed = seed
         self._seeded_once = False
         self._gpu_rng = np.random.default_rng(seed)
-        self._gpu_seeds = np.arange(num_envs, dtype=np.int64) + seed
+        self._gpu_seeds = first_seeds(seed, num_envs)
         self._success_once = torch.zeros(num_envs, 1, dtype=torch.bool, device=device)
 
     # -------------------------------------------------------------- resuming
@@ -164,7 +171,7 @@ class GraspLiftTorchRLEnv(EnvBase):
         mask = None if mask is None or mask.all() else mask.reshape(-1)
         seeds = None
         if not self._seeded_once:  # the first reset seeds every worker; later episodes follow their generators
-            seeds = [self._seed + i for i in range(self._num)]
+            seeds = first_seeds(self._seed, self._num).tolist()
             self._seeded_once, mask = True, None
         if self.gpu:
             if mask is not None:

@@ -103,9 +103,19 @@ def task_info(obs_mode: str, control_mode: str) -> dict:
                 reward_mode="none", residual=asdict(ResidualConfig()), reward=asdict(RewardConfig()))
 
 
+def default_reconfiguration_freq(domain_randomization, num_envs: int) -> int:
+    """1 (a fresh scene, and fresh draws, every episode) for a randomized single-scene env; else 0."""
+    return 1 if domain_randomization and num_envs == 1 else 0
+
+
 @dataclass
 class DomainRandomization:
-    """Multiplicative ranges sampled per sub-scene at each reconfiguration (off unless passed)."""
+    """Multiplicative ranges sampled per sub-scene at each reconfiguration (off unless passed).
+
+    Where they are drawn: a single-scene env (the CPU backend, one per worker process) rebuilds its scene
+    every episode, so each episode draws its own object scale, mass and friction. A batched env (GPU
+    sub-scenes) draws them once per sub-scene when the scene is built and never reconfigures: its
+    episodes restart by partial resets, which ManiSkill cannot combine with reconfiguration."""
 
     mass: tuple[float, float] = (0.8, 1.2)
     friction: tuple[float, float] = (0.7, 1.3)
@@ -145,7 +155,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         base_mode = obs_mode
         if self.custom_obs_mode is not None:
             base_mode = "pointcloud" if (obs_mode == "visuotactile" and pcd_source == "camera") else "state_dict"
-        kwargs.setdefault("reconfiguration_freq", 1 if self.domain_randomization else 0)
+        kwargs.setdefault("reconfiguration_freq", default_reconfiguration_freq(self.domain_randomization,
+                                                                             kwargs.get("num_envs", 1)))
         super().__init__(*args, obs_mode=base_mode, **kwargs)
 
     def reset(self, seed=None, options=None):

@@ -97,6 +97,10 @@ class RobotTableEnv(BaseEnv):
         self.agent.contact_sensor.watch([self.table_scene.table, self.table_scene.ground])
 
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
+        # the controller resets after this, under a reset mask ManiSkill has set back to all sub-scenes:
+        # tell it which ones this reset is for
+        if hasattr(self.agent.controller, "pending_reset_idx"):
+            self.agent.controller.pending_reset_idx = env_idx
         self.table_scene.initialize(env_idx)
         # TableSceneBuilder skips robots whose uid contains "allegro": place ours here.
         keyframe = self.agent.keyframes["rest"]
