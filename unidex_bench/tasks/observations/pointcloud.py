@@ -14,7 +14,6 @@ from dataclasses import dataclass
 
 import fpsample
 import numpy as np
-import open3d as o3d
 import torch
 
 from mani_skill.utils.geometry.trimesh_utils import get_component_meshes
@@ -54,6 +53,17 @@ def camera_ray_directions(spec: DepthCameraSpec) -> np.ndarray:
     return (d / np.linalg.norm(d, axis=-1, keepdims=True)).astype(np.float32)
 
 
+def _open3d():
+    """Open3D's ray caster, imported where it is used: state-only runs (GPU machines brought up with a
+    few wheels) never need it."""
+    try:
+        import open3d
+    except ImportError as e:
+        raise ImportError(f"the visuotactile point cloud ray-casts with Open3D, which is not installed ({e}); "
+                          "pip install open3d, or use obs_mode='state'") from None
+    return open3d
+
+
 class RaycastCamera:
     """Casts a depth image against the collision meshes of the given bodies at their current poses.
 
@@ -67,6 +77,7 @@ class RaycastCamera:
         cam_dirs = camera_ray_directions(spec)
         self.cos_to_axis = cam_dirs[:, 0]  # SAPIEN's camera looks along its x axis
         dirs = cam_dirs @ R.T.astype(np.float32)
+        o3d = _open3d()
         self.rays = o3d.core.Tensor(np.concatenate([np.broadcast_to(t, dirs.shape), dirs], -1).astype(np.float32))
         self.origin, self.dirs = t.astype(np.float32), dirs
         self.bodies, self.local_vertices, triangles = [], [], []
@@ -93,6 +104,7 @@ class RaycastCamera:
         for body, v in zip(self.bodies, self.local_vertices):
             T = body.entity_pose.to_transformation_matrix().astype(np.float32)
             posed.append(v @ T[:3, :3].T + T[:3, 3])
+        o3d = _open3d()
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.concatenate(posed)), self.triangles)
         t_hit = scene.cast_rays(self.rays)["t_hit"].numpy()
