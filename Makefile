@@ -27,3 +27,4 @@ bench: setup
 	$(PY) benchmarks/bench_tasks.py
 	$(PY) benchmarks/bench_physics.py
 	$(PY) benchmarks/bench_evaluate.py
+	$(PY) benchmarks/bench_pipeline.py
