@@ -2,7 +2,10 @@
 and the projected time of the full protocol (10 objects x 5 seeds x 100 trials), against the 1-hour
 target on 2 cores. The steady-state rate is the slope between a short and a long run (so the worker
 start-up, paid once per protocol, is not counted per trial); the reference is a single process on
-the same trials in the same run, so the printed ratio is the parallel speed-up.
+the same trials in the same run, so the printed ratio is the parallel speed-up. Two parallel paths
+are timed: the shipped one, with the policy inside each worker (``evaluate_in_workers``, what
+``unidex-bench evaluate`` runs for a local policy), and the policy in this process beside an
+AsyncVectorEnv (``evaluate``: remote policies and the Python API). The projection uses the shipped one.
 Run: .venv/bin/python benchmarks/bench_evaluate.py [--trials 20] [--workers 2]
 """
 
@@ -15,22 +18,27 @@ from pathlib import Path
 
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy
 from unidex_bench.evaluation.protocol import trials
-from unidex_bench.evaluation.runner import evaluate
+from unidex_bench.evaluation.runner import evaluate, evaluate_in_workers
 
 FULL_PROTOCOL = 10 * 5 * 100
 
 
-def seconds(workers: int, n: int, objects) -> float:
+def seconds(workers: int, n: int, objects, in_workers: bool = False) -> float:
     with tempfile.TemporaryDirectory() as tmp:
         t = time.perf_counter()
-        evaluate(ReferenceReplayPolicy(), trials(objects, 1, n), Path(tmp) / "r.jsonl", workers=workers, progress=False)
+        if in_workers:
+            evaluate_in_workers(dict(spec="reference_replay"), ReferenceReplayPolicy(), trials(objects, 1, n),
+                                Path(tmp) / "r.jsonl", workers=workers, progress=False)
+        else:
+            evaluate(ReferenceReplayPolicy(), trials(objects, 1, n), Path(tmp) / "r.jsonl", workers=workers,
+                     progress=False)
         return time.perf_counter() - t
 
 
-def rate(workers: int, n: int, objects) -> tuple[float, float]:
+def rate(workers: int, n: int, objects, in_workers: bool = False) -> tuple[float, float]:
     """(steady-state trials/min, start-up seconds) from a run of n/4 and a run of n trials per object."""
     short, long_ = max(1, n // 4), n
-    t_short, t_long = seconds(workers, short, objects), seconds(workers, long_, objects)
+    t_short, t_long = seconds(workers, short, objects, in_workers), seconds(workers, long_, objects, in_workers)
     per_trial = (t_long - t_short) / (len(objects) * (long_ - short))
     return 60.0 / per_trial, t_short - per_trial * len(objects) * short
 
@@ -42,10 +50,12 @@ def main():
     args = parser.parse_args()
     objects = ["005_tomato_soup_can", "021_bleach_cleanser"]
     single, _ = rate(1, args.trials, objects)
-    parallel, startup = rate(args.workers, args.trials, objects)
+    beside, _ = rate(args.workers, args.trials, objects)
+    parallel, startup = rate(args.workers, args.trials, objects, in_workers=True)
     minutes = FULL_PROTOCOL / parallel + startup / 60
     print(f"single process (reference): {single:6.1f} trials/min")
-    print(f"{args.workers} workers:                {parallel:6.1f} trials/min  (speed-up {parallel / single:.2f}x), "
+    print(f"{args.workers} workers, policy beside:  {beside:6.1f} trials/min  (speed-up {beside / single:.2f}x)")
+    print(f"{args.workers} workers, policy inside:  {parallel:6.1f} trials/min  (speed-up {parallel / single:.2f}x), "
           f"start-up {startup:.0f} s")
     print(f"projected full protocol ({FULL_PROTOCOL} trials): {minutes:.0f} min  (target <= 60 min on 2 cores)")
 

@@ -1,4 +1,5 @@
 import json
+import os
 import shutil
 import subprocess
 import threading
@@ -236,3 +237,59 @@ def test_the_simulation_backend_is_an_explicit_choice(tmp_path):
     with pytest.raises(SystemExit) as exit_:
         main(["evaluate", "--policy", "reference_replay", "--objects", "005_tomato_soup_can", "--device", "auto"])
     assert exit_.value.code == 2
+
+
+CRASHING_POLICY = '''
+import os
+import numpy as np
+
+class CrashOnSeed:
+    """Reference replay that kills its own process on the trial seeded CRASH_SEED."""
+    name, obs_mode, control_mode, action_dim = "crash_on_seed", "state", "pd_wrist_fingertip_residual", 18
+
+    def reset(self, num_envs, seeds=None):
+        if int(os.environ["CRASH_SEED"]) in list(seeds or []):
+            os._exit(3)
+        self.n = num_envs
+
+    def act(self, obs):
+        return np.zeros((self.n, 18), np.float32)
+
+    def metadata(self):
+        return dict(name=self.name)
+'''
+
+
+def test_the_policy_inside_each_worker_gives_a_single_process_records_trial_for_trial(tmp_path, monkeypatch):
+    """Batch 1 in every worker: a neural checkpoint's records equal one process's, whatever the worker
+    count; a worker that dies is replaced, and only the trial that kills it is recorded as failed."""
+    import torch
+
+    from unidex_bench.agents.residual_controller import RESIDUAL_DIM
+    from unidex_bench.evaluation.runner import evaluate_in_workers
+    from unidex_bench.evaluation.submission import prepare_policy
+    from unidex_bench.tasks.grasp_lift import state_layout
+
+    obs_dim = sum(n for _, n in state_layout("pd_wrist_fingertip_residual"))
+    torch.manual_seed(5)
+    net = MLPPolicy(obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=(8,))
+    for p in net.net.parameters():  # small residuals that still move the hand: outcomes differ by trial
+        torch.nn.init.normal_(p, std=0.3)
+    ckpt = save_checkpoint(net, tmp_path / "ckpt", obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=[8])
+    ts = trials(["005_tomato_soup_can"], 1, 3)
+    one = evaluate(prepare_policy(str(ckpt)), ts, tmp_path / "one.jsonl", workers=1, progress=False)
+    inside = evaluate_in_workers(dict(spec=str(ckpt)), prepare_policy(str(ckpt)), ts, tmp_path / "in.jsonl",
+                                 workers=2, progress=False)
+    assert inside == one
+
+    (tmp_path / "crashing_policy.py").write_text(CRASHING_POLICY)
+    monkeypatch.syspath_prepend(str(tmp_path))
+    monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    monkeypatch.setenv("CRASH_SEED", str(ts[1].seed))
+    spec = "crashing_policy:CrashOnSeed"
+    recs = evaluate_in_workers(dict(spec=spec), prepare_policy(spec), ts, tmp_path / "crash.jsonl", workers=2,
+                               progress=False)
+    assert set(recs) == {t.key for t in ts}
+    assert recs[ts[1].key]["error"] == "worker process died running this trial alone" and not recs[ts[1].key]["success_once"]
+    assert all(recs[t.key]["error"] is None for t in (ts[0], ts[2]))
+    assert len(load_records(tmp_path / "crash.jsonl")) == 3 == len((tmp_path / "crash.jsonl").read_text().splitlines())

@@ -144,6 +144,8 @@ def test_a_specialist_runs_on_the_set_it_was_trained_on_unless_told(capsys):
 
 
 def test_evaluate_references_reaches_the_env_and_the_records(folder, tmp_path, monkeypatch):
+    import concurrent.futures
+
     made = []
     sync = gym.vector.SyncVectorEnv
 
@@ -151,7 +153,13 @@ def test_evaluate_references_reaches_the_env_and_the_records(folder, tmp_path, m
         made.append(sync(fns))
         return made[-1]
 
+    class InProcessPool(concurrent.futures.ThreadPoolExecutor):  # the in-worker evaluator's pool, likewise
+        def __init__(self, max_workers, mp_context=None, initializer=None, initargs=()):
+            super().__init__(max_workers, initializer=initializer, initargs=initargs)
+
     monkeypatch.setattr(gym.vector, "AsyncVectorEnv", in_process)
+    monkeypatch.setattr(gym.vector, "SyncVectorEnv", in_process)
+    monkeypatch.setattr(concurrent.futures, "ProcessPoolExecutor", InProcessPool)
     # an MLP over 1 feature fails at its first action: enough to write the run's records
     ckpt = save_checkpoint(MLPPolicy(obs_dim=1, action_dim=18, hidden=(4,)), tmp_path / "ck", obs_dim=1, action_dim=18,
                            hidden=[4], name="tiny")

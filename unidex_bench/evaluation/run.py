@@ -10,8 +10,8 @@ from pathlib import Path
 from unidex_bench.evaluation.protocol import protocol_info
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
-from unidex_bench.evaluation.runner import evaluate, evaluation_identity, identity_hash
-from unidex_bench.evaluation.submission import load_policy
+from unidex_bench.evaluation.runner import IN_WORKERS, evaluate, evaluate_in_workers, evaluation_identity, identity_hash
+from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
@@ -47,15 +47,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
-    policy = load_policy(policy_spec, timeout=timeout)
-    if temporal_ensemble is not None:
-        if not hasattr(policy, "temporal_ensemble") or policy.temporal_ensemble is None:
-            raise ValueError(f"{policy_spec}: temporal ensembling is an ACT setting; this policy has none")
-        policy.temporal_ensemble = temporal_ensemble
-    if precision != "fp32" or compile:
-        if not hasattr(policy, "configure_inference"):
-            raise ValueError(f"{policy_spec}: reduced precision and compilation apply to ACT checkpoints only")
-        policy.configure_inference(precision, compile)
+    recipe = dict(spec=policy_spec, timeout=timeout, temporal_ensemble=temporal_ensemble, precision=precision,
+                  compile=compile)
+    policy = prepare_policy(**recipe)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
     if device not in ("cpu", "cuda"):
@@ -64,13 +58,22 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     identity = evaluation_identity(policy, policy_spec, objects, references)
     if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
         identity["sim_backend"] = "physx_cuda"
+    # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the
+    # worker count); a remote one stays behind one connection in this process
+    in_workers = device == "cpu" and not policy_spec.startswith(("ws://", "wss://"))
+    if in_workers:
+        identity["execution"] = IN_WORKERS
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
     run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
     all_trials = protocol_trials(objects, seeds, trials)
-    records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
-                       references=references)
+    if in_workers:
+        records = evaluate_in_workers(recipe, policy, all_trials, records_path, workers=workers, identity=identity,
+                                      references=references)
+    else:
+        records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
+                           references=references)
     wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)

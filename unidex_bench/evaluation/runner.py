@@ -8,8 +8,9 @@ restarted and the batch's trials are rerun one at a time, so an error fails only
 trial's scene, seed and policy state never depend on the trials batched with it. The numbers can: a
 neural policy's forward pass over a batch of 2 rounds differently from one over a batch of 1, and
 rounding-size differences flip marginal grasps (3 of 30 trials of the shipped generalist between 1 and
-2 workers, `leaderboards/hardware_twin/HOW.md`). Run files record the worker count; compare runs made
-with the same count.
+2 workers, `leaderboards/hardware_twin/HOW.md`). Run files record the worker count. ``evaluate_in_workers``
+(what ``unidex-bench evaluate`` runs for a local policy) avoids both: each worker holds its own copy of
+the policy and runs whole trials at batch 1, so records do not depend on the worker count.
 
 A records file is keyed by an identity (the policy and its checkpoint hash or server metadata, the
 protocol, task and reference-set versions): ``<run>.identity.json`` beside it. Resuming under another
@@ -198,6 +199,15 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
     return arr, errors
 
 
+def _open_records(records_path: Path, trials: list[Trial], identity: dict | None) -> tuple[dict, list[Trial]]:
+    """(the finished records by key, the trials still to run); checks or writes the identity first."""
+    records_path.parent.mkdir(parents=True, exist_ok=True)
+    if identity is not None:
+        check_identity(records_path, identity)
+    done = load_records(records_path)
+    return done, [t for t in trials if t.key not in done]
+
+
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
              device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
              references=None) -> dict[str, dict]:
@@ -213,11 +223,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    records_path.parent.mkdir(parents=True, exist_ok=True)
-    if identity is not None:
-        check_identity(records_path, identity)
-    done = load_records(records_path)
-    todo = [t for t in trials if t.key not in done]
+    done, todo = _open_records(records_path, trials, identity)
     if not todo:
         return done
     if device == "cuda":
@@ -245,6 +251,94 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
         sim.close()
         torch.set_num_threads(threads)
     return done
+
+
+IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` for evaluate_in_workers
+
+
+def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
+                        progress: bool = True, identity: dict | None = None, references=None) -> dict[str, dict]:
+    """``evaluate`` on the CPU with the policy inside each of ``workers`` processes: every worker prepares
+    its own copy from ``recipe`` (``submission.prepare_policy``'s arguments) and rolls out whole trials,
+    one env each, so no control step waits on a round trip to this process, and a neural policy runs at
+    batch 1 whatever the worker count (its outcomes do not depend on it). ``policy`` (prepared here)
+    names the run and its modes. Each finished trial is appended at once, as in ``evaluate``. When a
+    worker process dies, the trials in flight then run again one at a time, each in a fresh worker, so
+    only a trial that kills its worker by itself is recorded as failed (with the reason)."""
+    import multiprocessing as mp
+    from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
+    from concurrent.futures.process import BrokenProcessPool
+
+    from tqdm import tqdm
+
+    records_path = Path(records_path)
+    done, todo = _open_records(records_path, trials, identity)
+    if not todo:
+        return done
+    workers = max(1, min(workers, len(todo)))
+    start = (recipe, policy.obs_mode, policy.control_mode, todo[0].object_id, references)
+    suspects: list[Trial] = []  # in flight when a worker died: each runs alone next, to find the one that kills
+    bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
+    try:
+        while todo:
+            alone = suspects[:1]
+            batch = alone or [t for t in todo if t not in suspects]
+            size = 1 if alone else workers
+            with ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_worker_start,
+                                     initargs=start) as pool:
+                # at most one trial per worker in flight, so a death leaves only those trials in doubt
+                queue, pending, lost = list(batch), {}, []
+                while (queue or pending) and not lost:
+                    while queue and len(pending) < size:
+                        trial = queue.pop(0)
+                        pending[pool.submit(_worker_trial, trial)] = trial
+                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    for fut in finished:
+                        trial = pending.pop(fut)
+                        try:
+                            rec = fut.result()
+                        except BrokenProcessPool:
+                            lost.append(trial)
+                            continue
+                        _record([trial], [rec], records_path, done)
+                        bar.update(1)
+            if alone and lost:  # it killed its worker by itself: that trial fails, with the reason
+                rec = EpisodeOutcome(1).records(["worker process died running this trial alone"])[0]
+                _record(alone, [rec], records_path, done)
+                bar.update(1)
+            elif lost:
+                suspects = [*lost, *pending.values()]  # the trials in flight at the death
+            if alone:
+                suspects.pop(0)
+            todo = [t for t in todo if t.key not in done]
+    finally:
+        bar.close()
+    return done
+
+
+_WORKER: dict = {}
+
+
+def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references) -> None:
+    import gymnasium as gym
+    import torch
+
+    from unidex_bench.evaluation.submission import prepare_policy
+
+    torch.set_num_threads(1)  # one core per worker: intra-op threads would spin against the other worker
+    _WORKER["policy"] = prepare_policy(**recipe)
+    _WORKER["sim"] = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object,
+                                                                              references)]))
+
+
+def _worker_trial(trial: Trial) -> dict:
+    """One trial in this worker: the same episode loop as ``evaluate``'s, at batch 1."""
+    sim, policy = _WORKER["sim"], _WORKER["policy"]
+    try:
+        return _run_batch(sim.venv, policy, trial.object_id, [trial.seed], 1)[0]
+    except Exception as e:
+        sim.restart()
+        return EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0]
 
 
 class _Simulation:

@@ -105,6 +105,23 @@ def save_checkpoint(policy: MLPPolicy, folder: Path, **config) -> Path:
     return folder
 
 
+def prepare_policy(spec: str, timeout: float = 30.0, temporal_ensemble: bool | None = None,
+                   precision: str = "fp32", compile: bool = False) -> Policy:
+    """``load_policy`` plus the evaluator's settings: ACT's temporal ensembling (None: the checkpoint's
+    setting) and its inference path (``BaselinePolicy.configure_inference``). The evaluator's main
+    process and each of its rollout workers prepare a policy this one way."""
+    policy = load_policy(spec, timeout=timeout)
+    if temporal_ensemble is not None:
+        if not hasattr(policy, "temporal_ensemble") or policy.temporal_ensemble is None:
+            raise ValueError(f"{spec}: temporal ensembling is an ACT setting; this policy has none")
+        policy.temporal_ensemble = temporal_ensemble
+    if precision != "fp32" or compile:
+        if not hasattr(policy, "configure_inference"):
+            raise ValueError(f"{spec}: reduced precision and compilation apply to ACT checkpoints only")
+        policy.configure_inference(precision, compile)
+    return policy
+
+
 def load_policy(spec: str, timeout: float = 30.0) -> Policy:
     """``spec``: 'reference_replay', 'random', a checkpoint directory, 'module:factory' or 'ws://host:port'."""
     if spec in BUILTIN:
