@@ -68,16 +68,15 @@ def _sim_steps(summary: dict) -> int:
 
 
 def _state_rate(object_id: str, steps: int = 300) -> float:
-    """The bare task's control steps/s with state observations, reference replay (no policy network)."""
-    import gymnasium as gym
-    import numpy as np
+    """The bare task's control steps/s in collection's own env (state observations), reference replay
+    (no policy network)."""
     import torch
 
-    import unidex_bench  # noqa: F401
+    from unidex_bench.specialists.collect import RolloutEnv
 
     torch.set_num_threads(1)
-    env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], obs_mode="state", reward_mode="none",
-                   control_mode="pd_wrist_fingertip_residual", reconfiguration_freq=1, sim_backend="physx_cpu")
+    rollout = RolloutEnv(object_id, None)  # None: the default reference set, as reference replay collects on
+    env = rollout.env
     env.reset(seed=0)
     zero = torch.zeros(1, 18)
     for _ in range(10):
@@ -88,7 +87,7 @@ def _state_rate(object_id: str, steps: int = 300) -> float:
         if (i + 11) % 200 == 0:
             env.reset(seed=i)
     rate = steps / (time.perf_counter() - t0)
-    env.close()
+    rollout.close()
     return rate
 
 

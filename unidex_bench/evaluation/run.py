@@ -47,14 +47,14 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
+    if device not in ("cpu", "cuda"):
+        raise ValueError(f"device {device!r}: choose 'cpu' (a fresh CPU scene per trial) or 'cuda' (batched GPU "
+                         "simulation); the two are not bit-equal, so the choice is explicit and recorded")
     recipe = dict(spec=policy_spec, timeout=timeout, temporal_ensemble=temporal_ensemble, precision=precision,
                   compile=compile)
     policy = prepare_policy(**recipe)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
-    if device not in ("cpu", "cuda"):
-        raise ValueError(f"device {device!r}: choose 'cpu' (a fresh CPU scene per trial) or 'cuda' (batched GPU "
-                         "simulation); the two are not bit-equal, so the choice is explicit and recorded")
     identity = evaluation_identity(policy, policy_spec, objects, references)
     if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
         identity["sim_backend"] = "physx_cuda"

@@ -332,13 +332,8 @@ def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: 
 
 
 def _worker_trial(trial: Trial) -> dict:
-    """One trial in this worker: the same episode loop as ``evaluate``'s, at batch 1."""
-    sim, policy = _WORKER["sim"], _WORKER["policy"]
-    try:
-        return _run_batch(sim.venv, policy, trial.object_id, [trial.seed], 1)[0]
-    except Exception as e:
-        sim.restart()
-        return EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0]
+    """One trial in this worker: ``evaluate``'s episode loop and simulation-failure handling, at batch 1."""
+    return _run_alone(_WORKER["sim"], _WORKER["policy"], trial.object_id, trial, 1)
 
 
 class _Simulation:

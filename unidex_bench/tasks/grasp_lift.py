@@ -46,12 +46,6 @@ PLACEMENT_YAW = math.radians(15.0)  # +- uniform
 LIFT_SUCCESS = 0.20  # m
 HOLD_STEPS = 60  # 3 s at 20 Hz
 EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
-
-
-def can_still_succeed(hold_steps: int, steps_done: int) -> bool:
-    """Whether an episode that has not succeeded yet still can: success needs HOLD_STEPS consecutive
-    lifted steps, and each of the episode's remaining steps adds at most one to the count."""
-    return hold_steps + (EPISODE_STEPS - steps_done) >= HOLD_STEPS
 # A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
 CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
 CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
@@ -101,6 +95,12 @@ def task_info(obs_mode: str, control_mode: str) -> dict:
                 episode_steps=EPISODE_STEPS, lift_success_m=LIFT_SUCCESS, hold_steps=HOLD_STEPS,
                 placement_xy_m=PLACEMENT_XY, placement_yaw_rad=PLACEMENT_YAW, pcd_source="raycast",
                 reward_mode="none", residual=asdict(ResidualConfig()), reward=asdict(RewardConfig()))
+
+
+def can_still_succeed(hold_steps: int, steps_done: int) -> bool:
+    """Whether an episode that has not succeeded yet still can: success needs HOLD_STEPS consecutive
+    lifted steps, and each of the episode's remaining steps adds at most one to the count."""
+    return hold_steps + (EPISODE_STEPS - steps_done) >= HOLD_STEPS
 
 
 def default_reconfiguration_freq(domain_randomization, num_envs: int) -> int:

@@ -77,7 +77,7 @@ class RaycastCamera:
         cam_dirs = camera_ray_directions(spec)
         self.cos_to_axis = cam_dirs[:, 0]  # SAPIEN's camera looks along its x axis
         dirs = cam_dirs @ R.T.astype(np.float32)
-        o3d = _open3d()
+        self._o3d = o3d = _open3d()
         self.rays = o3d.core.Tensor(np.concatenate([np.broadcast_to(t, dirs.shape), dirs], -1).astype(np.float32))
         self.origin, self.dirs = t.astype(np.float32), dirs
         self.bodies, self.local_vertices, triangles = [], [], []
@@ -104,7 +104,7 @@ class RaycastCamera:
         for body, v in zip(self.bodies, self.local_vertices):
             T = body.entity_pose.to_transformation_matrix().astype(np.float32)
             posed.append(v @ T[:3, :3].T + T[:3, 3])
-        o3d = _open3d()
+        o3d = self._o3d
         scene = o3d.t.geometry.RaycastingScene()
         scene.add_triangles(o3d.core.Tensor(np.concatenate(posed)), self.triangles)
         t_hit = scene.cast_rays(self.rays)["t_hit"].numpy()
