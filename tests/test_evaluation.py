@@ -4,6 +4,7 @@ import shutil
 import subprocess
 import threading
 import time
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
@@ -89,6 +90,46 @@ def test_same_seeds_same_records_and_resume_loses_nothing(replay_runs):
         assert full[key]["success_at_end"] == resumed[key]["success_at_end"]
     assert len(load_records(root / "resumed.jsonl")) == 4
     assert res.per_object(full).equals(res.per_object(resumed))
+
+
+@dataclass
+class ReplayOrRandom(RandomPolicy):
+    """Replays the reference on the trials of ``replay_seeds`` and acts at random on the others."""
+
+    name = "replay_or_random"
+    replay_seeds: tuple = ()
+
+    def reset(self, num_envs: int, seeds=None) -> None:
+        super().reset(num_envs, seeds)
+        self._replay = np.array([s in self.replay_seeds for s in seeds])
+
+    def act(self, obs):
+        return np.where(self._replay[:, None], 0.0, super().act(obs)).astype(np.float32)
+
+
+def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_their_batch(tmp_path):
+    """Ending a trial at its decision leaves success_once as the full episode has it; its record stops at
+    the decision, so in a batch of 2 whose trials end at different steps each records what it does alone."""
+    from unidex_bench.evaluation.runner import END_WHEN_DECIDED, identity_path
+    from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, HOLD_STEPS
+
+    ts = trials(["005_tomato_soup_can"], 1, 2)
+    policy = ReplayOrRandom(replay_seeds=(ts[0].seed,))
+    full = evaluate(policy, ts, tmp_path / "full.jsonl", workers=1, progress=False, stop_when_decided=False,
+                    identity=dict(policy=policy.name))
+    batch2 = evaluate(policy, ts, tmp_path / "b2.jsonl", workers=2, progress=False, identity=dict(policy=policy.name))
+    alone = evaluate(policy, ts, tmp_path / "b1.jsonl", workers=1, progress=False)
+    assert [full[t.key]["success_once"] for t in ts] == [True, False]  # both ends of the decision are covered
+    for t in ts:
+        assert batch2[t.key]["success_once"] == full[t.key]["success_once"]
+        assert batch2[t.key] == alone[t.key]
+        assert full[t.key]["steps"] == EPISODE_STEPS and full[t.key]["success_at_end"] is not None
+        assert batch2[t.key]["success_at_end"] is None
+    assert HOLD_STEPS <= batch2[ts[0].key]["steps"] < EPISODE_STEPS  # its first success
+    assert batch2[ts[1].key]["steps"] == EPISODE_STEPS - HOLD_STEPS + 1  # a 3 s hold no longer fits
+    assert json.loads(identity_path(tmp_path / "b2.jsonl").read_text())["episodes"] == END_WHEN_DECIDED
+    assert "episodes" not in json.loads(identity_path(tmp_path / "full.jsonl").read_text())
+    assert np.isnan(res.per_object(batch2)["success_at_end"][0])
 
 
 def test_bad_actions_fail_their_trial_with_the_reason(tmp_path):

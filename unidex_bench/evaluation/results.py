@@ -24,10 +24,17 @@ def per_object(records) -> pd.DataFrame:
         k, n = sum(bool(r["success_once"]) for r in mine), len(mine)
         lo, hi = wilson_interval(k, n)
         rows.append(dict(object_id=object_id, seen=object_id in SEEN_OBJECTS, successes=k, trials=n, rate=k / n,
-                         ci_low=lo, ci_high=hi, success_at_end=sum(bool(r["success_at_end"]) for r in mine) / n,
+                         ci_low=lo, ci_high=hi, success_at_end=_success_at_end(mine),
                          errors=sum(r.get("error") is not None for r in mine),
                          **{f"fail_{m}": sum(r.get("failure") == m for r in mine) for m in FAILURE_MODES}))
     return pd.DataFrame(rows)
+
+
+def _success_at_end(records) -> float:
+    """The fraction of trials that ran to the end and were successful there; NaN when none ran to the end
+    (trials that end once decided record success_at_end as None)."""
+    ran = [r for r in records if r.get("success_at_end") is not None]
+    return sum(bool(r["success_at_end"]) for r in ran) / len(ran) if ran else float("nan")
 
 
 def failure_counts(table: pd.DataFrame) -> dict[str, int]:

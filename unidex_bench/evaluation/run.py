@@ -10,7 +10,8 @@ from pathlib import Path
 from unidex_bench.evaluation.protocol import protocol_info
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
-from unidex_bench.evaluation.runner import IN_WORKERS, evaluate, evaluate_in_workers, evaluation_identity, identity_hash
+from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers,
+                                            evaluation_identity, identity_hash, with_episode_end)
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
 from unidex_bench.references.sets import reference_set_for_policy
@@ -36,14 +37,16 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                    run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "cpu",
                    temporal_ensemble: bool | None = None, videos: int = 0, references=None,
-                   precision: str = "fp32", compile: bool = False):
+                   precision: str = "fp32", compile: bool = False, full_episodes: bool = False):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
     ``references``: the reference set (a name or folder); None: the set a specialist was trained on, else
     the default set. ``precision`` ("fp32" or "bf16") and ``compile``: an ACT checkpoint's inference
     path (``BaselinePolicy.configure_inference``); recorded in the policy's metadata, and "_bf16" /
-    "_compiled" end the default run name."""
+    "_compiled" end the default run name. ``full_episodes``: run every trial's 200 steps instead of ending it
+    once its outcome is decided (the same success_once; success_at_end and the failure modes over the
+    whole episode, for analyses that need them); recorded in the identity, so the two never pool."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
@@ -63,6 +66,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     in_workers = device == "cpu" and not policy_spec.startswith(("ws://", "wss://"))
     if in_workers:
         identity["execution"] = IN_WORKERS
+    identity = with_episode_end(identity, not full_episodes)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
     run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
@@ -70,16 +74,17 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     all_trials = protocol_trials(objects, seeds, trials)
     if in_workers:
         records = evaluate_in_workers(recipe, policy, all_trials, records_path, workers=workers, identity=identity,
-                                      references=references)
+                                      references=references, stop_when_decided=not full_episodes)
     else:
         records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
-                           references=references)
+                           references=references, stop_when_decided=not full_episodes)
     wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)
     config = dict(objects=objects, seeds=seeds, trials_per_seed=trials, protocol=protocol_info(objects, seeds, trials),
                   task=identity["task"], references=identity["references"], device=_device_name(device),
                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu", workers=workers,
+                  episodes="full" if full_episodes else END_WHEN_DECIDED,
                   identity_sha256=identity_hash(identity), command=" ".join(sys.argv))
     result = write_result(records, out, run, identity["policy"], config)
     if videos:

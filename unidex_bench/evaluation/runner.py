@@ -1,6 +1,9 @@
 """The seeded evaluator: runs a policy over the protocol's trials in parallel CPU worker processes
 (gymnasium AsyncVectorEnv, as ManiSkill recommends for its CPU backend), one fresh seeded scene per
-trial, fixed-length episodes with terminations ignored. Each finished trial is appended to
+trial, terminations ignored. A trial ends once its outcome is decided (its first success, or the step
+from which a 3 s hold is out of reach; ManiSkill's evaluations likewise end episodes at success), which
+leaves success_once as the full EPISODE_STEPS would and saves a fifth of the steps; ``stop_when_decided``
+False runs every trial to the end instead. Each finished trial is appended to
 ``records.jsonl`` (flushed and fsynced), so an interrupted run resumes where it stopped and loses
 nothing. A policy that raises, returns a wrongly shaped action or NaN/inf fails that trial with the
 reason recorded; the other trials go on. A simulation that fails (a worker that raises or dies) is
@@ -30,9 +33,11 @@ from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import canonical_name
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, task_info
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, can_still_succeed, task_info
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
+# the identity's ``episodes`` when trials end at their decision (``with_episode_end``)
+END_WHEN_DECIDED = "end when decided"
 
 
 class RecordsMismatch(ValueError):
@@ -107,36 +112,53 @@ def failure_mode(success: bool, error: str | None, touched: bool, max_lift: floa
 
 class EpisodeOutcome:
     """What one batch of ``n`` episodes did, step by step from the task's info: success now and once,
-    any fingertip contact, the highest lift; ``records`` turns it into per-trial records."""
+    any fingertip contact, the highest lift; ``records`` turns it into per-trial records.
 
-    def __init__(self, n: int):
-        self.n = n
+    ``stop_when_decided``: each trial's record stops at the step its outcome is decided (its first
+    success, or the step from which the hold can no longer reach 3 s; ``decided`` says which trials are
+    there), so a record never depends on the steps its batch ran after it. success_once is the same as
+    over the full episode; success_at_end is then None (the end was not run) and the highest lift and
+    contact are those up to the decision. Otherwise every trial runs its EPISODE_STEPS."""
+
+    def __init__(self, n: int, stop_when_decided: bool = False):
+        self.n, self.stop_when_decided = n, stop_when_decided
         self.success_once = np.zeros(n, bool)
         self.success = np.zeros(n, bool)
         self.touched = np.zeros(n, bool)
         self.max_lift = np.full(n, -np.inf)
         self.out_of_range = np.zeros(n, int)
+        self.decided = np.zeros(n, bool)
+        self.steps = np.zeros(n, int)
 
     def count_out_of_range(self, action: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
         """Count steps whose action leaves the action space (a residual controller clips them to it)."""
         if action.shape[-1] == low.shape[-1]:
-            self.out_of_range += ((action < low - 1e-6) | (action > high + 1e-6)).any(-1)
+            self.out_of_range += ((action < low - 1e-6) | (action > high + 1e-6)).any(-1) & ~self.decided
 
     def update(self, info: dict) -> None:
-        self.success = np.asarray(info["success"], bool).reshape(self.n)
+        live = ~self.decided
+        self.steps += live
+        self.success = np.where(live, np.asarray(info["success"], bool).reshape(self.n), self.success)
         self.success_once |= self.success
-        self.touched |= np.asarray(info["num_contacts"]).reshape(self.n) > 0
-        self.max_lift = np.maximum(self.max_lift, np.asarray(info["lift_height"], dtype=float).reshape(self.n))
+        self.touched |= live & (np.asarray(info["num_contacts"]).reshape(self.n) > 0)
+        lift = np.asarray(info["lift_height"], dtype=float).reshape(self.n)
+        self.max_lift = np.where(live, np.maximum(self.max_lift, lift), self.max_lift)
+        if self.stop_when_decided:
+            hold = np.asarray(info["hold_steps"]).reshape(self.n)
+            self.decided |= self.success_once | np.array(
+                [not can_still_succeed(int(h), int(t)) for h, t in zip(hold, self.steps)])
 
     def records(self, errors: list[str | None]) -> list[dict]:
         out = []
         for i in range(self.n):
             ok = bool(self.success_once[i]) and errors[i] is None
             lift = float(self.max_lift[i])
-            out.append(dict(success_once=ok, success_at_end=bool(self.success[i]) and errors[i] is None,
+            ran_to_end = not self.stop_when_decided or self.steps[i] >= EPISODE_STEPS
+            at_end = bool(self.success[i]) and errors[i] is None if ran_to_end else None
+            out.append(dict(success_once=ok, success_at_end=at_end,
                             error=errors[i], failure=failure_mode(ok, errors[i], bool(self.touched[i]), lift),
                             max_lift_m=round(lift, 4) if np.isfinite(lift) else None, touched=bool(self.touched[i]),
-                            out_of_range_actions=int(self.out_of_range[i])))
+                            out_of_range_actions=int(self.out_of_range[i]), steps=int(self.steps[i])))
         return out
 
 
@@ -199,35 +221,44 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
     return arr, errors
 
 
-def _open_records(records_path: Path, trials: list[Trial], identity: dict | None) -> tuple[dict, list[Trial]]:
+def with_episode_end(identity: dict, stop_when_decided: bool) -> dict:
+    """``identity`` naming how its trials end: ``episodes`` END_WHEN_DECIDED, or no key for full episodes
+    (the identities, and run-name hashes, of the runs made before trials could end early)."""
+    identity = {k: v for k, v in identity.items() if k != "episodes"}
+    return dict(identity, episodes=END_WHEN_DECIDED) if stop_when_decided else identity
+
+
+def _open_records(records_path: Path, trials: list[Trial], identity: dict | None,
+                  stop_when_decided: bool) -> tuple[dict, list[Trial]]:
     """(the finished records by key, the trials still to run); checks or writes the identity first."""
     records_path.parent.mkdir(parents=True, exist_ok=True)
     if identity is not None:
-        check_identity(records_path, identity)
+        check_identity(records_path, with_episode_end(identity, stop_when_decided))
     done = load_records(records_path)
     return done, [t for t in trials if t.key not in done]
 
 
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
              device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
-             references=None) -> dict[str, dict]:
+             references=None, stop_when_decided: bool = True) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
     ManiSkill's GPU simulation (physx_cuda), one scene per object, reset with the trials' seeds.
     ``identity``: what made these records (see ``check_identity``); resuming under another is refused.
     ``references``: the reference set the trials draw from (a set name or folder; None: the default set),
-    the one ``identity`` records.
+    the one ``identity`` records. ``stop_when_decided``: end each trial once its outcome is decided
+    (``EpisodeOutcome``); False: run all EPISODE_STEPS. ``identity`` is checked as ``with_episode_end`` marks it.
     """
     import gymnasium as gym
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    done, todo = _open_records(records_path, trials, identity)
+    done, todo = _open_records(records_path, trials, identity, stop_when_decided)
     if not todo:
         return done
     if device == "cuda":
-        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress, references)
+        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress, references, stop_when_decided)
     workers = max(1, min(workers, len(todo)))
     import torch
 
@@ -245,7 +276,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
         for object_id, group in _by_object(todo).items():
-            _run_group(sim, policy, object_id, group, workers, records_path, done, bar)
+            _run_group(sim, policy, object_id, group, workers, records_path, done, bar, stop_when_decided)
     finally:
         bar.close()
         sim.close()
@@ -256,8 +287,10 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
 IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` for evaluate_in_workers
 
 
+
 def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
-                        progress: bool = True, identity: dict | None = None, references=None) -> dict[str, dict]:
+                        progress: bool = True, identity: dict | None = None, references=None,
+                        stop_when_decided: bool = True) -> dict[str, dict]:
     """``evaluate`` on the CPU with the policy inside each of ``workers`` processes: every worker prepares
     its own copy from ``recipe`` (``submission.prepare_policy``'s arguments) and rolls out whole trials,
     one env each, so no control step waits on a round trip to this process, and a neural policy runs at
@@ -272,11 +305,11 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    done, todo = _open_records(records_path, trials, identity)
+    done, todo = _open_records(records_path, trials, identity, stop_when_decided)
     if not todo:
         return done
     workers = max(1, min(workers, len(todo)))
-    start = (recipe, policy.obs_mode, policy.control_mode, todo[0].object_id, references)
+    start = (recipe, policy.obs_mode, policy.control_mode, todo[0].object_id, references, stop_when_decided)
     suspects: list[Trial] = []  # in flight when a worker died: each runs alone next, to find the one that kills
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
@@ -319,7 +352,8 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
 _WORKER: dict = {}
 
 
-def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references) -> None:
+def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
+                  stop_when_decided: bool) -> None:
     import gymnasium as gym
     import torch
 
@@ -327,13 +361,14 @@ def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: 
 
     torch.set_num_threads(1)  # one core per worker: intra-op threads would spin against the other worker
     _WORKER["policy"] = prepare_policy(**recipe)
+    _WORKER["stop_when_decided"] = stop_when_decided
     _WORKER["sim"] = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object,
                                                                               references)]))
 
 
 def _worker_trial(trial: Trial) -> dict:
     """One trial in this worker: ``evaluate``'s episode loop and simulation-failure handling, at batch 1."""
-    return _run_alone(_WORKER["sim"], _WORKER["policy"], trial.object_id, trial, 1)
+    return _run_alone(_WORKER["sim"], _WORKER["policy"], trial.object_id, trial, 1, _WORKER["stop_when_decided"])
 
 
 class _Simulation:
@@ -362,7 +397,7 @@ def _by_object(todo: list[Trial]) -> dict[str, list[Trial]]:
 
 
 def _run_group(sim: _Simulation, policy: Policy, object_id: str, group: list[Trial], n: int, records_path: Path,
-               done: dict, bar):
+               done: dict, bar, stop_when_decided: bool = False):
     """An object's trials, ``n`` at a time (one per env), each batch recorded as soon as it ends. When the
     simulation fails, it is restarted and each trial of the batch runs alone (the other envs repeat its
     seed), so only a trial that fails by itself is recorded as failed, with the error."""
@@ -370,17 +405,18 @@ def _run_group(sim: _Simulation, policy: Policy, object_id: str, group: list[Tri
         batch = group[start : start + n]
         seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))  # pad the last batch
         try:
-            recs = _run_batch(sim.venv, policy, object_id, seeds, n)
+            recs = _run_batch(sim.venv, policy, object_id, seeds, n, stop_when_decided)
         except Exception:
             sim.restart()
-            recs = [_run_alone(sim, policy, object_id, t, n) for t in batch]
+            recs = [_run_alone(sim, policy, object_id, t, n, stop_when_decided) for t in batch]
         _record(batch, recs, records_path, done)
         bar.update(len(batch))
 
 
-def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n: int) -> dict:
+def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n: int,
+               stop_when_decided: bool = False) -> dict:
     try:
-        return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, n)[0]
+        return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, n, stop_when_decided)[0]
     except Exception as e:
         sim.restart()
         return EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0]
@@ -423,7 +459,7 @@ class _NumpyVectorEnv:
 
 
 def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool,
-                  references=None):
+                  references=None, stop_when_decided: bool = True):
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -443,18 +479,19 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
 
         sim = _Simulation(make_venv)
         try:
-            _run_group(sim, policy, object_id, group, n, records_path, done, bar)
+            _run_group(sim, policy, object_id, group, n, records_path, done, bar, stop_when_decided)
         finally:
             sim.close()
     bar.close()
     return done
 
 
-def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -> list[dict]:
+def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int,
+               stop_when_decided: bool = False) -> list[dict]:
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
     space = venv.single_action_space
     low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
-    outcome = EpisodeOutcome(n)
+    outcome = EpisodeOutcome(n, stop_when_decided)
     errors: list[str | None] = [None] * n
     try:
         policy.reset(n, seeds)
@@ -471,4 +508,6 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int) -
         outcome.count_out_of_range(action, low, high)
         obs, _, _, _, info = venv.step(action)
         outcome.update(info)
+        if outcome.decided.all():
+            break
     return outcome.records(errors)

@@ -155,18 +155,20 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
     out = Path(out)
     trials = [Trial(o, EVAL_SEEDS[0], i) for o in objects for i in range(per_object)]
     identity = evaluation_identity(policy, policy_spec, objects)
+    # full episodes: the twin runs all of its ticks, and its highest lift is compared with the simulator's
     t0 = time.time()
     sim = evaluate(policy, trials, out / "records" / "simulator.jsonl", workers=workers, progress=progress,
-                   identity=identity)
+                   identity=identity, stop_when_decided=False)
     twins = {s: run_twin(policy, trials, s, out / "records" / f"twin_{s}.jsonl", out / "logs", identity, progress)
              for s in settings if s in SETTINGS}
     if "batch1" in settings:  # the evaluator again, one trial per policy call as on the twin
         twins["batch1"] = evaluate(policy, trials, out / "records" / "simulator_batch1.jsonl", workers=1,
-                                   progress=progress, identity=identity)
+                                   progress=progress, identity=identity, stop_when_decided=False)
     if "jitter" in settings:
         jittered = JitteredPoints(policy)
         twins["jitter"] = evaluate(jittered, trials, out / "records" / "simulator_jitter.jsonl", workers=workers,
-                                   progress=progress, identity=evaluation_identity(jittered, policy_spec, objects))
+                                   progress=progress, identity=evaluation_identity(jittered, policy_spec, objects),
+                                   stop_when_decided=False)
     rows, summary = [], {}
     for s, recs in twins.items():
         differ = [t.key for t in trials if bool(recs[t.key]["success_once"]) != bool(sim[t.key]["success_once"])]
