@@ -13,7 +13,7 @@ $(STAMP): setup.cfg pyproject.toml scripts/setup_system.sh
 	test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip
 	$(PY) -m pip install -q torch==2.13.0
-	$(PY) -m pip install -q -e ".[test]"
+	$(PY) -m pip install -q -e ".[test,ray]"
 	touch $(STAMP)
 
 demo: setup
@@ -27,4 +27,5 @@ bench: setup
 	$(PY) benchmarks/bench_tasks.py
 	$(PY) benchmarks/bench_physics.py
 	$(PY) benchmarks/bench_evaluate.py
+	$(PY) benchmarks/bench_ray.py
 	$(PY) benchmarks/bench_pipeline.py

@@ -136,6 +136,12 @@ def main(argv=None) -> int:
                     help="ACT checkpoints: the weights' dtype at inference (bf16 uses the CPU's AMX/AVX512-BF16 units)")
     ev.add_argument("--compile", action="store_true", help="ACT checkpoints: torch.compile the dense blocks")
     ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
+    ev.add_argument("--executor", choices=["local", "ray"], default="local",
+                    help="who runs the trials: local worker processes, or Ray tasks on a cluster (pip install "
+                    "'unidex-bench[ray]'); the records are the same trial for trial, so a run resumes under either")
+    ev.add_argument("--address", default=None,
+                    help="--executor ray: the cluster's address ('auto': the one on this machine; default: a new "
+                    "local cluster)")
     ev.add_argument("--full-episodes", action="store_true",
                     help="run every trial's 200 steps instead of ending it once its outcome is decided (the same "
                     "success; success_at_end and failure modes over the whole episode)")
@@ -250,7 +256,8 @@ def _dispatch(args) -> int:
         run_evaluation(args.policy, args.objects, args.seeds, args.trials, args.workers, args.out, args.run,
                        timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
                        videos=args.videos, references=args.references, precision=args.precision,
-                       compile=args.compile, full_episodes=args.full_episodes)
+                       compile=args.compile, full_episodes=args.full_episodes, executor=args.executor,
+                       address=args.address)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy

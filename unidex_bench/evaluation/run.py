@@ -37,7 +37,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                    run: str | None = None,
                    timeout: float = 30.0, quiet: bool = False, device: str = "cpu",
                    temporal_ensemble: bool | None = None, videos: int = 0, references=None,
-                   precision: str = "fp32", compile: bool = False, full_episodes: bool = False):
+                   precision: str = "fp32", compile: bool = False, full_episodes: bool = False,
+                   executor: str = "local", address: str | None = None):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
@@ -46,13 +47,20 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     path (``BaselinePolicy.configure_inference``); recorded in the policy's metadata, and "_bf16" /
     "_compiled" end the default run name. ``full_episodes``: run every trial's 200 steps instead of ending it
     once its outcome is decided (the same success_once; success_at_end and the failure modes over the
-    whole episode, for analyses that need them); recorded in the identity, so the two never pool."""
+    whole episode, for analyses that need them); recorded in the identity, so the two never pool.
+    ``executor``: "local" (``workers`` processes on this machine) or "ray" (the trials sharded as Ray tasks
+    on the cluster at ``address``; the same records trial for trial, so a run resumes under either)."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device {device!r}: choose 'cpu' (a fresh CPU scene per trial) or 'cuda' (batched GPU "
                          "simulation); the two are not bit-equal, so the choice is explicit and recorded")
+    if executor not in ("local", "ray"):
+        raise ValueError(f"executor {executor!r}: choose 'local' (worker processes here) or 'ray' (a Ray cluster)")
+    if executor == "ray" and (device != "cpu" or policy_spec.startswith(("ws://", "wss://"))):
+        raise ValueError("--executor ray runs a local policy (built-in, checkpoint or entry point) on the CPU "
+                         "inside every Ray task; a remote policy or --device cuda runs with --executor local")
     recipe = dict(spec=policy_spec, timeout=timeout, temporal_ensemble=temporal_ensemble, precision=precision,
                   compile=compile)
     policy = prepare_policy(**recipe)
@@ -72,7 +80,12 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
     all_trials = protocol_trials(objects, seeds, trials)
-    if in_workers:
+    if executor == "ray":
+        from unidex_bench.evaluation.distributed import evaluate_on_ray
+
+        records = evaluate_on_ray(recipe, policy, all_trials, records_path, address=address, identity=identity,
+                                  references=references, stop_when_decided=not full_episodes)
+    elif in_workers:
         records = evaluate_in_workers(recipe, policy, all_trials, records_path, workers=workers, identity=identity,
                                       references=references, stop_when_decided=not full_episodes)
     else:
@@ -84,7 +97,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     config = dict(objects=objects, seeds=seeds, trials_per_seed=trials, protocol=protocol_info(objects, seeds, trials),
                   task=identity["task"], references=identity["references"], device=_device_name(device),
                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu", workers=workers,
-                  episodes="full" if full_episodes else END_WHEN_DECIDED,
+                  episodes="full" if full_episodes else END_WHEN_DECIDED, executor=_executor_info(executor, address),
                   identity_sha256=identity_hash(identity), command=" ".join(sys.argv))
     result = write_result(records, out, run, identity["policy"], config)
     if videos:
@@ -98,6 +111,16 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         print(format_table(table))
         print(f"result {result}; leaderboard {readme}, {page}")
     return table
+
+
+def _executor_info(executor: str, address: str | None) -> dict:
+    if executor != "ray":
+        return dict(name=executor)
+    import ray
+
+    nodes = [n for n in ray.nodes() if n.get("Alive")]
+    return dict(name="ray", address=address, ray_version=ray.__version__, nodes=len(nodes),
+                cpus=sum(n.get("Resources", {}).get("CPU", 0) for n in nodes))
 
 
 def _device_name(device: str) -> str:

@@ -1,0 +1,37 @@
+"""Entry-point policies for the Ray tests (imported by the cluster's workers, which have this folder on
+their PYTHONPATH)."""
+
+import os
+from pathlib import Path
+
+from unidex_bench.evaluation.policy import ReferenceReplayPolicy
+
+KILL_SEED = 1_000_003_000  # the first trial of the first evaluation seed
+
+
+class DiesOnce(ReferenceReplayPolicy):
+    """Reference replay whose process dies at its first step of KILL_SEED's trial, once per marker folder
+    (UNIDEX_RAY_TEST_DIR): the retry of the task finds the marker and runs the trial."""
+
+    def reset(self, num_envs, seeds=None):
+        super().reset(num_envs, seeds)
+        self._seeds = list(seeds or [])
+
+    def act(self, obs):
+        marker = Path(os.environ["UNIDEX_RAY_TEST_DIR"]) / "died"
+        if KILL_SEED in self._seeds and not marker.exists():
+            marker.touch()
+            os._exit(1)
+        return super().act(obs)
+
+
+def dies_once():
+    return DiesOnce()
+
+
+def unpreparable():
+    """Fails wherever the cluster runs it (its nodes set UNIDEX_RAY_TEST_NODE), as a checkpoint missing on
+    the nodes would."""
+    if os.environ.get("UNIDEX_RAY_TEST_NODE") == "1":
+        raise RuntimeError("this node cannot prepare the policy")
+    return ReferenceReplayPolicy()

@@ -1,0 +1,93 @@
+"""`--executor ray` on a real local cluster: a head and a second node started with `ray start
+--address`, one CPU each."""
+
+import json
+import os
+from pathlib import Path
+
+import pytest
+
+ray = pytest.importorskip("ray")
+
+from unidex_bench.evaluation.distributed import LocalCluster, ShardsFailed, evaluate_on_ray, shards  # noqa: E402
+from unidex_bench.evaluation.policy import ReferenceReplayPolicy  # noqa: E402
+from unidex_bench.evaluation.protocol import trials  # noqa: E402
+from unidex_bench.evaluation.runner import evaluate_in_workers, load_records  # noqa: E402
+from unidex_bench.evaluation.submission import prepare_policy  # noqa: E402
+
+TESTS = Path(__file__).parent
+
+
+@pytest.fixture(scope="module")
+def cluster(tmp_path_factory):
+    marker_dir = tmp_path_factory.mktemp("ray_markers")
+    env = dict(PYTHONPATH=os.pathsep.join([str(TESTS), str(TESTS.parent)]), UNIDEX_RAY_TEST_NODE="1",
+               UNIDEX_RAY_TEST_DIR=str(marker_dir))
+    with LocalCluster(nodes=2, cpus_per_node=1, env=env):
+        assert len([n for n in ray.nodes() if n["Alive"]]) == 2 and ray.cluster_resources()["CPU"] == 2
+        yield marker_dir
+
+
+@pytest.fixture(scope="module")
+def local_records(tmp_path_factory):
+    """The local evaluator's records of the trials the tests run on the cluster."""
+    path = tmp_path_factory.mktemp("local") / "local.jsonl"
+    return evaluate_in_workers(dict(spec="reference_replay"), ReferenceReplayPolicy(),
+                               trials(["005_tomato_soup_can"], 1, 3), path, workers=2, progress=False)
+
+
+def test_shards_stay_within_one_object_and_seed():
+    ts = trials(["005_tomato_soup_can", "004_sugar_box"], 2, 3)
+    cut = shards(ts, 2)
+    assert [len(s) for s in cut] == [2, 1] * 4 and [t for s in cut for t in s] == ts
+    assert all(len({(t.object_id, t.eval_seed) for t in s}) == 1 for s in cut)
+
+
+def test_cluster_records_equal_the_local_evaluators_and_resume_a_local_run(cluster, local_records, tmp_path):
+    ts = trials(["005_tomato_soup_can"], 1, 3)
+    path, identity = tmp_path / "r.jsonl", dict(policy="reference_replay")
+    # a run started locally and stopped after one trial, resumed on the cluster (shards of 1 on both nodes)
+    evaluate_in_workers(dict(spec="reference_replay"), ReferenceReplayPolicy(), ts[:1], path, workers=1,
+                        progress=False, identity=identity)
+    recs = evaluate_on_ray(dict(spec="reference_replay"), ReferenceReplayPolicy(), ts, path, shard_size=1,
+                           progress=False, identity=identity)
+    assert recs == local_records
+    assert len(path.read_text().splitlines()) == 3  # nothing repeated
+    assert load_records(path) == recs
+
+
+def test_a_killed_worker_is_retried_and_loses_or_repeats_nothing(cluster, local_records, tmp_path):
+    ts = trials(["005_tomato_soup_can"], 1, 2)
+    path = tmp_path / "r.jsonl"
+    recs = evaluate_on_ray(dict(spec="ray_policies:dies_once"), prepare_policy("reference_replay"), ts, path,
+                           shard_size=2, progress=False)
+    assert (cluster / "died").exists()  # the worker did die mid-trial
+    assert recs == {t.key: local_records[t.key] for t in ts}
+    assert len(path.read_text().splitlines()) == 2
+
+
+def test_a_shard_that_keeps_failing_is_reported_not_hidden(cluster, tmp_path):
+    ts = trials(["005_tomato_soup_can"], 1, 2)
+    path = tmp_path / "r.jsonl"
+    with pytest.raises(ShardsFailed, match="this node cannot prepare the policy") as err:
+        evaluate_on_ray(dict(spec="ray_policies:unpreparable"), ReferenceReplayPolicy(), ts, path, shard_size=1,
+                        progress=False)
+    assert "1 shard" not in str(err.value) and "2 shard(s)" in str(err.value)
+    assert load_records(path) == {}
+
+
+def test_evaluate_command_on_the_cluster_records_its_executor_and_resumes_locally(cluster, local_records, tmp_path):
+    from unidex_bench.evaluation.run import run_evaluation
+
+    args = ("reference_replay", ["005_tomato_soup_can"], 1, 2, 2, tmp_path)
+    run_evaluation(*args, run="replay", quiet=True, executor="ray")
+    records = load_records(tmp_path / "records" / "replay.jsonl")
+    assert records == {k: v for k, v in local_records.items() if k in records} and len(records) == 2
+    run_file = json.loads(next((tmp_path / "runs").glob("replay*.json")).read_text())
+    assert run_file["config"]["executor"]["name"] == "ray" and run_file["config"]["executor"]["nodes"] == 2
+    # the same identity as a local run: the local executor finds every trial done
+    run_evaluation(*args, run="replay", quiet=True, executor="local")
+    assert load_records(tmp_path / "records" / "replay.jsonl") == records
+    with pytest.raises(ValueError, match="remote policy"):
+        run_evaluation("ws://127.0.0.1:9", ["005_tomato_soup_can"], 1, 2, 2, tmp_path, quiet=True, executor="ray",
+                       timeout=1)
