@@ -91,3 +91,35 @@ def test_evaluate_command_on_the_cluster_records_its_executor_and_resumes_locall
     with pytest.raises(ValueError, match="remote policy"):
         run_evaluation("ws://127.0.0.1:9", ["005_tomato_soup_can"], 1, 2, 2, tmp_path, quiet=True, executor="ray",
                        timeout=1)
+
+
+def test_collection_on_the_cluster_keeps_what_a_local_one_keeps(cluster, tmp_path):
+    from unidex_bench.cli import main as cli_main
+    from unidex_bench.specialists.collect import kept_seeds
+
+    objects = ["005_tomato_soup_can", "004_sugar_box"]
+    common = ["collect", "--policy", *[f"{o}=reference_replay" for o in objects], "--per-object", "1",
+              "--verification-rollouts", "1"]
+    assert cli_main([*common, "--out", str(tmp_path / "local"), "--workers", "1"]) in (0, None)
+    assert cli_main([*common, "--out", str(tmp_path / "ray"), "--executor", "ray"]) in (0, None)
+    cards = [json.loads((tmp_path / d / "dataset_card.json").read_text()) for d in ("local", "ray")]
+    for o in objects:
+        assert kept_seeds(tmp_path / "ray" / o) == kept_seeds(tmp_path / "local" / o) != []
+    drop = ("wall_s", "bytes", "seconds_per_kept")
+    assert [{k: v for k, v in r.items() if k not in drop} for r in cards[0]["objects"]] == \
+        [{k: v for k, v in r.items() if k not in drop} for r in cards[1]["objects"]]
+
+
+def test_a_specialist_sweep_runs_one_resumable_job_per_object_on_the_cluster(cluster, tmp_path):
+    from unidex_bench.cli import main as cli_main
+
+    objects = ["005_tomato_soup_can", "025_mug"]
+    args = ["train-specialist", "--object", *objects, "--num-envs", "1", "--updates", "1", "--rollout-steps", "8",
+            "--no-domain-randomization", "--out", str(tmp_path), "--executor", "ray"]
+    assert cli_main(args) in (0, None)
+    for o in objects:
+        run = tmp_path / f"specialist_{o}"
+        assert (run / "model.safetensors").is_file() and json.loads((run / "config.json").read_text())
+    before = {o: (tmp_path / f"specialist_{o}" / "model.safetensors").stat().st_mtime_ns for o in objects}
+    assert cli_main(args) in (0, None)  # both finished: the rerun resumes each at its end and trains nothing
+    assert before == {o: (tmp_path / f"specialist_{o}" / "model.safetensors").stat().st_mtime_ns for o in objects}

@@ -61,6 +61,13 @@ def replay_trajectory(tool_args: list[str]) -> int:
     return 0
 
 
+def _executor_options(parser, what: str) -> None:
+    parser.add_argument("--executor", choices=["local", "ray"], default="local",
+                        help=f"who runs {what} (ray: pip install 'unidex-bench[ray]')")
+    parser.add_argument("--address", default=None, help="--executor ray: the cluster's address ('auto': the one "
+                        "running on this machine; default: a new local cluster)")
+
+
 def _references_option(parser, default_help: str) -> None:
     from unidex_bench.references.sets import describe_reference_sets
 
@@ -136,12 +143,8 @@ def main(argv=None) -> int:
                     help="ACT checkpoints: the weights' dtype at inference (bf16 uses the CPU's AMX/AVX512-BF16 units)")
     ev.add_argument("--compile", action="store_true", help="ACT checkpoints: torch.compile the dense blocks")
     ev.add_argument("--videos", type=NON_NEGATIVE, default=0, help="record the first K trials per object as MP4")
-    ev.add_argument("--executor", choices=["local", "ray"], default="local",
-                    help="who runs the trials: local worker processes, or Ray tasks on a cluster (pip install "
-                    "'unidex-bench[ray]'); the records are the same trial for trial, so a run resumes under either")
-    ev.add_argument("--address", default=None,
-                    help="--executor ray: the cluster's address ('auto': the one on this machine; default: a new "
-                    "local cluster)")
+    _executor_options(ev, "the trials: local worker processes, or Ray tasks on a cluster; the records are the same "
+                      "trial for trial, so a run resumes under either")
     ev.add_argument("--full-episodes", action="store_true",
                     help="run every trial's 200 steps instead of ending it once its outcome is decided (the same "
                     "success; success_at_end and failure modes over the whole episode)")
@@ -157,7 +160,10 @@ def main(argv=None) -> int:
                         ("train-multitask", "the multi-task RL baseline: one PPO policy over several objects")):
         tr = sub.add_parser(name, help=help_)
         if name == "train-specialist":
-            tr.add_argument("--object", required=True, help="object id, e.g. 005_tomato_soup_can")
+            tr.add_argument("--object", nargs="+", required=True, help="object id, e.g. 005_tomato_soup_can; several "
+                            "make a sweep, one specialist each (specialist_<object> under --out)")
+            _executor_options(tr, "a sweep's specialists: one after another here, or one Ray job each (of --num-envs "
+                              "CPUs) on a cluster; each run resumes under either")
         else:
             tr.add_argument("--objects", nargs="*", default=None, help="object ids (default: the 10 seen objects)")
         tr.add_argument("--out", type=Path, default=None, help="run directory (default outputs/specialists/<name>); "
@@ -186,6 +192,8 @@ def main(argv=None) -> int:
     col.add_argument("--verification-rollouts", type=POSITIVE, default=5)
     col.add_argument("--out", type=Path, default=Path("outputs/dataset"), help="dataset folder (resumed if present)")
     col.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2), help="objects collected in parallel")
+    _executor_options(col, "the objects: --workers local processes, or one Ray job each on a cluster; each object's "
+                      "collection resumes under either")
     _references_option(col, f"the set each specialist was trained on, else {DEFAULT_REFERENCE_SET}")
     tb = sub.add_parser("train-baseline", help="train a generalist of the baseline zoo on collected demonstrations")
     which = tb.add_mutually_exclusive_group(required=True)
@@ -383,11 +391,54 @@ def _hardware(args) -> int:
 
 
 def _train(args) -> None:
-    from unidex_bench.specialists.config import SpecialistConfig
     from unidex_bench.specialists.ppo import train
     from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
 
-    objects = [args.object] if args.command == "train-specialist" else (args.objects or SEEN_OBJECTS)
+    if args.command == "train-specialist" and len(args.object) > 1:
+        return _sweep(args)
+    objects = args.object if args.command == "train-specialist" else (args.objects or SEEN_OBJECTS)
+    cfg = _specialist_config(args, objects)
+    name = f"specialist_{objects[0]}" if args.command == "train-specialist" else "multitask_rl"
+    out = args.out or Path("outputs/specialists") / name
+    if getattr(args, "executor", "local") == "ray":
+        from unidex_bench.evaluation.distributed import map_on_ray
+
+        map_on_ray(train, [(cfg, out.resolve(), False, name)], [name], args.address, desc="train", **_resources(cfg))
+    else:
+        train(cfg, out, name=name)
+    print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects {' '.join(objects)})")
+
+
+def _sweep(args) -> None:
+    """One specialist per object of ``--object``, each in specialist_<object> under --out (default
+    outputs/specialists), each resumable: here one after another, or as one Ray job each."""
+    from unidex_bench.specialists.ppo import train
+    from unidex_bench.tasks.objects.specs import get_spec
+
+    for object_id in args.object:
+        get_spec(object_id)  # an unknown id fails before any job starts
+    root = (args.out or Path("outputs/specialists")).resolve()
+    jobs = [(_specialist_config(args, [o]), root / f"specialist_{o}", False, f"specialist_{o}") for o in args.object]
+    if args.executor == "ray":
+        from unidex_bench.evaluation.distributed import map_on_ray
+
+        map_on_ray(train, jobs, [j[3] for j in jobs], args.address, desc="sweep", **_resources(jobs[0][0]))
+    else:
+        for cfg, out, _, name in jobs:
+            train(cfg, out, name=name)
+    for job in jobs:
+        print(f"checkpoint {job[1]}")
+
+
+def _resources(cfg) -> dict:
+    """What one training job asks of a Ray cluster: a GPU for the physx_cuda scale, else its CPU workers."""
+    gpu = cfg.sim_backend == "physx_cuda"
+    return dict(cpus_per_job=1 if gpu else cfg.num_envs, gpus_per_job=1 if gpu else 0)
+
+
+def _specialist_config(args, objects):
+    from unidex_bench.specialists.config import SpecialistConfig
+
     cfg = SpecialistConfig(object_ids=objects, updates=10000 if len(objects) > 1 else 1000)
     if args.gpu:
         cfg = cfg.for_gpu(args.num_envs or 8192)
@@ -396,11 +447,7 @@ def _train(args) -> None:
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references)
-    cfg = SpecialistConfig.from_dict({**cfg.to_dict(), **{k: v for k, v in overrides.items() if v is not None}})
-    name = f"specialist_{objects[0]}" if args.command == "train-specialist" else "multitask_rl"
-    out = args.out or Path("outputs/specialists") / name
-    train(cfg, out, name=name)
-    print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects {' '.join(objects)})")
+    return SpecialistConfig.from_dict({**cfg.to_dict(), **{k: v for k, v in overrides.items() if v is not None}})
 
 
 def _train_baseline(args) -> None:
@@ -438,7 +485,12 @@ def _collect(args) -> None:
         jobs.append((object_id, spec))
     cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts),
                         references=args.references)
-    if args.workers > 1 and len(jobs) > 1:
+    if args.executor == "ray":
+        from unidex_bench.evaluation.distributed import absolute_spec, map_on_ray
+
+        jobs = [(o, absolute_spec(p), args.out.resolve(), cfg, False, None, load_policy) for o, p in jobs]
+        summaries = map_on_ray(collect_object, jobs, [j[0] for j in jobs], args.address, desc="collect")
+    elif args.workers > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(min(args.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
             summaries = list(pool.map(collect_object, *zip(*jobs), [args.out] * len(jobs), [cfg] * len(jobs),
                                       [True] * len(jobs), [None] * len(jobs), [load_policy] * len(jobs)))

@@ -92,8 +92,54 @@ class LocalCluster:
         self.stop()
 
 
+def connect(address: str | None = None):
+    """The ``ray`` module, connected to the cluster at ``address`` (None: the one this process is already
+    connected to, else a new local one; "auto": the cluster running on this machine)."""
+    try:
+        import ray
+    except ImportError:
+        raise ImportError("--executor ray needs Ray: pip install 'unidex-bench[ray]' (or ray==2.61.0)") from None
+    if not ray.is_initialized():
+        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    return ray
+
+
+def absolute_spec(spec: str) -> str:
+    """A policy spec with a checkpoint path made absolute: Ray workers do not share this process's
+    working directory (every node must see the path, e.g. on a shared file system)."""
+    return str(Path(spec).resolve()) if Path(spec).exists() else spec
+
+
+def map_on_ray(fn, jobs: list[tuple], labels: list[str], address: str | None = None, cpus_per_job: float = 1,
+               gpus_per_job: float = 0, max_retries: int = 3, progress: bool = True, desc: str = "jobs") -> list:
+    """``[fn(*job) for job in jobs]`` with each job a Ray task of ``cpus_per_job`` CPUs (and ``gpus_per_job``
+    GPUs): the per-object jobs
+    of collection and of a specialist sweep, each resumable from what it writes. A worker that dies is
+    retried ``max_retries`` times; a job that still fails, or raises, is named (with ``labels``) in
+    ``ShardsFailed`` once the others have finished, so their results are kept and a rerun resumes."""
+    from tqdm import tqdm
+
+    ray = connect(address)
+    task = ray.remote(num_cpus=cpus_per_job, num_gpus=gpus_per_job, max_retries=max_retries)(fn)
+    pending = {task.remote(*job): i for i, job in enumerate(jobs)}
+    results, errors = [None] * len(jobs), []
+    with tqdm(total=len(jobs), desc=f"{desc} (ray)", disable=not progress) as bar:
+        while pending:
+            (ref,), _ = ray.wait(list(pending), num_returns=1)
+            i = pending.pop(ref)
+            try:
+                results[i] = ray.get(ref)
+            except ray.exceptions.RayError as e:
+                errors.append(f"{labels[i]}: {e}")
+            bar.update(1)
+    if errors:
+        raise ShardsFailed(f"{len(errors)} of {len(jobs)} job(s) failed on the cluster (rerun to resume them; the "
+                           "others finished): " + " | ".join(errors))
+    return results
+
+
 class ShardsFailed(RuntimeError):
-    """Shards raised on the cluster; their trials are not recorded, so a rerun retries them."""
+    """Shards or jobs failed on the cluster; what they would have written is not, so a rerun retries them."""
 
 
 def shards(trials: list[Trial], shard_size: int) -> list[list[Trial]]:
@@ -133,18 +179,14 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
     """``runner.evaluate_in_workers`` with Ray tasks as the workers: every trial not yet in ``records_path``
     runs on the cluster at ``address`` (None: the one this process is connected to, else a new local
     one; "auto": the cluster of this machine); returns all records by key."""
-    try:
-        import ray
-    except ImportError:
-        raise ImportError("--executor ray needs Ray: pip install 'unidex-bench[ray]' (or ray==2.61.0)") from None
     from tqdm import tqdm
 
     records_path = Path(records_path)
     done, todo = _open_records(records_path, trials, identity, stop_when_decided)
     if not todo:
         return done
-    if not ray.is_initialized():
-        ray.init(address=address, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    ray = connect(address)
+    recipe = dict(recipe, spec=absolute_spec(recipe["spec"]))
     task = ray.remote(num_cpus=1, max_retries=max_retries)(run_shard)
     modes = (policy.obs_mode, policy.control_mode)
 
