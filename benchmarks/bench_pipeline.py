@@ -1,5 +1,6 @@
 """Pipeline throughput, in one run on this machine: demonstration collection in kept trajectories per
-minute, each path against a reference path measured in the same run and against the sim-bound rate.
+minute, each path against a reference path measured in the same run and against the sim-bound rate,
+and specialist training in PPO transitions per second against its sim-bound rate.
 
 Collection runs ``unidex-bench collect``'s function on two objects in two worker processes (one object
 each, as ``collect --workers 2`` does), once on the shipped path and once on the reference path kept
@@ -29,7 +30,14 @@ longer reach 3 s (step 141 for one never lifted), which keeps the same kept set.
 state rate (~330 steps/s on an earlier machine) moves the robot in free space toward targets its IK
 reaches at once, so it bounds a grasping rollout's step from far below.
 
+Specialist training runs ``train-specialist``'s loop (2 workers, domain randomization and reference
+augmentation on, as shipped) for a few updates and prints its transitions/s between the first update's
+end and the last, against the sim-bound: two processes stepping the training env itself (the dense
+reward, randomization, auto-resets; random residuals, no network). There is no faster loop yet, so the
+reference loop is the shipped one; the sim-bound says how much any loop could gain on these 2 cores.
+
     .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
+                                                  [--ppo-updates 4] [--ppo-rollout-steps 400]
 """
 
 from __future__ import annotations
@@ -91,6 +99,42 @@ def _state_rate(object_id: str, steps: int = 300) -> float:
     return rate
 
 
+def _training_env_rate(object_id: str, steps: int = 300) -> float:
+    """Transitions/s of one PPO worker's own env (``GraspLiftTorchRLEnv``: the dense reward, domain
+    randomization, auto-resets) under random residuals, no network: the sim-bound of specialist training."""
+    import torch
+
+    from unidex_bench.specialists.env import GraspLiftTorchRLEnv
+
+    torch.set_num_threads(1)
+    env = GraspLiftTorchRLEnv([object_id], num_envs=1, seed=0)
+    env.rollout(10, break_when_any_done=False)
+    t0 = time.perf_counter()
+    env.rollout(steps, break_when_any_done=False)
+    rate = steps / (time.perf_counter() - t0)
+    env.close()
+    return rate
+
+
+def ppo_rate(object_id: str, updates: int, rollout_steps: int, root: Path) -> tuple[float, float]:
+    """(transitions/s, s per update) of ``unidex-bench train-specialist``'s loop with 2 workers at the CPU
+    defaults otherwise, between the end of the first update and the last (start-up not counted)."""
+    import csv
+
+    from unidex_bench.specialists.config import SpecialistConfig
+    from unidex_bench.specialists.ppo import train
+
+    out = root / "ppo"
+    shutil.rmtree(out, ignore_errors=True)
+    cfg = SpecialistConfig(object_ids=[object_id], num_envs=2, rollout_steps=rollout_steps, updates=updates,
+                           save_every=updates, snapshot_every=updates)
+    train(cfg, out, progress_bar=False)
+    rows = list(csv.DictReader(open(out / "progress.csv")))
+    frames = float(rows[-1]["frames"]) - float(rows[0]["frames"])
+    wall = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
+    return frames / wall, wall / (len(rows) - 1)
+
+
 def run_path(jobs: list[tuple[str, str]], per_object: int, stop_when_decided: bool, root: Path) -> list[dict]:
     out = root / ("fast" if stop_when_decided else "reference")
     shutil.rmtree(out, ignore_errors=True)
@@ -115,6 +159,8 @@ def main() -> None:
     ap.add_argument("--policy", nargs="+", default=DEFAULT_POLICIES, help="OBJECT=POLICY, one worker each")
     ap.add_argument("--per-object", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="also cProfile the first object's fast path")
+    ap.add_argument("--ppo-updates", type=int, default=4, help="PPO updates to time (0: skip specialist training)")
+    ap.add_argument("--ppo-rollout-steps", type=int, default=400, help="control steps per worker per update")
     args = ap.parse_args()
     jobs = [tuple(p.split("=", 1)) for p in args.policy]
     root = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
@@ -148,6 +194,16 @@ def main() -> None:
               f"{'met' if ratio >= 1.5 else 'NOT met'}")
         if args.profile:
             profile_collection(*jobs[0], args.per_object, root)
+        if args.ppo_updates:
+            ppo_object = jobs[0][0]
+            with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+                bound = sum(pool.map(_training_env_rate, [ppo_object] * 2))
+            rate, per_update = ppo_rate(ppo_object, args.ppo_updates, args.ppo_rollout_steps, root)
+            print(f"specialist training, {ppo_object}, 2 workers, {2 * args.ppo_rollout_steps} transitions per "
+                  f"update: {rate:.0f} transitions/s ({per_update:.1f} s per update), {rate / bound:.2f} of the "
+                  f"sim-bound {bound:.0f}/s (2 processes at the training env's own rate, random residuals)")
+            print(f"goal (training >= 2x the reference loop): the shipped loop is the reference loop (1.00x), NOT "
+                  f"met; the sim-bound caps any loop on these 2 cores at {bound / rate:.2f}x")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -88,6 +88,8 @@ def test_evaluate_command_on_the_cluster_records_its_executor_and_resumes_locall
     # the same identity as a local run: the local executor finds every trial done
     run_evaluation(*args, run="replay", quiet=True, executor="local")
     assert load_records(tmp_path / "records" / "replay.jsonl") == records
+    run_evaluation(*args, run="replay", quiet=True, executor="ray")  # nothing left to run: the run file is rewritten
+    assert load_records(tmp_path / "records" / "replay.jsonl") == records
     with pytest.raises(ValueError, match="remote policy"):
         run_evaluation("ws://127.0.0.1:9", ["005_tomato_soup_can"], 1, 2, 2, tmp_path, quiet=True, executor="ray",
                        timeout=1)

@@ -13,6 +13,9 @@ dies then runs each of its trials alone, so only a trial that kills its worker b
 as failed, as in the local evaluator. A shard that raises (a policy that cannot be prepared on a node,
 a missing checkpoint) records nothing: once the other shards have finished, the run stops with every
 such shard and its error named, and a rerun resumes from the records.
+
+Collection and specialist sweeps (``map_on_ray``) run one job per object, each resuming from what it
+writes, so their outputs are a local run's too.
 """
 
 from __future__ import annotations
@@ -113,8 +116,8 @@ def absolute_spec(spec: str) -> str:
 def map_on_ray(fn, jobs: list[tuple], labels: list[str], address: str | None = None, cpus_per_job: float = 1,
                gpus_per_job: float = 0, max_retries: int = 3, progress: bool = True, desc: str = "jobs") -> list:
     """``[fn(*job) for job in jobs]`` with each job a Ray task of ``cpus_per_job`` CPUs (and ``gpus_per_job``
-    GPUs): the per-object jobs
-    of collection and of a specialist sweep, each resumable from what it writes. A worker that dies is
+    GPUs): the per-object jobs of collection and of a specialist sweep, each resumable from what it
+    writes. A worker that dies is
     retried ``max_retries`` times; a job that still fails, or raises, is named (with ``labels``) in
     ``ShardsFailed`` once the others have finished, so their results are kept and a rerun resumes."""
     from tqdm import tqdm

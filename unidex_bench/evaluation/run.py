@@ -116,8 +116,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
 def _executor_info(executor: str, address: str | None) -> dict:
     if executor != "ray":
         return dict(name=executor)
-    import ray
+    from unidex_bench.evaluation.distributed import connect
 
+    ray = connect(address)  # connected already, unless every trial was done before this run
     nodes = [n for n in ray.nodes() if n.get("Alive")]
     return dict(name="ray", address=address, ray_version=ray.__version__, nodes=len(nodes),
                 cpus=sum(n.get("Resources", {}).get("CPU", 0) for n in nodes))
