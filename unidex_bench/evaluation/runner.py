@@ -2,8 +2,8 @@
 (gymnasium AsyncVectorEnv, as ManiSkill recommends for its CPU backend), one fresh seeded scene per
 trial, terminations ignored. A trial ends once its outcome is decided (its first success, or the step
 from which a 3 s hold is out of reach; ManiSkill's evaluations likewise end episodes at success), which
-leaves success_once as the full EPISODE_STEPS would (reference replay runs 161 steps per trial); ``stop_when_decided``
-False runs every trial to the end instead. Each finished trial is appended to
+leaves success_once as the full EPISODE_STEPS would (reference replay runs 161 steps per trial);
+``stop_when_decided`` False runs every trial to the end instead. Each finished trial is appended to
 ``records.jsonl`` (flushed and fsynced), so an interrupted run resumes where it stopped and loses
 nothing. A policy that raises, returns a wrongly shaped action or NaN/inf fails that trial with the
 reason recorded; the other trials go on. A simulation that fails (a worker that raises or dies) is
