@@ -35,3 +35,16 @@ def unpreparable():
     if os.environ.get("UNIDEX_RAY_TEST_NODE") == "1":
         raise RuntimeError("this node cannot prepare the policy")
     return ReferenceReplayPolicy()
+
+
+class DiesAlways(DiesOnce):
+    """Reference replay whose process dies at its first step of KILL_SEED's trial, every time."""
+
+    def act(self, obs):
+        if KILL_SEED in self._seeds:
+            os._exit(1)
+        return ReferenceReplayPolicy.act(self, obs)
+
+
+def dies_always():
+    return DiesAlways()

@@ -125,3 +125,13 @@ def test_a_specialist_sweep_runs_one_resumable_job_per_object_on_the_cluster(clu
     before = {o: (tmp_path / f"specialist_{o}" / "model.safetensors").stat().st_mtime_ns for o in objects}
     assert cli_main(args) in (0, None)  # both finished: the rerun resumes each at its end and trains nothing
     assert before == {o: (tmp_path / f"specialist_{o}" / "model.safetensors").stat().st_mtime_ns for o in objects}
+
+
+def test_a_trial_that_always_kills_its_worker_fails_alone(cluster, local_records, tmp_path):
+    ts = trials(["005_tomato_soup_can"], 1, 2)  # the first is KILL_SEED's trial
+    recs = evaluate_on_ray(dict(spec="ray_policies:dies_always"), prepare_policy("reference_replay"), ts,
+                           tmp_path / "r.jsonl", shard_size=2, max_retries=1, progress=False)
+    assert recs[ts[0].key]["error"].startswith("worker process died running this trial alone")
+    assert not recs[ts[0].key]["success_once"]
+    assert recs[ts[1].key] == local_records[ts[1].key]  # its shard-mate ran alone and is unaffected
+    assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 2
