@@ -391,7 +391,6 @@ def _hardware(args) -> int:
 
 
 def _train(args) -> None:
-    from unidex_bench.specialists.ppo import train
     from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
 
     if args.command == "train-specialist" and len(args.object) > 1:
@@ -400,40 +399,39 @@ def _train(args) -> None:
     cfg = _specialist_config(args, objects)
     name = f"specialist_{objects[0]}" if args.command == "train-specialist" else "multitask_rl"
     out = args.out or Path("outputs/specialists") / name
-    if getattr(args, "executor", "local") == "ray":
-        from unidex_bench.evaluation.distributed import map_on_ray
-
-        map_on_ray(train, [(cfg, out.resolve(), False, name)], [name], args.address, desc="train", **_resources(cfg))
-    else:
-        train(cfg, out, name=name)
+    _run_training([(cfg, out, name)], args)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects {' '.join(objects)})")
 
 
 def _sweep(args) -> None:
     """One specialist per object of ``--object``, each in specialist_<object> under --out (default
     outputs/specialists), each resumable: here one after another, or as one Ray job each."""
-    from unidex_bench.specialists.ppo import train
     from unidex_bench.tasks.objects.specs import get_spec
 
     for object_id in args.object:
         get_spec(object_id)  # an unknown id fails before any job starts
-    root = (args.out or Path("outputs/specialists")).resolve()
-    jobs = [(_specialist_config(args, [o]), root / f"specialist_{o}", False, f"specialist_{o}") for o in args.object]
-    if args.executor == "ray":
-        from unidex_bench.evaluation.distributed import map_on_ray
+    root = args.out or Path("outputs/specialists")
+    jobs = [(_specialist_config(args, [o]), root / f"specialist_{o}", f"specialist_{o}") for o in args.object]
+    _run_training(jobs, args)
+    for _, out, _ in jobs:
+        print(f"checkpoint {out}")
 
-        map_on_ray(train, jobs, [j[3] for j in jobs], args.address, desc="sweep", **_resources(jobs[0][0]))
-    else:
-        for cfg, out, _, name in jobs:
+
+def _run_training(jobs: list[tuple], args) -> None:
+    """Train each (config, run directory, name) here one after another, or with ``--executor ray`` as one
+    Ray job each, asking for a GPU at the physx_cuda scale, else for the run's CPU workers."""
+    from unidex_bench.specialists.ppo import train
+
+    if getattr(args, "executor", "local") != "ray":  # train-multitask has no --executor
+        for cfg, out, name in jobs:
             train(cfg, out, name=name)
-    for job in jobs:
-        print(f"checkpoint {job[1]}")
+        return
+    from unidex_bench.evaluation.distributed import map_on_ray
 
-
-def _resources(cfg) -> dict:
-    """What one training job asks of a Ray cluster: a GPU for the physx_cuda scale, else its CPU workers."""
-    gpu = cfg.sim_backend == "physx_cuda"
-    return dict(cpus_per_job=1 if gpu else cfg.num_envs, gpus_per_job=1 if gpu else 0)
+    gpu = jobs[0][0].sim_backend == "physx_cuda"
+    map_on_ray(train, [(cfg, Path(out).resolve(), False, name) for cfg, out, name in jobs], [j[2] for j in jobs],
+               args.address, cpus_per_job=1 if gpu else jobs[0][0].num_envs, gpus_per_job=1 if gpu else 0,
+               desc="train")
 
 
 def _specialist_config(args, objects):

@@ -25,7 +25,7 @@ from pathlib import Path
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
-from unidex_bench.evaluation.runner import EpisodeOutcome, _open_records, _record, _run_alone, _Simulation, _make_env
+from unidex_bench.evaluation.runner import EpisodeOutcome, _open_records, _record, _run_alone, prepare_worker
 
 _CACHE: dict = {}  # per Ray worker process: the policy and simulation of the last recipe it ran
 
@@ -43,7 +43,6 @@ class LocalCluster:
         import os
         import secrets
         import socket
-        import subprocess
         import sys
 
         import ray
@@ -160,19 +159,12 @@ def shards(trials: list[Trial], shard_size: int) -> list[list[Trial]]:
 def run_shard(recipe: dict, obs_mode: str, control_mode: str, shard: list[Trial], references,
               stop_when_decided: bool) -> list[dict]:
     """One shard in this (Ray worker) process: the records of its trials, in order."""
-    import gymnasium as gym
-    import torch
-
-    from unidex_bench.evaluation.submission import prepare_policy
-
     key = json.dumps([recipe, obs_mode, control_mode, str(references)], sort_keys=True, default=str)
     if _CACHE.get("key") != key:
-        torch.set_num_threads(1)  # one core per task: intra-op threads would spin against the other tasks
         if "sim" in _CACHE:
             _CACHE["sim"].close()
-        first = shard[0].object_id
-        _CACHE.update(key=key, policy=prepare_policy(**recipe), sim=_Simulation(
-            lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first, references)])))
+        policy, sim = prepare_worker(recipe, obs_mode, control_mode, shard[0].object_id, references)
+        _CACHE.update(key=key, policy=policy, sim=sim)
     return [_run_alone(_CACHE["sim"], _CACHE["policy"], t.object_id, t, 1, stop_when_decided) for t in shard]
 
 

@@ -58,7 +58,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                          "simulation); the two are not bit-equal, so the choice is explicit and recorded")
     if executor not in ("local", "ray"):
         raise ValueError(f"executor {executor!r}: choose 'local' (worker processes here) or 'ray' (a Ray cluster)")
-    if executor == "ray" and (device != "cpu" or policy_spec.startswith(("ws://", "wss://"))):
+    remote = policy_spec.startswith(("ws://", "wss://"))
+    if executor == "ray" and (device != "cpu" or remote):
         raise ValueError("--executor ray runs a local policy (built-in, checkpoint or entry point) on the CPU "
                          "inside every Ray task; a remote policy or --device cuda runs with --executor local")
     recipe = dict(spec=policy_spec, timeout=timeout, temporal_ensemble=temporal_ensemble, precision=precision,
@@ -71,7 +72,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         identity["sim_backend"] = "physx_cuda"
     # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the
     # worker count); a remote one stays behind one connection in this process
-    in_workers = device == "cpu" and not policy_spec.startswith(("ws://", "wss://"))
+    in_workers = device == "cpu" and not remote
     if in_workers:
         identity["execution"] = IN_WORKERS
     identity = with_episode_end(identity, not full_episodes)

@@ -145,8 +145,7 @@ class EpisodeOutcome:
         self.max_lift = np.where(live, np.maximum(self.max_lift, lift), self.max_lift)
         if self.stop_when_decided:
             hold = np.asarray(info["hold_steps"]).reshape(self.n)
-            self.decided |= self.success_once | np.array(
-                [not can_still_succeed(int(h), int(t)) for h, t in zip(hold, self.steps)])
+            self.decided |= self.success_once | ~can_still_succeed(hold, self.steps)
 
     def records(self, errors: list[str | None]) -> list[dict]:
         out = []
@@ -352,18 +351,24 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
 _WORKER: dict = {}
 
 
-def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
-                  stop_when_decided: bool) -> None:
+def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object: str,
+                   references) -> tuple[Policy, "_Simulation"]:
+    """A rollout worker's policy (from ``recipe``, ``submission.prepare_policy``'s arguments) and its one
+    simulated env: what each local worker process and each Ray task runs its trials with, at batch 1."""
     import gymnasium as gym
     import torch
 
     from unidex_bench.evaluation.submission import prepare_policy
 
-    torch.set_num_threads(1)  # one core per worker: intra-op threads would spin against the other worker
-    _WORKER["policy"] = prepare_policy(**recipe)
+    torch.set_num_threads(1)  # one core per worker: intra-op threads would spin against the other workers
+    sim = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object, references)]))
+    return prepare_policy(**recipe), sim
+
+
+def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
+                  stop_when_decided: bool) -> None:
+    _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references)
     _WORKER["stop_when_decided"] = stop_when_decided
-    _WORKER["sim"] = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object,
-                                                                              references)]))
 
 
 def _worker_trial(trial: Trial) -> dict:

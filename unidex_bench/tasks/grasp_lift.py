@@ -97,9 +97,10 @@ def task_info(obs_mode: str, control_mode: str) -> dict:
                 reward_mode="none", residual=asdict(ResidualConfig()), reward=asdict(RewardConfig()))
 
 
-def can_still_succeed(hold_steps: int, steps_done: int) -> bool:
+def can_still_succeed(hold_steps, steps_done):
     """Whether an episode that has not succeeded yet still can: success needs HOLD_STEPS consecutive
-    lifted steps, and each of the episode's remaining steps adds at most one to the count."""
+    lifted steps, and each of the episode's remaining steps adds at most one to the count. Ints, or
+    arrays of them (one per episode)."""
     return hold_steps + (EPISODE_STEPS - steps_done) >= HOLD_STEPS
 
 
