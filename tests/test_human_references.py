@@ -112,6 +112,30 @@ def test_references_are_reachable_by_the_controller_ik(soup_references):
         assert err["wrist_pos"] < hg.MAX_WRIST_ERROR[0] and err["tips"] < hg.MAX_TIP_ERROR
 
 
+def test_a_grip_a_half_turn_from_rest_is_reached_along_the_arm_motion_and_tracked():
+    """The drill's grip: the hand comes from the resting wrist along the arm's joint motion, without
+    jumps, to the grasp, lifts it aside, and the controller's IK tracks it across the placement range."""
+    drill = "035_power_drill"
+    (family,) = hg.families_of(drill)
+    assert family.reach == "arm"
+    ref = hg.human_reference(drill, 0, clean=True)
+    start_pos, start_rot = hg._rest_human_wrist(hg.HUMAN_TO_ALLEGRO)
+    np.testing.assert_allclose(ref.human_wrist[0, :3], start_pos, atol=1e-6)
+    np.testing.assert_allclose(matrix_from_wxyz(ref.human_wrist[0, 3:]), start_rot, atol=1e-6)
+    steps = np.linalg.norm(np.diff(ref.robot_wrist_pos, axis=0), axis=-1)
+    assert steps.max() < 0.03  # m per control step: a smooth reach, no jump where it meets the approach
+    phases = ref.provenance["phase_starts"]
+    aside = ref.robot_wrist_pos[phases["hold"], 1] - ref.robot_wrist_pos[phases["lift"], 1]
+    assert family.lift_sideways[0] - 1e-3 <= aside <= family.lift_sideways[1] + 1e-3
+    assert ref.provenance["reach"] == "arm"
+    tracked = ref.provenance["reach_ik_error"]
+    assert tracked["placements_tracked"] >= hg.ARM_REACH_MIN_FRACTION and tracked["wrist_pos"] < hg.MAX_WRIST_ERROR[0]
+    # the noisy reference of the same draw keeps its arm reach and timing
+    noisy = hg.human_reference(drill, 0)
+    assert noisy.provenance["timing_s"] == ref.provenance["timing_s"]
+    assert noisy.provenance["timing_s"]["reach"] > 1.4  # longer than a straight reach: the arm turns the hand
+
+
 def test_the_picture_grid_shows_every_reference(soup_references, tmp_path):
     from unidex_bench.references.figures import grasp_step, plot_reference_grid
     from unidex_bench.references.synthesize import synthesize_reference

@@ -8,13 +8,16 @@ model's magnitudes were set on replays on training seeds, never on evaluation se
 
 Per reference, drawn from a seed:
 - a grasp family of the object (`FAMILIES`: top and oblique grasps, the necks of the bleach and the
-  mustard from above and obliquely, the mug turned, the drill's barrel), its approach heading, palm tilt, height, finger spread and palm
-  clearance, and a subject's hand size;
+  mustard from above and obliquely, the mug turned, the drill's handle), its approach heading, palm
+  tilt, height, finger spread and palm clearance, and a subject's hand size;
 - fingertip contacts found by casting rays onto the object's mesh across the grasp (thumb opposing
   index, middle and ring), the pad's tip keypoint placed beyond each contact (`PAD_TO_TIP_KEYPOINT`);
   draws a human finger cannot reach, or the robot cannot reach by IK at every corner of the task's
   placement range, are redrawn;
-- human timing (minimum-jerk reach, approach, closing and lift over ~3-4 s, then a held last frame);
+- human timing (minimum-jerk reach, approach, closing and lift over ~3-4 s, then a held last frame).
+  The reach is a straight minimum-jerk path of the wrist, or, for a grasp a half-turn of the hand from
+  rest (the drill's grip), the wrist path of a minimum-jerk motion of the arm's joints (`_arm_reaches`),
+  checked across the placement range (`ARM_REACH_MIN_FRACTION`);
 - the errors of mapped human data (`ErrorModel`): a per-sequence wrist bias, temporally correlated
   fingertip noise, closing pads between a few mm inside and a few mm outside the surface, a jittered
   closing onset and a lift of 0.18-0.32 m. ``clean=True`` leaves them out: the human grasp each
@@ -26,8 +29,9 @@ from __future__ import annotations
 import collections
 import functools
 import hashlib
+import itertools
 import math
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 
 import numpy as np
 import torch
@@ -100,6 +104,12 @@ class GraspFamily:
     # where the fingertips touch between the palm's side (0) and the grasp centre (1): side grasps
     # touch the object short of its middle, top grasps at the drawn height
     contact_depth: tuple[float, float] = (1.0, 1.0)
+    # m the hand carries the object sideways (world y) while lifting it, as humans lift along an arc
+    lift_sideways: tuple[float, float] = (0.0, 0.0)
+    # how the hand comes from rest to the pre-grasp: "straight" (a minimum-jerk path of the wrist) or
+    # "arm" (the wrist path of a minimum-jerk motion of the arm's joints, for grasps a half-turn of the
+    # hand away from rest, where the controller's IK tracking a straight path runs into joint limits)
+    reach: str = "straight"
 
 
 def _top(h: float, depth: tuple[float, float] = (0.025, 0.045), **kw) -> GraspFamily:
@@ -146,12 +156,16 @@ def _families() -> dict[str, tuple[GraspFamily, ...]]:
         # the body from above, across and turned (the handle, 6 mm thick, is thinner than a fingertip pad)
         "025_mug": (_top(h["025_mug"], centre_xy=(-0.011, 0.0)),
                     _top(h["025_mug"], centre_xy=(-0.011, 0.0), heading_deg=(40.0, 60.0), name="top_turned")),
-        # lying on its side: the barrel near the chuck, across (a human grip of the handle is out of the
-        # arm's reach at the corners of the placement range for every heading tried). Not yet feasible:
-        # clean replays lift 0 of 10, because the Allegro's thumb base (link 15) lands on the barrel's top
-        # and pushes it down while the fingertips never touch; a grasp 1.5 cm higher lifts 0 of 10 too,
-        # and a palm 3-4.5 cm above the barrel is beyond a human finger's reach.
-        "035_power_drill": (GraspFamily("barrel", (82.0, 90.0), (75.0, 105.0), (0.025, 0.035), centre_xy=(0.04, 0.0655)),),
+        # lying on its side: the handle from above, the fingers across it, the palm on it (one family: the
+        # barrel, across or near the chuck, lifted at most 1 of 8 in clean replays on training seeds, the
+        # drill pivoting on its battery). The grip is a half-turn of the hand from rest, so the hand gets
+        # there along the arm's own motion and carries the drill aside as it lifts; at other headings the
+        # index lands on the barrel. (Clean replays on training seeds, 12 each: palm gap 0.5-2.5 cm at
+        # the handle's mid-height lifted 2 of 6, the drill turning about the grip; the palm on the
+        # handle 9 of 12, the grasp lower still 9 of 12; moved 1-1.5 cm towards the mass centre the
+        # index lands on the barrel, 1 of 8.)
+        "035_power_drill": (GraspFamily("grip", (82.0, 90.0), (8.0, 12.0), (0.018, 0.026), centre_xy=(-0.02, 0.0),
+                                        palm_gap=(0.0, 0.004), lift_sideways=(-0.12, -0.08), reach="arm"),),
         "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _oblique(0.15, 0.19, spread=(0.024, 0.030))),
     }
 
@@ -294,6 +308,8 @@ def draw_grasp(object_id: str, family: GraspFamily, rng: np.random.Generator, sh
             return None
     draws = dict(tilt_deg=math.degrees(tilt), heading_deg=math.degrees(heading), centre=centre.tolist(),
                  spread=spread, palm_gap=gap, reach_along_fingers=along, hand_scale=shape.scale)
+    if family.lift_sideways != (0.0, 0.0):  # drawn only where a family has it: other draws keep their streams
+        draws["lift_sideways"] = _uniform(rng, family.lift_sideways)
     grasp.draws = draws
     return grasp
 
@@ -319,25 +335,40 @@ def _robot():
     return kin, TaskSpaceIK(kin, lower, upper, default_arm_ik(), default_hand_ik(), len(ARM_JOINTS))
 
 
-def _placements() -> list[tuple[float, float, float]]:
+# An arm-reach grip (`GraspFamily.reach` "arm") sits a half-turn of the hand from rest: no reach lets the
+# controller's IK track it at every corner of the placement range (the arm's fifth joint meets its limit
+# at the corners turned most against the hand). Its draws are checked at the corners and at seeded
+# placements across the range and kept when the IK tracks them on at least this fraction of them.
+ARM_REACH_PLACEMENTS = 16  # seeded placements besides the nominal one and the corners
+ARM_REACH_MIN_FRACTION = 0.85
+
+
+def _placements(spread: bool = False) -> list[tuple[float, float, float]]:
+    """The nominal placement and the corners of the range; with ``spread``, seeded placements across it too."""
     xy, yaw = REACH_CHECK_PLACEMENT
-    return [(0.0, 0.0, 0.0)] + [(sx * xy, sy * xy, sy * sx * yaw) for sx in (-1, 1) for sy in (-1, 1)]
+    places = [(0.0, 0.0, 0.0)] + [(sx * xy, sy * xy, sy * sx * yaw) for sx in (-1, 1) for sy in (-1, 1)]
+    if spread:
+        u = np.random.default_rng(0).uniform(-1.0, 1.0, (ARM_REACH_PLACEMENTS, 3)) * [xy, xy, yaw]
+        places += [tuple(map(float, row)) for row in u]
+    return places
 
 
-def reach_errors(ref: HOIReference, check_steps: list[int]) -> dict:
+def reach_errors(ref: HOIReference, check_steps: list[int], placements=None) -> dict:
     """Track the reference's robot targets from the robot's rest pose with the controller's own IK
-    (warm-started step to step, as the controller is), at the nominal placement and every corner of
-    the placement range; the largest wrist position, rotation and fingertip errors at ``check_steps``."""
+    (warm-started step to step, as the controller is), at each of ``placements`` (default: the nominal
+    one and every corner of the placement range); per placement, the largest wrist position, rotation
+    and fingertip errors at ``check_steps``."""
     from unidex_bench.agents.panda_allegro import REST_ARM_QPOS, REST_HAND_QPOS, ROBOT_BASE_POSE
     from unidex_bench.references.align import rigid_transform
     from unidex_bench.utils.rotations import rotation_6d_to_matrix, rotation_angle
 
     kin, ik = _robot()
+    placements = _placements() if placements is None else placements
     actions = torch.stack([rigid_transform(ref, (dx, dy, 0.0), yaw).robot_actions().double()
-                           for dx, dy, yaw in _placements()])  # (P, T, 21)
+                           for dx, dy, yaw in placements])  # (P, T, 21)
     root = torch.as_tensor(ROBOT_BASE_POSE.to_transformation_matrix(), dtype=torch.float64)[None]
     q = torch.as_tensor(np.concatenate([REST_ARM_QPOS, REST_HAND_QPOS]), dtype=torch.float64).expand(len(actions), 23)
-    worst = dict(wrist_pos=0.0, wrist_rot=0.0, tips=0.0)
+    worst = {k: torch.zeros(len(actions), dtype=torch.float64) for k in ("wrist_pos", "wrist_rot", "tips")}
     for t in range(max(check_steps) + 1):
         q = ik.solve(actions[:, t], q, root)
         if t not in check_steps:
@@ -345,16 +376,24 @@ def reach_errors(ref: HOIReference, check_steps: list[int]) -> dict:
         W = root @ kin.wrist_pose(q[:, :7])
         target_R = rotation_6d_to_matrix(actions[:, t, 3:9])
         tips = kin.tips_in_wrist(q[:, 7:])
-        worst["wrist_pos"] = max(worst["wrist_pos"], float((W[:, :3, 3] - actions[:, t, :3]).norm(dim=-1).max()))
-        worst["wrist_rot"] = max(worst["wrist_rot"], float(rotation_angle(W[:, :3, :3], target_R).max()))
-        worst["tips"] = max(worst["tips"], float((tips - actions[:, t, 9:].reshape(-1, 4, 3)).norm(dim=-1).max()))
-    return worst
+        worst["wrist_pos"] = torch.maximum(worst["wrist_pos"], (W[:, :3, 3] - actions[:, t, :3]).norm(dim=-1))
+        worst["wrist_rot"] = torch.maximum(worst["wrist_rot"], rotation_angle(W[:, :3, :3], target_R))
+        worst["tips"] = torch.maximum(worst["tips"], (tips - actions[:, t, 9:].reshape(-1, 4, 3)).norm(dim=-1).amax(-1))
+    return {k: v.numpy() for k, v in worst.items()}
 
 
-def reachable(ref: HOIReference, check_steps: list[int]) -> tuple[bool, dict]:
-    err = reach_errors(ref, check_steps)
-    ok = err["wrist_pos"] < MAX_WRIST_ERROR[0] and err["wrist_rot"] < MAX_WRIST_ERROR[1] and err["tips"] < MAX_TIP_ERROR
-    return ok, err
+def reachable(ref: HOIReference, check_steps: list[int], arm_reach: bool = False) -> tuple[bool, dict]:
+    """Whether the controller's IK tracks the reference at the nominal placement and every corner (an
+    arm reach: at the nominal placement and `ARM_REACH_MIN_FRACTION` of the spread placements), with
+    the largest errors over the placements it tracks and the fraction tracked."""
+    err = reach_errors(ref, check_steps, _placements(spread=arm_reach))
+    ok = (err["wrist_pos"] < MAX_WRIST_ERROR[0]) & (err["wrist_rot"] < MAX_WRIST_ERROR[1]) & (err["tips"] < MAX_TIP_ERROR)
+    kept = ok if arm_reach and ok.any() else np.ones_like(ok)
+    summary = {k: float(v[kept].max()) for k, v in err.items()}
+    if arm_reach:
+        summary["placements_tracked"] = float(ok.mean())
+        return bool(ok[0]) and float(ok.mean()) >= ARM_REACH_MIN_FRACTION, summary
+    return bool(ok.all()), summary
 
 
 # ---------------------------------------------------------------------------------------- motion
@@ -431,10 +470,64 @@ def _rest_human_wrist(cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
     return pos[0], rot[0]
 
 
+ARM_REACH_STARTS = 64  # random arm configurations the search for an arm reach starts from
+ARM_REACH_TRIES = 4  # distinct arm configurations tried per draw
+ARM_REACH_SPEED = 1.2  # rad/s: the arm reach's mean speed of its fastest joint (min-jerk peaks at 1.9x)
+
+
+def _arm_reaches(ref: HOIReference, phases: dict, timing: Timing, cfg: RetargetConfig):
+    """Reaches along a minimum-jerk motion of the arm's joints from rest, for `GraspFamily.reach` "arm".
+
+    Each ends at an arm configuration at the pre-grasp from which the controller's IK tracks the
+    approach, the grasp and the lift of ``ref`` (a reference with a straight reach) within
+    `MAX_WRIST_ERROR`, distinct configurations nearest rest first; each reach lasts long enough for
+    `ARM_REACH_SPEED`. Yields the timing with that reach and the human wrist path that retargets to it
+    (nothing when no configuration tracks the grasp and the lift)."""
+    from unidex_bench.agents.panda_allegro import REST_ARM_QPOS, REST_HAND_QPOS, ROBOT_BASE_POSE
+
+    kin, ik = _robot()
+    root = torch.as_tensor(ROBOT_BASE_POSE.to_transformation_matrix(), dtype=torch.float64)[None]
+    actions = ref.robot_actions().double()
+    n = ARM_REACH_STARTS
+    lower, upper = ik.lower[:7].numpy(), ik.upper[:7].numpy()
+    arm = np.random.default_rng(0).uniform(lower, upper, (n, 7))
+    q = torch.as_tensor(np.concatenate([arm, np.broadcast_to(REST_HAND_QPOS, (n, len(REST_HAND_QPOS)))], -1))
+
+    def wrist_error(q, t):
+        return (root @ kin.wrist_pose(q[:, :7]))[:, :3, 3].sub(actions[t, :3]).norm(dim=-1)
+
+    def follow(q, steps):
+        worst = torch.zeros(n, dtype=torch.float64)
+        for t in steps:
+            q = ik.solve(actions[t].expand(n, -1), q, root)
+            worst = torch.maximum(worst, wrist_error(q, t))
+        return q, worst
+
+    grasp_step, hold_step, pre_step = phases["lift"], phases["hold"], phases["approach"]
+    q, _ = follow(q, [grasp_step] * 30)  # solve the grasp from each start
+    _, lift_error = follow(q, range(grasp_step, hold_step + 1))
+    q_pre, approach_error = follow(q, range(grasp_step, pre_step - 1, -1))
+    ok = (wrist_error(q, grasp_step) < 0.002) & (lift_error < MAX_WRIST_ERROR[0]) & (approach_error < MAX_WRIST_ERROR[0])
+    rest = torch.as_tensor(REST_ARM_QPOS)
+    moves = (q_pre[:, :7] - rest).abs()
+    times = np.arange(NUM_STEPS) / CONTROL_HZ
+    seen = []
+    for i in torch.where(ok, moves.norm(dim=-1), torch.inf).argsort().tolist():
+        if not bool(ok[i]) or any(float((q_pre[i, :7] - q_pre[j, :7]).abs().max()) < 0.05 for j in seen):
+            continue
+        seen.append(i)
+        reach_timing = replace(timing, reach=max(timing.reach, float(moves[i].max()) / ARM_REACH_SPEED))
+        path = rest + (q_pre[i, :7] - rest) * torch.as_tensor(_min_jerk(times / reach_timing.reach))[:, None]
+        W = (root @ kin.wrist_pose(path)).numpy()
+        pos, rot, _ = robot_to_human(W[:, :3, 3], W[:, :3, :3], np.zeros((NUM_STEPS, 4, 3)), cfg)
+        yield reach_timing, (pos, rot)
+
+
 def _motion(object_id: str, grasp: HumanGrasp, timing: Timing, start_offset: np.ndarray, lift: float, onset: float,
             closing_offset: np.ndarray, err_rng: np.random.Generator | None, errors: ErrorModel,
-            cfg: RetargetConfig) -> tuple[HOIReference, dict]:
-    """The reference of one drawn grasp and timing; the error model applies when ``err_rng`` is given."""
+            cfg: RetargetConfig, reach_path: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[HOIReference, dict]:
+    """The reference of one drawn grasp and timing; the error model applies when ``err_rng`` is given.
+    ``reach_path`` (human wrist positions and rotations at every step) replaces the straight reach."""
     t_pre = timing.reach
     t_grasp = t_pre + timing.approach
     t_close0 = t_grasp + onset
@@ -447,9 +540,13 @@ def _motion(object_id: str, grasp: HumanGrasp, timing: Timing, start_offset: np.
     # from where the robot's resting hand is, to a pre-grasp backed off the object, to the grasp, up
     start_wrist, start_rot = _rest_human_wrist(cfg)
     pre_wrist = grasp.wrist - n * 0.06 + [0.0, 0.0, 0.05]
+    lifted = grasp.wrist + [0.0, grasp.draws.get("lift_sideways", 0.0), lift]
     wrist = _track(times, [(0.0, start_wrist + start_offset), (t_pre, pre_wrist), (t_grasp, grasp.wrist),
-                           (t_lift0, grasp.wrist), (t_lifted, grasp.wrist + [0.0, 0.0, lift])])
+                           (t_lift0, grasp.wrist), (t_lifted, lifted)])
     rot = _rotation_track(times, 0.0, t_pre, start_rot, R)
+    if reach_path is not None:
+        before = times < t_pre
+        wrist[before], rot[before] = reach_path[0][before], reach_path[1][before]
 
     # fingertip keypoints (hand frame): open -> pre-shaped 3.5 cm off the contacts -> closed
     closed_obj = grasp.closed_tips(closing_offset)
@@ -508,7 +605,17 @@ def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool =
             continue
         # reachability of the clean grasp, lifted to the clean height
         ref, phases = _motion(object_id, grasp, timing, start_offset, CLEAN_LIFT, 0.0, np.zeros(4), None, errors, cfg)
-        ok, reach = reachable(ref, [phases["lift"], phases["hold"]])
+        grasp_timing, reach_path = timing, None
+        if family.reach == "arm":  # the first arm reach from which the controller tracks it at every placement
+            ok = False
+            for grasp_timing, reach_path in itertools.islice(_arm_reaches(ref, phases, timing, cfg), ARM_REACH_TRIES):
+                ref, phases = _motion(object_id, grasp, grasp_timing, start_offset, CLEAN_LIFT, 0.0, np.zeros(4), None,
+                                      errors, cfg, reach_path)
+                ok, reach = reachable(ref, [phases["lift"], phases["hold"]], arm_reach=True)
+                if ok:
+                    break
+        else:
+            ok, reach = reachable(ref, [phases["lift"], phases["hold"]])
         if ok:
             break
         rejected["the robot cannot reach it (IK)"] += 1
@@ -517,10 +624,11 @@ def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool =
                            f"{dict(rejected.most_common())}); its ranges in references.human_grasps.FAMILIES do "
                            "not fit a human hand or the robot")
     if not clean:
-        ref, phases = _motion(object_id, grasp, timing, start_offset, lift, onset, closing_offset, err_rng, errors, cfg)
+        ref, phases = _motion(object_id, grasp, grasp_timing, start_offset, lift, onset, closing_offset, err_rng, errors,
+                              cfg, reach_path)
     ref.provenance.update(
         generator="unidex_bench.references.human_grasps", version=GENERATOR_VERSION, index=index, seed=seed,
-        clean=clean, family=family.name, grasp=grasp.draws, timing_s=asdict(timing), draws=attempts,
+        clean=clean, family=family.name, grasp=grasp.draws, timing_s=asdict(grasp_timing), reach=family.reach, draws=attempts,
         reach_ik_error=reach, lift=CLEAN_LIFT if clean else lift,
         errors=None if clean else dict(asdict(errors), closing_onset_s=onset, closing_offset=closing_offset.tolist()),
         retarget=asdict(cfg))
