@@ -10,7 +10,7 @@ from unidex_bench.references import human_grasps as hg
 from unidex_bench.references.human_hand import FINGERS, HandShape, pose_hand, solve_finger
 from unidex_bench.references.retarget import TIP_KEYPOINTS, human_to_robot, human_wrist_frame, matrix_from_wxyz
 from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 
 OBJ = "005_tomato_soup_can"
 
@@ -58,6 +58,13 @@ def test_every_seen_object_has_families_and_its_references_use_them():
         assert names == {f.name for f in families}
     multi = [o for o in SEEN_OBJECTS if len(hg.families_of(o)) >= 2]
     assert len(multi) >= 8  # the flat pudding box and the lying drill have one family each
+
+
+def test_every_unseen_object_gets_references_of_its_default_families():
+    for object_id in UNSEEN_OBJECTS:  # the wide coffee can too, whose span needs a wider hand
+        refs = hg.default_references(object_id)
+        families = [f.name for f in hg.families_of(object_id)]
+        assert [r.provenance["family"] for r in refs] == [families[i % len(families)] for i in range(5)]
 
 
 @pytest.fixture(scope="module")

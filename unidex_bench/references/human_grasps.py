@@ -174,11 +174,19 @@ FAMILIES = _families()
 
 
 def families_of(object_id: str) -> tuple[GraspFamily, ...]:
-    """The object's grasp families; objects without their own (the unseen ones) get top and oblique grasps."""
+    """The object's grasp families; objects without their own (the unseen ones) get top and oblique grasps.
+    Over objects wider than 10 cm the fingers spread wider (as over the master chef can) and, obliquely,
+    touch nearer the palm's side, where a human hand spans them."""
     if object_id in FAMILIES:
         return FAMILIES[object_id]
-    h = get_spec(object_id).size[2]
-    return (_top(h), _oblique(0.5 * h, 0.75 * h)) if h > 0.08 else (_top(h),)
+    size = get_spec(object_id).size
+    h, wide = size[2], min(size[:2]) > 0.10
+    top = _top(h, spread=(0.026, 0.034)) if wide else _top(h)
+    if h <= 0.08:
+        return (top,)
+    oblique = (_oblique(0.5 * h, 0.75 * h, spread=(0.026, 0.034), contact_depth=(0.1, 0.4)) if wide
+               else _oblique(0.5 * h, 0.75 * h))
+    return top, oblique
 
 
 # ---------------------------------------------------------------------------------------- geometry
