@@ -112,6 +112,9 @@ class GraspFamily:
     reach: str = "straight"
 
 
+WIDE_SPREAD = (0.026, 0.034)  # m between fingertips over objects about 10 cm wide or more
+
+
 def _top(h: float, depth: tuple[float, float] = (0.025, 0.045), **kw) -> GraspFamily:
     """Palm down, fingers across the object, the grasp `depth` below the top (or mid-height when short)."""
     lo, hi = (h - depth[1], h - depth[0]) if h > 0.10 else (0.45 * h, 0.62 * h)
@@ -135,7 +138,7 @@ def _families() -> dict[str, tuple[GraspFamily, ...]]:
     bleach = (-0.0115, 0.0)  # the body's axis (the handle takes the rest of the footprint)
     neck = dict(spread=(0.014, 0.018), palm_gap=(0.005, 0.015))  # fingers close together round a neck
     return {
-        "002_master_chef_can": (_top(h["002_master_chef_can"], spread=(0.026, 0.034)), _oblique(0.09, 0.12)),
+        "002_master_chef_can": (_top(h["002_master_chef_can"], spread=WIDE_SPREAD), _oblique(0.09, 0.12)),
         "004_sugar_box": (_top(h["004_sugar_box"]), _oblique(0.13, 0.16)),
         "005_tomato_soup_can": (_top(h["005_tomato_soup_can"]), _oblique(0.05, 0.08)),
         # the neck just above the shoulder, from the top and obliquely: lifted, the shoulder bears on the
@@ -181,10 +184,10 @@ def families_of(object_id: str) -> tuple[GraspFamily, ...]:
         return FAMILIES[object_id]
     size = get_spec(object_id).size
     h, wide = size[2], min(size[:2]) > 0.10
-    top = _top(h, spread=(0.026, 0.034)) if wide else _top(h)
+    top = _top(h, spread=WIDE_SPREAD) if wide else _top(h)
     if h <= 0.08:
         return (top,)
-    oblique = (_oblique(0.5 * h, 0.75 * h, spread=(0.026, 0.034), contact_depth=(0.1, 0.4)) if wide
+    oblique = (_oblique(0.5 * h, 0.75 * h, spread=WIDE_SPREAD, contact_depth=(0.1, 0.4)) if wide
                else _oblique(0.5 * h, 0.75 * h))
     return top, oblique
 
@@ -512,7 +515,8 @@ def _arm_reaches(ref: HOIReference, phases: dict, timing: Timing, cfg: RetargetC
         return q, worst
 
     grasp_step, hold_step, pre_step = phases["lift"], phases["hold"], phases["approach"]
-    q, _ = follow(q, [grasp_step] * 30)  # solve the grasp from each start
+    for _ in range(30):  # solve the grasp from each start
+        q = ik.solve(actions[grasp_step].expand(n, -1), q, root)
     _, lift_error = follow(q, range(grasp_step, hold_step + 1))
     q_pre, approach_error = follow(q, range(grasp_step, pre_step - 1, -1))
     ok = (wrist_error(q, grasp_step) < 0.002) & (lift_error < MAX_WRIST_ERROR[0]) & (approach_error < MAX_WRIST_ERROR[0])
