@@ -26,10 +26,11 @@ OBJ = "005_tomato_soup_can"
 
 @pytest.fixture(scope="module")
 def demos(tmp_path_factory):
-    """Two verified reference-replay demonstrations of the soup can, in the real format."""
+    """Two verified reference-replay demonstrations of the soup can, in the real format (scripted-v1's
+    references, whose replays succeed, keep the collection short)."""
     out = tmp_path_factory.mktemp("demos")
-    collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1)),
-                   progress=False)
+    collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1),
+                                                                references="scripted-v1"), progress=False)
     global VAL_FRACTION  # one trajectory each side of the train/validation split
     VAL_FRACTION = float(np.mean([split_value(OBJ, s) for s in kept_seeds(out / OBJ)]))
     return out
@@ -296,7 +297,8 @@ def test_a_small_act_overfit_on_demonstrations_reproduces_one_closed_loop(demos,
     policy = load_policy(str(train(cfg, demos, tmp_path / "overfit", progress=False)))
     seed = json.loads(next((demos / OBJ).glob("shard_*.json")).read_text())["episodes"][0]["episode_seed"]
     env = gym.make("UniDexGraspLift-v1", object_ids=[OBJ], obs_mode="state_baseline",
-                   control_mode="pd_wrist_fingertip_target", reconfiguration_freq=1, reward_mode="none")
+                   control_mode="pd_wrist_fingertip_target", reconfiguration_freq=1, reward_mode="none",
+                   reference="scripted-v1")
     try:
         obs, _ = env.reset(seed=seed)
         policy.reset(1, [seed])

@@ -133,7 +133,9 @@ def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_th
 
 
 def test_bad_actions_fail_their_trial_with_the_reason(tmp_path):
-    recs = evaluate(HalfBrokenPolicy(), trials(["005_tomato_soup_can"], 1, 2), tmp_path / "r.jsonl", workers=2, progress=False)
+    # scripted-v1: its replays lift the soup can, so the trial without bad actions succeeds
+    recs = evaluate(HalfBrokenPolicy(), trials(["005_tomato_soup_can"], 1, 2), tmp_path / "r.jsonl", workers=2, progress=False,
+                    references="scripted-v1")
     by_index = {r["index"]: r for r in recs.values()}
     assert by_index[0]["error"] == "action contains NaN or inf" and not by_index[0]["success_once"]
     assert by_index[1]["error"] is None and by_index[1]["success_once"]

@@ -1,6 +1,7 @@
-"""The human-hand references (synthesized-v2): the hand model, the retargeting path, the grasp
+"""The human-hand references (synthesized-v2 and -v3): the hand model, the retargeting path, the grasp
 families, the error model and the reachability check."""
 
+import json
 import math
 
 import numpy as np
@@ -8,9 +9,12 @@ import pytest
 
 from unidex_bench.references import human_grasps as hg
 from unidex_bench.references.human_hand import FINGERS, HandShape, pose_hand, solve_finger
+from unidex_bench.references.reference import ARRAYS
 from unidex_bench.references.retarget import TIP_KEYPOINTS, human_to_robot, human_wrist_frame, matrix_from_wxyz
+from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, resolve_reference_set
+from unidex_bench.references.synthesize import REFERENCES_PER_OBJECT
 from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS
 
 OBJ = "005_tomato_soup_can"
 
@@ -153,3 +157,30 @@ def test_the_picture_grid_shows_every_reference(soup_references, tmp_path):
     assert 0 < grasp_step(v1) < len(v1)
     out = plot_reference_grid({OBJ: [*refs[:2], v1]}, tmp_path / "grid.png", title="test")
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_the_shipped_default_set_is_what_its_generator_makes():
+    """``assets/references/synthesized-v3`` holds seed 0 of the default set, read without generating it (no
+    Open3D, no IK): it must stay what the generator makes. Rewrite it with ``unidex-bench references
+    build --set synthesized-v3 --out assets/references/synthesized-v3``."""
+    refs = resolve_reference_set(DEFAULT_REFERENCE_SET)
+    assert refs.id == "synthesized-v3" and refs.shipped is not None
+    for object_id in OBJECTS:
+        shipped, made = refs.pool(object_id), refs.generate(object_id)
+        assert len(shipped) == len(made) == REFERENCES_PER_OBJECT, object_id
+        for i, (a, b) in enumerate(zip(shipped, made)):
+            for name in ARRAYS:
+                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{object_id}_{i}: {name}")
+            assert a.provenance == json.loads(json.dumps(b.provenance)), f"{object_id}_{i}: provenance"
+
+
+def test_v3_is_v2_but_for_the_wood_blocks_oblique_grasps_held_closer():
+    for object_id in (OBJ, "036_wood_block"):
+        for v2, v3 in zip(hg.default_references(object_id, version=2), hg.default_references(object_id, version=3)):
+            changed = object_id == "036_wood_block" and v3.provenance["family"] == "oblique"
+            same = all(np.allclose(getattr(v2, n), getattr(v3, n), rtol=0, atol=1e-6) for n in ARRAYS)
+            assert same is not changed, (object_id, v3.provenance["index"])
+            assert v3.provenance["version"] == 3 and v2.provenance["version"] == 2
+            if changed:
+                gap2, gap3 = v2.provenance["grasp"]["palm_gap"], v3.provenance["grasp"]["palm_gap"]
+                assert gap3 <= 0.015 and gap3 < gap2

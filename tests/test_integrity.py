@@ -44,7 +44,9 @@ def test_every_trial_seed_of_the_full_protocol_is_valid_and_resets():
 
 def test_a_failing_simulation_fails_only_its_own_trial(tmp_path):
     good, bad = Trial(OBJ, EVAL_SEEDS[0], 0), Trial(OBJ, 5_000_011, 0)  # the old fifth seed: > 2**32 - 1
-    recs = evaluate(ReferenceReplayPolicy(), [good, bad], tmp_path / "r.jsonl", workers=2, progress=False)
+    # scripted-v1, whose replay lifts the soup can on the good seed
+    recs = evaluate(ReferenceReplayPolicy(), [good, bad], tmp_path / "r.jsonl", workers=2, progress=False,
+                    references="scripted-v1")
     assert recs[bad.key]["failure"] == "error" and "simulation failed" in recs[bad.key]["error"]
     assert recs[good.key]["error"] is None and recs[good.key]["success_once"]
     assert recs[good.key]["out_of_range_actions"] == 0
@@ -80,7 +82,7 @@ def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
     assert results[0]["policy"]["checkpoint_sha256"] != results[1]["policy"]["checkpoint_sha256"]
     r = results[0]
     assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == TASK_VERSION
-    assert r["config"]["references"]["id"] == "scripted-v1" and len(r["config"]["references"]["sha256"]) == 64
+    assert r["config"]["references"]["id"] == "synthesized-v3" and len(r["config"]["references"]["sha256"]) == 64
     assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
     assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r
     assert len(list((tmp_path / "lb" / "records").glob("*.identity.json"))) == 2
@@ -201,7 +203,8 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     save(run / "snapshots" / "update_0010", zero=True)
     save(run / "snapshots" / "update_0020", zero=False)
     save(run, zero=True)
-    summary = select_checkpoint(run, [OBJ], trials=2, workers=1, progress=False)
+    # scripted-v1, whose zero residual lifts the soup can (the checkpoints record no set of their own)
+    summary = select_checkpoint(run, [OBJ], trials=2, workers=1, progress=False, references="scripted-v1")
     by = {r["checkpoint"]: r for r in summary["checkpoints"]}
     assert list(by) == ["update_0010", "update_0020", "last"]
     assert by["update_0010"]["successes"] == by["last"]["successes"] > by["update_0020"]["successes"]
@@ -209,3 +212,4 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     recs = [json.loads(l) for l in (run / "selection" / "records" / "update_0010.jsonl").read_text().splitlines()]
     assert sorted(r["seed"] for r in recs) == [700000, 700001]  # training seeds, never evaluation seeds
     assert json.loads((run / "selection" / "selection.json").read_text())["chosen"] == "last"
+    assert summary["references"]["id"] == "scripted-v1"

@@ -39,8 +39,8 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     config = json.loads((out / "config.json").read_text())
     assert before.checkpoint_sha256 and config["architecture"] == "specialist"
     # the checkpoint names the reference set it was trained on and records its identity
-    assert config["training"]["references"] == "scripted-v1" == before.trained_reference_set
-    assert config["reference_set"]["id"] == "scripted-v1" and len(config["reference_set"]["sha256"]) == 64
+    assert config["training"]["references"] == "synthesized-v3" == before.trained_reference_set
+    assert config["reference_set"]["id"] == "synthesized-v3" and len(config["reference_set"]["sha256"]) == 64
     # the PPO steps moved the weights away from the zero-initialized output layer
     assert before.net.body[-1].weight.abs().sum() > 0
     # the saved state holds the random streams, so a resumed run continues them instead of reseeding
@@ -146,10 +146,11 @@ class _CountingPolicy:
 
 def test_rollouts_stop_once_decided_with_the_same_outcomes():
     from unidex_bench.evaluation.policy import ReferenceReplayPolicy
-    from unidex_bench.references.sets import reference_set_for_policy
+    from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, reference_set_for_policy
     from unidex_bench.specialists.collect import RolloutEnv
 
-    env = RolloutEnv(OBJ, str(reference_set_for_policy(ReferenceReplayPolicy(), None)))
+    assert reference_set_for_policy(ReferenceReplayPolicy(), None) == DEFAULT_REFERENCE_SET
+    env = RolloutEnv(OBJ, "scripted-v1")  # whose zero-residual replay lifts the soup can
     lifted_away = np.zeros(18, np.float32)
     lifted_away[2] = 1.0  # the wrist 10 cm above the reference: it never closes on the object
     try:

@@ -222,6 +222,7 @@ def main(argv=None) -> int:
     sel.add_argument("--objects", nargs="+", required=True, help="object ids to select on")
     sel.add_argument("--trials", type=POSITIVE, default=50, help="selection trials per object (seeds 700000 + i)")
     sel.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
+    _references_option(sel, "the set each checkpoint was trained on")
     sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
                    "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
     pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
@@ -299,7 +300,7 @@ def _dispatch(args) -> int:
 
         for object_id in args.objects:
             get_spec(object_id)
-        summary = select_checkpoint(args.run, args.objects, args.trials, args.workers)
+        summary = select_checkpoint(args.run, args.objects, args.trials, args.workers, references=args.references)
         for row in summary["checkpoints"]:
             mark = " <- chosen" if row["checkpoint"] == summary["chosen"] else ""
             print(f"{row['checkpoint']:<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
@@ -516,7 +517,7 @@ def _references(args) -> None:
         objects = args.objects or list(OBJECTS)
         written = 0
         for object_id in tqdm(objects, desc=f"{refs.id} references"):
-            for i, ref in enumerate(refs.pool(object_id, args.seed)):
+            for i, ref in enumerate(refs.generate(object_id, args.seed)):  # never a shipped copy
                 ref.save(out / f"{object_id}_{i}")
                 written += 1
         print(f"{written} references of {refs.id} in {out}")

@@ -42,28 +42,31 @@ def checkpoints(run: Path) -> list[Path]:
     return snaps + ([run] if (run / "model.safetensors").is_file() else [])
 
 
-def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True) -> dict:
-    """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json."""
+def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
+                      references=None) -> dict:
+    """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
+    ``references``: the reference set (default: the one each checkpoint was trained on)."""
     run, objects = Path(run), list(objects)
     out = run / "selection"
     rows = []
     for ckpt in checkpoints(run):
         label = "last" if ckpt == run else ckpt.name
         policy = load_policy(str(ckpt))
-        references = reference_set_for_policy(policy)  # the set it was trained on
-        identity = dict(evaluation_identity(policy, str(ckpt), objects, references), selection_block=SELECTION_BLOCK)
+        used = reference_set_for_policy(policy, references)  # by default the set it was trained on
+        identity = dict(evaluation_identity(policy, str(ckpt), objects, used), selection_block=SELECTION_BLOCK)
         recs = evaluate(policy, selection_trials(objects, trials), out / "records" / f"{label}.jsonl", workers=workers,
-                        progress=progress, identity=identity, references=references)
+                        progress=progress, identity=identity, references=used)
         k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
         lo, hi = wilson_interval(k, n)
         table = per_object(recs)
         rows.append(dict(checkpoint=label, path=str(ckpt), checkpoint_sha256=policy.checkpoint_sha256, successes=k,
-                         trials=n, rate=k / n, ci_low=lo, ci_high=hi,
+                         trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
                          per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()}))
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
     summary = dict(objects=objects, trials_per_object=trials,
                    seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],
                    chosen=rows[best]["checkpoint"], last=rows[-1]["checkpoint"], checkpoints=rows,
+                   references=rows[best]["references"],
                    rule="most successes on the selection seeds; ties go to the later checkpoint")
     atomic_write_text(out / "selection.json", json.dumps(summary, indent=1))
     return summary

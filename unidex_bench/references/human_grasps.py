@@ -1,4 +1,4 @@
-"""Synthesized human references, version 2 (the reference set ``synthesized-v2``).
+"""Synthesized human references, versions 2 and 3 (the reference sets ``synthesized-v2`` and ``-v3``).
 
 Each reference is made the way a DexYCB reference is: a human right hand (`human_hand`, 21 keypoints)
 grasps and lifts the object, and the keypoints go through the retargeting a DexYCB sequence takes
@@ -22,6 +22,11 @@ Per reference, drawn from a seed:
   fingertip noise, closing pads between a few mm inside and a few mm outside the surface, a jittered
   closing onset and a lift of 0.18-0.32 m. ``clean=True`` leaves them out: the human grasp each
   reference was drawn from, used to show that every object is learnable.
+
+Versions (`GENERATOR_VERSIONS`): v3 draws from v2's random streams and differs from v2 only where a
+family changed (`_families`): the wood block's oblique grasp holds the block closer to the palm. Its
+arrays are rounded to float32, as saved files hold them, so that the shipped copy of the set
+(`assets/references/synthesized-v3`) equals what this module generates.
 """
 
 from __future__ import annotations
@@ -38,14 +43,15 @@ import torch
 from scipy.spatial.transform import Rotation, Slerp
 
 from unidex_bench.references.human_hand import FINGERS, MAX_REACH, PAD_COMPRESSION, HandShape, open_hand, pose_hand, solve_finger
-from unidex_bench.references.reference import CONTROL_HZ, HOIReference
+from unidex_bench.references.reference import ARRAYS, CONTROL_HZ, HOIReference
 from unidex_bench.references.retarget import (
     HUMAN_TO_ALLEGRO, TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz, robot_to_human,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, REFERENCES_PER_OBJECT
 from unidex_bench.tasks.objects.specs import get_spec
 
-GENERATOR_VERSION = 2
+GENERATOR_VERSION = 3  # the latest version
+GENERATOR_VERSIONS = (2, 3)  # the versions this module still generates, each as its own reference set
 NUM_STEPS = 200  # the task's episode: a held last frame after the human motion
 
 
@@ -129,10 +135,10 @@ def _oblique(lo: float, hi: float, **kw) -> GraspFamily:
                        (lo, hi), **kw)
 
 
-def _families() -> dict[str, tuple[GraspFamily, ...]]:
-    """Per seen object, the grasps a human makes that the arm can also execute at this table. Side grasps
-    with the palm vertical were tried and left out: the Panda's elbow meets its base or the table
-    (clean replays on training seeds lifted 4 of 14)."""
+def _families(version: int = GENERATOR_VERSION) -> dict[str, tuple[GraspFamily, ...]]:
+    """Per seen object, the grasps a human makes that the arm can also execute at this table, in generator
+    ``version``. Side grasps with the palm vertical were tried and left out: the Panda's elbow meets its
+    base or the table (clean replays on training seeds lifted 4 of 14)."""
     h = {o: get_spec(o).size[2] for o in ("002_master_chef_can", "004_sugar_box", "005_tomato_soup_can",
                                            "008_pudding_box", "010_potted_meat_can", "025_mug", "036_wood_block")}
     bleach = (-0.0115, 0.0)  # the body's axis (the handle takes the rest of the footprint)
@@ -169,19 +175,27 @@ def _families() -> dict[str, tuple[GraspFamily, ...]]:
         # index lands on the barrel, 1 of 8.)
         "035_power_drill": (GraspFamily("grip", (82.0, 90.0), (8.0, 12.0), (0.018, 0.026), centre_xy=(-0.02, 0.0),
                                         palm_gap=(0.0, 0.004), lift_sideways=(-0.12, -0.08), reach="arm"),),
-        "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)), _oblique(0.15, 0.19, spread=(0.024, 0.030))),
+        # v3: the heavy block (0.73 kg) held obliquely with the palm close, as a human holds a heavy object.
+        # (synthesized-v2's palm gap of up to 2.5 cm left its clean grasps at 67/100 on the published seed,
+        # below the 70% feasibility floor; on training seeds its oblique draw 2.4 cm off lifted 1 of 6,
+        # the same draw 1.4 cm off 6 of 6; the set with the error model 14 of 30, v2 12 of 30.)
+        "036_wood_block": (_top(h["036_wood_block"], spread=(0.024, 0.030)),
+                           _oblique(0.15, 0.19, spread=(0.024, 0.030),
+                                    **(dict(palm_gap=(0.005, 0.015)) if version >= 3 else {}))),
     }
 
 
-FAMILIES = _families()
+FAMILIES_BY_VERSION = {v: _families(v) for v in GENERATOR_VERSIONS}
+FAMILIES = FAMILIES_BY_VERSION[GENERATOR_VERSION]
 
 
-def families_of(object_id: str) -> tuple[GraspFamily, ...]:
+def families_of(object_id: str, version: int = GENERATOR_VERSION) -> tuple[GraspFamily, ...]:
     """The object's grasp families; objects without their own (the unseen ones) get top and oblique grasps.
     Over objects wider than 10 cm the fingers spread wider (as over the master chef can) and, obliquely,
     touch nearer the palm's side, where a human hand spans them."""
-    if object_id in FAMILIES:
-        return FAMILIES[object_id]
+    families = FAMILIES if version == GENERATOR_VERSION else FAMILIES_BY_VERSION[version]
+    if object_id in families:
+        return families[object_id]
     size = get_spec(object_id).size
     h, wide = size[2], min(size[:2]) > 0.10
     top = _top(h, spread=WIDE_SPREAD) if wide else _top(h)
@@ -448,7 +462,8 @@ def _bias(rng: np.random.Generator, errors: ErrorModel) -> tuple[np.ndarray, np.
 
 
 def _seed(object_id: str, index: int, seed: int) -> int:
-    blob = f"{object_id}/{index}/{seed}/human-v{GENERATOR_VERSION}".encode()
+    # every version draws from version 2's streams: a later version differs only where its families do
+    blob = f"{object_id}/{index}/{seed}/human-v2".encode()
     return int.from_bytes(hashlib.sha256(blob).digest()[:8], "little")
 
 
@@ -596,11 +611,14 @@ def _motion(object_id: str, grasp: HumanGrasp, timing: Timing, start_offset: np.
 
 
 def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool = False,
-                    errors: ErrorModel = ErrorModel(), cfg: RetargetConfig = HUMAN_TO_ALLEGRO) -> HOIReference:
-    """Reference ``index`` of an object: a human grasp-and-lift, retargeted. ``clean`` drops the error
-    model: the same grasp, hand and timing."""
+                    errors: ErrorModel = ErrorModel(), cfg: RetargetConfig = HUMAN_TO_ALLEGRO,
+                    version: int = GENERATOR_VERSION) -> HOIReference:
+    """Reference ``index`` of an object in generator ``version``: a human grasp-and-lift, retargeted.
+    ``clean`` drops the error model: the same grasp, hand and timing."""
+    if version not in GENERATOR_VERSIONS:
+        raise ValueError(f"human_grasps generates versions {GENERATOR_VERSIONS}, not {version}")
     rng = np.random.default_rng(_seed(object_id, index, seed))
-    families = families_of(object_id)
+    families = families_of(object_id, version)
     family = families[index % len(families)]  # every family of the object among its references
     shape = HandShape(scale=float(rng.uniform(0.90, 1.08)))
     timing = Timing.draw(rng)
@@ -639,25 +657,28 @@ def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool =
         ref, phases = _motion(object_id, grasp, grasp_timing, start_offset, lift, onset, closing_offset, err_rng, errors,
                               cfg, reach_path)
     ref.provenance.update(
-        generator="unidex_bench.references.human_grasps", version=GENERATOR_VERSION, index=index, seed=seed,
+        generator="unidex_bench.references.human_grasps", version=version, index=index, seed=seed,
         clean=clean, family=family.name, grasp=grasp.draws, timing_s=asdict(grasp_timing), reach=family.reach, draws=attempts,
         reach_ik_error=reach, lift=CLEAN_LIFT if clean else lift,
         errors=None if clean else dict(asdict(errors), closing_onset_s=onset, closing_offset=closing_offset.tolist()),
         retarget=asdict(cfg))
+    if version >= 3:  # as a saved file holds them: the shipped set and the generated one are equal
+        for name in ARRAYS:
+            setattr(ref, name, getattr(ref, name).astype(np.float32).astype(np.float64))
     ref.validate()
     return ref
 
 
 @functools.lru_cache(maxsize=64)
-def _cached(object_id: str, seed: int, clean: bool) -> tuple[HOIReference, ...]:
-    return tuple(human_reference(object_id, i, seed, clean) for i in range(REFERENCES_PER_OBJECT))
+def _cached(object_id: str, seed: int, clean: bool, version: int) -> tuple[HOIReference, ...]:
+    return tuple(human_reference(object_id, i, seed, clean, version=version) for i in range(REFERENCES_PER_OBJECT))
 
 
-def default_references(object_id: str, seed: int = 0) -> list[HOIReference]:
-    """The five references of an object in the ``synthesized-v2`` set."""
-    return list(_cached(object_id, seed, False))
+def default_references(object_id: str, seed: int = 0, version: int = GENERATOR_VERSION) -> list[HOIReference]:
+    """The five references of an object in the set ``synthesized-v<version>``."""
+    return list(_cached(object_id, seed, False, version))
 
 
-def clean_references(object_id: str, seed: int = 0) -> list[HOIReference]:
-    """The same five grasps without the error model (``synthesized-v2-clean``)."""
-    return list(_cached(object_id, seed, True))
+def clean_references(object_id: str, seed: int = 0, version: int = GENERATOR_VERSION) -> list[HOIReference]:
+    """The same five grasps without the error model (``synthesized-clean-v<version>``)."""
+    return list(_cached(object_id, seed, True, version))

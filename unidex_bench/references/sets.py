@@ -7,14 +7,20 @@ never pooled.
 
 Named sets (``--references <name>``):
 - ``scripted-v1``: robot top grasps designed from the object geometry (``references.synthesize``).
-- ``synthesized-v2``: human-like grasps (``references.human_grasps``, imported when first used).
-- ``synthesized``: the latest synthesized version.
+- ``synthesized-v2``, ``synthesized-v3``: human-like grasps (``references.human_grasps``, imported when
+  first used); v3 holds the wood block closer to the palm and is otherwise v2's.
+- ``synthesized-clean-v2``, ``synthesized-clean-v3``: the same grasps without their error model.
+- ``synthesized``: the latest synthesized version (the default is named by its version).
+A named set whose seed-0 references ship in ``assets/references/<name>`` (written by ``unidex-bench
+references build``) is read from there, without generating (no Open3D, no IK); a test checks that the
+shipped files equal the generator's output.
 Anything else is a path: a folder of ``.npz`` + ``.json`` references (what ``unidex-bench references
 dexycb`` and ``references build`` write), id ``folder:<folder name>:<sources inside>``, or one reference.
 """
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import importlib
 import re
@@ -27,7 +33,9 @@ import numpy as np
 # This module only names things at import: the command line reads it without importing torch, so the
 # reference type (which needs torch) is imported where references are read.
 
-DEFAULT_REFERENCE_SET = "scripted-v1"  # becomes "synthesized" when synthesized-v2 lands
+# the human-like references: mapped human grasps fail on the robot often enough that the residual
+# specialists have something to correct (scripted-v1's robot grasps replay at 92.8% macro)
+DEFAULT_REFERENCE_SET = "synthesized-v3"  # named by version: a record of the default stays what it meant
 UNRECORDED_REFERENCE_SET = "scripted-v1"  # what runs and checkpoints made before sets were recorded used
 
 # name -> a function (object_id, seed) -> list[HOIReference], or the module exposing one as
@@ -36,15 +44,17 @@ _GENERATORS: dict[str, Callable | str] = {}
 ALIASES = {
     # records made before sets had names call scripted-v1 "synthesized-v1": the same references, same sha256
     "synthesized-v1": "scripted-v1",
-    "synthesized": "synthesized-v2",  # the latest synthesized version
+    "synthesized": "synthesized-v3",  # the latest synthesized version
 }
 VERSIONED_NAME = re.compile(r"[a-z][a-z0-9_-]*-v(\d+)")
+SHIPPED_REFERENCES = Path(__file__).resolve().parents[2] / "assets" / "references"
 
 
 def register_reference_set(name: str, generator: Callable | str) -> None:
     """Register a generated set under a versioned name ``<name>-v<N>``. ``generator`` is a function
     ``(object_id, seed) -> list[HOIReference]`` or the name of a module exposing
-    ``default_references(object_id, seed=0)`` and optionally ``GENERATOR_VERSION`` (which must be N)."""
+    ``default_references(object_id, seed=0)`` and optionally ``GENERATOR_VERSION`` (which must be N), or
+    ``GENERATOR_VERSIONS`` (which must hold N; ``default_references`` then takes ``version=N``)."""
     if not VERSIONED_NAME.fullmatch(name):
         raise ValueError(f"reference set name {name!r} has no version: name it <name>-v<N>, e.g. 'mine-v1'")
     if name in _GENERATORS or name in ALIASES:
@@ -53,17 +63,19 @@ def register_reference_set(name: str, generator: Callable | str) -> None:
 
 
 register_reference_set("scripted-v1", "unidex_bench.references.synthesize")
-register_reference_set("synthesized-v2", "unidex_bench.references.human_grasps")
+for _version in (2, 3):
+    register_reference_set(f"synthesized-v{_version}", "unidex_bench.references.human_grasps")
 
 
-def _synthesized_clean_v2(object_id: str, seed: int = 0) -> list:
-    """synthesized-v2's grasps without their error model: the check that every object is learnable."""
+def _synthesized_clean(object_id: str, seed: int = 0, version: int = 3) -> list:
+    """A synthesized set's grasps without their error model: the check that every object is learnable."""
     from unidex_bench.references.human_grasps import clean_references
 
-    return clean_references(object_id, seed)
+    return clean_references(object_id, seed, version)
 
 
-register_reference_set("synthesized-clean-v2", _synthesized_clean_v2)
+for _version in (2, 3):
+    register_reference_set(f"synthesized-clean-v{_version}", functools.partial(_synthesized_clean, version=_version))
 
 
 def canonical_name(name: str) -> str:
@@ -81,14 +93,22 @@ def is_named_set(spec) -> bool:
 
 
 class ReferenceSet:
-    """One set of references: the pool of each object and the set's identity."""
+    """One set of references: the pool of each object and the set's identity. ``shipped``: a folder of the
+    set's seed-0 references, read instead of generating them."""
 
-    def __init__(self, set_id: str, pool: Callable[[str, int], list]):
+    def __init__(self, set_id: str, pool: Callable[[str, int], list], shipped: Path | None = None):
         self.id = set_id
         self._pool = pool
+        self.shipped = shipped
 
     def pool(self, object_id: str, seed: int = 0) -> list:
         """The object's references (a list of HOIReference); ``seed`` varies generated sets only."""
+        if seed == 0 and self.shipped is not None and (self.shipped / f"{object_id}_0.json").is_file():
+            return list(_read_shipped(self.shipped, object_id))
+        return self._pool(object_id, seed)
+
+    def generate(self, object_id: str, seed: int = 0) -> list:
+        """The object's references as the set's generator makes them (never the shipped copy)."""
         return self._pool(object_id, seed)
 
     def info(self, object_ids, seed: int = 0) -> dict:
@@ -113,8 +133,23 @@ def resolve_reference_set(spec=None) -> ReferenceSet:
     spec = DEFAULT_REFERENCE_SET if spec is None else spec
     if is_named_set(spec):
         name = canonical_name(spec)
+        shipped = SHIPPED_REFERENCES / name
+        if shipped.is_dir():  # its generator is imported only if another seed is asked for
+            return ReferenceSet(name, functools.partial(_generate, name), shipped)
         return ReferenceSet(name, _generator(name))
     return _given_references(spec)
+
+
+def _generate(name: str, object_id: str, seed: int) -> list:
+    return _generator(name)(object_id, seed)
+
+
+@functools.lru_cache(maxsize=None)
+def _read_shipped(folder: Path, object_id: str) -> tuple:
+    from unidex_bench.references.reference import HOIReference
+
+    files = sorted(folder.glob(f"{object_id}_*.json"), key=lambda p: int(p.stem.rsplit("_", 1)[1]))
+    return tuple(HOIReference.load(p) for p in files)
 
 
 def _generator(name: str) -> Callable:
@@ -129,8 +164,14 @@ def _generator(name: str) -> Callable:
         raise ValueError(f"reference set {name!r} is generated by the module {generator}, which this checkout "
                          f"does not have; use another set ({describe_reference_sets()}) or a folder of "
                          "references") from None
+    wanted = int(VERSIONED_NAME.fullmatch(name).group(1))
+    versions = getattr(module, "GENERATOR_VERSIONS", None)
+    if versions is not None:
+        if wanted not in versions:
+            raise ValueError(f"{generator} generates versions {versions}, but it is registered as {name!r}")
+        return functools.partial(module.default_references, version=wanted)
     version = getattr(module, "GENERATOR_VERSION", None)
-    if version is not None and version != int(VERSIONED_NAME.fullmatch(name).group(1)):
+    if version is not None and version != wanted:
         raise ValueError(f"{generator} is generator version {version}, but it is registered as {name!r}: register "
                          f"the new version under its own name in {__name__}")
     return module.default_references
