@@ -55,13 +55,17 @@ from pathlib import Path
 # rotation residual and keeps nothing under today's controller (0 of 60 candidates), so it cannot time
 # a collection; pass --policy OBJ=<checkpoint> for a specialist trained on the current task.
 DEFAULT_POLICIES = ["005_tomato_soup_can=reference_replay", "004_sugar_box=reference_replay"]
+# Reference replay collects on scripted-v1, whose replays lift these objects: the default set's human-like
+# references keep few candidates under replay (p^6 of them), too few to time a collection.
+REPLAY_REFERENCES = "scripted-v1"
 
 
 def _collect(object_id: str, spec: str, out: str, per_object: int, stop_when_decided: bool) -> dict:
     from unidex_bench.evaluation.submission import load_policy
     from unidex_bench.specialists.collect import CollectConfig, collect_object, kept_seeds
 
-    cfg = CollectConfig(per_object=per_object, stop_when_decided=stop_when_decided)
+    cfg = CollectConfig(per_object=per_object, stop_when_decided=stop_when_decided,
+                        references=REPLAY_REFERENCES if spec == "reference_replay" else None)
     t0 = time.perf_counter()
     summary = collect_object(object_id, spec, Path(out), cfg, progress=False, load_policy=load_policy)
     summary["startup"] = time.perf_counter() - t0 - summary["wall_s"]  # imports, scene and policy loading
@@ -83,7 +87,7 @@ def _state_rate(object_id: str, steps: int = 300) -> float:
     from unidex_bench.specialists.collect import RolloutEnv
 
     torch.set_num_threads(1)
-    rollout = RolloutEnv(object_id, None)  # None: the default reference set, as reference replay collects on
+    rollout = RolloutEnv(object_id, REPLAY_REFERENCES)  # the set reference replay collects on
     env = rollout.env
     env.reset(seed=0)
     zero = torch.zeros(1, 18)

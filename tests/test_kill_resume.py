@@ -56,7 +56,7 @@ def test_a_collection_killed_mid_run_resumes_with_nothing_lost_or_repeated(tmp_p
 
     out = tmp_path / "data"
     cmd = CLI + ["collect", "--policy", f"{OBJ}=reference_replay", "--per-object", "3", "--verification-rollouts", "1",
-                 "--workers", "1", "--out", str(out)]
+                 "--workers", "1", "--out", str(out), "--references", "scripted-v1"]  # replays that lift: quick
 
     def kept() -> int:
         try:

@@ -101,7 +101,7 @@ def test_collection_on_the_cluster_keeps_what_a_local_one_keeps(cluster, tmp_pat
 
     objects = ["005_tomato_soup_can", "004_sugar_box"]
     common = ["collect", "--policy", *[f"{o}=reference_replay" for o in objects], "--per-object", "1",
-              "--verification-rollouts", "1"]
+              "--verification-rollouts", "1", "--references", "scripted-v1"]  # replays that lift: quick
     assert cli_main([*common, "--out", str(tmp_path / "local"), "--workers", "1"]) in (0, None)
     assert cli_main([*common, "--out", str(tmp_path / "ray"), "--executor", "ray"]) in (0, None)
     cards = [json.loads((tmp_path / d / "dataset_card.json").read_text()) for d in ("local", "ray")]

@@ -10,9 +10,10 @@ from unidex_bench.references.synthesize import synthesize_reference
 
 
 def test_reference_replay_lifts_the_soup_can():
-    """The zero residual replays the mapped reference: a seeded episode lifts and holds the can."""
+    """The zero residual replays the mapped reference: a seeded episode lifts and holds the can (on
+    scripted-v1's robot grasps; the default set's human grasps often fail, by design)."""
     env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state",
-                   control_mode="pd_wrist_fingertip_residual", reconfiguration_freq=1)
+                   control_mode="pd_wrist_fingertip_residual", reconfiguration_freq=1, reference="scripted-v1")
     env.reset(seed=1_000_000)
     ctrl = env.unwrapped.agent.controller
     success = False

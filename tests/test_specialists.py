@@ -17,6 +17,8 @@ from unidex_bench.specialists.ppo import read_progress, train
 from unidex_bench.specialists.trajectory_io import TrajectoryFileError, shards
 
 OBJ = "005_tomato_soup_can"
+# reference replay collects on scripted-v1, whose replays lift the soup can: few candidates per kept one
+REPLAY_SET = "scripted-v1"
 
 
 def tiny_config(**kw):
@@ -100,7 +102,7 @@ class Interrupt(Exception):
 def dataset_dir(tmp_path_factory):
     """Two verified trajectories, collected with an interruption after the first."""
     out = tmp_path_factory.mktemp("dataset")
-    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1)
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, references=REPLAY_SET)
 
     def stop(n):
         raise Interrupt
@@ -124,7 +126,7 @@ def test_interrupted_collection_resumes_without_duplicates_or_losses(dataset_dir
     card = json.loads((out / "dataset_card.json").read_text())
     assert card["total_kept"] == 2 and card["objects"][0]["bytes"] > 0
     # a finished collection asked again does nothing
-    again = collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2), progress=False)
+    again = collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2, references=REPLAY_SET), progress=False)
     assert again["candidates"] == summary["candidates"]
 
 
@@ -150,7 +152,7 @@ def test_rollouts_stop_once_decided_with_the_same_outcomes():
     from unidex_bench.specialists.collect import RolloutEnv
 
     assert reference_set_for_policy(ReferenceReplayPolicy(), None) == DEFAULT_REFERENCE_SET
-    env = RolloutEnv(OBJ, "scripted-v1")  # whose zero-residual replay lifts the soup can
+    env = RolloutEnv(OBJ, REPLAY_SET)
     lifted_away = np.zeros(18, np.float32)
     lifted_away[2] = 1.0  # the wrist 10 cm above the reference: it never closes on the object
     try:
@@ -172,7 +174,8 @@ def test_rollouts_stop_once_decided_with_the_same_outcomes():
 
 def test_collection_keeps_the_same_trajectories_with_every_rollout_run_to_the_end(dataset_dir, tmp_path):
     out, _, summary = dataset_dir
-    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, stop_when_decided=False)
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, stop_when_decided=False,
+                        references=REPLAY_SET)
     full = collect_object(OBJ, "reference_replay", tmp_path, cfg, progress=False)
     counts = ("kept", "candidates", "candidate_failures", "verification_rejections", "verification_rollouts",
               "verification_successes")
@@ -233,7 +236,7 @@ def test_corrupt_shard_gives_a_clear_error(dataset_dir, tmp_path):
     h5 = sorted((bad / OBJ).glob("shard_*.h5"))[0]
     h5.write_bytes(b"not an hdf5 file")
     with pytest.raises(TrajectoryFileError, match=h5.name + ".*delete the shard"):
-        collect_object(OBJ, "reference_replay", bad, CollectConfig(per_object=3), progress=False)
+        collect_object(OBJ, "reference_replay", bad, CollectConfig(per_object=3, references=REPLAY_SET), progress=False)
     with pytest.raises(TrajectoryFileError, match=h5.name):
         DemonstrationDataset(bad)
     bad_json = tmp_path / "bad_json"
