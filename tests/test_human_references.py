@@ -11,7 +11,7 @@ from unidex_bench.references import human_grasps as hg
 from unidex_bench.references.human_hand import FINGERS, HandShape, pose_hand, solve_finger
 from unidex_bench.references.reference import ARRAYS
 from unidex_bench.references.retarget import TIP_KEYPOINTS, human_to_robot, human_wrist_frame, matrix_from_wxyz
-from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, resolve_reference_set
+from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, SET_CARD, resolve_reference_set
 from unidex_bench.references.synthesize import REFERENCES_PER_OBJECT
 from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
 from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS
@@ -172,6 +172,11 @@ def test_the_shipped_default_set_is_what_its_generator_makes():
             for name in ARRAYS:
                 np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{object_id}_{i}: {name}")
             assert a.provenance == json.loads(json.dumps(b.provenance)), f"{object_id}_{i}: provenance"
+    # the card beside the files names the set, its hash over them, the generator and its parameters
+    card = json.loads((refs.shipped / SET_CARD).read_text())
+    assert card["id"] == "synthesized-v3" and card["version"] == 3 and not card["clean"]
+    assert card["sha256"] == refs.info(OBJECTS)["sha256"] and card["objects"] == {o: 5 for o in OBJECTS}
+    assert card["parameters"] == json.loads(json.dumps(hg.generator_parameters(3)))
 
 
 def test_v3_is_v2_but_for_the_wood_blocks_oblique_grasps_held_closer():

@@ -82,7 +82,13 @@ def test_a_folder_is_a_set_named_by_the_folder_and_hashed_by_its_arrays(folder, 
     # `references build --set` writes a named set as a folder with the same content
     built = tmp_path / "built"
     assert cli_main(["references", "build", "--set", "synthesized-v1", "--out", str(built), "--objects", OBJ]) == 0
-    assert resolve_reference_set(built).info([OBJ])["sha256"] == resolve_reference_set("scripted-v1").info([OBJ])["sha256"]
+    sha = resolve_reference_set("scripted-v1").info([OBJ])["sha256"]
+    assert resolve_reference_set(built).info([OBJ])["sha256"] == sha
+    # its card: the set's identity over what was written, the generator, its version and parameters
+    card = json.loads((built / sets.SET_CARD).read_text())
+    assert card["id"] == "scripted-v1" and card["sha256"] == sha and card["objects"] == {OBJ: 5}
+    assert card["generator"] == "unidex_bench.references.synthesize" and card["version"] == 1
+    assert card["parameters"]["grasp_sites"][OBJ]["half_width"] > 0
     assert cli_main(["references", "build", "--set", str(folder), "--out", str(built)]) == 2
 
 

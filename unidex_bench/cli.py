@@ -507,20 +507,25 @@ def _references(args) -> None:
 
     if args.action == "build":
         from unidex_bench.paths import cache_dir
-        from unidex_bench.references.sets import describe_reference_sets, is_named_set, resolve_reference_set
+        import json
+
+        from unidex_bench.paths import atomic_write_text
+        from unidex_bench.references.sets import SET_CARD, describe_reference_sets, is_named_set, resolve_reference_set
 
         if not is_named_set(args.reference_set):
             raise UserError(f"--set {args.reference_set!r}: not a generated reference set; the registered sets are "
                             f"{describe_reference_sets()}")
         refs = resolve_reference_set(args.reference_set)
         out = args.out or cache_dir("references", refs.id)
-        objects = args.objects or list(OBJECTS)
-        written = 0
-        for object_id in tqdm(objects, desc=f"{refs.id} references"):
-            for i, ref in enumerate(refs.generate(object_id, args.seed)):  # never a shipped copy
+        pools = {}
+        for object_id in tqdm(args.objects or list(OBJECTS), desc=f"{refs.id} references"):
+            pools[object_id] = refs.generate(object_id, args.seed)  # never a shipped copy
+            for i, ref in enumerate(pools[object_id]):
                 ref.save(out / f"{object_id}_{i}")
-                written += 1
-        print(f"{written} references of {refs.id} in {out}")
+        card = refs.card(pools, args.seed)
+        atomic_write_text(out / SET_CARD, json.dumps(card, indent=1))
+        print(f"{sum(card['objects'].values())} references of {refs.id} in {out} (sha256 {card['sha256'][:12]}, "
+              f"card {SET_CARD})")
     elif args.action == "dexycb":
         from unidex_bench.references.dexycb import load_references
 

@@ -482,8 +482,12 @@ class Timing:
 
     @classmethod
     def draw(cls, rng: np.random.Generator) -> "Timing":
-        return cls(rng.uniform(0.9, 1.4), rng.uniform(0.6, 0.9), rng.uniform(0.4, 0.7), rng.uniform(0.1, 0.3),
-                   rng.uniform(0.8, 1.3))
+        return cls(*(rng.uniform(*TIMING_RANGES[name]) for name in ("reach", "approach", "close", "settle", "lift")))
+
+
+TIMING_RANGES = dict(reach=(0.9, 1.4), approach=(0.6, 0.9), close=(0.4, 0.7), settle=(0.1, 0.3), lift=(0.8, 1.3))  # s
+HAND_SCALE = (0.90, 1.08)  # subjects' hand sizes relative to the model hand
+START_OFFSET_SD = 0.02  # m per axis: where the human motion starts relative to the rest wrist
 
 
 def _rest_human_wrist(cfg: RetargetConfig) -> tuple[np.ndarray, np.ndarray]:
@@ -620,9 +624,9 @@ def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool =
     rng = np.random.default_rng(_seed(object_id, index, seed))
     families = families_of(object_id, version)
     family = families[index % len(families)]  # every family of the object among its references
-    shape = HandShape(scale=float(rng.uniform(0.90, 1.08)))
+    shape = HandShape(scale=float(rng.uniform(*HAND_SCALE)))
     timing = Timing.draw(rng)
-    start_offset = rng.normal(0.0, 0.02, 3)
+    start_offset = rng.normal(0.0, START_OFFSET_SD, 3)
     # the error model draws from its own stream, so the clean grasp is the same grasp
     err_rng = np.random.default_rng(_seed(object_id, index, seed) ^ 0x5EED)
     lift = float(err_rng.uniform(*errors.lift))
@@ -682,3 +686,19 @@ def default_references(object_id: str, seed: int = 0, version: int = GENERATOR_V
 def clean_references(object_id: str, seed: int = 0, version: int = GENERATOR_VERSION) -> list[HOIReference]:
     """The same five grasps without the error model (``synthesized-clean-v<version>``)."""
     return list(_cached(object_id, seed, True, version))
+
+
+def generator_parameters(version: int = GENERATOR_VERSION) -> dict:
+    """What a set's card records of how version ``version`` draws its references."""
+    from unidex_bench.references.human_hand import MAX_REACH, PAD_COMPRESSION, PAD_TO_TIP_KEYPOINT
+    from unidex_bench.tasks.objects.specs import OBJECTS
+
+    return dict(
+        families={o: [asdict(f) for f in families_of(o, version)] for o in OBJECTS},
+        errors=asdict(ErrorModel()), retarget=asdict(HUMAN_TO_ALLEGRO), hand_scale=HAND_SCALE,
+        timing_s=TIMING_RANGES, start_offset_sd=START_OFFSET_SD, clean_lift=CLEAN_LIFT,
+        pad=dict(to_tip_keypoint=PAD_TO_TIP_KEYPOINT, compression=PAD_COMPRESSION, max_reach=MAX_REACH),
+        reach_check=dict(placement=REACH_CHECK_PLACEMENT, max_wrist_error=MAX_WRIST_ERROR, max_tip_error=MAX_TIP_ERROR,
+                         arm_reach_placements=ARM_REACH_PLACEMENTS, arm_reach_min_fraction=ARM_REACH_MIN_FRACTION,
+                         arm_reach_starts=ARM_REACH_STARTS, arm_reach_tries=ARM_REACH_TRIES),
+        max_draws=MAX_DRAWS, num_steps=NUM_STEPS)

@@ -114,15 +114,35 @@ class ReferenceSet:
     def info(self, object_ids, seed: int = 0) -> dict:
         """dict(id, seed, sha256): the sha256 runs over every reference's arrays, object by object in
         sorted order, as float32 (a set saved to a folder and read back hashes the same)."""
-        from unidex_bench.references.reference import ARRAYS
+        return dict(id=self.id, seed=seed, sha256=_sha256({o: self.pool(o, seed) for o in object_ids}))
 
-        h = hashlib.sha256()
-        for object_id in sorted(object_ids):
-            for ref in self.pool(object_id, seed):
-                h.update(object_id.encode())
-                for name in ARRAYS:
-                    h.update(np.ascontiguousarray(getattr(ref, name), dtype=np.float32).tobytes())
-        return dict(id=self.id, seed=seed, sha256=h.hexdigest())
+    def card(self, pools: dict[str, list], seed: int = 0) -> dict:
+        """The card of the set's references ``pools`` (object id -> references): the set's identity over
+        them, the generator, its version and parameters, and the references per object."""
+        first = next(iter(pools.values()))[0].provenance
+        generator, version = first.get("generator"), first.get("version")
+        parameters = None
+        if generator:
+            make = getattr(importlib.import_module(generator), "generator_parameters", None)
+            parameters = make(version) if make is not None else None
+        return dict(id=self.id, seed=seed, sha256=_sha256(pools), generator=generator, version=version,
+                    clean=first.get("clean", False), objects={o: len(refs) for o, refs in sorted(pools.items())},
+                    parameters=parameters)
+
+
+SET_CARD = "reference_set.json"  # beside the references a build writes: not a reference (no .npz of its name)
+
+
+def _sha256(pools: dict[str, list]) -> str:
+    from unidex_bench.references.reference import ARRAYS
+
+    h = hashlib.sha256()
+    for object_id in sorted(pools):
+        for ref in pools[object_id]:
+            h.update(object_id.encode())
+            for name in ARRAYS:
+                h.update(np.ascontiguousarray(getattr(ref, name), dtype=np.float32).tobytes())
+    return h.hexdigest()
 
 
 def resolve_reference_set(spec=None) -> ReferenceSet:

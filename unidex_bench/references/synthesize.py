@@ -136,5 +136,15 @@ def synthesize_reference(object_id: str, index: int = 0, seed: int = 0, cfg: Ret
     return ref
 
 
+def generator_parameters(version: int = SYNTH_VERSION) -> dict:
+    """What a set's card records of how the references are drawn (the remaining ranges are constants of
+    `synthesize_reference`)."""
+    from dataclasses import asdict
+
+    from unidex_bench.tasks.objects.specs import OBJECTS
+
+    return dict(grasp_sites={o: asdict(grasp_site(get_spec(o))) for o in OBJECTS}, retarget=asdict(RetargetConfig()))
+
+
 def default_references(object_id: str, seed: int = 0) -> list[HOIReference]:
     return [synthesize_reference(object_id, i, seed) for i in range(REFERENCES_PER_OBJECT)]
