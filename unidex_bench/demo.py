@@ -1,12 +1,13 @@
-"""The main job on embedded defaults (for now): scripted task-space rollouts.
+"""The main job on the embedded defaults: scripted task-space rollouts, a reference replayed and corrected.
 
 1. The robot alone drives `pd_wrist_fingertip_target` through a short script (move and turn the wrist,
    curl the fingers, press the fingertips on the table, lift) and prints how well each phase was
    tracked, the IK time and the contact bits.
 2. Reference replay on `UniDexGraspLift-005_tomato_soup_can-v1`: the zero residual follows the
-   episode's synthesized HOI reference; it prints each phase's lift height, hold time, contact bits
-   and the success flag.
-Both save a picture. `run_main_job` then builds the synthesized references and evaluates reference
+   episode's HOI reference of the default set; it prints each phase's lift height, hold time, contact
+   bits and whether the task has succeeded yet. The same episode again with the published soup-can
+   residual specialist correcting the reference.
+Each saves a picture. `run_main_job` then builds the synthesized references and evaluates reference
 replay, random and the shipped visuo-tactile ACT generalist (PCD+Contact) on the seeded protocol, with
 tables and a leaderboard page.
 """
@@ -95,11 +96,18 @@ def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
         print(f"saved {out / 'robot.png'} (the end of each phase, left to right, top to bottom)")
     env.close()
     grasp = run_grasp_demo(out, seed=seed, render=render)
-    return dict(phases=results, grasp=grasp)
+    # mapped human references often fail on the robot: the residual specialist exists to correct them
+    from unidex_bench.evaluation.submission import load_policy
+
+    corrected = run_grasp_demo(out, seed=seed, render=render, policy=load_policy(str(SHIPPED_SPECIALIST)),
+                               label="the published residual specialist", image="grasp_lift_specialist.png")
+    return dict(phases=results, grasp=grasp, specialist=corrected)
 
 
 # A small visuo-tactile ACT (PCD+Contact) trained at the cpu scale, weights in float16 (see its config.json)
 SHIPPED_GENERALIST = REPO_ROOT / "assets" / "checkpoints" / "act_pcd_contact_cpu"
+# The soup-can residual specialist trained on synthesized-v2, whose soup-can references the default set keeps
+SHIPPED_SPECIALIST = REPO_ROOT / "leaderboards" / "specialists" / "005_tomato_soup_can_v2" / "checkpoint_u100"
 
 
 def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True):
@@ -126,36 +134,42 @@ def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, work
     return tables
 
 
-def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str = "005_tomato_soup_can") -> list:
-    """Reference replay on one task: the zero residual in pd_wrist_fingertip_residual follows the
-    episode's synthesized HOI reference (approach, pre-shape, close, lift, hold)."""
-    kwargs = dict(obs_mode="state", control_mode="pd_wrist_fingertip_residual")
+def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str = "005_tomato_soup_can",
+                   policy=None, label: str = "reference replay", image: str = "grasp_lift.png") -> list:
+    """One episode of a task on the default references, phase by phase (approach, pre-shape, close,
+    lift, hold): reference replay (the zero residual in pd_wrist_fingertip_residual follows the
+    episode's HOI reference) or a residual ``policy`` correcting it."""
+    kwargs = dict(obs_mode="state", control_mode="pd_wrist_fingertip_residual", reconfiguration_freq=1)
     if render:
         kwargs.update(render_mode="rgb_array", render_backend="cpu")
     env = gym.make(f"UniDexGraspLift-{object_id}-v1", **kwargs)
-    env.reset(seed=seed)
+    obs, _ = env.reset(seed=seed)
+    if policy is not None:
+        policy.reset(1, [seed])
     u = env.unwrapped
     ref = u._reference_pools[object_id][int(u.ref_index[0])]
     starts = ref.provenance["phase_starts"]
     ends = dict(zip(starts, list(starts.values())[1:] + [200]))
-    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: reference replay of synthesized reference "
-          f"{int(u.ref_index[0])} (zero residual)")
-    print(f"{'phase':<10} {'steps':>5} {'lift m':>7} {'held steps':>10} {'success':>8}  contact bits")
-    rows, frames, zero = [], [], torch.zeros(18)
+    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: {label} of reference {int(u.ref_index[0])} of "
+          f"{u.reference_set.id} ({ref.provenance.get('family', 'top')} grasp)")
+    print(f"{'phase':<10} {'steps':>5} {'lift m':>7} {'held steps':>10} {'succeeded':>9}  contact bits")
+    rows, frames, zero, succeeded = [], [], torch.zeros(18), False
     for name, end in ends.items():
         steps = end - int(u.elapsed_steps[0])
         for _ in range(steps):
-            _, _, _, _, info = env.step(zero)
+            action = zero if policy is None else torch.as_tensor(policy.act(obs.numpy()))
+            obs, _, _, _, info = env.step(action)
+            succeeded |= bool(info["success"][0])  # lifted 0.20 m and held 3 s, at any step so far
         row = dict(phase=name, lift=float(info["lift_height"][0]), held=int(info["hold_steps"][0]),
-                   success=bool(info["success"][0]), contact=u.contact_bits[0].int().tolist())
+                   success=succeeded, contact=u.contact_bits[0].int().tolist())
         rows.append(row)
-        print(f"{name:<10} {steps:>5} {row['lift']:>7.3f} {row['held']:>10} {str(row['success']):>8}  {row['contact']}")
+        print(f"{name:<10} {steps:>5} {row['lift']:>7.3f} {row['held']:>10} {str(succeeded):>9}  {row['contact']}")
         if render:
             frames.append(_frame(env))
     if render:
         from PIL import Image
 
-        Image.fromarray(np.concatenate(frames, axis=1).astype(np.uint8)).save(out / "grasp_lift.png")
-        print(f"saved {out / 'grasp_lift.png'}")
+        Image.fromarray(np.concatenate(frames, axis=1).astype(np.uint8)).save(out / image)
+        print(f"saved {out / image}")
     env.close()
     return rows
