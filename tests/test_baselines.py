@@ -295,6 +295,9 @@ def test_a_small_act_overfit_on_demonstrations_reproduces_one_closed_loop(demos,
     cfg.train = TrainConfig(steps=400, batch_size=32, lr=1e-3, warmup_steps=20, val_every=400, save_every=400,
                             val_fraction=0.0, ema_power=0.5)
     policy = load_policy(str(train(cfg, demos, tmp_path / "overfit", progress=False)))
+    # the checkpoint records the reference set its demonstrations were collected on: the evaluator's default
+    recorded = json.loads((tmp_path / "overfit" / "config.json").read_text())["training"]["dataset"]["reference_set"]
+    assert recorded == policy.trained_reference_set == "scripted-v1"
     seed = json.loads(next((demos / OBJ).glob("shard_*.json")).read_text())["episodes"][0]["episode_seed"]
     env = gym.make("UniDexGraspLift-v1", object_ids=[OBJ], obs_mode="state_baseline",
                    control_mode="pd_wrist_fingertip_target", reconfiguration_freq=1, reward_mode="none",

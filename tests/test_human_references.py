@@ -3,6 +3,7 @@ families, the error model and the reachability check."""
 
 import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -17,6 +18,7 @@ from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
 from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS
 
 OBJ = "005_tomato_soup_can"
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_fingers_reach_their_tips_and_refuse_what_a_hand_cannot():
@@ -166,6 +168,8 @@ def test_the_shipped_default_set_is_what_its_generator_makes():
     refs = resolve_reference_set(DEFAULT_REFERENCE_SET)
     assert refs.id == "synthesized-v3" and refs.shipped is not None
     for object_id in OBJECTS:
+        for i in range(REFERENCES_PER_OBJECT):  # read from the files, not generated in their absence
+            assert all((refs.shipped / f"{object_id}_{i}{ext}").is_file() for ext in (".npz", ".json")), object_id
         shipped, made = refs.pool(object_id), refs.generate(object_id)
         assert len(shipped) == len(made) == REFERENCES_PER_OBJECT, object_id
         for i, (a, b) in enumerate(zip(shipped, made)):
@@ -180,10 +184,14 @@ def test_the_shipped_default_set_is_what_its_generator_makes():
 
 
 def test_v3_is_v2_but_for_the_wood_blocks_oblique_grasps_held_closer():
+    # v2 is still generated exactly as published: the hash its soup-can specialist's checkpoint recorded
+    published = json.loads((ROOT / "leaderboards/specialists/005_tomato_soup_can_v2/checkpoint_u100/config.json").read_text())
+    assert resolve_reference_set("synthesized-v2").info([OBJ]) == published["reference_set"]
     for object_id in (OBJ, "036_wood_block"):
         for v2, v3 in zip(hg.default_references(object_id, version=2), hg.default_references(object_id, version=3)):
             changed = object_id == "036_wood_block" and v3.provenance["family"] == "oblique"
-            same = all(np.allclose(getattr(v2, n), getattr(v3, n), rtol=0, atol=1e-6) for n in ARRAYS)
+            # elsewhere v3 is v2 rounded to float32, exactly
+            same = all(np.array_equal(getattr(v2, n).astype(np.float32).astype(np.float64), getattr(v3, n)) for n in ARRAYS)
             assert same is not changed, (object_id, v3.provenance["index"])
             assert v3.provenance["version"] == 3 and v2.provenance["version"] == 2
             if changed:

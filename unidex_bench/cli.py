@@ -107,6 +107,9 @@ def main(argv=None) -> int:
     build.add_argument("--out", type=Path, default=None, help="folder (default: the cache's references/<set>)")
     build.add_argument("--objects", nargs="*", default=None, help="object ids (default: all)")
     build.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    build.add_argument("--regenerate", action="store_true",
+                       help="run the generator even where the set's seed-0 references ship in assets/references "
+                       "(which is how the shipped copy is rewritten); otherwise the shipped files are copied")
     dex = refs_sub.add_parser("dexycb", help="read a DexYCB root into references (npz + json)")
     dex.add_argument("root", type=Path)
     dex.add_argument("--out", type=Path, required=True)
@@ -222,7 +225,7 @@ def main(argv=None) -> int:
     sel.add_argument("--objects", nargs="+", required=True, help="object ids to select on")
     sel.add_argument("--trials", type=POSITIVE, default=50, help="selection trials per object (seeds 700000 + i)")
     sel.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
-    _references_option(sel, "the set each checkpoint was trained on")
+    _references_option(sel, f"the set each checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
     sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
                    "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
     pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
@@ -506,10 +509,9 @@ def _references(args) -> None:
     from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
     if args.action == "build":
-        from unidex_bench.paths import cache_dir
         import json
 
-        from unidex_bench.paths import atomic_write_text
+        from unidex_bench.paths import atomic_write_text, cache_dir
         from unidex_bench.references.sets import SET_CARD, describe_reference_sets, is_named_set, resolve_reference_set
 
         if not is_named_set(args.reference_set):
@@ -519,7 +521,7 @@ def _references(args) -> None:
         out = args.out or cache_dir("references", refs.id)
         pools = {}
         for object_id in tqdm(args.objects or list(OBJECTS), desc=f"{refs.id} references"):
-            pools[object_id] = refs.generate(object_id, args.seed)  # never a shipped copy
+            pools[object_id] = refs.generate(object_id, args.seed) if args.regenerate else refs.pool(object_id, args.seed)
             for i, ref in enumerate(pools[object_id]):
                 ref.save(out / f"{object_id}_{i}")
         card = refs.card(pools, args.seed)
@@ -544,10 +546,17 @@ def _references(args) -> None:
     elif args.action == "replay":
         from unidex_bench.evaluation.run import run_evaluation
 
-        # reference replay is the evaluator's built-in zero-residual policy on the first published seed; on
-        # another set the run name ends in the identity's hash, as evaluate's do (one records file per set)
-        run_evaluation("reference_replay", args.objects, 1, args.trials, args.workers, args.out,
-                       run=None if args.references else f"reference_replay_1x{args.trials}", references=args.references)
+        from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, canonical_name, is_named_set
+
+        # reference replay is the evaluator's built-in zero-residual policy on the first published seed, one
+        # records file per set: a named set's run is named after it (scripted-v1's keeps its published
+        # name), a folder's ends in the identity's hash, as evaluate's do
+        spec = args.references or DEFAULT_REFERENCE_SET
+        name = canonical_name(spec) if is_named_set(spec) else None
+        run = (f"reference_replay_1x{args.trials}" if name == "scripted-v1" else
+               f"reference_replay_{name}_1x{args.trials}" if name else None)
+        run_evaluation("reference_replay", args.objects, 1, args.trials, args.workers, args.out, run=run,
+                       references=spec)
 
 
 if __name__ == "__main__":

@@ -26,6 +26,7 @@ import torch
 from unidex_bench.baselines.common import ACTION_DIM, CONTROL_MODE, cast_weights, check_layout, layout_of
 from unidex_bench.baselines.registry import build_model
 from unidex_bench.evaluation.policy import Policy
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 
 
 def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor:
@@ -78,6 +79,15 @@ class BaselinePolicy(Policy):
             self.cfg.temporal_ensemble = bool(temporal_ensemble)
         self.precision, self.compiled = "fp32", False
         self._n = 0
+
+    @property
+    def trained_reference_set(self) -> str:
+        """The reference set its demonstrations were collected on: the evaluator's default for it, so that
+        its records pool with those of its training data's set. Generalists do not observe references,
+        so the set only names the protocol; checkpoints from before datasets recorded it used
+        scripted-v1."""
+        dataset = self.provenance.get("training", {}).get("dataset", {})
+        return dataset.get("reference_set") or UNRECORDED_REFERENCE_SET
 
     @property
     def temporal_ensemble(self) -> bool | None:

@@ -71,9 +71,11 @@ def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
     import hashlib
 
     ids = sorted(f"{t.object_id}/{t.seed}/{t.length}" for t in ds.trajectories)
+    card = ds.root / "dataset_card.json"  # the reference set the demonstrations were collected on
+    reference_set = json.loads(card.read_text()).get("reference_set") if card.is_file() else None
     return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds),
                 objects=sorted({t.object_id for t in ds.trajectories}),
-                sha256=hashlib.sha256("\n".join(ids).encode()).hexdigest())
+                sha256=hashlib.sha256("\n".join(ids).encode()).hexdigest(), reference_set=reference_set)
 
 
 def _seed_step(seed: int, step: int) -> None:

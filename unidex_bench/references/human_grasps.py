@@ -655,7 +655,7 @@ def human_reference(object_id: str, index: int = 0, seed: int = 0, clean: bool =
         rejected["the robot cannot reach it (IK)"] += 1
     else:
         raise RuntimeError(f"no reachable {family.name} grasp of {object_id} in {MAX_DRAWS} draws (rejected: "
-                           f"{dict(rejected.most_common())}); its ranges in references.human_grasps.FAMILIES do "
+                           f"{dict(rejected.most_common())}); its ranges in references.human_grasps._families (version {version}) do "
                            "not fit a human hand or the robot")
     if not clean:
         ref, phases = _motion(object_id, grasp, grasp_timing, start_offset, lift, onset, closing_offset, err_rng, errors,

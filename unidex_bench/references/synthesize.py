@@ -1,6 +1,6 @@
-"""Synthesized HOI references: the embedded default when no DexYCB is at hand.
+"""Synthesized HOI references of the set ``scripted-v1``: robot top grasps designed from the object geometry.
 
-For every object, five human-like grasp-and-lift references generated from the object's geometry and
+For every object, five grasp-and-lift references generated from the object's geometry and
 a seed: reach towards the object, pre-shape the open hand above it, descend, close onto the surface
 with the thumb opposing the index, middle and ring fingers, lift 0.30 m and hold. Keyframes are joined
 by minimum-jerk profiles (Flash & Hogan 1985), the usual model of human reaching. The hand comes
