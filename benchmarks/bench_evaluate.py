@@ -27,6 +27,8 @@ from unidex_bench.evaluation.protocol import trials
 from unidex_bench.evaluation.runner import evaluate, evaluate_in_workers
 
 FULL_PROTOCOL = 10 * 5 * 100
+# the set the published rates were measured on: the steps per trial depend on how often replay succeeds
+REFERENCES = "scripted-v1"
 
 
 def run(workers: int, n: int, objects, in_workers: bool, stop_when_decided: bool) -> tuple[float, float]:
@@ -36,10 +38,10 @@ def run(workers: int, n: int, objects, in_workers: bool, stop_when_decided: bool
         if in_workers:
             recs = evaluate_in_workers(dict(spec="reference_replay"), ReferenceReplayPolicy(), trials(objects, 1, n),
                                        Path(tmp) / "r.jsonl", workers=workers, progress=False,
-                                       stop_when_decided=stop_when_decided)
+                                       stop_when_decided=stop_when_decided, references=REFERENCES)
         else:
             recs = evaluate(ReferenceReplayPolicy(), trials(objects, 1, n), Path(tmp) / "r.jsonl", workers=workers,
-                            progress=False, stop_when_decided=stop_when_decided)
+                            progress=False, stop_when_decided=stop_when_decided, references=REFERENCES)
         return time.perf_counter() - t, sum(r["steps"] for r in recs.values()) / len(recs)
 
 

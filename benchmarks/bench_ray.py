@@ -24,6 +24,7 @@ from unidex_bench.evaluation.protocol import trials
 from unidex_bench.evaluation.runner import evaluate_in_workers
 
 OBJECTS = ["005_tomato_soup_can", "021_bleach_cleanser"]
+REFERENCES = "scripted-v1"  # the set the published ratios were measured on
 
 
 def run(on_ray: bool, n: int, shard_size: int) -> tuple[float, dict]:
@@ -32,10 +33,10 @@ def run(on_ray: bool, n: int, shard_size: int) -> tuple[float, dict]:
         t = time.perf_counter()
         if on_ray:
             recs = evaluate_on_ray(recipe, ReferenceReplayPolicy(), ts, Path(tmp) / "r.jsonl", shard_size=shard_size,
-                                   progress=False)
+                                   progress=False, references=REFERENCES)
         else:
             recs = evaluate_in_workers(recipe, ReferenceReplayPolicy(), ts, Path(tmp) / "r.jsonl", workers=2,
-                                       progress=False)
+                                       progress=False, references=REFERENCES)
         return time.perf_counter() - t, recs
 
 
