@@ -115,10 +115,12 @@ def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_th
 
     ts = trials(["005_tomato_soup_can"], 1, 2)
     policy = ReplayOrRandom(replay_seeds=(ts[0].seed,))
+    refs = "scripted-v1"  # whose replay lifts the soup can: one trial succeeds, the other does not
     full = evaluate(policy, ts, tmp_path / "full.jsonl", workers=1, progress=False, stop_when_decided=False,
-                    identity=dict(policy=policy.name))
-    batch2 = evaluate(policy, ts, tmp_path / "b2.jsonl", workers=2, progress=False, identity=dict(policy=policy.name))
-    alone = evaluate(policy, ts, tmp_path / "b1.jsonl", workers=1, progress=False)
+                    identity=dict(policy=policy.name), references=refs)
+    batch2 = evaluate(policy, ts, tmp_path / "b2.jsonl", workers=2, progress=False, identity=dict(policy=policy.name),
+                      references=refs)
+    alone = evaluate(policy, ts, tmp_path / "b1.jsonl", workers=1, progress=False, references=refs)
     assert [full[t.key]["success_once"] for t in ts] == [True, False]  # both ends of the decision are covered
     for t in ts:
         assert batch2[t.key]["success_once"] == full[t.key]["success_once"]

@@ -81,7 +81,7 @@ def test_wilson_interval_hand_computed():
 def test_references_build_cli(tmp_path):
     assert cli_main(["references", "build", "--out", str(tmp_path), "--objects", "025_mug"]) == 0
     files = sorted(p.name for p in tmp_path.iterdir())
-    assert files == [f"025_mug_{i}.{ext}" for i in range(5) for ext in ("json", "npz")]
+    assert files == [f"025_mug_{i}.{ext}" for i in range(5) for ext in ("json", "npz")] + ["reference_set.json"]
     assert HOIReference.load(tmp_path / "025_mug_2").provenance["index"] == 2
 
 
