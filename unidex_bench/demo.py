@@ -150,8 +150,8 @@ def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str
     ref = u._reference_pools[object_id][int(u.ref_index[0])]
     starts = ref.provenance["phase_starts"]
     ends = dict(zip(starts, list(starts.values())[1:] + [200]))
-    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}: {label} of reference {int(u.ref_index[0])} of "
-          f"{u.reference_set.id} ({ref.provenance.get('family', 'top')} grasp)")
+    print(f"\nUniDexGraspLift-{object_id}-v1, seed {seed}, reference {int(u.ref_index[0])} of {u.reference_set.id} "
+          f"({ref.provenance.get('family', 'top')} grasp): {label}")
     print(f"{'phase':<10} {'steps':>5} {'lift m':>7} {'held steps':>10} {'succeeded':>9}  contact bits")
     rows, frames, zero, succeeded = [], [], torch.zeros(18), False
     for name, end in ends.items():
