@@ -21,7 +21,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from unidex_bench.specialists.trajectory_io import TrajectoryFileError, shards
+from unidex_bench.specialists.trajectory_io import TrajectoryFileError, collected_reference_set, shards
 
 OBS_KEYS = ("pcd", "proprio", "contact", "object_id", "object_pose")
 
@@ -43,6 +43,7 @@ class TrajectoryRef:
     object_id: str
     seed: int
     length: int
+    reference_set: str  # the set it was collected on
 
 
 def index_trajectories(root: Path) -> list[TrajectoryRef]:
@@ -52,9 +53,11 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
     refs = []
     for folder in sorted(p for p in root.iterdir() if p.is_dir()):
         for shard in shards(folder):
-            for e in shard.validate()["episodes"]:
+            meta = shard.validate()
+            for e in meta["episodes"]:
                 path, _ = shard.episode_location(e)  # its part while the shard is open
-                refs.append(TrajectoryRef(path, e["episode_id"], folder.name, e["episode_seed"], e["elapsed_steps"]))
+                refs.append(TrajectoryRef(path, e["episode_id"], folder.name, e["episode_seed"], e["elapsed_steps"],
+                                          collected_reference_set(meta)))
     if not refs:
         raise FileNotFoundError(f"{root}: no trajectories (shard_*.h5 + .json under one folder per object)")
     return refs

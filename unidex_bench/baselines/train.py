@@ -30,7 +30,6 @@ from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_o
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.paths import atomic_write_text
-from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.utils.provenance import provenance
 from unidex_bench.utils.torch_state import flatten_optimizer, save_checkpoint_pair, save_tensors, unflatten_optimizer
 
@@ -72,21 +71,11 @@ def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
     import hashlib
 
     ids = sorted(f"{t.object_id}/{t.seed}/{t.length}" for t in ds.trajectories)
-    objects = sorted({t.object_id for t in ds.trajectories})
-    return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds), objects=objects,
+    return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds),
+                objects=sorted({t.object_id for t in ds.trajectories}),
                 sha256=hashlib.sha256("\n".join(ids).encode()).hexdigest(),
-                reference_set=_reference_set_of(ds.root, objects))
-
-
-def _reference_set_of(root: Path, objects) -> str | None:
-    """The reference set the demonstrations were collected on, as their shards' env_kwargs name it
-    (collection refuses to mix sets within an object; objects of different sets are joined with '+')."""
-    found = set()
-    for object_id in objects:
-        for meta in sorted((Path(root) / object_id).glob("shard_*.json")):
-            kwargs = json.loads(meta.read_text()).get("env_info", {}).get("env_kwargs", {})
-            found.add(kwargs.get("reference") or UNRECORDED_REFERENCE_SET)
-    return "+".join(sorted(found)) or None
+                # the set the demonstrations were collected on (objects of different sets joined with '+')
+                reference_set="+".join(sorted({t.reference_set for t in ds.trajectories})) or None)
 
 
 def _seed_step(seed: int, step: int) -> None:

@@ -193,7 +193,7 @@ def families_of(object_id: str, version: int = GENERATOR_VERSION) -> tuple[Grasp
     """The object's grasp families; objects without their own (the unseen ones) get top and oblique grasps.
     Over objects wider than 10 cm the fingers spread wider (as over the master chef can) and, obliquely,
     touch nearer the palm's side, where a human hand spans them."""
-    families = FAMILIES if version == GENERATOR_VERSION else FAMILIES_BY_VERSION[version]
+    families = FAMILIES_BY_VERSION[version]
     if object_id in families:
         return families[object_id]
     size = get_spec(object_id).size

@@ -22,8 +22,8 @@ import numpy as np
 
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.pool import reference_set_info
-from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, reference_set_for_policy, same_reference_set
-from unidex_bench.specialists.trajectory_io import Episode, Shard, shards, stack_steps
+from unidex_bench.references.sets import reference_set_for_policy, same_reference_set
+from unidex_bench.specialists.trajectory_io import Episode, Shard, collected_reference_set, shards, stack_steps
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, can_still_succeed
 
 COLLECT_SEED_BASE = 500_000  # candidate k of an object uses seed 500_000 + k: a training seed (< 10^6)
@@ -213,7 +213,7 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
                          "residual specialists (obs_mode 'state', control_mode 'pd_wrist_fingertip_residual')")
     references = str(reference_set_for_policy(policy, cfg.references))
     for meta in metas:  # an object's trajectories all come from one reference set
-        made_with = meta["env_info"]["env_kwargs"].get("reference", UNRECORDED_REFERENCE_SET)
+        made_with = collected_reference_set(meta)
         if not same_reference_set(made_with, references):
             raise ValueError(f"{folder} holds trajectories collected on the reference set {made_with!r}, not "
                              f"{references!r}; collect into another --out, or pass --references {made_with}")

@@ -25,6 +25,7 @@ import h5py
 import numpy as np
 
 from unidex_bench.paths import atomic_write, atomic_write_text
+from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 
 
 class TrajectoryFileError(ValueError):
@@ -195,6 +196,12 @@ class Shard:
 
 def shards(folder: Path) -> list[Shard]:
     return [Shard(p.with_suffix(".h5")) for p in sorted(Path(folder).glob("shard_*.json"))]
+
+
+def collected_reference_set(meta: dict) -> str:
+    """The reference set a shard's episodes were collected on, as its JSON's env_kwargs name it (shards
+    written before collection recorded it used scripted-v1)."""
+    return meta["env_info"]["env_kwargs"].get("reference", UNRECORDED_REFERENCE_SET)
 
 
 def stack_steps(steps: list[dict]) -> dict:
