@@ -60,6 +60,21 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)
 
 
+def test_the_critic_learns_at_its_own_rate():
+    from unidex_bench.specialists.networks import Actor, Critic
+    from unidex_bench.specialists.ppo import make_optimizer
+
+    actor, critic = Actor(5, 18, [8]), Critic(5, [8])
+    groups = make_optimizer(tiny_config(lr=1e-5, critic_lr=3e-4), actor, critic).param_groups
+    assert [g["lr"] for g in groups] == [1e-5, 3e-4]
+    assert {id(p) for p in groups[1]["params"]} == {id(p) for p in critic.parameters()}
+    # runs made before the setting (critic_lr None) keep their one group, so their saved optimizers resume
+    (old,) = make_optimizer(tiny_config(lr=1e-5, critic_lr=None), actor, critic).param_groups
+    assert old["lr"] == 1e-5 and len(old["params"]) == len([*actor.parameters(), *critic.parameters()])
+    with pytest.raises(ValueError, match="critic_lr"):
+        tiny_config(critic_lr=0.0)
+
+
 def test_config_errors_are_clear():
     with pytest.raises(ValueError, match="unknown object id"):
         SpecialistConfig(object_ids=["no_such_object"])

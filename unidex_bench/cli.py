@@ -177,7 +177,10 @@ def main(argv=None) -> int:
         tr.add_argument("--updates", type=POSITIVE, default=None, help="policy updates (paper: 1000; multi-task 10000)")
         tr.add_argument("--time-budget-min", type=POSITIVE_FLOAT, default=None, help="stop and save after this many minutes of this run (the same command resumes)")
         tr.add_argument("--rollout-steps", type=POSITIVE, default=None, help="control steps per env per update")
-        tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None)
+        tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None, help="the actor's learning rate")
+        tr.add_argument("--critic-lr", type=POSITIVE_FLOAT, default=None, help="the critic's learning rate")
+        tr.add_argument("--snapshot-every", type=POSITIVE, default=None,
+                        help="updates between kept copies of the actor, for model selection (default 50)")
         tr.add_argument("--seed", type=NON_NEGATIVE, default=0)
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
@@ -445,7 +448,8 @@ def _specialist_config(args, objects):
     if args.gpu:
         cfg = cfg.for_gpu(args.num_envs or 8192)
     overrides = dict(num_envs=args.num_envs, updates=args.updates, time_budget_min=args.time_budget_min,
-                     rollout_steps=args.rollout_steps, lr=args.lr, seed=args.seed,
+                     rollout_steps=args.rollout_steps, lr=args.lr, critic_lr=args.critic_lr, seed=args.seed,
+                     snapshot_every=args.snapshot_every,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references)

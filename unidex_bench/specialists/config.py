@@ -30,7 +30,11 @@ class SpecialistConfig:
     epochs: int = 4
     minibatches: int = 4
     clip_epsilon: float = 0.2
-    lr: float = 3e-5  # small: at std 0.05 a loc change of 0.01 is already a KL of ~0.4 (lr 1e-4 drifted)
+    lr: float = 3e-5  # the actor's: small, at std 0.05 a loc change of 0.01 is already a KL of ~0.4 (lr 1e-4 drifted)
+    # The critic's own rate. Returns reach ~50 (gamma 0.99, rewards ~0.5): at the actor's 1e-5 the critic's
+    # loss was still falling after 176 updates (31 -> 1.6, the bleach run on synthesized-v3), and GAE
+    # bootstrapped from that unfitted value all run. None: the actor's rate (runs made before this setting).
+    critic_lr: float | None = 3e-4
     entropy_coeff: float = 0.0
     critic_coeff: float = 0.5
     max_grad_norm: float = 1.0
@@ -53,6 +57,8 @@ class SpecialistConfig:
         self.references = canonical_name(str(self.references))
         if self.sim_backend not in ("physx_cpu", "physx_cuda"):
             raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
+        if self.critic_lr is not None and not self.critic_lr > 0:
+            raise ValueError(f"critic_lr must be positive (or None for the actor's lr), got {self.critic_lr}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:
             raise ValueError("num_envs, rollout_steps and updates must be positive")
         if (self.num_envs * self.rollout_steps) % self.minibatches:

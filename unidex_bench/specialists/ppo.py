@@ -56,6 +56,14 @@ def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_s
     return actor_net, critic_net, actor, critic
 
 
+def make_optimizer(cfg: SpecialistConfig, actor_net, critic_net) -> torch.optim.Adam:
+    """Adam with the actor at ``lr`` and the critic at ``critic_lr``."""
+    if cfg.critic_lr is None:  # one group, as runs made before the critic had its own rate (they resume)
+        return torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr)
+    return torch.optim.Adam([dict(params=actor_net.parameters(), lr=cfg.lr),
+                             dict(params=critic_net.parameters(), lr=cfg.critic_lr)])
+
+
 class Progress:
     """progress.csv, appended one row per update and flushed (a resumed run continues the file)."""
 
@@ -98,8 +106,9 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     out.mkdir(parents=True, exist_ok=True)
     name = name or ("multitask_rl" if cfg.multi_task else f"specialist_{cfg.object_ids[0]}")
     state = load_trainer_state(out) if (out / "trainer_state.safetensors").is_file() else None
-    if state is not None:  # runs saved before configs named their reference set trained on this one
-        state["config"].setdefault("references", UNRECORDED_REFERENCE_SET)
+    if state is not None:  # settings older runs did not record, at the values those runs used
+        state["config"].setdefault("references", UNRECORDED_REFERENCE_SET)  # trained on this one
+        state["config"].setdefault("critic_lr", None)  # the critic shared the actor's rate
     if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
         raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
                          "flags to resume it. Differences: " + ", ".join(
@@ -119,7 +128,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     action_dim = env.action_spec.shape[-1]
     actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, env.action_spec)
     actor.to(env.device), critic.to(env.device)  # physx_cuda: the policy runs where the simulation is
-    optim = torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr)
+    optim = make_optimizer(cfg, actor_net, critic_net)
     frames, wall = 0, 0.0
     if state:
         actor_net.load_state_dict({k: v.to(env.device) for k, v in state["actor"].items()})
@@ -156,7 +165,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
             # this run's minutes, not the total across resumed runs (which would stop each resume at once)
             budget_over = cfg.time_budget_min is not None and time.monotonic() - t0 >= 60 * cfg.time_budget_min
-            if update % cfg.save_every == 0 or update >= cfg.updates or budget_over:
+            snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
+            if update % cfg.save_every == 0 or snapshot_due or update >= cfg.updates or budget_over:
                 _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, env.rng_states())
             if budget_over:
                 break
@@ -221,7 +231,11 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
                 total = total + losses["loss_objective"] + losses.get("loss_entropy", 0.0)
             optim.zero_grad()
             total.backward()
-            torch.nn.utils.clip_grad_norm_([*actor_net.parameters(), *critic_net.parameters()], cfg.max_grad_norm)
+            if cfg.critic_lr is None:
+                torch.nn.utils.clip_grad_norm_([*actor_net.parameters(), *critic_net.parameters()], cfg.max_grad_norm)
+            else:  # each network's own norm: clipped together, the critic's large early gradients shrank the actor's
+                torch.nn.utils.clip_grad_norm_(actor_net.parameters(), cfg.max_grad_norm)
+                torch.nn.utils.clip_grad_norm_(critic_net.parameters(), cfg.max_grad_norm)
             optim.step()
             objectives.append(losses["loss_objective"].item())
             critics.append(losses["loss_critic"].item())
