@@ -213,3 +213,7 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     assert sorted(r["seed"] for r in recs) == [700000, 700001]  # training seeds, never evaluation seeds
     assert json.loads((run / "selection" / "selection.json").read_text())["chosen"] == "last"
     assert summary["references"]["id"] == "scripted-v1"
+    # reference replay on the same trials and set, beside the checkpoints (not a candidate)
+    replay = summary["reference_replay"]
+    assert replay["successes"] == by["last"]["successes"] and replay["references"]["id"] == "scripted-v1"
+    assert (run / "selection" / "records" / "reference_replay.jsonl").is_file()

@@ -311,6 +311,10 @@ def _dispatch(args) -> int:
             mark = " <- chosen" if row["checkpoint"] == summary["chosen"] else ""
             print(f"{row['checkpoint']:<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
                   f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]{mark}")
+        if summary["reference_replay"]:
+            row = summary["reference_replay"]
+            print(f"{'reference replay':<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
+                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] (the same trials, zero residual)")
         print(f"selection {args.run / 'selection' / 'selection.json'}")
     elif args.command == "publish":
         from unidex_bench.leaderboards.board import publish

@@ -6,7 +6,8 @@ baseline) and its last checkpoint are evaluated on the same selection trials: se
 1000 + i, below the training-seed limit, so they are seeds no evaluation uses. Records go to
 ``<run>/selection/records/<checkpoint>.jsonl`` (resumable, keyed by identity like every evaluation), and
 ``<run>/selection/selection.json`` names the chosen checkpoint (the most successes; ties go to the
-later one) beside the last one, which is reported too.
+later one) beside the last one, which is reported too, and beside reference replay (the zero residual)
+on the same trials and reference set, the bar a residual specialist has to clear (not a candidate).
 """
 
 from __future__ import annotations
@@ -23,6 +24,8 @@ from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.sets import reference_set_for_policy
 
 SELECTION_BLOCK = 700  # trial seeds 700000 + i
+REPLAY_POLICY = "reference_replay"
+RESIDUAL_CONTROL = "pd_wrist_fingertip_residual"  # a residual specialist: replay is the zero residual
 
 
 def selection_trials(objects, trials: int, block: int = SELECTION_BLOCK) -> list[Trial]:
@@ -48,25 +51,31 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
     ``references``: the reference set (default: the one each checkpoint was trained on)."""
     run, objects = Path(run), list(objects)
     out = run / "selection"
-    rows = []
-    for ckpt in checkpoints(run):
-        label = "last" if ckpt == run else ckpt.name
-        policy = load_policy(str(ckpt))
-        used = reference_set_for_policy(policy, references)  # by default the set it was trained on
-        identity = dict(evaluation_identity(policy, str(ckpt), objects, used), selection_block=SELECTION_BLOCK)
+
+    def score(policy, source: str, label: str, used) -> dict:
+        identity = dict(evaluation_identity(policy, source, objects, used), selection_block=SELECTION_BLOCK)
         recs = evaluate(policy, selection_trials(objects, trials), out / "records" / f"{label}.jsonl", workers=workers,
                         progress=progress, identity=identity, references=used)
         k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
         lo, hi = wilson_interval(k, n)
         table = per_object(recs)
-        rows.append(dict(checkpoint=label, path=str(ckpt), checkpoint_sha256=policy.checkpoint_sha256, successes=k,
-                         trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
-                         per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()}))
+        return dict(checkpoint=label, path=source, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None), successes=k,
+                    trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
+                    per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()})
+
+    rows, sets = [], []
+    for ckpt in checkpoints(run):
+        policy = load_policy(str(ckpt))
+        sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
+        rows.append(score(policy, str(ckpt), "last" if ckpt == run else ckpt.name, sets[-1]))
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
+    replay = None
+    if getattr(load_policy(str(checkpoints(run)[best])), "control_mode", None) == RESIDUAL_CONTROL:
+        replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best])
     summary = dict(objects=objects, trials_per_object=trials,
                    seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],
                    chosen=rows[best]["checkpoint"], last=rows[-1]["checkpoint"], checkpoints=rows,
-                   references=rows[best]["references"],
+                   references=rows[best]["references"], reference_replay=replay,
                    rule="most successes on the selection seeds; ties go to the later checkpoint")
     atomic_write_text(out / "selection.json", json.dumps(summary, indent=1))
     return summary
