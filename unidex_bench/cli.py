@@ -229,6 +229,13 @@ def main(argv=None) -> int:
     sel.add_argument("--trials", type=POSITIVE, default=50, help="selection trials per object (seeds 700000 + i)")
     sel.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
     _references_option(sel, f"the set each checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
+    cmp_ = sub.add_parser("compare", help="two policies' records on the same trials, trial by trial: successes "
+                          "with Wilson intervals, discordant pairs and the exact McNemar p, per object")
+    cmp_.add_argument("records", nargs=2, type=Path, help="two records files (.jsonl, with .identity.json beside)")
+    cmp_.add_argument("--labels", nargs=2, default=None, help="names for A and B (default: their policy names)")
+    cmp_.add_argument("--allow-other-references", action="store_true",
+                      help="compare records made on different reference sets (said in the output)")
+    cmp_.add_argument("--json", type=Path, default=None, help="also write the comparison as JSON here")
     sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
                    "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
     pub = sub.add_parser("publish", help="copy an evaluated run (records, identity, run file) into a published "
@@ -316,6 +323,16 @@ def _dispatch(args) -> int:
             print(f"{'reference replay':<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
                   f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] (the same trials, zero residual)")
         print(f"selection {args.run / 'selection' / 'selection.json'}")
+    elif args.command == "compare":
+        import json
+
+        from unidex_bench.evaluation.compare import compare_records, format_comparison
+        from unidex_bench.paths import atomic_write_text
+
+        result = compare_records(*args.records, allow_other_references=args.allow_other_references)
+        print(format_comparison(result, tuple(args.labels or (result["policy_a"], result["policy_b"]))))
+        if args.json:
+            atomic_write_text(args.json, json.dumps(result, indent=1))
     elif args.command == "publish":
         from unidex_bench.leaderboards.board import publish
 

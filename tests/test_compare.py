@@ -1,0 +1,44 @@
+"""`unidex-bench compare`: records of two policies paired trial by trial."""
+
+import json
+
+import pytest
+
+from unidex_bench.cli import main
+from unidex_bench.evaluation.compare import compare_records
+
+
+def write(folder, name, outcomes, references="synthesized-v3", task_version=3, obj="021_bleach_cleanser"):
+    records = folder / f"{name}.jsonl"
+    records.write_text("".join(json.dumps(dict(key=f"{obj}/1000003/{i}", object_id=obj, success_once=ok)) + "\n"
+                               for i, ok in enumerate(outcomes)))
+    identity = dict(policy=dict(name=name), task=dict(version=task_version), protocol=dict(version=2),
+                    references=dict(id=references))
+    (folder / f"{name}.identity.json").write_text(json.dumps(identity))
+    return records
+
+
+def test_pairs_trials_by_key_and_counts_the_discordant_ones(tmp_path, capsys):
+    a = write(tmp_path, "replay", [True, True, False, False, True])
+    b = write(tmp_path, "specialist", [True, False, True, True, True, True])  # one more trial than A
+    result = compare_records(a, b)
+    s = result["all"]
+    assert (s["trials"], s["a"], s["b"], s["only_a"], s["only_b"]) == (5, 3, 4, 1, 2)
+    assert s["p_value"] == pytest.approx(1.0)  # 1 against 2 is no evidence
+    assert result["unshared"] == dict(a=0, b=1)
+    # the command prints the table and writes the same result as JSON
+    main(["compare", str(a), str(b), "--json", str(tmp_path / "cmp.json")])
+    assert "021_bleach_cleanser" in capsys.readouterr().out
+    assert json.loads((tmp_path / "cmp.json").read_text())["all"]["only_b"] == 2
+
+
+def test_refuses_records_that_are_not_the_same_trials(tmp_path):
+    a = write(tmp_path, "a", [True])
+    with pytest.raises(ValueError, match="task version"):
+        compare_records(a, write(tmp_path, "b", [True], task_version=2))
+    other_set = write(tmp_path, "c", [False], references="scripted-v1")
+    with pytest.raises(ValueError, match="allow-other-references"):
+        compare_records(a, other_set)
+    assert compare_records(a, other_set, allow_other_references=True)["all"]["only_a"] == 1
+    with pytest.raises(ValueError, match="share no trial"):
+        compare_records(a, write(tmp_path, "d", [True], obj="025_mug"))

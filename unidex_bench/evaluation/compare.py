@@ -1,0 +1,84 @@
+"""`unidex-bench compare`: two policies on the same trials, trial by trial.
+
+Two records files (each with its ``.identity.json``) are paired by trial key (object / evaluation seed /
+trial index). Per object and over all shared trials this gives each policy's successes with Wilson
+intervals, the discordant pairs (trials only A lifts, trials only B lifts) and the exact McNemar p-value
+of that split: paired trials tell apart differences that two independent intervals cannot.
+
+Records made under another task or protocol version are not the same trials and are refused. Records on
+different reference sets are compared only when asked (``allow_other_references``), e.g. a specialist
+trained on one set and run on another, and the result says so.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from unidex_bench.evaluation.runner import identity_path, load_records
+from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
+
+
+def _identity(records: Path) -> dict:
+    path = identity_path(records)
+    if not path.is_file():
+        raise FileNotFoundError(f"{records}: no identity file {path.name} beside it; compare reads records that "
+                                "`unidex-bench evaluate` (or `select`) wrote")
+    return json.loads(path.read_text())
+
+
+def _summary(pairs: list[tuple[bool, bool]]) -> dict:
+    n = len(pairs)
+    a, b = sum(x for x, _ in pairs), sum(y for _, y in pairs)
+    only_a = sum(x and not y for x, y in pairs)
+    only_b = sum(y and not x for x, y in pairs)
+    return dict(trials=n, a=a, b=b, a_ci=wilson_interval(a, n), b_ci=wilson_interval(b, n), only_a=only_a,
+                only_b=only_b, p_value=paired_exact_test(only_a, only_b))
+
+
+def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> dict:
+    """The paired comparison of records files ``a`` and ``b`` on the trials both hold."""
+    a, b = Path(a), Path(b)
+    ida, idb = _identity(a), _identity(b)
+    for part in ("task", "protocol"):
+        va, vb = ida.get(part, {}).get("version"), idb.get(part, {}).get("version")
+        if va != vb:
+            raise ValueError(f"{a.name} ran {part} version {va}, {b.name} {part} version {vb}: not the same trials. "
+                             "Evaluate both under one version (CHANGELOG.md says what each changed)")
+    sets = [i.get("references", {}).get("id") for i in (ida, idb)]
+    if sets[0] != sets[1] and not allow_other_references:
+        raise ValueError(f"{a.name} ran on the reference set {sets[0]!r}, {b.name} on {sets[1]!r}; pass "
+                         "--allow-other-references to compare them anyway")
+    ra, rb = load_records(a), load_records(b)
+    shared = sorted(set(ra) & set(rb))
+    if not shared:
+        raise ValueError(f"{a.name} and {b.name} share no trial (keys object/seed/index): evaluate both on the "
+                         "same objects, seeds and trials")
+    by_object: dict[str, list[tuple[bool, bool]]] = {}
+    for key in shared:
+        by_object.setdefault(ra[key]["object_id"], []).append(
+            (bool(ra[key]["success_once"]), bool(rb[key]["success_once"])))
+    return dict(a=str(a), b=str(b), policy_a=ida.get("policy", {}).get("name"), policy_b=idb.get("policy", {}).get("name"),
+                references=sets, unshared=dict(a=len(ra) - len(shared), b=len(rb) - len(shared)),
+                objects={o: _summary(p) for o, p in sorted(by_object.items())},
+                all=_summary([p for ps in by_object.values() for p in ps]))
+
+
+def format_comparison(result: dict, labels: tuple[str, str]) -> str:
+    la, lb = labels
+    lines = [f"A = {la}: {result['a']}", f"B = {lb}: {result['b']}"]
+    if result["references"][0] != result["references"][1]:
+        lines.append(f"reference sets differ: A {result['references'][0]}, B {result['references'][1]}")
+    lines.append(f"{'object':<22} {'trials':>6} {'A':>16} {'B':>16} {'only A':>7} {'only B':>7} {'exact p':>8}")
+
+    def row(name, s):
+        fmt = lambda k, ci: f"{k} [{100 * ci[0]:.0f},{100 * ci[1]:.0f}]"
+        return (f"{name:<22} {s['trials']:>6} {fmt(s['a'], s['a_ci']):>16} {fmt(s['b'], s['b_ci']):>16} "
+                f"{s['only_a']:>7} {s['only_b']:>7} {s['p_value']:>8.2g}")
+
+    lines += [row(o, s) for o, s in result["objects"].items()]
+    if len(result["objects"]) > 1:
+        lines.append(row("all", result["all"]))
+    if any(result["unshared"].values()):
+        lines.append(f"trials in one file only (left out): A {result['unshared']['a']}, B {result['unshared']['b']}")
+    return "\n".join(lines)
