@@ -75,6 +75,16 @@ def test_the_critic_learns_at_its_own_rate():
         tiny_config(critic_lr=0.0)
 
 
+def test_the_linear_schedule_anneals_the_actor_to_zero_at_the_last_update():
+    from unidex_bench.specialists.ppo import actor_lr
+
+    cfg = SpecialistConfig(**{**tiny_config(lr=1e-5, lr_schedule="linear").to_dict(), "updates": 4})
+    assert [actor_lr(cfg, u) for u in range(4)] == pytest.approx([1e-5, 7.5e-6, 5e-6, 2.5e-6])
+    assert actor_lr(tiny_config(lr=1e-5), 3) == 1e-5  # constant, the default
+    with pytest.raises(ValueError, match="lr_schedule"):
+        tiny_config(lr_schedule="cosine")
+
+
 def test_config_errors_are_clear():
     with pytest.raises(ValueError, match="unknown object id"):
         SpecialistConfig(object_ids=["no_such_object"])

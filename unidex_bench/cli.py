@@ -179,6 +179,8 @@ def main(argv=None) -> int:
         tr.add_argument("--rollout-steps", type=POSITIVE, default=None, help="control steps per env per update")
         tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None, help="the actor's learning rate")
         tr.add_argument("--critic-lr", type=POSITIVE_FLOAT, default=None, help="the critic's learning rate")
+        tr.add_argument("--anneal-lr", action="store_true",
+                        help="the actor's learning rate falls linearly to 0 at --updates")
         tr.add_argument("--snapshot-every", type=POSITIVE, default=None,
                         help="updates between kept copies of the actor, for model selection (default 50)")
         tr.add_argument("--seed", type=NON_NEGATIVE, default=0)
@@ -470,7 +472,7 @@ def _specialist_config(args, objects):
         cfg = cfg.for_gpu(args.num_envs or 8192)
     overrides = dict(num_envs=args.num_envs, updates=args.updates, time_budget_min=args.time_budget_min,
                      rollout_steps=args.rollout_steps, lr=args.lr, critic_lr=args.critic_lr, seed=args.seed,
-                     snapshot_every=args.snapshot_every,
+                     snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else None,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references)

@@ -38,6 +38,10 @@ class SpecialistConfig:
     entropy_coeff: float = 0.0
     critic_coeff: float = 0.5
     max_grad_norm: float = 1.0
+    # "linear": the actor's rate falls linearly to 0 at ``updates`` (CleanRL's anneal_lr). Near a good
+    # policy the gradient's signal shrinks while its noise does not, and at a constant rate the noise's
+    # random walk undid the gain: both bleach runs on synthesized-v3 peaked near update 50-100, then fell.
+    lr_schedule: str = "constant"
     target_kl: float | None = 0.02  # stop an update's epochs early past this approximate KL
     critic_warmup_updates: int = 10  # fit the critic before the actor moves: early advantages are noise
     domain_randomization: bool = True
@@ -59,6 +63,8 @@ class SpecialistConfig:
             raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
         if self.critic_lr is not None and not self.critic_lr > 0:
             raise ValueError(f"critic_lr must be positive (or None for the actor's lr), got {self.critic_lr}")
+        if self.lr_schedule not in ("constant", "linear"):
+            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:
             raise ValueError("num_envs, rollout_steps and updates must be positive")
         if (self.num_envs * self.rollout_steps) % self.minibatches:

@@ -64,6 +64,13 @@ def make_optimizer(cfg: SpecialistConfig, actor_net, critic_net) -> torch.optim.
                              dict(params=critic_net.parameters(), lr=cfg.critic_lr)])
 
 
+def actor_lr(cfg: SpecialistConfig, update: int) -> float:
+    """The actor's learning rate for update ``update`` (0-based) under ``cfg.lr_schedule``."""
+    if cfg.lr_schedule == "linear":
+        return cfg.lr * (1.0 - update / cfg.updates)
+    return cfg.lr
+
+
 class Progress:
     """progress.csv, appended one row per update and flushed (a resumed run continues the file)."""
 
@@ -109,6 +116,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     if state is not None:  # settings older runs did not record, at the values those runs used
         state["config"].setdefault("references", UNRECORDED_REFERENCE_SET)  # trained on this one
         state["config"].setdefault("critic_lr", None)  # the critic shared the actor's rate
+        state["config"].setdefault("lr_schedule", "constant")
     if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
         raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
                          "flags to resume it. Differences: " + ", ".join(
@@ -153,6 +161,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         for batch in collector:
             if update >= cfg.updates:
                 break
+            optim.param_groups[0]["lr"] = actor_lr(cfg, update)  # group 0: the actor (or both, one group)
             row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim,
                               train_actor=update >= cfg.critic_warmup_updates)
             update += 1
@@ -184,7 +193,10 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
 
 def _fixed(config: dict) -> dict:
     """The settings a resumed run must share (how long to train may change)."""
-    return {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
+    fixed = {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
+    if config.get("lr_schedule") == "linear":  # the schedule's length is part of the schedule
+        fixed["updates"] = config["updates"]
+    return fixed
 
 
 def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
