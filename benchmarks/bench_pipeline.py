@@ -36,6 +36,19 @@ end and the last, against the sim-bound: two processes stepping the training env
 reward, randomization, auto-resets; random residuals, no network). There is no faster loop yet, so the
 reference loop is the shipped one; the sim-bound says how much any loop could gain on these 2 cores.
 
+Where a PPO update goes (cProfile of ``train`` at the shipped CPU configuration: 2 workers, randomization
+and augmentation on, 400 steps per worker = 800 transitions per update, bleach cleanser; 4 updates, this
+2-core Xeon, session 26): 40.9 s in all, of which 6.9 s start the workers and 29.7 s collect 5 batches:
+- per vector step of the 2 workers (14.8 ms, 7.4 ms a transition): 9.3 ms waiting for the workers
+  (AsyncVectorEnv.step_wait: their env step, ~6.6 ms of which is the task's own, and the hand-off),
+  1.5 ms sending the actions (step_async), ~2.7 ms of policy forward and TensorDict plumbing in the
+  collector, ~1.3 ms of TorchRL's step-and-reset bookkeeping and the env wrapper;
+- per update, 0.88 s of PPO (16 minibatch steps; backward 0.21 s, the new log-probs 0.17 s, the critic
+  0.15 s, Adam 0.14 s), against ~5.9 s of collection;
+- so the workers' own stepping is ~60% of the loop, and what runs in the main process between their
+  steps (policy, plumbing, hand-off, the update) is the other ~40%: a loop that hid all of it would be
+  ~1.6x faster, still short of 2x unless the task's step itself gets faster.
+
     .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
                                                   [--ppo-updates 4] [--ppo-rollout-steps 400]
 """
