@@ -45,9 +45,10 @@ and augmentation on, 400 steps per worker = 800 transitions per update, bleach c
   collector, ~1.3 ms of TorchRL's step-and-reset bookkeeping and the env wrapper;
 - per update, 0.88 s of PPO (16 minibatch steps; backward 0.21 s, the new log-probs 0.17 s, the critic
   0.15 s, Adam 0.14 s), against ~5.9 s of collection;
-- so the workers' own stepping is ~60% of the loop, and what runs in the main process between their
-  steps (policy, plumbing, hand-off, the update) is the other ~40%: a loop that hid all of it would be
-  ~1.6x faster, still short of 2x unless the task's step itself gets faster.
+- so waiting for the workers (their stepping and hand-off) is 3.7 s of the update's 6.8 s (~55%), and
+  what runs in the main process between their steps (policy, plumbing, sending, the update) is the rest:
+  a loop that hid all of it would be at most ~1.8x faster, short of 2x unless the task's step itself
+  gets faster.
 
     .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
                                                   [--ppo-updates 4] [--ppo-rollout-steps 400]
