@@ -63,14 +63,15 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
                     trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
                     per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()})
 
-    rows, sets = [], []
+    rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):
         policy = load_policy(str(ckpt))
         sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
+        modes.append(getattr(policy, "control_mode", None))
         rows.append(score(policy, str(ckpt), "last" if ckpt == run else ckpt.name, sets[-1]))
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
     replay = None
-    if getattr(load_policy(str(checkpoints(run)[best])), "control_mode", None) == RESIDUAL_CONTROL:
+    if modes[best] == RESIDUAL_CONTROL:
         replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best])
     summary = dict(objects=objects, trials_per_object=trials,
                    seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],

@@ -192,9 +192,10 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
 
 
 def _fixed(config: dict) -> dict:
-    """The settings a resumed run must share (how long to train may change)."""
+    """The settings a resumed run must share (how long to train may change, except under a linear
+    schedule, whose length is part of it)."""
     fixed = {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
-    if config.get("lr_schedule") == "linear":  # the schedule's length is part of the schedule
+    if config.get("lr_schedule") == "linear":
         fixed["updates"] = config["updates"]
     return fixed
 
