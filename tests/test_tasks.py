@@ -12,7 +12,7 @@ from unidex_bench.tasks.grasp_lift import (
 )
 from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
-from unidex_bench.utils.rotations import quaternion_to_matrix
+from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix
 
 OBS_MODES = ["state", "state_dict", *CUSTOM_OBS_MODES]
 TASK_IDS = [f"UniDexGraspLift-{o}-v1" for o in OBJECT_IDS]
@@ -180,6 +180,48 @@ def test_object_tracking_counts_orientation():
     g = u.goals()
     yaw = u.obj.pose.q[0]
     assert torch.allclose(g["obj_rot"][0], quaternion_to_matrix(yaw[None])[0], atol=1e-4)  # at rest on its placement
+    env.close()
+
+
+def test_goals_rise_to_the_least_lift_where_a_reference_lifts_less():
+    from unidex_bench.tasks.reward import RewardConfig
+
+    # the bleach's reference 4 in synthesized-v3 lifts the bottle 0.203 m, 3 mm above the success line;
+    # seed 701005 draws it
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", obs_mode="state", reference="synthesized-v3")
+    env.reset(seed=701005)
+    u = env.unwrapped
+    assert int(u.ref_index[0]) == 4
+    lift = u.ref_object_pos[0, :, 2] - u.ref_object_pos[0, 0, 2]
+    assert float(lift[-1]) == pytest.approx(0.203, abs=2e-3)
+    least = u.reward_config.min_goal_lift
+    raised = lift + u.goal_lift_raise[0]
+    assert float(raised[-1]) == pytest.approx(least, abs=1e-5)  # the profile, scaled to the least lift
+    assert torch.allclose(raised / least, lift / float(lift[-1]), atol=1e-5)
+    g0 = u.goals()  # at the start, before the reference lifts, the goals are the reference's own
+    assert torch.allclose(g0["wrist"], u.reference_targets()[:, :3])
+    u.elapsed_steps[:] = u.ref_actions.shape[1] - 1  # the held last frame: all three goals rise alike
+    g = u.goals()
+    up = float(u.goal_lift_raise[0, -1])
+    assert up == pytest.approx(least - float(lift[-1]), abs=1e-5)
+    assert float(g["obj"][0, 2] - u.ref_object_pos[0, -1, 2]) == pytest.approx(up, abs=1e-6)
+    assert float(g["wrist"][0, 2] - u.reference_targets()[0, 2]) == pytest.approx(up, abs=1e-6)
+    t = u.reference_targets()
+    R = rotation_6d_to_matrix(t[:, 3:9])
+    tips_as_mapped = t[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + t[:, None, :3]
+    assert torch.allclose(g["tips"] - tips_as_mapped, torch.tensor([0.0, 0.0, up]).expand(1, 4, 3), atol=1e-6)
+    env.close()
+    # references that lift enough, and the setting off, leave the goals as mapped
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", obs_mode="state", reference="synthesized-v3",
+                   reward_config=RewardConfig(min_goal_lift=None))
+    env.reset(seed=701005)
+    assert not env.unwrapped.goal_lift_raise.any()
+    env.close()
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", obs_mode="state", reference="synthesized-v3")
+    for seed in range(701000, 701005):
+        env.reset(seed=seed)
+        assert int(env.unwrapped.ref_index[0]) != 4
+        assert not env.unwrapped.goal_lift_raise.any()  # the other four lift 0.236-0.317 m
     env.close()
 
 

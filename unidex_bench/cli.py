@@ -30,6 +30,31 @@ NON_NEGATIVE = _number(int, 0, "an integer >= 0")
 POSITIVE_FLOAT = _number(float, 1e-12, "a positive number")
 
 
+def _float_list(text: str, what: str) -> list[float]:
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"must be {what}, comma-separated, got {text!r}") from None
+    if any(not v >= 0 for v in values):
+        raise argparse.ArgumentTypeError(f"must be {what}, none negative, got {text!r}")
+    return values
+
+
+def _weights(text: str) -> list[float]:
+    values = _float_list(text, "weights")
+    if not sum(values) > 0:
+        raise argparse.ArgumentTypeError(f"needs at least one positive weight, got {text!r}")
+    return values
+
+
+def _three_floats(text: str) -> list[float]:
+    values = _float_list(text, "three numbers (wrist position m, wrist rotation deg, fingertips m)")
+    if len(values) != 3:
+        raise argparse.ArgumentTypeError(f"takes three numbers (wrist position m, wrist rotation deg, fingertips m), "
+                                         f"got {text!r}")
+    return values
+
+
 def _port(text: str) -> int:
     port = POSITIVE(text)
     if port > 65535:
@@ -187,6 +212,12 @@ def main(argv=None) -> int:
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
                         help="references exactly at the placement (no random shift and yaw)")
+        tr.add_argument("--reference-weights", type=_weights, default=None, metavar="W0,W1,...",
+                        help="one object's references drawn in proportion to these weights in training (one per "
+                        "reference of the set; default uniform, as evaluations draw). Set them on training seeds only")
+        tr.add_argument("--residual-start-sd", type=_three_floats, default=None, metavar="POS_M,ROT_DEG,TIP_M",
+                        help="half the training episodes start from a random accumulated residual of these standard "
+                        "deviations, e.g. 0.02,5,0.005 (exploration of offsets; default: all start at zero)")
         _references_option(tr, DEFAULT_REFERENCE_SET)
     cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
     cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
@@ -475,7 +506,12 @@ def _specialist_config(args, objects):
                      snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else None,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
-                     references=args.references)
+                     references=args.references, residual_start_sd=args.residual_start_sd)
+    if args.reference_weights is not None:
+        if len(objects) != 1:
+            raise UserError(f"--reference-weights weighs one object's references; this run trains on {len(objects)} "
+                            "objects (train one specialist per object, or set reference_weights per object in a config)")
+        overrides["reference_weights"] = {objects[0]: args.reference_weights}
     return SpecialistConfig.from_dict({**cfg.to_dict(), **{k: v for k, v in overrides.items() if v is not None}})
 
 

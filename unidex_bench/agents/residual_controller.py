@@ -66,6 +66,13 @@ class ResidualController:
         self.scale = config.scale().to(self.device)
         self.smoothed = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
         self.accumulated = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
+        self._start: tuple[torch.Tensor | None, torch.Tensor] | None = None
+
+    def start_next_reset_at(self, env_idx: torch.Tensor | None, accumulated: torch.Tensor) -> None:
+        """The accumulated residual the next reset of ``env_idx`` (None: all) leaves instead of zero (the
+        task's training-time start randomization; ManiSkill resets controllers after the episode is set up)."""
+        self._start = (env_idx, torch.clamp(torch.as_tensor(accumulated, dtype=torch.float32, device=self.device),
+                                            -self.bound, self.bound))
 
     def reset(self, env_idx: torch.Tensor | None = None) -> None:
         if env_idx is None:
@@ -74,6 +81,13 @@ class ResidualController:
         else:
             self.smoothed[env_idx] = 0.0
             self.accumulated[env_idx] = 0.0
+        if self._start is not None:
+            idx, start = self._start
+            self._start = None
+            if idx is None:
+                self.accumulated[:] = start
+            else:
+                self.accumulated[idx] = start
 
     def update(self, u: torch.Tensor) -> torch.Tensor:
         """Advance by one control step with raw residual u (N, 18); returns Delta a_t (N, 18)."""

@@ -47,6 +47,14 @@ class SpecialistConfig:
     domain_randomization: bool = True
     augment_references: bool = True
     references: str = DEFAULT_REFERENCE_SET  # the reference set: a name or a folder (references.sets)
+    # A curriculum over the references: per object, one weight per reference of the set (drawn in
+    # proportion; None: uniformly, as evaluations draw). Set them from training seeds only, e.g. from
+    # reference replay's failures there (`unidex-bench select` prints replay per reference).
+    reference_weights: dict[str, list[float]] | None = None
+    # Half the training episodes start from a random accumulated residual with these standard deviations
+    # (wrist position m, wrist rotation deg, fingertips m): exploration of offsets the integrator's action
+    # noise does not reach (the task's _start_residual). None: every episode starts at zero.
+    residual_start_sd: list[float] | None = None
     seed: int = 0
     save_every: int = 10  # updates between checkpoints
     snapshot_every: int = 50  # updates between kept copies of the actor (snapshots/update_NNNN), for model selection
@@ -63,6 +71,13 @@ class SpecialistConfig:
             raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
         if self.critic_lr is not None and not self.critic_lr > 0:
             raise ValueError(f"critic_lr must be positive (or None for the actor's lr), got {self.critic_lr}")
+        if self.reference_weights is not None:
+            unknown = set(self.reference_weights) - set(self.object_ids)
+            if unknown:
+                raise ValueError(f"reference_weights names objects this run does not train on: {sorted(unknown)}")
+        if self.residual_start_sd is not None and (len(self.residual_start_sd) != 3 or min(self.residual_start_sd) < 0):
+            raise ValueError("residual_start_sd takes three non-negative standard deviations (wrist position m, "
+                             f"wrist rotation deg, fingertips m), got {self.residual_start_sd!r}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:

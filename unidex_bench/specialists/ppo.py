@@ -43,7 +43,8 @@ def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv
     """``num_envs`` CPU workers, or one batched physx_cuda env of ``num_envs`` sub-scenes."""
     return GraspLiftTorchRLEnv(cfg.object_ids, num_envs=cfg.num_envs, sim_backend=cfg.sim_backend,
                                seed=cfg.seed * 1000 + seed_offset, domain_randomization=cfg.domain_randomization,
-                               augment_references=cfg.augment_references, reference=cfg.references)
+                               augment_references=cfg.augment_references, reference=cfg.references,
+                               reference_weights=cfg.reference_weights, residual_start_sd=cfg.residual_start_sd)
 
 
 def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_spec):

@@ -28,6 +28,7 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 
+from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.tasks.objects.loader import build_object
 from unidex_bench.tasks.objects.specs import OBJECTS, get_spec
 from unidex_bench.tasks.observations.pointcloud import (
@@ -131,7 +132,8 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                  domain_randomization: DomainRandomization | bool | None = None, use_real_ycb: bool = False,
                  reward_config: RewardConfig | None = None, depth_camera: DepthCameraSpec = DepthCameraSpec(),
                  workspace: WorkspaceCrop = WorkspaceCrop(), reference=None, reference_seed: int = 0,
-                 augment_references: bool = False, **kwargs):
+                 augment_references: bool = False, reference_weights: dict[str, list[float]] | None = None,
+                 residual_start_sd: tuple[float, float, float] | None = None, **kwargs):
         if object_ids is None:
             raise ValueError(f"UniDexGraspLift-v1 needs object_ids=[...]; valid ids are {OBJECT_IDS}")
         if isinstance(object_ids, str):
@@ -152,6 +154,11 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.reference_set, self._reference_seed = resolve_reference_set(reference), reference_seed
         self._reference_pools = {o: self.reference_set.pool(o, reference_seed) for o in object_ids}
         self.augment_references = augment_references  # training: jitter each episode's reference (align.augment)
+        self.reference_weights = self._check_reference_weights(reference_weights or {})
+        if residual_start_sd is not None and (len(residual_start_sd) != 3 or min(residual_start_sd) < 0):
+            raise ValueError("residual_start_sd takes three non-negative standard deviations (wrist position in m, "
+                             f"wrist rotation in degrees, fingertips in m), got {residual_start_sd!r}")
+        self.residual_start_sd = residual_start_sd
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
         base_mode = obs_mode
         if self.custom_obs_mode is not None:
@@ -206,6 +213,20 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.agent.contact_sensor.watch([self.obj, self.table_scene.table, self.table_scene.ground])
         self._raycasters = None
 
+    def _check_reference_weights(self, weights: dict[str, list[float]]) -> dict[str, np.ndarray]:
+        out = {}
+        for object_id, w in weights.items():
+            if object_id not in self._reference_pools:
+                raise ValueError(f"reference_weights names {object_id!r}, which this task does not hold "
+                                 f"(its objects: {sorted(self._reference_pools)})")
+            w = np.asarray(w, dtype=np.float64)
+            n = len(self._reference_pools[object_id])
+            if w.shape != (n,) or (w < 0).any() or not w.sum() > 0:
+                raise ValueError(f"reference_weights[{object_id!r}] must be {n} non-negative weights (one per "
+                                 f"reference of its set), not all zero; got {w.tolist()}")
+            out[object_id] = np.cumsum(w) / w.sum()
+        return out
+
     def _after_reconfigure(self, options):
         super()._after_reconfigure(options)
         self._raycasters = None  # the bodies changed: rebuild lazily
@@ -240,10 +261,30 @@ class UniDexGraspLiftEnv(RobotTableEnv):
                 self.tip_vel = torch.zeros(self.num_envs, 12)
             self.init_obj_pos[env_idx] = p
             self._choose_references(env_idx, p, yaw)
+            if self.residual_start_sd is not None:
+                self._start_residual(env_idx, rng)
             self.hold_steps[env_idx] = 0
             self.tip_forces[env_idx] = 0.0
             self.body_force[env_idx] = 0.0
             self.tip_vel[env_idx] = 0.0  # the robot starts at rest
+
+    def _start_residual(self, env_idx: torch.Tensor, rng) -> None:
+        """Training only: half the episodes start with a random accumulated residual (Gaussian, per group
+        ``residual_start_sd``, within the bounds), the other half at zero as evaluations do. Action noise
+        explores offsets poorly: the integrator turns it into a random walk of ~5 mm over 100 steps at the
+        specialists' std 0.05, and a larger std breaks the grasps it explores around (on the bleach,
+        reference replay with std 0.2 on the wrist's translation alone fell from 37 to 18 of 50 training
+        seeds). Starting episodes at offsets lets the critic learn what an offset is worth."""
+        residual = getattr(self.agent.controller, "residual", None)
+        if residual is None:
+            return
+        b = len(env_idx)
+        coin = np.asarray(rng.uniform(0.0, 1.0, size=(1,))).reshape(b)
+        z = torch.as_tensor(np.asarray(rng.normal(0.0, 1.0, size=(RESIDUAL_DIM,))), dtype=torch.float32).reshape(b, -1)
+        pos, rot_deg, tip = self.residual_start_sd
+        sd = torch.tensor([pos] * 3 + [math.radians(rot_deg)] * 3 + [tip] * 12)
+        start = z * sd * torch.as_tensor(coin < 0.5)[:, None]
+        residual.start_next_reset_at(env_idx, start)  # within the bounds
 
     # ------------------------------------------------------------------ per step
     def _after_control_step(self):
@@ -285,13 +326,17 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             self.ref_object_pos = torch.zeros(n, horizon, 3, device=self.device)
             self.ref_object_quat = torch.zeros(n, horizon, 4, device=self.device)
             self.ref_index = torch.zeros(n, dtype=torch.long, device=self.device)
+            self.goal_lift_raise = torch.zeros(n, horizon, device=self.device)
         picks = self._batched_episode_rng[env_idx].randint(0, 2**31, size=())
         for j, i in enumerate(env_idx.tolist()):
             pool = self._reference_pools[specs[i].object_id]
-            k = int(np.asarray(picks).reshape(-1)[j]) % len(pool)
+            pick = int(np.asarray(picks).reshape(-1)[j])
+            cdf = self.reference_weights.get(specs[i].object_id)
+            # training's reference weights (a curriculum); uniform otherwise, as evaluations draw
+            k = pick % len(pool) if cdf is None else min(int(np.searchsorted(cdf, pick / 2**31, side="right")), len(pool) - 1)
             ref = align_to_placement(pool[k], obj_pos[j].cpu().numpy(), float(yaw[j]))
             if self.augment_references:  # after alignment: the reference is then off the object a little
-                ref = augment(ref, np.random.default_rng(int(np.asarray(picks).reshape(-1)[j])))
+                ref = augment(ref, np.random.default_rng(pick))
             actions = ref.robot_actions().to(self.device)
             pad = horizon - len(actions)  # shorter references hold their last frame
             self.ref_actions[i] = torch.cat([actions, actions[-1:].expand(pad, -1)])
@@ -300,8 +345,18 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             quat = torch.as_tensor(ref.object_pose[:, 3:], dtype=torch.float32, device=self.device)
             self.ref_object_quat[i] = torch.cat([quat, quat[-1:].expand(pad, -1)])
             self.ref_index[i] = k
+            self.goal_lift_raise[i] = self._goal_lift_raise(self.ref_object_pos[i, :, 2])
         if hasattr(self.agent.controller, "attach_reference"):
             self.agent.controller.attach_reference(self.reference_targets)
+
+    def _goal_lift_raise(self, ref_object_z: torch.Tensor) -> torch.Tensor:
+        """(horizon,) how far the reward's goals rise above one reference's, per step: a reference that lifts
+        the object less than ``RewardConfig.min_goal_lift`` has its lift profile scaled up to that lift."""
+        lift = ref_object_z - ref_object_z[0]
+        least, final = self.reward_config.min_goal_lift, float(lift[-1])
+        if least is None or final >= least or final <= 0.01:  # lifts enough, or lifts nothing to scale
+            return torch.zeros_like(lift)
+        return lift.clamp(min=0.0) * (least / final - 1.0)
 
     def _ref_step(self) -> torch.Tensor:
         return self.elapsed_steps.clamp(max=self.ref_actions.shape[1] - 1).long()
@@ -311,14 +366,19 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         return self.ref_actions[torch.arange(self.num_envs, device=self.device), self._ref_step()]
 
     def goals(self) -> dict[str, torch.Tensor]:
-        """The reward's tracking goals: the reference's object position, wrist pose and fingertips now."""
+        """The reward's tracking goals: the reference's object position, wrist pose and fingertips now,
+        raised where the reference lifts less than ``RewardConfig.min_goal_lift`` (the hand carries the
+        object, so all three rise alike)."""
         rows = torch.arange(self.num_envs, device=self.device)
         target = self.reference_targets()
         R = rotation_6d_to_matrix(target[:, 3:9])
-        tips = target[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + target[:, None, :3]
         step = self._ref_step()
-        return dict(obj=self.ref_object_pos[rows, step], obj_rot=quaternion_to_matrix(self.ref_object_quat[rows, step]),
-                    wrist=target[:, :3], wrist_rot=R, tips=tips)
+        up = torch.zeros(self.num_envs, 3, device=self.device)
+        up[:, 2] = self.goal_lift_raise[rows, step]
+        wrist = target[:, :3] + up
+        tips = target[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + wrist[:, None]
+        return dict(obj=self.ref_object_pos[rows, step] + up, obj_rot=quaternion_to_matrix(self.ref_object_quat[rows, step]),
+                    wrist=wrist, wrist_rot=R, tips=tips)
 
     def compute_dense_reward(self, obs, action, info):
         return self.reward_terms()["reward"]

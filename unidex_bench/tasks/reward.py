@@ -3,7 +3,9 @@
     r_t = w_obj r_obj + w_hand r_hand + w_wrist r_wrist + w_contact ||b_t||_1 + w_penalty (p_col + p_reg)
 
 Tracking terms are exp(-k * error) against the episode's HOI reference at the current step: the object's
-position and orientation, the mapped wrist's position and orientation, and the fingertip targets. p_col penalizes fingertip forces above
+position and orientation, the mapped wrist's position and orientation, and the fingertip targets. Where a
+reference lifts the object less than ``RewardConfig.min_goal_lift``, the goals' lift is raised to it (the
+task's ``goals``); the reference the controller follows stays as mapped. p_col penalizes fingertip forces above
 ``max_tip_force`` and robot-body impacts with anything but the hand; p_reg = -a_v ||qdot||_2.
 """
 
@@ -37,6 +39,13 @@ class RewardConfig:
     # p_col: forces above these count, relative to them; the real Allegro's fingertips take ~30 N
     max_tip_force: float = 30.0  # N, per fingertip
     max_body_force: float = 10.0  # N, on the robot's links other than the fingertips
+    # The goals' least lift (m). A human reference may lift the object less than the task's 0.20 m success
+    # line (the synthesized error model draws lifts from 0.18 m), and tracking it exactly then earns the
+    # most reward for a failure: the bleach's reference 4 lifts 0.203 m, and a scripted residual that held
+    # the bottle tracked it at 0.19-0.198 m. Below this lift, the reference's lift profile is scaled up to it
+    # for the object, wrist and fingertip goals: 3 cm above the line for the sag of a heavy object in the
+    # grip. None: the goals lift as the reference does (training before this setting).
+    min_goal_lift: float | None = 0.23
 
     @property
     def max_reward(self) -> float:
