@@ -8,9 +8,10 @@ from unidex_bench.cli import main
 from unidex_bench.evaluation.compare import compare_records
 
 
-def write(folder, name, outcomes, references="synthesized-v3", task_version=3, obj="021_bleach_cleanser"):
+def write(folder, name, outcomes, references="synthesized-v3", task_version=3, obj="021_bleach_cleanser", refs=None):
     records = folder / f"{name}.jsonl"
-    records.write_text("".join(json.dumps(dict(key=f"{obj}/1000003/{i}", object_id=obj, success_once=ok)) + "\n"
+    extra = lambda i: {} if refs is None else dict(reference_index=refs[i])
+    records.write_text("".join(json.dumps(dict(key=f"{obj}/1000003/{i}", object_id=obj, success_once=ok, **extra(i))) + "\n"
                                for i, ok in enumerate(outcomes)))
     identity = dict(policy=dict(name=name), task=dict(version=task_version), protocol=dict(version=2),
                     references=dict(id=references))
@@ -42,3 +43,18 @@ def test_refuses_records_that_are_not_the_same_trials(tmp_path):
     assert compare_records(a, other_set, allow_other_references=True)["all"]["only_a"] == 1
     with pytest.raises(ValueError, match="share no trial"):
         compare_records(a, write(tmp_path, "d", [True], obj="025_mug"))
+
+
+def test_splits_the_pairs_by_reference_where_the_records_name_it(tmp_path, capsys):
+    refs = [0, 4, 4, 1, 4]
+    a = write(tmp_path, "replay", [True, False, False, True, False], refs=refs)
+    b = write(tmp_path, "specialist", [True, True, False, True, True], refs=refs)
+    by_ref = compare_records(a, b)["references_by_index"]["021_bleach_cleanser"]
+    assert sorted(by_ref) == ["0", "1", "4"]
+    four = by_ref["4"]
+    assert (four["trials"], four["a"], four["b"], four["only_a"], four["only_b"]) == (3, 0, 2, 0, 2)
+    main(["compare", str(a), str(b)])
+    assert "ref 4" in capsys.readouterr().out
+    # older records without the field: no split
+    old = write(tmp_path, "old", [True] * 5)
+    assert compare_records(a, old)["references_by_index"] == {}

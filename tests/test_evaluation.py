@@ -7,6 +7,7 @@ import time
 from dataclasses import dataclass
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 import pytest
 
@@ -90,6 +91,15 @@ def test_same_seeds_same_records_and_resume_loses_nothing(replay_runs):
         assert full[key]["success_at_end"] == resumed[key]["success_at_end"]
     assert len(load_records(root / "resumed.jsonl")) == 4
     assert res.per_object(full).equals(res.per_object(resumed))
+    # each record names the reference its trial drew: the one a fresh env draws for that seed
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", obs_mode="state")
+    for key, rec in full.items():
+        env.reset(seed=rec["seed"])
+        assert rec["reference_index"] == int(env.unwrapped.ref_index[0]) == resumed[key]["reference_index"]
+    env.close()
+    by_ref = res.per_reference(full)["021_bleach_cleanser"]
+    assert sum(n for _, n in by_ref.values()) == 4
+    assert sum(k for k, _ in by_ref.values()) == sum(r["success_once"] for r in full.values())
 
 
 @dataclass

@@ -217,3 +217,6 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     replay = summary["reference_replay"]
     assert replay["successes"] == by["last"]["successes"] and replay["references"]["id"] == "scripted-v1"
     assert (run / "selection" / "records" / "reference_replay.jsonl").is_file()
+    # and per reference of the set: which references each checkpoint lifts
+    refs = by["last"]["per_reference"][OBJ]
+    assert sum(n for _, n in refs.values()) == 2 and sum(k for k, _ in refs.values()) == by["last"]["successes"]

@@ -399,3 +399,20 @@ def test_gpu_partial_resets_draw_seeds_below_the_training_limit():
     # a resumed GPU run starts from seed + updates x sub-scenes: still training seeds, all distinct
     first = first_seeds(3 * 1000 + 120 * 8192, 8192)
     assert ((0 <= first) & (first < TRAIN_SEED_LIMIT)).all() and len(set(first.tolist())) == 8192
+
+
+def test_training_curriculum_flags_are_checked_before_training(capsys):
+    from unidex_bench.cli import main
+
+    # reference weights weigh one object's references
+    assert main(["train-multitask", "--objects", "021_bleach_cleanser", "025_mug", "--reference-weights", "1,1,1,1,3",
+                 "--updates", "1"]) == 2
+    assert "weighs one object's references" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train-specialist", "--object", "021_bleach_cleanser", "--residual-start-sd", "0.02,5"])
+    assert "three numbers" in capsys.readouterr().err
+    with pytest.raises(SystemExit):
+        main(["train-specialist", "--object", "021_bleach_cleanser", "--reference-weights", "1,-1,1,1,1"])
+    assert "none negative" in capsys.readouterr().err
+    with pytest.raises(ValueError, match="does not train on"):
+        SpecialistConfig(object_ids=["021_bleach_cleanser"], reference_weights={"025_mug": [1] * 5})

@@ -8,9 +8,10 @@ from gymnasium.utils.env_checker import check_env
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 from unidex_bench.tasks.grasp_lift import (
-    CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS,
+    CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS, state_layout,
 )
 from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
+from unidex_bench.agents.residual_controller import ResidualConfig
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix
 
@@ -223,6 +224,53 @@ def test_goals_rise_to_the_least_lift_where_a_reference_lifts_less():
         assert int(env.unwrapped.ref_index[0]) != 4
         assert not env.unwrapped.goal_lift_raise.any()  # the other four lift 0.236-0.317 m
     env.close()
+
+
+def test_reference_weights_draw_references_in_proportion_and_bad_weights_say_why():
+    kw = dict(obs_mode="state", reference="synthesized-v3")
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw, reference_weights={"021_bleach_cleanser": [0, 0, 1, 0, 3]})
+    drawn = []
+    for seed in range(40):
+        env.reset(seed=seed)
+        drawn.append(int(env.unwrapped.ref_index[0]))
+    env.close()
+    assert set(drawn) == {2, 4} and 20 <= drawn.count(4) <= 38  # 3 of 4 expected
+    for bad, match in [({"021_bleach_cleanser": [1, 1]}, "must be 5 non-negative weights"),
+                       ({"021_bleach_cleanser": [0] * 5}, "not all zero"),
+                       ({"025_mug": [1] * 5}, "does not hold")]:
+        with pytest.raises(ValueError, match=match):
+            gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw, reference_weights=bad)
+
+
+def test_residual_starts_are_random_in_half_the_training_episodes_and_zero_in_evaluations():
+    kw = dict(obs_mode="state", control_mode="pd_wrist_fingertip_residual", reference="synthesized-v3")
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw, residual_start_sd=(0.02, 5.0, 0.005))
+    layout, i = {}, 0
+    for key, n in state_layout("pd_wrist_fingertip_residual"):
+        layout[key] = slice(i, i + n)
+        i += n
+    starts = []
+    for seed in range(24):
+        obs, _ = env.reset(seed=seed)
+        acc = env.unwrapped.agent.controller.residual.accumulated[0].clone()
+        assert torch.allclose(obs[0, layout["agent/controller/residual_accumulated"]], acc)  # the policy sees it
+        starts.append(acc)
+    obs, _ = env.reset(seed=5)
+    assert torch.equal(env.unwrapped.agent.controller.residual.accumulated[0], starts[5])  # seeded
+    env.close()
+    s = torch.stack(starts)
+    moved = s.abs().sum(-1) > 0
+    assert 6 <= int(moved.sum()) <= 18  # about half
+    bound = ResidualConfig().bound()
+    assert (s.abs() <= bound + 1e-6).all()
+    assert 0.005 < float(s[moved, :3].std()) < 0.04 and float(s[moved, 6:].std()) < 0.012
+    env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw)
+    for seed in range(3):
+        env.reset(seed=seed)
+        assert not env.unwrapped.agent.controller.residual.accumulated.any()
+    env.close()
+    with pytest.raises(ValueError, match="three non-negative"):
+        gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw, residual_start_sd=(0.02, 5.0))
 
 
 def test_domain_randomization_is_off_by_default_and_varies_when_on():

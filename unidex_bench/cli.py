@@ -347,14 +347,21 @@ def _dispatch(args) -> int:
         for object_id in args.objects:
             get_spec(object_id)
         summary = select_checkpoint(args.run, args.objects, args.trials, args.workers, references=args.references)
+
+        def by_reference(row) -> str:  # "by reference 0: 12/12, 1: 10/10, ..." per object, where records say
+            parts = [f"{o if len(args.objects) > 1 else ''} " + ", ".join(f"{i}: {k}/{n}" for i, (k, n) in refs.items())
+                     for o, refs in row.get("per_reference", {}).items()]
+            return f"   by reference{'; '.join(parts)}" if parts else ""
+
         for row in summary["checkpoints"]:
             mark = " <- chosen" if row["checkpoint"] == summary["chosen"] else ""
             print(f"{row['checkpoint']:<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
-                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]{mark}")
+                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}]{mark}{by_reference(row)}")
         if summary["reference_replay"]:
             row = summary["reference_replay"]
             print(f"{'reference replay':<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
-                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] (the same trials, zero residual)")
+                  f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] (the same trials, zero residual)"
+                  f"{by_reference(row)}")
         print(f"selection {args.run / 'selection' / 'selection.json'}")
     elif args.command == "compare":
         import json

@@ -5,6 +5,9 @@ trial index). Per object and over all shared trials this gives each policy's suc
 intervals, the discordant pairs (trials only A lifts, trials only B lifts) and the exact McNemar p-value
 of that split: paired trials tell apart differences that two independent intervals cannot.
 
+Where both records name each trial's reference (its index in the set), the pairs are also split by
+reference: which of an object's references a policy fixes or breaks.
+
 Records made under another task or protocol version are not the same trials and are refused. Records on
 different reference sets are compared only when asked (``allow_other_references``), e.g. a specialist
 trained on one set and run on another, and the result says so.
@@ -55,12 +58,19 @@ def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> d
         raise ValueError(f"{a.name} and {b.name} share no trial (keys object/seed/index): evaluate both on the "
                          "same objects, seeds and trials")
     by_object: dict[str, list[tuple[bool, bool]]] = {}
+    by_reference: dict[str, dict[int, list[tuple[bool, bool]]]] = {}
     for key in shared:
-        by_object.setdefault(ra[key]["object_id"], []).append(
-            (bool(ra[key]["success_once"]), bool(rb[key]["success_once"])))
+        pair = (bool(ra[key]["success_once"]), bool(rb[key]["success_once"]))
+        by_object.setdefault(ra[key]["object_id"], []).append(pair)
+        ref = ra[key].get("reference_index")
+        if ref is not None and ref == rb[key].get("reference_index"):  # one set: the seed draws one reference
+            by_reference.setdefault(ra[key]["object_id"], {}).setdefault(int(ref), []).append(pair)
     return dict(a=str(a), b=str(b), policy_a=ida.get("policy", {}).get("name"), policy_b=idb.get("policy", {}).get("name"),
                 references=sets, unshared=dict(a=len(ra) - len(shared), b=len(rb) - len(shared)),
                 objects={o: _summary(p) for o, p in sorted(by_object.items())},
+                # per object and reference index, where both records name it (older records do not)
+                references_by_index={o: {str(k): _summary(p) for k, p in sorted(refs.items())}
+                                     for o, refs in sorted(by_reference.items())},
                 all=_summary([p for ps in by_object.values() for p in ps]))
 
 
@@ -77,6 +87,8 @@ def format_comparison(result: dict, labels: tuple[str, str]) -> str:
                 f"{s['only_a']:>7} {s['only_b']:>7} {s['p_value']:>8.2g}")
 
     lines += [row(o, s) for o, s in result["objects"].items()]
+    for o, refs in result.get("references_by_index", {}).items():
+        lines += [row(f"  {o[:13]} ref {k}", s) for k, s in refs.items()]
     if len(result["objects"]) > 1:
         lines.append(row("all", result["all"]))
     if any(result["unshared"].values()):

@@ -30,6 +30,20 @@ def per_object(records) -> pd.DataFrame:
     return pd.DataFrame(rows)
 
 
+def per_reference(records) -> dict[str, dict[int, tuple[int, int]]]:
+    """Per object and reference index (of its set): (successes, trials), over the records that name their
+    reference (records made before they did are left out)."""
+    recs = list(records.values()) if isinstance(records, dict) else list(records)
+    out: dict[str, dict[int, list[int]]] = {}
+    for r in recs:
+        if r.get("reference_index") is None:
+            continue
+        cell = out.setdefault(r["object_id"], {}).setdefault(int(r["reference_index"]), [0, 0])
+        cell[0] += bool(r["success_once"])
+        cell[1] += 1
+    return {o: {k: tuple(v) for k, v in sorted(refs.items())} for o, refs in sorted(out.items())}
+
+
 def _success_at_end(records) -> float:
     """The fraction of trials that ran to the end and were successful there; NaN when none ran to the end
     (trials that end once decided record success_at_end as None)."""

@@ -129,6 +129,7 @@ class EpisodeOutcome:
         self.out_of_range = np.zeros(n, int)
         self.decided = np.zeros(n, bool)
         self.steps = np.zeros(n, int)
+        self.reference_index = None  # which reference of the set each episode followed, where the task says
 
     def count_out_of_range(self, action: np.ndarray, low: np.ndarray, high: np.ndarray) -> None:
         """Count steps whose action leaves the action space (a residual controller clips them to it)."""
@@ -137,6 +138,8 @@ class EpisodeOutcome:
 
     def update(self, info: dict) -> None:
         live = ~self.decided
+        if self.reference_index is None and "reference_index" in info:
+            self.reference_index = np.asarray(info["reference_index"], dtype=int).reshape(self.n)
         self.steps += live
         self.success = np.where(live, np.asarray(info["success"], bool).reshape(self.n), self.success)
         self.success_once |= self.success
@@ -158,6 +161,8 @@ class EpisodeOutcome:
                             error=errors[i], failure=failure_mode(ok, errors[i], bool(self.touched[i]), lift),
                             max_lift_m=round(lift, 4) if np.isfinite(lift) else None, touched=bool(self.touched[i]),
                             out_of_range_actions=int(self.out_of_range[i]), steps=int(self.steps[i])))
+            if self.reference_index is not None:
+                out[-1]["reference_index"] = int(self.reference_index[i])
         return out
 
 

@@ -16,7 +16,7 @@ import json
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import MAX_TRIALS_PER_SEED, TRAIN_SEED_LIMIT, Trial
-from unidex_bench.evaluation.results import per_object
+from unidex_bench.evaluation.results import per_object, per_reference
 from unidex_bench.evaluation.runner import evaluate, evaluation_identity
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
@@ -61,7 +61,8 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
         table = per_object(recs)
         return dict(checkpoint=label, path=source, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None), successes=k,
                     trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
-                    per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()})
+                    per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()},
+                    per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
 
     rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):

@@ -313,6 +313,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             hold_steps=self.hold_steps.clone(),
             num_contacts=self.contact_bits.sum(-1),
             fail=off_table | left_workspace,
+            reference_index=self.ref_index.clone(),  # which reference of the set the episode follows
         )
 
     # ------------------------------------------------------------------ goals and reward
