@@ -13,6 +13,7 @@ training seeds, block * 1000 + i, below 10^6) that draw reference ``--reference`
 
 Each offset is NAME=x,y,z[,roll,pitch,yaw[,squeeze[,lift]]]; records go to --out/<name>.jsonl. This is a
 diagnostic of what the residual can reach, not a policy: it reads the reference's own targets.
+``--policy NAME=CHECKPOINT`` runs trained policies on the same trials, for comparison.
 """
 
 from __future__ import annotations
@@ -105,7 +106,9 @@ def main() -> None:
     ap.add_argument("--references", default="synthesized-v3", help="the reference set")
     ap.add_argument("--block", type=int, default=701, help="training-seed block (seeds block * 1000 + i)")
     ap.add_argument("--trials", type=int, default=16)
-    ap.add_argument("--offset", nargs="+", required=True, metavar="NAME=x,y,z[,...]")
+    ap.add_argument("--offset", nargs="*", default=[], metavar="NAME=x,y,z[,...]")
+    ap.add_argument("--policy", nargs="*", default=[], metavar="NAME=CHECKPOINT", help="trained policies, e.g. "
+                    "u40=outputs/specialists/run/snapshots/update_0040")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--out", type=Path, default=Path("outputs/residual_offsets"))
     args = ap.parse_args()
@@ -113,8 +116,15 @@ def main() -> None:
         raise SystemExit(f"--block {args.block} reaches the evaluation seeds; use a block below {TRAIN_SEED_LIMIT // 1000}")
     trials = trials_of_reference(args.object, args.reference, args.block, args.trials, args.references)
     print(f"{len(trials)} trials of block {args.block} draw reference {args.reference}: {[t.index for t in trials]}")
-    for text in args.offset:
-        name, policy = parse_offset(text)
+    from unidex_bench.evaluation.submission import load_policy
+
+    runs = [parse_offset(text) for text in args.offset]
+    for text in args.policy:
+        name, sep, spec = text.partition("=")
+        if not sep:
+            raise SystemExit(f"--policy {text!r}: write NAME=CHECKPOINT")
+        runs.append((name, load_policy(spec)))
+    for name, policy in runs:
         recs = evaluate(policy, trials, args.out / f"{name}.jsonl", workers=args.workers, progress=False,
                         references=args.references)
         lifts = sorted(round(r["max_lift_m"], 3) for r in recs.values())
