@@ -54,7 +54,7 @@ def test_splits_the_pairs_by_reference_where_the_records_name_it(tmp_path, capsy
     four = by_ref["4"]
     assert (four["trials"], four["a"], four["b"], four["only_a"], four["only_b"]) == (3, 0, 2, 0, 2)
     main(["compare", str(a), str(b)])
-    assert "ref 4" in capsys.readouterr().out
+    assert "  reference 4" in capsys.readouterr().out
     # older records without the field: no split
     old = write(tmp_path, "old", [True] * 5)
     assert compare_records(a, old)["references_by_index"] == {}

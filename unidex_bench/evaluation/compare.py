@@ -86,9 +86,9 @@ def format_comparison(result: dict, labels: tuple[str, str]) -> str:
         return (f"{name:<22} {s['trials']:>6} {fmt(s['a'], s['a_ci']):>16} {fmt(s['b'], s['b_ci']):>16} "
                 f"{s['only_a']:>7} {s['only_b']:>7} {s['p_value']:>8.2g}")
 
-    lines += [row(o, s) for o, s in result["objects"].items()]
-    for o, refs in result.get("references_by_index", {}).items():
-        lines += [row(f"  {o[:13]} ref {k}", s) for k, s in refs.items()]
+    for o, s in result["objects"].items():  # each object, then its references (where the records name them)
+        lines.append(row(o, s))
+        lines += [row(f"  reference {k}", r) for k, r in result.get("references_by_index", {}).get(o, {}).items()]
     if len(result["objects"]) > 1:
         lines.append(row("all", result["all"]))
     if any(result["unshared"].values()):
