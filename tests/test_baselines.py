@@ -199,7 +199,9 @@ def test_time_budget_counts_the_minutes_of_each_run(demos, tmp_path):
     cfg.train.time_budget_min = 5.0
     train(cfg, demos, out, progress=False)
     info = json.loads((out / "config.json").read_text())["training"]
-    assert info["step"] == 4 and info["wall_s"] > 3600
+    with safe_open(str(state), "pt") as f:  # unrounded: two tiny steps may add under the card's 0.1 s
+        wall = float(f.metadata()["wall_s"])
+    assert info["step"] == 4 and wall > 3600 and info["wall_s"] >= 3600
 
 
 def test_train_baseline_takes_a_training_seed_into_its_own_run(demos, tmp_path, monkeypatch):
