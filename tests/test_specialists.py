@@ -416,3 +416,21 @@ def test_training_curriculum_flags_are_checked_before_training(capsys):
     assert "none negative" in capsys.readouterr().err
     with pytest.raises(ValueError, match="does not train on"):
         SpecialistConfig(object_ids=["021_bleach_cleanser"], reference_weights={"025_mug": [1] * 5})
+
+
+def test_exploration_before_contact_has_its_own_std_and_the_checkpoint_still_loads(tmp_path):
+    from unidex_bench.specialists.networks import Actor
+    from unidex_bench.tasks.grasp_lift import state_slice
+
+    actor = Actor(10, 2, [8], init_log_std=math.log(0.05), init_log_std_no_contact=math.log(0.3), contact_slice=(4, 8))
+    obs = torch.zeros(2, 10)
+    obs[1, 5] = 1.0  # one fingertip touches in the second observation
+    loc, scale = actor(obs)
+    assert torch.allclose(scale, torch.tensor([[0.3, 0.3], [0.05, 0.05]]), atol=1e-6)
+    assert state_slice("pd_wrist_fingertip_residual", "extra/contact")[1] - state_slice(
+        "pd_wrist_fingertip_residual", "extra/contact")[0] == 4
+    cfg = tiny_config(init_log_std_no_contact=math.log(0.3))
+    out = train(cfg, tmp_path / "run", progress_bar=False)
+    policy = load_policy(str(out))  # the evaluator's loader knows the second scale
+    assert policy.net.log_std_no_contact.exp().mean().item() == pytest.approx(0.3, rel=0.05)
+    assert policy.act(np.zeros((1, policy.obs_dim), np.float32)).shape == (1, 18)

@@ -7,6 +7,7 @@ User mistakes (an unknown object, a missing file, an unreachable server) end in 
 from __future__ import annotations
 
 import argparse
+import math
 import os
 import sys
 from pathlib import Path
@@ -215,6 +216,8 @@ def main(argv=None) -> int:
         tr.add_argument("--reference-weights", type=_weights, default=None, metavar="W0,W1,...",
                         help="one object's references drawn in proportion to these weights in training (one per "
                         "reference of the set; default uniform, as evaluations draw). Set them on training seeds only")
+        tr.add_argument("--exploration-std-no-contact", type=POSITIVE_FLOAT, default=None, metavar="STD",
+                        help="the exploration std where no fingertip touches (default: the one std everywhere, 0.05)")
         tr.add_argument("--residual-start-sd", type=_three_floats, default=None, metavar="POS_M,ROT_DEG,TIP_M",
                         help="half the training episodes start from a random accumulated residual of these standard "
                         "deviations, e.g. 0.02,5,0.005 (exploration of offsets; default: all start at zero)")
@@ -513,7 +516,9 @@ def _specialist_config(args, objects):
                      snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else None,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
-                     references=args.references, residual_start_sd=args.residual_start_sd)
+                     references=args.references, residual_start_sd=args.residual_start_sd,
+                     init_log_std_no_contact=None if args.exploration_std_no_contact is None
+                     else math.log(args.exploration_std_no_contact))
     if args.reference_weights is not None:
         if len(objects) != 1:
             raise UserError(f"--reference-weights weighs one object's references; this run trains on {len(objects)} "

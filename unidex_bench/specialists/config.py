@@ -25,6 +25,9 @@ class SpecialistConfig:
     hidden: list[int] = field(default_factory=lambda: [1024, 1024, 512, 256])
     init_log_std: float = -3.0  # std 0.05: the accumulated residual turns noise into a random walk, and at
     # std 0.3 reference replay on the bleach cleanser falls from 62% to 12-19% (measured): explore gently
+    # The exploration std where no fingertip touches (log; None: init_log_std everywhere). Before contact
+    # noise only moves where the hand goes, and the integrator keeps it as an offset for the grasp.
+    init_log_std_no_contact: float | None = None
     gamma: float = 0.99
     gae_lambda: float = 0.95
     epochs: int = 4

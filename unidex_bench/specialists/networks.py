@@ -48,19 +48,33 @@ def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
 
 
 class Actor(nn.Module):
-    """obs -> (loc, scale) of the residual distribution; the scale is a learned state-independent vector."""
+    """obs -> (loc, scale) of the residual distribution; the scale is a learned state-independent vector,
+    or two of them: ``log_std_no_contact`` where no fingertip touches (the observation's contact bits at
+    ``contact_slice`` all zero), ``log_std`` elsewhere. Before contact a residual only moves where the hand
+    goes, and the integrator keeps what that noise explored as an offset for the grasp; after contact the
+    same noise breaks grasps. The deterministic action ignores both."""
 
-    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], init_log_std: float = -1.0):
+    def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], init_log_std: float = -1.0,
+                 init_log_std_no_contact: float | None = None, contact_slice: tuple[int, int] | None = None):
         super().__init__()
         self.norm = RunningNorm(obs_dim)
         self.body = mlp(obs_dim, hidden, action_dim)
         nn.init.zeros_(self.body[-1].weight)
         nn.init.zeros_(self.body[-1].bias)
         self.log_std = nn.Parameter(torch.full((action_dim,), float(init_log_std)))
+        self.contact_slice = None
+        if init_log_std_no_contact is not None:
+            if contact_slice is None:
+                raise ValueError("init_log_std_no_contact needs contact_slice, where the observation's contact bits are")
+            self.contact_slice = slice(*contact_slice)
+            self.log_std_no_contact = nn.Parameter(torch.full((action_dim,), float(init_log_std_no_contact)))
 
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.body(self.norm(obs))
         scale = self.log_std.clamp(-5.0, 1.0).exp().expand_as(loc)
+        if self.contact_slice is not None:
+            free = obs[..., self.contact_slice].sum(-1, keepdim=True) < 0.5
+            scale = torch.where(free, self.log_std_no_contact.clamp(-5.0, 1.0).exp().expand_as(loc), scale)
         return loc, scale
 
     @torch.no_grad()

@@ -16,11 +16,17 @@ class SpecialistPolicy(Policy):
                  obs_layout: list | None = None, reference_set: dict | None = None):
         check_state_layout(obs_layout, obs_dim, control_mode)
         self.obs_layout = obs_layout
-        self.net = Actor(obs_dim, action_dim, hidden)
+        self.training = training or {}
+        if self.training.get("init_log_std_no_contact") is None:
+            self.net = Actor(obs_dim, action_dim, hidden)
+        else:  # its second exploration scale travels with the weights (the deterministic action ignores it)
+            from unidex_bench.tasks.grasp_lift import state_slice
+
+            self.net = Actor(obs_dim, action_dim, hidden, init_log_std_no_contact=0.0,
+                             contact_slice=state_slice(control_mode, "extra/contact"))
         self.net.eval()
         self.obs_dim, self.action_dim = obs_dim, action_dim
         self.name, self.obs_mode, self.control_mode = name, obs_mode, control_mode
-        self.training = training or {}
         self.reference_set = reference_set  # the identity (id, seed, sha256) of the set it was trained on
 
     @property

@@ -32,7 +32,8 @@ from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
-from unidex_bench.specialists.env import GraspLiftTorchRLEnv
+from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
+from unidex_bench.tasks.grasp_lift import state_slice
 from unidex_bench.specialists.networks import Actor, Critic
 
 PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
@@ -48,7 +49,8 @@ def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv
 
 
 def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_spec):
-    actor_net = Actor(obs_dim, action_dim, cfg.hidden, cfg.init_log_std)
+    actor_net = Actor(obs_dim, action_dim, cfg.hidden, cfg.init_log_std, cfg.init_log_std_no_contact,
+                      None if cfg.init_log_std_no_contact is None else state_slice(CONTROL_MODE, "extra/contact"))
     critic_net = Critic(obs_dim, cfg.hidden)
     actor = ProbabilisticActor(
         TensorDictModule(actor_net, in_keys=["observation"], out_keys=["loc", "scale"]),

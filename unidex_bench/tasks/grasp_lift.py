@@ -86,6 +86,16 @@ def state_layout(control_mode: str) -> list[list]:
             + [[f"extra/{k}", n] for k, n in extra])
 
 
+def state_slice(control_mode: str, key: str) -> tuple[int, int]:
+    """(start, stop) of one entry of the flat ``state`` observation, e.g. "extra/contact"."""
+    start = 0
+    for name, n in state_layout(control_mode):
+        if name == key:
+            return start, start + n
+        start += n
+    raise KeyError(f"{key!r} is not in the 'state' observation under {control_mode!r}")
+
+
 def task_info(obs_mode: str, control_mode: str) -> dict:
     """The task configuration an evaluation ran (what its run file and records identity record)."""
     from dataclasses import asdict
