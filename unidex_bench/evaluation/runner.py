@@ -324,11 +324,17 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
             with ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_worker_start,
                                      initargs=start) as pool:
                 # at most one trial per worker in flight, so a death leaves only those trials in doubt
-                queue, pending, lost = list(batch), {}, []
+                queue, pending, lost, broken = list(batch), {}, [], False
                 while (queue or pending) and not lost:
-                    while queue and len(pending) < size:
-                        trial = queue.pop(0)
-                        pending[pool.submit(_worker_trial, trial)] = trial
+                    while queue and len(pending) < size and not broken:
+                        try:
+                            future = pool.submit(_worker_trial, queue[0])
+                        except BrokenProcessPool:  # a worker died since the last wait: its future names the trial
+                            broken = True
+                            break
+                        pending[future] = queue.pop(0)
+                    if not pending:  # broken with nothing in flight: a fresh pool takes the rest
+                        break
                     finished, _ = wait(pending, return_when=FIRST_COMPLETED)
                     for fut in finished:
                         trial = pending.pop(fut)
