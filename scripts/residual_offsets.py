@@ -27,13 +27,10 @@ import numpy as np
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualConfig
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT, Trial
-from unidex_bench.tasks.grasp_lift import state_layout
+from unidex_bench.tasks.grasp_lift import state_slice
 
-LAYOUT = {}
-_i = 0
-for _key, _n in state_layout("pd_wrist_fingertip_residual"):
-    LAYOUT[_key] = slice(_i, _i + _n)
-    _i += _n
+LAYOUT = {key: slice(*state_slice("pd_wrist_fingertip_residual", key))
+          for key in ("agent/controller/residual_accumulated", "extra/reference", "extra/contact")}
 
 
 class ScriptedOffset(Policy):

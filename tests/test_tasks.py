@@ -8,7 +8,7 @@ from gymnasium.utils.env_checker import check_env
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
 from unidex_bench.tasks.grasp_lift import (
-    CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS, state_layout,
+    CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS, state_slice,
 )
 from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
 from unidex_bench.agents.residual_controller import ResidualConfig
@@ -245,15 +245,12 @@ def test_reference_weights_draw_references_in_proportion_and_bad_weights_say_why
 def test_residual_starts_are_random_in_half_the_training_episodes_and_zero_in_evaluations():
     kw = dict(obs_mode="state", control_mode="pd_wrist_fingertip_residual", reference="synthesized-v3")
     env = gym.make("UniDexGraspLift-021_bleach_cleanser-v1", **kw, residual_start_sd=(0.02, 5.0, 0.005))
-    layout, i = {}, 0
-    for key, n in state_layout("pd_wrist_fingertip_residual"):
-        layout[key] = slice(i, i + n)
-        i += n
+    accumulated = slice(*state_slice("pd_wrist_fingertip_residual", "agent/controller/residual_accumulated"))
     starts = []
     for seed in range(24):
         obs, _ = env.reset(seed=seed)
         acc = env.unwrapped.agent.controller.residual.accumulated[0].clone()
-        assert torch.allclose(obs[0, layout["agent/controller/residual_accumulated"]], acc)  # the policy sees it
+        assert torch.allclose(obs[0, accumulated], acc)  # the policy sees it
         starts.append(acc)
     obs, _ = env.reset(seed=5)
     assert torch.equal(env.unwrapped.agent.controller.residual.accumulated[0], starts[5])  # seeded

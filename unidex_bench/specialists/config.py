@@ -78,9 +78,9 @@ class SpecialistConfig:
             unknown = set(self.reference_weights) - set(self.object_ids)
             if unknown:
                 raise ValueError(f"reference_weights names objects this run does not train on: {sorted(unknown)}")
-        if self.residual_start_sd is not None and (len(self.residual_start_sd) != 3 or min(self.residual_start_sd) < 0):
-            raise ValueError("residual_start_sd takes three non-negative standard deviations (wrist position m, "
-                             f"wrist rotation deg, fingertips m), got {self.residual_start_sd!r}")
+        from unidex_bench.tasks.grasp_lift import check_residual_start_sd
+
+        check_residual_start_sd(self.residual_start_sd)
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:

@@ -33,8 +33,8 @@ from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
-from unidex_bench.tasks.grasp_lift import state_slice
 from unidex_bench.specialists.networks import Actor, Critic
+from unidex_bench.tasks.grasp_lift import state_slice
 
 PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
                    "loss_critic", "approx_kl", "epochs_run", "action_std"]

@@ -96,6 +96,13 @@ def state_slice(control_mode: str, key: str) -> tuple[int, int]:
     raise KeyError(f"{key!r} is not in the 'state' observation under {control_mode!r}")
 
 
+def check_residual_start_sd(sd) -> None:
+    """None, or three non-negative standard deviations of a training episode's starting residual."""
+    if sd is not None and (len(sd) != 3 or min(sd) < 0):
+        raise ValueError("residual_start_sd takes three non-negative standard deviations (wrist position in m, "
+                         f"wrist rotation in degrees, fingertips in m), got {sd!r}")
+
+
 def task_info(obs_mode: str, control_mode: str) -> dict:
     """The task configuration an evaluation ran (what its run file and records identity record)."""
     from dataclasses import asdict
@@ -165,9 +172,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self._reference_pools = {o: self.reference_set.pool(o, reference_seed) for o in object_ids}
         self.augment_references = augment_references  # training: jitter each episode's reference (align.augment)
         self.reference_weights = self._check_reference_weights(reference_weights or {})
-        if residual_start_sd is not None and (len(residual_start_sd) != 3 or min(residual_start_sd) < 0):
-            raise ValueError("residual_start_sd takes three non-negative standard deviations (wrist position in m, "
-                             f"wrist rotation in degrees, fingertips in m), got {residual_start_sd!r}")
+        check_residual_start_sd(residual_start_sd)
         self.residual_start_sd = residual_start_sd
         # ManiSkill parses only its own modes: run it in the mode that renders what ours needs.
         base_mode = obs_mode
