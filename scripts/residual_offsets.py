@@ -95,7 +95,8 @@ def trials_of_reference(object_id: str, reference: int, block: int, count: int, 
 
 
 def main() -> None:
-    from unidex_bench.evaluation.runner import evaluate
+    from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+    from unidex_bench.utils.provenance import provenance
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--object", required=True)
@@ -115,18 +116,19 @@ def main() -> None:
     print(f"{len(trials)} trials of block {args.block} draw reference {args.reference}: {[t.index for t in trials]}")
     from unidex_bench.evaluation.submission import load_policy
 
-    runs = [parse_offset(text) for text in args.offset]
+    runs = [(*parse_offset(text), text) for text in args.offset]
     for text in args.policy:
         name, sep, spec = text.partition("=")
         if not sep:
             raise SystemExit(f"--policy {text!r}: write NAME=CHECKPOINT")
-        runs.append((name, load_policy(spec)))
-    for name, policy in runs:
+        runs.append((name, load_policy(spec), spec))
+    for name, policy, spec in runs:  # each records file with its identity (the offset, or the checkpoint's sha256)
+        identity = evaluation_identity(policy, spec, [args.object], args.references)
         recs = evaluate(policy, trials, args.out / f"{name}.jsonl", workers=args.workers, progress=False,
-                        references=args.references)
+                        references=args.references, identity=identity)
         lifts = sorted(round(r["max_lift_m"], 3) for r in recs.values())
         print(f"{name}: {sum(r['success_once'] for r in recs.values())}/{len(recs)}  highest lifts {lifts}", flush=True)
-    (args.out / "command.json").write_text(json.dumps(vars(args), default=str, indent=1))
+    (args.out / "command.json").write_text(json.dumps(dict(vars(args), **provenance()), default=str, indent=1))
 
 
 if __name__ == "__main__":
