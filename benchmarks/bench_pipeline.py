@@ -1,6 +1,6 @@
 """Pipeline throughput, in one run on this machine: demonstration collection in kept trajectories per
-minute, each path against a reference path measured in the same run and against the sim-bound rate,
-and specialist training in PPO transitions per second against its sim-bound rate.
+minute, and specialist training in PPO transitions per second, each path against a reference path
+measured in the same run and against the sim-bound rate.
 
 Collection runs ``unidex-bench collect``'s function on two objects in two worker processes (one object
 each, as ``collect --workers 2`` does), once on the shipped path and once on the reference path kept
@@ -31,27 +31,35 @@ state rate (~330 steps/s on an earlier machine) moves the robot in free space to
 reaches at once, so it bounds a grasping rollout's step from far below.
 
 Specialist training runs ``train-specialist``'s loop (2 workers, domain randomization and reference
-augmentation on, as shipped) for a few updates and prints its transitions/s between the first update's
-end and the last, against the sim-bound: two processes stepping the training env itself (the dense
-reward, randomization, auto-resets; random residuals, no network). There is no faster loop yet, so the
-reference loop is the shipped one; the sim-bound says how much any loop could gain on these 2 cores.
+augmentation on, as shipped) for a few updates, once with the shipped CPU loop (worker processes that
+own an env and a copy of the actor and return whole rollouts) and once with the reference loop kept
+here (``train(..., loop="collector")``: TorchRL's collector over ``GraspLiftTorchRLEnv``'s AsyncVectorEnv,
+the loop before worker rollouts), and prints their transitions/s between the first update's end and
+the last, their ratio, and each against the sim-bound: two processes stepping the training env itself
+(the dense reward, randomization, auto-resets; random residuals, no network).
 
-Where a PPO update goes (cProfile of ``train`` at the shipped CPU configuration: 2 workers, randomization
-and augmentation on, 400 steps per worker = 800 transitions per update, bleach cleanser; 4 updates, this
-2-core Xeon, session 26): 40.9 s in all, of which 6.9 s start the workers and 29.7 s collect 5 batches:
-- per vector step of the 2 workers (14.8 ms, 7.4 ms a transition): 9.3 ms waiting for the workers
-  (AsyncVectorEnv.step_wait: their env step, ~6.6 ms of which is the task's own, and the hand-off),
-  1.5 ms sending the actions (step_async), ~2.7 ms of policy forward and TensorDict plumbing in the
-  collector, ~1.3 ms of TorchRL's step-and-reset bookkeeping and the env wrapper;
-- per update, 0.88 s of PPO (16 minibatch steps; backward 0.21 s, the new log-probs 0.17 s, the critic
-  0.15 s, Adam 0.14 s), against ~5.9 s of collection;
-- so waiting for the workers (their stepping and hand-off) is 3.7 s of the update's 6.8 s (~55%), and
-  what runs in the main process between their steps (policy, plumbing, sending, the update) is the rest:
-  a loop that hid all of it would be at most ~1.8x faster, short of 2x unless the task's step itself
-  gets faster.
+Where a PPO update went on the reference loop (cProfile of ``train`` at the shipped CPU configuration:
+400 steps per worker = 800 transitions per update, bleach cleanser; 4 updates, this 2-core Xeon,
+session 26): per vector step of the 2 workers (14.8 ms, 7.4 ms a transition), 9.3 ms waiting for the
+workers (AsyncVectorEnv.step_wait: their env step, ~6.6 ms of which is the task's own, and the
+hand-off), 1.5 ms sending the actions, ~2.7 ms of policy forward and TensorDict plumbing in the
+collector, ~1.3 ms of TorchRL's step-and-reset bookkeeping; per update, 0.88 s of PPO.
+
+The worker loop crosses processes once per rollout. Where its update goes (soup can, shipped
+configuration, measured alone on this 2-core Xeon, session 28): per worker step, the training env's
+step 5.4 ms, the actor's forward at batch 1 0.48 ms and drawing the tanh-Gaussian action 0.26 ms (one
+thread each); per update, 400 such steps side by side (~2.7 s) and the PPO update, 0.64 s (4 epochs x 4
+minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound: ~80 GFLOP at 2 threads). Measured
+in one run: reference loop 165 transitions/s (4.8 s per update, 0.51 of the sim-bound 325/s), worker
+loop 239/s (3.4 s per update, 0.73 of it): 1.45x. The 2x goal is past what these 2 cores allow at this
+configuration: the sim-bound alone is 1.97x the reference loop, before any policy or update. Reaching
+it needs a faster task step (physics is ~2 ms of its 5.4; the controller's IK, the dense reward, the
+contact sensor and ManiSkill's per-joint drive targets make most of the rest).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
-                                                  [--ppo-updates 4] [--ppo-rollout-steps 400]
+                                                  [--ppo-updates 4] [--ppo-rollout-steps 400] [--no-collection]
+
+``benchmarks/bench_ppo_learning.py`` checks that the worker loop learns no worse.
 """
 
 from __future__ import annotations
@@ -134,19 +142,20 @@ def _training_env_rate(object_id: str, steps: int = 300) -> float:
     return rate
 
 
-def ppo_rate(object_id: str, updates: int, rollout_steps: int, root: Path) -> tuple[float, float]:
+def ppo_rate(object_id: str, updates: int, rollout_steps: int, root: Path, loop: str) -> tuple[float, float]:
     """(transitions/s, s per update) of ``unidex-bench train-specialist``'s loop with 2 workers at the CPU
-    defaults otherwise, between the end of the first update and the last (start-up not counted)."""
+    defaults otherwise, between the end of the first update and the last (start-up not counted).
+    ``loop``: "workers" (the shipped CPU loop) or "collector" (the loop before it, the reference)."""
     import csv
 
     from unidex_bench.specialists.config import SpecialistConfig
     from unidex_bench.specialists.ppo import train
 
-    out = root / "ppo"
+    out = root / f"ppo_{loop}"
     shutil.rmtree(out, ignore_errors=True)
     cfg = SpecialistConfig(object_ids=[object_id], num_envs=2, rollout_steps=rollout_steps, updates=updates,
                            save_every=updates, snapshot_every=updates)
-    train(cfg, out, progress_bar=False)
+    train(cfg, out, progress_bar=False, loop=loop)
     rows = list(csv.DictReader(open(out / "progress.csv")))
     frames = float(rows[-1]["frames"]) - float(rows[0]["frames"])
     wall = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
@@ -179,49 +188,55 @@ def main() -> None:
     ap.add_argument("--profile", action="store_true", help="also cProfile the first object's fast path")
     ap.add_argument("--ppo-updates", type=int, default=4, help="PPO updates to time (0: skip specialist training)")
     ap.add_argument("--ppo-rollout-steps", type=int, default=400, help="control steps per worker per update")
+    ap.add_argument("--no-collection", action="store_true", help="time specialist training only")
     args = ap.parse_args()
     jobs = [tuple(p.split("=", 1)) for p in args.policy]
     root = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
     try:
-        with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
-            rates = list(pool.map(_state_rate, [o for o, _ in jobs]))
-        print(f"sim-bound: {', '.join(f'{o} {r:.0f} steps/s' for (o, _), r in zip(jobs, rates))} "
-              f"(state observations, {len(jobs)} processes at once)")
-        results = {}
-        for fast in (False, True):
-            results[fast] = run_path(jobs, args.per_object, fast, root)
-        ref, new = results[False], results[True]
-        for a, b in zip(ref, new):
-            if a["kept_seeds"] != b["kept_seeds"] or a["candidates"] != b["candidates"]:
-                sys.exit(f"{a['object_id']}: the fast path kept {b['kept_seeds']} of {b['candidates']} candidates, the "
-                         f"reference {a['kept_seeds']} of {a['candidates']}: outcomes differ")
-        print(f"{'object':<22} {'kept':>4} {'tried':>5} {'verif.':>6} {'ref s':>7} {'fast s':>7} {'start-up s':>10}")
-        for a, b in zip(ref, new):
-            print(f"{a['object_id']:<22} {a['kept']:>4} {a['candidates']:>5} {a['verification_rollouts']:>6} "
-                  f"{a['wall']:>7.1f} {b['wall']:>7.1f} {b['startup']:>10.1f}")
-        kept = sum(r["kept"] for r in ref)
-        # the workers run side by side: a path's wall is its slowest worker's
-        ref_wall, fast_wall = max(r["wall"] for r in ref), max(r["wall"] for r in new)
-        bound_wall = max(_sim_steps(r) / rate for r, rate in zip(ref, rates))
-        ref_rate, fast_rate, bound_rate = (60 * kept / w for w in (ref_wall, fast_wall, bound_wall))
-        print(f"collection, {len(jobs)} workers: reference {ref_rate:.1f} kept/min ({ref_rate / bound_rate:.2f} of "
-              f"sim-bound), fast {fast_rate:.1f} kept/min ({fast_rate / bound_rate:.2f} of sim-bound); sim-bound "
-              f"{bound_rate:.1f} kept/min (all 200 steps of every rollout at the bare task's rate)")
-        ratio = fast_rate / ref_rate
-        print(f"goal (collection >= 1.5x the reference path, same kept set): {ratio:.2f}x, same kept set -> "
-              f"{'met' if ratio >= 1.5 else 'NOT met'}")
-        if args.profile:
-            profile_collection(*jobs[0], args.per_object, root)
+        if not args.no_collection:
+            with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
+                rates = list(pool.map(_state_rate, [o for o, _ in jobs]))
+            print(f"sim-bound: {', '.join(f'{o} {r:.0f} steps/s' for (o, _), r in zip(jobs, rates))} "
+                  f"(state observations, {len(jobs)} processes at once)")
+            results = {}
+            for fast in (False, True):
+                results[fast] = run_path(jobs, args.per_object, fast, root)
+            ref, new = results[False], results[True]
+            for a, b in zip(ref, new):
+                if a["kept_seeds"] != b["kept_seeds"] or a["candidates"] != b["candidates"]:
+                    sys.exit(f"{a['object_id']}: the fast path kept {b['kept_seeds']} of {b['candidates']} candidates, the "
+                             f"reference {a['kept_seeds']} of {a['candidates']}: outcomes differ")
+            print(f"{'object':<22} {'kept':>4} {'tried':>5} {'verif.':>6} {'ref s':>7} {'fast s':>7} {'start-up s':>10}")
+            for a, b in zip(ref, new):
+                print(f"{a['object_id']:<22} {a['kept']:>4} {a['candidates']:>5} {a['verification_rollouts']:>6} "
+                      f"{a['wall']:>7.1f} {b['wall']:>7.1f} {b['startup']:>10.1f}")
+            kept = sum(r["kept"] for r in ref)
+            # the workers run side by side: a path's wall is its slowest worker's
+            ref_wall, fast_wall = max(r["wall"] for r in ref), max(r["wall"] for r in new)
+            bound_wall = max(_sim_steps(r) / rate for r, rate in zip(ref, rates))
+            ref_rate, fast_rate, bound_rate = (60 * kept / w for w in (ref_wall, fast_wall, bound_wall))
+            print(f"collection, {len(jobs)} workers: reference {ref_rate:.1f} kept/min ({ref_rate / bound_rate:.2f} of "
+                  f"sim-bound), fast {fast_rate:.1f} kept/min ({fast_rate / bound_rate:.2f} of sim-bound); sim-bound "
+                  f"{bound_rate:.1f} kept/min (all 200 steps of every rollout at the bare task's rate)")
+            ratio = fast_rate / ref_rate
+            print(f"goal (collection >= 1.5x the reference path, same kept set): {ratio:.2f}x, same kept set -> "
+                  f"{'met' if ratio >= 1.5 else 'NOT met'}")
+            if args.profile:
+                profile_collection(*jobs[0], args.per_object, root)
         if args.ppo_updates:
             ppo_object = jobs[0][0]
             with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
                 bound = sum(pool.map(_training_env_rate, [ppo_object] * 2))
-            rate, per_update = ppo_rate(ppo_object, args.ppo_updates, args.ppo_rollout_steps, root)
-            print(f"specialist training, {ppo_object}, 2 workers, {2 * args.ppo_rollout_steps} transitions per "
-                  f"update: {rate:.0f} transitions/s ({per_update:.1f} s per update), {rate / bound:.2f} of the "
-                  f"sim-bound {bound:.0f}/s (2 processes at the training env's own rate, random residuals)")
-            print(f"goal (training >= 2x the reference loop): the shipped loop is the reference loop (1.00x), NOT "
-                  f"met; the sim-bound caps any loop on these 2 cores at {bound / rate:.2f}x")
+            rates = {loop: ppo_rate(ppo_object, args.ppo_updates, args.ppo_rollout_steps, root, loop)
+                     for loop in ("collector", "workers")}
+            for loop, label in (("collector", "reference loop (TorchRL collector)"), ("workers", "worker rollouts")):
+                rate, per_update = rates[loop]
+                print(f"specialist training, {ppo_object}, 2 workers, {2 * args.ppo_rollout_steps} transitions per "
+                      f"update, {label}: {rate:.0f} transitions/s ({per_update:.1f} s per update), {rate / bound:.2f} "
+                      f"of the sim-bound {bound:.0f}/s (2 processes at the training env's own rate, random residuals)")
+            ratio = rates["workers"][0] / rates["collector"][0]
+            print(f"goal (training >= 2x the reference loop, same configuration): {ratio:.2f}x -> "
+                  f"{'met' if ratio >= 2 else 'NOT met'}")
     finally:
         shutil.rmtree(root, ignore_errors=True)
 

@@ -50,7 +50,7 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
 
     saved = load_trainer_state(out)
     assert saved["torch_rng"] is not None and len(saved["env_rng"]) == tiny_config().num_envs
-    assert saved["env_rng"][0]["bit_generator"] == "PCG64"
+    assert saved["env_rng"][0]["episodes"]["bit_generator"] == "PCG64" and saved["env_rng"][0]["actions"]
     # resuming with more updates continues the count, from the saved weights
     cfg3 = SpecialistConfig(**{**tiny_config().to_dict(), "updates": 3})
     train(cfg3, out, progress_bar=False)
@@ -58,6 +58,61 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     # a different configuration is refused, naming the difference
     with pytest.raises(ValueError, match="lr"):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)
+
+
+def test_worker_rollouts_give_the_collectors_transitions_bit_for_bit():
+    """The CPU loop's workers sample their own actions; with one worker and the collector's action seed they
+    give TorchRL's collector's batch exactly, across a time-limit reset and from one rollout to the next."""
+    from unidex_bench.specialists.ppo import build_modules, make_rollouts
+
+    cfg = SpecialistConfig(object_ids=[OBJ], num_envs=1, hidden=[32, 32], seed=3)
+    batches = {}
+    for loop in ("collector", "workers"):
+        rollouts = make_rollouts(cfg, loop=loop)
+        try:
+            torch.manual_seed(0)
+            actor_net, _, actor, _ = build_modules(cfg, rollouts.obs_dim, rollouts.action_dim, rollouts.action_spec)
+            with torch.no_grad():  # a policy that is not reference replay
+                actor_net.body[-1].weight.normal_(0, 0.01)
+            torch.manual_seed(cfg.seed * 1000)  # worker i draws its actions from seed * 1000 + i
+            if loop == "collector":
+                rollouts.bind(actor, 105)
+            batches[loop] = torch.cat([rollouts.collect(actor_net, 105) for _ in range(2)], 1)
+        finally:
+            rollouts.close()
+    old, new = batches["collector"], batches["workers"]
+    assert new.batch_size == old.batch_size == (1, 210)
+    assert new["next", "truncated"].squeeze(-1).nonzero().tolist() == [[0, 199]]  # the 200-step limit
+    for key in new.keys(True, True):
+        assert torch.equal(new[key], old[key]), key
+
+
+def test_worker_generators_round_trip_and_a_collector_runs_state_resumes():
+    from unidex_bench.specialists.rollouts import WorkerRollouts
+
+    rollouts = WorkerRollouts([OBJ], 1, seed=5, domain_randomization=False, augment_references=False,
+                              reference=REPLAY_SET)
+    try:
+        (state,) = rollouts.rng_states()
+        assert state["episodes"]["bit_generator"] == "PCG64" and isinstance(state["actions"], str)
+        moved = dict(state["episodes"], state=dict(state["episodes"]["state"], state=12345))
+        rollouts.set_rng_states([moved])  # a state the collector loop saved: the episode generator alone
+        (after,) = rollouts.rng_states()
+        assert after["episodes"] == moved and after["actions"] == state["actions"]
+        rollouts.set_rng_states([state])
+        assert rollouts.rng_states() == [state]
+        with pytest.raises(ValueError, match="2 workers; this run has 1"):
+            rollouts.set_rng_states([state, state])
+    finally:
+        rollouts.close()
+
+
+def test_a_rollout_worker_that_fails_is_named():
+    from unidex_bench.specialists.rollouts import WorkerRollouts
+
+    with pytest.raises(RuntimeError, match="(?s)PPO rollout worker 0 failed.*no-such-set"):
+        WorkerRollouts([OBJ], 1, seed=0, domain_randomization=False, augment_references=False,
+                       reference="no-such-set")
 
 
 def test_the_critic_learns_at_its_own_rate():

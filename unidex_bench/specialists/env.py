@@ -8,6 +8,11 @@ throughput of TorchRL's ParallelEnv for the same two workers). Observation: the 
 ``state`` ("Privileged observation"); action: the 18-D raw residual u_t of eq. (residual) in [-1, 1];
 reward: eq. (reward), normalized. Episodes are the task's 200 control steps; falling off the table
 terminates one early, success does not.
+
+PPO on the CPU backend does not step this env: its worker processes build the same one-scene envs
+(``_CPUWorker``) and sample their own actions (``rollouts.WorkerRollouts``), which crosses processes once
+per rollout instead of twice per step. This env is the GPU backend's, and through TorchRL's collector
+the reference loop of ``benchmarks/bench_pipeline.py``.
 """
 
 from __future__ import annotations

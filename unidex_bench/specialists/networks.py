@@ -57,6 +57,10 @@ class Actor(nn.Module):
     def __init__(self, obs_dim: int, action_dim: int, hidden: list[int], init_log_std: float = -1.0,
                  init_log_std_no_contact: float | None = None, contact_slice: tuple[int, int] | None = None):
         super().__init__()
+        # the constructor's arguments: a rollout worker builds its copy of the actor from them
+        self.spec = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=list(hidden), init_log_std=init_log_std,
+                         init_log_std_no_contact=init_log_std_no_contact,
+                         contact_slice=None if contact_slice is None else tuple(contact_slice))
         self.norm = RunningNorm(obs_dim)
         self.body = mlp(obs_dim, hidden, action_dim)
         nn.init.zeros_(self.body[-1].weight)

@@ -1,7 +1,8 @@
 """PPO training of residual specialists and of the multi-task RL baseline with TorchRL
 (paper Sec. "Object-Specific Residual RL"; Fig. 7).
 
-The loop is CleanRL-shaped: collect ``frames_per_batch`` transitions with a TorchRL collector, compute
+The loop is CleanRL-shaped: collect ``frames_per_batch`` transitions (``rollouts``: worker processes that
+own an env and a copy of the actor on the CPU backend, TorchRL's collector on the GPU one), compute
 GAE advantages, run ``epochs`` x ``minibatches`` steps of ClipPPOLoss, log one CSV row, checkpoint
 every ``save_every`` updates. A run directory holds
 
@@ -22,7 +23,6 @@ from pathlib import Path
 
 import torch
 from tensordict.nn import TensorDictModule
-from torchrl.collectors import Collector
 from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
@@ -34,6 +34,7 @@ from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy,
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
 from unidex_bench.specialists.networks import Actor, Critic
+from unidex_bench.specialists.rollouts import CollectorRollouts, WorkerRollouts
 from unidex_bench.tasks.grasp_lift import state_slice
 
 PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
@@ -43,9 +44,28 @@ PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "re
 def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv:
     """``num_envs`` CPU workers, or one batched physx_cuda env of ``num_envs`` sub-scenes."""
     return GraspLiftTorchRLEnv(cfg.object_ids, num_envs=cfg.num_envs, sim_backend=cfg.sim_backend,
-                               seed=cfg.seed * 1000 + seed_offset, domain_randomization=cfg.domain_randomization,
-                               augment_references=cfg.augment_references, reference=cfg.references,
-                               reference_weights=cfg.reference_weights, residual_start_sd=cfg.residual_start_sd)
+                               seed=cfg.seed * 1000 + seed_offset, **_env_kwargs(cfg))
+
+
+def _env_kwargs(cfg: SpecialistConfig) -> dict:
+    return dict(domain_randomization=cfg.domain_randomization, augment_references=cfg.augment_references,
+                reference=cfg.references, reference_weights=cfg.reference_weights,
+                residual_start_sd=None if cfg.residual_start_sd is None else tuple(cfg.residual_start_sd))
+
+
+def make_rollouts(cfg: SpecialistConfig, seed_offset: int = 0, loop: str | None = None):
+    """Where the transitions come from. ``loop``: "workers" (the CPU default: each worker process owns an
+    env and a copy of the actor and returns whole rollouts) or "collector" (TorchRL's collector over
+    ``GraspLiftTorchRLEnv``: the GPU backend's path; on CPU workers, the loop before worker rollouts).
+    None: "workers" on physx_cpu, "collector" on physx_cuda."""
+    loop = loop or ("workers" if cfg.sim_backend == "physx_cpu" else "collector")
+    if loop == "workers":
+        if cfg.sim_backend != "physx_cpu":
+            raise ValueError("worker rollouts run CPU simulations; physx_cuda steps its sub-scenes with the collector")
+        return WorkerRollouts(cfg.object_ids, cfg.num_envs, cfg.seed * 1000 + seed_offset, **_env_kwargs(cfg))
+    if loop == "collector":
+        return CollectorRollouts(make_env(cfg, seed_offset))
+    raise ValueError(f"loop must be 'workers' or 'collector', got {loop!r}")
 
 
 def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_spec):
@@ -108,8 +128,10 @@ class Progress:
         self._f.close()
 
 
-def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str | None = None) -> Path:
-    """Train (or resume) into ``out``; returns ``out``."""
+def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str | None = None,
+          loop: str | None = None) -> Path:
+    """Train (or resume) into ``out``; returns ``out``. ``loop``: see ``make_rollouts`` (the default is
+    the fast one for the backend)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -130,20 +152,19 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     reference_set = reference_set_info(cfg.object_ids, cfg.references)
     continued = state is not None and state.get("torch_rng") is not None and state.get("env_rng") is not None
     if continued:  # the random streams go on where the saved run left them
-        env = make_env(cfg)
-        env.set_rng_states(state["env_rng"])
+        rollouts = make_rollouts(cfg, loop=loop)
+        rollouts.set_rng_states(state["env_rng"])
     else:  # a fresh run, or a state saved before generator states were kept: new seeds for the episodes
         torch.manual_seed(cfg.seed + 7919 * start)
-        env = make_env(cfg, seed_offset=start * cfg.num_envs)
-    obs_dim = env.observation_spec["observation"].shape[-1]
-    action_dim = env.action_spec.shape[-1]
-    actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, env.action_spec)
-    actor.to(env.device), critic.to(env.device)  # physx_cuda: the policy runs where the simulation is
+        rollouts = make_rollouts(cfg, seed_offset=start * cfg.num_envs, loop=loop)
+    obs_dim, action_dim = rollouts.obs_dim, rollouts.action_dim
+    actor_net, critic_net, actor, critic = build_modules(cfg, obs_dim, action_dim, rollouts.action_spec)
+    actor.to(rollouts.device), critic.to(rollouts.device)  # physx_cuda: the policy runs where the simulation is
     optim = make_optimizer(cfg, actor_net, critic_net)
     frames, wall = 0, 0.0
     if state:
-        actor_net.load_state_dict({k: v.to(env.device) for k, v in state["actor"].items()})
-        critic_net.load_state_dict({k: v.to(env.device) for k, v in state["critic"].items()})
+        actor_net.load_state_dict({k: v.to(rollouts.device) for k, v in state["actor"].items()})
+        critic_net.load_state_dict({k: v.to(rollouts.device) for k, v in state["critic"].items()})
         optim.load_state_dict(state["optim"])
         frames, wall = state["frames"], state["wall_s"]
     if continued:
@@ -152,8 +173,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     if state:
         progress.truncate_after(start)
 
-    collector = Collector(env, actor, frames_per_batch=cfg.frames_per_batch, total_frames=-1,
-                          auto_register_policy_transforms=False)
+    if isinstance(rollouts, CollectorRollouts):
+        rollouts.bind(actor, cfg.rollout_steps)
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
@@ -161,15 +182,13 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
     t0, update = time.monotonic(), start
     try:
-        for batch in collector:
-            if update >= cfg.updates:
-                break
+        while update < cfg.updates:
+            batch = rollouts.collect(actor_net, cfg.rollout_steps)
             optim.param_groups[0]["lr"] = actor_lr(cfg, update)  # group 0: the actor (or both, one group)
             row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim,
                               train_actor=update >= cfg.critic_warmup_updates)
             update += 1
             frames += batch.numel()
-            collector.update_policy_weights_()
             elapsed = wall + time.monotonic() - t0
             row.update(update=update, frames=frames, wall_s=round(elapsed, 1))
             progress.write(row)
@@ -179,15 +198,13 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             budget_over = cfg.time_budget_min is not None and time.monotonic() - t0 >= 60 * cfg.time_budget_min
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
             if update % cfg.save_every == 0 or snapshot_due or update >= cfg.updates or budget_over:
-                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, env.rng_states())
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())
             if budget_over:
                 break
     finally:
         bar.close()
         progress.close()
-        collector.shutdown()
-        if not env.is_closed:
-            env.close()
+        rollouts.close()
     from unidex_bench.specialists.curves import plot_learning_curve
 
     plot_learning_curve(out / "progress.csv", out / "learning_curve.png", title=name)
