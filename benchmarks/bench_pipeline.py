@@ -51,7 +51,8 @@ step 5.4 ms, the actor's forward at batch 1 0.48 ms and drawing the tanh-Gaussia
 thread each); per update, 400 such steps side by side (~2.7 s) and the PPO update, 0.64 s (4 epochs x 4
 minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound: ~80 GFLOP at 2 threads). Measured
 in one run: reference loop 165 transitions/s (4.8 s per update, 0.51 of the sim-bound 325/s), worker
-loop 239/s (3.4 s per update, 0.73 of it): 1.45x. The 2x goal is past what these 2 cores allow at this
+loop 239/s (3.4 s per update, 0.73 of it): 1.45x. Two more runs within the hour, while the host ran
+slower: 108 and 133/s (sim-bound 235/s), 1.23x; 106 and 151/s (sim-bound 190/s), 1.42x. The 2x goal is past what these 2 cores allow at this
 configuration: the sim-bound alone is 1.97x the reference loop, before any policy or update. Reaching
 it needs a faster task step (physics is ~2 ms of its 5.4; the controller's IK, the dense reward, the
 contact sensor and ManiSkill's per-joint drive targets make most of the rest).
