@@ -33,9 +33,11 @@ CONTROL_MODE = "pd_wrist_fingertip_residual"
 
 def _task_kwargs(domain_randomization, augment_references, reference, reference_weights=None,
                  residual_start_sd=None):
+    # the config holds a list (JSON); the task is typed for a tuple
     return dict(obs_mode="state", control_mode=CONTROL_MODE, reward_mode="normalized_dense",
                 domain_randomization=domain_randomization, augment_references=augment_references,
-                reference=reference, reference_weights=reference_weights, residual_start_sd=residual_start_sd)
+                reference=reference, reference_weights=reference_weights,
+                residual_start_sd=None if residual_start_sd is None else tuple(residual_start_sd))
 
 
 class _CPUWorker:
@@ -115,8 +117,7 @@ class GraspLiftTorchRLEnv(EnvBase):
         self.object_ids = list(object_ids)
         self.gpu = sim_backend != "physx_cpu"
         kwargs = dict(domain_randomization=domain_randomization, augment_references=augment_references,
-                      reference=reference, reference_weights=reference_weights,
-                      residual_start_sd=None if residual_start_sd is None else tuple(residual_start_sd))
+                      reference=reference, reference_weights=reference_weights, residual_start_sd=residual_start_sd)
         if self.gpu:
             self._env = gym.make("UniDexGraspLift-v1", object_ids=self.object_ids, num_envs=num_envs,
                                  sim_backend=sim_backend, **_task_kwargs(**kwargs)).unwrapped

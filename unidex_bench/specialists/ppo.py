@@ -49,8 +49,7 @@ def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv
 
 def _env_kwargs(cfg: SpecialistConfig) -> dict:
     return dict(domain_randomization=cfg.domain_randomization, augment_references=cfg.augment_references,
-                reference=cfg.references, reference_weights=cfg.reference_weights,
-                residual_start_sd=None if cfg.residual_start_sd is None else tuple(cfg.residual_start_sd))
+                reference=cfg.references, reference_weights=cfg.reference_weights, residual_start_sd=cfg.residual_start_sd)
 
 
 def make_rollouts(cfg: SpecialistConfig, seed_offset: int = 0, loop: str | None = None):
