@@ -88,6 +88,14 @@ def dls_solve(residual: ResidualFn, q0, lower, upper, cfg: DLSConfig):
     return q
 
 
+def _column_cross_np(a, b):
+    """np.cross(a, b, axis=-2) for (..., 3, 3) arrays: the same products and differences in the same
+    order (so the same bits), without np.cross's axis moves, which cost more than the math at this size."""
+    a0, a1, a2 = a[..., 0, :], a[..., 1, :], a[..., 2, :]
+    b0, b1, b2 = b[..., 0, :], b[..., 1, :], b[..., 2, :]
+    return np.stack([a1 * b2 - a2 * b1, a2 * b0 - a0 * b2, a0 * b1 - a1 * b0], axis=-2)
+
+
 def orientation_error(R, R_target):
     """Rotation error as an axis times a magnitude, in the root frame (numpy or torch).
 
@@ -95,7 +103,7 @@ def orientation_error(R, R_target):
     the axis scaled by sin(angle), cheap (no log map). It vanishes again at 180 deg, a saddle the solver
     would stall on, so larger errors take the axis-angle vector of the log map instead."""
     numpy = isinstance(R, np.ndarray)
-    cross = np.cross(R, R_target, axis=-2) if numpy else torch.linalg.cross(R, R_target, dim=-2)
+    cross = _column_cross_np(R, R_target) if numpy else torch.linalg.cross(R, R_target, dim=-2)
     e = 0.5 * cross.sum(-1)
     rel = R_target @ R.swapaxes(-1, -2)
     trace = np.trace(rel, axis1=-2, axis2=-1) if numpy else rel.diagonal(dim1=-2, dim2=-1).sum(-1)
@@ -107,12 +115,13 @@ def orientation_error(R, R_target):
     return e
 
 
-def _backend(kin, q0: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor):
+def _backend(kin, q0: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
+             limits_np: tuple[np.ndarray, np.ndarray]):
     """(fk, q0, target, lower, upper) in numpy when the kinematics has a numpy path (Pinocchio on the
     CPU), else in float64 torch on q0's device."""
     if callable(getattr(kin, "poses_and_jacobians_np", None)):
-        arrays = (x.detach().cpu().double().numpy() for x in (q0, target, lower, upper))
-        return (kin.poses_and_jacobians_np, *arrays)
+        arrays = (x.detach().cpu().double().numpy() for x in (q0, target))
+        return (kin.poses_and_jacobians_np, *arrays, *limits_np)
     return (kin.poses_and_jacobians, q0.to(torch.float64), target.to(torch.float64), lower.to(q0.device),
             upper.to(q0.device))
 
@@ -123,11 +132,12 @@ class WristIK:
     def __init__(self, kin: ChainKinematics, lower, upper, cfg: DLSConfig = DLSConfig()):
         self.kin, self.cfg = kin, cfg
         self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
+        self._limits_np = (self.lower.cpu().numpy(), self.upper.cpu().numpy())  # the numpy path's, converted once
 
     def solve(self, q0: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """q0 (B, 7); target (B, 4, 4) wrist pose in the arm's root frame. Returns q (B, 7)."""
         cfg = self.cfg
-        fk, q0_, target_, lower, upper = _backend(self.kin, q0, target, self.lower, self.upper)
+        fk, q0_, target_, lower, upper = _backend(self.kin, q0, target, self.lower, self.upper, self._limits_np)
 
         def residual(q):
             T, J = fk(q)
@@ -160,12 +170,13 @@ class FingertipIK:
     def __init__(self, kin: ChainKinematics, lower, upper, cfg: DLSConfig = DLSConfig()):
         self.kin, self.cfg = kin, cfg
         self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
+        self._limits_np = (self.lower.cpu().numpy(), self.upper.cpu().numpy())  # the numpy path's, converted once
 
     def solve(self, q0: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """q0 (B, 16); targets (B, 4, 3). Returns q (B, 16)."""
         cfg = self.cfg
         batch = q0.shape[0]
-        fk, q0_, targets_, lower, upper = _backend(self.kin, q0, targets, self.lower, self.upper)
+        fk, q0_, targets_, lower, upper = _backend(self.kin, q0, targets, self.lower, self.upper, self._limits_np)
 
         def residual(q):
             T, J = fk(q)

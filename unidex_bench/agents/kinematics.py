@@ -99,10 +99,18 @@ def _urdf_link_names(urdf: str) -> list[str]:
     return [l.get("name") for l in ET.fromstring(urdf.encode()).iter("link")]
 
 
+# A CPU worker rebuilds its scene, and with it the robot's controller and kinematics, every episode; the
+# Pinocchio models are built once per process (each call computes from q alone, so one model serves all).
+_PINOCCHIO_MODELS: dict[tuple, PinocchioKinematics] = {}
+
+
 def make_kinematics(urdf: str, joint_names, link_names, device: torch.device | str = "cpu") -> ChainKinematics:
     """Pinocchio on the CPU (fastest for one environment per process), torch chains on a GPU."""
     if torch.device(device).type == "cpu":
-        return PinocchioKinematics(urdf, joint_names, link_names)
+        key = (urdf, tuple(joint_names), tuple(link_names))
+        if key not in _PINOCCHIO_MODELS:
+            _PINOCCHIO_MODELS[key] = PinocchioKinematics(urdf, joint_names, link_names)
+        return _PINOCCHIO_MODELS[key]
     return TorchKinematics(urdf, joint_names, link_names, device=device)
 
 

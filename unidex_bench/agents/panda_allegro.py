@@ -153,15 +153,31 @@ class PandaAllegro(BaseAgent):
         self.hand_qpos_index = torch.tensor([names.index(j) for j in self.hand_joint_names], device=self.device)
         self.contact_sensor = FingertipContactSensor(self, threshold=self.contact_threshold)
         self.kinematics = robot_kinematics(self.description, self.device)
+        # The CPU backend's one scene: PhysX's link components, read directly. ManiSkill's Link.pose builds
+        # a batched Pose object per call (~30 us), and the task reads these poses several times a step;
+        # the values are the same float32 numbers.
+        self._cpu_tip_bodies = None if self.scene.gpu_sim_enabled else [l._objs[0] for l in self.tip_links]
+        self._cpu_wrist_body = None if self.scene.gpu_sim_enabled else self.wrist_link._objs[0]
 
     @property
     def tip_positions(self) -> torch.Tensor:
         """(N, 4, 3) world positions of the thumb, index, middle and ring tips."""
+        if self._cpu_tip_bodies is not None:
+            return torch.from_numpy(np.stack([b.entity_pose.p for b in self._cpu_tip_bodies]))[None]
         return torch.stack([link.pose.p for link in self.tip_links], dim=1)
+
+    def tip_linear_velocities(self) -> torch.Tensor:
+        """(N, 12) world linear velocities of the four tips, in tip order."""
+        if self._cpu_tip_bodies is not None:
+            return torch.from_numpy(np.concatenate([b.linear_velocity for b in self._cpu_tip_bodies]))[None]
+        return torch.stack([l.linear_velocity for l in self.tip_links], 1).reshape(self.scene.num_envs, 12)
 
     @property
     def wrist_pose(self) -> torch.Tensor:
         """(N, 7) world wrist pose: position and quaternion (w, x, y, z)."""
+        if self._cpu_wrist_body is not None:
+            pose = self._cpu_wrist_body.entity_pose
+            return torch.from_numpy(np.concatenate([pose.p, pose.q]))[None]
         pose = self.wrist_link.pose
         return torch.cat([pose.p, pose.q], dim=-1)
 

@@ -67,6 +67,7 @@ class ResidualController:
         self.smoothed = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
         self.accumulated = torch.zeros(num_envs, RESIDUAL_DIM, device=self.device)
         self._start: tuple[torch.Tensor | None, torch.Tensor] | None = None
+        self._rotation_memo: tuple[torch.Tensor, torch.Tensor, torch.Tensor] | None = None
 
     def start_next_reset_at(self, env_idx: torch.Tensor | None, accumulated: torch.Tensor) -> None:
         """The accumulated residual the next reset of ``env_idx`` (None: all) leaves instead of zero (the
@@ -106,7 +107,17 @@ class ResidualController:
     def apply(self, reference: torch.Tensor, delta: torch.Tensor | None = None) -> torch.Tensor:
         """Corrected 21-D target = reference (N, 21) + Delta in task space (rotation in the reference's frame)."""
         delta = self.accumulated if delta is None else delta
-        return apply_residual(reference.to(self.device), delta)
+        reference = reference.to(self.device)
+        ref_rot, delta_rot = reference[:, WRIST_ROT6D], delta[:, 3:6]
+        # The corrected rotation repeats while the reference holds a frame and the rotation residual rests
+        # (most of an episode's steps): the same inputs give the same bits, so it is kept, not recomputed.
+        memo = self._rotation_memo
+        if memo is not None and torch.equal(memo[0], ref_rot) and torch.equal(memo[1], delta_rot):
+            rot6d = memo[2]
+        else:
+            rot6d = corrected_rotation_6d(ref_rot, delta_rot)
+            self._rotation_memo = (ref_rot.clone(), delta_rot.clone(), rot6d)
+        return apply_residual(reference, delta, rot6d)
 
     def step(self, u: torch.Tensor, reference: torch.Tensor) -> torch.Tensor:
         """One control step: accumulate u and return the corrected 21-D target."""
@@ -122,11 +133,18 @@ class ResidualController:
             setattr(self, key, value.reshape(self.num_envs, RESIDUAL_DIM).clone())
 
 
-def apply_residual(reference: torch.Tensor, delta: torch.Tensor) -> torch.Tensor:
-    """The corrected target: positions add; the rotation residual turns the reference's wrist frame."""
+def corrected_rotation_6d(reference_rot6d: torch.Tensor, delta_euler: torch.Tensor) -> torch.Tensor:
+    """The corrected wrist rotation (N, 6): R_ref euler_to_matrix(Delta_rot), the residual turning the
+    reference's own frame."""
+    R_ref = rotation_6d_to_matrix(reference_rot6d.to(torch.float32))
+    return matrix_to_rotation_6d(R_ref @ euler_to_matrix(delta_euler.to(torch.float32)))
+
+
+def apply_residual(reference: torch.Tensor, delta: torch.Tensor, rot6d: torch.Tensor | None = None) -> torch.Tensor:
+    """The corrected target: positions add; the rotation residual turns the reference's wrist frame
+    (``rot6d``: that rotation when the caller has it already)."""
     out = reference.clone().to(torch.float32)
     out[:, WRIST_POS] = reference[:, WRIST_POS] + delta[:, 0:3]
-    R_ref = rotation_6d_to_matrix(reference[:, WRIST_ROT6D].to(torch.float32))
-    out[:, WRIST_ROT6D] = matrix_to_rotation_6d(R_ref @ euler_to_matrix(delta[:, 3:6].to(torch.float32)))
+    out[:, WRIST_ROT6D] = corrected_rotation_6d(reference[:, WRIST_ROT6D], delta[:, 3:6]) if rot6d is None else rot6d
     out[:, TIPS] = reference[:, TIPS] + delta[:, 6:18]
     return out

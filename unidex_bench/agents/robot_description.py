@@ -148,8 +148,14 @@ def compose_srdf(urdf: str) -> str:
     return "\n".join(lines) + "\n"
 
 
+_DESCRIPTIONS: dict[str, RobotDescription] = {}  # per process: every scene rebuild asks again
+
+
 def build_robot_description(mount: MountConfig = MountConfig()) -> RobotDescription:
     """Compose (once) and return the cached URDF/SRDF files of the Panda + Allegro robot."""
+    known = _DESCRIPTIONS.get(repr(mount))
+    if known is not None and all(p.is_file() for p in (known.urdf, known.arm_urdf, known.hand_urdf)):
+        return known
     full, arm, hand = compose_urdfs(mount)
     digest = hashlib.sha256((full + arm + hand).encode()).hexdigest()[:12]
     folder = cache_dir("robots", f"panda_allegro_{digest}")
@@ -164,6 +170,7 @@ def build_robot_description(mount: MountConfig = MountConfig()) -> RobotDescript
         atomic_write_text(paths.arm_urdf, arm)
         atomic_write_text(paths.hand_urdf, hand)
         atomic_write_text(paths.urdf, full)  # last: its presence marks a complete set
+    _DESCRIPTIONS[repr(mount)] = paths
     return paths
 
 

@@ -117,6 +117,7 @@ class FingertipContactSensor:
     def _measure_cpu(self) -> tuple[torch.Tensor, torch.Tensor]:
         dt = self.scene.px.timestep
         tips, body = np.zeros(4), 0.0
+        self._tip_inverse = [None] * 4  # each tip's world-to-tip pose, found once per measurement
         for contact in self.scene.px.get_contacts():
             b0, b1 = contact.bodies
             r0, r1 = id(b0) in self._robot_ids, id(b1) in self._robot_ids
@@ -137,8 +138,9 @@ class FingertipContactSensor:
                 torch.tensor([body], dtype=torch.float32, device=device))
 
     def _pad_impulse(self, tip: int, points) -> float:
-        T = self._tip_entities[tip].pose
-        inv = T.inv()
+        inv = self._tip_inverse[tip]
+        if inv is None:
+            inv = self._tip_inverse[tip] = self._tip_entities[tip].pose.inv()
         total = 0.0
         for p in points:
             local = inv * _as_pose(p.position)

@@ -63,6 +63,24 @@ class TaskSpaceIK:
         self.arm_ik = WristIK(kinematics.arm, lower[:n_arm], upper[:n_arm], arm_ik)
         self.hand_ik = FingertipIK(kinematics.hand, lower[n_arm:], upper[n_arm:], hand_ik)
 
+    def _wrist_rotation(self, rot6d: torch.Tensor) -> torch.Tensor:
+        """rotation_6d_to_matrix, kept for a repeated target rotation (a held reference frame, a resting
+        residual): equal inputs, the same bits."""
+        memo = getattr(self, "_rotation_memo", None)
+        if memo is None or not torch.equal(memo[0], rot6d):
+            memo = self._rotation_memo = (rot6d.clone(), rotation_6d_to_matrix(rot6d))
+        return memo[1]
+
+    def _world_to_root(self, root_world, batch: int, device) -> torch.Tensor:
+        """inv(root_world) (batch, 4, 4), kept while the caller passes the same tensor (a fixed base)."""
+        cached = getattr(self, "_root_inverse", None)
+        if cached is None or cached[0] is not root_world or cached[1].shape[0] != batch:
+            root = torch.as_tensor(root_world).to(device, torch.float64)
+            if root.shape[0] != batch:
+                root = root.expand(batch, 4, 4)
+            self._root_inverse = cached = (root_world, torch.linalg.inv(root))
+        return cached[1]
+
     @classmethod
     def from_config(cls, cfg: "PDWristFingertipControllerConfig", lower, upper, device="cpu") -> "TaskSpaceIK":
         kinematics = ArmHandKinematics(
@@ -77,12 +95,9 @@ class TaskSpaceIK:
         action = torch.as_tensor(action).to(torch.float64)
         batch = action.shape[0]
         wrist_world = torch.eye(4, dtype=torch.float64, device=action.device).repeat(batch, 1, 1)
-        wrist_world[:, :3, :3] = rotation_6d_to_matrix(action[:, WRIST_ROT6D])
+        wrist_world[:, :3, :3] = self._wrist_rotation(action[:, WRIST_ROT6D])
         wrist_world[:, :3, 3] = action[:, WRIST_POS]
-        root_world = torch.as_tensor(root_world).to(action.device, torch.float64)
-        if root_world.shape[0] != batch:
-            root_world = root_world.expand(batch, 4, 4)
-        wrist_root = torch.linalg.inv(root_world) @ wrist_world
+        wrist_root = self._world_to_root(root_world, batch, action.device) @ wrist_world
         q_arm = self.arm_ik.solve(q0[:, : self.n_arm], wrist_root)
         tips_hand = self.kinematics.wrist_to_hand(action[:, TIPS].reshape(batch, 4, 3))
         q_hand = self.hand_ik.solve(q0[:, self.n_arm :], tips_hand)
@@ -103,6 +118,10 @@ class PDWristFingertipController(PDJointPosController):
         limits = self.articulation.get_qlimits()[0, self.active_joint_indices].cpu().double()
         self.ik = TaskSpaceIK.from_config(cfg, limits[:, 0], limits[:, 1], self.device)
         self.kinematics = self.ik.kinematics
+        # The CPU backend's one scene: drive targets go to PhysX's joints directly (ManiSkill's setter
+        # converts every joint's value to a tensor and back, ~15 us a joint).
+        self._cpu_joints = None if self.scene.gpu_sim_enabled else [j._objs[0] for j in self.joints]
+        self._root_world = None
 
     def _initialize_action_space(self):
         cfg = self.config
@@ -118,6 +137,7 @@ class PDWristFingertipController(PDJointPosController):
     def reset_subscenes(self, env_idx: torch.Tensor | None) -> None:
         """Reset the controller state of the sub-scenes ``env_idx`` (None: all) and no other: the IK warm
         start becomes the configuration those robots were reset to."""
+        self._root_world = None  # the episode may place the robot anew
         q = self.qpos.clone().double()
         current = getattr(self, "_ik_qpos", None)
         if env_idx is None or current is None or current.shape != q.shape:
@@ -127,8 +147,16 @@ class PDWristFingertipController(PDJointPosController):
 
     def solve(self, action: torch.Tensor, q0: torch.Tensor) -> torch.Tensor:
         """Joint targets (B, 23) for a batch of 21-D actions, warm-started from q0 (B, 23)."""
-        root_world = self.articulation.pose.to_transformation_matrix()
-        return self.ik.solve(action, q0, root_world)
+        # The arm's base is fixed within an episode: its pose is read once per reset (or restored state).
+        if self._root_world is None:
+            self._root_world = self.articulation.pose.to_transformation_matrix()
+        return self.ik.solve(action, q0, self._root_world)
+
+    def set_drive_targets(self, targets):
+        if self._cpu_joints is None:
+            return super().set_drive_targets(targets)
+        for joint, target in zip(self._cpu_joints, targets[0].tolist()):
+            joint.set_drive_target(target)
 
     def set_action(self, action: torch.Tensor):
         action = self._preprocess_action(action)
@@ -143,6 +171,7 @@ class PDWristFingertipController(PDJointPosController):
         return {"ik_qpos": self._ik_qpos}
 
     def set_state(self, state: dict):
+        self._root_world = None
         if state is not None and "ik_qpos" in state:
             # tensors or numpy arrays (ManiSkill's trajectory replay passes numpy), batched or one env's
             q = torch.as_tensor(state["ik_qpos"], dtype=torch.float64, device=self.device)

@@ -24,7 +24,7 @@ import numpy as np
 import torch
 from tensordict import TensorDict
 from torchrl.data import Bounded
-from torchrl.modules import TanhNormal
+from torchrl.modules.distributions.continuous import SafeTanhTransform
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.specialists.env import EPISODE_STEPS, GraspLiftTorchRLEnv, _CPUWorker, first_seeds
@@ -77,9 +77,9 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
                         obs, _ = env.reset(seed=reset_seed)
                         reset_seed, success_once, elapsed = None, False, 0
                     x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-                    with torch.no_grad():
+                    with torch.inference_mode():
                         loc, scale = actor(x)
-                        action = TanhNormal(loc, scale, low=-1.0, high=1.0).sample()[0]
+                        action = sample_tanh_normal(loc, scale)[0]
                     next_obs, reward, _, _, info = env.step(action.numpy())
                     elapsed += 1
                     out["observation"].append(x[0].numpy())
@@ -99,6 +99,17 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
                 raise ValueError(f"unknown command {msg[0]!r}")
         except Exception:  # noqa: BLE001
             conn.send(("error", traceback.format_exc()))
+
+
+_SQUASH = SafeTanhTransform()  # TanhNormal's transform on [-1, 1] (no affine part at these bounds)
+
+
+def sample_tanh_normal(loc: torch.Tensor, scale: torch.Tensor) -> torch.Tensor:
+    """A draw of ``TanhNormal(loc, scale, low=-1, high=1).sample()``: the same normal draw from the same
+    generator, squashed by the same transform (the same bits, tested), without building the distribution
+    objects each control step (~0.3 ms, a twentieth of the step)."""
+    loc, scale = torch.broadcast_tensors(loc, scale)
+    return _SQUASH(torch.normal(loc, scale))
 
 
 def _encode(state: torch.Tensor) -> str:

@@ -38,7 +38,9 @@ from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import RobotTableEnv
 from unidex_bench.references.align import align_to_placement, augment
 from unidex_bench.references.sets import resolve_reference_set
-from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix, rotation_angle
+from unidex_bench.utils.rotations import (
+    matrix_to_quaternion, quaternion_angle, quaternion_to_matrix, rotation_6d_to_matrix,
+)
 
 OBJECT_IDS = list(OBJECTS)  # the one-hot identity order
 NOMINAL_OBJECT_XY = (-0.08, 0.0)  # in front of the hand's rest position, 0.54 m from the robot base
@@ -226,6 +228,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             self.obj_onehot = torch.nn.functional.one_hot(ids, len(OBJECT_IDS)).float()
             self.obj_height = torch.tensor([s.size[2] for s in specs], dtype=torch.float32) * self.obj_scale
         self.agent.contact_sensor.watch([self.obj, self.table_scene.table, self.table_scene.ground])
+        self._nominal_xy = torch.tensor(NOMINAL_OBJECT_XY, device=self.device)
         self._raycasters = None
 
     def _check_reference_weights(self, weights: dict[str, list[float]]) -> dict[str, np.ndarray]:
@@ -308,19 +311,27 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         # Fingertip velocities are measured here and kept as task state: the simulator refreshes link
         # velocities only when it steps, so reading them after a restored state would not reproduce the
         # observation.
-        self.tip_vel = torch.stack([l.linear_velocity for l in self.agent.tip_links], 1).reshape(self.num_envs, 12)
-        lifted = self.obj.pose.p[:, 2] - self.init_obj_pos[:, 2] >= LIFT_SUCCESS
+        self.tip_vel = self.agent.tip_linear_velocities()
+        lifted = self.object_pose()[:, 2] - self.init_obj_pos[:, 2] >= LIFT_SUCCESS
         self.hold_steps = torch.where(lifted, self.hold_steps + 1, torch.zeros_like(self.hold_steps))
+
+    def object_pose(self) -> torch.Tensor:
+        """(N, 7) the object's world pose, a fresh tensor. On the CPU backend read from its one PhysX body
+        directly (the float32 numbers of ManiSkill's ``obj.pose.raw_pose``, without its Pose objects)."""
+        if self.gpu_sim_enabled:
+            return self.obj.pose.raw_pose.clone()
+        pose = self.obj._objs[0].pose
+        return torch.from_numpy(np.concatenate([pose.p, pose.q]))[None]
 
     @property
     def contact_bits(self) -> torch.Tensor:
         return self.tip_forces > self.agent.contact_sensor.threshold
 
     def evaluate(self):
-        pos = self.obj.pose.p
+        pos = self.object_pose()[:, :3]
         lift = pos[:, 2] - self.init_obj_pos[:, 2]
         off_table = pos[:, 2] < -0.05
-        left_workspace = (pos[:, :2] - torch.tensor(NOMINAL_OBJECT_XY, device=self.device)).abs().max(-1).values > 0.45
+        left_workspace = (pos[:, :2] - self._nominal_xy).abs().max(-1).values > 0.45
         return dict(
             success=self.hold_steps >= HOLD_STEPS,
             lifted=lift >= LIFT_SUCCESS,
@@ -362,6 +373,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             self.ref_object_quat[i] = torch.cat([quat, quat[-1:].expand(pad, -1)])
             self.ref_index[i] = k
             self.goal_lift_raise[i] = self._goal_lift_raise(self.ref_object_pos[i, :, 2])
+        self._goal_table = self._goals_over_horizon()
         if hasattr(self.agent.controller, "attach_reference"):
             self.agent.controller.attach_reference(self.reference_targets)
 
@@ -381,32 +393,42 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         """(N, 21) the mapped reference's robot targets at the current control step."""
         return self.ref_actions[torch.arange(self.num_envs, device=self.device), self._ref_step()]
 
+    def _goals_over_horizon(self) -> dict[str, torch.Tensor]:
+        """Every step's tracking goals of the episodes' references (N, horizon, ...), computed once per
+        reset: the reward reads one row a step instead of converting rotations each step."""
+        target = self.ref_actions
+        n, horizon = target.shape[:2]
+        R = rotation_6d_to_matrix(target[..., 3:9])
+        up = torch.zeros(n, horizon, 3, device=self.device)
+        up[..., 2] = self.goal_lift_raise
+        wrist = target[..., :3] + up
+        tips = target[..., 9:].reshape(n, horizon, 4, 3) @ R.transpose(-1, -2) + wrist[..., None, :]
+        return dict(obj=self.ref_object_pos + up, obj_quat=self.ref_object_quat, wrist=wrist, wrist_rot=R,
+                    wrist_quat=matrix_to_quaternion(R), tips=tips)
+
     def goals(self) -> dict[str, torch.Tensor]:
-        """The reward's tracking goals: the reference's object position, wrist pose and fingertips now,
+        """The reward's tracking goals: the reference's object pose, wrist pose and fingertips now,
         raised where the reference lifts less than ``RewardConfig.min_goal_lift`` (the hand carries the
         object, so all three rise alike)."""
-        rows = torch.arange(self.num_envs, device=self.device)
-        target = self.reference_targets()
-        R = rotation_6d_to_matrix(target[:, 3:9])
-        step = self._ref_step()
-        up = torch.zeros(self.num_envs, 3, device=self.device)
-        up[:, 2] = self.goal_lift_raise[rows, step]
-        wrist = target[:, :3] + up
-        tips = target[:, 9:].reshape(-1, 4, 3) @ R.transpose(-1, -2) + wrist[:, None]
-        return dict(obj=self.ref_object_pos[rows, step] + up, obj_rot=quaternion_to_matrix(self.ref_object_quat[rows, step]),
-                    wrist=wrist, wrist_rot=R, tips=tips)
+        g = self._goals_now()
+        return dict(obj=g["obj"], obj_rot=quaternion_to_matrix(g["obj_quat"]), wrist=g["wrist"], wrist_rot=g["wrist_rot"],
+                    tips=g["tips"])
+
+    def _goals_now(self) -> dict[str, torch.Tensor]:
+        rows, step = torch.arange(self.num_envs, device=self.device), self._ref_step()
+        return {k: v[rows, step] for k, v in self._goal_table.items()}
 
     def compute_dense_reward(self, obs, action, info):
         return self.reward_terms()["reward"]
 
     def reward_terms(self) -> dict[str, torch.Tensor]:
-        g = self.goals()
+        g = self._goals_now()
         wrist = self.agent.wrist_pose
-        rot_err = rotation_angle(quaternion_to_matrix(wrist[:, 3:]), g["wrist_rot"])
-        obj_rot_err = rotation_angle(quaternion_to_matrix(self.obj.pose.q), g["obj_rot"])
+        obj = self.object_pose()
         return tracking_reward(
-            self.reward_config, self.obj.pose.p, g["obj"], obj_rot_err, self.agent.tip_positions, g["tips"], wrist[:, :3],
-            g["wrist"], rot_err, self.contact_bits, self.tip_forces, self.body_force, self.agent.robot.get_qvel(),
+            self.reward_config, obj[:, :3], g["obj"], quaternion_angle(obj[:, 3:], g["obj_quat"]), self.agent.tip_positions,
+            g["tips"], wrist[:, :3], g["wrist"], quaternion_angle(wrist[:, 3:], g["wrist_quat"]), self.contact_bits,
+            self.tip_forces, self.body_force, self.agent.robot.get_qvel(),
         )
 
     def compute_normalized_dense_reward(self, obs, action, info):
@@ -418,6 +440,15 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         read once for both parts (the same values; each was assembled twice per step)."""
         agent = self._get_obs_agent()
         return dict(agent=agent, extra=self._get_obs_extra(info, agent_obs=agent))
+
+    def _flatten_raw_obs(self, obs):
+        """The ``state`` vector: ManiSkill's flatten_state_dict (leaves in order, 1-D ones as columns, its
+        float64 groups cast to float32) as one concatenation instead of one per nested dict."""
+        if self._obs_mode == "state":
+            leaves = list(_leaves(obs))
+            if all(torch.is_tensor(v) and v.ndim in (1, 2) for v in leaves):
+                return torch.hstack([v[:, None] if v.ndim == 1 else v for v in leaves]).to(torch.float32)
+        return super()._flatten_raw_obs(obs)
 
     def _get_obs_extra(self, info: dict, agent_obs: dict | None = None):
         """The privileged observation o_spec = (s_priv, p, b, F, tau_hat, e) of "Privileged observation"."""
@@ -441,7 +472,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             obj_mass=self.obj_mass[:, None].clone(),
             obj_friction=self.obj_friction[:, None].clone(),
             obj_scale=self.obj_scale[:, None].clone(),
-            obj_pose=obj.pose.raw_pose.clone(),
+            obj_pose=self.object_pose(),
         )
 
     def demonstration_obs(self) -> dict[str, torch.Tensor]:
@@ -449,7 +480,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         proprio, contact) and the state baselines' (proprio, object_id, object_pose, contact)."""
         contact = self.contact_bits.float()
         return dict(pcd=self.point_cloud(contact), proprio=self.agent.proprioception_vector(), contact=contact,
-                    object_id=self.obj_onehot.clone(), object_pose=self.obj.pose.raw_pose.clone())
+                    object_id=self.obj_onehot.clone(), object_pose=self.object_pose())
 
     # ------------------------------------------------------------------ states
     TASK_STATE = ("tip_forces", "body_force", "hold_steps", "init_obj_pos", "tip_vel")
@@ -502,7 +533,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         contact = self.contact_bits.float()
         if self.custom_obs_mode == "visuotactile":
             return dict(pcd=self.point_cloud(contact), proprio=proprio, contact=contact)
-        obs = dict(proprio=proprio, object_id=self.obj_onehot.clone(), object_pose=self.obj.pose.raw_pose.clone())
+        obs = dict(proprio=proprio, object_id=self.obj_onehot.clone(), object_pose=self.object_pose())
         if self.custom_obs_mode == "state_baseline_contact":
             obs["contact"] = contact
         return obs

@@ -56,13 +56,14 @@ class RewardConfig:
 def tracking_reward(cfg: RewardConfig, obj_pos, obj_goal, obj_rot_err, tips, tips_goal, wrist_pos, wrist_goal,
                     wrist_rot_err, contact_bits, tip_forces, body_force, qvel) -> dict[str, torch.Tensor]:
     """All terms (N,) and their weighted sum ``reward``. Rotation errors are angles (rad)."""
-    r_obj = torch.exp(-cfg.k_obj * (obj_pos - obj_goal).norm(dim=-1) - cfg.k_obj_rot * obj_rot_err)
-    r_hand = torch.exp(-cfg.k_hand * (tips - tips_goal).norm(dim=-1).mean(-1))
-    r_wrist = torch.exp(-cfg.k_wrist * (wrist_pos - wrist_goal).norm(dim=-1) - cfg.k_wrist_rot * wrist_rot_err)
+    norm = torch.linalg.vector_norm  # Tensor.norm's dispatch costs more than the norm at these sizes
+    r_obj = torch.exp(-cfg.k_obj * norm(obj_pos - obj_goal, dim=-1) - cfg.k_obj_rot * obj_rot_err)
+    r_hand = torch.exp(-cfg.k_hand * norm(tips - tips_goal, dim=-1).mean(-1))
+    r_wrist = torch.exp(-cfg.k_wrist * norm(wrist_pos - wrist_goal, dim=-1) - cfg.k_wrist_rot * wrist_rot_err)
     r_contact = contact_bits.float().sum(-1)
     p_col = -(torch.relu(tip_forces - cfg.max_tip_force).sum(-1) / cfg.max_tip_force
               + torch.relu(body_force - cfg.max_body_force) / cfg.max_body_force)
-    p_reg = -cfg.a_v * qvel.norm(dim=-1)
+    p_reg = -cfg.a_v * norm(qvel, dim=-1)
     reward = (cfg.w_obj * r_obj + cfg.w_hand * r_hand + cfg.w_wrist * r_wrist + cfg.w_contact * r_contact
               + cfg.w_penalty * (p_col + p_reg))
     return dict(reward=reward, r_obj=r_obj, r_hand=r_hand, r_wrist=r_wrist, r_contact=r_contact,

@@ -65,3 +65,13 @@ def rotation_angle(matrix_a: torch.Tensor, matrix_b: torch.Tensor) -> torch.Tens
     rel = matrix_a.transpose(-1, -2) @ matrix_b
     cos = ((rel.diagonal(dim1=-2, dim2=-1).sum(-1) - 1.0) / 2.0).clamp(-1.0, 1.0)
     return torch.arccos(cos)
+
+
+def quaternion_angle(q_a: torch.Tensor, q_b: torch.Tensor) -> torch.Tensor:
+    """Geodesic angle (rad) between the rotations of two unit quaternions (..., 4), either sign: the
+    angle ``rotation_angle`` gives for their matrices, from half-angle chords (4 atan2(|a - b|, |a + b|)),
+    which stay accurate near 0 where an arccos of a float32 cosine resolves only ~0.5 mrad."""
+    sign = torch.where((q_a * q_b).sum(-1, keepdim=True) < 0, -1.0, 1.0)
+    q_b = q_b * sign
+    norm = torch.linalg.vector_norm
+    return 4.0 * torch.atan2(norm(q_a - q_b, dim=-1), norm(q_a + q_b, dim=-1))
