@@ -2,63 +2,54 @@
 minute, and specialist training in PPO transitions per second, each path against a reference path
 measured in the same run and against the sim-bound rate.
 
-Collection runs ``unidex-bench collect``'s function on two objects in two worker processes (one object
-each, as ``collect --workers 2`` does), once on the shipped path and once on the reference path kept
-here: every rollout runs its 200 steps (``CollectConfig(stop_when_decided=False)``, the behaviour before
-rollouts ended once their outcome was decided). Both paths collect from the same candidate seeds into
-fresh folders; the benchmark checks that they keep the same trajectories and prints
+The reference paths run the code of ``REFERENCE_COMMIT`` (exported with ``git archive`` into a temporary
+folder, imported from there in fresh interpreters): the pipeline as it stood before its speed work, task
+step included. Each is that commit's own ``bench_pipeline`` function:
+- collection: every verification rollout run to its 200 steps (``run_path(..., stop_when_decided=False)``);
+- training: TorchRL's collector over ``GraspLiftTorchRLEnv``'s AsyncVectorEnv (``ppo_rate(..., "collector")``).
+The shipped paths run this checkout's code. The paths alternate for ``--rounds`` rounds (this host's
+speed drifts by tens of percent within minutes; a round runs every path once, back to back) and each
+goal is judged on the median of the rounds' ratios. The benchmark checks that collection keeps the same
+trajectories from the same candidate seeds on both commits in every round (the task step's outcomes
+are the same bit for bit), and prints per round and then as the median
 
     fast kept/min, reference kept/min, fast / reference      (goal: >= 1.5x)
-    each path as a fraction of the sim-bound rate: kept/min if every simulated control step ran at the
-    bare task's state-observation rate (measured here, in both processes at once, as bench_tasks does)
+    shipped transitions/s, reference transitions/s, ratio     (goal: >= 2x)
+    each as a fraction of its sim-bound: today's bare task stepping in the same processes (collection:
+    kept/min if every rollout ran all 200 steps at the state-observation rate; training: two processes
+    stepping the training env with random residuals, no network)
 
-Where a kept trajectory's time goes (reference replay on the soup can, 5 verification rollouts; py-spy
-sampling of the task's step loop and cProfile of ``collect_object``, this 2-core Xeon, session 22):
-- the rollouts are the cost: 24 rollouts per 4 kept, ~98% of the collection loop; HDF5 writes, the
-  collection state and verification bookkeeping are under 1%;
-- one control step of the task (~7-9 ms with the residual controller, state observations, an object in
-  the hand) splits into PhysX's 5 substeps 36%, the controller 37% (arm DLS IK ~6%, fingertip IK ~10%,
-  the residual's rotation conversions ~6%, ManiSkill's action plumbing and drive targets the rest),
-  the state observation 14% (the privileged extras 6%, proprioception twice 6%), the contact sensor
-  and fingertip velocities after the step 6%, ManiSkill's step bookkeeping the rest;
-- per rollout: a reset with a fresh scene, ~0.12 s (6% of a 200-step rollout);
-- per recorded candidate step: the demonstration observation (ray-cast cloud, labels) ~5 ms.
-So the collection loop already runs at ~0.9 of this benchmark's sim-bound rate, which is the task's
-own control step. The shipped path saves steps, not overhead: verification rollouts end at their
-first success (about step 165 of 200 for reference replay) and any rollout ends once the hold can no
-longer reach 3 s (step 141 for one never lifted), which keeps the same kept set. ``bench_tasks.py``'s
-state rate (~330 steps/s on an earlier machine) moves the robot in free space toward targets its IK
-reaches at once, so it bounds a grasping rollout's step from far below.
+plus, for training, TorchRL's collector on today's task step (what the task step alone gained).
 
-Specialist training runs ``train-specialist``'s loop (2 workers, domain randomization and reference
-augmentation on, as shipped) for a few updates, once with the shipped CPU loop (worker processes that
-own an env and a copy of the actor and return whole rollouts) and once with the reference loop kept
-here (``train(..., loop="collector")``: TorchRL's collector over ``GraspLiftTorchRLEnv``'s AsyncVectorEnv,
-the loop before worker rollouts), and prints their transitions/s between the first update's end and
-the last, their ratio, and each against the sim-bound: two processes stepping the training env itself
-(the dense reward, randomization, auto-resets; random residuals, no network).
+Where today's control step goes (the training env on the soup can, randomization on, one process,
+cProfile and timers; this 2-core Xeon, session 29): ~4.8-5.5 ms a step, of which PhysX's 5 substeps
+~1.8 ms; the controller ~1.9 ms (the arm's and fingers' DLS IK ~1.2 ms: Pinocchio FK and Jacobians,
+numpy's batched solve; the residual's EMA and rotation ~0.45 ms); the contact sensor, fingertip
+velocities and hold counter ~0.5 ms; the dense reward ~0.45 ms; the state observation ~0.35 ms;
+ManiSkill's step bookkeeping the rest; a reset with a fresh scene ~80 ms (the URDF's parse ~45 ms of
+it), once per 200-step episode. The reference commit's step was ~6.6-7.4 ms on the same host in
+alternating runs (1.36x). What went: ManiSkill's batched Pose objects for link, wrist and object poses
+(~30 us each, read ~10 times a step), its per-joint drive-target setter (23 conversions), the arm base's
+pose read and inverted every step, per-step rotation conversions in the reward (its goals are now
+computed once per episode), np.cross's axis moves in the IK's orientation error, the nested flattening
+of the state dict, the distribution objects of each action draw, and per-episode rebuilds of the robot
+description and Pinocchio models. Each keeps its numbers bit for bit (tests/test_fast_paths.py); the
+reward's rotation errors changed in their last digits (they come from quaternions now).
 
-Where a PPO update went on the reference loop (cProfile of ``train`` at the shipped CPU configuration:
-400 steps per worker = 800 transitions per update, bleach cleanser; 4 updates, this 2-core Xeon,
-session 26): per vector step of the 2 workers (14.8 ms, 7.4 ms a transition), 9.3 ms waiting for the
-workers (AsyncVectorEnv.step_wait: their env step, ~6.6 ms of which is the task's own, and the
-hand-off), 1.5 ms sending the actions, ~2.7 ms of policy forward and TensorDict plumbing in the
-collector, ~1.3 ms of TorchRL's step-and-reset bookkeeping; per update, 0.88 s of PPO.
+In a PPO worker (2 at once, shipped configuration) a step costs ~8 ms: the env's ~5.8 ms when two run
+side by side, the actor's forward at batch 1 ~0.9 ms and the action draw ~0.1 ms, and the env's step is
+~1 ms slower next to the 7 MB actor than next to a small one (the actor's weights evict the simulator's
+working set from the 2 MB L2 caches). Per update of 800 transitions: 400 such steps (~3.2 s) and the PPO
+update (~0.6 s: 4 epochs x 4 minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound).
 
-The worker loop crosses processes once per rollout. Where its update goes (soup can, shipped
-configuration, measured alone on this 2-core Xeon, session 28): per worker step, the training env's
-step 5.4 ms, the actor's forward at batch 1 0.48 ms and drawing the tanh-Gaussian action 0.26 ms (one
-thread each); per update, 400 such steps side by side (~2.7 s) and the PPO update, 0.64 s (4 epochs x 4
-minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound: ~80 GFLOP at 2 threads). Measured
-in one run: reference loop 165 transitions/s (4.8 s per update, 0.51 of the sim-bound 325/s), worker
-loop 239/s (3.4 s per update, 0.73 of it): 1.45x. Two more runs within the hour, while the host ran
-slower: 108 and 133/s (sim-bound 235/s), 1.23x; 106 and 151/s (sim-bound 190/s), 1.42x. The 2x goal is past what these 2 cores allow at this
-configuration: the sim-bound alone is 1.97x the reference loop, before any policy or update. Reaching
-it needs a faster task step (physics is ~2 ms of its 5.4; the controller's IK, the dense reward, the
-contact sensor and ManiSkill's per-joint drive targets make most of the rest).
+Collection per kept trajectory (reference replay, 5 verification rollouts): the rollouts are ~98% of the
+loop; per rollout a fresh scene (~80 ms); per recorded candidate step the demonstration observation
+(ray-cast cloud, labels) ~5 ms. Verification rollouts end at their first success and any rollout once
+the hold can no longer reach 3 s (the same kept set).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
                                                   [--ppo-updates 4] [--ppo-rollout-steps 400] [--no-collection]
+                                                  [--rounds 3] [--reference-commit COMMIT]
 
 ``benchmarks/bench_ppo_learning.py`` checks that the worker loop learns no worse.
 """
@@ -66,9 +57,14 @@ contact sensor and ManiSkill's per-joint drive targets make most of the rest).
 from __future__ import annotations
 
 import argparse
+import io
+import json
 import multiprocessing as mp
+import os
 import shutil
+import subprocess
 import sys
+import tarfile
 import tempfile
 import time
 from concurrent.futures import ProcessPoolExecutor
@@ -78,6 +74,10 @@ from pathlib import Path
 # rotation residual and keeps nothing under today's controller (0 of 60 candidates), so it cannot time
 # a collection; pass --policy OBJ=<checkpoint> for a specialist trained on the current task.
 DEFAULT_POLICIES = ["005_tomato_soup_can=reference_replay", "004_sugar_box=reference_replay"]
+# The reference paths run this commit's code: the pipeline before its speed work (TorchRL's collector
+# over AsyncVectorEnv workers, every verification rollout run to its 200 steps, the task step before its
+# CPU fast paths). Its own bench_pipeline gives the functions called there.
+REFERENCE_COMMIT = "9134668"
 # Reference replay collects on scripted-v1, whose replays lift these objects: the default set's human-like
 # references keep few candidates under replay (p^6 of them), too few to time a collection.
 REPLAY_REFERENCES = "scripted-v1"
@@ -182,62 +182,128 @@ def profile_collection(object_id: str, spec: str, per_object: int, root: Path) -
     pstats.Stats(prof).sort_stats("cumulative").print_stats(40)
 
 
+def reference_tree(commit: str, root: Path) -> Path:
+    """This repository's files at ``commit`` (``git archive``), where the reference paths run."""
+    repo = Path(__file__).resolve().parents[1]
+    tree = root / f"reference_{commit}"
+    tree.mkdir(parents=True)
+    try:
+        archive = subprocess.run(["git", "-C", str(repo), "archive", commit], check=True, capture_output=True).stdout
+    except (OSError, subprocess.CalledProcessError) as err:
+        sys.exit(f"cannot export the reference commit {commit} ({err}); run this benchmark in a git clone with "
+                 "its history, or pass --reference-commit")
+    with tarfile.open(fileobj=io.BytesIO(archive)) as tar:
+        tar.extractall(tree, filter="data")
+    return tree
+
+
+def in_reference_tree(tree: Path, call: str):
+    """``call``, a Python expression over that tree's copy of this benchmark (imported as ``b``), evaluated
+    in a fresh interpreter whose ``unidex_bench`` is the tree's (its worker processes inherit the path);
+    returns the expression's value through JSON."""
+    code = ("import json, unidex_bench, bench_pipeline as b\n"
+            f"assert unidex_bench.__file__.startswith({str(tree)!r}), unidex_bench.__file__\n"
+            f"print('RESULT ' + json.dumps({call}, default=str))\n")
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(tree), str(tree / "benchmarks")])}
+    done = subprocess.run([sys.executable, "-c", code], env=env, cwd=tree, capture_output=True, text=True)
+    if done.returncode != 0:
+        sys.exit(f"the reference path failed at {tree.name}:\n{done.stderr[-4000:]}")
+    return json.loads([line for line in done.stdout.splitlines() if line.startswith("RESULT ")][-1][7:])
+
+
+def _same_kept_set(paths: dict[str, list[dict]]) -> None:
+    (first, a_rows), *others = paths.items()
+    for name, rows in others:
+        for a, b in zip(a_rows, rows):
+            if a["kept_seeds"] != b["kept_seeds"] or a["candidates"] != b["candidates"]:
+                sys.exit(f"{a['object_id']}: {name} kept {b['kept_seeds']} of {b['candidates']} candidates, {first} "
+                         f"{a['kept_seeds']} of {a['candidates']}: outcomes differ")
+
+
+def _median(xs: list[float]) -> float:
+    xs = sorted(xs)
+    return xs[len(xs) // 2] if len(xs) % 2 else (xs[len(xs) // 2 - 1] + xs[len(xs) // 2]) / 2
+
+
+def collection_rounds(args, jobs, tree: Path, root: Path) -> None:
+    objects = [o for o, _ in jobs]
+    ratios, rows = [], []
+    for r in range(args.rounds):
+        # the bare task's rate in this round, today's and the reference commit's, both processes at once
+        with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
+            rates = list(pool.map(_state_rate, objects))
+        # the reference commit's own _state_rate, in as many processes at once
+        ref_rates = in_reference_tree(tree, "list(__import__('concurrent.futures').futures.ProcessPoolExecutor("
+                                            f"{len(objects)}, mp_context=b.mp.get_context('spawn')).map(b._state_rate, {objects!r}))")
+        ref = in_reference_tree(tree, f"b.run_path({jobs!r}, {args.per_object}, False, "
+                                      f"__import__('pathlib').Path({str(root / 'ref')!r}))")
+        new = run_path(jobs, args.per_object, True, root)
+        _same_kept_set({f"reference ({args.reference_commit})": ref, "fast": new})
+        kept = sum(x["kept"] for x in ref)
+        # the workers run side by side: a path's wall is its slowest worker's
+        ref_wall, fast_wall = max(x["wall"] for x in ref), max(x["wall"] for x in new)
+        bound_wall = max(_sim_steps(x) / rate for x, rate in zip(ref, rates))
+        ref_rate, fast_rate, bound_rate = (60 * kept / w for w in (ref_wall, fast_wall, bound_wall))
+        ratios.append(fast_rate / ref_rate)
+        print(f"round {r + 1}: task step {', '.join(f'{o} {a:.0f} steps/s (reference {b:.0f})' for o, a, b in zip(objects, rates, ref_rates))}; "
+              f"collection {fast_rate:.1f} kept/min ({fast_rate / bound_rate:.2f} of sim-bound) against the reference's "
+              f"{ref_rate:.1f} ({ref_rate / bound_rate:.2f}): {ratios[-1]:.2f}x; same kept set "
+              f"({', '.join('%s %d of %d' % (x['object_id'], x['kept'], x['candidates']) for x in new)})")
+        rows.append((ref, new))
+    print(f"goal (collection >= 1.5x the reference path, same kept set): median of {args.rounds} rounds "
+          f"{_median(ratios):.3f}x -> {'met' if _median(ratios) >= 1.5 else 'NOT met'}")
+    if args.profile:
+        profile_collection(*jobs[0], args.per_object, root)
+
+
+def training_rounds(args, jobs, tree: Path, root: Path) -> None:
+    ppo_object = jobs[0][0]
+    ppo = (ppo_object, args.ppo_updates, args.ppo_rollout_steps)
+    ref_name = f"reference ({args.reference_commit}): TorchRL's collector, the task step then"
+    labels = {"reference": ref_name, "collector": "TorchRL's collector on today's task step",
+              "workers": "worker rollouts (shipped)"}
+    rates = {k: [] for k in labels}
+    for r in range(args.rounds):
+        with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
+            bound = sum(pool.map(_training_env_rate, [ppo_object] * 2))
+        rates["reference"].append(in_reference_tree(tree, f"b.ppo_rate(*{ppo!r}, __import__('pathlib').Path("
+                                                          f"{str(root / 'ref')!r}), 'collector')")[0])
+        rates["collector"].append(ppo_rate(*ppo, root, "collector")[0])
+        rates["workers"].append(ppo_rate(*ppo, root, "workers")[0])
+        print(f"round {r + 1}: specialist training, {ppo_object}, 2 workers, {2 * args.ppo_rollout_steps} transitions "
+              f"per update: " + "; ".join(f"{labels[k]} {v[-1]:.0f}/s ({v[-1] / bound:.2f} of the sim-bound)"
+                                          for k, v in rates.items())
+              + f"; sim-bound {bound:.0f}/s (2 processes at today's training env rate, random residuals); "
+              f"shipped / reference {rates['workers'][-1] / rates['reference'][-1]:.2f}x")
+    ratio = _median([w / q for w, q in zip(rates["workers"], rates["reference"])])
+    step_only = _median([c / q for c, q in zip(rates["collector"], rates["reference"])])
+    print(f"the task step alone (the reference loop on today's step): median {step_only:.2f}x")
+    print(f"goal (training >= 2x the reference loop, same configuration): median of {args.rounds} rounds "
+          f"{ratio:.3f}x -> {'met' if ratio >= 2 else 'NOT met'}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--policy", nargs="+", default=DEFAULT_POLICIES, help="OBJECT=POLICY, one worker each")
     ap.add_argument("--per-object", type=int, default=3)
     ap.add_argument("--profile", action="store_true", help="also cProfile the first object's fast path")
-    ap.add_argument("--ppo-updates", type=int, default=4, help="PPO updates to time (0: skip specialist training)")
+    ap.add_argument("--ppo-updates", type=int, default=4, help="PPO updates to time per run (0: skip training)")
     ap.add_argument("--ppo-rollout-steps", type=int, default=400, help="control steps per worker per update")
     ap.add_argument("--no-collection", action="store_true", help="time specialist training only")
+    ap.add_argument("--rounds", type=int, default=3,
+                    help="alternate the paths this many times; the ratio is the median of the rounds' (this host's "
+                         "speed drifts by tens of percent within minutes)")
+    ap.add_argument("--reference-commit", default=REFERENCE_COMMIT,
+                    help="the commit whose code the reference paths run (default: the pipeline before its speed work)")
     args = ap.parse_args()
     jobs = [tuple(p.split("=", 1)) for p in args.policy]
     root = Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
     try:
+        tree = reference_tree(args.reference_commit, root)
         if not args.no_collection:
-            with ProcessPoolExecutor(len(jobs), mp_context=mp.get_context("spawn")) as pool:
-                rates = list(pool.map(_state_rate, [o for o, _ in jobs]))
-            print(f"sim-bound: {', '.join(f'{o} {r:.0f} steps/s' for (o, _), r in zip(jobs, rates))} "
-                  f"(state observations, {len(jobs)} processes at once)")
-            results = {}
-            for fast in (False, True):
-                results[fast] = run_path(jobs, args.per_object, fast, root)
-            ref, new = results[False], results[True]
-            for a, b in zip(ref, new):
-                if a["kept_seeds"] != b["kept_seeds"] or a["candidates"] != b["candidates"]:
-                    sys.exit(f"{a['object_id']}: the fast path kept {b['kept_seeds']} of {b['candidates']} candidates, the "
-                             f"reference {a['kept_seeds']} of {a['candidates']}: outcomes differ")
-            print(f"{'object':<22} {'kept':>4} {'tried':>5} {'verif.':>6} {'ref s':>7} {'fast s':>7} {'start-up s':>10}")
-            for a, b in zip(ref, new):
-                print(f"{a['object_id']:<22} {a['kept']:>4} {a['candidates']:>5} {a['verification_rollouts']:>6} "
-                      f"{a['wall']:>7.1f} {b['wall']:>7.1f} {b['startup']:>10.1f}")
-            kept = sum(r["kept"] for r in ref)
-            # the workers run side by side: a path's wall is its slowest worker's
-            ref_wall, fast_wall = max(r["wall"] for r in ref), max(r["wall"] for r in new)
-            bound_wall = max(_sim_steps(r) / rate for r, rate in zip(ref, rates))
-            ref_rate, fast_rate, bound_rate = (60 * kept / w for w in (ref_wall, fast_wall, bound_wall))
-            print(f"collection, {len(jobs)} workers: reference {ref_rate:.1f} kept/min ({ref_rate / bound_rate:.2f} of "
-                  f"sim-bound), fast {fast_rate:.1f} kept/min ({fast_rate / bound_rate:.2f} of sim-bound); sim-bound "
-                  f"{bound_rate:.1f} kept/min (all 200 steps of every rollout at the bare task's rate)")
-            ratio = fast_rate / ref_rate
-            print(f"goal (collection >= 1.5x the reference path, same kept set): {ratio:.2f}x, same kept set -> "
-                  f"{'met' if ratio >= 1.5 else 'NOT met'}")
-            if args.profile:
-                profile_collection(*jobs[0], args.per_object, root)
+            collection_rounds(args, jobs, tree, root)
         if args.ppo_updates:
-            ppo_object = jobs[0][0]
-            with ProcessPoolExecutor(2, mp_context=mp.get_context("spawn")) as pool:
-                bound = sum(pool.map(_training_env_rate, [ppo_object] * 2))
-            rates = {loop: ppo_rate(ppo_object, args.ppo_updates, args.ppo_rollout_steps, root, loop)
-                     for loop in ("collector", "workers")}
-            for loop, label in (("collector", "reference loop (TorchRL collector)"), ("workers", "worker rollouts")):
-                rate, per_update = rates[loop]
-                print(f"specialist training, {ppo_object}, 2 workers, {2 * args.ppo_rollout_steps} transitions per "
-                      f"update, {label}: {rate:.0f} transitions/s ({per_update:.1f} s per update), {rate / bound:.2f} "
-                      f"of the sim-bound {bound:.0f}/s (2 processes at the training env's own rate, random residuals)")
-            ratio = rates["workers"][0] / rates["collector"][0]
-            print(f"goal (training >= 2x the reference loop, same configuration): {ratio:.2f}x -> "
-                  f"{'met' if ratio >= 2 else 'NOT met'}")
+            training_rounds(args, jobs, tree, root)
     finally:
         shutil.rmtree(root, ignore_errors=True)
 
