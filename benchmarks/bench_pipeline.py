@@ -37,10 +37,17 @@ description and Pinocchio models. Each keeps its numbers bit for bit (tests/test
 reward's rotation errors changed in their last digits (they come from quaternions now).
 
 In a PPO worker (2 at once, shipped configuration) a step costs ~8 ms: the env's ~5.8 ms when two run
-side by side, the actor's forward at batch 1 ~0.9 ms and the action draw ~0.1 ms, and the env's step is
+side by side, the actor's forward at batch 1 ~0.9 ms and the action draw, and the env's step is
 ~1 ms slower next to the 7 MB actor than next to a small one (the actor's weights evict the simulator's
 working set from the 2 MB L2 caches). Per update of 800 transitions: 400 such steps (~3.2 s) and the PPO
 update (~0.6 s: 4 epochs x 4 minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound).
+
+Measured at the clean ``454fb9f`` against ``9134668`` (``benchmarks/results/pipeline/``, 3 rounds, 4
+updates per training run): collection 13.8-15.3 kept/min against 9.5-10.8, 1.28-1.58x, median 1.45x
+(the 1.5x goal not met; the fast path runs at 0.87-1.02 of the sim-bound, so what is left is the task
+step itself); training 185-214 transitions/s against 109-128, 1.56-1.97x, median 1.59x (the 2x goal not
+met; the worker loop runs at 0.68-0.86 of the sim-bound). TorchRL's collector on today's step gained
+only 1.09x: its process hand-offs, not the step, bound it.
 
 Collection per kept trajectory (reference replay, 5 verification rollouts): the rollouts are ~98% of the
 loop; per rollout a fresh scene (~80 ms); per recorded candidate step the demonstration observation
