@@ -154,7 +154,8 @@ _DESCRIPTIONS: dict[str, RobotDescription] = {}  # per process: every scene rebu
 def build_robot_description(mount: MountConfig = MountConfig()) -> RobotDescription:
     """Compose (once) and return the cached URDF/SRDF files of the Panda + Allegro robot."""
     known = _DESCRIPTIONS.get(repr(mount))
-    if known is not None and all(p.is_file() for p in (known.urdf, known.arm_urdf, known.hand_urdf)):
+    if known is not None and all(p.is_file() for p in (known.urdf, known.urdf.with_suffix(".srdf"), known.arm_urdf,
+                                                          known.hand_urdf)):
         return known
     full, arm, hand = compose_urdfs(mount)
     digest = hashlib.sha256((full + arm + hand).encode()).hexdigest()[:12]

@@ -117,7 +117,7 @@ class FingertipContactSensor:
     def _measure_cpu(self) -> tuple[torch.Tensor, torch.Tensor]:
         dt = self.scene.px.timestep
         tips, body = np.zeros(4), 0.0
-        self._tip_inverse = [None] * 4  # each tip's world-to-tip pose, found once per measurement
+        inverses = [None] * 4  # each tip's world-to-tip pose, found once per measurement
         for contact in self.scene.px.get_contacts():
             b0, b1 = contact.bodies
             r0, r1 = id(b0) in self._robot_ids, id(b1) in self._robot_ids
@@ -125,22 +125,22 @@ class FingertipContactSensor:
                 if r0:
                     for i, other in ((self._tip_index.get(id(b0)), b1), (self._tip_index.get(id(b1)), b0)):
                         if i is not None and id(other) not in self._hand_ids:  # tip on the arm
-                            tips[i] += self._pad_impulse(i, contact.points) / dt
+                            tips[i] += self._pad_impulse(i, contact.points, inverses) / dt
                 continue
             robot, other = (b0, b1) if r0 else (b1, b0)
             i = self._tip_index.get(id(robot))
             if i is not None:
-                tips[i] += self._pad_impulse(i, contact.points) / dt
+                tips[i] += self._pad_impulse(i, contact.points, inverses) / dt
             else:
                 body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
         device = self.agent.device
         return (torch.tensor(tips[None], dtype=torch.float32, device=device),
                 torch.tensor([body], dtype=torch.float32, device=device))
 
-    def _pad_impulse(self, tip: int, points) -> float:
-        inv = self._tip_inverse[tip]
+    def _pad_impulse(self, tip: int, points, inverses: list) -> float:
+        inv = inverses[tip]
         if inv is None:
-            inv = self._tip_inverse[tip] = self._tip_entities[tip].pose.inv()
+            inv = inverses[tip] = self._tip_entities[tip].pose.inv()
         total = 0.0
         for p in points:
             local = inv * _as_pose(p.position)

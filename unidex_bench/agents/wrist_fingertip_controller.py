@@ -62,18 +62,20 @@ class TaskSpaceIK:
         self.lower, self.upper = lower, upper
         self.arm_ik = WristIK(kinematics.arm, lower[:n_arm], upper[:n_arm], arm_ik)
         self.hand_ik = FingertipIK(kinematics.hand, lower[n_arm:], upper[n_arm:], hand_ik)
+        self._rotation_memo: tuple[torch.Tensor, torch.Tensor] | None = None  # (6D input, its matrix)
+        self._root_inverse: tuple[object, torch.Tensor] | None = None  # (the caller's root pose, its inverse)
 
     def _wrist_rotation(self, rot6d: torch.Tensor) -> torch.Tensor:
         """rotation_6d_to_matrix, kept for a repeated target rotation (a held reference frame, a resting
         residual): equal inputs, the same bits."""
-        memo = getattr(self, "_rotation_memo", None)
+        memo = self._rotation_memo
         if memo is None or not torch.equal(memo[0], rot6d):
             memo = self._rotation_memo = (rot6d.clone(), rotation_6d_to_matrix(rot6d))
         return memo[1]
 
     def _world_to_root(self, root_world, batch: int, device) -> torch.Tensor:
         """inv(root_world) (batch, 4, 4), kept while the caller passes the same tensor (a fixed base)."""
-        cached = getattr(self, "_root_inverse", None)
+        cached = self._root_inverse
         if cached is None or cached[0] is not root_world or cached[1].shape[0] != batch:
             root = torch.as_tensor(root_world).to(device, torch.float64)
             if root.shape[0] != batch:

@@ -373,7 +373,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             self.ref_object_quat[i] = torch.cat([quat, quat[-1:].expand(pad, -1)])
             self.ref_index[i] = k
             self.goal_lift_raise[i] = self._goal_lift_raise(self.ref_object_pos[i, :, 2])
-        self._goal_table = self._goals_over_horizon()
+        self._update_goal_table(env_idx)
         if hasattr(self.agent.controller, "attach_reference"):
             self.agent.controller.attach_reference(self.reference_targets)
 
@@ -393,18 +393,25 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         """(N, 21) the mapped reference's robot targets at the current control step."""
         return self.ref_actions[torch.arange(self.num_envs, device=self.device), self._ref_step()]
 
-    def _goals_over_horizon(self) -> dict[str, torch.Tensor]:
-        """Every step's tracking goals of the episodes' references (N, horizon, ...), computed once per
-        reset: the reward reads one row a step instead of converting rotations each step."""
-        target = self.ref_actions
-        n, horizon = target.shape[:2]
+    def _update_goal_table(self, env_idx: torch.Tensor) -> None:
+        """Every step's tracking goals (N, horizon, ...) of the reset sub-scenes' references, computed once
+        per reset: the reward reads one row a step instead of converting rotations each step. Only the
+        reset rows are computed (a batched GPU scene resets a few sub-scenes at a time)."""
+        target = self.ref_actions[env_idx]
+        b, horizon = target.shape[:2]
         R = rotation_6d_to_matrix(target[..., 3:9])
-        up = torch.zeros(n, horizon, 3, device=self.device)
-        up[..., 2] = self.goal_lift_raise
+        up = torch.zeros(b, horizon, 3, device=self.device)
+        up[..., 2] = self.goal_lift_raise[env_idx]
         wrist = target[..., :3] + up
-        tips = target[..., 9:].reshape(n, horizon, 4, 3) @ R.transpose(-1, -2) + wrist[..., None, :]
-        return dict(obj=self.ref_object_pos + up, obj_quat=self.ref_object_quat, wrist=wrist, wrist_rot=R,
-                    wrist_quat=matrix_to_quaternion(R), tips=tips)
+        tips = target[..., 9:].reshape(b, horizon, 4, 3) @ R.transpose(-1, -2) + wrist[..., None, :]
+        rows = dict(obj=self.ref_object_pos[env_idx] + up, obj_quat=self.ref_object_quat[env_idx], wrist=wrist,
+                    wrist_rot=R, wrist_quat=matrix_to_quaternion(R), tips=tips)
+        table = getattr(self, "_goal_table", None)
+        if table is None or table["obj"].shape[:2] != (self.num_envs, horizon):
+            self._goal_table = table = {k: torch.zeros((self.num_envs, *v.shape[1:]), device=self.device)
+                                        for k, v in rows.items()}
+        for k, v in rows.items():
+            table[k][env_idx] = v
 
     def goals(self) -> dict[str, torch.Tensor]:
         """The reward's tracking goals: the reference's object pose, wrist pose and fingertips now,
