@@ -489,3 +489,29 @@ def test_exploration_before_contact_has_its_own_std_and_the_checkpoint_still_loa
     policy = load_policy(str(out))  # the evaluator's loader knows the second scale
     assert policy.net.log_std_no_contact.exp().mean().item() == pytest.approx(0.3, rel=0.05)
     assert policy.act(np.zeros((1, policy.obs_dim), np.float32)).shape == (1, 18)
+
+
+def test_fine_tuning_starts_from_a_checkpoints_actor_with_this_runs_exploration(tmp_path):
+    from safetensors.torch import load_file
+
+    from unidex_bench.paths import file_sha256
+
+    first = train(tiny_config(), tmp_path / "first", progress_bar=False)
+    # one critic-only update: the actor's layers stay as loaded (only its normalizer sees the new batch)
+    cfg = SpecialistConfig(**{**tiny_config().to_dict(), "updates": 1, "init_actor_from": str(first),
+                              "init_log_std": math.log(0.1)})
+    tuned = train(cfg, tmp_path / "tuned", progress_bar=False)
+    before, after = load_file(str(first / "model.safetensors")), load_file(str(tuned / "model.safetensors"))
+    assert before["body.0.weight"].abs().sum() > 0
+    for key in before:
+        if key.startswith("body."):
+            assert torch.equal(before[key], after[key]), key
+    assert torch.allclose(after["log_std"].exp(), torch.full((18,), 0.1))  # this run's exploration, not the checkpoint's
+    training = json.loads((tuned / "config.json").read_text())["training"]
+    assert training["init_actor_from"] == str(first)
+    assert training["init_actor_sha256"] == file_sha256(first / "model.safetensors")
+    with pytest.raises(ValueError, match="does not exist"):
+        train(tiny_config(init_actor_from=str(tmp_path / "nowhere")), tmp_path / "bad", progress_bar=False)
+    with pytest.raises(ValueError, match="hidden"):
+        train(SpecialistConfig(**{**tiny_config().to_dict(), "init_actor_from": str(first), "hidden": [16, 16]}),
+              tmp_path / "bad2", progress_bar=False)

@@ -221,6 +221,9 @@ def main(argv=None) -> int:
         tr.add_argument("--residual-start-sd", type=_three_floats, default=None, metavar="POS_M,ROT_DEG,TIP_M",
                         help="half the training episodes start from a random accumulated residual of these standard "
                         "deviations, e.g. 0.02,5,0.005 (exploration of offsets; default: all start at zero)")
+        tr.add_argument("--init-actor-from", type=Path, default=None, metavar="CHECKPOINT",
+                        help="fine-tune: start the actor from this specialist checkpoint folder (its mean network "
+                        "and normalizer; this run's exploration stds and a fresh critic)")
         _references_option(tr, DEFAULT_REFERENCE_SET)
     cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
     cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
@@ -517,6 +520,7 @@ def _specialist_config(args, objects):
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references, residual_start_sd=args.residual_start_sd,
+                     init_actor_from=None if args.init_actor_from is None else str(args.init_actor_from),
                      init_log_std_no_contact=None if args.exploration_std_no_contact is None
                      else math.log(args.exploration_std_no_contact))
     if args.reference_weights is not None:

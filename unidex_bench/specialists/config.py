@@ -58,6 +58,12 @@ class SpecialistConfig:
     # (wrist position m, wrist rotation deg, fingertips m): exploration of offsets the integrator's action
     # noise does not reach (the task's _start_residual). None: every episode starts at zero.
     residual_start_sd: list[float] | None = None
+    # Fine-tuning: a specialist checkpoint folder (config.json + model.safetensors) whose actor (its mean
+    # network and observation normalizer) starts this run; the exploration stds are this run's, the
+    # critic starts afresh and is fitted during the warm-up updates. ``init_actor_sha256`` records which
+    # weights were loaded (set when the run starts). None: the actor starts from scratch.
+    init_actor_from: str | None = None
+    init_actor_sha256: str | None = None
     seed: int = 0
     save_every: int = 10  # updates between checkpoints
     snapshot_every: int = 50  # updates between kept copies of the actor (snapshots/update_NNNN), for model selection

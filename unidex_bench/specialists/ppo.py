@@ -17,6 +17,7 @@ Running the same command again on the same directory resumes from the last check
 from __future__ import annotations
 
 import csv
+import json
 import math
 import time
 from pathlib import Path
@@ -27,7 +28,7 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from unidex_bench.paths import atomic_write
+from unidex_bench.paths import atomic_write, file_sha256
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
@@ -141,6 +142,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         state["config"].setdefault("references", UNRECORDED_REFERENCE_SET)  # trained on this one
         state["config"].setdefault("critic_lr", None)  # the critic shared the actor's rate
         state["config"].setdefault("lr_schedule", "constant")
+    if cfg.init_actor_from is not None and cfg.init_actor_sha256 is None:
+        cfg = SpecialistConfig.from_dict({**cfg.to_dict(), "init_actor_sha256": _init_actor_sha256(cfg)})
     if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
         raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
                          "flags to resume it. Differences: " + ", ".join(
@@ -166,6 +169,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         critic_net.load_state_dict({k: v.to(rollouts.device) for k, v in state["critic"].items()})
         optim.load_state_dict(state["optim"])
         frames, wall = state["frames"], state["wall_s"]
+    elif cfg.init_actor_from is not None:
+        _load_initial_actor(cfg, actor_net)
     if continued:
         torch.set_rng_state(state["torch_rng"])  # after the networks are built, which drew from it
     progress = Progress(out / "progress.csv")
@@ -208,6 +213,35 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
 
     plot_learning_curve(out / "progress.csv", out / "learning_curve.png", title=name)
     return out
+
+
+def _init_actor_sha256(cfg: SpecialistConfig) -> str:
+    weights = Path(cfg.init_actor_from) / "model.safetensors"
+    if not weights.is_file():
+        raise ValueError(f"init_actor_from: {weights} does not exist; name a specialist checkpoint folder "
+                         "(config.json + model.safetensors), e.g. a run directory or one of its snapshots")
+    return file_sha256(weights)
+
+
+def _load_initial_actor(cfg: SpecialistConfig, actor_net) -> None:
+    """Fine-tuning: the checkpoint's mean network and normalizer; this run's exploration stds."""
+    from safetensors.torch import load_file
+
+    folder = Path(cfg.init_actor_from)
+    saved = json.loads((folder / "config.json").read_text())
+    if saved.get("architecture") != "specialist":
+        raise ValueError(f"init_actor_from: {folder} holds a {saved.get('architecture')!r} checkpoint, not a specialist")
+    mine = dict(obs_dim=actor_net.spec["obs_dim"], action_dim=actor_net.spec["action_dim"], hidden=actor_net.spec["hidden"])
+    theirs = {k: saved.get(k) for k in mine}
+    if theirs != mine:
+        raise ValueError(f"init_actor_from: {folder} has {theirs}, this run's actor {mine}; fine-tune with the "
+                         "checkpoint's --hidden and the same control mode")
+    weights = load_file(str(folder / "model.safetensors"))
+    stds = {k for k in actor_net.state_dict() if k.startswith("log_std")}
+    missing, unexpected = actor_net.load_state_dict({k: v for k, v in weights.items() if k not in stds}, strict=False)
+    if set(missing) - stds or unexpected:
+        raise ValueError(f"init_actor_from: {folder}'s weights do not fit the actor (missing {sorted(set(missing) - stds)}, "
+                         f"unexpected {sorted(unexpected)})")
 
 
 def _fixed(config: dict) -> dict:
