@@ -221,6 +221,8 @@ def main(argv=None) -> int:
         tr.add_argument("--residual-start-sd", type=_three_floats, default=None, metavar="POS_M,ROT_DEG,TIP_M",
                         help="half the training episodes start from a random accumulated residual of these standard "
                         "deviations, e.g. 0.02,5,0.005 (exploration of offsets; default: all start at zero)")
+        tr.add_argument("--critic-warmup-updates", type=NON_NEGATIVE, default=None, metavar="N",
+                        help="updates that fit only the critic before the actor moves (default 10)")
         tr.add_argument("--init-actor-from", type=Path, default=None, metavar="CHECKPOINT",
                         help="fine-tune: start the actor from this specialist checkpoint folder (its mean network "
                         "and normalizer; this run's exploration stds and a fresh critic)")
@@ -282,6 +284,19 @@ def main(argv=None) -> int:
     pub.add_argument("run", help="the run name (a file runs/<run>.json under --from)")
     pub.add_argument("--from", dest="source", type=Path, default=Path("outputs/leaderboard"))
     pub.add_argument("--to", type=Path, default=Path("leaderboards"))
+    rep = sub.add_parser("reproduce", help="Table 4.1 end to end: references, specialists, demonstrations, the zoo, "
+                         "multi-task RL, evaluation, tables, publish; resumable stages (--dry-run: the plan and its cost)")
+    rep.add_argument("--scale", choices=["cpu", "paper"], default="cpu",
+                     help="cpu: sized for about 20 h on 2 cores; paper: the paper's sizes (a GPU machine)")
+    rep.add_argument("--stages", nargs="+", default=None, metavar="STAGE",
+                     help="run only these (in pipeline order): references specialists demonstrations baselines "
+                     "multitask evaluation tables publish (default: all)")
+    rep.add_argument("--out", type=Path, default=None, help="working folder (default outputs/reproduction/<scale>)")
+    rep.add_argument("--archive", type=Path, default=None,
+                     help="where finished jobs' portable files go and are restored from on another machine (commit it)")
+    rep.add_argument("--publish-to", type=Path, default=Path("leaderboards/reproduction"),
+                     help="the publish stage copies the results into <this>/<scale>")
+    rep.add_argument("--dry-run", action="store_true", help="print every stage, its configuration and projected cost")
     _hardware_parser(sub)
     args = parser.parse_args(argv)
     try:
@@ -386,6 +401,21 @@ def _dispatch(args) -> int:
         print(f"published {args.run} into {args.to} ({readme})")
     elif args.command == "hardware":
         return _hardware(args)
+    elif args.command == "reproduce":
+        from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
+        from unidex_bench.reproduction.scales import get_scale
+
+        stages = args.stages or list(STAGES)
+        unknown = [s for s in stages if s not in STAGES]
+        if unknown:
+            raise UserError(f"--stages {' '.join(unknown)}: unknown; the stages, in order: {' '.join(STAGES)}")
+        pipe = Pipeline(get_scale(args.scale), args.out or Path("outputs/reproduction") / args.scale,
+                        archive=args.archive, publish_to=args.publish_to)
+        if args.dry_run:  # writes nothing (jobs an --archive would restore show as to run)
+            print(format_plan(pipe, pipe.plan(stages)))
+        else:
+            pipe.run(stages)
+            print(f"reproduction {args.scale}: {pipe.out} (plan.md, costs.md, tables/)")
     return 0
 
 
@@ -521,6 +551,7 @@ def _specialist_config(args, objects):
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references, residual_start_sd=args.residual_start_sd,
                      init_actor_from=None if args.init_actor_from is None else str(args.init_actor_from),
+                     critic_warmup_updates=args.critic_warmup_updates,
                      init_log_std_no_contact=None if args.exploration_std_no_contact is None
                      else math.log(args.exploration_std_no_contact))
     if args.reference_weights is not None:

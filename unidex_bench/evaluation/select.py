@@ -45,6 +45,28 @@ def checkpoints(run: Path) -> list[Path]:
     return snaps + ([run] if (run / "model.safetensors").is_file() else [])
 
 
+def score_checkpoint(policy, source: str, label: str, objects, trials: int, out: Path, references, workers: int = 2,
+                     progress: bool = True) -> dict:
+    """One checkpoint on the selection trials: records under ``out/records/<label>.jsonl`` (resumable, so
+    a checkpoint scored once, e.g. for early stopping, is not run again by ``select_checkpoint``)."""
+    objects = list(objects)
+    identity = dict(evaluation_identity(policy, source, objects, references), selection_block=SELECTION_BLOCK)
+    recs = evaluate(policy, selection_trials(objects, trials), Path(out) / "records" / f"{label}.jsonl", workers=workers,
+                    progress=progress, identity=identity, references=references)
+    k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
+    lo, hi = wilson_interval(k, n)
+    table = per_object(recs)
+    return dict(checkpoint=label, path=source, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None), successes=k,
+                trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
+                per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()},
+                per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
+
+
+def selection_label(run: Path, checkpoint: Path) -> str:
+    """How a checkpoint of ``run`` is named in its selection records: "last" or the snapshot's name."""
+    return "last" if Path(checkpoint) == Path(run) else Path(checkpoint).name
+
+
 def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
                       references=None) -> dict:
     """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
@@ -53,23 +75,14 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
     out = run / "selection"
 
     def score(policy, source: str, label: str, used) -> dict:
-        identity = dict(evaluation_identity(policy, source, objects, used), selection_block=SELECTION_BLOCK)
-        recs = evaluate(policy, selection_trials(objects, trials), out / "records" / f"{label}.jsonl", workers=workers,
-                        progress=progress, identity=identity, references=used)
-        k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
-        lo, hi = wilson_interval(k, n)
-        table = per_object(recs)
-        return dict(checkpoint=label, path=source, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None), successes=k,
-                    trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
-                    per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()},
-                    per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
+        return score_checkpoint(policy, source, label, objects, trials, out, used, workers, progress)
 
     rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):
         policy = load_policy(str(ckpt))
         sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
         modes.append(getattr(policy, "control_mode", None))
-        rows.append(score(policy, str(ckpt), "last" if ckpt == run else ckpt.name, sets[-1]))
+        rows.append(score(policy, str(ckpt), selection_label(run, ckpt), sets[-1]))
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
     replay = None
     if modes[best] == RESIDUAL_CONTROL:

@@ -129,9 +129,10 @@ class Progress:
 
 
 def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str | None = None,
-          loop: str | None = None) -> Path:
+          loop: str | None = None, until_update: int | None = None) -> Path:
     """Train (or resume) into ``out``; returns ``out``. ``loop``: see ``make_rollouts`` (the default is
-    the fast one for the backend)."""
+    the fast one for the backend). ``until_update``: stop and save there, as an interruption would,
+    without changing the run's configuration (its schedule, its length); resuming goes on from it."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -186,7 +187,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
     t0, update = time.monotonic(), start
     try:
-        while update < cfg.updates:
+        stop = cfg.updates if until_update is None else min(cfg.updates, until_update)
+        while update < stop:
             batch = rollouts.collect(actor_net, cfg.rollout_steps)
             optim.param_groups[0]["lr"] = actor_lr(cfg, update)  # group 0: the actor (or both, one group)
             row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim,
@@ -201,7 +203,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             # this run's minutes, not the total across resumed runs (which would stop each resume at once)
             budget_over = cfg.time_budget_min is not None and time.monotonic() - t0 >= 60 * cfg.time_budget_min
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
-            if update % cfg.save_every == 0 or snapshot_due or update >= cfg.updates or budget_over:
+            if update % cfg.save_every == 0 or snapshot_due or update >= stop or budget_over:
                 _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())
             if budget_over:
                 break

@@ -1,0 +1,102 @@
+"""`unidex-bench reproduce`: the plan at both scales, and the stages' skipping, resuming, rerunning on
+changed inputs and restoring from an archive, on a one-object pipeline of a few PPO updates."""
+
+import json
+from dataclasses import replace
+
+import pytest
+
+from unidex_bench.cli import main
+from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
+from unidex_bench.reproduction.scales import CPU, get_scale
+from unidex_bench.reproduction.tables import publish
+
+OBJ = "005_tomato_soup_can"
+
+
+def tiny_scale(**changes):
+    specialist = dict(num_envs=1, rollout_steps=8, updates=2, hidden=[32, 32], minibatches=2, epochs=1,
+                      save_every=1, snapshot_every=2, critic_warmup_updates=1)
+    return replace(CPU, name="tiny", objects=(OBJ,), unseen_objects=(), specialist={**specialist, **changes},
+                   specialist_overrides={}, selection_trials=2, early_stop_rate=None, eval_trials=2, workers=1)
+
+
+def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_path, capsys):
+    paper = Pipeline(get_scale("paper"), tmp_path / "paper")
+    jobs = paper.plan()
+    assert [s for s in STAGES if any(j.stage == s for j in jobs)] == list(STAGES)
+    by = {(j.stage, j.name): j for j in jobs}
+    recipe = by[("specialists", "021_bleach_cleanser")].inputs["recipe"]
+    assert (recipe["updates"], recipe["num_envs"], recipe["sim_backend"]) == (1000, 8192, "physx_cuda")
+    assert by[("multitask", "multitask_rl")].inputs["recipe"]["updates"] == 10000
+    assert by[("demonstrations", OBJ)].inputs["per_object"] == 1000
+    assert by[("evaluation", "act_pcd_contact")].inputs["seeds"] == 5
+    assert by[("baselines", "act_pcd_contact")].inputs["config"]["scale"] == "paper"
+    # nothing ran: downstream jobs wait for their stage, and the dry run writes nothing
+    assert by[("demonstrations", OBJ)].waits_for == "specialists"
+    assert main(["reproduce", "--scale", "cpu", "--dry-run", "--out", str(tmp_path / "cpu")]) == 0
+    text = capsys.readouterr().out
+    assert "| specialists | 021_bleach_cleanser |" in text and "**total**" in text
+    assert not (tmp_path / "cpu").exists()
+    # the cpu scale's multi-task RL takes as many transitions as its specialists together
+    cpu = Pipeline(get_scale("cpu"), tmp_path / "cpu")
+    mt = cpu.jobs("multitask")[0].inputs["recipe"]
+    specialists = [j.inputs["recipe"] for j in cpu.jobs("specialists")]
+    per_update = mt["num_envs"] * mt["rollout_steps"]
+    assert mt["updates"] * per_update >= sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
+    assert mt["updates"] * per_update - per_update < sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
+    with pytest.raises(ValueError, match="unknown reproduction scale"):
+        get_scale("laptop")
+    assert main(["reproduce", "--stages", "training", "--dry-run"]) == 2
+
+
+def test_stages_skip_when_unchanged_rerun_when_changed_and_restore_from_an_archive(tmp_path):
+    logs = []
+    pipe = Pipeline(tiny_scale(), tmp_path / "run", archive=tmp_path / "archive", progress=False, log=logs.append)
+    with pytest.raises(ValueError, match="needs the references stage"):
+        pipe.run_job(pipe.jobs("specialists")[0])
+    pipe.run(["references", "specialists"])
+    spec = pipe.finished("specialists", OBJ)
+    assert spec["outputs"]["updates"] == 2 and spec["outputs"]["checkpoint"].startswith(f"specialists/{OBJ}")
+    assert (pipe.out / spec["outputs"]["checkpoint"] / "model.safetensors").is_file()
+    assert spec["inputs"]["references"] == pipe.finished("references", "set")["outputs"]["sha256"]
+    assert spec["code"]["code_commit"] and "wall_s" in spec and (pipe.out / "plan.md").is_file()
+    # unchanged inputs: nothing runs again
+    stamp = (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns
+    pipe.run(["references", "specialists"])
+    assert (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns == stamp
+    assert "[specialists] 1 of 1 jobs done" in logs
+    # a fresh machine: the archive restores the finished jobs (their chosen checkpoints), nothing trains
+    fresh = Pipeline(tiny_scale(), tmp_path / "fresh", archive=tmp_path / "archive", progress=False, log=logs.append)
+    assert fresh.restore() == 2
+    assert all(fresh.is_done(j) for j in fresh.jobs("specialists"))
+    assert not (fresh.out / "specialists" / OBJ / "trainer_state.safetensors").exists()
+    # the evaluation and the tables read the restored checkpoint
+    fresh.run_job(next(j for j in fresh.jobs("evaluation") if j.name == f"specialist_{OBJ}"))
+    records = fresh.out / "evaluation" / "records" / f"specialist_{OBJ}.jsonl"
+    assert len(records.read_text().splitlines()) == 2
+    # changed inputs (another learning rate): the old run is moved aside and the job runs again
+    changed = Pipeline(tiny_scale(lr=1e-4), tmp_path / "run", progress=False, log=logs.append)
+    changed.run(["specialists"])
+    assert changed.finished("specialists", OBJ)["key"] != spec["key"]
+    assert list((tmp_path / "run" / "specialists").glob(f"{OBJ}.stale-*"))
+    # downstream of it, the evaluation job's inputs name the new checkpoint
+    job = next(j for j in changed.jobs("evaluation") if j.name == f"specialist_{OBJ}")
+    assert job.inputs["policy_sha256"] == changed.finished("specialists", OBJ)["outputs"]["checkpoint_sha256"]
+
+
+def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
+    pipe = Pipeline(tiny_scale(), tmp_path / "run", progress=False, log=lambda _: None)
+    pipe.run(["references"])
+    pipe.run_job(next(j for j in pipe.jobs("evaluation") if j.name == "reference_replay"))
+    from unidex_bench.reproduction.tables import write_tables
+
+    out = write_tables(pipe.out, pipe.scale.to_dict())
+    text = (pipe.out / "tables" / "table_4_1.md").read_text()
+    replay = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())["cells"]["reference_replay"][OBJ]
+    assert replay[1] == 2 and "| Reference replay (not in the paper) |" in text and "| 98.0 |" in text
+    assert out["macros"]["specialists"] is None  # no specialist evaluated: no number, not a zero
+    run_file = next((pipe.out / "evaluation" / "runs").glob("*.json"))
+    run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=True)))
+    with pytest.raises(ValueError, match="differed from its commit"):
+        publish(pipe.out, tmp_path / "published")

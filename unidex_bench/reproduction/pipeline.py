@@ -1,0 +1,584 @@
+"""`unidex-bench reproduce`: Table 4.1 end to end, as an ordered list of resumable stages.
+
+    references -> specialists (each chosen on training seeds) -> demonstrations -> baselines
+    -> multi-task RL -> evaluation -> tables -> publish
+
+A plain ordered list, not a DAG engine: each stage is a list of jobs (one per object, baseline or
+policy). A job's *inputs* (its configuration, the reference set's hash, the code's outcome versions and
+the hashes of the upstream artifacts it reads) are hashed into its key. A finished job writes
+``manifests/<stage>/<job>.json`` with its key, its outputs, its wall time and the code's provenance,
+and is skipped while the key is unchanged and its outputs exist. A job that stopped part way resumes,
+because every command under it resumes (training from its checkpoint, collection from its shards,
+evaluation trial by trial). A job whose inputs changed moves its old outputs aside (``*.stale-<key>``)
+and starts again. ``--dry-run`` prints every job, its configuration and its projected cost from
+``scales.RATES`` without running anything.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from unidex_bench.paths import atomic_write_text, file_sha256
+from unidex_bench.reproduction.scales import RATES, ReproductionScale
+
+STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask", "evaluation", "tables", "publish")
+
+
+@dataclass
+class Job:
+    """One unit of a stage. ``inputs`` decide its key; ``fn(*args)`` does the work (resumable) and returns
+    its outputs (JSON); ``paths`` are the files or folders it writes, moved aside when its inputs change."""
+
+    stage: str
+    name: str
+    inputs: dict
+    fn: Callable | None
+    args: tuple = ()
+    paths: tuple = ()
+    projected_s: float = 0.0
+    waits_for: str | None = None  # an upstream stage not finished yet: inputs not known, the job cannot run
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+@dataclass
+class Pipeline:
+    """The stages of one scale under ``out``. ``archive``: a folder (committed with the repository) where
+    each finished job's portable files go, and from where a fresh machine restores them, so a run that
+    spans machines loses only what is cheap to redo (the dataset, regenerated exactly from the archived
+    specialists)."""
+
+    scale: ReproductionScale
+    out: Path
+    archive: Path | None = None
+    publish_to: Path = Path("leaderboards/reproduction")
+    progress: bool = True
+    log: Callable[[str], None] = print
+
+    # ---- manifests -------------------------------------------------------------------------------------
+    def manifest_path(self, job: Job, started: bool = False, root: Path | None = None) -> Path:
+        return Path(root or self.out) / "manifests" / job.stage / (f"{job.name}.started.json" if started else f"{job.name}.json")
+
+    def finished(self, stage: str, name: str) -> dict | None:
+        """The manifest of a finished job (here, or restorable from the archive), or None."""
+        path = self.out / "manifests" / stage / f"{name}.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def is_done(self, job: Job) -> bool:
+        m = self.finished(job.stage, job.name)
+        return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)
+
+    def restore(self) -> int:
+        """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
+        if self.archive is None or not (self.archive / "manifests").is_dir():
+            return 0
+        restored = 0
+        for path in sorted((self.archive / "manifests").glob("*/*.json")):
+            if path.name.endswith(".started.json"):
+                continue
+            m = json.loads(path.read_text())
+            here = self.out / "manifests" / m["stage"] / path.name
+            if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
+                continue
+            portable = m.get("portable") or []
+            if not portable or not all((self.archive / "files" / rel).exists() for rel in portable):
+                continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
+            for rel in portable:
+                src, dst = self.archive / "files" / rel, self.out / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                (shutil.copytree(src, dst, dirs_exist_ok=True) if src.is_dir() else shutil.copy2(src, dst))
+            here.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(here, path.read_text())
+            restored += 1
+        return restored
+
+    def _begin(self, job: Job) -> float:
+        """Checks, moves aside what changed inputs made, records the start; returns earlier wall seconds."""
+        if job.waits_for:
+            raise ValueError(f"{job.stage}/{job.name} needs the {job.waits_for} stage finished first; run "
+                               f"`unidex-bench reproduce --scale {self.scale.name} --stages {job.waits_for}`")
+        started = self.manifest_path(job, started=True)
+        before = json.loads(started.read_text()) if started.is_file() else None
+        done = self.finished(job.stage, job.name)
+        stale = before["key"] if before and before["key"] != job.key else (
+            done["key"] if done and done["key"] != job.key else None)
+        if stale:  # the inputs changed: what the old inputs made is kept aside, not resumed into
+            for rel in job.paths:
+                p = self.out / rel
+                if p.exists():
+                    p.rename(p.with_name(f"{p.name}.stale-{stale}"))
+                    self.log(f"{job.stage}/{job.name}: inputs changed; moved {rel} aside to {p.name}.stale-{stale}")
+            self.manifest_path(job).unlink(missing_ok=True)
+        resumed = before is not None and before["key"] == job.key
+        atomic_write_text(started, json.dumps(dict(key=job.key, inputs=job.inputs, started=_now()), indent=1, default=str))
+        return float(before.get("wall_s", 0.0)) if resumed else 0.0
+
+    def _finish(self, job: Job, outputs: dict, wall_s: float) -> dict:
+        from unidex_bench.utils.provenance import provenance
+
+        # portable: what restores the job on another machine; kept: archived for the record, not restored
+        portable = [p for p in outputs.pop("portable", []) if (self.out / p).exists()]
+        kept = [p for p in outputs.pop("kept", []) if (self.out / p).exists()]
+        manifest = dict(stage=job.stage, job=job.name, key=job.key, inputs=job.inputs, outputs=outputs,
+                        portable=portable, kept=kept, wall_s=round(wall_s, 1), projected_s=round(job.projected_s, 1),
+                        finished=_now(), code=provenance())
+        text = json.dumps(manifest, indent=1, default=str)
+        atomic_write_text(self.manifest_path(job), text)
+        self.manifest_path(job, started=True).unlink(missing_ok=True)
+        if self.archive is not None:
+            for rel in portable + kept:
+                src, dst = self.out / rel, self.archive / "files" / rel
+                dst.parent.mkdir(parents=True, exist_ok=True)
+                (shutil.copytree(src, dst, dirs_exist_ok=True) if src.is_dir() else shutil.copy2(src, dst))
+            atomic_write_text(self.manifest_path(job, root=self.archive), text)
+        return outputs
+
+    def run_job(self, job: Job) -> dict:
+        if self.is_done(job):
+            return self.finished(job.stage, job.name)["outputs"]
+        earlier = self._begin(job)
+        t0 = time.monotonic()
+        try:
+            outputs = job.fn(*job.args)
+        except BaseException:  # interrupted or failed: keep the time spent, for the cost report
+            self._record_wall(job, earlier + time.monotonic() - t0)
+            raise
+        return self._finish(job, outputs, earlier + time.monotonic() - t0)
+
+    def _record_wall(self, job: Job, wall_s: float) -> None:
+        started = self.manifest_path(job, started=True)
+        if started.is_file():
+            atomic_write_text(started, json.dumps(dict(json.loads(started.read_text()), wall_s=round(wall_s, 1)), indent=1))
+
+    # ---- the stages' jobs ----------------------------------------------------------------------------
+    def jobs(self, stage: str) -> list[Job]:
+        return getattr(self, f"_{stage}_jobs")()
+
+    def _versions(self) -> dict:
+        from unidex_bench.evaluation.protocol import PROTOCOL_VERSION
+        from unidex_bench.tasks.grasp_lift import TASK_VERSION
+
+        return dict(task=TASK_VERSION, protocol=PROTOCOL_VERSION)
+
+    def _references(self) -> dict | None:
+        m = self.finished("references", "set")
+        return m["outputs"] if m else None
+
+    def _references_jobs(self) -> list[Job]:
+        s = self.scale
+        objects = list(s.objects) + list(s.unseen_objects)
+        return [Job("references", "set", dict(set=s.references, objects=objects, versions=self._versions()),
+                    _reference_card, (s.references, objects, self.out / "references"), paths=("references",),
+                    projected_s=30.0)]
+
+    def _specialist_recipe(self, object_id: str) -> dict:
+        from unidex_bench.specialists.config import SpecialistConfig
+
+        refs = self._references()
+        cfg = SpecialistConfig(object_ids=[object_id], references=refs["id"] if refs else self.scale.references,
+                               **self.scale.specialist_config(object_id))
+        return cfg.to_dict()
+
+    def _specialists_jobs(self) -> list[Job]:
+        s, refs, jobs = self.scale, self._references(), []
+        for o in s.objects:
+            recipe = self._specialist_recipe(o)
+            frames = recipe["updates"] * recipe["num_envs"] * recipe["rollout_steps"]
+            checkpoints = recipe["updates"] // recipe["snapshot_every"] + 1
+            cost = frames / RATES["ppo_transitions_per_s"] + checkpoints * s.selection_trials * 60 / RATES["state_trials_per_min"]
+            inputs = dict(recipe=recipe, references=refs and refs["sha256"], versions=self._versions(),
+                          selection_trials=s.selection_trials, early_stop_rate=s.early_stop_rate)
+            jobs.append(Job("specialists", o, inputs, _train_and_select_specialist,
+                            (recipe, self.out, f"specialists/{o}", s.selection_trials, s.early_stop_rate, s.workers,
+                             self.progress), paths=(f"specialists/{o}",), projected_s=cost,
+                            waits_for=None if refs else "references"))
+        return jobs
+
+    def _chosen(self, stage: str, name: str) -> dict | None:
+        m = self.finished(stage, name)
+        return m["outputs"] if m else None
+
+    def _candidates(self, rate: float | None) -> int:
+        s = self.scale
+        p6 = max((rate if rate is not None else (s.early_stop_rate or 0.9)) ** 6, 1.0 / s.max_candidates_per_kept)
+        return max(s.min_candidates, math.ceil(s.candidate_margin * s.demonstrations_per_object / p6))
+
+    def _demonstrations_jobs(self) -> list[Job]:
+        s, refs, jobs = self.scale, self._references(), []
+        for o in s.objects:
+            chosen = self._chosen("specialists", o)
+            rate = chosen["selection_rate"] if chosen else None
+            candidates = self._candidates(rate)
+            inputs = dict(policy_sha256=chosen and chosen["checkpoint_sha256"], per_object=s.demonstrations_per_object,
+                          max_candidates=candidates, verification_rollouts=5, references=refs and refs["sha256"],
+                          versions=self._versions())
+            policy = chosen and str(self.out / chosen["checkpoint"])
+            jobs.append(Job("demonstrations", o, inputs, _collect, (o, policy, self.out / "dataset", s.demonstrations_per_object,
+                                                                   candidates, refs and refs["id"], self.progress),
+                            paths=(f"dataset/{o}",), projected_s=self._collection_s(rate, candidates),
+                            waits_for=None if chosen else "specialists"))
+        return jobs
+
+    def _collection_s(self, rate: float | None, candidates: int) -> float:
+        """One process's time for one object: a candidate runs until its first failed rollout (of 6), and
+        about p^6 of candidates are kept; a rollout's cost is RATES' kept trajectory (6 rollouts) over 6."""
+        s = self.scale
+        p = rate if rate is not None else (s.early_stop_rate or 0.9)
+        rollout_s = 60 / (RATES["kept_per_min_at_full_success"] / 2) / 6
+        rollouts_per_candidate = sum(p ** i for i in range(6))
+        needed = min(candidates, s.demonstrations_per_object / max(p ** 6, 1e-9))
+        return needed * rollouts_per_candidate * rollout_s
+
+    def _dataset_key(self) -> str | None:
+        """The dataset's identity: its collection jobs' keys (each names the specialist checkpoint it rolls
+        out), known as soon as the specialists are, so that a dataset regenerated on another machine is
+        the same dataset to the jobs downstream of it."""
+        jobs = self._demonstrations_jobs()
+        if any(j.waits_for for j in jobs):
+            return None
+        return hashlib.sha256("".join(j.key for j in jobs).encode()).hexdigest()[:16]
+
+    def _baselines_jobs(self) -> list[Job]:
+        from unidex_bench.baselines.common import BaselineConfig
+        from unidex_bench.baselines.registry import ZOO
+        from unidex_bench.paths import baseline_config_path
+
+        s, data, jobs = self.scale, self._dataset_key(), []
+        for name in s.baselines:
+            cfg = BaselineConfig.load(baseline_config_path(name, s.baseline_scale))
+            family = ZOO[name][0]
+            rate_key = "act_state" if name in ("act_state", "act_state_contact") else family
+            cost = cfg.train.steps * cfg.train.batch_size / RATES["train_samples_per_s"][rate_key]
+            jobs.append(Job("baselines", name, dict(config=cfg.to_dict(), dataset=data, versions=self._versions()),
+                            _train_baseline, (cfg.to_dict(), self.out, f"baselines/{name}", self.progress),
+                            paths=(f"baselines/{name}",), projected_s=cost,
+                            waits_for=None if data else "demonstrations"))
+        return jobs
+
+    def _multitask_recipe(self) -> tuple[dict, bool]:
+        """Multi-task RL with the specialists' transitions together (as the paper does); before the
+        specialists finish, the frames they are configured for."""
+        from unidex_bench.specialists.config import SpecialistConfig
+
+        s, refs = self.scale, self._references()
+        frames, known = 0, True
+        for o in s.objects:
+            chosen = self._chosen("specialists", o)
+            if chosen:
+                frames += chosen["frames"]
+            else:
+                r = self._specialist_recipe(o)
+                frames += r["updates"] * r["num_envs"] * r["rollout_steps"]
+                known = False
+        base = dict(s.multitask)
+        per_update = base["num_envs"] * base["rollout_steps"]
+        if "updates" not in base:
+            base["updates"] = max(1, math.ceil(frames / per_update))
+        cfg = SpecialistConfig(object_ids=list(s.objects), references=refs["id"] if refs else s.references, **base)
+        return cfg.to_dict(), known
+
+    def _multitask_jobs(self) -> list[Job]:
+        s, refs = self.scale, self._references()
+        recipe, known = self._multitask_recipe()
+        frames = recipe["updates"] * recipe["num_envs"] * recipe["rollout_steps"]
+        checkpoints = recipe["updates"] // recipe["snapshot_every"] + 1
+        cost = frames / RATES["ppo_transitions_per_s"] + checkpoints * s.multitask_selection_trials * len(s.objects) * 60 / RATES["state_trials_per_min"]
+        inputs = dict(recipe=recipe, references=refs and refs["sha256"], versions=self._versions(),
+                      selection_trials=s.multitask_selection_trials)
+        return [Job("multitask", "multitask_rl", inputs, _train_and_select_specialist,
+                    (recipe, self.out, "multitask", s.multitask_selection_trials, None, s.workers, self.progress),
+                    paths=("multitask",), projected_s=cost, waits_for=None if known and refs else "specialists")]
+
+    def _evaluation_jobs(self) -> list[Job]:
+        s, refs, jobs = self.scale, self._references(), []
+        ev = self.out / "evaluation"
+
+        def add(label, policy, sha, objects, trials, rate, waits, upstream=None):
+            # the policy: its checkpoint's sha256, or the key of the job that trains it (a baseline, whose
+            # checkpoint stays out of the archive), or its name (a built-in policy)
+            inputs = dict(policy_sha256=sha, upstream=upstream, policy=None if sha or upstream else policy,
+                          objects=list(objects), seeds=s.eval_seeds,
+                          trials=trials, references=refs and refs["sha256"], versions=self._versions())
+            jobs.append(Job("evaluation", label, inputs, _evaluate,
+                            (policy, list(objects), s.eval_seeds, trials, s.workers, ev, label, refs and refs["id"],
+                             s.eval_device, self.progress),
+                            paths=(f"evaluation/records/{label}.jsonl",),
+                            projected_s=len(objects) * s.eval_seeds * trials * 60 / rate, waits_for=waits))
+
+        add("reference_replay", "reference_replay", None, s.objects, s.eval_trials, RATES["state_trials_per_min"],
+            None if refs else "references")
+        for o in s.objects:
+            chosen = self._chosen("specialists", o)
+            add(f"specialist_{o}", chosen and str(self.out / chosen["checkpoint"]), chosen and chosen["checkpoint_sha256"],
+                [o], s.eval_trials, RATES["state_trials_per_min"], None if chosen else "specialists")
+        from unidex_bench.baselines.registry import ZOO
+
+        baselines = {j.name: j for j in self._baselines_jobs()}
+        for name in s.baselines:
+            job = baselines[name]
+            visual = ZOO[name][0] == "act" and name not in ("act_state", "act_state_contact")
+            rate = RATES["visuotactile_trials_per_min"] if visual else RATES["state_trials_per_min"]
+            for label, objects, trials in ((name, s.objects, s.eval_trials_generalist),
+                                           (f"{name}_unseen", s.unseen_objects, s.eval_trials_unseen)):
+                if objects and trials:
+                    add(label, str(self.out / "baselines" / name), None, objects, trials, rate,
+                        None if self.is_done(job) else "baselines", upstream=None if job.waits_for else job.key)
+        m = self._chosen("multitask", "multitask_rl")
+        add("multitask_rl", m and str(self.out / m["checkpoint"]), m and m["checkpoint_sha256"], s.objects,
+            s.eval_trials_generalist, RATES["state_trials_per_min"], None if m else "multitask")
+        return jobs
+
+    def _tables_jobs(self) -> list[Job]:
+        evals = self._evaluation_jobs()
+        done = [self.finished("evaluation", j.name) for j in evals]
+        keys = [d["key"] for d in done if d]
+        return [Job("tables", "table_4_1", dict(evaluations=keys, scale=self.scale.name), _tables,
+                    (self.out, self.scale.to_dict()), paths=("tables",), projected_s=60.0,
+                    waits_for=None if all(done) else "evaluation")]
+
+    def _publish_jobs(self) -> list[Job]:
+        done = self.finished("tables", "table_4_1")
+        dest = self.publish_to / self.scale.name
+        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), _publish,
+                    (self.out, dest), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+
+    # ---- running and planning ------------------------------------------------------------------------
+    def plan(self, stages=STAGES) -> list[Job]:
+        return [j for stage in stages for j in self.jobs(stage)]
+
+    def run(self, stages=STAGES) -> None:
+        from tqdm import tqdm
+
+        unknown = [s for s in stages if s not in STAGES]
+        if unknown:
+            raise ValueError(f"unknown stages {unknown}; the stages, in order: {', '.join(STAGES)}")
+        self.out.mkdir(parents=True, exist_ok=True)
+        restored = self.restore()
+        if restored:
+            self.log(f"restored {restored} finished jobs from {self.archive}")
+        if not (self.out / "plan.md").is_file():  # the budget, written down before the first job runs
+            atomic_write_text(self.out / "plan.md", format_plan(self, self.plan()))
+        for stage in [s for s in STAGES if s in stages]:
+            jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
+            todo = [j for j in jobs if not self.is_done(j)]
+            self.log(f"[{stage}] {len(jobs) - len(todo)} of {len(jobs)} jobs done" + (", running the rest" if todo else ""))
+            if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
+                self._run_parallel(todo)  # one object per process, as `collect --workers` does
+            else:
+                for job in tqdm(todo, desc=stage, disable=not self.progress or len(todo) < 2):
+                    self.run_job(job)
+            if stage == "demonstrations":
+                _write_dataset_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"]
+                                                           for o in self.scale.objects])
+            atomic_write_text(self.out / "costs.md", format_costs(self))
+
+    def _run_parallel(self, jobs: list[Job]) -> None:
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing as mp
+
+        earlier = {job.name: self._begin(job) for job in jobs}  # raises first for a job that waits
+        t0 = time.monotonic()
+        with ProcessPoolExecutor(min(self.scale.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+            futures = {job.name: pool.submit(job.fn, *job.args) for job in jobs}
+            for job in jobs:  # manifests in order; each object's wall is the stage's so far (they overlap)
+                try:
+                    outputs = futures[job.name].result()
+                except BaseException:
+                    for j in jobs:
+                        self._record_wall(j, earlier[j.name] + time.monotonic() - t0)
+                    raise
+                self._finish(job, outputs, earlier[job.name] + time.monotonic() - t0)
+
+
+def _now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+# ---- what the jobs do (module level: the demonstrations run them in worker processes) ----------------
+def _reference_card(name: str, objects: list, folder: Path) -> dict:
+    """The set's files and card, as `unidex-bench references build` writes them, and its identity (id,
+    seed, sha256 over every object's references), which every later job's inputs name."""
+    from unidex_bench.references.pool import reference_set_info
+    from unidex_bench.references.sets import SET_CARD, resolve_reference_set
+
+    refs = resolve_reference_set(name)
+    pools = {o: refs.pool(o, 0) for o in objects}
+    for object_id, pool in pools.items():
+        for i, ref in enumerate(pool):
+            ref.save(folder / f"{object_id}_{i}")
+    atomic_write_text(folder / SET_CARD, json.dumps(refs.card(pools, 0), indent=1, default=str))
+    info = reference_set_info(objects, name)
+    return dict(info, portable=[f"references/{SET_CARD}"])
+
+
+def _updates_done(run: Path) -> int:
+    from safetensors import safe_open
+
+    path = run / "trainer_state.safetensors"
+    if not path.is_file():
+        return 0
+    with safe_open(str(path), "pt") as f:
+        return int(f.metadata()["update"])
+
+
+def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int, early_stop_rate: float | None,
+                                 workers: int, progress: bool) -> dict:
+    """Train to each snapshot; with ``early_stop_rate``, score the snapshot on the selection trials (training
+    seeds) and stop once it reaches the rate. Then choose among every checkpoint on the same trials
+    (`select`, which reuses the records already made)."""
+    from unidex_bench.evaluation.select import score_checkpoint, select_checkpoint
+    from unidex_bench.evaluation.submission import load_policy
+    from unidex_bench.references.sets import reference_set_for_policy
+    from unidex_bench.specialists.checkpoint import load_trainer_state
+    from unidex_bench.specialists.config import SpecialistConfig
+    from unidex_bench.specialists.ppo import train
+
+    cfg = SpecialistConfig.from_dict(recipe)
+    run = Path(out) / rel
+    marker = run / "early_stop.json"
+    name = "multitask_rl" if cfg.multi_task else f"specialist_{cfg.object_ids[0]}"
+    update = _updates_done(run)
+    while update < cfg.updates and not marker.is_file():
+        update = min(cfg.updates, (update // cfg.snapshot_every + 1) * cfg.snapshot_every)
+        train(cfg, run, progress_bar=progress, name=name, until_update=update)
+        if early_stop_rate is not None and update < cfg.updates:
+            snap = run / "snapshots" / f"update_{update:04d}"
+            policy = load_policy(str(snap))
+            row = score_checkpoint(policy, str(snap), snap.name, cfg.object_ids, trials, run / "selection",
+                                   reference_set_for_policy(policy), workers, progress)
+            if row["rate"] >= early_stop_rate:
+                atomic_write_text(marker, json.dumps(dict(update=update, rate=row["rate"], rule=f"a snapshot at "
+                                  f">= {early_stop_rate} on the selection trials stops training"), indent=1))
+    summary = select_checkpoint(run, cfg.object_ids, trials, workers, progress)
+    rows = {r["checkpoint"]: r for r in summary["checkpoints"]}
+    chosen, last = rows[summary["chosen"]], rows[summary["last"]]
+    state = load_trainer_state(run)
+    chosen_rel = str(Path(chosen["path"]).resolve().relative_to(Path(out).resolve()))
+    replay = summary.get("reference_replay")
+    return dict(checkpoint=chosen_rel, checkpoint_sha256=chosen["checkpoint_sha256"], chosen=summary["chosen"],
+                selection_rate=chosen["rate"], last_rate=last["rate"], replay_rate=replay and replay["rate"],
+                updates=state["update"], frames=state["frames"], train_wall_s=state["wall_s"],
+                stopped_early=json.loads(marker.read_text()) if marker.is_file() else None,
+                portable=[f"{chosen_rel}/config.json", f"{chosen_rel}/model.safetensors", f"{rel}/selection/selection.json",
+                          f"{rel}/selection/records", f"{rel}/progress.csv"])
+
+
+def _collect(object_id: str, policy: str, dataset: Path, per_object: int, max_candidates: int, references,
+             progress: bool) -> dict:
+    from unidex_bench.evaluation.submission import load_policy
+    from unidex_bench.specialists.collect import CollectConfig, collect_object
+
+    cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references)
+    return collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
+
+
+def _write_dataset_card(dataset: Path, summaries: list[dict]) -> None:
+    from unidex_bench.specialists.collect import write_card
+
+    write_card(dataset, summaries)
+
+
+def _train_baseline(config: dict, out: Path, rel: str, progress: bool) -> dict:
+    from unidex_bench.baselines.common import BaselineConfig
+    from unidex_bench.baselines.train import train
+
+    run = train(BaselineConfig.from_dict(config), Path(out) / "dataset", Path(out) / rel, progress=progress)
+    step = json.loads((run / "config.json").read_text())["training"]["step"]
+    return dict(checkpoint=rel, checkpoint_sha256=file_sha256(run / "model.safetensors"), step=step,
+                kept=[f"{rel}/logs", f"{rel}/loss_curve.png", f"{rel}/config.json"])
+
+
+def _evaluate(policy: str, objects: list, seeds: int, trials: int, workers: int, out: Path, label: str, references,
+              device: str, progress: bool) -> dict:
+    from unidex_bench.evaluation.run import run_evaluation
+
+    table = run_evaluation(policy, objects, seeds, trials, workers, out, run=label, quiet=not progress,
+                           references=references, device=device)
+    per = {r["object_id"]: [int(r["successes"]), int(r["trials"])] for _, r in table.iterrows()}
+    return dict(per_object=per, records=f"evaluation/records/{label}.jsonl",
+                portable=[f"evaluation/records/{label}.jsonl", f"evaluation/records/{label}.identity.json",
+                          f"evaluation/runs/{label}.json"])
+
+
+def _tables(out: Path, scale: dict) -> dict:
+    from unidex_bench.reproduction.tables import write_tables
+
+    return write_tables(Path(out), scale)
+
+
+def _publish(out: Path, dest: Path) -> dict:
+    from unidex_bench.reproduction.tables import publish
+
+    return publish(Path(out), Path(dest))
+
+
+# ---- the plan and the costs ----------------------------------------------------------------------------
+def _hours(seconds: float) -> str:
+    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
+
+
+def _config_line(job: Job) -> str:
+    i = job.inputs
+    if job.stage in ("specialists", "multitask"):
+        r = i["recipe"]
+        return (f"{r['updates']} updates x {r['num_envs']} envs x {r['rollout_steps']} steps, lr {r['lr']:g}"
+                f"{' (linear)' if r.get('lr_schedule') == 'linear' else ''}, {r['sim_backend']}; select on "
+                f"{i['selection_trials']} training-seed trials per object")
+    if job.stage == "demonstrations":
+        return f"{i['per_object']} verified (5 verification rollouts), at most {i['max_candidates']} candidates"
+    if job.stage == "baselines":
+        t = i["config"]["train"]
+        return f"{i['config']['name']} ({i['config']['scale']}): {t['steps']} steps x batch {t['batch_size']}"
+    if job.stage == "evaluation":
+        return f"{len(i['objects'])} objects x {i['seeds']} seed(s) x {i['trials']} trials"
+    return ""
+
+
+def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
+    """Every stage and job with its configuration and projected cost (single-process stages add up;
+    the demonstrations stage runs ``workers`` objects at a time)."""
+    s = pipe.scale
+    lines = [f"# Reproduction plan: scale {s.name}", "", *[f"- {n}" for n in s.notes], "",
+             "Projected from the rates in `unidex_bench/reproduction/scales.py` (measured on 2 CPU cores).", "",
+             "| stage | job | configuration | projected | status |", "|---|---|---|---|---|"]
+    total, by_stage = 0.0, {}
+    for j in jobs:
+        share = j.projected_s / (s.workers if j.stage == "demonstrations" else 1)
+        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + share
+        total += share
+        status = "done" if pipe.is_done(j) else (f"after {j.waits_for}" if j.waits_for else "to run")
+        lines.append(f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} | {status} |")
+    lines += ["", "| stage | projected (2 cores) |", "|---|---|"]
+    lines += [f"| {k} | {_hours(v)} |" for k, v in by_stage.items()]
+    lines += [f"| **total** | **{_hours(total)}** |", ""]
+    if s.name == "paper":
+        from unidex_bench.reproduction.scales import PAPER_GPU_SPECIALISTS_AND_COLLECTION_H
+
+        lines += [f"These are the paper's sizes at this machine's CPU rates. On a GPU (physx_cuda, not measured here) "
+                  f"the paper reports about {PAPER_GPU_SPECIALISTS_AND_COLLECTION_H:.0f} h on one RTX 5090 for the "
+                  "specialists and the collection.", ""]
+    return "\n".join(lines)
+
+
+def format_costs(pipe: Pipeline) -> str:
+    """The budget against what each finished job cost."""
+    lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
+             "|---|---|---|---|---|"]
+    for path in sorted((pipe.out / "manifests").glob("*/*.json")):
+        if path.name.endswith(".started.json"):
+            continue
+        m = json.loads(path.read_text())
+        ratio = f"{m['wall_s'] / m['projected_s']:.2f}" if m.get("projected_s") else "-"
+        lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {_hours(m['wall_s'])} | {ratio} |")
+    order = {s: i for i, s in enumerate(STAGES)}
+    head, rows = lines[:4], sorted(lines[4:], key=lambda l: order.get(l.split(" | ")[0][2:], 99))
+    return "\n".join(head + rows) + "\n"

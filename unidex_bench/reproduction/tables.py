@@ -1,0 +1,220 @@
+"""Table 4.1, Fig. 3 and Fig. 7 of the paper from a reproduction's evaluation records, the paired
+comparisons behind its orderings, and the publish step.
+
+Every number is read from the records the evaluation stage wrote (one line per trial); nothing is typed
+in but the paper's own numbers, which stand beside ours and are labelled as the paper's.
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+from unidex_bench.evaluation.compare import compare_records
+from unidex_bench.evaluation.runner import load_records
+from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
+from unidex_bench.paths import atomic_write_text
+
+# Table 4.1 of the paper (500 trials per object, 5 seeds x 100): specialists and the PCD+Contact generalist
+PAPER_SPECIALIST = {"002_master_chef_can": 98.2, "004_sugar_box": 89.8, "005_tomato_soup_can": 98.0,
+                    "006_mustard_bottle": 99.8, "008_pudding_box": 76.0, "010_potted_meat_can": 95.8,
+                    "021_bleach_cleanser": 97.6, "025_mug": 94.8, "035_power_drill": 99.4, "036_wood_block": 93.2}
+PAPER_GENERALIST = {"002_master_chef_can": 68.0, "004_sugar_box": 56.0, "005_tomato_soup_can": 65.8,
+                    "006_mustard_bottle": 88.0, "008_pudding_box": 48.0, "010_potted_meat_can": 55.0,
+                    "021_bleach_cleanser": 94.0, "025_mug": 48.0, "035_power_drill": 94.0, "036_wood_block": 66.0}
+# The rows of Table 4.1 / Fig. 3: our evaluation label, the paper's name, the paper's macro-average (%)
+# (Sec. "Observation configurations" and "Contact-fusion design"; Multi-task RL's 56.0 is the paper's
+# training-time endpoint, Fig. 7, not an evaluation)
+ROWS = [("specialists", "Specialist RL", 94.3), ("act_pcd_contact", "PCD+Contact", 68.3),
+        ("act_pcd_only", "PCD Only", 55.5), ("act_onehot_only", "One-hot Only", 56.8),
+        ("act_token_only", "Token Only", 56.4), ("act_state", "State", 53.4),
+        ("act_state_contact", "State+Contact", 58.4), ("diffusion_policy", "DP", 45.2),
+        ("bc_transformer", "BC-T", 20.2), ("multitask_rl", "Multi-task RL (paper: training endpoint)", 56.0),
+        ("reference_replay", "Reference replay (not in the paper)", None)]
+# The paper's orderings that paired trials can test: (better, worse, where the paper says it)
+ORDERINGS = [("act_pcd_contact", "act_pcd_only", "PCD+Contact 68.3 > PCD Only 55.5 (RQ2)"),
+             ("act_state_contact", "act_state", "State+Contact 58.4 > State 53.4 (RQ2)"),
+             ("specialists", "act_pcd_contact", "specialists 94.3 > generalist 68.3 (Table 4.1)"),
+             ("act_pcd_contact", "act_onehot_only", "PCD+Contact 68.3 > One-hot Only 56.8 (RQ3)"),
+             ("act_pcd_contact", "act_token_only", "PCD+Contact 68.3 > Token Only 56.4 (RQ3)")]
+
+
+def _records_files(out: Path, label: str, objects) -> dict[str, Path]:
+    """Per object the records file holding ``label``'s trials on it (the specialists: one file each)."""
+    ev = out / "evaluation" / "records"
+    if label == "specialists":
+        return {o: ev / f"specialist_{o}.jsonl" for o in objects if (ev / f"specialist_{o}.jsonl").is_file()}
+    path = ev / f"{label}.jsonl"
+    return {o: path for o in objects} if path.is_file() else {}
+
+
+def _cells(out: Path, label: str, objects) -> dict[str, tuple[int, int]]:
+    cells = {}
+    for o, path in _records_files(out, label, objects).items():
+        mine = [r for r in load_records(path).values() if r["object_id"] == o]
+        if mine:
+            cells[o] = (sum(bool(r["success_once"]) for r in mine), len(mine))
+    return cells
+
+
+def _fmt(cell) -> str:
+    if cell is None:
+        return "-"
+    k, n = cell
+    lo, hi = wilson_interval(k, n)
+    return f"{100 * k / n:.1f} [{100 * lo:.0f}, {100 * hi:.0f}] ({k}/{n})"
+
+
+def _macro(cells: dict, objects) -> dict | None:
+    if not cells or any(o not in cells for o in objects):
+        return None
+    rates = [cells[o][0] / cells[o][1] for o in objects]
+    k, n = sum(cells[o][0] for o in objects), sum(cells[o][1] for o in objects)
+    lo, hi = wilson_interval(k, n)
+    return dict(macro=sum(rates) / len(rates), pooled_successes=k, pooled_trials=n, ci_low=lo, ci_high=hi)
+
+
+def paired(out: Path, a: str, b: str, objects) -> dict | None:
+    """A against B on their shared trials, summed over objects: successes, discordant pairs, exact p."""
+    fa, fb = _records_files(out, a, objects), _records_files(out, b, objects)
+    only_a = only_b = ka = kb = n = 0
+    per = {}
+    for o in objects:
+        if o not in fa or o not in fb:
+            return None
+        c = compare_records(fa[o], fb[o])["objects"].get(o)
+        if c is None:
+            return None
+        per[o] = c
+        only_a, only_b, ka, kb, n = only_a + c["only_a"], only_b + c["only_b"], ka + c["a"], kb + c["b"], n + c["trials"]
+    p = paired_exact_test(only_a, only_b)
+    verdict = ("reproduced" if ka > kb and p < 0.05 else "reversed" if kb > ka and p < 0.05
+               else "not decided by these trials")
+    return dict(a=a, b=b, trials=n, a_successes=ka, b_successes=kb, only_a=only_a, only_b=only_b, p_value=p,
+                verdict=verdict, per_object=per)
+
+
+def write_tables(out: Path, scale: dict) -> dict:
+    objects, unseen = list(scale["objects"]), list(scale["unseen_objects"])
+    folder = out / "tables"
+    folder.mkdir(parents=True, exist_ok=True)
+    cells = {label: _cells(out, label, objects) for label, _, _ in ROWS}
+    macros = {label: _macro(cells[label], objects) for label, _, _ in ROWS}
+    spec, gen = cells["specialists"], cells["act_pcd_contact"]
+    lines = [f"# Table 4.1 at the {scale['name']} scale", "",
+             f"Success % [Wilson 95%] (successes/trials) per object: {scale['eval_seeds']} published seed(s); "
+             f"{scale['eval_trials']} trials per object for the specialists, {scale['eval_trials_generalist']} for "
+             "the generalists. The paper's numbers (500 trials per object) stand beside ours.", "",
+             "| object | Specialist RL (ours) | paper | Generalist PCD+Contact (ours) | paper | gap (ours, pp) | gap (paper) |",
+             "|---|---|---|---|---|---|---|"]
+    for o in objects:
+        gap = (f"{100 * (spec[o][0] / spec[o][1] - gen[o][0] / gen[o][1]):.1f}" if o in spec and o in gen else "-")
+        lines.append(f"| `{o}` | {_fmt(spec.get(o))} | {PAPER_SPECIALIST[o]} | {_fmt(gen.get(o))} | "
+                     f"{PAPER_GENERALIST[o]} | {gap} | {PAPER_SPECIALIST[o] - PAPER_GENERALIST[o]:.1f} |")
+    ms, mg = macros["specialists"], macros["act_pcd_contact"]
+    macro_gap = f"{100 * (ms['macro'] - mg['macro']):.1f}" if ms and mg else "-"
+    lines.append(f"| **macro** | {_macro_fmt(ms)} | 94.3 | {_macro_fmt(mg)} | 68.3 | {macro_gap} | 26.0 |")
+    lines += ["", "## Every row (Fig. 3)", "", "| row | macro % (ours) [pooled Wilson 95%] | paper | " +
+              " | ".join(f"`{o}`" for o in objects) + " |", "|---|---|---|" + "---|" * len(objects)]
+    for label, name, paper_macro in ROWS:
+        lines.append(f"| {name} | {_macro_fmt(macros[label])} | {paper_macro if paper_macro is not None else '-'} | " +
+                     " | ".join(_fmt(cells[label].get(o)) for o in objects) + " |")
+    unseen_cells = {label: _cells(out, f"{label}_unseen", unseen) for label, _, _ in ROWS[1:9]}
+    if unseen and any(unseen_cells.values()):
+        lines += ["", "## The generalists on the unseen objects", "",
+                  "| row | macro % [pooled Wilson 95%] | " + " | ".join(f"`{o}`" for o in unseen) + " |",
+                  "|---|---|" + "---|" * len(unseen)]
+        for label, name, _ in ROWS[1:9]:
+            lines.append(f"| {name} | {_macro_fmt(_macro(unseen_cells[label], unseen))} | " +
+                         " | ".join(_fmt(unseen_cells[label].get(o)) for o in unseen) + " |")
+    comparisons = [c for c in (paired(out, a, b, objects) for a, b, _ in ORDERINGS) if c is not None]
+    claims = {(a, b): claim for a, b, claim in ORDERINGS}
+    lines += ["", "## The paper's orderings on paired trials", "",
+              "Exact McNemar test over the trials both policies ran, summed over the seen objects; no correction "
+              "for multiple comparisons.", "",
+              "| the paper's claim | A successes | B successes | only A | only B | p | here |", "|---|---|---|---|---|---|---|"]
+    for c in comparisons:
+        lines.append(f"| {claims[(c['a'], c['b'])]} | {c['a_successes']}/{c['trials']} | {c['b_successes']}/{c['trials']} | "
+                     f"{c['only_a']} | {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
+    atomic_write_text(folder / "table_4_1.md", "\n".join(lines) + "\n")
+    data = dict(scale=scale["name"], objects=objects, cells={k: {o: list(v) for o, v in c.items()} for k, c in cells.items()},
+                macros=macros, unseen={k: {o: list(v) for o, v in c.items()} for k, c in unseen_cells.items()},
+                comparisons=comparisons, paper=dict(specialist=PAPER_SPECIALIST, generalist=PAPER_GENERALIST,
+                                                     macros={label: m for label, _, m in ROWS}))
+    atomic_write_text(folder / "table_4_1.json", json.dumps(data, indent=1))
+    _figure_3(cells, objects, folder / "figure_3.png")
+    _figure_7(out, objects, mg, folder / "figure_7.png")
+    return dict(macros={k: v and v["macro"] for k, v in macros.items()},
+                comparisons=[{k: c[k] for k in ("a", "b", "only_a", "only_b", "p_value", "verdict")} for c in comparisons],
+                portable=["tables"])
+
+
+def _macro_fmt(m) -> str:
+    return "-" if m is None else f"{100 * m['macro']:.1f} [{100 * m['ci_low']:.0f}, {100 * m['ci_high']:.0f}]"
+
+
+def _figure_3(cells: dict, objects, png: Path) -> None:
+    """Grouped bars: per object, each row's success with its Wilson interval (the paper's Fig. 3 panels)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    rows = [(label, name) for label, name, _ in ROWS if cells[label]]
+    fig, ax = plt.subplots(figsize=(12, 4))
+    width = 0.8 / max(1, len(rows))
+    x = np.arange(len(objects))
+    for i, (label, name) in enumerate(rows):
+        ks = [cells[label].get(o) for o in objects]
+        rate = [100 * k / n if (k, n) != (0, 0) else 0 for k, n in (c or (0, 0) for c in ks)]
+        ci = [wilson_interval(*c) if c else (0, 0) for c in ks]
+        err = [[r - 100 * lo for r, (lo, _) in zip(rate, ci)], [100 * hi - r for r, (_, hi) in zip(rate, ci)]]
+        ax.bar(x + (i - (len(rows) - 1) / 2) * width, rate, width, yerr=err, capsize=1.5, label=name.split(" (")[0])
+    ax.set_xticks(x, [o.split("_", 1)[1] for o in objects], rotation=30, ha="right", fontsize=8)
+    ax.set_ylabel("success % (Wilson 95%)")
+    ax.set_ylim(0, 105)
+    ax.legend(fontsize=7, ncol=4)
+    fig.tight_layout()
+    fig.savefig(png, dpi=120)
+    plt.close(fig)
+
+
+def _figure_7(out: Path, objects, generalist_macro, png: Path) -> None:
+    """Learning curves of the specialists and of multi-task RL (the paper's Fig. 7 a and b)."""
+    from unidex_bench.specialists.curves import plot_learning_curve
+
+    line = None if generalist_macro is None else 100 * generalist_macro["macro"]
+    curves = {o.split("_", 1)[1]: out / "specialists" / o / "progress.csv" for o in objects
+              if (out / "specialists" / o / "progress.csv").is_file()}
+    if curves:
+        plot_learning_curve(curves, png, title="(a) specialists", reference_line=line)
+    multitask = out / "multitask" / "progress.csv"
+    if multitask.is_file():
+        plot_learning_curve({"multi-task RL": multitask}, png.with_name("figure_7b.png"), title="(b) multi-task RL",
+                            reference_line=line)
+
+
+def publish(out: Path, dest: Path) -> dict:
+    """Copy the tables, figures, plan, costs, manifests, every evaluation's records and run file and the
+    chosen specialists' checkpoints into ``dest``. Refused for runs made from a working tree that
+    differed from its commit: a published number names a commit that made it."""
+    runs = sorted((out / "evaluation" / "runs").glob("*.json"))
+    dirty = [p.stem for p in runs if json.loads(p.read_text()).get("code_dirty") is not False]
+    if dirty:
+        raise ValueError(f"evaluations {dirty[:3]} were made from a working tree that differed from its commit; "
+                         "commit, move their records aside (the evaluation stage reruns them), run again, then publish")
+    dest.mkdir(parents=True, exist_ok=True)
+    copied = []
+    for rel in ("tables", "plan.md", "costs.md", "manifests", "evaluation/records", "evaluation/runs", "references",
+                "dataset/dataset_card.json", "dataset/README.md"):
+        src = out / rel
+        if not src.exists():
+            continue
+        dst = dest / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        (shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.npz", "*.started.json"))
+         if src.is_dir() else shutil.copy2(src, dst))
+        copied.append(rel)
+    return dict(dest=str(dest), copied=copied)
