@@ -58,3 +58,18 @@ def test_splits_the_pairs_by_reference_where_the_records_name_it(tmp_path, capsy
     # older records without the field: no split
     old = write(tmp_path, "old", [True] * 5)
     assert compare_records(a, old)["references_by_index"] == {}
+
+
+def test_warns_when_the_records_were_made_on_different_cpus(tmp_path, capsys):
+    for name, device in (("intel", "cpu: Intel(R) Xeon(R) Processor, 2 cores"), ("amd", "cpu: AMD EPYC, 2 cores")):
+        (tmp_path / "records").mkdir(exist_ok=True)
+        write(tmp_path / "records", name, [True, False])
+        (tmp_path / "runs").mkdir(exist_ok=True)
+        (tmp_path / "runs" / f"{name}.json").write_text(json.dumps(dict(config=dict(device=device))))
+    result = compare_records(tmp_path / "records" / "intel.jsonl", tmp_path / "records" / "amd.jsonl")
+    assert "different devices" in result["warning"] and result["devices"][1].startswith("cpu: AMD")
+    main(["compare", str(tmp_path / "records" / "intel.jsonl"), str(tmp_path / "records" / "amd.jsonl")])
+    assert "warning: made on different devices" in capsys.readouterr().out
+    # one device, or a run file missing: no warning
+    assert compare_records(tmp_path / "records" / "intel.jsonl", tmp_path / "records" / "intel.jsonl")["warning"] is None
+    assert compare_records(write(tmp_path, "bare", [True, True]), tmp_path / "records" / "amd.jsonl")["warning"] is None

@@ -161,6 +161,25 @@ def test_the_picture_grid_shows_every_reference(soup_references, tmp_path):
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def _assert_close_tree(a, b, where: str, atol: float = 1.1e-5) -> None:
+    """Equal structure and strings; floats within 1e-5 (relative) or ``atol`` (absolute: the provenance
+    rounds to 5 decimals, so a last-bit difference can flip one rounding by 1e-5). The IK's residual errors (``*ik_error*``, a reachability diagnostic) within 2e-4: its
+    iterations end at a slightly different point on another CPU (0.07 mrad measured), far inside the
+    reachability thresholds, while the references they belong to agree within 1e-6."""
+    if isinstance(a, dict):
+        assert isinstance(b, dict) and a.keys() == b.keys(), where
+        for k in a:
+            _assert_close_tree(a[k], b[k], f"{where}.{k}", max(atol, 2e-4) if "ik_error" in str(k) else atol)
+    elif isinstance(a, list):
+        assert isinstance(b, list) and len(a) == len(b), where
+        for i, (x, y) in enumerate(zip(a, b)):
+            _assert_close_tree(x, y, f"{where}[{i}]", atol)
+    elif isinstance(a, float) and isinstance(b, (int, float)) and not isinstance(b, bool):
+        assert a == pytest.approx(b, rel=1e-5, abs=atol), where
+    else:
+        assert a == b, where
+
+
 def test_the_shipped_default_set_is_what_its_generator_makes():
     """``assets/references/synthesized-v3`` holds seed 0 of the default set, read without generating it (no
     Open3D, no IK): it must stay what the generator makes. Rewrite it with ``unidex-bench references
@@ -173,9 +192,12 @@ def test_the_shipped_default_set_is_what_its_generator_makes():
         shipped, made = refs.pool(object_id), refs.generate(object_id)
         assert len(shipped) == len(made) == REFERENCES_PER_OBJECT, object_id
         for i, (a, b) in enumerate(zip(shipped, made)):
+            # within 1 um and 1e-6: the generator's float32 arithmetic (numpy's and Open3D's vector paths)
+            # differs in its last bit between CPU models (6e-8 measured between an Intel Xeon and an AMD EPYC)
             for name in ARRAYS:
-                np.testing.assert_array_equal(getattr(a, name), getattr(b, name), err_msg=f"{object_id}_{i}: {name}")
-            assert a.provenance == json.loads(json.dumps(b.provenance)), f"{object_id}_{i}: provenance"
+                np.testing.assert_allclose(getattr(a, name), getattr(b, name), rtol=0, atol=1e-6,
+                                           err_msg=f"{object_id}_{i}: {name}")
+            _assert_close_tree(a.provenance, json.loads(json.dumps(b.provenance)), f"{object_id}_{i}: provenance")
     # the card beside the files names the set, its hash over them, the generator and its parameters
     card = json.loads((refs.shipped / SET_CARD).read_text())
     assert card["id"] == "synthesized-v3" and card["version"] == 3 and not card["clean"]
@@ -184,9 +206,15 @@ def test_the_shipped_default_set_is_what_its_generator_makes():
 
 
 def test_v3_is_v2_but_for_the_wood_blocks_oblique_grasps_held_closer():
-    # v2 is still generated exactly as published: the hash its soup-can specialist's checkpoint recorded
+    # v2 is still generated as published. On the CPU model that published it, that is the hash its soup-can
+    # specialist's checkpoint recorded. The last bits of its float64 arrays (and so the hash) depend on the
+    # CPU, so on another model its arrays are checked against the shipped v3 files (v2 rounded to float32)
     published = json.loads((ROOT / "leaderboards/specialists/005_tomato_soup_can_v2/checkpoint_u100/config.json").read_text())
-    assert resolve_reference_set("synthesized-v2").info([OBJ]) == published["reference_set"]
+    if resolve_reference_set("synthesized-v2").info([OBJ]) != published["reference_set"]:
+        shipped_v3 = resolve_reference_set("synthesized-v3").pool(OBJ)
+        for v2, v3 in zip(hg.default_references(OBJ, version=2), shipped_v3, strict=True):
+            for n in ARRAYS:
+                np.testing.assert_allclose(getattr(v2, n).astype(np.float32), getattr(v3, n), rtol=0, atol=1e-6)
     for object_id in (OBJ, "036_wood_block"):
         for v2, v3 in zip(hg.default_references(object_id, version=2), hg.default_references(object_id, version=3)):
             changed = object_id == "036_wood_block" and v3.provenance["family"] == "oblique"

@@ -96,6 +96,7 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     replay = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())["cells"]["reference_replay"][OBJ]
     assert replay[1] == 2 and "| Reference replay (not in the paper) |" in text and "| 98.0 |" in text
     assert out["macros"]["specialists"] is None  # no specialist evaluated: no number, not a zero
+    assert (pipe.out / "tables" / "figure_3.png").stat().st_size > 0
     run_file = next((pipe.out / "evaluation" / "runs").glob("*.json"))
     run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=True)))
     with pytest.raises(ValueError, match="differed from its commit"):

@@ -11,6 +11,11 @@ reference: which of an object's references a policy fixes or breaks.
 Records made under another task or protocol version are not the same trials and are refused. Records on
 different reference sets are compared only when asked (``allow_other_references``), e.g. a specialist
 trained on one set and run on another, and the result says so.
+
+PhysX's CPU results depend on the processor: the same commit, packages and seeds gave reference replay
+of the bleach cleanser 74/100 on an Intel Xeon and 76/100 on an AMD EPYC, 12 of the 100 trials
+differing. Where both records' run files (``../runs/<name>.json``, as the evaluator writes them) name
+different CPUs, the result carries a warning: the pairs are then not the same simulated trials.
 """
 
 from __future__ import annotations
@@ -39,6 +44,15 @@ def _summary(pairs: list[tuple[bool, bool]]) -> dict:
                 only_b=only_b, p_value=paired_exact_test(only_a, only_b))
 
 
+def _device(records: Path) -> str | None:
+    """The CPU (or GPU) the records were made on, from the run file beside the records folder."""
+    run_file = records.parent.parent / "runs" / f"{records.stem}.json"
+    try:
+        return json.loads(run_file.read_text())["config"]["device"]
+    except (OSError, ValueError, KeyError, TypeError):
+        return None
+
+
 def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> dict:
     """The paired comparison of records files ``a`` and ``b`` on the trials both hold."""
     a, b = Path(a), Path(b)
@@ -65,8 +79,13 @@ def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> d
         ref = ra[key].get("reference_index")
         if ref is not None and ref == rb[key].get("reference_index"):  # one set: the seed draws one reference
             by_reference.setdefault(ra[key]["object_id"], {}).setdefault(int(ref), []).append(pair)
+    devices = [_device(a), _device(b)]
+    warning = (f"made on different devices (A: {devices[0]}; B: {devices[1]}): PhysX's CPU results depend on the "
+               "processor, so these pairs are not the same simulated trials; compare on records from one device"
+               if None not in devices and devices[0] != devices[1] else None)
     return dict(a=str(a), b=str(b), policy_a=ida.get("policy", {}).get("name"), policy_b=idb.get("policy", {}).get("name"),
-                references=sets, unshared=dict(a=len(ra) - len(shared), b=len(rb) - len(shared)),
+                references=sets, devices=devices, warning=warning,
+                unshared=dict(a=len(ra) - len(shared), b=len(rb) - len(shared)),
                 objects={o: _summary(p) for o, p in sorted(by_object.items())},
                 # per object and reference index, where both records name it (older records do not)
                 references_by_index={o: {str(k): _summary(p) for k, p in sorted(refs.items())}
@@ -79,6 +98,8 @@ def format_comparison(result: dict, labels: tuple[str, str]) -> str:
     lines = [f"A = {la}: {result['a']}", f"B = {lb}: {result['b']}"]
     if result["references"][0] != result["references"][1]:
         lines.append(f"reference sets differ: A {result['references'][0]}, B {result['references'][1]}")
+    if result.get("warning"):
+        lines.append(f"warning: {result['warning']}")
     lines.append(f"{'object':<22} {'trials':>6} {'A':>16} {'B':>16} {'only A':>7} {'only B':>7} {'exact p':>8}")
 
     def row(name, s):

@@ -170,8 +170,7 @@ class Pipeline:
         return dict(task=TASK_VERSION, protocol=PROTOCOL_VERSION)
 
     def _references(self) -> dict | None:
-        m = self.finished("references", "set")
-        return m["outputs"] if m else None
+        return self._chosen("references", "set")
 
     def _references_jobs(self) -> list[Job]:
         s = self.scale
@@ -204,8 +203,13 @@ class Pipeline:
         return jobs
 
     def _chosen(self, stage: str, name: str) -> dict | None:
+        """The outputs of a job that is done under its current inputs (a manifest left by other inputs is
+        not: what it made is stale)."""
         m = self.finished(stage, name)
-        return m["outputs"] if m else None
+        if m is None:
+            return None
+        job = next(j for j in self.jobs(stage) if j.name == name)
+        return m["outputs"] if self.is_done(job) else None
 
     def _candidates(self, rate: float | None) -> int:
         s = self.scale

@@ -79,18 +79,23 @@ def paired(out: Path, a: str, b: str, objects) -> dict | None:
     """A against B on their shared trials, summed over objects: successes, discordant pairs, exact p."""
     fa, fb = _records_files(out, a, objects), _records_files(out, b, objects)
     only_a = only_b = ka = kb = n = 0
-    per = {}
+    per, warnings = {}, set()
     for o in objects:
         if o not in fa or o not in fb:
             return None
-        c = compare_records(fa[o], fb[o])["objects"].get(o)
+        result = compare_records(fa[o], fb[o])
+        c = result["objects"].get(o)
         if c is None:
             return None
+        if result.get("warning"):
+            warnings.add(result["warning"])
         per[o] = c
         only_a, only_b, ka, kb, n = only_a + c["only_a"], only_b + c["only_b"], ka + c["a"], kb + c["b"], n + c["trials"]
     p = paired_exact_test(only_a, only_b)
     verdict = ("reproduced" if ka > kb and p < 0.05 else "reversed" if kb > ka and p < 0.05
                else "not decided by these trials")
+    if warnings:  # records from different CPUs: not the same simulated trials, so no paired verdict
+        verdict = "not paired: " + "; ".join(sorted(warnings))
     return dict(a=a, b=b, trials=n, a_successes=ka, b_successes=kb, only_a=only_a, only_b=only_b, p_value=p,
                 verdict=verdict, per_object=per)
 
@@ -138,6 +143,11 @@ def write_tables(out: Path, scale: dict) -> dict:
         lines.append(f"| {claims[(c['a'], c['b'])]} | {c['a_successes']}/{c['trials']} | {c['b_successes']}/{c['trials']} | "
                      f"{c['only_a']} | {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
     atomic_write_text(folder / "table_4_1.md", "\n".join(lines) + "\n")
+    if len(spec) == len(gen) == len(objects):  # the paper's own layout (rates only), as markdown, CSV and LaTeX
+        from unidex_bench.evaluation.results import table_4_1, write_tables as write_layout
+
+        write_layout(table_4_1({o: spec[o][0] / spec[o][1] for o in objects}, {o: gen[o][0] / gen[o][1] for o in objects}),
+                     folder / "table_4_1_layout")
     data = dict(scale=scale["name"], objects=objects, cells={k: {o: list(v) for o, v in c.items()} for k, c in cells.items()},
                 macros=macros, unseen={k: {o: list(v) for o, v in c.items()} for k, c in unseen_cells.items()},
                 comparisons=comparisons, paper=dict(specialist=PAPER_SPECIALIST, generalist=PAPER_GENERALIST,
@@ -155,30 +165,22 @@ def _macro_fmt(m) -> str:
 
 
 def _figure_3(cells: dict, objects, png: Path) -> None:
-    """Grouped bars: per object, each row's success with its Wilson interval (the paper's Fig. 3 panels)."""
-    import matplotlib
+    """Grouped bars per object with Wilson whiskers (the paper's Fig. 3 panels), by the evaluator's chart."""
+    import pandas as pd
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    import numpy as np
+    from unidex_bench.evaluation.results import bar_chart
 
-    rows = [(label, name) for label, name, _ in ROWS if cells[label]]
-    fig, ax = plt.subplots(figsize=(12, 4))
-    width = 0.8 / max(1, len(rows))
-    x = np.arange(len(objects))
-    for i, (label, name) in enumerate(rows):
-        ks = [cells[label].get(o) for o in objects]
-        rate = [100 * k / n if (k, n) != (0, 0) else 0 for k, n in (c or (0, 0) for c in ks)]
-        ci = [wilson_interval(*c) if c else (0, 0) for c in ks]
-        err = [[r - 100 * lo for r, (lo, _) in zip(rate, ci)], [100 * hi - r for r, (_, hi) in zip(rate, ci)]]
-        ax.bar(x + (i - (len(rows) - 1) / 2) * width, rate, width, yerr=err, capsize=1.5, label=name.split(" (")[0])
-    ax.set_xticks(x, [o.split("_", 1)[1] for o in objects], rotation=30, ha="right", fontsize=8)
-    ax.set_ylabel("success % (Wilson 95%)")
-    ax.set_ylim(0, 105)
-    ax.legend(fontsize=7, ncol=4)
-    fig.tight_layout()
-    fig.savefig(png, dpi=120)
-    plt.close(fig)
+    tables = {}
+    for label, name, _ in ROWS:
+        if cells[label] and all(o in cells[label] for o in objects):
+            rows = []
+            for o in objects:
+                k, n = cells[label][o]
+                lo, hi = wilson_interval(k, n)
+                rows.append(dict(object_id=o, rate=k / n, ci_low=lo, ci_high=hi))
+            tables[name.split(" (")[0]] = pd.DataFrame(rows)
+    if tables:
+        bar_chart(tables, png, title="Success per object (Wilson 95%)")
 
 
 def _figure_7(out: Path, objects, generalist_macro, png: Path) -> None:
