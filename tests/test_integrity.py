@@ -85,6 +85,7 @@ def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
     assert r["config"]["references"]["id"] == "synthesized-v3" and len(r["config"]["references"]["sha256"]) == 64
     assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
     assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r
+    assert r["cpu"]  # the CPU model: PhysX's CPU results differ between models
     assert len(list((tmp_path / "lb" / "records").glob("*.identity.json"))) == 2
 
 

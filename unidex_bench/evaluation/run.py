@@ -16,6 +16,7 @@ from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
+from unidex_bench.utils.provenance import cpu_model
 
 DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
 
@@ -126,18 +127,9 @@ def _executor_info(executor: str, address: str | None) -> dict:
 
 
 def _device_name(device: str) -> str:
-    import platform
-
     if device == "cuda":
         import torch
 
         return f"cuda: {torch.cuda.get_device_name(0)}"
-    model = platform.machine()
-    try:
-        for line in open("/proc/cpuinfo"):
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     return f"cpu: {model}, {os.cpu_count()} cores"

@@ -21,9 +21,10 @@ RATES = dict(
     # evaluation of a state policy (specialists, replay, state baselines), 2 worker processes, trials
     # ending once decided (selection of 13 bleach checkpoints x 50 trials took 8-12 min: 55-80/min)
     state_trials_per_min=60.0,
-    # evaluation of a visuo-tactile ACT (camera cloud assembled each step; cpu-size model, 7 ms a call,
-    # leaderboards/baselines/inference_benchmark.txt); measured by `reproduce --measure-rates`
-    visuotactile_trials_per_min=12.0,
+    # evaluation of a visuo-tactile ACT (the camera cloud assembled every step), 2 worker processes: the
+    # shipped PCD+Contact checkpoint ran 24 trials (soup can and sugar box, 1 seed x 12) in 52 s on an
+    # AMD EPYC's 2 cores, start-up included (27.7/min)
+    visuotactile_trials_per_min=25.0,
     # verified collection with reference replay (about every candidate kept), kept/min on 2 workers
     # (bench_pipeline_454fb9f.txt: 13.8-15.3); a specialist that succeeds with rate p keeps about p^6
     kept_per_min_at_full_success=14.5,

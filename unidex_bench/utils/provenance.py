@@ -48,7 +48,20 @@ def versions() -> dict[str, str]:
     return out
 
 
+def cpu_model() -> str:
+    """The processor's model name (PhysX's CPU results differ between models, so records name it)."""
+    import platform
+
+    try:
+        for line in open("/proc/cpuinfo"):
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
 def provenance() -> dict:
-    """The code and package fields every run file and checkpoint records."""
+    """The code and package fields every run file and checkpoint records, and the CPU model."""
     return dict(code_commit=code_commit(), code_dirty=code_dirty(), code_diff_sha256=diff_sha256(),
-                versions=versions())
+                versions=versions(), cpu=cpu_model())
