@@ -92,9 +92,10 @@ CPU = ReproductionScale(
                    snapshot_every=100, save_every=10),
     demonstrations_per_object=30,
     eval_trials=100, eval_trials_generalist=50, eval_trials_unseen=20,
-    notes=("cpu scale: 120 updates of 2,400 transitions per specialist (288,000), not the paper's 1,000 of "
-           "8,192 x 800", "the bleach cleanser's reference weights 1,1,1,2,3 were set from reference replay's "
-           "failures on training seeds (leaderboards/specialists/021_bleach_cleanser_v3)"),
+    notes=("cpu scale: 120 updates of 2,400 transitions per specialist (288,000), not the paper's 1,000 "
+           "updates of 8,192 sub-scenes",
+           "the bleach cleanser's reference weights 1,1,1,2,3 were set from reference replay's failures on "
+           "training seeds (leaderboards/specialists/021_bleach_cleanser_v3)"),
 )
 
 PAPER = ReproductionScale(
