@@ -62,11 +62,6 @@ def score_checkpoint(policy, source: str, label: str, objects, trials: int, out:
                 per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
 
 
-def selection_label(run: Path, checkpoint: Path) -> str:
-    """How a checkpoint of ``run`` is named in its selection records: "last" or the snapshot's name."""
-    return "last" if Path(checkpoint) == Path(run) else Path(checkpoint).name
-
-
 def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
                       references=None) -> dict:
     """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
@@ -82,7 +77,7 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
         policy = load_policy(str(ckpt))
         sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
         modes.append(getattr(policy, "control_mode", None))
-        rows.append(score(policy, str(ckpt), selection_label(run, ckpt), sets[-1]))
+        rows.append(score(policy, str(ckpt), "last" if ckpt == run else ckpt.name, sets[-1]))
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
     replay = None
     if modes[best] == RESIDUAL_CONTROL:

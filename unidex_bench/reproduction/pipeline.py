@@ -27,6 +27,7 @@ from typing import Callable
 
 from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.reproduction.scales import RATES, ReproductionScale
+from unidex_bench.reproduction.tables import publish, write_tables
 
 STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask", "evaluation", "tables", "publish")
 
@@ -69,7 +70,7 @@ class Pipeline:
         return Path(root or self.out) / "manifests" / job.stage / (f"{job.name}.started.json" if started else f"{job.name}.json")
 
     def finished(self, stage: str, name: str) -> dict | None:
-        """The manifest of a finished job (here, or restorable from the archive), or None."""
+        """The manifest of a finished job under ``out``, or None."""
         path = self.out / "manifests" / stage / f"{name}.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
@@ -82,10 +83,7 @@ class Pipeline:
         if self.archive is None or not (self.archive / "manifests").is_dir():
             return 0
         restored = 0
-        for path in sorted((self.archive / "manifests").glob("*/*.json")):
-            if path.name.endswith(".started.json"):
-                continue
-            m = json.loads(path.read_text())
+        for path, m in _manifests(self.archive):
             here = self.out / "manifests" / m["stage"] / path.name
             if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
                 continue
@@ -93,9 +91,7 @@ class Pipeline:
             if not portable or not all((self.archive / "files" / rel).exists() for rel in portable):
                 continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
             for rel in portable:
-                src, dst = self.archive / "files" / rel, self.out / rel
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                (shutil.copytree(src, dst, dirs_exist_ok=True) if src.is_dir() else shutil.copy2(src, dst))
+                _copy(self.archive / "files" / rel, self.out / rel)
             here.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(here, path.read_text())
             restored += 1
@@ -136,9 +132,7 @@ class Pipeline:
         self.manifest_path(job, started=True).unlink(missing_ok=True)
         if self.archive is not None:
             for rel in portable + kept:
-                src, dst = self.out / rel, self.archive / "files" / rel
-                dst.parent.mkdir(parents=True, exist_ok=True)
-                (shutil.copytree(src, dst, dirs_exist_ok=True) if src.is_dir() else shutil.copy2(src, dst))
+                _copy(self.out / rel, self.archive / "files" / rel)
             atomic_write_text(self.manifest_path(job, root=self.archive), text)
         return outputs
 
@@ -345,14 +339,14 @@ class Pipeline:
         evals = self._evaluation_jobs()
         done = [self.finished("evaluation", j.name) for j in evals]
         keys = [d["key"] for d in done if d]
-        return [Job("tables", "table_4_1", dict(evaluations=keys, scale=self.scale.name), _tables,
+        return [Job("tables", "table_4_1", dict(evaluations=keys, scale=self.scale.name), write_tables,
                     (self.out, self.scale.to_dict()), paths=("tables",), projected_s=60.0,
                     waits_for=None if all(done) else "evaluation")]
 
     def _publish_jobs(self) -> list[Job]:
         done = self.finished("tables", "table_4_1")
         dest = self.publish_to / self.scale.name
-        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), _publish,
+        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
                     (self.out, dest), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
 
     # ---- running and planning ------------------------------------------------------------------------
@@ -381,8 +375,9 @@ class Pipeline:
                 for job in tqdm(todo, desc=stage, disable=not self.progress or len(todo) < 2):
                     self.run_job(job)
             if stage == "demonstrations":
-                _write_dataset_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"]
-                                                           for o in self.scale.objects])
+                from unidex_bench.specialists.collect import write_card
+
+                write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"] for o in self.scale.objects])
             atomic_write_text(self.out / "costs.md", format_costs(self))
 
     def _run_parallel(self, jobs: list[Job]) -> None:
@@ -405,6 +400,23 @@ class Pipeline:
 
 def _now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def _copy(src: Path, dst: Path) -> None:
+    """A file or a folder (merged into an existing one)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if src.is_dir():
+        shutil.copytree(src, dst, dirs_exist_ok=True)
+    else:
+        shutil.copy2(src, dst)
+
+
+def _manifests(root: Path):
+    """(path, manifest) of every finished job under ``root``, in stage order."""
+    order = {s: i for i, s in enumerate(STAGES)}
+    paths = [p for p in (root / "manifests").glob("*/*.json") if not p.name.endswith(".started.json")]
+    for path in sorted(paths, key=lambda p: (order.get(p.parent.name, len(STAGES)), p.name)):
+        yield path, json.loads(path.read_text())
 
 
 # ---- what the jobs do (module level: the demonstrations run them in worker processes) ----------------
@@ -485,12 +497,6 @@ def _collect(object_id: str, policy: str, dataset: Path, per_object: int, max_ca
     return collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
 
 
-def _write_dataset_card(dataset: Path, summaries: list[dict]) -> None:
-    from unidex_bench.specialists.collect import write_card
-
-    write_card(dataset, summaries)
-
-
 def _train_baseline(config: dict, out: Path, rel: str, progress: bool) -> dict:
     from unidex_bench.baselines.common import BaselineConfig
     from unidex_bench.baselines.train import train
@@ -511,18 +517,6 @@ def _evaluate(policy: str, objects: list, seeds: int, trials: int, workers: int,
     return dict(per_object=per, records=f"evaluation/records/{label}.jsonl",
                 portable=[f"evaluation/records/{label}.jsonl", f"evaluation/records/{label}.identity.json",
                           f"evaluation/runs/{label}.json"])
-
-
-def _tables(out: Path, scale: dict) -> dict:
-    from unidex_bench.reproduction.tables import write_tables
-
-    return write_tables(Path(out), scale)
-
-
-def _publish(out: Path, dest: Path) -> dict:
-    from unidex_bench.reproduction.tables import publish
-
-    return publish(Path(out), Path(dest))
 
 
 # ---- the plan and the costs ----------------------------------------------------------------------------
@@ -577,12 +571,7 @@ def format_costs(pipe: Pipeline) -> str:
     """The budget against what each finished job cost."""
     lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
              "|---|---|---|---|---|"]
-    for path in sorted((pipe.out / "manifests").glob("*/*.json")):
-        if path.name.endswith(".started.json"):
-            continue
-        m = json.loads(path.read_text())
+    for _, m in _manifests(pipe.out):
         ratio = f"{m['wall_s'] / m['projected_s']:.2f}" if m.get("projected_s") else "-"
         lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {_hours(m['wall_s'])} | {ratio} |")
-    order = {s: i for i, s in enumerate(STAGES)}
-    head, rows = lines[:4], sorted(lines[4:], key=lambda l: order.get(l.split(" | ")[0][2:], 99))
-    return "\n".join(head + rows) + "\n"
+    return "\n".join(lines) + "\n"

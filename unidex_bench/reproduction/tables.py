@@ -49,13 +49,22 @@ def _records_files(out: Path, label: str, objects) -> dict[str, Path]:
     return {o: path for o in objects} if path.is_file() else {}
 
 
-def _cells(out: Path, label: str, objects) -> dict[str, tuple[int, int]]:
-    cells = {}
+def _table(out: Path, label: str, objects):
+    """The evaluator's per-object table (``results.per_object``) of ``label``'s records on ``objects``."""
+    import pandas as pd
+
+    from unidex_bench.evaluation.results import per_object
+
+    by_file: dict[Path, list[str]] = {}
     for o, path in _records_files(out, label, objects).items():
-        mine = [r for r in load_records(path).values() if r["object_id"] == o]
-        if mine:
-            cells[o] = (sum(bool(r["success_once"]) for r in mine), len(mine))
-    return cells
+        by_file.setdefault(path, []).append(o)
+    parts = [t[t["object_id"].isin(objs)] for path, objs in by_file.items()
+             if len(t := per_object(load_records(path)))]
+    return pd.concat(parts, ignore_index=True) if parts else pd.DataFrame(columns=["object_id"])
+
+
+def _cells(table) -> dict[str, tuple[int, int]]:
+    return {r["object_id"]: (int(r["successes"]), int(r["trials"])) for _, r in table.iterrows()}
 
 
 def _fmt(cell) -> str:
@@ -104,7 +113,8 @@ def write_tables(out: Path, scale: dict) -> dict:
     objects, unseen = list(scale["objects"]), list(scale["unseen_objects"])
     folder = out / "tables"
     folder.mkdir(parents=True, exist_ok=True)
-    cells = {label: _cells(out, label, objects) for label, _, _ in ROWS}
+    tables = {label: _table(out, label, objects) for label, _, _ in ROWS}
+    cells = {label: _cells(t) for label, t in tables.items()}
     macros = {label: _macro(cells[label], objects) for label, _, _ in ROWS}
     spec, gen = cells["specialists"], cells["act_pcd_contact"]
     lines = [f"# Table 4.1 at the {scale['name']} scale", "",
@@ -125,7 +135,7 @@ def write_tables(out: Path, scale: dict) -> dict:
     for label, name, paper_macro in ROWS:
         lines.append(f"| {name} | {_macro_fmt(macros[label])} | {paper_macro if paper_macro is not None else '-'} | " +
                      " | ".join(_fmt(cells[label].get(o)) for o in objects) + " |")
-    unseen_cells = {label: _cells(out, f"{label}_unseen", unseen) for label, _, _ in ROWS[1:9]}
+    unseen_cells = {label: _cells(_table(out, f"{label}_unseen", unseen)) for label, _, _ in ROWS[1:9]}
     if unseen and any(unseen_cells.values()):
         lines += ["", "## The generalists on the unseen objects", "",
                   "| row | macro % [pooled Wilson 95%] | " + " | ".join(f"`{o}`" for o in unseen) + " |",
@@ -153,7 +163,9 @@ def write_tables(out: Path, scale: dict) -> dict:
                 comparisons=comparisons, paper=dict(specialist=PAPER_SPECIALIST, generalist=PAPER_GENERALIST,
                                                      macros={label: m for label, _, m in ROWS}))
     atomic_write_text(folder / "table_4_1.json", json.dumps(data, indent=1))
-    _figure_3(cells, objects, folder / "figure_3.png")
+    complete = {name.split(" (")[0]: tables[label] for label, name, _ in ROWS
+                if set(objects) <= set(tables[label]["object_id"])}
+    _figure_3(complete, folder / "figure_3.png")
     _figure_7(out, objects, mg, folder / "figure_7.png")
     return dict(macros={k: v and v["macro"] for k, v in macros.items()},
                 comparisons=[{k: c[k] for k in ("a", "b", "only_a", "only_b", "p_value", "verdict")} for c in comparisons],
@@ -164,21 +176,11 @@ def _macro_fmt(m) -> str:
     return "-" if m is None else f"{100 * m['macro']:.1f} [{100 * m['ci_low']:.0f}, {100 * m['ci_high']:.0f}]"
 
 
-def _figure_3(cells: dict, objects, png: Path) -> None:
-    """Grouped bars per object with Wilson whiskers (the paper's Fig. 3 panels), by the evaluator's chart."""
-    import pandas as pd
-
+def _figure_3(tables: dict, png: Path) -> None:
+    """Grouped bars per object with Wilson whiskers (the paper's Fig. 3 panels), by the evaluator's chart;
+    ``tables``: a row's name -> its per-object table, for the rows evaluated on every object."""
     from unidex_bench.evaluation.results import bar_chart
 
-    tables = {}
-    for label, name, _ in ROWS:
-        if cells[label] and all(o in cells[label] for o in objects):
-            rows = []
-            for o in objects:
-                k, n = cells[label][o]
-                lo, hi = wilson_interval(k, n)
-                rows.append(dict(object_id=o, rate=k / n, ci_low=lo, ci_high=hi))
-            tables[name.split(" (")[0]] = pd.DataFrame(rows)
     if tables:
         bar_chart(tables, png, title="Success per object (Wilson 95%)")
 
