@@ -2,6 +2,7 @@
 changed inputs and restoring from an archive, on a one-object pipeline of a few PPO updates."""
 
 import json
+import shutil
 from dataclasses import replace
 
 import pytest
@@ -45,6 +46,13 @@ def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_pat
     per_update = mt["num_envs"] * mt["rollout_steps"]
     assert mt["updates"] * per_update >= sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
     assert mt["updates"] * per_update - per_update < sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
+    # the headline generalists train from 2 seeds: seed 1 is its own job, and its own evaluation
+    seed1 = next(j for j in cpu.jobs("baselines") if j.name == "act_pcd_contact_seed1")
+    seed0 = next(j for j in cpu.jobs("baselines") if j.name == "act_pcd_contact")
+    assert (seed0.inputs["config"]["train"]["seed"], seed1.inputs["config"]["train"]["seed"]) == (0, 1)
+    assert seed1.args[2] == "baselines/act_pcd_contact_seed1" and seed1.key != seed0.key
+    assert {"act_pcd_only_seed1", "act_pcd_contact_seed1_unseen"} <= {j.name for j in cpu.jobs("evaluation")}
+    assert "act_state_seed1" not in {j.name for j in cpu.jobs("baselines")}
     with pytest.raises(ValueError, match="unknown reproduction scale"):
         get_scale("laptop")
     assert main(["reproduce", "--stages", "training", "--dry-run"]) == 2
@@ -97,6 +105,27 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     assert replay[1] == 2 and "| Reference replay (not in the paper) |" in text and "| 98.0 |" in text
     assert out["macros"]["specialists"] is None  # no specialist evaluated: no number, not a zero
     assert (pipe.out / "tables" / "figure_3.png").stat().st_size > 0
+    # two training seeds of a generalist (here both seeds' records are replay's): their spread is reported
+    # beside the intervals, and the paper's orderings are tested for each seed
+    records = pipe.out / "evaluation" / "records"
+    for label in ("act_pcd_contact", "act_pcd_contact_seed1", "act_pcd_only", "act_pcd_only_seed1"):
+        for suffix in (".jsonl", ".identity.json"):
+            shutil.copy(records / f"reference_replay{suffix}", records / f"{label}{suffix}")
+    assert pipe.scale.baseline_seeds == {"act_pcd_contact": 2, "act_pcd_only": 2}
+    write_tables(pipe.out, pipe.scale.to_dict())
+    data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
+    assert data["training_seeds"]["act_pcd_contact"]["spread"] == 0.0
+    assert "## Training seeds" in (pipe.out / "tables" / "table_4_1.md").read_text()
+    verdicts = {(c["a"], c["b"]) for c in data["comparisons"]}
+    assert {("act_pcd_contact", "act_pcd_only"), ("act_pcd_contact_seed1", "act_pcd_only_seed1")} <= verdicts
+    # the plan was written before the first job; the jobs the new seeds add are appended as a revision
+    before = (pipe.out / "plan.md").read_text()
+    seeded = Pipeline(replace(pipe.scale, baseline_seeds={"act_pcd_contact": 3}), pipe.out, progress=False,
+                      log=lambda _: None)
+    seeded.run(["references"])
+    after = (pipe.out / "plan.md").read_text()
+    assert after.startswith(before.rstrip("\n")) and "jobs added after the plan was written" in after
+    assert "| baselines | act_pcd_contact_seed2 |" in after and "| baselines | act_state |" not in after.split("Revision")[1]
     run_file = next((pipe.out / "evaluation" / "runs").glob("*.json"))
     run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=True)))
     with pytest.raises(ValueError, match="differed from its commit"):

@@ -21,12 +21,12 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Callable
 
 from unidex_bench.paths import atomic_write_text, file_sha256
-from unidex_bench.reproduction.scales import RATES, ReproductionScale
+from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
 
 STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask", "evaluation", "tables", "publish")
@@ -252,14 +252,18 @@ class Pipeline:
 
         s, data, jobs = self.scale, self._dataset_key(), []
         for name in s.baselines:
-            cfg = BaselineConfig.load(baseline_config_path(name, s.baseline_scale))
+            base = BaselineConfig.load(baseline_config_path(name, s.baseline_scale))
             family = ZOO[name][0]
             rate_key = "act_state" if name in ("act_state", "act_state_contact") else family
-            cost = cfg.train.steps * cfg.train.batch_size / RATES["train_samples_per_s"][rate_key]
-            jobs.append(Job("baselines", name, dict(config=cfg.to_dict(), dataset=data, versions=self._versions()),
-                            _train_baseline, (cfg.to_dict(), self.out, f"baselines/{name}", self.progress),
-                            paths=(f"baselines/{name}",), projected_s=cost,
-                            waits_for=None if data else "demonstrations"))
+            cost = base.train.steps * base.train.batch_size / RATES["train_samples_per_s"][rate_key]
+            for i in range(s.baseline_seeds.get(name, 1)):
+                # seed 0 is the configuration file as it is; seed i shifts its training seed by i
+                cfg = base if i == 0 else replace(base, train=replace(base.train, seed=base.train.seed + i))
+                label = baseline_label(name, i)
+                jobs.append(Job("baselines", label, dict(config=cfg.to_dict(), dataset=data, versions=self._versions()),
+                                _train_baseline, (cfg.to_dict(), self.out, f"baselines/{label}", self.progress),
+                                paths=(f"baselines/{label}",), projected_s=cost,
+                                waits_for=None if data else "demonstrations"))
         return jobs
 
     def _multitask_recipe(self) -> tuple[dict, bool]:
@@ -320,15 +324,14 @@ class Pipeline:
                 [o], s.eval_trials, RATES["state_trials_per_min"], None if chosen else "specialists")
         from unidex_bench.baselines.registry import ZOO
 
-        baselines = {j.name: j for j in self._baselines_jobs()}
-        for name in s.baselines:
-            job = baselines[name]
+        for job in self._baselines_jobs():
+            name = job.inputs["config"]["name"]
             visual = ZOO[name][0] == "act" and name not in ("act_state", "act_state_contact")
             rate = RATES["visuotactile_trials_per_min"] if visual else RATES["state_trials_per_min"]
-            for label, objects, trials in ((name, s.objects, s.eval_trials_generalist),
-                                           (f"{name}_unseen", s.unseen_objects, s.eval_trials_unseen)):
+            for label, objects, trials in ((job.name, s.objects, s.eval_trials_generalist),
+                                           (f"{job.name}_unseen", s.unseen_objects, s.eval_trials_unseen)):
                 if objects and trials:
-                    add(label, str(self.out / "baselines" / name), None, objects, trials, rate,
+                    add(label, str(self.out / "baselines" / job.name), None, objects, trials, rate,
                         None if self.is_done(job) else "baselines", upstream=None if job.waits_for else job.key)
         m = self._chosen("multitask", "multitask_rl")
         add("multitask_rl", m and str(self.out / m["checkpoint"]), m and m["checkpoint_sha256"], s.objects,
@@ -363,8 +366,14 @@ class Pipeline:
         restored = self.restore()
         if restored:
             self.log(f"restored {restored} finished jobs from {self.archive}")
-        if not (self.out / "plan.md").is_file():  # the budget, written down before the first job runs
-            atomic_write_text(self.out / "plan.md", format_plan(self, self.plan()))
+        plan_md = self.out / "plan.md"
+        if not plan_md.is_file():  # the budget, written down before the first job runs
+            atomic_write_text(plan_md, format_plan(self, self.plan()))
+        else:  # jobs the scale gained since: appended with their projections, the original budget kept as it was
+            text = plan_md.read_text()
+            added = [j for j in self.plan() if f"| {j.stage} | {j.name} |" not in text]
+            if added:
+                atomic_write_text(plan_md, text.rstrip("\n") + "\n\n" + format_revision(self, added))
         for stage in [s for s in STAGES if s in stages]:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
@@ -535,7 +544,7 @@ def _config_line(job: Job) -> str:
         return f"{i['per_object']} verified (5 verification rollouts), at most {i['max_candidates']} candidates"
     if job.stage == "baselines":
         t = i["config"]["train"]
-        return f"{i['config']['name']} ({i['config']['scale']}): {t['steps']} steps x batch {t['batch_size']}"
+        return f"{i['config']['name']} ({i['config']['scale']}): {t['steps']} steps x batch {t['batch_size']}, seed {t['seed']}"
     if job.stage == "evaluation":
         return f"{len(i['objects'])} objects x {i['seeds']} seed(s) x {i['trials']} trials"
     return ""
@@ -564,6 +573,17 @@ def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
         lines += [f"These are the paper's sizes at this machine's CPU rates. On a GPU (physx_cuda, not measured here) "
                   f"the paper reports about {PAPER_GPU_SPECIALISTS_AND_COLLECTION_H:.0f} h on one RTX 5090 for the "
                   "specialists and the collection.", ""]
+    return "\n".join(lines)
+
+
+def format_revision(pipe: Pipeline, added: list[Job]) -> str:
+    """Jobs added to the scale after its plan was written, and what they add to the budget."""
+    lines = [f"## Revision {_now()[:10]}: {len(added)} jobs added after the plan was written", "",
+             "| stage | job | configuration | projected |", "|---|---|---|---|"]
+    lines += [f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} |" for j in added]
+    extra = sum(j.projected_s / (pipe.scale.workers if j.stage == "demonstrations" else 1) for j in added)
+    total = sum(j.projected_s / (pipe.scale.workers if j.stage == "demonstrations" else 1) for j in pipe.plan())
+    lines += ["", f"They add {_hours(extra)}; the whole plan is now {_hours(total)} (before early stopping).", ""]
     return "\n".join(lines)
 
 

@@ -58,6 +58,9 @@ class ReproductionScale:
     max_candidates_per_kept: int = 20
     baselines: tuple = tuple(ZOO)
     baseline_scale: str = "cpu"
+    # training seeds per baseline (default 1): more than one reports the spread of a retrained baseline
+    # beside its Wilson interval; seed i > 0 runs as the job ``<name>_seed<i>``
+    baseline_seeds: dict = field(default_factory=dict)
     # multi-task RL: as many transitions as the specialists took together (as in the paper)
     multitask: dict = field(default_factory=dict)
     multitask_selection_trials: int = 10
@@ -83,6 +86,10 @@ _CPU_SPECIALIST = dict(num_envs=2, rollout_steps=1200, updates=120, lr=1e-5, cri
                        domain_randomization=False, augment_references=False, init_log_std_no_contact=-1.8971199848858813,
                        snapshot_every=20, save_every=10)
 
+# The two headline generalists (PCD+Contact and PCD Only) are trained from 2 seeds each: their difference
+# is the paper's RQ2 claim, so how much a retrained one moves matters beside the trials' intervals.
+_HEADLINE_SEEDS = {"act_pcd_contact": 2, "act_pcd_only": 2}
+
 CPU = ReproductionScale(
     name="cpu",
     specialist=_CPU_SPECIALIST,
@@ -91,6 +98,7 @@ CPU = ReproductionScale(
                    domain_randomization=False, augment_references=False, init_log_std_no_contact=-1.8971199848858813,
                    snapshot_every=100, save_every=10),
     demonstrations_per_object=30,
+    baseline_seeds=_HEADLINE_SEEDS,
     eval_trials=100, eval_trials_generalist=50, eval_trials_unseen=20,
     notes=("cpu scale: 120 updates of 2,400 transitions per specialist (288,000), not the paper's 1,000 "
            "updates of 8,192 sub-scenes",
@@ -106,6 +114,7 @@ PAPER = ReproductionScale(
     early_stop_rate=None,
     demonstrations_per_object=1000,
     baseline_scale="paper",
+    baseline_seeds=_HEADLINE_SEEDS,
     multitask=dict(sim_backend="physx_cuda", num_envs=8192, rollout_steps=50, minibatches=32, lr=3e-4, updates=10000,
                    snapshot_every=1000, save_every=10),
     multitask_selection_trials=20,
@@ -120,3 +129,8 @@ def get_scale(name: str, **changes) -> ReproductionScale:
     if name not in SCALES:
         raise ValueError(f"unknown reproduction scale {name!r}; choose one of {sorted(SCALES)}")
     return replace(SCALES[name], **changes) if changes else SCALES[name]
+
+
+def baseline_label(name: str, seed_index: int) -> str:
+    """The job and evaluation label of a baseline's ``seed_index``-th training seed."""
+    return name if seed_index == 0 else f"{name}_seed{seed_index}"

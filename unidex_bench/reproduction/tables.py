@@ -15,6 +15,7 @@ from unidex_bench.evaluation.compare import compare_records
 from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.reproduction.scales import baseline_label
 
 # Table 4.1 of the paper (500 trials per object, 5 seeds x 100): specialists and the PCD+Contact generalist
 PAPER_SPECIALIST = {"002_master_chef_can": 98.2, "004_sugar_box": 89.8, "005_tomato_soup_can": 98.0,
@@ -120,7 +121,8 @@ def write_tables(out: Path, scale: dict) -> dict:
     lines = [f"# Table 4.1 at the {scale['name']} scale", "",
              f"Success % [Wilson 95%] (successes/trials) per object: {scale['eval_seeds']} published seed(s); "
              f"{scale['eval_trials']} trials per object for the specialists, {scale['eval_trials_generalist']} for "
-             "the generalists. The paper's numbers (500 trials per object) stand beside ours.", "",
+             "the generalists (training seed 0; other seeds under *Training seeds*). The paper's numbers (500 trials per "
+             "object) stand beside ours.", "",
              "| object | Specialist RL (ours) | paper | Generalist PCD+Contact (ours) | paper | gap (ours, pp) | gap (paper) |",
              "|---|---|---|---|---|---|---|"]
     for o in objects:
@@ -143,8 +145,25 @@ def write_tables(out: Path, scale: dict) -> dict:
         for label, name, _ in ROWS[1:9]:
             lines.append(f"| {name} | {_macro_fmt(_macro(unseen_cells[label], unseen))} | " +
                          " | ".join(_fmt(unseen_cells[label].get(o)) for o in unseen) + " |")
-    comparisons = [c for c in (paired(out, a, b, objects) for a, b, _ in ORDERINGS) if c is not None]
-    claims = {(a, b): claim for a, b, claim in ORDERINGS}
+    seeds = scale.get("baseline_seeds") or {}
+    spreads = {label: _seed_spread(out, label, seeds[label], objects) for label, _, _ in ROWS if seeds.get(label, 1) > 1}
+    if spreads:
+        lines += ["", "## Training seeds", "",
+                  "The rows above are training seed 0. The same configuration retrained from other seeds, on the "
+                  "same evaluation trials: the spread between seeds is a second source of variation beside the "
+                  "trials' Wilson interval.", "",
+                  "| row | " + " | ".join(f"seed {i} macro % [pooled Wilson 95%]" for i in range(max(seeds.values()))) +
+                  " | spread (max - min, pp) |", "|---|" + "---|" * (max(seeds.values()) + 1)]
+        for label, name, _ in ROWS:
+            if label in spreads:
+                sp = spreads[label]
+                spread = "-" if sp["spread"] is None else f"{100 * sp['spread']:.1f}"
+                lines.append(f"| {name} | " + " | ".join(_macro_fmt(m) for m in sp["macros"]) + f" | {spread} |")
+    orderings = list(ORDERINGS) + [
+        (baseline_label(a, i), baseline_label(b, i), f"{claim}, training seed {i}")
+        for a, b, claim in ORDERINGS for i in range(1, min(seeds.get(a, 1), seeds.get(b, 1)))]
+    comparisons = [c for c in (paired(out, a, b, objects) for a, b, _ in orderings) if c is not None]
+    claims = {(a, b): claim for a, b, claim in orderings}
     lines += ["", "## The paper's orderings on paired trials", "",
               "Exact McNemar test over the trials both policies ran, summed over the seen objects; no correction "
               "for multiple comparisons.", "",
@@ -159,7 +178,7 @@ def write_tables(out: Path, scale: dict) -> dict:
         write_layout(table_4_1({o: spec[o][0] / spec[o][1] for o in objects}, {o: gen[o][0] / gen[o][1] for o in objects}),
                      folder / "table_4_1_layout")
     data = dict(scale=scale["name"], objects=objects, cells={k: {o: list(v) for o, v in c.items()} for k, c in cells.items()},
-                macros=macros, unseen={k: {o: list(v) for o, v in c.items()} for k, c in unseen_cells.items()},
+                macros=macros, training_seeds=spreads, unseen={k: {o: list(v) for o, v in c.items()} for k, c in unseen_cells.items()},
                 comparisons=comparisons, paper=dict(specialist=PAPER_SPECIALIST, generalist=PAPER_GENERALIST,
                                                      macros={label: m for label, _, m in ROWS}))
     atomic_write_text(folder / "table_4_1.json", json.dumps(data, indent=1))
@@ -170,6 +189,13 @@ def write_tables(out: Path, scale: dict) -> dict:
     return dict(macros={k: v and v["macro"] for k, v in macros.items()},
                 comparisons=[{k: c[k] for k in ("a", "b", "only_a", "only_b", "p_value", "verdict")} for c in comparisons],
                 portable=["tables"])
+
+
+def _seed_spread(out: Path, label: str, seeds: int, objects) -> dict:
+    """The macro-average of each training seed of ``label`` and their range (None until all are evaluated)."""
+    macros = [_macro(_cells(_table(out, baseline_label(label, i), objects)), objects) for i in range(seeds)]
+    rates = [m["macro"] for m in macros if m]
+    return dict(macros=macros, spread=max(rates) - min(rates) if len(rates) == seeds else None)
 
 
 def _macro_fmt(m) -> str:
