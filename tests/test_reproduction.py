@@ -9,7 +9,7 @@ import pytest
 
 from unidex_bench.cli import main
 from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
-from unidex_bench.reproduction.scales import CPU, get_scale
+from unidex_bench.reproduction.scales import CPU, RATES, get_scale, load_rates
 from unidex_bench.reproduction.tables import publish
 
 OBJ = "005_tomato_soup_can"
@@ -53,6 +53,18 @@ def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_pat
     assert seed1.args[2] == "baselines/act_pcd_contact_seed1" and seed1.key != seed0.key
     assert {"act_pcd_only_seed1", "act_pcd_contact_seed1_unseen"} <= {j.name for j in cpu.jobs("evaluation")}
     assert "act_state_seed1" not in {j.name for j in cpu.jobs("baselines")}
+    # rates measured elsewhere (benchmarks/measure_rates.py) project the same plan: twice the PPO rate,
+    # half the training part of a specialist's cost; a misspelt rate is named
+    rates = tmp_path / "rates.json"
+    rates.write_text(json.dumps(dict(ppo_transitions_per_s=2 * RATES["ppo_transitions_per_s"], machine={})))
+    faster = Pipeline(get_scale("cpu"), tmp_path / "cpu", rates=load_rates(rates), rates_source="measured")
+    frames = specialists[0]["updates"] * specialists[0]["num_envs"] * specialists[0]["rollout_steps"]
+    saved = cpu.jobs("specialists")[0].projected_s - faster.jobs("specialists")[0].projected_s
+    assert saved == pytest.approx(frames / RATES["ppo_transitions_per_s"] / 2)
+    rates.write_text(json.dumps(dict(ppo_rate=1.0)))
+    with pytest.raises(ValueError, match=r"unknown rates \['ppo_rate'\]"):
+        load_rates(rates)
+    assert main(["reproduce", "--dry-run", "--rates", str(tmp_path / "none.json")]) == 2
     with pytest.raises(ValueError, match="unknown reproduction scale"):
         get_scale("laptop")
     assert main(["reproduce", "--stages", "training", "--dry-run"]) == 2
@@ -74,6 +86,10 @@ def test_stages_skip_when_unchanged_rerun_when_changed_and_restore_from_an_archi
     pipe.run(["references", "specialists"])
     assert (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns == stamp
     assert "[specialists] 1 of 1 jobs done" in logs
+    # the costs: each finished job against its projection, and from them the paper scale's cost
+    costs = (pipe.out / "costs.md").read_text()
+    assert f"| specialists | {OBJ} |" in costs and "## The paper scale from these costs" in costs
+    assert "no GPU run has replaced" in costs
     # a fresh machine: the archive restores the finished jobs (their chosen checkpoints), nothing trains
     fresh = Pipeline(tiny_scale(), tmp_path / "fresh", archive=tmp_path / "archive", progress=False, log=logs.append)
     assert fresh.restore() == 2

@@ -297,6 +297,9 @@ def main(argv=None) -> int:
     rep.add_argument("--publish-to", type=Path, default=Path("leaderboards/reproduction"),
                      help="the publish stage copies the results into <this>/<scale>")
     rep.add_argument("--dry-run", action="store_true", help="print every stage, its configuration and projected cost")
+    rep.add_argument("--rates", type=Path, default=None,
+                     help="project costs from rates measured on this machine (JSON from benchmarks/measure_rates.py) "
+                     "instead of the shipped 2-core CPU rates")
     _hardware_parser(sub)
     args = parser.parse_args(argv)
     try:
@@ -403,14 +406,20 @@ def _dispatch(args) -> int:
         return _hardware(args)
     elif args.command == "reproduce":
         from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
-        from unidex_bench.reproduction.scales import get_scale
+        from unidex_bench.reproduction.scales import get_scale, load_rates
 
         stages = args.stages or list(STAGES)
         unknown = [s for s in stages if s not in STAGES]
         if unknown:
             raise UserError(f"--stages {' '.join(unknown)}: unknown; the stages, in order: {' '.join(STAGES)}")
+        rates = {}
+        if args.rates:
+            try:
+                rates = dict(rates=load_rates(args.rates), rates_source=f"the rates measured in `{args.rates}`")
+            except ValueError as e:
+                raise UserError(str(e)) from None
         pipe = Pipeline(get_scale(args.scale), args.out or Path("outputs/reproduction") / args.scale,
-                        archive=args.archive, publish_to=args.publish_to)
+                        archive=args.archive, publish_to=args.publish_to, **rates)
         if args.dry_run:  # writes nothing (jobs an --archive would restore show as to run)
             print(format_plan(pipe, pipe.plan(stages)))
         else:

@@ -21,7 +21,7 @@ import json
 import math
 import shutil
 import time
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
@@ -64,6 +64,8 @@ class Pipeline:
     publish_to: Path = Path("leaderboards/reproduction")
     progress: bool = True
     log: Callable[[str], None] = print
+    rates: dict = field(default_factory=lambda: dict(RATES))  # the projections' rates (``--rates``: measured elsewhere)
+    rates_source: str = "the rates in `unidex_bench/reproduction/scales.py` (measured on 2 CPU cores)"
 
     # ---- manifests -------------------------------------------------------------------------------------
     def manifest_path(self, job: Job, started: bool = False, root: Path | None = None) -> Path:
@@ -187,7 +189,7 @@ class Pipeline:
             recipe = self._specialist_recipe(o)
             frames = recipe["updates"] * recipe["num_envs"] * recipe["rollout_steps"]
             checkpoints = recipe["updates"] // recipe["snapshot_every"] + 1
-            cost = frames / RATES["ppo_transitions_per_s"] + checkpoints * s.selection_trials * 60 / RATES["state_trials_per_min"]
+            cost = frames / self.rates["ppo_transitions_per_s"] + checkpoints * s.selection_trials * 60 / self.rates["state_trials_per_min"]
             inputs = dict(recipe=recipe, references=refs and refs["sha256"], versions=self._versions(),
                           selection_trials=s.selection_trials, early_stop_rate=s.early_stop_rate)
             jobs.append(Job("specialists", o, inputs, _train_and_select_specialist,
@@ -231,7 +233,7 @@ class Pipeline:
         about p^6 of candidates are kept; a rollout's cost is RATES' kept trajectory (6 rollouts) over 6."""
         s = self.scale
         p = rate if rate is not None else (s.early_stop_rate or 0.9)
-        rollout_s = 60 / (RATES["kept_per_min_at_full_success"] / 2) / 6
+        rollout_s = 60 / (self.rates["kept_per_min_at_full_success"] / 2) / 6
         rollouts_per_candidate = sum(p ** i for i in range(6))
         needed = min(candidates, s.demonstrations_per_object / max(p ** 6, 1e-9))
         return needed * rollouts_per_candidate * rollout_s
@@ -255,7 +257,7 @@ class Pipeline:
             base = BaselineConfig.load(baseline_config_path(name, s.baseline_scale))
             family = ZOO[name][0]
             rate_key = "act_state" if name in ("act_state", "act_state_contact") else family
-            cost = base.train.steps * base.train.batch_size / RATES["train_samples_per_s"][rate_key]
+            cost = base.train.steps * base.train.batch_size / self.rates["train_samples_per_s"][rate_key]
             for i in range(s.baseline_seeds.get(name, 1)):
                 # seed 0 is the configuration file as it is; seed i shifts its training seed by i
                 cfg = base if i == 0 else replace(base, train=replace(base.train, seed=base.train.seed + i))
@@ -293,7 +295,7 @@ class Pipeline:
         recipe, known = self._multitask_recipe()
         frames = recipe["updates"] * recipe["num_envs"] * recipe["rollout_steps"]
         checkpoints = recipe["updates"] // recipe["snapshot_every"] + 1
-        cost = frames / RATES["ppo_transitions_per_s"] + checkpoints * s.multitask_selection_trials * len(s.objects) * 60 / RATES["state_trials_per_min"]
+        cost = frames / self.rates["ppo_transitions_per_s"] + checkpoints * s.multitask_selection_trials * len(s.objects) * 60 / self.rates["state_trials_per_min"]
         inputs = dict(recipe=recipe, references=refs and refs["sha256"], versions=self._versions(),
                       selection_trials=s.multitask_selection_trials)
         return [Job("multitask", "multitask_rl", inputs, _train_and_select_specialist,
@@ -316,18 +318,18 @@ class Pipeline:
                             paths=(f"evaluation/records/{label}.jsonl",),
                             projected_s=len(objects) * s.eval_seeds * trials * 60 / rate, waits_for=waits))
 
-        add("reference_replay", "reference_replay", None, s.objects, s.eval_trials, RATES["state_trials_per_min"],
+        add("reference_replay", "reference_replay", None, s.objects, s.eval_trials, self.rates["state_trials_per_min"],
             None if refs else "references")
         for o in s.objects:
             chosen = self._chosen("specialists", o)
             add(f"specialist_{o}", chosen and str(self.out / chosen["checkpoint"]), chosen and chosen["checkpoint_sha256"],
-                [o], s.eval_trials, RATES["state_trials_per_min"], None if chosen else "specialists")
+                [o], s.eval_trials, self.rates["state_trials_per_min"], None if chosen else "specialists")
         from unidex_bench.baselines.registry import ZOO
 
         for job in self._baselines_jobs():
             name = job.inputs["config"]["name"]
             visual = ZOO[name][0] == "act" and name not in ("act_state", "act_state_contact")
-            rate = RATES["visuotactile_trials_per_min"] if visual else RATES["state_trials_per_min"]
+            rate = self.rates["visuotactile_trials_per_min"] if visual else self.rates["state_trials_per_min"]
             for label, objects, trials in ((job.name, s.objects, s.eval_trials_generalist),
                                            (f"{job.name}_unseen", s.unseen_objects, s.eval_trials_unseen)):
                 if objects and trials:
@@ -335,7 +337,7 @@ class Pipeline:
                         None if self.is_done(job) else "baselines", upstream=None if job.waits_for else job.key)
         m = self._chosen("multitask", "multitask_rl")
         add("multitask_rl", m and str(self.out / m["checkpoint"]), m and m["checkpoint_sha256"], s.objects,
-            s.eval_trials_generalist, RATES["state_trials_per_min"], None if m else "multitask")
+            s.eval_trials_generalist, self.rates["state_trials_per_min"], None if m else "multitask")
         return jobs
 
     def _tables_jobs(self) -> list[Job]:
@@ -530,6 +532,8 @@ def _evaluate(policy: str, objects: list, seeds: int, trials: int, workers: int,
 
 # ---- the plan and the costs ----------------------------------------------------------------------------
 def _hours(seconds: float) -> str:
+    if seconds >= 100 * 3600:
+        return f"{seconds / 3600:,.0f} h"
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
 
 
@@ -555,7 +559,7 @@ def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
     the demonstrations stage runs ``workers`` objects at a time)."""
     s = pipe.scale
     lines = [f"# Reproduction plan: scale {s.name}", "", *[f"- {n}" for n in s.notes], "",
-             "Projected from the rates in `unidex_bench/reproduction/scales.py` (measured on 2 CPU cores).", "",
+             f"Projected from {pipe.rates_source}.", "",
              "| stage | job | configuration | projected | status |", "|---|---|---|---|---|"]
     total, by_stage = 0.0, {}
     for j in jobs:
@@ -564,16 +568,25 @@ def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
         total += share
         status = "done" if pipe.is_done(j) else (f"after {j.waits_for}" if j.waits_for else "to run")
         lines.append(f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} | {status} |")
-    lines += ["", "| stage | projected (2 cores) |", "|---|---|"]
+    lines += ["", "| stage | projected |", "|---|---|"]
     lines += [f"| {k} | {_hours(v)} |" for k, v in by_stage.items()]
     lines += [f"| **total** | **{_hours(total)}** |", ""]
     if s.name == "paper":
-        from unidex_bench.reproduction.scales import PAPER_GPU_SPECIALISTS_AND_COLLECTION_H
-
-        lines += [f"These are the paper's sizes at this machine's CPU rates. On a GPU (physx_cuda, not measured here) "
-                  f"the paper reports about {PAPER_GPU_SPECIALISTS_AND_COLLECTION_H:.0f} h on one RTX 5090 for the "
-                  "specialists and the collection.", ""]
+        lines += [_paper_gpu_note(pipe), ""]
     return "\n".join(lines)
+
+
+def _paper_gpu_note(pipe: Pipeline) -> str:
+    from unidex_bench.reproduction.scales import PAPER_GPU_SPECIALISTS_AND_COLLECTION_H
+
+    measured = pipe.rates != RATES
+    return ((f"These are the paper's sizes at {pipe.rates_source}. " if measured else
+             "These are the paper's sizes at this repository's 2-core CPU rates, which no GPU run has replaced: "
+             "physx_cuda and the zoo on a GPU have not been measured here. Measure the rates on the GPU machine "
+             "(`python benchmarks/measure_rates.py --scale paper --out rates.json`) and project with "
+             "`unidex-bench reproduce --scale paper --dry-run --rates rates.json`. ") +
+            f"The paper reports about {PAPER_GPU_SPECIALISTS_AND_COLLECTION_H:.0f} h on one RTX 5090 for the ten "
+            "specialists and their rollouts together.")
 
 
 def format_revision(pipe: Pipeline, added: list[Job]) -> str:
@@ -588,10 +601,39 @@ def format_revision(pipe: Pipeline, added: list[Job]) -> str:
 
 
 def format_costs(pipe: Pipeline) -> str:
-    """The budget against what each finished job cost."""
+    """The budget against what each finished job cost, and from it the paper scale's cost."""
     lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
              "|---|---|---|---|---|"]
+    measured, projected = {}, {}
     for _, m in _manifests(pipe.out):
         ratio = f"{m['wall_s'] / m['projected_s']:.2f}" if m.get("projected_s") else "-"
         lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {_hours(m['wall_s'])} | {ratio} |")
+        measured[m["stage"]] = measured.get(m["stage"], 0.0) + m["wall_s"]
+        projected[m["stage"]] = projected.get(m["stage"], 0.0) + m["projected_s"]
+    if pipe.scale.name != "paper" and measured:
+        lines += ["", *_paper_projection(pipe, measured, projected)]
     return "\n".join(lines) + "\n"
+
+
+def _paper_projection(pipe: Pipeline, measured: dict, projected: dict) -> list[str]:
+    """The paper scale's plan at the same rates, each stage corrected by what this scale's finished jobs
+    measured against their projection (stages with none finished: uncorrected)."""
+    from unidex_bench.reproduction.scales import get_scale
+
+    paper = Pipeline(get_scale("paper"), pipe.out / "paper-projection-not-written", rates=pipe.rates,
+                     rates_source=pipe.rates_source)
+    by_stage: dict[str, float] = {}
+    for j in paper.plan():
+        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + j.projected_s / (paper.scale.workers if j.stage == "demonstrations" else 1)
+    lines = ["## The paper scale from these costs", "",
+             "`--scale paper`'s jobs at the same rates, times the measured / projected ratio of this scale's finished "
+             "jobs in that stage (1 where none has finished).", "",
+             "| stage | measured / projected here | paper scale at these rates |", "|---|---|---|"]
+    total = 0.0
+    for stage, seconds in by_stage.items():
+        ratio = measured[stage] / projected[stage] if projected.get(stage) else None
+        cost = seconds * (ratio if ratio else 1.0)
+        total += cost
+        lines.append(f"| {stage} | {'-' if ratio is None else f'{ratio:.2f}'} | {_hours(cost)} |")
+    lines += [f"| **total** | | **{_hours(total)}** |", "", _paper_gpu_note(paper)]
+    return lines

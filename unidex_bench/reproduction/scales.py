@@ -134,3 +134,30 @@ def get_scale(name: str, **changes) -> ReproductionScale:
 def baseline_label(name: str, seed_index: int) -> str:
     """The job and evaluation label of a baseline's ``seed_index``-th training seed."""
     return name if seed_index == 0 else f"{name}_seed{seed_index}"
+
+
+def load_rates(path) -> dict:
+    """``RATES`` with the values measured elsewhere (a JSON file with any of its keys, as
+    ``benchmarks/measure_rates.py`` writes it), for projecting a scale's cost on another machine."""
+    import json
+    from pathlib import Path
+
+    path = Path(path)
+    if not path.is_file():
+        raise ValueError(f"--rates {path}: no such file; write one with `python benchmarks/measure_rates.py --out {path}`")
+    measured = json.loads(path.read_text())
+    rates = {k: (dict(v) if isinstance(v, dict) else v) for k, v in RATES.items()}
+    unknown = sorted(set(measured) - set(RATES) - {"machine", "measured"})
+    if unknown:
+        raise ValueError(f"--rates {path}: unknown rates {unknown}; the rates are {sorted(RATES)}")
+    for key, value in measured.items():
+        if key not in RATES:
+            continue
+        if isinstance(RATES[key], dict):
+            bad = sorted(set(value) - set(RATES[key]))
+            if bad:
+                raise ValueError(f"--rates {path}: {key} has unknown families {bad}; they are {sorted(RATES[key])}")
+            rates[key].update({k: float(v) for k, v in value.items()})
+        else:
+            rates[key] = float(value)
+    return rates
