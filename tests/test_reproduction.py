@@ -131,7 +131,10 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     write_tables(pipe.out, pipe.scale.to_dict())
     data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
     assert data["training_seeds"]["act_pcd_contact"]["spread"] == 0.0
-    assert "## Training seeds" in (pipe.out / "tables" / "table_4_1.md").read_text()
+    text = (pipe.out / "tables" / "table_4_1.md").read_text()
+    assert "## Training seeds" in text
+    assert "| PCD+Contact (training seed 1) | [act_pcd_contact_seed1](../evaluation/records/act_pcd_contact_seed1.jsonl) |" in text
+    assert "[reference_replay](../evaluation/runs/reference_replay.json)" in text
     verdicts = {(c["a"], c["b"]) for c in data["comparisons"]}
     assert {("act_pcd_contact", "act_pcd_only"), ("act_pcd_contact_seed1", "act_pcd_only_seed1")} <= verdicts
     # the plan was written before the first job; the jobs the new seeds add are appended as a revision

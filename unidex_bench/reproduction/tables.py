@@ -171,6 +171,20 @@ def write_tables(out: Path, scale: dict) -> dict:
     for c in comparisons:
         lines.append(f"| {claims[(c['a'], c['b'])]} | {c['a_successes']}/{c['trials']} | {c['b_successes']}/{c['trials']} | "
                      f"{c['only_a']} | {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
+    lines += ["", "## Where every number comes from", "",
+              "Each row's per-trial records and run file (commit, configuration, reference set, backend, versions, "
+              "CPU), relative to this folder.", "", "| row | records | run file |", "|---|---|---|"]
+    for label, name, _ in ROWS:
+        for i in range(seeds.get(label, 1)):
+            shown = baseline_label(label, i)
+            lines.append(f"| {name}{f' (training seed {i})' if i else ''} | {_links(out, shown, objects, 'records')} | "
+                         f"{_links(out, shown, objects, 'runs')} |")
+            if unseen and _records_files(out, f"{shown}_unseen", unseen):
+                lines.append(f"| {name}{f' (training seed {i})' if i else ''}, unseen objects | "
+                             f"{_links(out, f'{shown}_unseen', unseen, 'records')} | "
+                             f"{_links(out, f'{shown}_unseen', unseen, 'runs')} |")
+    lines += ["", "Figures: [Fig. 3](figure_3.png) (every row evaluated on every object), [Fig. 7a](figure_7.png) "
+              "(the specialists' training curves), [Fig. 7b](figure_7b.png) (multi-task RL's), where made."]
     atomic_write_text(folder / "table_4_1.md", "\n".join(lines) + "\n")
     if len(spec) == len(gen) == len(objects):  # the paper's own layout (rates only), as markdown, CSV and LaTeX
         from unidex_bench.evaluation.results import table_4_1, write_tables as write_layout
@@ -189,6 +203,17 @@ def write_tables(out: Path, scale: dict) -> dict:
     return dict(macros={k: v and v["macro"] for k, v in macros.items()},
                 comparisons=[{k: c[k] for k in ("a", "b", "only_a", "only_b", "p_value", "verdict")} for c in comparisons],
                 portable=["tables"])
+
+
+def _links(out: Path, label: str, objects, kind: str) -> str:
+    """Markdown links from tables/ to ``label``'s records (``kind`` "records") or run files ("runs")."""
+    files = sorted(set(_records_files(out, label, objects).values()))
+    if kind == "runs":
+        files = [out / "evaluation" / "runs" / f"{p.stem}.json" for p in files]
+        files = [p for p in files if p.is_file()]
+    if not files:
+        return "-"
+    return ", ".join(f"[{p.stem}](../evaluation/{kind}/{p.name})" for p in files)
 
 
 def _seed_spread(out: Path, label: str, seeds: int, objects) -> dict:
