@@ -8,7 +8,7 @@ from dataclasses import replace
 import pytest
 
 from unidex_bench.cli import main
-from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
+from unidex_bench.reproduction.pipeline import STAGES, Job, Pipeline, _manifests, format_plan
 from unidex_bench.reproduction.scales import CPU, RATES, get_scale, load_rates
 from unidex_bench.reproduction.tables import publish
 
@@ -149,3 +149,65 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=True)))
     with pytest.raises(ValueError, match="differed from its commit"):
         publish(pipe.out, tmp_path / "published")
+
+
+def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
+    """references -> specialist -> demonstrations -> two state baselines (one from 2 seeds) -> multi-task RL
+    -> every evaluation -> tables -> publish, on one object at sizes that run in minutes: the stages after
+    the specialists, which the cpu run reaches only after hours, are exercised here first."""
+    import unidex_bench.paths as paths
+    from unidex_bench.baselines.common import BaselineConfig
+
+    configs = tmp_path / "configs"
+    configs.mkdir()
+    for name in ("act_state", "act_state_contact"):
+        cfg = BaselineConfig.load(paths.baseline_config_path(name, "cpu"))
+        cfg = replace(cfg, train=replace(cfg.train, steps=3, batch_size=4, warmup_steps=1, val_every=3, val_batches=1,
+                                         save_every=3, snapshot_every=0))
+        (configs / f"{name}_cpu.json").write_text(json.dumps(cfg.to_dict()))
+    shipped = paths.baseline_config_path  # the paper-scale projection in costs.md reads the shipped files
+    monkeypatch.setattr(paths, "baseline_config_path", lambda name, scale: configs / f"{name}_{scale}.json"
+                        if (configs / f"{name}_{scale}.json").is_file() else shipped(name, scale))
+    scale = replace(tiny_scale(), references="scripted-v1", unseen_objects=("maxwell_coffee_can",),
+                    demonstrations_per_object=2, min_candidates=2, candidate_margin=1.0, max_candidates_per_kept=3,
+                    baselines=("act_state", "act_state_contact"), baseline_seeds={"act_state": 2},
+                    multitask=dict(num_envs=1, rollout_steps=8, hidden=[32, 32], minibatches=2, epochs=1, save_every=1,
+                                   snapshot_every=2),
+                    multitask_selection_trials=1, eval_trials=2, eval_trials_generalist=2, eval_trials_unseen=1)
+    pipe = Pipeline(scale, tmp_path / "run", progress=False, log=lambda _: None)
+    pipe.run([s for s in STAGES if s != "publish"])
+    done = {m["job"] for _, m in _manifests(pipe.out)}
+    assert {OBJ, "act_state", "act_state_seed1", "act_state_contact", "multitask_rl", "act_state_seed1_unseen",
+            "specialist_" + OBJ, "table_4_1"} <= done
+    assert pipe.finished("demonstrations", OBJ)["outputs"]["kept"] == 2
+    assert (pipe.out / "dataset" / "dataset_card.json").is_file()
+    # the baselines trained on that dataset: their jobs name it, and seed 1 is another training run
+    b0, b1 = pipe.finished("baselines", "act_state"), pipe.finished("baselines", "act_state_seed1")
+    assert b0["inputs"]["dataset"] == b1["inputs"]["dataset"] == pipe._dataset_key()
+    assert b0["outputs"]["checkpoint_sha256"] != b1["outputs"]["checkpoint_sha256"]
+    # multi-task RL took the specialist's transitions; every row's evaluation is in the tables
+    assert pipe.finished("multitask", "multitask_rl")["outputs"]["frames"] >= pipe.finished("specialists", OBJ)["outputs"]["frames"]
+    data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
+    for label in ("specialists", "act_state", "act_state_contact", "multitask_rl", "reference_replay"):
+        assert data["cells"][label][OBJ][1] == 2, label
+    assert data["unseen"]["act_state"]["maxwell_coffee_can"][1] == 1
+    assert data["training_seeds"]["act_state"]["spread"] is not None
+    assert any((c["a"], c["b"]) == ("act_state_contact", "act_state") for c in data["comparisons"])
+    costs = (pipe.out / "costs.md").read_text()
+    assert "| baselines | act_state_seed1 |" in costs and "| multitask | multitask_rl |" in costs
+    # publish copies what a reader needs (here the run files are marked clean, as a clean commit's are)
+    for run_file in (pipe.out / "evaluation" / "runs").glob("*.json"):
+        run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=False)))
+    out = publish(pipe.out, tmp_path / "published")
+    assert {"tables", "plan.md", "costs.md", "evaluation/records", "evaluation/runs"} <= set(out["copied"])
+    assert (tmp_path / "published" / "evaluation" / "records" / "act_state_seed1.jsonl").is_file()
+
+
+def test_parallel_jobs_each_leave_their_manifest(tmp_path):
+    """The demonstrations stage runs its objects in worker processes (spawned): every job's outputs come
+    back and each gets its manifest, in order."""
+    pipe = Pipeline(replace(tiny_scale(), workers=2), tmp_path / "run", progress=False, log=lambda _: None)
+    jobs = [Job("demonstrations", f"object_{i}", dict(i=i), json.loads, (json.dumps(dict(kept=i)),)) for i in range(3)]
+    pipe._run_parallel(jobs)
+    assert [pipe.finished("demonstrations", f"object_{i}")["outputs"]["kept"] for i in range(3)] == [0, 1, 2]
+    assert all(pipe.is_done(j) for j in jobs)

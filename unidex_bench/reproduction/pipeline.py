@@ -123,17 +123,18 @@ class Pipeline:
     def _finish(self, job: Job, outputs: dict, wall_s: float) -> dict:
         from unidex_bench.utils.provenance import provenance
 
-        # portable: what restores the job on another machine; kept: archived for the record, not restored
+        # portable: what restores the job on another machine; record_files: archived for the record, not
+        # restored (a job's own outputs may use any other name, e.g. a collection's "kept" count)
         portable = [p for p in outputs.pop("portable", []) if (self.out / p).exists()]
-        kept = [p for p in outputs.pop("kept", []) if (self.out / p).exists()]
+        record_files = [p for p in outputs.pop("record_files", []) if (self.out / p).exists()]
         manifest = dict(stage=job.stage, job=job.name, key=job.key, inputs=job.inputs, outputs=outputs,
-                        portable=portable, kept=kept, wall_s=round(wall_s, 1), projected_s=round(job.projected_s, 1),
+                        portable=portable, record_files=record_files, wall_s=round(wall_s, 1), projected_s=round(job.projected_s, 1),
                         finished=_now(), code=provenance())
         text = json.dumps(manifest, indent=1, default=str)
         atomic_write_text(self.manifest_path(job), text)
         self.manifest_path(job, started=True).unlink(missing_ok=True)
         if self.archive is not None:
-            for rel in portable + kept:
+            for rel in portable + record_files:
                 _copy(self.out / rel, self.archive / "files" / rel)
             atomic_write_text(self.manifest_path(job, root=self.archive), text)
         return outputs
@@ -515,7 +516,7 @@ def _train_baseline(config: dict, out: Path, rel: str, progress: bool) -> dict:
     run = train(BaselineConfig.from_dict(config), Path(out) / "dataset", Path(out) / rel, progress=progress)
     step = json.loads((run / "config.json").read_text())["training"]["step"]
     return dict(checkpoint=rel, checkpoint_sha256=file_sha256(run / "model.safetensors"), step=step,
-                kept=[f"{rel}/logs", f"{rel}/loss_curve.png", f"{rel}/config.json"])
+                record_files=[f"{rel}/logs", f"{rel}/loss_curve.png", f"{rel}/config.json"])
 
 
 def _evaluate(policy: str, objects: list, seeds: int, trials: int, workers: int, out: Path, label: str, references,
