@@ -252,9 +252,9 @@ def _figure_7(out: Path, objects, generalist_macro, png: Path) -> None:
 
 
 def publish(out: Path, dest: Path) -> dict:
-    """Copy the tables, figures, plan, costs, manifests, every evaluation's records and run file and the
-    chosen specialists' checkpoints into ``dest``. Refused for runs made from a working tree that
-    differed from its commit: a published number names a commit that made it."""
+    """Copy the tables, figures, plan, costs, manifests, every evaluation's records and run file, the reference
+    card and the dataset card into ``dest`` (the chosen checkpoints stay in the archive). Refused for runs
+    made from a working tree that differed from its commit: a published number names a commit that made it."""
     runs = sorted((out / "evaluation" / "runs").glob("*.json"))
     dirty = [p.stem for p in runs if json.loads(p.read_text()).get("code_dirty") is not False]
     if dirty:
