@@ -13,6 +13,7 @@ from unidex_bench.reproduction.scales import CPU, RATES, get_scale, load_rates
 from unidex_bench.reproduction.tables import publish
 
 OBJ = "005_tomato_soup_can"
+OBJ2 = "004_sugar_box"  # with OBJ, lifted by reference replay on the scripted references
 
 
 def tiny_scale(**changes):
@@ -99,14 +100,22 @@ def test_stages_skip_when_unchanged_rerun_when_changed_and_restore_from_an_archi
     fresh.run_job(next(j for j in fresh.jobs("evaluation") if j.name == f"specialist_{OBJ}"))
     records = fresh.out / "evaluation" / "records" / f"specialist_{OBJ}.jsonl"
     assert len(records.read_text().splitlines()) == 2
+    pipe.run_job(next(j for j in pipe.jobs("evaluation") if j.name == f"specialist_{OBJ}"))
     # changed inputs (another learning rate): the old run is moved aside and the job runs again
     changed = Pipeline(tiny_scale(lr=1e-4), tmp_path / "run", progress=False, log=logs.append)
     changed.run(["specialists"])
     assert changed.finished("specialists", OBJ)["key"] != spec["key"]
-    assert list((tmp_path / "run" / "specialists").glob(f"{OBJ}.stale-*"))
+    assert list((tmp_path / "run" / "stale" / "specialists").glob(f"{OBJ}.stale-*"))
+    assert [p.name for p in (tmp_path / "run" / "specialists").iterdir()] == [OBJ]
     # downstream of it, the evaluation job's inputs name the new checkpoint
     job = next(j for j in changed.jobs("evaluation") if j.name == f"specialist_{OBJ}")
     assert job.inputs["policy_sha256"] == changed.finished("specialists", OBJ)["outputs"]["checkpoint_sha256"]
+    # and it runs again: the old checkpoint's records, identity and run file are moved aside with it
+    changed.run_job(job)
+    aside = tmp_path / "run" / "stale" / "evaluation"
+    assert {p.name.split(".stale-")[0] for p in aside.rglob("*.stale-*")} == {
+        f"specialist_{OBJ}.jsonl", f"specialist_{OBJ}.identity.json", f"specialist_{OBJ}.json"}
+    assert changed.is_done(job)
 
 
 def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
@@ -152,9 +161,9 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
 
 
 def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
-    """references -> specialist -> demonstrations -> two state baselines (one from 2 seeds) -> multi-task RL
-    -> every evaluation -> tables -> publish, on one object at sizes that run in minutes: the stages after
-    the specialists, which the cpu run reaches only after hours, are exercised here first."""
+    """references -> 2 specialists -> demonstrations (2 workers) -> two state baselines (one from 2 seeds) ->
+    multi-task RL over both objects -> every evaluation -> tables -> publish, at sizes that run in minutes:
+    the stages after the specialists, which the cpu run reaches only after hours, are exercised here first."""
     import unidex_bench.paths as paths
     from unidex_bench.baselines.common import BaselineConfig
 
@@ -168,7 +177,8 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     shipped = paths.baseline_config_path  # the paper-scale projection in costs.md reads the shipped files
     monkeypatch.setattr(paths, "baseline_config_path", lambda name, scale: configs / f"{name}_{scale}.json"
                         if (configs / f"{name}_{scale}.json").is_file() else shipped(name, scale))
-    scale = replace(tiny_scale(), references="scripted-v1", unseen_objects=("maxwell_coffee_can",),
+    scale = replace(tiny_scale(), references="scripted-v1", objects=(OBJ, OBJ2), unseen_objects=("maxwell_coffee_can",),
+                    workers=2,
                     demonstrations_per_object=2, min_candidates=2, candidate_margin=1.0, max_candidates_per_kept=3,
                     baselines=("act_state", "act_state_contact"), baseline_seeds={"act_state": 2},
                     multitask=dict(num_envs=1, rollout_steps=8, hidden=[32, 32], minibatches=2, epochs=1, save_every=1,
@@ -179,7 +189,10 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     done = {m["job"] for _, m in _manifests(pipe.out)}
     assert {OBJ, "act_state", "act_state_seed1", "act_state_contact", "multitask_rl", "act_state_seed1_unseen",
             "specialist_" + OBJ, "table_4_1"} <= done
-    assert pipe.finished("demonstrations", OBJ)["outputs"]["kept"] == 2
+    assert [pipe.finished("demonstrations", o)["outputs"]["kept"] for o in (OBJ, OBJ2)] == [2, 2]
+    # the two objects collected side by side, each job timed in its own worker
+    walls = [pipe.finished("demonstrations", o)["wall_s"] for o in (OBJ, OBJ2)]
+    assert 0 < max(walls) < 2 * min(walls) + 30
     assert (pipe.out / "dataset" / "dataset_card.json").is_file()
     # the baselines trained on that dataset: their jobs name it, and seed 1 is another training run
     b0, b1 = pipe.finished("baselines", "act_state"), pipe.finished("baselines", "act_state_seed1")
@@ -189,7 +202,11 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     assert pipe.finished("multitask", "multitask_rl")["outputs"]["frames"] >= pipe.finished("specialists", OBJ)["outputs"]["frames"]
     data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
     for label in ("specialists", "act_state", "act_state_contact", "multitask_rl", "reference_replay"):
-        assert data["cells"][label][OBJ][1] == 2, label
+        assert data["cells"][label][OBJ][1] == data["cells"][label][OBJ2][1] == 2, label
+    # multi-task RL is one policy over both objects, chosen on both
+    multitask = pipe.finished("multitask", "multitask_rl")
+    assert multitask["inputs"]["recipe"]["object_ids"] == [OBJ, OBJ2]
+    assert json.loads((pipe.out / "multitask" / "selection" / "selection.json").read_text())["objects"] == [OBJ, OBJ2]
     assert data["unseen"]["act_state"]["maxwell_coffee_can"][1] == 1
     assert data["training_seeds"]["act_state"]["spread"] is not None
     assert any((c["a"], c["b"]) == ("act_state_contact", "act_state") for c in data["comparisons"])

@@ -9,7 +9,7 @@ the hashes of the upstream artifacts it reads) are hashed into its key. A finish
 ``manifests/<stage>/<job>.json`` with its key, its outputs, its wall time and the code's provenance,
 and is skipped while the key is unchanged and its outputs exist. A job that stopped part way resumes,
 because every command under it resumes (training from its checkpoint, collection from its shards,
-evaluation trial by trial). A job whose inputs changed moves its old outputs aside (``*.stale-<key>``)
+evaluation trial by trial). A job whose inputs changed moves its old outputs aside (``stale/<path>.stale-<key>``)
 and starts again. ``--dry-run`` prints every job, its configuration and its projected cost from
 ``scales.RATES`` without running anything.
 """
@@ -112,9 +112,11 @@ class Pipeline:
         if stale:  # the inputs changed: what the old inputs made is kept aside, not resumed into
             for rel in job.paths:
                 p = self.out / rel
-                if p.exists():
-                    p.rename(p.with_name(f"{p.name}.stale-{stale}"))
-                    self.log(f"{job.stage}/{job.name}: inputs changed; moved {rel} aside to {p.name}.stale-{stale}")
+                if p.exists():  # under stale/, outside the folders later stages read (the dataset's, say)
+                    aside = self.out / "stale" / f"{rel}.stale-{stale}"
+                    aside.parent.mkdir(parents=True, exist_ok=True)
+                    p.rename(aside)
+                    self.log(f"{job.stage}/{job.name}: inputs changed; moved {rel} aside to {aside.relative_to(self.out)}")
             self.manifest_path(job).unlink(missing_ok=True)
         resumed = before is not None and before["key"] == job.key
         atomic_write_text(started, json.dumps(dict(key=job.key, inputs=job.inputs, started=_now()), indent=1, default=str))
@@ -248,12 +250,17 @@ class Pipeline:
             return None
         return hashlib.sha256("".join(j.key for j in jobs).encode()).hexdigest()[:16]
 
+    def _dataset_complete(self) -> bool:
+        """Every collection job finished under its current inputs: a baseline trains on the whole dataset."""
+        return all(self.is_done(j) for j in self._demonstrations_jobs())
+
     def _baselines_jobs(self) -> list[Job]:
         from unidex_bench.baselines.common import BaselineConfig
         from unidex_bench.baselines.registry import ZOO
         from unidex_bench.paths import baseline_config_path
 
         s, data, jobs = self.scale, self._dataset_key(), []
+        complete = data is not None and self._dataset_complete()
         for name in s.baselines:
             base = BaselineConfig.load(baseline_config_path(name, s.baseline_scale))
             family = ZOO[name][0]
@@ -266,7 +273,7 @@ class Pipeline:
                 jobs.append(Job("baselines", label, dict(config=cfg.to_dict(), dataset=data, versions=self._versions()),
                                 _train_baseline, (cfg.to_dict(), self.out, f"baselines/{label}", self.progress),
                                 paths=(f"baselines/{label}",), projected_s=cost,
-                                waits_for=None if data else "demonstrations"))
+                                waits_for=None if complete else "demonstrations"))
         return jobs
 
     def _multitask_recipe(self) -> tuple[dict, bool]:
@@ -316,7 +323,8 @@ class Pipeline:
             jobs.append(Job("evaluation", label, inputs, _evaluate,
                             (policy, list(objects), s.eval_seeds, trials, s.workers, ev, label, refs and refs["id"],
                              s.eval_device, self.progress),
-                            paths=(f"evaluation/records/{label}.jsonl",),
+                            paths=(f"evaluation/records/{label}.jsonl", f"evaluation/records/{label}.identity.json",
+                                   f"evaluation/runs/{label}.json"),
                             projected_s=len(objects) * s.eval_seeds * trials * 60 / rate, waits_for=waits))
 
         add("reference_replay", "reference_replay", None, s.objects, s.eval_trials, self.rates["state_trials_per_min"],
@@ -343,14 +351,15 @@ class Pipeline:
 
     def _tables_jobs(self) -> list[Job]:
         evals = self._evaluation_jobs()
-        done = [self.finished("evaluation", j.name) for j in evals]
+        done = [self.finished("evaluation", j.name) if self.is_done(j) else None for j in evals]
         keys = [d["key"] for d in done if d]
         return [Job("tables", "table_4_1", dict(evaluations=keys, scale=self.scale.name), write_tables,
                     (self.out, self.scale.to_dict()), paths=("tables",), projected_s=60.0,
                     waits_for=None if all(done) else "evaluation")]
 
     def _publish_jobs(self) -> list[Job]:
-        done = self.finished("tables", "table_4_1")
+        tables = self._tables_jobs()[0]
+        done = self.finished("tables", "table_4_1") if self.is_done(tables) else None
         dest = self.publish_to / self.scale.name
         return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
                     (self.out, dest), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
@@ -370,6 +379,9 @@ class Pipeline:
         if restored:
             self.log(f"restored {restored} finished jobs from {self.archive}")
         plan_md = self.out / "plan.md"
+        archived_plan = self.archive / "plan.md" if self.archive is not None else None
+        if not plan_md.is_file() and archived_plan is not None and archived_plan.is_file():
+            shutil.copy2(archived_plan, plan_md)  # a fresh machine: the budget written before the first job
         if not plan_md.is_file():  # the budget, written down before the first job runs
             atomic_write_text(plan_md, format_plan(self, self.plan()))
         else:  # jobs the scale gained since: appended with their projections, the original budget kept as it was
@@ -377,6 +389,8 @@ class Pipeline:
             added = [j for j in self.plan() if f"| {j.stage} | {j.name} |" not in text]
             if added:
                 atomic_write_text(plan_md, text.rstrip("\n") + "\n\n" + format_revision(self, added))
+        if archived_plan is not None:
+            _copy(plan_md, archived_plan)
         for stage in [s for s in STAGES if s in stages]:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
@@ -399,15 +413,23 @@ class Pipeline:
         earlier = {job.name: self._begin(job) for job in jobs}  # raises first for a job that waits
         t0 = time.monotonic()
         with ProcessPoolExecutor(min(self.scale.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
-            futures = {job.name: pool.submit(job.fn, *job.args) for job in jobs}
-            for job in jobs:  # manifests in order; each object's wall is the stage's so far (they overlap)
+            futures = {job.name: pool.submit(_timed, job.fn, *job.args) for job in jobs}
+            for job in jobs:  # manifests in order; each job's wall is its own, in its worker
                 try:
-                    outputs = futures[job.name].result()
-                except BaseException:
+                    outputs, seconds = futures[job.name].result()
+                except BaseException:  # the stage's time so far, split among the jobs it ran side by side
+                    share = (time.monotonic() - t0) * min(self.scale.workers, len(jobs)) / len(jobs)
                     for j in jobs:
-                        self._record_wall(j, earlier[j.name] + time.monotonic() - t0)
+                        if not self.is_done(j):
+                            self._record_wall(j, earlier[j.name] + share)
                     raise
-                self._finish(job, outputs, earlier[job.name] + time.monotonic() - t0)
+                self._finish(job, outputs, earlier[job.name] + seconds)
+
+
+def _timed(fn: Callable, *args) -> tuple[dict, float]:
+    """``fn(*args)`` and the seconds it took (in a worker process, so each job's cost is its own)."""
+    t0 = time.monotonic()
+    return fn(*args), time.monotonic() - t0
 
 
 def _now() -> str:
@@ -474,18 +496,26 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
     run = Path(out) / rel
     marker = run / "early_stop.json"
     name = "multitask_rl" if cfg.multi_task else f"specialist_{cfg.object_ids[0]}"
+
+    def check_early_stop(update: int) -> None:
+        """Score the snapshot at ``update`` on the selection trials (resuming its records); mark the stop."""
+        snap = run / "snapshots" / f"update_{update:04d}"
+        if early_stop_rate is None or update >= cfg.updates or not snap.is_dir():
+            return
+        policy = load_policy(str(snap))
+        row = score_checkpoint(policy, str(snap), snap.name, cfg.object_ids, trials, run / "selection",
+                               reference_set_for_policy(policy), workers, progress)
+        if row["rate"] >= early_stop_rate:
+            atomic_write_text(marker, json.dumps(dict(update=update, rate=row["rate"], rule=f"a snapshot at "
+                              f">= {early_stop_rate} on the selection trials stops training"), indent=1))
+
     update = _updates_done(run)
+    if update and update % cfg.snapshot_every == 0 and not marker.is_file():
+        check_early_stop(update)  # stopped between the snapshot and its score: score it before going on
     while update < cfg.updates and not marker.is_file():
         update = min(cfg.updates, (update // cfg.snapshot_every + 1) * cfg.snapshot_every)
         train(cfg, run, progress_bar=progress, name=name, until_update=update)
-        if early_stop_rate is not None and update < cfg.updates:
-            snap = run / "snapshots" / f"update_{update:04d}"
-            policy = load_policy(str(snap))
-            row = score_checkpoint(policy, str(snap), snap.name, cfg.object_ids, trials, run / "selection",
-                                   reference_set_for_policy(policy), workers, progress)
-            if row["rate"] >= early_stop_rate:
-                atomic_write_text(marker, json.dumps(dict(update=update, rate=row["rate"], rule=f"a snapshot at "
-                                  f">= {early_stop_rate} on the selection trials stops training"), indent=1))
+        check_early_stop(update)
     summary = select_checkpoint(run, cfg.object_ids, trials, workers, progress)
     rows = {r["checkpoint"]: r for r in summary["checkpoints"]}
     chosen, last = rows[summary["chosen"]], rows[summary["last"]]
