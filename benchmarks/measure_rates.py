@@ -113,6 +113,11 @@ def main() -> None:
     from unidex_bench.utils.provenance import provenance
 
     scale = get_scale(args.scale)
+    import torch
+
+    if scale.eval_device == "cuda" and not torch.cuda.is_available():
+        sys.exit(f"the {args.scale} scale simulates on physx_cuda and evaluates on the GPU, and this machine has no "
+                 "CUDA device: run this on the GPU machine, or measure the cpu scale with --scale cpu")
     rates: dict = {}
     with tempfile.TemporaryDirectory(prefix="unidex_rates_") as tmp:
         root = Path(tmp)
@@ -125,8 +130,6 @@ def main() -> None:
         for family, name in FAMILY_BASELINES.items():
             rates["train_samples_per_s"][family] = train_rate(name, scale.baseline_scale, dataset, args.train_steps, root)
     code = provenance()
-    import torch
-
     gpu = torch.cuda.get_device_name(0) if torch.cuda.is_available() else None
     rates["machine"] = dict(cpu=code.get("cpu"), gpu=gpu, scale=args.scale, commit=code.get("code_commit"),
                             dirty=code.get("code_dirty"), versions=code.get("versions"))
