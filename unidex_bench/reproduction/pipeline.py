@@ -585,6 +585,11 @@ def _config_line(job: Job) -> str:
     return ""
 
 
+def _share(pipe: Pipeline, job: Job) -> float:
+    """A job's part of the plan's wall time: the demonstrations stage runs ``workers`` objects at a time."""
+    return job.projected_s / (pipe.scale.workers if job.stage == "demonstrations" else 1)
+
+
 def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
     """Every stage and job with its configuration and projected cost (single-process stages add up;
     the demonstrations stage runs ``workers`` objects at a time)."""
@@ -594,7 +599,7 @@ def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
              "| stage | job | configuration | projected | status |", "|---|---|---|---|---|"]
     total, by_stage = 0.0, {}
     for j in jobs:
-        share = j.projected_s / (s.workers if j.stage == "demonstrations" else 1)
+        share = _share(pipe, j)
         by_stage[j.stage] = by_stage.get(j.stage, 0.0) + share
         total += share
         status = "done" if pipe.is_done(j) else (f"after {j.waits_for}" if j.waits_for else "to run")
@@ -625,8 +630,8 @@ def format_revision(pipe: Pipeline, added: list[Job]) -> str:
     lines = [f"## Revision {_now()[:10]}: {len(added)} jobs added after the plan was written", "",
              "| stage | job | configuration | projected |", "|---|---|---|---|"]
     lines += [f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} |" for j in added]
-    extra = sum(j.projected_s / (pipe.scale.workers if j.stage == "demonstrations" else 1) for j in added)
-    total = sum(j.projected_s / (pipe.scale.workers if j.stage == "demonstrations" else 1) for j in pipe.plan())
+    extra = sum(_share(pipe, j) for j in added)
+    total = sum(_share(pipe, j) for j in pipe.plan())
     lines += ["", f"They add {_hours(extra)}; the whole plan is now {_hours(total)} (before early stopping).", ""]
     return "\n".join(lines)
 
@@ -655,7 +660,7 @@ def _paper_projection(pipe: Pipeline, measured: dict, projected: dict) -> list[s
                      rates_source=pipe.rates_source)
     by_stage: dict[str, float] = {}
     for j in paper.plan():
-        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + j.projected_s / (paper.scale.workers if j.stage == "demonstrations" else 1)
+        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + _share(paper, j)
     lines = ["## The paper scale from these costs", "",
              "`--scale paper`'s jobs at the same rates, times the measured / projected ratio of this scale's finished "
              "jobs in that stage (1 where none has finished).", "",
