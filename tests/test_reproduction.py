@@ -184,7 +184,8 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
                     multitask=dict(num_envs=1, rollout_steps=8, hidden=[32, 32], minibatches=2, epochs=1, save_every=1,
                                    snapshot_every=2),
                     multitask_selection_trials=1, eval_trials=2, eval_trials_generalist=2, eval_trials_unseen=1)
-    pipe = Pipeline(scale, tmp_path / "run", progress=False, log=lambda _: None)
+    archive = tmp_path / "archive"
+    pipe = Pipeline(scale, tmp_path / "run", archive=archive, progress=False, log=lambda _: None)
     pipe.run([s for s in STAGES if s != "publish"])
     done = {m["job"] for _, m in _manifests(pipe.out)}
     assert {OBJ, "act_state", "act_state_seed1", "act_state_contact", "multitask_rl", "act_state_seed1_unseen",
@@ -212,6 +213,20 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     assert any((c["a"], c["b"]) == ("act_state_contact", "act_state") for c in data["comparisons"])
     costs = (pipe.out / "costs.md").read_text()
     assert "| baselines | act_state_seed1 |" in costs and "| multitask | multitask_rl |" in costs
+    # each baseline is evaluated as soon as it is trained, before the next one trains
+    manifest = lambda stage, job: (pipe.out / "manifests" / stage / f"{job}.json").stat().st_mtime_ns
+    assert manifest("evaluation", "act_state_unseen") < manifest("baselines", "act_state_seed1")
+    # a fresh machine with the archive: the baselines' evaluations are restored, so neither the dataset
+    # nor any baseline is made again, and the tables are written from the restored records
+    logs = []
+    fresh = Pipeline(scale, tmp_path / "fresh", archive=archive, progress=False, log=logs.append)
+    fresh.run([s for s in STAGES if s != "publish"])
+    assert "[demonstrations] not needed: every baseline's evaluations are done" in logs
+    assert "[baselines] not needed: every baseline's evaluations are done" in logs
+    assert not (fresh.out / "baselines").exists() and not (fresh.out / "dataset" / OBJ).exists()
+    assert (fresh.out / "dataset" / "dataset_card.json").is_file()  # restored, for publishing
+    assert json.loads((fresh.out / "tables" / "table_4_1.json").read_text())["cells"] == data["cells"]
+    assert "| baselines | act_state_seed1 |" in (fresh.out / "costs.md").read_text()  # the archive's manifests
     # publish copies what a reader needs (here the run files are marked clean, as a clean commit's are)
     for run_file in (pipe.out / "evaluation" / "runs").glob("*.json"):
         run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=False)))

@@ -29,6 +29,8 @@ from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
 
+# The dataset's card and README: published with the tables (the dataset itself is regenerated, not archived)
+DATASET_CARD_FILES = ("dataset/dataset_card.json", "dataset/README.md")
 STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask", "evaluation", "tables", "publish")
 
 
@@ -97,6 +99,9 @@ class Pipeline:
             here.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(here, path.read_text())
             restored += 1
+        for rel in DATASET_CARD_FILES:  # the card of a dataset collected on another machine, for publishing
+            if (self.archive / "files" / rel).is_file() and not (self.out / rel).exists():
+                _copy(self.archive / "files" / rel, self.out / rel)
         return restored
 
     def _begin(self, job: Job) -> float:
@@ -342,8 +347,10 @@ class Pipeline:
             for label, objects, trials in ((job.name, s.objects, s.eval_trials_generalist),
                                            (f"{job.name}_unseen", s.unseen_objects, s.eval_trials_unseen)):
                 if objects and trials:
+                    # keyed by the training job's key as soon as the dataset's identity is known (the job
+                    # need not have run here: its evaluation may be restored from the archive)
                     add(label, str(self.out / "baselines" / job.name), None, objects, trials, rate,
-                        None if self.is_done(job) else "baselines", upstream=None if job.waits_for else job.key)
+                        None if self.is_done(job) else "baselines", upstream=job.key if job.inputs["dataset"] else None)
         m = self._chosen("multitask", "multitask_rl")
         add("multitask_rl", m and str(self.out / m["checkpoint"]), m and m["checkpoint_sha256"], s.objects,
             s.eval_trials_generalist, self.rates["state_trials_per_min"], None if m else "multitask")
@@ -363,6 +370,16 @@ class Pipeline:
         dest = self.publish_to / self.scale.name
         return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
                     (self.out, dest), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+
+    def _evaluations_of(self, baseline: Job) -> list[Job]:
+        """A baselines job's evaluations (the seen objects and the unseen ones)."""
+        labels = (baseline.name, f"{baseline.name}_unseen")
+        return [j for j in self._evaluation_jobs() if j.name in labels]
+
+    def _baselines_to_train(self) -> list[Job]:
+        """The baselines jobs still needed: those with an evaluation not done under its current inputs (a
+        baseline's checkpoint stays out of the archive; its evaluations' records are what later stages read)."""
+        return [j for j in self._baselines_jobs() if not all(self.is_done(e) for e in self._evaluations_of(j))]
 
     # ---- running and planning ------------------------------------------------------------------------
     def plan(self, stages=STAGES) -> list[Job]:
@@ -395,15 +412,32 @@ class Pipeline:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
             self.log(f"[{stage}] {len(jobs) - len(todo)} of {len(jobs)} jobs done" + (", running the rest" if todo else ""))
+            needs_dataset = stage in ("demonstrations", "baselines") and bool(self.scale.baselines)
+            needed = {j.name for j in self._baselines_to_train()} if needs_dataset else set()
+            if todo and needs_dataset and not needed:
+                # every baseline is evaluated already (say, restored on a fresh machine): neither the
+                # dataset nor their checkpoints are needed downstream
+                self.log(f"[{stage}] not needed: every baseline's evaluations are done")
+                continue
             if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
                 self._run_parallel(todo)  # one object per process, as `collect --workers` does
             else:
                 for job in tqdm(todo, desc=stage, disable=not self.progress or len(todo) < 2):
+                    if stage == "baselines" and job.name not in needed:
+                        continue  # evaluated already: its checkpoint is not needed downstream
                     self.run_job(job)
+                    if stage == "baselines" and "evaluation" in stages:
+                        # evaluated as soon as trained: its records (archived) are what later stages read,
+                        # so a run that changes machines loses at most the baseline in progress
+                        for ev in self._evaluations_of(job):
+                            self.run_job(ev)
             if stage == "demonstrations":
                 from unidex_bench.specialists.collect import write_card
 
                 write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"] for o in self.scale.objects])
+                if self.archive is not None:  # the card is published; the dataset is regenerated, not archived
+                    for rel in DATASET_CARD_FILES:
+                        _copy(self.out / rel, self.archive / "files" / rel)
             atomic_write_text(self.out / "costs.md", format_costs(self))
 
     def _run_parallel(self, jobs: list[Job]) -> None:
@@ -451,6 +485,17 @@ def _manifests(root: Path):
     paths = [p for p in (root / "manifests").glob("*/*.json") if not p.name.endswith(".started.json")]
     for path in sorted(paths, key=lambda p: (order.get(p.parent.name, len(STAGES)), p.name)):
         yield path, json.loads(path.read_text())
+
+
+def _finished_manifests(pipe: Pipeline) -> list[dict]:
+    """Every finished job's manifest under ``out``, and the archive's for jobs not finished here (a fresh
+    machine does not restore what it does not need: a trained baseline, the dataset), in stage order."""
+    here = {(m["stage"], m["job"]): m for _, m in _manifests(pipe.out)}
+    if pipe.archive is not None and (pipe.archive / "manifests").is_dir():
+        for _, m in _manifests(pipe.archive):
+            here.setdefault((m["stage"], m["job"]), m)
+    order = {s: i for i, s in enumerate(STAGES)}
+    return sorted(here.values(), key=lambda m: (order.get(m["stage"], len(STAGES)), m["job"]))
 
 
 # ---- what the jobs do (module level: the demonstrations run them in worker processes) ----------------
@@ -641,7 +686,7 @@ def format_costs(pipe: Pipeline) -> str:
     lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
              "|---|---|---|---|---|"]
     measured, projected = {}, {}
-    for _, m in _manifests(pipe.out):
+    for m in _finished_manifests(pipe):
         ratio = f"{m['wall_s'] / m['projected_s']:.2f}" if m.get("projected_s") else "-"
         lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {_hours(m['wall_s'])} | {ratio} |")
         measured[m["stage"]] = measured.get(m["stage"], 0.0) + m["wall_s"]
