@@ -243,3 +243,20 @@ def test_parallel_jobs_each_leave_their_manifest(tmp_path):
     pipe._run_parallel(jobs)
     assert [pipe.finished("demonstrations", f"object_{i}")["outputs"]["kept"] for i in range(3)] == [0, 1, 2]
     assert all(pipe.is_done(j) for j in jobs)
+
+
+def test_costs_show_a_training_clock_above_the_recorded_wall_as_a_lower_bound(tmp_path):
+    """A job whose earlier part was killed without recording its time: costs.md shows the training's own
+    clock (kept across resumes), marked as a lower bound, not the smaller recorded wall."""
+    from unidex_bench.reproduction.pipeline import format_costs
+
+    pipe = Pipeline(tiny_scale(), tmp_path / "run", progress=False, log=lambda _: None)
+    folder = pipe.out / "manifests" / "specialists"
+    folder.mkdir(parents=True)
+    for job, wall, train in ((OBJ, 600.0, 1800.0), (OBJ2, 900.0, 600.0)):
+        (folder / f"{job}.json").write_text(json.dumps(dict(stage="specialists", job=job, wall_s=wall, projected_s=1800.0,
+                                                            outputs=dict(train_wall_s=train))))
+    costs = format_costs(pipe)
+    assert f"| specialists | {OBJ} | 30 min | >= 30 min | >= 1.00 |" in costs
+    assert f"| specialists | {OBJ2} | 30 min | 15 min | 0.50 |" in costs
+    assert "a lower bound" in costs

@@ -423,6 +423,12 @@ def _dispatch(args) -> int:
         if args.dry_run:  # writes nothing (jobs an --archive would restore show as to run)
             print(format_plan(pipe, pipe.plan(stages)))
         else:
+            import signal
+
+            def stop(*_):  # `kill` stops it as Ctrl-C does: the job in progress records the time it spent
+                raise KeyboardInterrupt("SIGTERM")
+
+            signal.signal(signal.SIGTERM, stop)
             pipe.run(stages)
             print(f"reproduction {args.scale}: {pipe.out} (plan.md, costs.md, tables/)")
     return 0

@@ -685,15 +685,29 @@ def format_costs(pipe: Pipeline) -> str:
     """The budget against what each finished job cost, and from it the paper scale's cost."""
     lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
              "|---|---|---|---|---|"]
-    measured, projected = {}, {}
+    measured, projected, floors = {}, {}, False
     for m in _finished_manifests(pipe):
-        ratio = f"{m['wall_s'] / m['projected_s']:.2f}" if m.get("projected_s") else "-"
-        lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {_hours(m['wall_s'])} | {ratio} |")
-        measured[m["stage"]] = measured.get(m["stage"], 0.0) + m["wall_s"]
+        # a run stopped by a signal that left no time behind (before `reproduce` caught SIGTERM) recorded
+        # less than it cost: the training's own clock, kept across resumes, bounds it from below
+        wall, floor = _measured_wall(m)
+        floors |= floor
+        ratio = f"{wall / m['projected_s']:.2f}" if m.get("projected_s") else "-"
+        lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {'>= ' if floor else ''}{_hours(wall)} | "
+                     f"{'>= ' if floor else ''}{ratio} |")
+        measured[m["stage"]] = measured.get(m["stage"], 0.0) + wall
         projected[m["stage"]] = projected.get(m["stage"], 0.0) + m["projected_s"]
+    if floors:
+        lines += ["", "`>=`: the job's recorded wall time was less than its training's own clock (a part of it was stopped "
+                  "by a signal that did not record its time); the training clock is shown, a lower bound."]
     if pipe.scale.name != "paper" and measured:
         lines += ["", *_paper_projection(pipe, measured, projected)]
     return "\n".join(lines) + "\n"
+
+
+def _measured_wall(manifest: dict) -> tuple[float, bool]:
+    """A finished job's wall seconds, and whether they are a lower bound (its training clock)."""
+    wall, train = manifest["wall_s"], (manifest.get("outputs") or {}).get("train_wall_s") or 0.0
+    return (train, True) if train > wall else (wall, False)
 
 
 def _paper_projection(pipe: Pipeline, measured: dict, projected: dict) -> list[str]:
