@@ -219,14 +219,25 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     # a fresh machine with the archive: the baselines' evaluations are restored, so neither the dataset
     # nor any baseline is made again, and the tables are written from the restored records
     logs = []
+    shutil.rmtree(archive / "manifests" / "tables")  # so the tables are written again, from restored records
     fresh = Pipeline(scale, tmp_path / "fresh", archive=archive, progress=False, log=logs.append)
     fresh.run([s for s in STAGES if s != "publish"])
+    assert "[tables] 0 of 1 jobs done, running the rest" in logs
     assert "[demonstrations] not needed: every baseline's evaluations are done" in logs
     assert "[baselines] not needed: every baseline's evaluations are done" in logs
     assert not (fresh.out / "baselines").exists() and not (fresh.out / "dataset" / OBJ).exists()
     assert (fresh.out / "dataset" / "dataset_card.json").is_file()  # restored, for publishing
     assert json.loads((fresh.out / "tables" / "table_4_1.json").read_text())["cells"] == data["cells"]
     assert "| baselines | act_state_seed1 |" in (fresh.out / "costs.md").read_text()  # the archive's manifests
+    # a baseline one of whose evaluations is missing trains again, and both its rows then score the new
+    # checkpoint: the restored one is moved aside and rerun
+    for root in (fresh.out, archive):  # (not in the archive either, which would restore it)
+        (root / "manifests" / "evaluation" / "act_state_unseen.json").unlink()
+    fresh.run(["demonstrations", "baselines", "evaluation"])  # the dataset is needed again, and made again
+    assert fresh.is_done(fresh.jobs("baselines")[0]) and (fresh.out / "stale" / "evaluation").is_dir()
+    scored = [json.loads((fresh.out / "evaluation" / "records" / f"{label}.identity.json").read_text())["policy"]["checkpoint_sha256"]
+              for label in ("act_state", "act_state_unseen")]
+    assert scored == [fresh.finished("baselines", "act_state")["outputs"]["checkpoint_sha256"]] * 2
     # publish copies what a reader needs (here the run files are marked clean, as a clean commit's are)
     for run_file in (pipe.out / "evaluation" / "runs").glob("*.json"):
         run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=False)))

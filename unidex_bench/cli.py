@@ -426,6 +426,7 @@ def _dispatch(args) -> int:
             import signal
 
             def stop(*_):  # `kill` stops it as Ctrl-C does: the job in progress records the time it spent
+                signal.signal(signal.SIGTERM, signal.SIG_DFL)  # a second `kill` ends it at once
                 raise KeyboardInterrupt("SIGTERM")
 
             signal.signal(signal.SIGTERM, stop)

@@ -99,9 +99,10 @@ class Pipeline:
             here.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(here, path.read_text())
             restored += 1
-        for rel in DATASET_CARD_FILES:  # the card of a dataset collected on another machine, for publishing
-            if (self.archive / "files" / rel).is_file() and not (self.out / rel).exists():
-                _copy(self.archive / "files" / rel, self.out / rel)
+        if not self._dataset_complete():  # the card of the dataset collected on another machine, for publishing
+            for rel in DATASET_CARD_FILES:
+                if (self.archive / "files" / rel).is_file():
+                    _copy(self.archive / "files" / rel, self.out / rel)
         return restored
 
     def _begin(self, job: Job) -> float:
@@ -115,17 +116,22 @@ class Pipeline:
         stale = before["key"] if before and before["key"] != job.key else (
             done["key"] if done and done["key"] != job.key else None)
         if stale:  # the inputs changed: what the old inputs made is kept aside, not resumed into
-            for rel in job.paths:
-                p = self.out / rel
-                if p.exists():  # under stale/, outside the folders later stages read (the dataset's, say)
-                    aside = self.out / "stale" / f"{rel}.stale-{stale}"
-                    aside.parent.mkdir(parents=True, exist_ok=True)
-                    p.rename(aside)
-                    self.log(f"{job.stage}/{job.name}: inputs changed; moved {rel} aside to {aside.relative_to(self.out)}")
-            self.manifest_path(job).unlink(missing_ok=True)
+            self._move_aside(job, stale, "inputs changed")
         resumed = before is not None and before["key"] == job.key
         atomic_write_text(started, json.dumps(dict(key=job.key, inputs=job.inputs, started=_now()), indent=1, default=str))
         return float(before.get("wall_s", 0.0)) if resumed else 0.0
+
+    def _move_aside(self, job: Job, key: str, why: str) -> None:
+        """What ``job`` made under ``key`` goes under stale/ (outside the folders later stages read, the
+        dataset's say), and its manifest is removed, so it runs again."""
+        for rel in job.paths:
+            p = self.out / rel
+            if p.exists():
+                aside = self.out / "stale" / f"{rel}.stale-{key}"
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                p.rename(aside)
+                self.log(f"{job.stage}/{job.name}: {why}; moved {rel} aside to {aside.relative_to(self.out)}")
+        self.manifest_path(job).unlink(missing_ok=True)
 
     def _finish(self, job: Job, outputs: dict, wall_s: float) -> dict:
         from unidex_bench.utils.provenance import provenance
@@ -368,8 +374,27 @@ class Pipeline:
         tables = self._tables_jobs()[0]
         done = self.finished("tables", "table_4_1") if self.is_done(tables) else None
         dest = self.publish_to / self.scale.name
+        # the manifests of jobs that ran on another machine and were not restored here (a trained baseline)
+        archived = [str(p) for p in _archived_only(self)] if done else []
         return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
-                    (self.out, dest), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+                    (self.out, dest, archived), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+
+    def _train_baseline_then_evaluate(self, job: Job, evaluate: bool) -> None:
+        """Train a baseline, then (``evaluate``) run its evaluations at once: their records (archived) are
+        what later stages read, so a run that changes machines loses at most the baseline in progress.
+        Whatever its evaluations hold before it trains (restored while one of them was not done, or one
+        stopped part way) was made by an earlier checkpoint of the same job and is moved aside first: a
+        baseline's rows all score one checkpoint."""
+        for ev in self._evaluations_of(job):
+            if self.manifest_path(ev).is_file() or any((self.out / rel).exists() for rel in ev.paths):
+                self._move_aside(ev, ev.key, f"made by an earlier checkpoint of {job.name}, which trains again")
+                self.manifest_path(ev, started=True).unlink(missing_ok=True)  # its time is not the new one's
+                if self.archive is not None:
+                    self.manifest_path(ev, root=self.archive).unlink(missing_ok=True)
+        self.run_job(job)
+        if evaluate:
+            for ev in self._evaluations_of(job):  # rebuilt: the trained job's key is known now
+                self.run_job(ev)
 
     def _evaluations_of(self, baseline: Job) -> list[Job]:
         """A baselines job's evaluations (the seen objects and the unseen ones)."""
@@ -379,7 +404,13 @@ class Pipeline:
     def _baselines_to_train(self) -> list[Job]:
         """The baselines jobs still needed: those with an evaluation not done under its current inputs (a
         baseline's checkpoint stays out of the archive; its evaluations' records are what later stages read)."""
-        return [j for j in self._baselines_jobs() if not all(self.is_done(e) for e in self._evaluations_of(j))]
+        evaluations = self._evaluation_jobs()
+        todo = []
+        for j in self._baselines_jobs():
+            mine = [e for e in evaluations if e.name in (j.name, f"{j.name}_unseen")]
+            if not mine or not all(self.is_done(e) for e in mine):  # none configured: train it anyway
+                todo.append(j)
+        return todo
 
     # ---- running and planning ------------------------------------------------------------------------
     def plan(self, stages=STAGES) -> list[Job]:
@@ -412,26 +443,24 @@ class Pipeline:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
             self.log(f"[{stage}] {len(jobs) - len(todo)} of {len(jobs)} jobs done" + (", running the rest" if todo else ""))
-            needs_dataset = stage in ("demonstrations", "baselines") and bool(self.scale.baselines)
-            needed = {j.name for j in self._baselines_to_train()} if needs_dataset else set()
-            if todo and needs_dataset and not needed:
-                # every baseline is evaluated already (say, restored on a fresh machine): neither the
-                # dataset nor their checkpoints are needed downstream
-                self.log(f"[{stage}] not needed: every baseline's evaluations are done")
-                continue
+            if stage in ("demonstrations", "baselines") and self.scale.baselines and todo:
+                needed = {j.name for j in self._baselines_to_train()}
+                if not needed:
+                    # every baseline is evaluated already (say, restored on a fresh machine): neither the
+                    # dataset nor their checkpoints are needed downstream
+                    self.log(f"[{stage}] not needed: every baseline's evaluations are done")
+                    todo = []
+                elif stage == "baselines":
+                    todo = [j for j in todo if j.name in needed]  # the others: evaluated, checkpoints not needed
             if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
                 self._run_parallel(todo)  # one object per process, as `collect --workers` does
             else:
                 for job in tqdm(todo, desc=stage, disable=not self.progress or len(todo) < 2):
-                    if stage == "baselines" and job.name not in needed:
-                        continue  # evaluated already: its checkpoint is not needed downstream
-                    self.run_job(job)
-                    if stage == "baselines" and "evaluation" in stages:
-                        # evaluated as soon as trained: its records (archived) are what later stages read,
-                        # so a run that changes machines loses at most the baseline in progress
-                        for ev in self._evaluations_of(job):
-                            self.run_job(ev)
-            if stage == "demonstrations":
+                    if stage == "baselines":
+                        self._train_baseline_then_evaluate(job, evaluate="evaluation" in stages)
+                    else:
+                        self.run_job(job)
+            if stage == "demonstrations" and todo:
                 from unidex_bench.specialists.collect import write_card
 
                 write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"] for o in self.scale.objects])
@@ -446,7 +475,8 @@ class Pipeline:
 
         earlier = {job.name: self._begin(job) for job in jobs}  # raises first for a job that waits
         t0 = time.monotonic()
-        with ProcessPoolExecutor(min(self.scale.workers, len(jobs)), mp_context=mp.get_context("spawn")) as pool:
+        pool = ProcessPoolExecutor(min(self.scale.workers, len(jobs)), mp_context=mp.get_context("spawn"))
+        try:
             futures = {job.name: pool.submit(_timed, job.fn, *job.args) for job in jobs}
             for job in jobs:  # manifests in order; each job's wall is its own, in its worker
                 try:
@@ -456,8 +486,16 @@ class Pipeline:
                     for j in jobs:
                         if not self.is_done(j):
                             self._record_wall(j, earlier[j.name] + share)
+                    # stopped or failed: the queued jobs are cancelled and the running ones stopped (each
+                    # resumes from its shards), instead of running the whole queue out before exiting
+                    processes = list((getattr(pool, "_processes", None) or {}).values())
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for proc in processes:
+                        proc.terminate()
                     raise
                 self._finish(job, outputs, earlier[job.name] + seconds)
+        finally:
+            pool.shutdown(wait=True)
 
 
 def _timed(fn: Callable, *args) -> tuple[dict, float]:
@@ -491,11 +529,21 @@ def _finished_manifests(pipe: Pipeline) -> list[dict]:
     """Every finished job's manifest under ``out``, and the archive's for jobs not finished here (a fresh
     machine does not restore what it does not need: a trained baseline, the dataset), in stage order."""
     here = {(m["stage"], m["job"]): m for _, m in _manifests(pipe.out)}
-    if pipe.archive is not None and (pipe.archive / "manifests").is_dir():
-        for _, m in _manifests(pipe.archive):
-            here.setdefault((m["stage"], m["job"]), m)
+    for m in _archived_only(pipe).values():
+        here[(m["stage"], m["job"])] = m
     order = {s: i for i, s in enumerate(STAGES)}
     return sorted(here.values(), key=lambda m: (order.get(m["stage"], len(STAGES)), m["job"]))
+
+
+def _archived_only(pipe: Pipeline) -> dict[Path, dict]:
+    """The archive's manifests (path: manifest) of jobs not finished under ``out`` whose keys are the
+    current plan's (a job dropped from the scale, or made under other inputs, is not counted)."""
+    if pipe.archive is None or not (pipe.archive / "manifests").is_dir():
+        return {}
+    keys = {(j.stage, j.name): j.key for j in pipe.plan(STAGES[:-1])}  # publish's own job asks for these
+    local = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
+    return {path: m for path, m in _manifests(pipe.archive)
+            if (m["stage"], m["job"]) not in local and keys.get((m["stage"], m["job"])) == m["key"]}
 
 
 # ---- what the jobs do (module level: the demonstrations run them in worker processes) ----------------

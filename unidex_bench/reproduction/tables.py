@@ -251,9 +251,10 @@ def _figure_7(out: Path, objects, generalist_macro, png: Path) -> None:
                             reference_line=line)
 
 
-def publish(out: Path, dest: Path) -> dict:
-    """Copy the tables, figures, plan, costs, manifests, every evaluation's records and run file, the reference
-    card and the dataset card into ``dest`` (the chosen checkpoints stay in the archive). Refused for runs
+def publish(out: Path, dest: Path, archived_manifests=()) -> dict:
+    """Copy the tables, figures, plan, costs, manifests (with ``archived_manifests``: those of jobs that
+    finished on another machine), every evaluation's records and run file, the reference card and the
+    dataset card into ``dest`` (the chosen checkpoints stay in the archive). Refused for runs
     made from a working tree that differed from its commit: a published number names a commit that made it."""
     runs = sorted((out / "evaluation" / "runs").glob("*.json"))
     dirty = [p.stem for p in runs if json.loads(p.read_text()).get("code_dirty") is not False]
@@ -272,4 +273,8 @@ def publish(out: Path, dest: Path) -> dict:
         (shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.npz", "*.started.json"))
          if src.is_dir() else shutil.copy2(src, dst))
         copied.append(rel)
-    return dict(dest=str(dest), copied=copied)
+    for path in map(Path, archived_manifests):  # jobs finished on another machine, not restored here
+        target = dest / "manifests" / path.parent.name / path.name
+        target.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(path, target)
+    return dict(dest=str(dest), copied=copied, archived_manifests=len(list(archived_manifests)))
