@@ -396,10 +396,11 @@ class Pipeline:
             for ev in self._evaluations_of(job):  # rebuilt: the trained job's key is known now
                 self.run_job(ev)
 
-    def _evaluations_of(self, baseline: Job) -> list[Job]:
-        """A baselines job's evaluations (the seen objects and the unseen ones)."""
+    def _evaluations_of(self, baseline: Job, evaluations: list[Job] | None = None) -> list[Job]:
+        """A baselines job's evaluations (the seen objects and the unseen ones), from ``evaluations`` when
+        the caller has built them already."""
         labels = (baseline.name, f"{baseline.name}_unseen")
-        return [j for j in self._evaluation_jobs() if j.name in labels]
+        return [j for j in (self._evaluation_jobs() if evaluations is None else evaluations) if j.name in labels]
 
     def _baselines_to_train(self) -> list[Job]:
         """The baselines jobs still needed: those with an evaluation not done under its current inputs (a
@@ -407,7 +408,7 @@ class Pipeline:
         evaluations = self._evaluation_jobs()
         todo = []
         for j in self._baselines_jobs():
-            mine = [e for e in evaluations if e.name in (j.name, f"{j.name}_unseen")]
+            mine = self._evaluations_of(j, evaluations)
             if not mine or not all(self.is_done(e) for e in mine):  # none configured: train it anyway
                 todo.append(j)
         return todo
