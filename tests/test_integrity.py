@@ -108,6 +108,34 @@ def test_publish_refuses_a_dirty_run_and_copies_a_clean_one(tmp_path):
         publish(src, "missing", tmp_path / "pub")
 
 
+def test_a_run_is_dirty_for_edited_code_but_not_for_edited_results(tmp_path, monkeypatch):
+    import subprocess
+
+    from unidex_bench.utils import provenance
+
+    def git(*args):
+        subprocess.run(["git", "-c", "user.name=t", "-c", "user.email=t@t", *args], cwd=tmp_path, check=True,
+                       capture_output=True)
+
+    for rel in ("unidex_bench/tasks.py", "setup.cfg", "leaderboards/reproduction/archive/plan.md"):
+        (tmp_path / rel).parent.mkdir(parents=True, exist_ok=True)
+        (tmp_path / rel).write_text("v1\n")
+    git("init", "-q")
+    git("add", "-A")
+    git("commit", "-qm", "v1")
+    monkeypatch.setattr(provenance, "_PACKAGE_DIR", tmp_path / "unidex_bench")  # git runs from the package
+    assert provenance.code_dirty() is False and provenance.diff_sha256() is None
+    # a reproduction's archive (under leaderboards/) rewritten while it runs: still the commit's code
+    (tmp_path / "leaderboards/reproduction/archive/plan.md").write_text("v2\n")
+    assert provenance.code_dirty() is False and provenance.diff_sha256() is None
+    for rel in ("setup.cfg", "unidex_bench/tasks.py"):  # outside the package's folder too
+        (tmp_path / rel).write_text("v2\n")
+        assert provenance.code_dirty() is True
+        assert provenance.diff_sha256() is not None
+        (tmp_path / rel).write_text("v1\n")
+    assert provenance.code_dirty() is False
+
+
 def test_residuals_beyond_the_action_space_are_clipped_and_counted():
     a, b = ResidualController(1), ResidualController(1)
     for _ in range(3):

@@ -102,9 +102,22 @@ def test_stages_skip_when_unchanged_rerun_when_changed_and_restore_from_an_archi
     assert len(records.read_text().splitlines()) == 2
     pipe.run_job(next(j for j in pipe.jobs("evaluation") if j.name == f"specialist_{OBJ}"))
     # changed inputs (another learning rate): the old run is moved aside and the job runs again
-    changed = Pipeline(tiny_scale(lr=1e-4), tmp_path / "run", progress=False, log=logs.append)
+    changed = Pipeline(tiny_scale(lr=1e-4), tmp_path / "run", archive=tmp_path / "archive", progress=False,
+                       log=logs.append)
+    new_key = next(j for j in changed.jobs("specialists") if j.name == OBJ).key
+    # stopped part way under the new inputs: the archive's old run is not restored over that work, and
+    # once moved aside it leaves the archive too, so no later run restores it
+    changed.manifest_path(changed.jobs("specialists")[0], started=True).write_text(json.dumps(dict(key=new_key)))
+    stamp = (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns
+    (pipe.out / "manifests" / "specialists" / f"{OBJ}.json").rename(tmp_path / "finished.json")
+    assert changed.restore() == 0
+    assert (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns == stamp
+    (tmp_path / "finished.json").rename(pipe.out / "manifests" / "specialists" / f"{OBJ}.json")
+    changed._begin(changed.jobs("specialists")[0])  # what a (re)start does first
+    assert not (tmp_path / "archive" / "manifests" / "specialists" / f"{OBJ}.json").exists()
     changed.run(["specialists"])
-    assert changed.finished("specialists", OBJ)["key"] != spec["key"]
+    assert changed.finished("specialists", OBJ)["key"] == new_key != spec["key"]
+    assert json.loads((tmp_path / "archive" / "manifests" / "specialists" / f"{OBJ}.json").read_text())["key"] == new_key
     assert list((tmp_path / "run" / "stale" / "specialists").glob(f"{OBJ}.stale-*"))
     assert [p.name for p in (tmp_path / "run" / "specialists").iterdir()] == [OBJ]
     # downstream of it, the evaluation job's inputs name the new checkpoint
@@ -238,6 +251,18 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     scored = [json.loads((fresh.out / "evaluation" / "records" / f"{label}.identity.json").read_text())["policy"]["checkpoint_sha256"]
               for label in ("act_state", "act_state_unseen")]
     assert scored == [fresh.finished("baselines", "act_state")["outputs"]["checkpoint_sha256"]] * 2
+    # stopped during its evaluations: the trained baseline is not trained again, and the baselines stage
+    # (not the evaluation stage, hours later) evaluates it while its checkpoint is on this machine
+    logs.clear()
+    trained = fresh.finished("baselines", "act_state")
+    aside = sorted((fresh.out / "stale").rglob("*"))
+    for root in (fresh.out, archive):
+        (root / "manifests" / "evaluation" / "act_state_unseen.json").unlink()
+    fresh.run(["baselines", "evaluation"])
+    assert "[baselines] act_state: trained already; its evaluations run now" in logs
+    assert fresh.is_done(next(j for j in fresh.jobs("evaluation") if j.name == "act_state_unseen"))
+    assert fresh.finished("baselines", "act_state") == trained
+    assert sorted((fresh.out / "stale").rglob("*")) == aside  # its seen-object rows kept, not redone
     # publish copies what a reader needs (here the run files are marked clean, as a clean commit's are)
     for run_file in (pipe.out / "evaluation" / "runs").glob("*.json"):
         run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=False)))

@@ -91,6 +91,9 @@ class Pipeline:
             here = self.out / "manifests" / m["stage"] / path.name
             if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
                 continue
+            started = here.with_name(path.name.replace(".json", ".started.json"))
+            if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
+                continue  # a run under other inputs is in progress here: its files are not overwritten
             portable = m.get("portable") or []
             if not portable or not all((self.archive / "files" / rel).exists() for rel in portable):
                 continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
@@ -132,6 +135,9 @@ class Pipeline:
                 p.rename(aside)
                 self.log(f"{job.stage}/{job.name}: {why}; moved {rel} aside to {aside.relative_to(self.out)}")
         self.manifest_path(job).unlink(missing_ok=True)
+        archived = self.manifest_path(job, root=self.archive) if self.archive is not None else None
+        if archived is not None and archived.is_file() and json.loads(archived.read_text())["key"] == key:
+            archived.unlink()  # nor is it restored from the archive (on this machine or a fresh one)
 
     def _finish(self, job: Job, outputs: dict, wall_s: float) -> dict:
         from unidex_bench.utils.provenance import provenance
@@ -366,7 +372,9 @@ class Pipeline:
         evals = self._evaluation_jobs()
         done = [self.finished("evaluation", j.name) if self.is_done(j) else None for j in evals]
         keys = [d["key"] for d in done if d]
-        return [Job("tables", "table_4_1", dict(evaluations=keys, scale=self.scale.name), write_tables,
+        # and what the records hold: records moved aside and made again under the same key write new tables
+        records = {j.name: file_sha256(self.out / j.paths[0]) for j, d in zip(evals, done) if d}
+        return [Job("tables", "table_4_1", dict(evaluations=keys, records=records, scale=self.scale.name), write_tables,
                     (self.out, self.scale.to_dict()), paths=("tables",), projected_s=60.0,
                     waits_for=None if all(done) else "evaluation")]
 
@@ -384,13 +392,17 @@ class Pipeline:
         what later stages read, so a run that changes machines loses at most the baseline in progress.
         Whatever its evaluations hold before it trains (restored while one of them was not done, or one
         stopped part way) was made by an earlier checkpoint of the same job and is moved aside first: a
-        baseline's rows all score one checkpoint."""
-        for ev in self._evaluations_of(job):
+        baseline's rows all score one checkpoint. A baseline trained here already (stopped during its
+        evaluations) keeps them: they resume on its checkpoint."""
+        trained = self.is_done(job)
+        for ev in [] if trained else self._evaluations_of(job):
             if self.manifest_path(ev).is_file() or any((self.out / rel).exists() for rel in ev.paths):
                 self._move_aside(ev, ev.key, f"made by an earlier checkpoint of {job.name}, which trains again")
                 self.manifest_path(ev, started=True).unlink(missing_ok=True)  # its time is not the new one's
                 if self.archive is not None:
                     self.manifest_path(ev, root=self.archive).unlink(missing_ok=True)
+        if trained and evaluate:
+            self.log(f"[baselines] {job.name}: trained already; its evaluations run now")
         self.run_job(job)
         if evaluate:
             for ev in self._evaluations_of(job):  # rebuilt: the trained job's key is known now
@@ -452,7 +464,10 @@ class Pipeline:
                     self.log(f"[{stage}] not needed: every baseline's evaluations are done")
                     todo = []
                 elif stage == "baselines":
-                    todo = [j for j in todo if j.name in needed]  # the others: evaluated, checkpoints not needed
+                    # the others are evaluated and their checkpoints not needed; a trained one whose
+                    # evaluations were stopped is evaluated here, while its checkpoint (not archived) is
+                    # on this machine, not hours later in the evaluation stage
+                    todo = [j for j in jobs if j.name in needed]
             if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
                 self._run_parallel(todo)  # one object per process, as `collect --workers` does
             else:

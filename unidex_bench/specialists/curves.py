@@ -15,8 +15,10 @@ def smoothed(values: list[float], window: int) -> list[float]:
     return out
 
 
-def plot_learning_curve(csv_paths, png: Path, title: str = "", window: int = 20, reference_line: float | None = None):
-    """One or several progress.csv files (one line each) into a PNG; returns the path."""
+def plot_learning_curve(csv_paths, png: Path, title: str = "", window: int = 20, reference_line: float | None = None,
+                        reference_label: str = ""):
+    """One or several progress.csv files (one line each) into a PNG; returns the path. ``reference_line``:
+    a success rate (%) drawn across, labelled ``reference_label`` and its value."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -34,7 +36,7 @@ def plot_learning_curve(csv_paths, png: Path, title: str = "", window: int = 20,
         y = [100 * float(r["success_rate"]) for r in rows]
         ax.plot(x, smoothed(y, window), label=label)
     if reference_line is not None:
-        ax.axhline(reference_line, ls="--", color="gray", label=f"{reference_line:.1f}%")
+        ax.axhline(reference_line, ls="--", color="gray", label=f"{reference_label} {reference_line:.1f}%".strip())
     ax.set_xlabel("policy update")
     ax.set_ylabel(f"training success % (mean of {window})")
     ax.set_ylim(0, 100)

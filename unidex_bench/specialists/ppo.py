@@ -256,16 +256,18 @@ def _fixed(config: dict) -> dict:
 
 
 def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
-    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states)
     from unidex_bench.tasks.grasp_lift import state_layout
 
     policy_meta = dict(meta, obs_layout=state_layout(meta.get("control_mode", "pd_wrist_fingertip_residual")),
                        training=dict(cfg.to_dict(), updates_done=update, frames=frames))
-    save_policy(out, actor_net, policy_meta)
+    # the trainer state last: a resume starts from it, so a stop between these writes redoes the update
+    # (and its snapshot) instead of resuming past a snapshot that was never written
     if cfg.snapshot_every and update % cfg.snapshot_every == 0:
         snap = out / "snapshots" / f"update_{update:04d}"
         snap.mkdir(parents=True, exist_ok=True)
         save_policy(snap, actor_net, policy_meta)
+    save_policy(out, actor_net, policy_meta)
+    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states)
 
 
 def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:

@@ -23,16 +23,22 @@ def code_commit() -> str:
     return out.strip() if out else "unknown"
 
 
+# The published results (the root leaderboards/ folder) are not code: a reproduction writes its archive
+# there while it runs, and a committed board edited by hand does not change what a run computes (the
+# policies a run reads from there are named by their sha256 in its run file).
+_NOT_CODE = (":(top)", ":(top,exclude)leaderboards")
+
+
 def code_dirty() -> bool | None:
-    """Whether tracked files differ from the commit (None outside a git checkout)."""
-    out = _git("status", "--porcelain", "--untracked-files=no")
+    """Whether tracked files outside leaderboards/ differ from the commit (None outside a git checkout)."""
+    out = _git("status", "--porcelain", "--untracked-files=no", "--", *_NOT_CODE)
     return None if out is None else bool(out.strip())
 
 
 def diff_sha256() -> str | None:
-    """sha256 of ``git diff HEAD`` (tracked files), so a dirty run names exactly which edits it ran with;
-    None when the tree is clean or not a checkout."""
-    out = _git("diff", "HEAD", "--binary")
+    """sha256 of ``git diff HEAD`` (tracked files outside leaderboards/), so a dirty run names exactly
+    which edits it ran with; None when the tree is clean or not a checkout."""
+    out = _git("diff", "HEAD", "--binary", "--", *_NOT_CODE)
     return hashlib.sha256(out.encode()).hexdigest() if out else None
 
 
