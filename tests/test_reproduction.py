@@ -247,6 +247,12 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     for root in (fresh.out, archive):  # (not in the archive either, which would restore it)
         (root / "manifests" / "evaluation" / "act_state_unseen.json").unlink()
     fresh.run(["demonstrations", "baselines", "evaluation"])  # the dataset is needed again, and made again
+    # made again from the same specialists on this processor: the same trajectories bit for bit, and the
+    # card says so (on another processor model it would name the objects that differ)
+    card = json.loads((fresh.out / "dataset" / "dataset_card.json").read_text())
+    assert card["regenerated"]["same"] == [OBJ, OBJ2] and not card["regenerated"]["different"]
+    assert [r["content_sha256"] for r in card["objects"]] == [
+        r["content_sha256"] for r in json.loads((pipe.out / "dataset" / "dataset_card.json").read_text())["objects"]]
     assert fresh.is_done(fresh.jobs("baselines")[0]) and (fresh.out / "stale" / "evaluation").is_dir()
     scored = [json.loads((fresh.out / "evaluation" / "records" / f"{label}.identity.json").read_text())["policy"]["checkpoint_sha256"]
               for label in ("act_state", "act_state_unseen")]

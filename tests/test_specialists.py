@@ -210,6 +210,30 @@ def test_interrupted_collection_resumes_without_duplicates_or_losses(dataset_dir
     assert again["candidates"] == summary["candidates"]
 
 
+def test_a_regenerated_dataset_card_names_the_objects_whose_trajectories_differ(dataset_dir, tmp_path):
+    import shutil
+
+    import h5py
+
+    out, _, summary = dataset_dir
+    previous = json.loads((out / "dataset_card.json").read_text())
+    assert previous["cpu"] and len(previous["objects"][0]["content_sha256"]) == 64
+    copy = tmp_path / "copy"
+    shutil.copytree(out, copy)
+    card = json.loads(write_card(copy, [summary], previous=previous).read_text())
+    assert card["regenerated"]["same"] == [OBJ] and card["regenerated"]["different"] == []
+    # one stored number changed (what another processor's PhysX could do): the object differs
+    with h5py.File(sorted((copy / OBJ).glob("shard_*.h5"))[0], "r+") as f:
+        group = next(iter(f.keys()))
+        f[group]["actions"][0, 0] += 1.0
+    card = json.loads(write_card(copy, [summary], previous=previous).read_text())
+    assert card["regenerated"]["different"] == [OBJ] and f"different for {OBJ}" in (copy / "README.md").read_text()
+    # from another specialist the trajectories are not expected to match
+    other = dict(summary, source=dict(summary["source"], checkpoint_sha256="0" * 64))
+    card = json.loads(write_card(copy, [other], previous=previous).read_text())
+    assert card["regenerated"]["not_comparable"] == [OBJ]
+
+
 class _CountingPolicy:
     """Reference replay plus a constant residual, counting the control steps it is asked for."""
 

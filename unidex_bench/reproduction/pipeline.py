@@ -479,7 +479,17 @@ class Pipeline:
             if stage == "demonstrations" and todo:
                 from unidex_bench.specialists.collect import write_card
 
-                write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"] for o in self.scale.objects])
+                # the card of the dataset this one regenerates (collected on another machine, say)
+                earlier = self.archive / "files" / "dataset" / "dataset_card.json" if self.archive is not None else None
+                previous = json.loads(earlier.read_text()) if earlier is not None and earlier.is_file() else None
+                card = write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"]
+                                                         for o in self.scale.objects], previous=previous)
+                regenerated = json.loads(card.read_text()).get("regenerated") or {}
+                if regenerated.get("different"):
+                    self.log(f"[demonstrations] the trajectories of {', '.join(regenerated['different'])} differ from "
+                             f"those of the dataset collected on {regenerated['previous_cpu']} (this processor: "
+                             f"{regenerated['cpu']}): baselines trained here train on other data than those "
+                             "trained there; the dataset card says so")
                 if self.archive is not None:  # the card is published; the dataset is regenerated, not archived
                     for rel in DATASET_CARD_FILES:
                         _copy(self.out / rel, self.archive / "files" / rel)

@@ -176,6 +176,30 @@ def kept_seeds(folder: Path) -> list[int]:
     return [e["episode_seed"] for s in shards(folder) for e in s.episodes()]
 
 
+def trajectories_sha256(folder: Path) -> str:
+    """sha256 of what an object's kept trajectories hold: each episode's arrays (by name, dtype and shape)
+    in the shards' order, not the files' bytes (the same arrays may sit in another HDF5 layout). PhysX on
+    the CPU may compute other bits on another processor model, so a dataset regenerated on another machine
+    is compared with the one it replaces through this hash."""
+    import hashlib
+
+    import h5py
+
+    digest = hashlib.sha256()
+    for shard in shards(folder):
+        for episode in shard.read_json()["episodes"]:
+            path, group = shard.episode_location(episode)
+            digest.update(f"{episode['episode_seed']}|".encode())
+            with h5py.File(path, "r") as f:
+                names = []
+                f[group].visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+                for name in sorted(names):
+                    array = np.ascontiguousarray(f[group][name][()])
+                    digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+                    digest.update(array.tobytes())
+    return digest.hexdigest()
+
+
 def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
                    progress: bool = True, on_kept: Callable[[int], None] | None = None,
                    load_policy: Callable | None = None) -> dict:
@@ -261,9 +285,30 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source, references=references_info)
 
 
-def write_card(out: Path, summaries: list[dict]) -> Path:
+def _compare_with(previous: dict, rows: list[dict], cpu: str) -> dict:
+    """Which objects' trajectories equal, bit for bit, those of ``previous`` (an earlier card of the
+    dataset this one regenerates), among those collected from the same specialist on the same references."""
+    before = {r["object_id"]: r for r in previous.get("objects", [])}
+    same, different, not_comparable = [], [], []
+    for r in rows:
+        b = before.get(r["object_id"])
+        comparable = (b is not None and b.get("content_sha256") and b["source"].get("checkpoint_sha256")
+                      == r["source"].get("checkpoint_sha256") and b["references"].get("sha256") == r["references"].get("sha256"))
+        if not comparable:
+            not_comparable.append(r["object_id"])
+        else:
+            (same if b["content_sha256"] == r["content_sha256"] else different).append(r["object_id"])
+    return dict(previous_cpu=previous.get("cpu"), cpu=cpu, same=same, different=different, not_comparable=not_comparable)
+
+
+def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -> Path:
     """dataset_card.json and README.md: counts, verification statistics, source, reference set, size, time
-    per kept trajectory. A dataset holds one reference set: objects collected on different ones are refused."""
+    per kept trajectory, each object's trajectories' content hash and the processor that collected them.
+    ``previous``: the card of the dataset this one regenerates (another machine's, say); the card then
+    says which objects came out the same bit for bit. A dataset holds one reference set: objects
+    collected on different ones are refused."""
+    from unidex_bench.utils.provenance import cpu_model
+
     out = Path(out)
     set_ids = {s["object_id"]: s["references"]["id"] for s in summaries}
     if len(set(set_ids.values())) > 1:
@@ -273,14 +318,16 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
     for s in summaries:
         folder = out / s["object_id"]
         size = sum(p.stat().st_size for p in folder.glob("shard_*"))
-        rows.append(dict(s, bytes=size, seconds_per_kept=round(s["wall_s"] / s["kept"], 2) if s["kept"] else None,
+        rows.append(dict(s, bytes=size, content_sha256=trajectories_sha256(folder), seconds_per_kept=round(s["wall_s"] / s["kept"], 2) if s["kept"] else None,
                          candidate_success_rate=round(1 - s["candidate_failures"] / max(1, s["candidates"]), 3),
                          admission_rate=round(s["kept"] / max(1, s["candidates"]), 3)))
     card = dict(format="ManiSkill trajectory (.h5 + .json per shard); actions: 21-D final corrected targets "
                 "(control mode pd_wrist_fingertip_target); obs: pcd (512, 6), proprio (42), contact (4), "
                 "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
                 reference_set=next(iter(set_ids.values()), None),
-                total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows))
+                total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows), cpu=cpu_model())
+    if previous is not None:
+        card["regenerated"] = _compare_with(previous, rows, card["cpu"])
     atomic_write_text(out / "dataset_card.json", json.dumps(card, indent=1))
     lines = ["# UniDex demonstration dataset", "", "Verified specialist rollouts (paper Sec. \"Robot Demonstrations "
              "from Specialist Rollouts\"): a candidate is kept only after all verification rollouts succeed.", "",
@@ -292,6 +339,13 @@ def write_card(out: Path, summaries: list[dict]) -> Path:
                      f"{r['bytes'] / 1e6:.1f} | {r['seconds_per_kept']} | {r['source']['policy_name']} "
                      f"({(r['source']['checkpoint_sha256'] or '-')[:12]}) |")
     lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB. Reference set: "
-              f"{card['reference_set']} (its sha256 per object in dataset_card.json).", ""]
+              f"{card['reference_set']} (its sha256 per object in dataset_card.json). Collected on: {card['cpu']}.", ""]
+    if previous is not None:
+        r = card["regenerated"]
+        lines += [f"Regenerated from the same specialists and references as a dataset collected on "
+                  f"{r['previous_cpu'] or 'an unrecorded processor'}: the same bit for bit for "
+                  f"{len(r['same'])} objects" + (f"; different for {', '.join(r['different'])}" if r["different"] else "")
+                  + (f"; not comparable for {', '.join(r['not_comparable'])} (another specialist or reference "
+                     "set, or no content hash in the earlier card)" if r["not_comparable"] else "") + ".", ""]
     atomic_write_text(out / "README.md", "\n".join(lines))
     return out / "dataset_card.json"
