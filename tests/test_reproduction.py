@@ -269,6 +269,21 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     assert fresh.is_done(next(j for j in fresh.jobs("evaluation") if j.name == "act_state_unseen"))
     assert fresh.finished("baselines", "act_state") == trained
     assert sorted((fresh.out / "stale").rglob("*")) == aside  # its seen-object rows kept, not redone
+    # the same with every baseline trained (the original machine), where records made by another
+    # checkpoint of the same job (say, a pulled archive's) are moved aside and made again on this one
+    logs.clear()
+    pipe.log = logs.append
+    for root in (pipe.out, archive):
+        (root / "manifests" / "evaluation" / "act_state_contact_unseen.json").unlink()
+    identity = pipe.out / "evaluation" / "records" / "act_state_contact.identity.json"
+    identity.write_text(json.dumps(dict(json.loads(identity.read_text()), policy=dict(
+        json.loads(identity.read_text())["policy"], checkpoint_sha256="0" * 64))))
+    pipe.run(["baselines", "evaluation"])
+    assert "[baselines] act_state_contact: trained already; its evaluations run now" in logs
+    assert any("made by another checkpoint of act_state_contact" in line for line in logs)
+    assert all(pipe.is_done(j) for j in pipe.jobs("evaluation") if j.name.startswith("act_state_contact"))
+    assert json.loads(identity.read_text())["policy"]["checkpoint_sha256"] == pipe.finished(
+        "baselines", "act_state_contact")["outputs"]["checkpoint_sha256"]
     # publish copies what a reader needs (here the run files are marked clean, as a clean commit's are)
     for run_file in (pipe.out / "evaluation" / "runs").glob("*.json"):
         run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=False)))

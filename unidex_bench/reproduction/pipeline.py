@@ -91,7 +91,7 @@ class Pipeline:
             here = self.out / "manifests" / m["stage"] / path.name
             if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
                 continue
-            started = here.with_name(path.name.replace(".json", ".started.json"))
+            started = here.with_name(path.name[: -len(".json")] + ".started.json")
             if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
                 continue  # a run under other inputs is in progress here: its files are not overwritten
             portable = m.get("portable") or []
@@ -395,13 +395,17 @@ class Pipeline:
         baseline's rows all score one checkpoint. A baseline trained here already (stopped during its
         evaluations) keeps them: they resume on its checkpoint."""
         trained = self.is_done(job)
-        for ev in [] if trained else self._evaluations_of(job):
+        sha = trained and self.finished(job.stage, job.name)["outputs"]["checkpoint_sha256"]
+        for ev in self._evaluations_of(job):
+            if trained and _scored_checkpoint(self.out / ev.paths[1]) in (None, sha):
+                continue  # nothing yet, or this checkpoint's records: they resume
             if self.manifest_path(ev).is_file() or any((self.out / rel).exists() for rel in ev.paths):
-                self._move_aside(ev, ev.key, f"made by an earlier checkpoint of {job.name}, which trains again")
+                self._move_aside(ev, ev.key, f"made by another checkpoint of {job.name}" if trained else
+                                 f"made by an earlier checkpoint of {job.name}, which trains again")
                 self.manifest_path(ev, started=True).unlink(missing_ok=True)  # its time is not the new one's
                 if self.archive is not None:
                     self.manifest_path(ev, root=self.archive).unlink(missing_ok=True)
-        if trained and evaluate:
+        if trained and evaluate and not all(self.is_done(ev) for ev in self._evaluations_of(job)):
             self.log(f"[baselines] {job.name}: trained already; its evaluations run now")
         self.run_job(job)
         if evaluate:
@@ -456,12 +460,15 @@ class Pipeline:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
             self.log(f"[{stage}] {len(jobs) - len(todo)} of {len(jobs)} jobs done" + (", running the rest" if todo else ""))
-            if stage in ("demonstrations", "baselines") and self.scale.baselines and todo:
+            # (the baselines stage looks even when every baseline is trained: one stopped during its
+            # evaluations is evaluated here)
+            if stage in ("demonstrations", "baselines") and self.scale.baselines and (todo or stage == "baselines"):
                 needed = {j.name for j in self._baselines_to_train()}
                 if not needed:
                     # every baseline is evaluated already (say, restored on a fresh machine): neither the
                     # dataset nor their checkpoints are needed downstream
-                    self.log(f"[{stage}] not needed: every baseline's evaluations are done")
+                    if todo:
+                        self.log(f"[{stage}] not needed: every baseline's evaluations are done")
                     todo = []
                 elif stage == "baselines":
                     # the others are evaluated and their checkpoints not needed; a trained one whose
@@ -482,12 +489,15 @@ class Pipeline:
                 # the card of the dataset this one regenerates (collected on another machine, say)
                 earlier = self.archive / "files" / "dataset" / "dataset_card.json" if self.archive is not None else None
                 previous = json.loads(earlier.read_text()) if earlier is not None and earlier.is_file() else None
+                if previous is not None:  # compared: the objects collected again now, not those kept as they were
+                    made = {j.name for j in todo}
+                    previous = dict(previous, objects=[r for r in previous.get("objects", []) if r["object_id"] in made])
                 card = write_card(self.out / "dataset", [self.finished("demonstrations", o)["outputs"]
                                                          for o in self.scale.objects], previous=previous)
                 regenerated = json.loads(card.read_text()).get("regenerated") or {}
                 if regenerated.get("different"):
                     self.log(f"[demonstrations] the trajectories of {', '.join(regenerated['different'])} differ from "
-                             f"those of the dataset collected on {regenerated['previous_cpu']} (this processor: "
+                             f"those of the dataset collected on {regenerated['previous_cpu'] or 'an unrecorded processor'} (this processor: "
                              f"{regenerated['cpu']}): baselines trained here train on other data than those "
                              "trained there; the dataset card says so")
                 if self.archive is not None:  # the card is published; the dataset is regenerated, not archived
@@ -522,6 +532,13 @@ class Pipeline:
                 self._finish(job, outputs, earlier[job.name] + seconds)
         finally:
             pool.shutdown(wait=True)
+
+
+def _scored_checkpoint(identity: Path) -> str | None:
+    """The checkpoint sha256 an evaluation's records were made with (its identity file), None if none."""
+    if not identity.is_file():
+        return None
+    return (json.loads(identity.read_text()).get("policy") or {}).get("checkpoint_sha256")
 
 
 def _timed(fn: Callable, *args) -> tuple[dict, float]:

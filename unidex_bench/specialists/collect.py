@@ -292,13 +292,17 @@ def _compare_with(previous: dict, rows: list[dict], cpu: str) -> dict:
     same, different, not_comparable = [], [], []
     for r in rows:
         b = before.get(r["object_id"])
-        comparable = (b is not None and b.get("content_sha256") and b["source"].get("checkpoint_sha256")
+        if b is None:  # not in the earlier dataset (or not collected again): nothing to compare
+            continue
+        comparable = (b.get("content_sha256") and b["source"].get("checkpoint_sha256")
                       == r["source"].get("checkpoint_sha256") and b["references"].get("sha256") == r["references"].get("sha256"))
         if not comparable:
             not_comparable.append(r["object_id"])
         else:
             (same if b["content_sha256"] == r["content_sha256"] else different).append(r["object_id"])
-    return dict(previous_cpu=previous.get("cpu"), cpu=cpu, same=same, different=different, not_comparable=not_comparable)
+    # the earlier card's hashes kept here: the archive's card is replaced by this one
+    return dict(previous_cpu=previous.get("cpu"), cpu=cpu, same=same, different=different, not_comparable=not_comparable,
+                previous_content_sha256={o: before[o].get("content_sha256") for o in same + different + not_comparable})
 
 
 def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -> Path:
@@ -326,8 +330,9 @@ def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -
                 "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
                 reference_set=next(iter(set_ids.values()), None),
                 total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows), cpu=cpu_model())
-    if previous is not None:
-        card["regenerated"] = _compare_with(previous, rows, card["cpu"])
+    compared = _compare_with(previous, rows, card["cpu"]) if previous is not None else {}
+    if compared.get("previous_content_sha256"):  # some object of the earlier dataset was collected again
+        card["regenerated"] = compared
     atomic_write_text(out / "dataset_card.json", json.dumps(card, indent=1))
     lines = ["# UniDex demonstration dataset", "", "Verified specialist rollouts (paper Sec. \"Robot Demonstrations "
              "from Specialist Rollouts\"): a candidate is kept only after all verification rollouts succeed.", "",
@@ -340,7 +345,7 @@ def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -
                      f"({(r['source']['checkpoint_sha256'] or '-')[:12]}) |")
     lines += ["", f"Total: {card['total_kept']} trajectories, {card['total_bytes'] / 1e6:.1f} MB. Reference set: "
               f"{card['reference_set']} (its sha256 per object in dataset_card.json). Collected on: {card['cpu']}.", ""]
-    if previous is not None:
+    if "regenerated" in card:
         r = card["regenerated"]
         lines += [f"Regenerated from the same specialists and references as a dataset collected on "
                   f"{r['previous_cpu'] or 'an unrecorded processor'}: the same bit for bit for "
