@@ -317,3 +317,40 @@ def test_costs_show_a_training_clock_above_the_recorded_wall_as_a_lower_bound(tm
     assert f"| specialists | {OBJ} | 30 min | >= 30 min | >= 1.00 |" in costs
     assert f"| specialists | {OBJ2} | 30 min | 15 min | 0.50 |" in costs
     assert "a lower bound" in costs
+
+
+class _NamedJobsPipeline(Pipeline):
+    """Jobs that only record that they ran: which ones a run with ``only`` starts, stage by stage."""
+
+    NAMES = {"references": ["set"], "specialists": ["a", "b"], "evaluation": ["a", "c"], "tables": ["table_4_1"]}
+
+    def jobs(self, stage):
+        return [Job(stage, n, dict(stage=stage, name=n), json.loads, (json.dumps(dict(ran=n)),))
+                for n in self.NAMES.get(stage, [])]
+
+
+def test_only_named_jobs_run_from_their_first_stage_on_and_the_stages_before_it_as_usual(tmp_path, monkeypatch):
+    from unidex_bench.reproduction import pipeline
+
+    # the plan's and the costs' tables describe real jobs' configurations; these jobs have none
+    monkeypatch.setattr(pipeline, "format_plan", lambda *_: "")
+    monkeypatch.setattr(pipeline, "format_costs", lambda *_: "")
+    monkeypatch.setattr(pipeline, "format_revision", lambda *_: "")
+    logs = []
+    pipe = _NamedJobsPipeline(replace(tiny_scale(), baselines=()), tmp_path / "run", progress=False, log=logs.append)
+    pipe.run(only=["b"])
+    ran = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
+    # the references run (upstream of b); of the specialists only b; nothing after them
+    assert ran == {("references", "set"), ("specialists", "b")}
+    assert "[specialists] only b (as asked); not now: a" in logs
+    assert "[evaluation] only nothing (as asked); not now: a, c" in logs
+    # a name held by two stages runs from the first of them; later stages run only that name
+    pipe.run(["specialists", "evaluation", "tables"], only=["a"])
+    ran = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
+    assert {("specialists", "a"), ("evaluation", "a")} <= ran and ("evaluation", "c") not in ran
+    assert ("tables", "table_4_1") not in ran
+    with pytest.raises(ValueError, match="no job named nope in the stages run"):
+        pipe.run(["evaluation"], only=["nope", "c"])
+    assert main(["reproduce", "--scale", "cpu", "--out", str(tmp_path / "cli"), "--stages", "references",
+                 "--jobs", "act_state"]) == 2  # not a job of the references stage: a clear error, nothing runs
+    assert not (tmp_path / "cli" / "manifests").exists()

@@ -291,6 +291,9 @@ def main(argv=None) -> int:
     rep.add_argument("--stages", nargs="+", default=None, metavar="STAGE",
                      help="run only these (in pipeline order): references specialists demonstrations baselines "
                      "multitask evaluation tables publish (default: all)")
+    rep.add_argument("--jobs", nargs="+", default=None, metavar="NAME",
+                     help="run only these jobs (names as --dry-run lists them, e.g. act_state) from the first stage "
+                     "holding one of them on; the stages before it run as usual (default: every job)")
     rep.add_argument("--out", type=Path, default=None, help="working folder (default outputs/reproduction/<scale>)")
     rep.add_argument("--archive", type=Path, default=None,
                      help="where finished jobs' portable files go and are restored from on another machine (commit it)")
@@ -430,7 +433,7 @@ def _dispatch(args) -> int:
                 raise KeyboardInterrupt("SIGTERM")
 
             signal.signal(signal.SIGTERM, stop)
-            pipe.run(stages)
+            pipe.run(stages, only=args.jobs)
             print(f"reproduction {args.scale}: {pipe.out} (plan.md, costs.md, tables/)")
     return 0
 

@@ -433,12 +433,23 @@ class Pipeline:
     def plan(self, stages=STAGES) -> list[Job]:
         return [j for stage in stages for j in self.jobs(stage)]
 
-    def run(self, stages=STAGES) -> None:
+    def run(self, stages=STAGES, only=None) -> None:
+        """``only``: job names (as the plan lists them). From the first stage holding one of them on, only
+        those run; the stages before it run as usual, since their outputs are those jobs' inputs. A run
+        with a time window picks what fits in it (say, the short baselines before a long one)."""
         from tqdm import tqdm
 
         unknown = [s for s in stages if s not in STAGES]
         if unknown:
             raise ValueError(f"unknown stages {unknown}; the stages, in order: {', '.join(STAGES)}")
+        only = set(only or ())
+        if only:
+            planned = self.plan([s for s in STAGES if s in stages])
+            missing = sorted(only - {j.name for j in planned})
+            if missing:
+                raise ValueError(f"no job named {', '.join(missing)} in the stages run ({', '.join(s for s in STAGES if s in stages)}); "
+                                 "`--dry-run` lists every job by stage and name")
+            first = min(STAGES.index(j.stage) for j in planned if j.name in only)
         self.out.mkdir(parents=True, exist_ok=True)
         restored = self.restore()
         if restored:
@@ -475,6 +486,12 @@ class Pipeline:
                     # evaluations were stopped is evaluated here, while its checkpoint (not archived) is
                     # on this machine, not hours later in the evaluation stage
                     todo = [j for j in jobs if j.name in needed]
+            if only and STAGES.index(stage) >= first:
+                skipped = [j.name for j in todo if j.name not in only]
+                todo = [j for j in todo if j.name in only]
+                if skipped:
+                    self.log(f"[{stage}] only {', '.join(j.name for j in todo) or 'nothing'} (as asked); "
+                             f"not now: {', '.join(skipped)}")
             if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
                 self._run_parallel(todo)  # one object per process, as `collect --workers` does
             else:
