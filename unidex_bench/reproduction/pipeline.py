@@ -396,7 +396,8 @@ class Pipeline:
         evaluations) keeps them: they resume on its checkpoint."""
         trained = self.is_done(job)
         sha = trained and self.finished(job.stage, job.name)["outputs"]["checkpoint_sha256"]
-        for ev in self._evaluations_of(job):
+        evaluations = self._evaluations_of(job)  # under the checkpoint trained so far, if any
+        for ev in evaluations:
             if trained and _scored_checkpoint(self.out / ev.paths[1]) in (None, sha):
                 continue  # nothing yet, or this checkpoint's records: they resume
             if self.manifest_path(ev).is_file() or any((self.out / rel).exists() for rel in ev.paths):
@@ -405,7 +406,7 @@ class Pipeline:
                 self.manifest_path(ev, started=True).unlink(missing_ok=True)  # its time is not the new one's
                 if self.archive is not None:
                     self.manifest_path(ev, root=self.archive).unlink(missing_ok=True)
-        if trained and evaluate and not all(self.is_done(ev) for ev in self._evaluations_of(job)):
+        if trained and evaluate and not all(self.is_done(ev) for ev in evaluations):
             self.log(f"[baselines] {job.name}: trained already; its evaluations run now")
         self.run_job(job)
         if evaluate:
@@ -442,12 +443,13 @@ class Pipeline:
         unknown = [s for s in stages if s not in STAGES]
         if unknown:
             raise ValueError(f"unknown stages {unknown}; the stages, in order: {', '.join(STAGES)}")
+        selected = [s for s in STAGES if s in stages]  # in the pipeline's order, whatever the caller's
         only = set(only or ())
         if only:
-            planned = self.plan([s for s in STAGES if s in stages])
+            planned = self.plan(selected)
             missing = sorted(only - {j.name for j in planned})
             if missing:
-                raise ValueError(f"no job named {', '.join(missing)} in the stages run ({', '.join(s for s in STAGES if s in stages)}); "
+                raise ValueError(f"no job named {', '.join(missing)} in the stages run ({', '.join(selected)}); "
                                  "`--dry-run` lists every job by stage and name")
             first = min(STAGES.index(j.stage) for j in planned if j.name in only)
         self.out.mkdir(parents=True, exist_ok=True)
@@ -467,7 +469,7 @@ class Pipeline:
                 atomic_write_text(plan_md, text.rstrip("\n") + "\n\n" + format_revision(self, added))
         if archived_plan is not None:
             _copy(plan_md, archived_plan)
-        for stage in [s for s in STAGES if s in stages]:
+        for stage in selected:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
             self.log(f"[{stage}] {len(jobs) - len(todo)} of {len(jobs)} jobs done" + (", running the rest" if todo else ""))
