@@ -4,6 +4,7 @@ changed inputs and restoring from an archive, on a one-object pipeline of a few 
 import json
 import shutil
 from dataclasses import replace
+from pathlib import Path
 
 import pytest
 
@@ -158,7 +159,12 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     assert "| PCD+Contact (training seed 1) | [act_pcd_contact_seed1](../evaluation/records/act_pcd_contact_seed1.jsonl) |" in text
     assert "[reference_replay](../evaluation/runs/reference_replay.json)" in text
     verdicts = {(c["a"], c["b"]) for c in data["comparisons"]}
-    assert {("act_pcd_contact", "act_pcd_only"), ("act_pcd_contact_seed1", "act_pcd_only_seed1")} <= verdicts
+    assert {("act_pcd_contact", "act_pcd_only"), ("act_pcd_contact_seed1", "act_pcd_only_seed1"),
+            ("act_pcd_contact (seeds 0-1)", "act_pcd_only (seeds 0-1)")} <= verdicts
+    pooled = next(c for c in data["comparisons"] if c["a"] == "act_pcd_contact (seeds 0-1)")
+    one_seed = next(c for c in data["comparisons"] if c["a"] == "act_pcd_contact")
+    assert pooled["trials"] == 2 * one_seed["trials"] and len(pooled["per_seed"]) == 2
+    assert "PCD+Contact 68.3 > PCD Only 55.5 (RQ2), training seeds 0-1 pooled" in text
     # the plan was written before the first job; the jobs the new seeds add are appended as a revision
     before = (pipe.out / "plan.md").read_text()
     seeded = Pipeline(replace(pipe.scale, baseline_seeds={"act_pcd_contact": 3}), pipe.out, progress=False,
@@ -171,6 +177,20 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     run_file.write_text(json.dumps(dict(json.loads(run_file.read_text()), code_dirty=True)))
     with pytest.raises(ValueError, match="differed from its commit"):
         publish(pipe.out, tmp_path / "published")
+
+
+def test_the_seeds_pooled_comparison_sums_each_seeds_pair_and_tests_the_sum(monkeypatch):
+    from unidex_bench.reproduction import tables
+
+    pairs = {("x", "y"): dict(a="x", b="y", trials=10, a_successes=6, b_successes=3, only_a=4, only_b=1, p_value=0.4,
+                              verdict="not decided by these trials"),
+             ("x_seed1", "y_seed1"): dict(a="x_seed1", b="y_seed1", trials=10, a_successes=7, b_successes=1, only_a=6,
+                                          only_b=0, p_value=0.03, verdict="reproduced")}
+    monkeypatch.setattr(tables, "paired", lambda out, a, b, objects: pairs.get((a, b)))
+    pooled = tables.pooled_over_seeds(Path("."), "x", "y", 2, ["o"])
+    assert (pooled["trials"], pooled["a_successes"], pooled["b_successes"], pooled["only_a"], pooled["only_b"]) == (20, 13, 4, 10, 1)
+    assert pooled["p_value"] == pytest.approx(tables.paired_exact_test(10, 1)) and pooled["verdict"] == "reproduced"
+    assert tables.pooled_over_seeds(Path("."), "x", "y", 3, ["o"]) is None  # seed 2 not evaluated: no reading yet
 
 
 def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):

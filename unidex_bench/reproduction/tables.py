@@ -85,6 +85,13 @@ def _macro(cells: dict, objects) -> dict | None:
     return dict(macro=sum(rates) / len(rates), pooled_successes=k, pooled_trials=n, ci_low=lo, ci_high=hi)
 
 
+def _verdict(a_successes: int, b_successes: int, p: float) -> str:
+    """The paper's ordering A > B, read at the 5% level from a paired test's p."""
+    if p < 0.05:
+        return "reproduced" if a_successes > b_successes else "reversed"
+    return "not decided by these trials"
+
+
 def paired(out: Path, a: str, b: str, objects) -> dict | None:
     """A against B on their shared trials, summed over objects: successes, discordant pairs, exact p."""
     fa, fb = _records_files(out, a, objects), _records_files(out, b, objects)
@@ -102,12 +109,29 @@ def paired(out: Path, a: str, b: str, objects) -> dict | None:
         per[o] = c
         only_a, only_b, ka, kb, n = only_a + c["only_a"], only_b + c["only_b"], ka + c["a"], kb + c["b"], n + c["trials"]
     p = paired_exact_test(only_a, only_b)
-    verdict = ("reproduced" if ka > kb and p < 0.05 else "reversed" if kb > ka and p < 0.05
-               else "not decided by these trials")
+    verdict = _verdict(ka, kb, p)
     if warnings:  # records from different CPUs: not the same simulated trials, so no paired verdict
         verdict = "not paired: " + "; ".join(sorted(warnings))
     return dict(a=a, b=b, trials=n, a_successes=ka, b_successes=kb, only_a=only_a, only_b=only_b, p_value=p,
                 verdict=verdict, per_object=per)
+
+
+def pooled_over_seeds(out: Path, a: str, b: str, seeds: int, objects) -> dict | None:
+    """A against B with training seed i of each paired on the shared trials, for every i < ``seeds``, summed:
+    the recipes' ordering read from all their checkpoints (the seeds are fixed, so the test's p covers the
+    trials, not a draw of new seeds). None until every seed's pair is evaluated."""
+    parts = [paired(out, baseline_label(a, i), baseline_label(b, i), objects) for i in range(seeds)]
+    if any(p is None for p in parts):
+        return None
+    total = {k: sum(p[k] for p in parts) for k in ("trials", "a_successes", "b_successes", "only_a", "only_b")}
+    p = paired_exact_test(total["only_a"], total["only_b"])
+    verdict = _verdict(total["a_successes"], total["b_successes"], p)
+    unpaired = sorted({v for q in parts if (v := q["verdict"]).startswith("not paired")})
+    if unpaired:
+        verdict = "; ".join(unpaired)
+    return dict(a=f"{a} (seeds 0-{seeds - 1})", b=f"{b} (seeds 0-{seeds - 1})", **total, p_value=p, verdict=verdict,
+                per_seed=[{k: q[k] for k in ("a", "b", "a_successes", "b_successes", "only_a", "only_b", "p_value")}
+                          for q in parts])
 
 
 def write_tables(out: Path, scale: dict) -> dict:
@@ -164,6 +188,12 @@ def write_tables(out: Path, scale: dict) -> dict:
         for a, b, claim in ORDERINGS for i in range(1, min(seeds.get(a, 1), seeds.get(b, 1)))]
     comparisons = [c for c in (paired(out, a, b, objects) for a, b, _ in orderings) if c is not None]
     claims = {(a, b): claim for a, b, claim in orderings}
+    for a, b, claim in ORDERINGS:  # the recipes, not one checkpoint each: every seed's pair at once
+        n = min(seeds.get(a, 1), seeds.get(b, 1))
+        pooled = pooled_over_seeds(out, a, b, n, objects) if n > 1 else None
+        if pooled is not None:
+            comparisons.append(pooled)
+            claims[(pooled["a"], pooled["b"])] = f"{claim}, training seeds 0-{n - 1} pooled"
     lines += ["", "## The paper's orderings on paired trials", "",
               "Exact McNemar test over the trials both policies ran, summed over the seen objects; no correction "
               "for multiple comparisons.", "",

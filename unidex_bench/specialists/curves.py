@@ -42,10 +42,14 @@ def plot_learning_curve(csv_paths, png: Path, title: str = "", window: int = 20,
     ax.set_ylim(0, 100)
     ax.set_title(title)
     ax.grid(alpha=0.3)
-    if ax.get_legend_handles_labels()[0]:
+    handles = ax.get_legend_handles_labels()[0]
+    if len(handles) > 3:  # many curves (Fig. 7a's ten objects): beside the axes, where it hides none of them
+        fig.set_size_inches(8.5, 3.6)
+        ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.02, 0.5))
+    elif handles:
         ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     png = Path(png)
-    fig.savefig(png, dpi=120)
+    fig.savefig(png, dpi=120, bbox_inches="tight")
     plt.close(fig)
     return png
