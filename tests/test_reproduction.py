@@ -4,7 +4,6 @@ changed inputs and restoring from an archive, on a one-object pipeline of a few 
 import json
 import shutil
 from dataclasses import replace
-from pathlib import Path
 
 import pytest
 
@@ -179,18 +178,18 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
         publish(pipe.out, tmp_path / "published")
 
 
-def test_the_seeds_pooled_comparison_sums_each_seeds_pair_and_tests_the_sum(monkeypatch):
+def test_the_seeds_pooled_comparison_sums_each_seeds_pair_and_tests_the_sum():
     from unidex_bench.reproduction import tables
 
-    pairs = {("x", "y"): dict(a="x", b="y", trials=10, a_successes=6, b_successes=3, only_a=4, only_b=1, p_value=0.4,
-                              verdict="not decided by these trials"),
-             ("x_seed1", "y_seed1"): dict(a="x_seed1", b="y_seed1", trials=10, a_successes=7, b_successes=1, only_a=6,
-                                          only_b=0, p_value=0.03, verdict="reproduced")}
-    monkeypatch.setattr(tables, "paired", lambda out, a, b, objects: pairs.get((a, b)))
-    pooled = tables.pooled_over_seeds(Path("."), "x", "y", 2, ["o"])
+    seed0 = dict(a="x", b="y", trials=10, a_successes=6, b_successes=3, only_a=4, only_b=1, p_value=0.4,
+                 verdict="not decided by these trials")
+    seed1 = dict(a="x_seed1", b="y_seed1", trials=10, a_successes=7, b_successes=1, only_a=6, only_b=0, p_value=0.03,
+                 verdict="reproduced")
+    pooled = tables.pooled_over_seeds([seed0, seed1], "x", "y")
     assert (pooled["trials"], pooled["a_successes"], pooled["b_successes"], pooled["only_a"], pooled["only_b"]) == (20, 13, 4, 10, 1)
     assert pooled["p_value"] == pytest.approx(tables.paired_exact_test(10, 1)) and pooled["verdict"] == "reproduced"
-    assert tables.pooled_over_seeds(Path("."), "x", "y", 3, ["o"]) is None  # seed 2 not evaluated: no reading yet
+    assert pooled["a"] == "x (seeds 0-1)" and len(pooled["per_seed"]) == 2
+    assert tables.pooled_over_seeds([seed0, seed1, None], "x", "y") is None  # seed 2 not evaluated: no reading yet
 
 
 def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):

@@ -116,12 +116,11 @@ def paired(out: Path, a: str, b: str, objects) -> dict | None:
                 verdict=verdict, per_object=per)
 
 
-def pooled_over_seeds(out: Path, a: str, b: str, seeds: int, objects) -> dict | None:
-    """A against B with training seed i of each paired on the shared trials, for every i < ``seeds``, summed:
+def pooled_over_seeds(parts: list[dict | None], a: str, b: str) -> dict | None:
+    """A against B summed over ``parts``, the ``paired`` results of training seed i of each for every seed i:
     the recipes' ordering read from all their checkpoints (the seeds are fixed, so the test's p covers the
     trials, not a draw of new seeds). None until every seed's pair is evaluated."""
-    parts = [paired(out, baseline_label(a, i), baseline_label(b, i), objects) for i in range(seeds)]
-    if any(p is None for p in parts):
+    if not parts or any(p is None for p in parts):
         return None
     total = {k: sum(p[k] for p in parts) for k in ("trials", "a_successes", "b_successes", "only_a", "only_b")}
     p = paired_exact_test(total["only_a"], total["only_b"])
@@ -129,6 +128,7 @@ def pooled_over_seeds(out: Path, a: str, b: str, seeds: int, objects) -> dict | 
     unpaired = sorted({v for q in parts if (v := q["verdict"]).startswith("not paired")})
     if unpaired:
         verdict = "; ".join(unpaired)
+    seeds = len(parts)
     return dict(a=f"{a} (seeds 0-{seeds - 1})", b=f"{b} (seeds 0-{seeds - 1})", **total, p_value=p, verdict=verdict,
                 per_seed=[{k: q[k] for k in ("a", "b", "a_successes", "b_successes", "only_a", "only_b", "p_value")}
                           for q in parts])
@@ -188,9 +188,11 @@ def write_tables(out: Path, scale: dict) -> dict:
         for a, b, claim in ORDERINGS for i in range(1, min(seeds.get(a, 1), seeds.get(b, 1)))]
     comparisons = [c for c in (paired(out, a, b, objects) for a, b, _ in orderings) if c is not None]
     claims = {(a, b): claim for a, b, claim in orderings}
+    by_pair = {(c["a"], c["b"]): c for c in comparisons}
     for a, b, claim in ORDERINGS:  # the recipes, not one checkpoint each: every seed's pair at once
         n = min(seeds.get(a, 1), seeds.get(b, 1))
-        pooled = pooled_over_seeds(out, a, b, n, objects) if n > 1 else None
+        parts = [by_pair.get((baseline_label(a, i), baseline_label(b, i))) for i in range(n)]
+        pooled = pooled_over_seeds(parts, a, b) if n > 1 else None
         if pooled is not None:
             comparisons.append(pooled)
             claims[(pooled["a"], pooled["b"])] = f"{claim}, training seeds 0-{n - 1} pooled"
