@@ -1,7 +1,7 @@
 """The CPU backend's direct reads and writes give the same bits as ManiSkill's general paths they replace:
 link, wrist and object poses and tip velocities read from PhysX's components, drive targets written to
 its joints, the arm base's pose read once per episode, the state vector as one concatenation, and the
-IK's column cross product. A rollout with every fast path switched back to the general one must produce
+IK's column cross product; and the contact sensor, which skips the pad test of points without impulse. A rollout with every fast path switched back to the general one must produce
 the same observations, joint targets and outcomes, step for step."""
 
 import gymnasium as gym
@@ -11,6 +11,7 @@ import torch
 from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.utils import common
 
+from unidex_bench.agents import sensors
 from unidex_bench.agents.ik import _column_cross_np, orientation_error
 from unidex_bench.tasks.grasp_lift import UniDexGraspLiftEnv
 from unidex_bench.utils.rotations import euler_to_matrix, quaternion_angle, quaternion_to_matrix, rotation_angle
@@ -161,3 +162,47 @@ def test_the_workers_action_draw_is_tanh_normals_bit_for_bit():
             expected = TanhNormal(loc, scale, low=-1.0, high=1.0).sample()
             torch.manual_seed(11)
             assert torch.equal(sample_tanh_normal(loc, scale), expected)
+
+
+def _forces_every_point(sensor) -> tuple[np.ndarray, float]:
+    """The tips' pad forces and the body force as the sensor measured them before (the same sums in the
+    same order): every contact point's pad test made, whatever its impulse, every norm by np.linalg.norm."""
+    dt, tips, body = sensor.scene.px.timestep, np.zeros(4), 0.0
+    for contact in sensor.scene.px.get_contacts():
+        robot = [id(b) in sensor._robot_ids for b in contact.bodies]
+        if robot == [True, False] or robot == [False, True]:
+            if not any(id(b) in sensor._tip_index for b in contact.bodies):
+                body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
+                continue
+        for b, other in (contact.bodies, contact.bodies[::-1]):
+            tip = sensor._tip_index.get(id(b))
+            if tip is None or id(other) in sensor._hand_ids:
+                continue
+            inv, total = sensor._tip_entities[tip].pose.inv(), 0.0
+            for p in contact.points:
+                local = inv * sensors._as_pose(p.position)
+                d = local.p / (np.linalg.norm(local.p) + 1e-9)
+                if float(d @ sensor._pad_normals[tip]) >= sensor.pad_min_cos:
+                    total += float(np.linalg.norm(p.impulse))
+            tips[tip] += total / dt
+    return tips, body
+
+
+def test_the_contact_sensor_gives_the_forces_of_testing_every_point():
+    """Reference replay grasps the soup can; at every step the sensor's pad forces and body force equal
+    those of the every-point computation on the same contacts, bit for bit."""
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", control_mode="pd_wrist_fingertip_residual",
+                   reference="synthesized-v3")
+    env.reset(seed=1)
+    u = env.unwrapped
+    sensor, touching, idle_points = u.agent.contact_sensor, 0, 0
+    for _ in range(120):
+        env.step(torch.zeros(1, 18))
+        tips, body = sensor.measure()
+        expected_tips, expected_body = _forces_every_point(sensor)
+        assert torch.equal(tips, torch.tensor(expected_tips[None], dtype=torch.float32))
+        assert torch.equal(body, torch.tensor([expected_body], dtype=torch.float32))
+        touching += bool((tips > sensor.threshold).any())
+        idle_points += sum(float(np.linalg.norm(p.impulse)) == 0.0 for c in u.scene.px.get_contacts() for p in c.points)
+    env.close()
+    assert touching >= 20 and idle_points > 0  # the grasp happened, and points without impulse were skipped

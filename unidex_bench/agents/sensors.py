@@ -118,35 +118,40 @@ class FingertipContactSensor:
         dt = self.scene.px.timestep
         tips, body = np.zeros(4), 0.0
         inverses = [None] * 4  # each tip's world-to-tip pose, found once per measurement
+        robot_ids, tip_index, hand_ids = self._robot_ids, self._tip_index, self._hand_ids
         for contact in self.scene.px.get_contacts():
             b0, b1 = contact.bodies
-            r0, r1 = id(b0) in self._robot_ids, id(b1) in self._robot_ids
+            r0, r1 = id(b0) in robot_ids, id(b1) in robot_ids
             if r0 == r1:  # robot self-contact, or nothing of the robot
                 if r0:
-                    for i, other in ((self._tip_index.get(id(b0)), b1), (self._tip_index.get(id(b1)), b0)):
-                        if i is not None and id(other) not in self._hand_ids:  # tip on the arm
+                    for i, other in ((tip_index.get(id(b0)), b1), (tip_index.get(id(b1)), b0)):
+                        if i is not None and id(other) not in hand_ids:  # tip on the arm
                             tips[i] += self._pad_impulse(i, contact.points, inverses) / dt
                 continue
-            robot, other = (b0, b1) if r0 else (b1, b0)
-            i = self._tip_index.get(id(robot))
+            i = tip_index.get(id(b0 if r0 else b1))
             if i is not None:
                 tips[i] += self._pad_impulse(i, contact.points, inverses) / dt
             else:
-                body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
+                body += sum(_norm(p.impulse) for p in contact.points) / dt
         device = self.agent.device
         return (torch.tensor(tips[None], dtype=torch.float32, device=device),
                 torch.tensor([body], dtype=torch.float32, device=device))
 
     def _pad_impulse(self, tip: int, points, inverses: list) -> float:
-        inv = inverses[tip]
-        if inv is None:
-            inv = inverses[tip] = self._tip_entities[tip].pose.inv()
-        total = 0.0
+        """Sum of |impulse| over the points on the pad. Most points PhysX reports carry no impulse (about
+        nine in ten in a grasp): adding their 0.0 changes no bit of the sum, so their pad test is skipped."""
+        normal, total = self._pad_normals[tip], 0.0
         for p in points:
-            local = inv * _as_pose(p.position)
-            d = local.p / (np.linalg.norm(local.p) + 1e-9)
-            if float(d @ self._pad_normals[tip]) >= self.pad_min_cos:
-                total += float(np.linalg.norm(p.impulse))
+            impulse = _norm(p.impulse)
+            if impulse == 0.0:
+                continue
+            inv = inverses[tip]
+            if inv is None:
+                inv = inverses[tip] = self._tip_entities[tip].pose.inv()
+            local = (inv * _as_pose(p.position)).p
+            d = local / (np.sqrt(local.dot(local)) + 1e-9)
+            if float(d @ normal) >= self.pad_min_cos:
+                total += impulse
         return total
 
     def _measure_gpu(self) -> tuple[torch.Tensor, torch.Tensor]:
@@ -184,6 +189,12 @@ def _hand_links(agent: "PandaAllegro"):
                 names.add(link.name)
                 changed = True
     return [l for l in links if l.name in names]
+
+
+def _norm(v: np.ndarray) -> float:
+    """``float(np.linalg.norm(v))`` of a 1-D float vector, the same bits (numpy's norm is sqrt(v.dot(v))
+    there) without its dispatch, which costs more than the math for 3 numbers."""
+    return float(np.sqrt(v.dot(v)))
 
 
 def _as_pose(position):
