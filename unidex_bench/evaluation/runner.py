@@ -174,9 +174,10 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str, references=No
 
         import unidex_bench  # noqa: F401
 
-        # no reward: the evaluator reads success only (saves ~10% of a step)
-        env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode,
-                       control_mode=control_mode, reconfiguration_freq=1, reward_mode="none", reference=references)
+        # no reward: the evaluator reads success only (saves ~10% of a step); no renderer: the state and
+        # the ray-cast visuo-tactile observations need none, and without one each scene builds faster
+        env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode, control_mode=control_mode,
+                       reconfiguration_freq=1, reward_mode="none", reference=references, render_backend="none")
         return CPUGymWrapper(env, ignore_terminations=True)
 
     return thunk

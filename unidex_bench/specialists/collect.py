@@ -110,7 +110,8 @@ class RolloutEnv:
 
         self.object_id = object_id
         self.env_kwargs = dict(object_ids=[object_id], obs_mode="state", control_mode="pd_wrist_fingertip_residual",
-                               reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none", reference=references)
+                               reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none", reference=references,
+                               render_backend="none")  # state observations: no renderer (the scene builds faster)
         self.env = gym.make("UniDexGraspLift-v1", **self.env_kwargs)
         self.task = self.env.unwrapped
 

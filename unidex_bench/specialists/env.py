@@ -54,8 +54,9 @@ class _CPUWorker:
         torch.set_num_threads(1)  # two workers on two cores: no intra-op threads fighting over them
         # a fresh scene per episode: domain randomization draws at reconfiguration, and PhysX keeps no
         # contact caches from one episode to the next
+        # and no renderer: state observations need none, and without one each scene builds faster
         env = gym.make("UniDexGraspLift-v1", object_ids=self.object_ids[:1], reconfiguration_freq=1,
-                       **_task_kwargs(**self.kwargs))
+                       render_backend="none", **_task_kwargs(**self.kwargs))
         # terminations are decided by GraspLiftTorchRLEnv (fail only); the TimeLimit truncates at 200
         return ObjectSampler(CPUGymWrapper(env, ignore_terminations=True), self.object_ids, self.seed)
 

@@ -42,13 +42,15 @@ def build_object(scene, spec: ObjectSpec, name: str, scene_idxs=None, scale: flo
         folder = real_ycb_dir(spec)
         builder.add_multiple_convex_collisions_from_file(str(folder / "collision.ply"), scale=[scale] * 3,
                                                         material=material)
-        builder.add_visual_from_file(str(folder / "textured.obj"), scale=[scale] * 3)
+        if scene.can_render():
+            builder.add_visual_from_file(str(folder / "textured.obj"), scale=[scale] * 3)
     else:
         asset = object_asset(spec.object_id)
         for hull in asset.hulls:
             builder.add_convex_collision_from_file(str(hull), scale=[scale] * 3, material=material)
-        render_material = sapien.render.RenderMaterial(base_color=_COLORS[color_index % len(_COLORS)])
-        builder.add_visual_from_file(str(asset.visual), scale=[scale] * 3, material=render_material)
+        if scene.can_render():  # a render material costs ~30 ms where no render device exists
+            render_material = sapien.render.RenderMaterial(base_color=_COLORS[color_index % len(_COLORS)])
+            builder.add_visual_from_file(str(asset.visual), scale=[scale] * 3, material=render_material)
     builder.initial_pose = sapien.Pose(p=[0, 0, 1.0])
     if scene_idxs is not None:
         builder.set_scene_idxs(scene_idxs)
