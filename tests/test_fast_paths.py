@@ -1,8 +1,9 @@
 """The CPU backend's direct reads and writes give the same bits as ManiSkill's general paths they replace:
 link, wrist and object poses and tip velocities read from PhysX's components, drive targets written to
 its joints, the arm base's pose read once per episode, the state vector as one concatenation, and the
-IK's column cross product; and the contact sensor, which skips the pad test of points without impulse. A rollout with every fast path switched back to the general one must produce
-the same observations, joint targets and outcomes, step for step."""
+IK's column cross product. A rollout with every fast path switched back to the general one must produce
+the same observations, joint targets and outcomes, step for step. The contact sensor, which skips the pad
+test of points without impulse, is checked against the every-point computation on the same contacts."""
 
 import gymnasium as gym
 import numpy as np
@@ -169,11 +170,10 @@ def _forces_every_point(sensor) -> tuple[np.ndarray, float]:
     same order): every contact point's pad test made, whatever its impulse, every norm by np.linalg.norm."""
     dt, tips, body = sensor.scene.px.timestep, np.zeros(4), 0.0
     for contact in sensor.scene.px.get_contacts():
-        robot = [id(b) in sensor._robot_ids for b in contact.bodies]
-        if robot == [True, False] or robot == [False, True]:
-            if not any(id(b) in sensor._tip_index for b in contact.bodies):
-                body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
-                continue
+        robot_sides = sum(id(b) in sensor._robot_ids for b in contact.bodies)
+        if robot_sides == 1 and not any(id(b) in sensor._tip_index for b in contact.bodies):
+            body += sum(float(np.linalg.norm(p.impulse)) for p in contact.points) / dt
+            continue
         for b, other in (contact.bodies, contact.bodies[::-1]):
             tip = sensor._tip_index.get(id(b))
             if tip is None or id(other) in sensor._hand_ids:
