@@ -42,12 +42,25 @@ side by side, the actor's forward at batch 1 ~0.9 ms and the action draw, and th
 working set from the 2 MB L2 caches). Per update of 800 transitions: 400 such steps (~3.2 s) and the PPO
 update (~0.6 s: 4 epochs x 4 minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound).
 
-Measured at the clean ``454fb9f`` against ``9134668`` (``benchmarks/results/pipeline/``, 3 rounds, 4
-updates per training run): collection 13.8-15.3 kept/min against 9.5-10.8, 1.28-1.58x, median 1.45x
-(the 1.5x goal not met; the fast path runs at 0.87-1.02 of the sim-bound, so what is left is the task
-step itself); training 185-214 transitions/s against 109-128, 1.56-1.97x, median 1.59x (the 2x goal not
-met; the worker loop runs at 0.68-0.86 of the sim-bound). TorchRL's collector on today's step gained
-only 1.09x: its process hand-offs, not the step, bound it.
+Measured at the clean ``aebb0cf`` against ``9134668`` (``benchmarks/results/pipeline/``, 3 rounds, 4
+updates per training run, a 2-core AMD EPYC): collection 13.9-17.8 kept/min against 10.3-11.7, 1.22-1.52x,
+median 1.35x (the 1.5x goal not met; the fast path at 0.71-1.17 of the sim-bound); training 198-240
+transitions/s against 109-125, 1.71-2.07x, median 1.82x (the 2x goal not met; the worker loop at 0.60-0.80
+of the sim-bound); TorchRL's collector on today's step 1.25x. Against ``454fb9f`` (a 2-core Xeon, the
+same rounds' reference): collection 1.28-1.58x (median 1.45x), training 1.56-1.97x (median 1.59x). Between
+the two, the contact sensor skips zero-impulse contact points (about 9 in 10) and the CPU training,
+collection and evaluation envs build no render bodies; both keep every outcome bit for bit (the
+cpu reproduction's 300-trajectory dataset regenerated at ``aebb0cf`` hashes the same as at ``09f1578``).
+With 3 kept trajectories per object a collection round lasts ~25 s, so its ratio moves by 0.1-0.3
+between rounds on this host; training's rounds move by as much.
+
+Where a multi-task RL update goes at the cpu scale (2 workers, 1,200 steps each, 2,400 transitions;
+py-spy on the running ``reproduce`` job at ``aebb0cf``, nothing beside it): 10.3-10.6 s an update. Each
+worker steps for ~7.6 s (6.3 ms a step: the env's step ~78% of it, of which PhysX ~26 points, the
+controller and its IK ~29, the reward ~7, the observation ~4, resets ~4; the actor's forward at batch 1
+~13%), then waits while the main process runs the PPO update (~2.3 s: backward ~50%, forward ~40%,
+GAE ~10%; torch's two intra-op threads each near 100% in ``top -H``). Every core is busy in both phases,
+so overlapping them would not shorten an update on 2 cores; only less arithmetic per transition would.
 
 Collection per kept trajectory (reference replay, 5 verification rollouts): the rollouts are ~98% of the
 loop; per rollout a fresh scene (~80 ms); per recorded candidate step the demonstration observation
