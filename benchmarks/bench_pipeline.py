@@ -51,8 +51,10 @@ same rounds' reference): collection 1.28-1.58x (median 1.45x), training 1.56-1.9
 the two, the contact sensor skips zero-impulse contact points (about 9 in 10) and the CPU training,
 collection and evaluation envs build no render bodies; both keep every outcome bit for bit (the
 cpu reproduction's 300-trajectory dataset regenerated at ``aebb0cf`` hashes the same as at ``09f1578``).
-With 3 kept trajectories per object a collection round lasts ~25 s, so its ratio moves by 0.1-0.3
-between rounds on this host; training's rounds move by as much.
+With 3 kept trajectories per object a collection round lasts ~25 s, so its ratio moved by 0.3 between
+rounds; with 6 (the default since), in a second run at ``aebb0cf`` on the same host with nothing beside
+it (``--per-object 6 --ppo-updates 0``): 15.7-17.6 kept/min against 10.9-12.5, 1.37-1.45x, median 1.43x
+(the fast path at 0.85-0.88 of the sim-bound): the goal still not met. Training's rounds move by 0.35.
 
 Where a multi-task RL update goes at the cpu scale (2 workers, 1,200 steps each, 2,400 transitions;
 py-spy on the running ``reproduce`` job at ``aebb0cf``, nothing beside it): 10.3-10.6 s an update. Each
@@ -67,7 +69,7 @@ loop; per rollout a fresh scene (~80 ms); per recorded candidate step the demons
 (ray-cast cloud, labels) ~5 ms. Verification rollouts end at their first success and any rollout once
 the hold can no longer reach 3 s (the same kept set).
 
-    .venv/bin/python benchmarks/bench_pipeline.py [--per-object 3] [--policy OBJ=SPEC ...] [--profile]
+    .venv/bin/python benchmarks/bench_pipeline.py [--per-object 6] [--policy OBJ=SPEC ...] [--profile]
                                                   [--ppo-updates 4] [--ppo-rollout-steps 400] [--no-collection]
                                                   [--rounds 3] [--reference-commit COMMIT]
 
@@ -305,7 +307,8 @@ def training_rounds(args, jobs, tree: Path, root: Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser()
     ap.add_argument("--policy", nargs="+", default=DEFAULT_POLICIES, help="OBJECT=POLICY, one worker each")
-    ap.add_argument("--per-object", type=int, default=3)
+    ap.add_argument("--per-object", type=int, default=6,
+                    help="kept trajectories per object and path in each round (3 made ~25 s rounds whose ratio moved by 0.3)")
     ap.add_argument("--profile", action="store_true", help="also cProfile the first object's fast path")
     ap.add_argument("--ppo-updates", type=int, default=4, help="PPO updates to time per run (0: skip training)")
     ap.add_argument("--ppo-rollout-steps", type=int, default=400, help="control steps per worker per update")
