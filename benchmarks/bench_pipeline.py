@@ -46,8 +46,8 @@ Measured at the clean ``aebb0cf`` against ``9134668`` (``benchmarks/results/pipe
 updates per training run, a 2-core AMD EPYC): collection 13.9-17.8 kept/min against 10.3-11.7, 1.22-1.52x,
 median 1.35x (the 1.5x goal not met; the fast path at 0.71-1.17 of the sim-bound); training 198-240
 transitions/s against 109-125, 1.71-2.07x, median 1.82x (the 2x goal not met; the worker loop at 0.60-0.80
-of the sim-bound); TorchRL's collector on today's step 1.25x. Against ``454fb9f`` (a 2-core Xeon, the
-same rounds' reference): collection 1.28-1.58x (median 1.45x), training 1.56-1.97x (median 1.59x). Between
+of the sim-bound); TorchRL's collector on today's step 1.25x. At ``454fb9f`` (a 2-core Xeon, each ratio
+against the reference in its own rounds): collection 1.28-1.58x (median 1.45x), training 1.56-1.97x (median 1.59x). Between
 the two, the contact sensor skips zero-impulse contact points (about 9 in 10) and the CPU training,
 collection and evaluation envs build no render bodies; both keep every outcome bit for bit (the
 cpu reproduction's 300-trajectory dataset regenerated at ``aebb0cf`` hashes the same as at ``09f1578``).
