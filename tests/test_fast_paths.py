@@ -3,7 +3,8 @@ link, wrist and object poses and tip velocities read from PhysX's components, dr
 its joints, the arm base's pose read once per episode, the state vector as one concatenation, and the
 IK's column cross product. A rollout with every fast path switched back to the general one must produce
 the same observations, joint targets and outcomes, step for step. The contact sensor, which skips the pad
-test of points without impulse, is checked against the every-point computation on the same contacts."""
+test of points without impulse, is checked against the every-point computation on the same contacts; scenes
+rebuilt from the once-parsed robot description against scenes from a fresh parse each."""
 
 import gymnasium as gym
 import numpy as np
@@ -60,6 +61,38 @@ def test_a_rollout_on_the_cpu_fast_paths_equals_the_general_paths_bit_for_bit():
     for key in fast:
         assert torch.equal(fast[key], general[key]), key
     assert fast["obs"].dtype == torch.float32
+
+
+def _rebuilt_episodes(steps: int = 25) -> dict:
+    """Three episodes, each in a fresh scene (domain randomization on), under random residuals."""
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", control_mode="pd_wrist_fingertip_residual",
+                   reward_mode="normalized_dense", reference="synthesized-v3", reconfiguration_freq=1,
+                   render_backend="none", domain_randomization=True)
+    rng = np.random.default_rng(1)
+    rows = dict(obs=[], reward=[], target=[], qpos=[])
+    for seed in (3, 4, 3):  # seed 3 twice: a scene built after others is built like the first
+        obs, _ = env.reset(seed=seed)
+        rows["obs"].append(obs.clone())
+        for _ in range(steps):
+            obs, reward, _, _, _ = env.step(torch.as_tensor(rng.normal(0.0, 0.3, (1, 18)), dtype=torch.float32))
+            u = env.unwrapped
+            rows["obs"].append(obs.clone())
+            rows["reward"].append(reward.clone())
+            rows["target"].append(torch.as_tensor(np.stack([j.drive_target for j in u.agent.controller.joints])).reshape(-1))
+            rows["qpos"].append(u.agent.robot.get_qpos().clone())
+    env.close()
+    return {k: torch.stack([torch.as_tensor(x) for x in v]) for k, v in rows.items()}
+
+
+def test_scenes_built_from_the_once_parsed_robot_equal_freshly_parsed_ones(monkeypatch):
+    from unidex_bench.agents.panda_allegro import PandaAllegro, _ParsedOnceURDFLoader
+
+    reused = _rebuilt_episodes()
+    assert len(_ParsedOnceURDFLoader._parsed) == 1  # one robot, one parse for every scene
+    monkeypatch.setattr(PandaAllegro, "reuse_parsed_urdf", False)
+    fresh = _rebuilt_episodes()
+    for key in reused:
+        assert torch.equal(reused[key], fresh[key]), key
 
 
 def test_the_state_vector_is_maniskills_flattening_of_the_state_dict():

@@ -13,6 +13,7 @@ from mani_skill.agents.controllers import PDJointPosControllerConfig, deepcopy_d
 from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.allegro_hand.allegro import AllegroHandRight
 from mani_skill.utils import sapien_utils
+from mani_skill.utils.building.urdf_loader import URDFLoader
 
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
@@ -56,6 +57,32 @@ def robot_kinematics(description=None, device="cpu") -> ArmHandKinematics:
                              WRIST_LINK, device)
 
 
+class _ParsedOnceURDFLoader(URDFLoader):
+    """ManiSkill's URDF loader that parses each robot description once per process and hands out the same
+    builders to every later scene.
+
+    A CPU worker builds a fresh scene every episode (its PhysX state starts clean), and parsing the
+    robot's URDF into builders was about half of that rebuild (~20 of ~35 ms, this 2-core AMD EPYC).
+    The builders hold records only (joints, shapes with their files and materials, inertias); each
+    ``build()`` makes new PhysX components from them, so a scene built from a reused builder is the
+    scene a fresh parse gives, bit for bit in every rollout (tested). The key is the file and every
+    loader setting (materials, root fixing, collision options), so a different configuration parses anew."""
+
+    _parsed: dict[tuple, dict] = {}
+
+    def parse(self, urdf_file, srdf_file=None, package_dir=None):
+        settings = sorted(((k, repr(v)) for k, v in vars(self).items() if k != "scene"))
+        key = (str(urdf_file), srdf_file, package_dir, tuple(settings))
+        parsed = self._parsed.get(key)
+        if parsed is None:
+            parsed = self._parsed[key] = super().parse(urdf_file, srdf_file, package_dir)
+        for builder in parsed["articulation_builders"]:
+            # into this loader's scene, with what a fresh builder starts with (build() fills these in)
+            builder.set_scene(self.scene)
+            builder.scene_idxs, builder.initial_pose = None, None
+        return parsed
+
+
 @register_agent()
 class PandaAllegro(BaseAgent):
     uid = "panda_allegro"
@@ -76,6 +103,28 @@ class PandaAllegro(BaseAgent):
         if contact_threshold is not None:
             self.contact_threshold = float(contact_threshold)
         super().__init__(*args, **kwargs)
+
+    # Reuse the parsed robot description across scene rebuilds (``_ParsedOnceURDFLoader``); False: parse
+    # the URDF for every scene, as ManiSkill does.
+    reuse_parsed_urdf = True
+
+    def _load_articulation(self, initial_pose=None):
+        if not self.reuse_parsed_urdf or self.build_separate:
+            return super()._load_articulation(initial_pose)
+        scene = self.scene
+
+        def loader():
+            made = _ParsedOnceURDFLoader()
+            made.set_scene(scene)
+            return made
+
+        # ManiSkill's loading (its URDF settings, names, state registry) with this loader in it: the scene
+        # answers its create_urdf_loader() with one for this call only
+        scene.create_urdf_loader = loader
+        try:
+            return super()._load_articulation(initial_pose)
+        finally:
+            del scene.create_urdf_loader
 
     # ------------------------------------------------------------------ controllers
     @property
