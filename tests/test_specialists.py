@@ -60,9 +60,12 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)
 
 
-def test_worker_rollouts_give_the_collectors_transitions_bit_for_bit():
+def test_worker_rollouts_give_the_collectors_transitions():
     """The CPU loop's workers sample their own actions; with one worker and the collector's action seed they
-    give TorchRL's collector's batch exactly, across a time-limit reset and from one rollout to the next."""
+    draw the collector's actions from the same normal draws, across a time-limit reset and from one rollout
+    to the next. Their forward is numpy's (``ActorInference``), equal to the module's to float32 rounding,
+    so the two batches agree to rounding until the first contacts, where the simulation amplifies it, and
+    again from the next episode's start; the batches' keys, shapes and episode boundaries are the same."""
     from unidex_bench.specialists.ppo import build_modules, make_rollouts
 
     cfg = SpecialistConfig(object_ids=[OBJ], num_envs=1, hidden=[32, 32], seed=3)
@@ -82,9 +85,15 @@ def test_worker_rollouts_give_the_collectors_transitions_bit_for_bit():
             rollouts.close()
     old, new = batches["collector"], batches["workers"]
     assert new.batch_size == old.batch_size == (1, 210)
-    assert new["next", "truncated"].squeeze(-1).nonzero().tolist() == [[0, 199]]  # the 200-step limit
-    for key in new.keys(True, True):
-        assert torch.equal(new[key], old[key]), key
+    assert set(new.keys(True, True)) <= set(old.keys(True, True))  # the collector adds its own (loc, scale, ...)
+    for batch in (old, new):
+        assert batch["next", "truncated"].squeeze(-1).nonzero().tolist() == [[0, 199]]  # the 200-step limit
+        assert not batch["next", "terminated"].any()
+    for steps in (slice(0, 40), slice(200, 210)):  # before the first contacts; the next episode
+        torch.testing.assert_close(new["action"][:, steps], old["action"][:, steps], rtol=0, atol=1e-6)
+        for key in ("observation", ("next", "observation"), ("next", "reward")):
+            torch.testing.assert_close(new[key][:, steps], old[key][:, steps], rtol=1e-5, atol=1e-4)
+    assert torch.equal(new["observation"][:, 200], old["observation"][:, 200])  # a reset, the same episode
 
 
 def test_worker_generators_round_trip_and_a_collector_runs_state_resumes():
@@ -128,6 +137,54 @@ def test_the_critic_learns_at_its_own_rate():
     assert old["lr"] == 1e-5 and len(old["params"]) == len([*actor.parameters(), *critic.parameters()])
     with pytest.raises(ValueError, match="critic_lr"):
         tiny_config(critic_lr=0.0)
+
+
+def test_adam_is_fused_and_resumes_a_state_saved_by_the_unfused_loop():
+    from unidex_bench.specialists.networks import Actor, Critic
+    from unidex_bench.specialists.ppo import load_optimizer_state, make_optimizer
+
+    torch.manual_seed(0)
+    actor, critic = Actor(5, 18, [8]), Critic(5, [8])
+    params = [*actor.parameters(), *critic.parameters()]
+    optim = make_optimizer(tiny_config(), actor, critic)
+    assert all(g["fused"] for g in optim.param_groups)
+    # a state saved by torch's per-tensor loop (fused None), moments and steps included
+    unfused = torch.optim.Adam([dict(params=actor.parameters(), lr=3e-5), dict(params=critic.parameters(), lr=3e-4)])
+    for p in params:
+        p.grad = torch.randn_like(p)
+    unfused.step()
+    load_optimizer_state(optim, unfused.state_dict())
+    assert all(g["fused"] and g["foreach"] is None for g in optim.param_groups)
+    start = [p.detach().clone() for p in params]
+    optim.step()  # the fused kernel continues the loop's moments: the same step to float rounding
+    fused_step = [p.detach().clone() for p in params]
+    with torch.no_grad():
+        for p, p0 in zip(params, start):
+            p.copy_(p0)
+    unfused.step()
+    for p, expected in zip(params, fused_step):
+        torch.testing.assert_close(p, expected, rtol=1e-6, atol=1e-7)
+
+
+def test_the_workers_numpy_actor_gives_the_modules_distribution():
+    from unidex_bench.specialists.networks import Actor, ActorInference
+
+    torch.manual_seed(0)
+    for contact_slice in (None, (2, 6)):
+        actor = Actor(12, 18, [64, 32], init_log_std=-2.0, contact_slice=contact_slice,
+                      init_log_std_no_contact=None if contact_slice is None else -1.0)
+        torch.nn.init.normal_(actor.body[-1].weight, std=0.3)  # the last layer starts at zero
+        actor.norm.update(torch.randn(64, 12) * 3.0 + 1.0)
+        inference = ActorInference(actor)
+        obs = torch.randn(32, 12) * 8.0  # some features past the normalizer's clip
+        obs[:, 2:6] = (torch.rand(32, 4) < 0.3).float()  # contact bits, all zero in some rows
+        obs[:4, 2:6] = 0.0
+        for row in obs:
+            loc, scale = actor(row[None])
+            loc_np, scale_np = inference(row.numpy())
+            assert loc_np.shape == loc.shape and loc_np.dtype == torch.float32
+            torch.testing.assert_close(loc_np, loc, rtol=1e-5, atol=1e-6)
+            assert torch.equal(scale_np, scale)
 
 
 def test_the_linear_schedule_anneals_the_actor_to_zero_at_the_last_update():

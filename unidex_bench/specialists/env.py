@@ -51,7 +51,10 @@ class _CPUWorker:
 
         import unidex_bench  # noqa: F401  (registers the tasks)
 
+        from threadpoolctl import threadpool_limits
+
         torch.set_num_threads(1)  # two workers on two cores: no intra-op threads fighting over them
+        threadpool_limits(1)  # nor numpy's BLAS threads (the rollout workers' actor runs its products)
         # a fresh scene per episode: domain randomization draws at reconfiguration, and PhysX keeps no
         # contact caches from one episode to the next
         # and no renderer: state observations need none, and without one each scene builds faster

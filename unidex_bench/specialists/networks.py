@@ -8,6 +8,7 @@ reference replay and PPO starts from the reference's success rate, not from nois
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -84,6 +85,46 @@ class Actor(nn.Module):
     @torch.no_grad()
     def deterministic(self, obs: torch.Tensor) -> torch.Tensor:
         return torch.tanh(self.body(self.norm(obs)))
+
+
+class ActorInference:
+    """``Actor.forward`` for one observation, in numpy: a CPU rollout worker's action draws.
+
+    Why not the torch module: at batch 1 a forward is five matrix-vector products with 7 MB of weights
+    and a few dozen tiny ops. torch's MKL sgemv on this AMD EPYC takes 97 us for a 1024 x 1024 layer
+    where numpy's OpenBLAS takes 44 us, and numpy's per-op overhead is a fraction of torch's; a worker's
+    control step (two side by side) went from 7.1-7.4 ms to 6.6-6.7 ms. The numbers are the module's to
+    float32 rounding (the products sum in another order; tested), so PPO's batches are not bit for bit
+    the torch path's; the exploration scales are torch's own, computed once per copy. Needs numpy's BLAS
+    at one thread (``threadpoolctl``), as the workers set it: at two per worker the gemv threads spin
+    against the other worker's simulation (19 ms a step, measured)."""
+
+    def __init__(self, actor: Actor):
+        with torch.no_grad():
+            self.mean = actor.norm.mean.numpy().copy()
+            self.std = actor.norm.var.clamp_min(1e-4).sqrt().numpy()  # the module's divisor, the same bits
+            self.clip = actor.norm.clip
+            linears = [m for m in actor.body if isinstance(m, nn.Linear)]
+            self.layers = [(m.weight.numpy().copy(), m.bias.numpy().copy()) for m in linears]
+            loc_shape = (1, linears[-1].out_features)
+            self.scale = actor.log_std.clamp(-5.0, 1.0).exp().expand(loc_shape).clone()
+            self.contact_slice = actor.contact_slice
+            if self.contact_slice is not None:
+                self.scale_no_contact = actor.log_std_no_contact.clamp(-5.0, 1.0).exp().expand(loc_shape).clone()
+
+    def __call__(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
+        """(loc, scale), each (1, action_dim) float32 tensors, for one observation (obs_dim,)."""
+        obs = np.asarray(obs, dtype=np.float32).reshape(-1)
+        h = np.clip((obs - self.mean) / self.std, -self.clip, self.clip)
+        last = len(self.layers) - 1
+        for i, (weight, bias) in enumerate(self.layers):
+            h = weight @ h + bias
+            if i < last:  # ELU (alpha 1): h where h > 0, expm1(h) elsewhere
+                h = np.maximum(h, 0.0) + np.expm1(np.minimum(h, 0.0))
+        loc = torch.from_numpy(h.astype(np.float32, copy=False)).reshape(1, -1)
+        if self.contact_slice is not None and float(obs[self.contact_slice].sum()) < 0.5:
+            return loc, self.scale_no_contact
+        return loc, self.scale
 
 
 class Critic(nn.Module):

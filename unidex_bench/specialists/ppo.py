@@ -80,11 +80,22 @@ def build_modules(cfg: SpecialistConfig, obs_dim: int, action_dim: int, action_s
 
 
 def make_optimizer(cfg: SpecialistConfig, actor_net, critic_net) -> torch.optim.Adam:
-    """Adam with the actor at ``lr`` and the critic at ``critic_lr``."""
+    """Adam with the actor at ``lr`` and the critic at ``critic_lr``, in torch's fused kernel: on the CPU
+    torch's default is its per-tensor loop, 13.9 ms a step for the two networks against the fused
+    kernel's 2.5 ms (2 threads, this 2-core AMD EPYC), a twentieth of a CPU update. The same update to
+    float rounding."""
     if cfg.critic_lr is None:  # one group, as runs made before the critic had its own rate (they resume)
-        return torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr)
+        return torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr, fused=True)
     return torch.optim.Adam([dict(params=actor_net.parameters(), lr=cfg.lr),
-                             dict(params=critic_net.parameters(), lr=cfg.critic_lr)])
+                             dict(params=critic_net.parameters(), lr=cfg.critic_lr)], fused=True)
+
+
+def load_optimizer_state(optim: torch.optim.Adam, state: dict) -> None:
+    """A saved Adam state into ``optim``, which stays fused: torch restores every saved group setting,
+    and states saved before the fused kernel say ``fused: None`` (their moments and steps are the same)."""
+    optim.load_state_dict(state)
+    for group in optim.param_groups:
+        group["fused"], group["foreach"] = True, None
 
 
 def actor_lr(cfg: SpecialistConfig, update: int) -> float:
@@ -168,7 +179,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     if state:
         actor_net.load_state_dict({k: v.to(rollouts.device) for k, v in state["actor"].items()})
         critic_net.load_state_dict({k: v.to(rollouts.device) for k, v in state["critic"].items()})
-        optim.load_state_dict(state["optim"])
+        load_optimizer_state(optim, state["optim"])
         frames, wall = state["frames"], state["wall_s"]
     elif cfg.init_actor_from is not None:
         _load_initial_actor(cfg, actor_net)

@@ -5,7 +5,7 @@ GPU simulation, whose thousands of sub-scenes step as one batch next to the poli
 Why the CPU backend has its own loop: through the collector, every control step crossed processes twice
 (actions out, observations back) and ran the policy and TensorDict plumbing in the main process while
 the workers waited: about half of each update's time (profile in ``benchmarks/bench_pipeline.py``). A
-worker that samples its own actions from the actor (one thread, ~0.3 ms per step at batch 1) crosses
+worker that samples its own actions from the actor (one thread, its forward in numpy: ``ActorInference``) crosses
 once per rollout, so the two workers step their simulations back to back. The batch it returns has
 the keys, shapes and episode semantics the collector's had: [envs, time], episodes of 200 control steps
 that carry over from one rollout to the next, reset on fail or time limit, the ``success_once`` flag
@@ -28,6 +28,7 @@ from torchrl.modules.distributions.continuous import SafeTanhTransform
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.specialists.env import EPISODE_STEPS, GraspLiftTorchRLEnv, _CPUWorker, first_seeds
+from unidex_bench.specialists.networks import Actor, ActorInference
 
 
 def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) -> None:
@@ -65,24 +66,21 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
             elif msg[0] == "rollout":
                 _, actor_spec, weights, steps = msg
                 if actor is None:
-                    from unidex_bench.specialists.networks import Actor
-
                     with torch.random.fork_rng(devices=[]):  # its initial weights are overwritten: draw nothing
                         actor = Actor(**actor_spec)
                 actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
+                policy = ActorInference(actor)  # the forward in numpy: a third of torch's time at batch 1
                 out = {k: [] for k in ("observation", "success_once", "action", "next_observation", "reward",
                                        "terminated", "truncated", "next_success_once")}
                 for _ in range(steps):
                     if obs is None:
                         obs, _ = env.reset(seed=reset_seed)
                         reset_seed, success_once, elapsed = None, False, 0
-                    x = torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1)
-                    with torch.inference_mode():
-                        loc, scale = actor(x)
-                        action = sample_tanh_normal(loc, scale)[0]
+                    x = np.asarray(obs, dtype=np.float32).reshape(-1)
+                    action = sample_tanh_normal(*policy(x))[0]
                     next_obs, reward, _, _, info = env.step(action.numpy())
                     elapsed += 1
-                    out["observation"].append(x[0].numpy())
+                    out["observation"].append(x)
                     out["success_once"].append(success_once)
                     success_once = success_once or bool(info["success"])
                     terminated = bool(info["fail"])  # success does not end a training episode
