@@ -27,7 +27,8 @@ cProfile and timers; this 2-core Xeon, session 29): ~4.8-5.5 ms a step, of which
 numpy's batched solve; the residual's EMA and rotation ~0.45 ms); the contact sensor, fingertip
 velocities and hold counter ~0.5 ms; the dense reward ~0.45 ms; the state observation ~0.35 ms;
 ManiSkill's step bookkeeping the rest; a reset with a fresh scene ~80 ms (the URDF's parse ~45 ms of
-it), once per 200-step episode. The reference commit's step was ~6.6-7.4 ms on the same host in
+it), once per 200-step episode (34 ms at ``0cc319a`` on a 2-core AMD EPYC; with the robot's URDF parsed
+once per process and its builders reused, 18.5 ms, the scenes the same bit for bit). The reference commit's step was ~6.6-7.4 ms on the same host in
 alternating runs (1.36x). What went: ManiSkill's batched Pose objects for link, wrist and object poses
 (~30 us each, read ~10 times a step), its per-joint drive-target setter (23 conversions), the arm base's
 pose read and inverted every step, per-step rotation conversions in the reward (its goals are now
@@ -41,6 +42,13 @@ side by side, the actor's forward at batch 1 ~0.9 ms and the action draw, and th
 ~1 ms slower next to the 7 MB actor than next to a small one (the actor's weights evict the simulator's
 working set from the 2 MB L2 caches). Per update of 800 transitions: 400 such steps (~3.2 s) and the PPO
 update (~0.6 s: 4 epochs x 4 minibatches of 200 on two [1024, 1024, 512, 256] MLPs, compute-bound).
+Timed around the loop's two phases at ``0cc319a`` (the AMD EPYC, 2 workers, 400 steps each): 2.4-2.6 s
+collecting and 0.66-0.70 s updating per update. Of the update, torch's per-tensor Adam (its CPU default)
+took 13.9 ms a step for the two networks; its fused kernel takes 2.5 ms. Of the step, torch's forward
+at batch 1 runs MKL's sgemv, which on this AMD processor takes 97 us for a 1024 x 1024 layer where
+numpy's OpenBLAS takes 44 us; the workers' forward is now numpy's (``ActorInference``, BLAS at one
+thread: at two per worker a step took 19 ms), and interleaved in two side-by-side processes a step
+took 7.5-7.9 ms against 8.2-8.4 ms with torch's forward.
 
 Measured at the clean ``aebb0cf`` against ``9134668`` (``benchmarks/results/pipeline/``, 3 rounds, 4
 updates per training run, a 2-core AMD EPYC): collection 13.9-17.8 kept/min against 10.3-11.7, 1.22-1.52x,
@@ -55,6 +63,9 @@ With 3 kept trajectories per object a collection round lasts ~25 s, so its ratio
 rounds; with 6 (the default since), in a second run at ``aebb0cf`` on the same host with nothing beside
 it (``--per-object 6 --ppo-updates 0``): 15.7-17.6 kept/min against 10.9-12.5, 1.37-1.45x, median 1.43x
 (the fast path at 0.85-0.88 of the sim-bound): the goal still not met. Training's rounds move by 0.35.
+At ``167913a`` (the once-parsed URDF, the numpy forward, fused Adam; the same host type, nothing beside
+it, ``bench_pipeline_167913a.txt``): collection 16.1-18.2 kept/min against 10.7-12.0, 1.42-1.56x, median
+1.51x (met); training 226-242 transitions/s against 113-121, 2.00-2.01x, median 2.00x (met, no margin).
 
 Where a multi-task RL update goes at the cpu scale (2 workers, 1,200 steps each, 2,400 transitions;
 py-spy on the running ``reproduce`` job at ``aebb0cf``, nothing beside it): 10.3-10.6 s an update. Each

@@ -62,10 +62,11 @@ class _ParsedOnceURDFLoader(URDFLoader):
     builders to every later scene.
 
     A CPU worker builds a fresh scene every episode (its PhysX state starts clean), and parsing the
-    robot's URDF into builders was about half of that rebuild (~20 of ~35 ms, this 2-core AMD EPYC).
-    The builders hold records only (joints, shapes with their files and materials, inertias); each
-    ``build()`` makes new PhysX components from them, so a scene built from a reused builder is the
-    scene a fresh parse gives, bit for bit in every rollout (tested). The key is the file and every
+    robot's URDF into builders was almost half of that rebuild (a reset took 34 ms, and 18.5 ms with
+    the builders reused, on a 2-core AMD EPYC). The builders hold records only (joints, shapes with
+    their files and materials, inertias); each ``build()`` makes new PhysX components from them, so a
+    scene built from a reused builder is the scene a fresh parse gives (rollouts across rebuilt scenes
+    come out the same bit for bit, tested). The key is the file and every
     loader setting (materials, root fixing, collision options), so a different configuration parses anew."""
 
     _parsed: dict[tuple, dict] = {}

@@ -93,7 +93,8 @@ class ActorInference:
     Why not the torch module: at batch 1 a forward is five matrix-vector products with 7 MB of weights
     and a few dozen tiny ops. torch's MKL sgemv on this AMD EPYC takes 97 us for a 1024 x 1024 layer
     where numpy's OpenBLAS takes 44 us, and numpy's per-op overhead is a fraction of torch's; a worker's
-    control step (two side by side) went from 7.1-7.4 ms to 6.6-6.7 ms. The numbers are the module's to
+    control step, interleaved with the torch forward in two side-by-side processes, took 7.5-7.9 ms
+    against 8.2-8.4 ms (benchmarks/bench_pipeline.py). The numbers are the module's to
     float32 rounding (the products sum in another order; tested), so PPO's batches are not bit for bit
     the torch path's; the exploration scales are torch's own, computed once per copy. Needs numpy's BLAS
     at one thread (``threadpoolctl``), as the workers set it: at two per worker the gemv threads spin

@@ -69,7 +69,7 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
                     with torch.random.fork_rng(devices=[]):  # its initial weights are overwritten: draw nothing
                         actor = Actor(**actor_spec)
                 actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
-                policy = ActorInference(actor)  # the forward in numpy: a third of torch's time at batch 1
+                policy = ActorInference(actor)  # the forward in numpy (its docstring says why)
                 out = {k: [] for k in ("observation", "success_once", "action", "next_observation", "reward",
                                        "terminated", "truncated", "next_success_once")}
                 for _ in range(steps):
