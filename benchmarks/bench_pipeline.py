@@ -65,7 +65,11 @@ it (``--per-object 6 --ppo-updates 0``): 15.7-17.6 kept/min against 10.9-12.5, 1
 (the fast path at 0.85-0.88 of the sim-bound): the goal still not met. Training's rounds move by 0.35.
 At ``167913a`` (the once-parsed URDF, the numpy forward, fused Adam; the same host type, nothing beside
 it, ``bench_pipeline_167913a.txt``): collection 16.1-18.2 kept/min against 10.7-12.0, 1.42-1.56x, median
-1.51x (met); training 226-242 transitions/s against 113-121, 2.00-2.01x, median 2.00x (met, no margin).
+1.51x; training 226-242 transitions/s against 113-121, 2.00-2.01x, median 2.00x. Then 5 rounds on the
+same code (``8785595``, ``bench_pipeline_8785595_rounds5.txt``): collection 17.5-19.8 kept/min against
+12.3-12.9, 1.37-1.54x, median 1.48x (the goal not met; over the 8 rounds of both runs the median is
+1.49x, at 0.83-1.01 of the sim-bound); training 220-238 transitions/s against 108-131, 1.71-2.21x,
+median 2.04x (met; the worker loop at 0.64-0.83 of the sim-bound).
 
 Where a multi-task RL update goes at the cpu scale (2 workers, 1,200 steps each, 2,400 transitions;
 py-spy on the running ``reproduce`` job at ``aebb0cf``, nothing beside it): 10.3-10.6 s an update. Each

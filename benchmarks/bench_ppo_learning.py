@@ -18,11 +18,14 @@ reference set, for 50 updates (80,000 transitions). Runs resume: rerunning the c
     .venv/bin/python benchmarks/bench_ppo_learning.py [--object 005_tomato_soup_can] [--updates 50]
         [--rollout-steps 800] [--seeds 0 1] [--trials 50] [--out outputs/bench_ppo_learning]
 
-Measured with ``--seeds 0 1 2`` (``benchmarks/results/ppo_learning/``, session 28): collector 46, 37, 38
+Measured with ``--seeds 0 1 2`` at ``6395f4b`` (``benchmarks/results/ppo_learning/``): collector 46, 37, 38
 of 50, workers 25, 40, 37 (means 80.7% and 68.0%, -12.7 points: the goal is not met as measured). The
 spread between training seeds of one loop is as large (Welch's t = 1.17, p = 0.32), and the training
 curves of the last 20 updates average 0.63 and 0.57, so these runs do not separate the loops, which
-give the same batch bit for bit with one worker (tests).
+gave the same batch bit for bit with one worker (tests). With ``--seeds 0 1`` at ``167913a`` (the
+workers' forward in numpy, fused Adam; ``benchmarks/results/ppo_learning_167913a/``): collector 39, 35,
+workers 28, 39 (74.0% and 67.0%, -7.0 points: not met as measured; pooled 74/100 against 67/100,
+Fisher's p = 0.35; Welch's t = 0.60, p = 0.64).
 """
 
 from __future__ import annotations
