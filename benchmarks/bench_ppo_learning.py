@@ -25,7 +25,8 @@ curves of the last 20 updates average 0.63 and 0.57, so these runs do not separa
 gave the same batch bit for bit with one worker (tests). With ``--seeds 0 1`` at ``167913a`` (the
 workers' forward in numpy, fused Adam; ``benchmarks/results/ppo_learning_167913a/``): collector 39, 35,
 workers 28, 39 (74.0% and 67.0%, -7.0 points: not met as measured; pooled 74/100 against 67/100,
-Fisher's p = 0.35; Welch's t = 0.60, p = 0.64).
+Fisher's p = 0.35); resumed with ``--seeds 0 1 2``: collector 39, 35, 37, workers 28, 39, 38 (74.0% and
+70.0%, -4.0 points, within 5; pooled 111/150 against 105/150, Fisher's p = 0.52).
 """
 
 from __future__ import annotations
