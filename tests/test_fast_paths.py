@@ -35,6 +35,11 @@ def _general_paths(env) -> None:
     u.agent.controller.solve = solve_reading_the_base
 
 
+def _drive_targets(u) -> torch.Tensor:
+    """The 23 joint drive targets PhysX holds now (what the controller wrote)."""
+    return torch.as_tensor(np.stack([j.drive_target for j in u.agent.controller.joints])).reshape(-1)
+
+
 def _rollout(general: bool, steps: int = 70) -> dict:
     env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", control_mode="pd_wrist_fingertip_residual",
                    reward_mode="normalized_dense", reference="synthesized-v3", residual_start_sd=(0.02, 5.0, 0.005))
@@ -50,7 +55,7 @@ def _rollout(general: bool, steps: int = 70) -> dict:
         rows["reward"].append(reward.clone())
         rows["success"].append(info["success"].clone())
         rows["hold"].append(info["hold_steps"].clone())
-        rows["target"].append(torch.as_tensor(np.stack([j.drive_target for j in u.agent.controller.joints])).reshape(-1))
+        rows["target"].append(_drive_targets(u))
         rows["contact"].append(u.tip_forces.clone())
     env.close()
     return {k: torch.stack([torch.as_tensor(x) for x in v]) for k, v in rows.items()}
@@ -78,7 +83,7 @@ def _rebuilt_episodes(steps: int = 25) -> dict:
             u = env.unwrapped
             rows["obs"].append(obs.clone())
             rows["reward"].append(reward.clone())
-            rows["target"].append(torch.as_tensor(np.stack([j.drive_target for j in u.agent.controller.joints])).reshape(-1))
+            rows["target"].append(_drive_targets(u))
             rows["qpos"].append(u.agent.robot.get_qpos().clone())
     env.close()
     return {k: torch.stack([torch.as_tensor(x) for x in v]) for k, v in rows.items()}

@@ -34,9 +34,12 @@ class RunningNorm(nn.Module):
         self.mean.add_(delta * n / total)
         self.count.copy_(total)
 
-    def forward(self, x: torch.Tensor) -> torch.Tensor:
+    def std(self) -> torch.Tensor:
         # constant features (e.g. an object's mass without randomization) have ~0 variance: floor the scale
-        return ((x - self.mean) / self.var.clamp_min(1e-4).sqrt()).clamp(-self.clip, self.clip)
+        return self.var.clamp_min(1e-4).sqrt()
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return ((x - self.mean) / self.std()).clamp(-self.clip, self.clip)
 
 
 def mlp(in_dim: int, hidden: list[int], out_dim: int) -> nn.Sequential:
@@ -74,12 +77,18 @@ class Actor(nn.Module):
             self.contact_slice = slice(*contact_slice)
             self.log_std_no_contact = nn.Parameter(torch.full((action_dim,), float(init_log_std_no_contact)))
 
+    def scales(self) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """(the std where a fingertip touches, the std where none does or None), each (action_dim,)."""
+        free = None if self.contact_slice is None else self.log_std_no_contact.clamp(-5.0, 1.0).exp()
+        return self.log_std.clamp(-5.0, 1.0).exp(), free
+
     def forward(self, obs: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         loc = self.body(self.norm(obs))
-        scale = self.log_std.clamp(-5.0, 1.0).exp().expand_as(loc)
+        touching, free_scale = self.scales()
+        scale = touching.expand_as(loc)
         if self.contact_slice is not None:
             free = obs[..., self.contact_slice].sum(-1, keepdim=True) < 0.5
-            scale = torch.where(free, self.log_std_no_contact.clamp(-5.0, 1.0).exp().expand_as(loc), scale)
+            scale = torch.where(free, free_scale.expand_as(loc), scale)
         return loc, scale
 
     @torch.no_grad()
@@ -103,15 +112,15 @@ class ActorInference:
     def __init__(self, actor: Actor):
         with torch.no_grad():
             self.mean = actor.norm.mean.numpy().copy()
-            self.std = actor.norm.var.clamp_min(1e-4).sqrt().numpy()  # the module's divisor, the same bits
+            self.std = actor.norm.std().numpy()  # the module's divisor, the same bits
             self.clip = actor.norm.clip
             linears = [m for m in actor.body if isinstance(m, nn.Linear)]
             self.layers = [(m.weight.numpy().copy(), m.bias.numpy().copy()) for m in linears]
-            loc_shape = (1, linears[-1].out_features)
-            self.scale = actor.log_std.clamp(-5.0, 1.0).exp().expand(loc_shape).clone()
+            touching, free = actor.scales()
+            self.scale = touching[None].clone()
             self.contact_slice = actor.contact_slice
             if self.contact_slice is not None:
-                self.scale_no_contact = actor.log_std_no_contact.clamp(-5.0, 1.0).exp().expand(loc_shape).clone()
+                self.scale_no_contact = free[None].clone()
 
     def __call__(self, obs: np.ndarray) -> tuple[torch.Tensor, torch.Tensor]:
         """(loc, scale), each (1, action_dim) float32 tensors, for one observation (obs_dim,)."""

@@ -5,8 +5,8 @@ GPU simulation, whose thousands of sub-scenes step as one batch next to the poli
 Why the CPU backend has its own loop: through the collector, every control step crossed processes twice
 (actions out, observations back) and ran the policy and TensorDict plumbing in the main process while
 the workers waited: about half of each update's time (profile in ``benchmarks/bench_pipeline.py``). A
-worker that samples its own actions from the actor (one thread, its forward in numpy: ``ActorInference``) crosses
-once per rollout, so the two workers step their simulations back to back. The batch it returns has
+worker that samples its own actions from the actor (one thread, its forward in numpy: ``ActorInference``)
+crosses once per rollout, so the two workers step their simulations back to back. The batch it returns has
 the keys, shapes and episode semantics the collector's had: [envs, time], episodes of 200 control steps
 that carry over from one rollout to the next, reset on fail or time limit, the ``success_once`` flag
 before and after each step. Actions are drawn from the same tanh-Gaussian (``TanhNormal``); each worker
