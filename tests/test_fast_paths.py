@@ -136,6 +136,45 @@ def test_the_base_pose_is_read_again_after_a_reset():
     env.close()
 
 
+def test_one_envs_ik_gives_the_batched_solvers_bits(monkeypatch):
+    """The CPU IK's batch of one branches in Python instead of numpy's where, and looks up the FK of the
+    configurations it evaluated last (each solve starts from the previous solution): every solve of a
+    rollout must equal the batched solver's, which has neither, on the same problem."""
+    from unidex_bench.agents import ik
+
+    env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state", control_mode="pd_wrist_fingertip_residual",
+                   reference="synthesized-v3", render_backend="none")
+    env.reset(seed=5)
+    task_ik = env.unwrapped.agent.controller.ik
+    solves = []
+    for solver in (task_ik.arm_ik, task_ik.hand_ik):
+        def recorded(q0, target, solve=solver.solve, solver=solver):
+            q = solve(q0, target)
+            solves.append((solver, q0.clone(), target.clone(), q))
+            return q
+        monkeypatch.setattr(solver, "solve", recorded)
+    lookups, evaluations = [], []
+    look_up = ik._RecentKinematics.__call__
+    monkeypatch.setattr(ik._RecentKinematics, "__call__", lambda self, q: lookups.append(1) or look_up(self, q))
+    for solver in (task_ik.arm_ik, task_ik.hand_ik):
+        monkeypatch.setattr(solver._recent, "fk", lambda q, fk=solver._recent.fk: evaluations.append(1) or fk(q))
+    rng = np.random.default_rng(2)
+    for _ in range(60):  # through the first contacts, random residuals turning the wrist too
+        env.step(torch.as_tensor(rng.normal(0.0, 0.5, (1, 18)), dtype=torch.float32))
+    env.close()
+    assert len(solves) == 120 and len(evaluations) < 0.8 * len(lookups)  # looked up, not evaluated, often
+    for solver in (task_ik.arm_ik, task_ik.hand_ik):  # nothing kept: every configuration evaluated
+        monkeypatch.setattr(solver, "_recent", solver._recent.fk)
+    for solver, q0, target, q in solves:
+        twice = type(solver).solve(solver, q0.repeat(2, 1), target.repeat(2, *[1] * (target.ndim - 1)))
+        assert torch.equal(twice[0:1], q) and torch.equal(twice[1:2], q)
+    kin = task_ik.hand_ik.kin
+    q = np.asarray(rng.uniform(0.0, 0.8, (1, 16)))
+    T, J = kin.poses_and_jacobians_np(q)
+    T_lin, J_lin = kin.poses_and_jacobians_np(q, linear_only=True)
+    assert np.array_equal(T, T_lin) and np.array_equal(J[:, :, :3], J_lin)
+
+
 @pytest.mark.parametrize("batch", [1, 4])
 def test_the_column_cross_product_is_numpys_bit_for_bit(batch):
     rng = np.random.default_rng(batch)

@@ -39,13 +39,39 @@ def _xp(x):
     return np if isinstance(x, np.ndarray) else torch
 
 
+_EYE_NP: dict[int, np.ndarray] = {}  # the numpy path's identities, made once per size
+
+
 def _dls_step(J, e, damping):
     xp = _xp(J)
     Jt = J.swapaxes(-1, -2)
     m = J.shape[-2]
-    eye = np.eye(m) if xp is np else torch.eye(m, dtype=J.dtype, device=J.device)
+    if xp is np:
+        eye = _EYE_NP.get(m)
+        if eye is None:
+            eye = _EYE_NP[m] = np.eye(m)
+    else:
+        eye = torch.eye(m, dtype=J.dtype, device=J.device)
     y = xp.linalg.solve(J @ Jt + (damping**2)[:, None, None] * eye, e[..., None])
     return (Jt @ y)[..., 0]
+
+
+def _where(cond, a, b):
+    """xp.where(cond, a, b). For one numpy problem (the CPU path's batch of one) a Python branch picks the
+    same values: numpy's where costs a few microseconds a call, and the solver makes five per iteration."""
+    if isinstance(cond, np.ndarray):
+        return (a if cond.item() else b) if cond.size == 1 else np.where(cond, a, b)
+    return torch.where(cond, a, b)
+
+
+def _clip(x, low, high):
+    """xp.clip(x, low, high) (either bound may be None); in numpy as maximum and minimum, the same values
+    without np.clip's dispatch, which costs more than the comparison at this size."""
+    if not isinstance(x, np.ndarray):
+        return torch.clip(x, low, high)
+    if low is not None:
+        x = np.maximum(x, low)
+    return x if high is None else np.minimum(x, high)
 
 
 def dls_solve(residual: ResidualFn, q0, lower, upper, cfg: DLSConfig):
@@ -67,7 +93,7 @@ def dls_solve(residual: ResidualFn, q0, lower, upper, cfg: DLSConfig):
         blocked = ((q <= lower) & (dq < 0)) | ((q >= upper) & (dq > 0))
         if bool(blocked.any()):
             dq = _dls_step(J * (~blocked)[..., None, :], e, lam)
-        dq = xp.clip(dq, -cfg.max_step, cfg.max_step) * (~done)[..., None]
+        dq = _clip(dq, -cfg.max_step, cfg.max_step) * (~done)[..., None]
         q_new = xp.minimum(xp.maximum(q + dq, lower), upper)
         e_new, J_new, done_new = residual(q_new)
         err_new = (e_new * e_new).sum(-1)
@@ -76,12 +102,12 @@ def dls_solve(residual: ResidualFn, q0, lower, upper, cfg: DLSConfig):
         stalled = better & (err - err_new < cfg.stall_ratio * err)
         done_new = done_new | stalled
         keep = better[..., None]
-        q = xp.where(keep, q_new, q)
-        e = xp.where(keep, e_new, e)
-        J = xp.where(keep[..., None], J_new, J)
-        done = xp.where(better, done_new, done)
-        err = xp.where(better, err_new, err)
-        lam = xp.where(better, xp.clip(lam * 0.5, cfg.damping, None), lam * 4.0)
+        q = _where(keep, q_new, q)
+        e = _where(keep, e_new, e)
+        J = _where(keep[..., None], J_new, J)
+        done = _where(better, done_new, done)
+        err = _where(better, err_new, err)
+        lam = _where(better, _clip(lam * 0.5, cfg.damping, None), lam * 4.0)
         # Nothing left to gain anywhere: damping has grown so large that steps vanish.
         if bool(((lam > cfg.max_damping) | done).all()):
             break
@@ -115,13 +141,36 @@ def orientation_error(R, R_target):
     return e
 
 
+class _RecentKinematics:
+    """A chain's numpy FK and Jacobians, with the results of its last few configurations kept.
+
+    The controller warm-starts each solve from the previous one's solution, so a solve's first evaluation
+    repeats one made in the solve before; the same q gives the same bits, so it is looked up instead.
+    The arrays it returns are shared with later lookups: the solver only reads them."""
+
+    size = 8  # more than the evaluations that can follow a solve's last accepted step (rejected steps)
+
+    def __init__(self, fk: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]):
+        self.fk = fk
+        self.recent: dict[tuple, tuple[np.ndarray, np.ndarray]] = {}
+
+    def __call__(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        key = (q.shape, q.tobytes())
+        out = self.recent.get(key)
+        if out is None:
+            out = self.recent[key] = self.fk(q)
+            if len(self.recent) > self.size:
+                del self.recent[next(iter(self.recent))]  # the oldest
+        return out
+
+
 def _backend(kin, q0: torch.Tensor, target: torch.Tensor, lower: torch.Tensor, upper: torch.Tensor,
-             limits_np: tuple[np.ndarray, np.ndarray]):
+             limits_np: tuple[np.ndarray, np.ndarray], recent: _RecentKinematics | None):
     """(fk, q0, target, lower, upper) in numpy when the kinematics has a numpy path (Pinocchio on the
-    CPU), else in float64 torch on q0's device."""
-    if callable(getattr(kin, "poses_and_jacobians_np", None)):
+    CPU; ``recent`` wraps it), else in float64 torch on q0's device."""
+    if recent is not None:
         arrays = (x.detach().cpu().double().numpy() for x in (q0, target))
-        return (kin.poses_and_jacobians_np, *arrays, *limits_np)
+        return (recent, *arrays, *limits_np)
     return (kin.poses_and_jacobians, q0.to(torch.float64), target.to(torch.float64), lower.to(q0.device),
             upper.to(q0.device))
 
@@ -133,11 +182,14 @@ class WristIK:
         self.kin, self.cfg = kin, cfg
         self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
         self._limits_np = (self.lower.cpu().numpy(), self.upper.cpu().numpy())  # the numpy path's, converted once
+        numpy_fk = getattr(kin, "poses_and_jacobians_np", None)
+        self._recent = _RecentKinematics(numpy_fk) if callable(numpy_fk) else None
 
     def solve(self, q0: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """q0 (B, 7); target (B, 4, 4) wrist pose in the arm's root frame. Returns q (B, 7)."""
         cfg = self.cfg
-        fk, q0_, target_, lower, upper = _backend(self.kin, q0, target, self.lower, self.upper, self._limits_np)
+        fk, q0_, target_, lower, upper = _backend(self.kin, q0, target, self.lower, self.upper, self._limits_np,
+                                                  self._recent)
 
         def residual(q):
             T, J = fk(q)
@@ -171,12 +223,16 @@ class FingertipIK:
         self.kin, self.cfg = kin, cfg
         self.lower, self.upper = torch.as_tensor(lower, dtype=torch.float64), torch.as_tensor(upper, dtype=torch.float64)
         self._limits_np = (self.lower.cpu().numpy(), self.upper.cpu().numpy())  # the numpy path's, converted once
+        numpy_fk = getattr(kin, "poses_and_jacobians_np", None)
+        # The tips' positions only: the numpy path skips the Jacobians' angular rows.
+        self._recent = _RecentKinematics(lambda q: numpy_fk(q, linear_only=True)) if callable(numpy_fk) else None
 
     def solve(self, q0: torch.Tensor, targets: torch.Tensor) -> torch.Tensor:
         """q0 (B, 16); targets (B, 4, 3). Returns q (B, 16)."""
         cfg = self.cfg
         batch = q0.shape[0]
-        fk, q0_, targets_, lower, upper = _backend(self.kin, q0, targets, self.lower, self.upper, self._limits_np)
+        fk, q0_, targets_, lower, upper = _backend(self.kin, q0, targets, self.lower, self.upper, self._limits_np,
+                                                   self._recent)
 
         def residual(q):
             T, J = fk(q)

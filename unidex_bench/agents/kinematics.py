@@ -44,11 +44,12 @@ class PinocchioKinematics:
             torch.from_numpy(jacs).to(q.device, torch.float64),
         )
 
-    def poses_and_jacobians_np(self, q_np: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """The same in numpy (float64), for the IK's numpy path."""
+    def poses_and_jacobians_np(self, q_np: np.ndarray, linear_only: bool = False) -> tuple[np.ndarray, np.ndarray]:
+        """The same in numpy (float64), for the IK's numpy path. ``linear_only``: the Jacobians' three
+        linear rows alone (B, L, 3, n), for callers that place points."""
         batch, n, num_links = q_np.shape[0], q_np.shape[1], len(self.link_names)
         poses = np.zeros((batch, num_links, 4, 4))
-        jacs = np.zeros((batch, num_links, 6, n))
+        jacs = np.zeros((batch, num_links, 3 if linear_only else 6, n))
         for b in range(batch):
             self.model.compute_forward_kinematics(q_np[b])
             for i in range(num_links):
@@ -57,7 +58,8 @@ class PinocchioKinematics:
                 R = T[:3, :3]
                 poses[b, i] = T
                 jacs[b, i, :3] = R @ J_local[:3]
-                jacs[b, i, 3:] = R @ J_local[3:]
+                if not linear_only:
+                    jacs[b, i, 3:] = R @ J_local[3:]
         return poses, jacs
 
 
