@@ -69,7 +69,21 @@ it, ``bench_pipeline_167913a.txt``): collection 16.1-18.2 kept/min against 10.7-
 same code (``8785595``, ``bench_pipeline_8785595_rounds5.txt``): collection 17.5-19.8 kept/min against
 12.3-12.9, 1.37-1.54x, median 1.48x (the goal not met; over the 8 rounds of both runs the median is
 1.49x, at 0.83-1.01 of the sim-bound); training 220-238 transitions/s against 108-131, 1.71-2.21x,
-median 2.04x (met; the worker loop at 0.64-0.83 of the sim-bound).
+median 2.04x (met; the worker loop at 0.64-0.83 of the sim-bound). Then the CPU IK's cuts (``b58b25c``):
+each solve's first FK is looked up, since the controller starts it from the previous solution (about
+half the FK evaluations of a rollout were repeats), a batch of one branches in Python instead of
+numpy's where, np.clip runs as maximum and minimum, and the hand skips its Jacobians' unused angular
+rows; every solve keeps its bits (tested against the batched solver; 2,400 solves recorded at
+``a58990c`` from six episodes replayed at ``b58b25c``: none differed). Replayed alternately, three runs
+each, nothing beside them: the wrist's solve 281-305 us before, 244-260 after; the fingertips' 616-687 us
+before, 455-685 after (two runs at 455-472). In collection's env (reference replay, the soup can, timers
+around the step's parts, two alternating runs each): a step 4.95-4.97 ms before, 4.66-4.90 after; the
+IK 1.39-1.42 ms before (fingertips 0.80-0.82, wrist 0.38), 1.08-1.13 after (fingertips 0.54-0.55); PhysX
+2.12-2.19 ms in both. In 8 rounds at ``b58b25c``
+(``bench_pipeline_b58b25c_rounds8.txt``): collection 16.6-20.2 kept/min against 9.0-13.0, 1.44-1.86x,
+median 1.56x (met; two rounds below 1.5x; the same kept set in every round; at 0.76-1.07 of the
+sim-bound); training 173-231 transitions/s against 87-112, 1.90-2.21x, median 2.05x (met; this host
+ran slower in these rounds than in the earlier runs, every path alike).
 
 Where a multi-task RL update goes at the cpu scale (2 workers, 1,200 steps each, 2,400 transitions;
 py-spy on the running ``reproduce`` job at ``aebb0cf``, nothing beside it): 10.3-10.6 s an update. Each

@@ -26,7 +26,11 @@ gave the same batch bit for bit with one worker (tests). With ``--seeds 0 1`` at
 workers' forward in numpy, fused Adam; ``benchmarks/results/ppo_learning_167913a/``): collector 39, 35,
 workers 28, 39 (74.0% and 67.0%, -7.0 points: not met as measured; pooled 74/100 against 67/100,
 Fisher's p = 0.35); resumed with ``--seeds 0 1 2``: collector 39, 35, 37, workers 28, 39, 38 (74.0% and
-70.0%, -4.0 points, within 5; pooled 111/150 against 105/150, Fisher's p = 0.52).
+70.0%, -4.0 points, within 5; pooled 111/150 against 105/150, Fisher's p = 0.52). Then a replication on
+two fresh seeds, written down before the run, ``--seeds 3 4`` at ``a58990c``
+(``benchmarks/results/ppo_learning_a58990c/``): collector 45, 28, workers 50, 39 (73.0% and 89.0%, +16.0
+points: met; Welch's p over the seeds 0.52). Over all five seeds: collector 184/250 (73.6%), workers
+194/250 (77.6%), +4.0 points, Fisher's p = 0.35.
 """
 
 from __future__ import annotations
