@@ -153,26 +153,35 @@ def test_one_envs_ik_gives_the_batched_solvers_bits(monkeypatch):
             solves.append((solver, q0.clone(), target.clone(), q))
             return q
         monkeypatch.setattr(solver, "solve", recorded)
-    lookups, evaluations = [], []
+    lookups, evaluations = [], []  # the memo of each lookup and of each evaluation
     look_up = ik._RecentKinematics.__call__
-    monkeypatch.setattr(ik._RecentKinematics, "__call__", lambda self, q: lookups.append(1) or look_up(self, q))
+    monkeypatch.setattr(ik._RecentKinematics, "__call__", lambda self, q: lookups.append(self) or look_up(self, q))
     for solver in (task_ik.arm_ik, task_ik.hand_ik):
-        monkeypatch.setattr(solver._recent, "fk", lambda q, fk=solver._recent.fk: evaluations.append(1) or fk(q))
+        memo = solver._recent
+        monkeypatch.setattr(memo, "fk", lambda q, fk=memo.fk, memo=memo: evaluations.append(memo) or fk(q))
     rng = np.random.default_rng(2)
     for _ in range(60):  # through the first contacts, random residuals turning the wrist too
         env.step(torch.as_tensor(rng.normal(0.0, 0.5, (1, 18)), dtype=torch.float32))
     env.close()
-    assert len(solves) == 120 and len(evaluations) < 0.8 * len(lookups)  # looked up, not evaluated, often
+    assert len(solves) == 120
+    for solver in (task_ik.arm_ik, task_ik.hand_ik):  # each solver looks up, not evaluates, often
+        assert evaluations.count(solver._recent) < 0.8 * lookups.count(solver._recent)
     for solver in (task_ik.arm_ik, task_ik.hand_ik):  # nothing kept: every configuration evaluated
         monkeypatch.setattr(solver, "_recent", solver._recent.fk)
     for solver, q0, target, q in solves:
         twice = type(solver).solve(solver, q0.repeat(2, 1), target.repeat(2, *[1] * (target.ndim - 1)))
         assert torch.equal(twice[0:1], q) and torch.equal(twice[1:2], q)
+    # Both sides above share these: the hand's linear rows alone are the full Jacobians' first rows, and
+    # maximum/minimum are np.clip, at the configurations the rollout solved from.
     kin = task_ik.hand_ik.kin
-    q = np.asarray(rng.uniform(0.0, 0.8, (1, 16)))
-    T, J = kin.poses_and_jacobians_np(q)
-    T_lin, J_lin = kin.poses_and_jacobians_np(q, linear_only=True)
-    assert np.array_equal(T, T_lin) and np.array_equal(J[:, :, :3], J_lin)
+    for solver, q0, _, _ in solves:
+        if solver is task_ik.hand_ik:
+            T, J = kin.poses_and_jacobians_np(q0.numpy())
+            T_lin, J_lin = kin.poses_and_jacobians_np(q0.numpy(), linear_only=True)
+            assert np.array_equal(T, T_lin) and np.array_equal(J[:, :, :3], J_lin)
+    x = rng.normal(0.0, 0.3, (50, 16))
+    assert np.array_equal(ik._clip(x, -0.2, 0.2), np.clip(x, -0.2, 0.2))
+    assert np.array_equal(ik._clip(x, 0.05, None), np.clip(x, 0.05, None))
 
 
 @pytest.mark.parametrize("batch", [1, 4])

@@ -58,7 +58,7 @@ def _dls_step(J, e, damping):
 
 def _where(cond, a, b):
     """xp.where(cond, a, b). For one numpy problem (the CPU path's batch of one) a Python branch picks the
-    same values: numpy's where costs a few microseconds a call, and the solver makes five per iteration."""
+    same values: numpy's where costs a few microseconds a call, and the solver makes six per iteration."""
     if isinstance(cond, np.ndarray):
         return (a if cond.item() else b) if cond.size == 1 else np.where(cond, a, b)
     return torch.where(cond, a, b)
@@ -148,7 +148,9 @@ class _RecentKinematics:
     repeats one made in the solve before; the same q gives the same bits, so it is looked up instead.
     The arrays it returns are shared with later lookups: the solver only reads them."""
 
-    size = 8  # more than the evaluations that can follow a solve's last accepted step (rejected steps)
+    # More than the rejected steps that can follow a solve's last accepted one at the controller's
+    # damping (at most 3 before the damping passes max_damping); a larger max_damping costs lookups only.
+    size = 8
 
     def __init__(self, fk: Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]):
         self.fk = fk
