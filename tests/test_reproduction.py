@@ -47,13 +47,14 @@ def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_pat
     per_update = mt["num_envs"] * mt["rollout_steps"]
     assert mt["updates"] * per_update >= sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
     assert mt["updates"] * per_update - per_update < sum(r["updates"] * r["num_envs"] * r["rollout_steps"] for r in specialists)
-    # the headline generalists train from 2 seeds: seed 1 is its own job, and its own evaluation
+    # both of RQ2's pairs train from 2 seeds: seed 1 is its own job, and its own evaluation
     seed1 = next(j for j in cpu.jobs("baselines") if j.name == "act_pcd_contact_seed1")
     seed0 = next(j for j in cpu.jobs("baselines") if j.name == "act_pcd_contact")
     assert (seed0.inputs["config"]["train"]["seed"], seed1.inputs["config"]["train"]["seed"]) == (0, 1)
     assert seed1.args[2] == "baselines/act_pcd_contact_seed1" and seed1.key != seed0.key
     assert {"act_pcd_only_seed1", "act_pcd_contact_seed1_unseen"} <= {j.name for j in cpu.jobs("evaluation")}
-    assert "act_state_seed1" not in {j.name for j in cpu.jobs("baselines")}
+    assert {"act_state_seed1", "act_state_contact_seed1"} <= {j.name for j in cpu.jobs("baselines")}
+    assert "act_token_only_seed1" not in {j.name for j in cpu.jobs("baselines")}
     # rates measured elsewhere (benchmarks/measure_rates.py) project the same plan: twice the PPO rate,
     # half the training part of a specialist's cost; a misspelt rate is named
     rates = tmp_path / "rates.json"
@@ -149,7 +150,7 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     for label in ("act_pcd_contact", "act_pcd_contact_seed1", "act_pcd_only", "act_pcd_only_seed1"):
         for suffix in (".jsonl", ".identity.json"):
             shutil.copy(records / f"reference_replay{suffix}", records / f"{label}{suffix}")
-    assert pipe.scale.baseline_seeds == {"act_pcd_contact": 2, "act_pcd_only": 2}
+    assert pipe.scale.baseline_seeds == {"act_pcd_contact": 2, "act_pcd_only": 2, "act_state_contact": 2, "act_state": 2}
     write_tables(pipe.out, pipe.scale.to_dict())
     data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
     assert data["training_seeds"]["act_pcd_contact"]["spread"] == 0.0

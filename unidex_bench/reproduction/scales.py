@@ -86,9 +86,12 @@ _CPU_SPECIALIST = dict(num_envs=2, rollout_steps=1200, updates=120, lr=1e-5, cri
                        domain_randomization=False, augment_references=False, init_log_std_no_contact=-1.8971199848858813,
                        snapshot_every=20, save_every=10)
 
-# The two headline generalists (PCD+Contact and PCD Only) are trained from 2 seeds each: their difference
-# is the paper's RQ2 claim, so how much a retrained one moves matters beside the trials' intervals.
-_HEADLINE_SEEDS = {"act_pcd_contact": 2, "act_pcd_only": 2}
+# Both of RQ2's pairs are trained from 2 seeds each, the two headline generalists (PCD+Contact and PCD
+# Only) and the two state rows (State+Contact and State): each pair's difference is one of the paper's
+# claims, so how much a retrained row moves matters beside the trials' intervals. (The state rows' second
+# seeds were added after their first seeds' gap, 7.2 points, came out about as large as PCD+Contact's
+# 6.2-point seed spread.)
+_RQ2_SEEDS = {"act_pcd_contact": 2, "act_pcd_only": 2, "act_state_contact": 2, "act_state": 2}
 
 CPU = ReproductionScale(
     name="cpu",
@@ -98,7 +101,7 @@ CPU = ReproductionScale(
                    domain_randomization=False, augment_references=False, init_log_std_no_contact=-1.8971199848858813,
                    snapshot_every=100, save_every=10),
     demonstrations_per_object=30,
-    baseline_seeds=_HEADLINE_SEEDS,
+    baseline_seeds=_RQ2_SEEDS,
     eval_trials=100, eval_trials_generalist=50, eval_trials_unseen=20,
     notes=("cpu scale: 120 updates of 2,400 transitions per specialist (288,000), not the paper's 1,000 "
            "updates of 8,192 sub-scenes",
@@ -114,7 +117,7 @@ PAPER = ReproductionScale(
     early_stop_rate=None,
     demonstrations_per_object=1000,
     baseline_scale="paper",
-    baseline_seeds=_HEADLINE_SEEDS,
+    baseline_seeds=_RQ2_SEEDS,
     multitask=dict(sim_backend="physx_cuda", num_envs=8192, rollout_steps=50, minibatches=32, lr=3e-4, updates=10000,
                    snapshot_every=1000, save_every=10),
     multitask_selection_trials=20,
