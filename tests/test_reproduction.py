@@ -156,6 +156,21 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     assert data["training_seeds"]["act_pcd_contact"]["spread"] == 0.0
     text = (pipe.out / "tables" / "table_4_1.md").read_text()
     assert "## Training seeds" in text
+    # seeds scored on different processors are named as such: their trials are not the same simulated ones
+    runs = pipe.out / "evaluation" / "runs"
+    replay_run = json.loads((runs / "reference_replay.json").read_text())
+    for label, cpu in (("act_pcd_contact", "cpu: AMD EPYC, 2 cores"), ("act_pcd_contact_seed1", "cpu: Intel Xeon, 2 cores")):
+        (runs / f"{label}.json").write_text(json.dumps(dict(replay_run, config=dict(replay_run["config"], device=cpu))))
+    write_tables(pipe.out, pipe.scale.to_dict())
+    data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
+    assert data["training_seeds"]["act_pcd_contact"]["devices"] == ["cpu: AMD EPYC, 2 cores", "cpu: Intel Xeon, 2 cores"]
+    text = (pipe.out / "tables" / "table_4_1.md").read_text()
+    section = text.split("## Training seeds")[1].split("\n## ")[0]
+    assert "| PCD+Contact | " in section and "not the same simulated ones" in section
+    row = next(line for line in section.splitlines() if line.startswith("| PCD+Contact | "))
+    assert row.endswith("| 0.0 | seed 0: cpu: AMD EPYC, 2 cores; seed 1: cpu: Intel Xeon, 2 cores |")
+    row = next(line for line in section.splitlines() if line.startswith("| PCD Only | "))
+    assert row.endswith("| 0.0 | - |")  # no run file beside its records: no processor to name
     assert "| PCD+Contact (training seed 1) | [act_pcd_contact_seed1](../evaluation/records/act_pcd_contact_seed1.jsonl) |" in text
     assert "[reference_replay](../evaluation/runs/reference_replay.json)" in text
     verdicts = {(c["a"], c["b"]) for c in data["comparisons"]}

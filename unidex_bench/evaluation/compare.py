@@ -44,7 +44,7 @@ def _summary(pairs: list[tuple[bool, bool]]) -> dict:
                 only_b=only_b, p_value=paired_exact_test(only_a, only_b))
 
 
-def _device(records: Path) -> str | None:
+def records_device(records: Path) -> str | None:
     """The CPU (or GPU) the records were made on, from the run file beside the records folder."""
     run_file = records.parent.parent / "runs" / f"{records.stem}.json"
     try:
@@ -79,7 +79,7 @@ def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> d
         ref = ra[key].get("reference_index")
         if ref is not None and ref == rb[key].get("reference_index"):  # one set: the seed draws one reference
             by_reference.setdefault(ra[key]["object_id"], {}).setdefault(int(ref), []).append(pair)
-    devices = [_device(a), _device(b)]
+    devices = [records_device(a), records_device(b)]
     warning = (f"made on different devices (A: {devices[0]}; B: {devices[1]}): PhysX's CPU results depend on the "
                "processor, so these pairs are not the same simulated trials; compare on records from one device"
                if None not in devices and devices[0] != devices[1] else None)

@@ -11,7 +11,7 @@ import json
 import shutil
 from pathlib import Path
 
-from unidex_bench.evaluation.compare import compare_records
+from unidex_bench.evaluation.compare import compare_records, records_device
 from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import atomic_write_text
@@ -174,15 +174,20 @@ def write_tables(out: Path, scale: dict) -> dict:
     if spreads:
         lines += ["", "## Training seeds", "",
                   "The rows above are training seed 0. The same configuration retrained from other seeds, on the "
-                  "same evaluation trials: the spread between seeds is a second source of variation beside the "
-                  "trials' Wilson interval.", "",
+                  "same evaluation seeds: the spread between seeds is a second source of variation beside the "
+                  "trials' Wilson interval. Where a row's seeds were scored on different processors (last column), "
+                  "their trials are not the same simulated ones (PhysX's CPU results depend on the processor, and "
+                  "so does a dataset regenerated on it), and the spread holds the processor's part too.", "",
                   "| row | " + " | ".join(f"seed {i} macro % [pooled Wilson 95%]" for i in range(max(seeds.values()))) +
-                  " | spread (max - min, pp) |", "|---|" + "---|" * (max(seeds.values()) + 1)]
+                  " | spread (max - min, pp) | scored on |", "|---|" + "---|" * (max(seeds.values()) + 2)]
         for label, name, _ in ROWS:
             if label in spreads:
                 sp = spreads[label]
                 spread = "-" if sp["spread"] is None else f"{100 * sp['spread']:.1f}"
-                lines.append(f"| {name} | " + " | ".join(_macro_fmt(m) for m in sp["macros"]) + f" | {spread} |")
+                where = sorted({d for d in sp["devices"] if d})
+                devices = ("-" if not where else where[0] if len(where) == 1 else
+                           "; ".join(f"seed {i}: {d or 'not recorded'}" for i, d in enumerate(sp["devices"])))
+                lines.append(f"| {name} | " + " | ".join(_macro_fmt(m) for m in sp["macros"]) + f" | {spread} | {devices} |")
     orderings = list(ORDERINGS) + [
         (baseline_label(a, i), baseline_label(b, i), f"{claim}, training seed {i}")
         for a, b, claim in ORDERINGS for i in range(1, min(seeds.get(a, 1), seeds.get(b, 1)))]
@@ -252,7 +257,9 @@ def _seed_spread(out: Path, label: str, seeds: int, objects) -> dict:
     """The macro-average of each training seed of ``label`` and their range (None until all are evaluated)."""
     macros = [_macro(_cells(_table(out, baseline_label(label, i), objects)), objects) for i in range(seeds)]
     rates = [m["macro"] for m in macros if m]
-    return dict(macros=macros, spread=max(rates) - min(rates) if len(rates) == seeds else None)
+    # where each seed was scored: seeds scored on different CPUs are not the same simulated trials
+    devices = [records_device(out / "evaluation" / "records" / f"{baseline_label(label, i)}.jsonl") for i in range(seeds)]
+    return dict(macros=macros, spread=max(rates) - min(rates) if len(rates) == seeds else None, devices=devices)
 
 
 def _macro_fmt(m) -> str:
