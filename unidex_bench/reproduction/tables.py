@@ -258,7 +258,8 @@ def _seed_spread(out: Path, label: str, seeds: int, objects) -> dict:
     macros = [_macro(_cells(_table(out, baseline_label(label, i), objects)), objects) for i in range(seeds)]
     rates = [m["macro"] for m in macros if m]
     # where each seed was scored: seeds scored on different CPUs are not the same simulated trials
-    devices = [records_device(out / "evaluation" / "records" / f"{baseline_label(label, i)}.jsonl") for i in range(seeds)]
+    files = [_records_files(out, baseline_label(label, i), objects) for i in range(seeds)]
+    devices = [records_device(next(iter(f.values()))) if f else None for f in files]
     return dict(macros=macros, spread=max(rates) - min(rates) if len(rates) == seeds else None, devices=devices)
 
 
