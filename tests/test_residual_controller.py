@@ -92,9 +92,11 @@ def test_reset_per_env_and_bad_input():
 
 def test_a_partial_reset_resets_only_its_sub_scenes_controller_state():
     """ManiSkill resets controllers under an all-ones reset mask; the task names the sub-scenes instead,
-    and only theirs lose the accumulated residual and the IK warm start (batched GPU scenes)."""
+    and only theirs lose the accumulated residual, the IK warm start and the shaped motion (batched GPU
+    scenes): the others' drives keep the targets and velocities their shaping had reached."""
     from types import SimpleNamespace
 
+    from unidex_bench.agents.target_shaping import TargetShaper, shaping_limits
     from unidex_bench.agents.wrist_fingertip_controller import PDWristFingertipResidualController
 
     n, dof = 3, 23
@@ -104,10 +106,24 @@ def test_a_partial_reset_resets_only_its_sub_scenes_controller_state():
     reset_qpos = torch.full((n, dof), 0.5)
     ctrl.articulation = SimpleNamespace(get_qpos=lambda: reset_qpos)
     ctrl._ik_qpos = torch.ones(n, dof, dtype=torch.float64)
+    ctrl.shaper = TargetShaper(shaping_limits(), 0.01, n)
+    ctrl.shaper.reset(np.zeros((n, dof)))
+    for _ in range(3):
+        ctrl.shaper.step(np.ones((n, dof)))  # moving toward 1 rad on every joint
+    moving = {k: v.copy() for k, v in ctrl.shaper.get_state().items()}
+    driven = []
+    ctrl._drive = lambda position, velocity: driven.append((position.copy(), velocity.copy()))
     ctrl.residual.update(torch.ones(n, RESIDUAL_DIM))
     before = ctrl.residual.accumulated.clone()
     ctrl.reset_subscenes(torch.tensor([1]))
     assert torch.equal(ctrl.residual.accumulated[[0, 2]], before[[0, 2]]) and not ctrl.residual.accumulated[1].any()
     assert torch.equal(ctrl._ik_qpos[:, 0], torch.tensor([1.0, 0.5, 1.0], dtype=torch.float64))
+    state = ctrl.shaper.get_state()
+    for key in ("position", "velocity", "acceleration"):
+        assert np.array_equal(state[key][[0, 2]], moving[key][[0, 2]])
+    assert (state["position"][1] == 0.5).all() and not state["velocity"][1].any() and not state["acceleration"][1].any()
+    assert moving["velocity"][1].all()  # it was moving: the reset stopped it
+    (position, velocity), = driven  # every drive told once: the reset row at rest, the others as they were
+    assert np.array_equal(position, state["position"]) and np.array_equal(velocity, state["velocity"])
     ctrl.reset_subscenes(None)  # a full reset: every sub-scene
     assert not ctrl.residual.accumulated.any() and torch.equal(ctrl._ik_qpos, reset_qpos.double())

@@ -9,7 +9,7 @@ import sapien
 import torch
 
 from mani_skill.agents.base_agent import BaseAgent, Keyframe
-from mani_skill.agents.controllers import PDJointPosControllerConfig, deepcopy_dict
+from mani_skill.agents.controllers import deepcopy_dict
 from mani_skill.agents.registration import register_agent
 from mani_skill.agents.robots.allegro_hand.allegro import AllegroHandRight
 from mani_skill.utils import sapien_utils
@@ -18,6 +18,8 @@ from mani_skill.utils.building.urdf_loader import URDFLoader
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
 from unidex_bench.agents.sensors import FingertipContactSensor, proprioception
+from unidex_bench.agents.shaped_joint_controller import ShapedPDJointPosControllerConfig
+from unidex_bench.agents.target_shaping import JointLimits, shaping_limits
 from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 from unidex_bench.agents.wrist_fingertip_controller import (
     ACTION_DIM, PDWristFingertipControllerConfig, PDWristFingertipResidualControllerConfig,
@@ -97,6 +99,10 @@ class PandaAllegro(BaseAgent):
     tip_link_names = TIP_LINKS
     wrist_link_name = WRIST_LINK
     contact_threshold = 1.0  # N: the paper's contact bit threshold (Sec. "A Four-Bit Tactile Interface")
+    # The limits every control mode shapes its joint targets to (arm joints 1-7, then the hand's 16), or
+    # None for targets that go to the drives as set (task version 3). ``with_target_shaping`` makes the
+    # agent class of another setting.
+    target_shaping: JointLimits | None = shaping_limits()
 
     def __init__(self, *args, contact_threshold: float | None = None, **kwargs):
         self.description = build_robot_description()
@@ -104,6 +110,19 @@ class PandaAllegro(BaseAgent):
         if contact_threshold is not None:
             self.contact_threshold = float(contact_threshold)
         super().__init__(*args, **kwargs)
+
+    _variants: dict = {}
+
+    @classmethod
+    def with_target_shaping(cls, limits: JointLimits | None) -> type["PandaAllegro"]:
+        """This agent with its control modes shaping to ``limits`` (None: unshaped): a subclass, the same
+        one for the same limits, that a task passes to ManiSkill as its robot."""
+        if limits == cls.target_shaping:
+            return cls
+        key = (cls, limits)
+        if key not in PandaAllegro._variants:
+            PandaAllegro._variants[key] = type(cls.__name__, (cls,), dict(target_shaping=limits, __module__=cls.__module__))
+        return PandaAllegro._variants[key]
 
     # Reuse the parsed robot description across scene rebuilds (``_ParsedOnceURDFLoader``); False: parse
     # the URDF for every scene, as ManiSkill does.
@@ -135,10 +154,20 @@ class PandaAllegro(BaseAgent):
         damping = [ARM_DAMPING] * 7 + [HAND_DAMPING] * 16
         force_limit = ARM_FORCE_LIMIT + [HAND_FORCE_LIMIT] * 16
 
+        shaping = self.target_shaping
+
+        def limits(sl):
+            return None if shaping is None else JointLimits(shaping.velocity[sl], shaping.acceleration[sl], shaping.jerk[sl])
+
+        # The Panda's controller tracks a shaped trajectory's velocity too; the Allegro's driver is a PD loop
+        # on position targets alone (shaped_joint_controller.py says what feeding it forward did)
+        feedforward = (True,) * 7 + (False,) * 16
+
         def joint_pos(names, sl, **kw):
-            return PDJointPosControllerConfig(
+            return ShapedPDJointPosControllerConfig(
                 names, kw.pop("lower", None), kw.pop("upper", None),
-                stiffness[sl], damping[sl], force_limit[sl], normalize_action=False, **kw,
+                stiffness[sl], damping[sl], force_limit[sl], normalize_action=False, shaping=limits(sl),
+                velocity_feedforward=feedforward[sl], **kw,
             )
 
         arm, hand = slice(0, 7), slice(7, 23)
@@ -146,6 +175,7 @@ class PandaAllegro(BaseAgent):
             arm_joint_names=self.arm_joint_names, hand_joint_names=self.hand_joint_names,
             tip_link_names=self.tip_link_names, wrist_link_name=self.wrist_link_name,
             arm_urdf=str(self.description.arm_urdf), hand_urdf=str(self.description.hand_urdf),
+            shaping=shaping, velocity_feedforward=feedforward,
         )
         configs = dict(
             pd_joint_pos=dict(arm=joint_pos(self.arm_joint_names, arm), hand=joint_pos(self.hand_joint_names, hand)),
@@ -250,5 +280,19 @@ class PandaAllegro(BaseAgent):
 
     def get_proprioception(self):
         obs = super().get_proprioception()
+        # The target shaper's state is controller state for restoring env states, not an observation: the
+        # robot's qpos and qvel, observed, are what it shapes toward, and the observation keeps the layout
+        # policies were trained on.
+        controller = obs.get("controller")
+        if isinstance(controller, dict):
+            controller = {k: (self._without_shaping(v) if isinstance(v, dict) else v)
+                          for k, v in self._without_shaping(controller).items()}
+            obs["controller"] = {k: v for k, v in controller.items() if not (isinstance(v, dict) and not v)}
+            if not obs["controller"]:
+                del obs["controller"]
         obs["proprio"] = proprioception(self)
         return obs
+
+    @staticmethod
+    def _without_shaping(state: dict) -> dict:
+        return {k: v for k, v in state.items() if not k.startswith("shaped_")}

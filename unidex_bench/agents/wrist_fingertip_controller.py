@@ -13,10 +13,10 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from mani_skill.agents.controllers.pd_joint_pos import PDJointPosController, PDJointPosControllerConfig
 
 from unidex_bench.agents.ik import DLSConfig, FingertipIK, WristIK
 from unidex_bench.agents.kinematics import ArmHandKinematics
+from unidex_bench.agents.shaped_joint_controller import ShapedPDJointPosController, ShapedPDJointPosControllerConfig
 from unidex_bench.utils.rotations import rotation_6d_to_matrix
 
 ACTION_DIM = 21
@@ -34,7 +34,7 @@ def default_hand_ik() -> DLSConfig:
 
 
 @dataclass
-class PDWristFingertipControllerConfig(PDJointPosControllerConfig):
+class PDWristFingertipControllerConfig(ShapedPDJointPosControllerConfig):
     arm_joint_names: list[str] = field(default_factory=list)
     hand_joint_names: list[str] = field(default_factory=list)
     tip_link_names: list[str] = field(default_factory=list)
@@ -106,13 +106,8 @@ class TaskSpaceIK:
         return torch.cat([q_arm, q_hand], dim=-1)
 
 
-class PDWristFingertipController(PDJointPosController):
+class PDWristFingertipController(ShapedPDJointPosController):
     config: PDWristFingertipControllerConfig
-    # The sub-scenes the next reset() is for. ManiSkill sets scene._reset_mask back to all ones before it
-    # resets controllers, so on a partial reset of a batched (GPU) scene the mask would reset every
-    # sub-scene's controller state; the task sets this from its episode initialization instead. None:
-    # every sub-scene (a full reset, or a reset to recorded env states).
-    pending_reset_idx: torch.Tensor | None = None
 
     def _initialize_joints(self):
         super()._initialize_joints()
@@ -120,9 +115,6 @@ class PDWristFingertipController(PDJointPosController):
         limits = self.articulation.get_qlimits()[0, self.active_joint_indices].cpu().double()
         self.ik = TaskSpaceIK.from_config(cfg, limits[:, 0], limits[:, 1], self.device)
         self.kinematics = self.ik.kinematics
-        # The CPU backend's one scene: drive targets go to PhysX's joints directly (ManiSkill's setter
-        # converts every joint's value to a tensor and back, ~15 us a joint).
-        self._cpu_joints = None if self.scene.gpu_sim_enabled else [j._objs[0] for j in self.joints]
         self._root_world = None
 
     def _initialize_action_space(self):
@@ -131,14 +123,10 @@ class PDWristFingertipController(PDJointPosController):
         high = np.concatenate([cfg.wrist_high, np.ones(6), cfg.tip_bound * np.ones(12)]).astype(np.float32)
         self.single_action_space = spaces.Box(low, high, dtype=np.float32)
 
-    def reset(self):
-        super().reset()
-        idx, self.pending_reset_idx = self.pending_reset_idx, None
-        self.reset_subscenes(idx)
-
     def reset_subscenes(self, env_idx: torch.Tensor | None) -> None:
         """Reset the controller state of the sub-scenes ``env_idx`` (None: all) and no other: the IK warm
-        start becomes the configuration those robots were reset to."""
+        start (and the shaper) start from the configuration those robots were reset to."""
+        super().reset_subscenes(env_idx)
         self._root_world = None  # the episode may place the robot anew
         q = self.qpos.clone().double()
         current = getattr(self, "_ik_qpos", None)
@@ -154,12 +142,6 @@ class PDWristFingertipController(PDJointPosController):
             self._root_world = self.articulation.pose.to_transformation_matrix()
         return self.ik.solve(action, q0, self._root_world)
 
-    def set_drive_targets(self, targets):
-        if self._cpu_joints is None:
-            return super().set_drive_targets(targets)
-        for joint, target in zip(self._cpu_joints, targets[0].tolist()):
-            joint.set_drive_target(target)
-
     def set_action(self, action: torch.Tensor):
         action = self._preprocess_action(action)
         self._step = 0
@@ -170,9 +152,10 @@ class PDWristFingertipController(PDJointPosController):
         self.set_drive_targets(self._target_qpos)
 
     def get_state(self) -> dict:
-        return {"ik_qpos": self._ik_qpos}
+        return {"ik_qpos": self._ik_qpos, **super().get_state()}
 
     def set_state(self, state: dict):
+        super().set_state(state)
         self._root_world = None
         if state is not None and "ik_qpos" in state:
             # tensors or numpy arrays (ManiSkill's trajectory replay passes numpy), batched or one env's

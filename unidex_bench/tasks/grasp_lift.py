@@ -35,7 +35,7 @@ from unidex_bench.tasks.observations.pointcloud import (
     NUM_CAMERA_POINTS, DepthCameraSpec, RaycastCamera, WorkspaceCrop, farthest_point_sample, labeled_point_cloud,
 )
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
-from unidex_bench.tasks.robot_table_scene import RobotTableEnv
+from unidex_bench.tasks.robot_table_scene import SIM_FREQ, TASK_VERSION, RobotTableEnv
 from unidex_bench.references.align import align_to_placement, augment
 from unidex_bench.references.sets import resolve_reference_set
 from unidex_bench.utils.rotations import (
@@ -52,12 +52,6 @@ EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
 # A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
 CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
 CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
-# The version of what trial outcomes depend on here (task, controllers, success): recorded by every run
-# file; records of different versions are never pooled. CHANGELOG.md says what each version changed.
-# 2: residual actions are clipped to [-1, 1] before the EMA (version 1 passed them through unbounded).
-# 3: the wrist-rotation residual turns the reference's own frame (version 2 added it to absolute Euler
-#    angles); the reward tracks the object's orientation too.
-TASK_VERSION = 3
 
 
 def placement_from_seed(seed: int) -> tuple[float, float, float]:
@@ -105,16 +99,23 @@ def check_residual_start_sd(sd) -> None:
                          f"wrist rotation in degrees, fingertips in m), got {sd!r}")
 
 
-def task_info(obs_mode: str, control_mode: str) -> dict:
+def task_info(obs_mode: str, control_mode: str, task_version: int = TASK_VERSION) -> dict:
     """The task configuration an evaluation ran (what its run file and records identity record)."""
     from dataclasses import asdict
 
     from unidex_bench.agents.residual_controller import ResidualConfig
 
-    return dict(env_id="UniDexGraspLift-v1", version=TASK_VERSION, obs_mode=obs_mode, control_mode=control_mode,
+    from unidex_bench.agents.target_shaping import SHAPING_FRACTION, shaping_limits
+
+    info = dict(env_id="UniDexGraspLift-v1", version=int(task_version), obs_mode=obs_mode, control_mode=control_mode,
                 episode_steps=EPISODE_STEPS, lift_success_m=LIFT_SUCCESS, hold_steps=HOLD_STEPS,
                 placement_xy_m=PLACEMENT_XY, placement_yaw_rad=PLACEMENT_YAW, pcd_source="raycast",
                 reward_mode="none", residual=asdict(ResidualConfig()), reward=asdict(RewardConfig()))
+    if task_version >= 4:
+        # the limits the joint targets were shaped to (arm joints 1-7, then the hand's 16), per substep
+        info["target_shaping"] = dict(fraction_of_robot_limits=SHAPING_FRACTION, rate_hz=SIM_FREQ,
+                                      velocity_feedforward="arm", limits=shaping_limits().to_dict())
+    return info
 
 
 def can_still_succeed(hold_steps, steps_done):

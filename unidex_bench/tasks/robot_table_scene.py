@@ -23,7 +23,9 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.types import GPUMemoryConfig, SceneConfig, SimConfig
 
 from unidex_bench.agents.panda_allegro import ROBOT_BASE_POSE, PandaAllegro
+from unidex_bench.agents.target_shaping import shaping_limits
 from unidex_bench.registration import drop_placeholders
+from unidex_bench.tasks.versions import SUPPORTED_TASK_VERSIONS, TASK_VERSION
 
 SIM_FREQ, CONTROL_FREQ = 100, 20
 CONTACT_OFFSET = 0.005
@@ -49,7 +51,11 @@ class RobotTableEnv(BaseEnv):
     SUPPORTED_ROBOTS = ["panda_allegro"]
     agent: PandaAllegro
 
-    def __init__(self, *args, robot_uids="panda_allegro", **kwargs):
+    def __init__(self, *args, robot_uids="panda_allegro", task_version: int = TASK_VERSION, **kwargs):
+        if task_version not in SUPPORTED_TASK_VERSIONS:
+            raise ValueError(f"task_version {task_version!r} is not one this release builds; choose one of "
+                             f"{SUPPORTED_TASK_VERSIONS} (CHANGELOG.md says what each changed)")
+        self.task_version = int(task_version)
         kwargs.setdefault("control_mode", "pd_wrist_fingertip_target")
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
@@ -89,7 +95,13 @@ class RobotTableEnv(BaseEnv):
         return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 100)
 
     def _load_agent(self, options: dict):
-        super()._load_agent(options, ROBOT_BASE_POSE)
+        # the agent class of this task version: its controllers shape targets from version 4 on
+        agent_cls = PandaAllegro.with_target_shaping(shaping_limits() if self.task_version >= 4 else None)
+        uids, self.robot_uids = self.robot_uids, agent_cls
+        try:
+            super()._load_agent(options, ROBOT_BASE_POSE)
+        finally:
+            self.robot_uids = uids
 
     def _load_scene(self, options: dict):
         self.table_scene = TableSceneBuilder(self)
@@ -99,8 +111,10 @@ class RobotTableEnv(BaseEnv):
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         # the controller resets after this, under a reset mask ManiSkill has set back to all sub-scenes:
         # tell it which ones this reset is for
-        if hasattr(self.agent.controller, "pending_reset_idx"):
-            self.agent.controller.pending_reset_idx = env_idx
+        controller = self.agent.controller
+        for c in getattr(controller, "controllers", {}).values() or [controller]:
+            if hasattr(c, "pending_reset_idx"):
+                c.pending_reset_idx = env_idx
         self.table_scene.initialize(env_idx)
         # TableSceneBuilder skips robots whose uid contains "allegro": place ours here.
         keyframe = self.agent.keyframes["rest"]
