@@ -104,6 +104,7 @@ def _references_option(parser, default_help: str) -> None:
 
 def main(argv=None) -> int:
     from unidex_bench.references.sets import DEFAULT_REFERENCE_SET
+    from unidex_bench.tasks.versions import SUPPORTED_TASK_VERSIONS
 
     argv = list(sys.argv[1:] if argv is None else argv)
     if argv[:1] == ["replay-trajectory"]:  # its arguments are ManiSkill's tool's own
@@ -181,6 +182,9 @@ def main(argv=None) -> int:
                     help="cpu: AsyncVectorEnv workers, a fresh scene per trial (the published protocol); cuda: "
                     "batched GPU simulation, recorded as another backend (GPU and CPU PhysX are not bit-equal)")
     _references_option(ev, f"the set a specialist checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
+    ev.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
+                    help="the task version to evaluate on (default: the current one; 4 shapes every joint target to "
+                    "the robot's speed limits, 3 does not); recorded, and never pooled across")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
@@ -276,6 +280,9 @@ def main(argv=None) -> int:
     cmp_.add_argument("--labels", nargs=2, default=None, help="names for A and B (default: their policy names)")
     cmp_.add_argument("--allow-other-references", action="store_true",
                       help="compare records made on different reference sets (said in the output)")
+    cmp_.add_argument("--allow-other-task-versions", action="store_true",
+                      help="compare one policy's records under two task versions: the same trial seeds, so the pairs "
+                      "measure what the version changed (said in the output)")
     cmp_.add_argument("--json", type=Path, default=None, help="also write the comparison as JSON here")
     sub.add_parser("replay-trajectory", help="ManiSkill's replay_trajectory tool with the tasks registered (convert "
                    "recorded episodes to other observation modes); its own arguments, see `replay-trajectory --help`")
@@ -339,7 +346,7 @@ def _dispatch(args) -> int:
                        timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
                        videos=args.videos, references=args.references, precision=args.precision,
                        compile=args.compile, full_episodes=args.full_episodes, executor=args.executor,
-                       address=args.address)
+                       address=args.address, task_version=args.task_version)
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy
@@ -396,7 +403,8 @@ def _dispatch(args) -> int:
         from unidex_bench.evaluation.compare import compare_records, format_comparison
         from unidex_bench.paths import atomic_write_text
 
-        result = compare_records(*args.records, allow_other_references=args.allow_other_references)
+        result = compare_records(*args.records, allow_other_references=args.allow_other_references,
+                                 allow_other_task_versions=args.allow_other_task_versions)
         print(format_comparison(result, tuple(args.labels or (result["policy_a"], result["policy_b"]))))
         if args.json:
             atomic_write_text(args.json, json.dumps(result, indent=1))

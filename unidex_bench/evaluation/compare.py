@@ -10,7 +10,9 @@ reference: which of an object's references a policy fixes or breaks.
 
 Records made under another task or protocol version are not the same trials and are refused. Records on
 different reference sets are compared only when asked (``allow_other_references``), e.g. a specialist
-trained on one set and run on another, and the result says so.
+trained on one set and run on another, and the result says so; likewise records of one policy under two
+task versions (``allow_other_task_versions``): the same seeds, placements and references, so the pairs
+measure what the version changed.
 
 PhysX's CPU results depend on the processor: the same commit, packages and seeds gave reference replay
 of the bleach cleanser 74/100 on an Intel Xeon and 76/100 on an AMD EPYC, 12 of the 100 trials
@@ -53,12 +55,15 @@ def records_device(records: Path) -> str | None:
         return None
 
 
-def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> dict:
+def compare_records(a: Path, b: Path, allow_other_references: bool = False,
+                    allow_other_task_versions: bool = False) -> dict:
     """The paired comparison of records files ``a`` and ``b`` on the trials both hold."""
     a, b = Path(a), Path(b)
     ida, idb = _identity(a), _identity(b)
     for part in ("task", "protocol"):
         va, vb = ida.get(part, {}).get("version"), idb.get(part, {}).get("version")
+        if va != vb and part == "task" and allow_other_task_versions:
+            continue
         if va != vb:
             raise ValueError(f"{a.name} ran {part} version {va}, {b.name} {part} version {vb}: not the same trials. "
                              "Evaluate both under one version (CHANGELOG.md says what each changed)")
@@ -84,7 +89,8 @@ def compare_records(a: Path, b: Path, allow_other_references: bool = False) -> d
                "processor, so these pairs are not the same simulated trials; compare on records from one device"
                if None not in devices and devices[0] != devices[1] else None)
     return dict(a=str(a), b=str(b), policy_a=ida.get("policy", {}).get("name"), policy_b=idb.get("policy", {}).get("name"),
-                references=sets, devices=devices, warning=warning,
+                references=sets, task_versions=[i.get("task", {}).get("version") for i in (ida, idb)],
+                devices=devices, warning=warning,
                 unshared=dict(a=len(ra) - len(shared), b=len(rb) - len(shared)),
                 objects={o: _summary(p) for o, p in sorted(by_object.items())},
                 # per object and reference index, where both records name it (older records do not)
@@ -98,6 +104,9 @@ def format_comparison(result: dict, labels: tuple[str, str]) -> str:
     lines = [f"A = {la}: {result['a']}", f"B = {lb}: {result['b']}"]
     if result["references"][0] != result["references"][1]:
         lines.append(f"reference sets differ: A {result['references'][0]}, B {result['references'][1]}")
+    versions = result.get("task_versions", [None, None])
+    if versions[0] != versions[1]:
+        lines.append(f"task versions differ: A {versions[0]}, B {versions[1]} (the same trial seeds under each)")
     if result.get("warning"):
         lines.append(f"warning: {result['warning']}")
     lines.append(f"{'object':<22} {'trials':>6} {'A':>16} {'B':>16} {'only A':>7} {'only B':>7} {'exact p':>8}")

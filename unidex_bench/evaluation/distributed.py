@@ -26,6 +26,7 @@ from pathlib import Path
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
 from unidex_bench.evaluation.runner import EpisodeOutcome, _open_records, _record, _run_alone, prepare_worker
+from unidex_bench.tasks.grasp_lift import TASK_VERSION
 
 _CACHE: dict = {}  # per Ray worker process: the policy and simulation of the last recipe it ran
 
@@ -157,20 +158,20 @@ def shards(trials: list[Trial], shard_size: int) -> list[list[Trial]]:
 
 
 def run_shard(recipe: dict, obs_mode: str, control_mode: str, shard: list[Trial], references,
-              stop_when_decided: bool) -> list[dict]:
+              stop_when_decided: bool, task_version: int = TASK_VERSION) -> list[dict]:
     """One shard in this (Ray worker) process: the records of its trials, in order."""
-    key = json.dumps([recipe, obs_mode, control_mode, str(references)], sort_keys=True, default=str)
+    key = json.dumps([recipe, obs_mode, control_mode, str(references), task_version], sort_keys=True, default=str)
     if _CACHE.get("key") != key:
         if "sim" in _CACHE:
             _CACHE["sim"].close()
-        policy, sim = prepare_worker(recipe, obs_mode, control_mode, shard[0].object_id, references)
+        policy, sim = prepare_worker(recipe, obs_mode, control_mode, shard[0].object_id, references, task_version)
         _CACHE.update(key=key, policy=policy, sim=sim)
     return [_run_alone(_CACHE["sim"], _CACHE["policy"], t.object_id, t, 1, stop_when_decided) for t in shard]
 
 
 def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, address: str | None = None,
                     shard_size: int = 10, max_retries: int = 3, progress: bool = True, identity: dict | None = None,
-                    references=None, stop_when_decided: bool = True) -> dict[str, dict]:
+                    references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
     """``runner.evaluate_in_workers`` with Ray tasks as the workers: every trial not yet in ``records_path``
     runs on the cluster at ``address`` (None: the one this process is connected to, else a new local
     one; "auto": the cluster of this machine); returns all records by key."""
@@ -186,7 +187,7 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
     modes = (policy.obs_mode, policy.control_mode)
 
     def submit(shard: list[Trial]):
-        return task.remote(recipe, *modes, shard, references, stop_when_decided)
+        return task.remote(recipe, *modes, shard, references, stop_when_decided, task_version)
 
     pending = {submit(s): s for s in shards(todo, shard_size)}
     errors: list[str] = []

@@ -15,6 +15,7 @@ from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evalua
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
 from unidex_bench.references.sets import reference_set_for_policy
+from unidex_bench.tasks.grasp_lift import TASK_VERSION
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
 from unidex_bench.utils.provenance import cpu_model
 
@@ -39,7 +40,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                    timeout: float = 30.0, quiet: bool = False, device: str = "cpu",
                    temporal_ensemble: bool | None = None, videos: int = 0, references=None,
                    precision: str = "fp32", compile: bool = False, full_episodes: bool = False,
-                   executor: str = "local", address: str | None = None):
+                   executor: str = "local", address: str | None = None, task_version: int | None = None):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
@@ -50,7 +51,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     once its outcome is decided (the same success_once; success_at_end and the failure modes over the
     whole episode, for analyses that need them); recorded in the identity, so the two never pool.
     ``executor``: "local" (``workers`` processes on this machine) or "ray" (the trials sharded as Ray tasks
-    on the cluster at ``address``; the same records trial for trial, so a run resumes under either)."""
+    on the cluster at ``address``; the same records trial for trial, so a run resumes under either).
+    ``task_version``: the task version to evaluate on (None: the current one, ``TASK_VERSION``); recorded
+    in the identity, so records of two versions never pool."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
@@ -68,7 +71,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     policy = prepare_policy(**recipe)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
-    identity = evaluation_identity(policy, policy_spec, objects, references)
+    task_version = TASK_VERSION if task_version is None else int(task_version)
+    identity = evaluation_identity(policy, policy_spec, objects, references, task_version)
     if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
         identity["sim_backend"] = "physx_cuda"
     # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the
@@ -86,13 +90,14 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
         from unidex_bench.evaluation.distributed import evaluate_on_ray
 
         records = evaluate_on_ray(recipe, policy, all_trials, records_path, address=address, identity=identity,
-                                  references=references, stop_when_decided=not full_episodes)
+                                  references=references, stop_when_decided=not full_episodes, task_version=task_version)
     elif in_workers:
         records = evaluate_in_workers(recipe, policy, all_trials, records_path, workers=workers, identity=identity,
-                                      references=references, stop_when_decided=not full_episodes)
+                                      references=references, stop_when_decided=not full_episodes,
+                                      task_version=task_version)
     else:
         records = evaluate(policy, all_trials, records_path, workers=workers, device=device, identity=identity,
-                           references=references, stop_when_decided=not full_episodes)
+                           references=references, stop_when_decided=not full_episodes, task_version=task_version)
     wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)

@@ -33,7 +33,7 @@ from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import canonical_name
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, can_still_succeed, task_info
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed, task_info
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
 # the identity's ``episodes`` when trials end at their decision (``with_episode_end``)
@@ -59,13 +59,13 @@ def _flatten(d, prefix: str = "") -> dict:
     return out
 
 
-def evaluation_identity(policy, policy_spec: str, objects, references=None) -> dict:
+def evaluation_identity(policy, policy_spec: str, objects, references=None, task_version: int = TASK_VERSION) -> dict:
     """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
-    checkpoint's sha256 or the server's metadata), the protocol, the task and the reference set the
-    trials draw from (``references``: a set name or folder; None: the default set)."""
+    checkpoint's sha256 or the server's metadata), the protocol, the task (its version among them) and
+    the reference set the trials draw from (``references``: a set name or folder; None: the default set)."""
     meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
     return dict(policy=meta, protocol=dict(version=PROTOCOL_VERSION),
-                task=task_info(policy.obs_mode, policy.control_mode),
+                task=task_info(policy.obs_mode, policy.control_mode, task_version),
                 references=reference_set_info(objects, references))
 
 
@@ -166,7 +166,7 @@ class EpisodeOutcome:
         return out
 
 
-def _make_env(obs_mode: str, control_mode: str, first_object: str, references=None):
+def _make_env(obs_mode: str, control_mode: str, first_object: str, references=None, task_version: int = TASK_VERSION):
     def thunk():
         import gymnasium as gym
 
@@ -177,7 +177,8 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str, references=No
         # no reward: the evaluator reads success only (saves ~10% of a step); no renderer: the state and
         # the ray-cast visuo-tactile observations need none, and without one each scene builds faster
         env = gym.make("UniDexGraspLift-v1", object_ids=[first_object], obs_mode=obs_mode, control_mode=control_mode,
-                       reconfiguration_freq=1, reward_mode="none", reference=references, render_backend="none")
+                       reconfiguration_freq=1, reward_mode="none", reference=references, render_backend="none",
+                       task_version=task_version)
         return CPUGymWrapper(env, ignore_terminations=True)
 
     return thunk
@@ -245,14 +246,14 @@ def _open_records(records_path: Path, trials: list[Trial], identity: dict | None
 
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
              device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
-             references=None, stop_when_decided: bool = True) -> dict[str, dict]:
+             references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
     ManiSkill's GPU simulation (physx_cuda), one scene per object, reset with the trials' seeds.
     ``identity``: what made these records (see ``check_identity``); resuming under another is refused.
     ``references``: the reference set the trials draw from (a set name or folder; None: the default set),
-    the one ``identity`` records. ``stop_when_decided``: end each trial once its outcome is decided
+    the one ``identity`` records; ``task_version`` the task's version, too. ``stop_when_decided``: end each trial once its outcome is decided
     (``EpisodeOutcome``); False: run all EPISODE_STEPS. ``identity`` is checked as ``with_episode_end`` marks it.
     """
     import gymnasium as gym
@@ -263,7 +264,8 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     if not todo:
         return done
     if device == "cuda":
-        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress, references, stop_when_decided)
+        return _evaluate_gpu(policy, todo, records_path, done, gpu_envs, progress, references, stop_when_decided,
+                             task_version)
     workers = max(1, min(workers, len(todo)))
     import torch
 
@@ -274,7 +276,8 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
 
     def make_venv():
         return gym.vector.AsyncVectorEnv(
-            [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id, references) for _ in range(workers)],
+            [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id, references, task_version)
+             for _ in range(workers)],
             context="spawn")
 
     sim = _Simulation(make_venv)
@@ -295,7 +298,7 @@ IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` fo
 
 def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
                         progress: bool = True, identity: dict | None = None, references=None,
-                        stop_when_decided: bool = True) -> dict[str, dict]:
+                        stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
     """``evaluate`` on the CPU with the policy inside each of ``workers`` processes: every worker prepares
     its own copy from ``recipe`` (``submission.prepare_policy``'s arguments) and rolls out whole trials,
     one env each, so no control step waits on a round trip to this process, and a neural policy runs at
@@ -314,7 +317,7 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
     if not todo:
         return done
     workers = max(1, min(workers, len(todo)))
-    start = (recipe, policy.obs_mode, policy.control_mode, todo[0].object_id, references, stop_when_decided)
+    start = (recipe, policy.obs_mode, policy.control_mode, todo[0].object_id, references, stop_when_decided, task_version)
     suspects: list[Trial] = []  # in flight when a worker died: each runs alone next, to find the one that kills
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
@@ -364,7 +367,7 @@ _WORKER: dict = {}
 
 
 def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object: str,
-                   references) -> tuple[Policy, "_Simulation"]:
+                   references, task_version: int = TASK_VERSION) -> tuple[Policy, "_Simulation"]:
     """A rollout worker's policy (from ``recipe``, ``submission.prepare_policy``'s arguments) and its one
     simulated env: what each local worker process and each Ray task runs its trials with, at batch 1."""
     import gymnasium as gym
@@ -373,13 +376,15 @@ def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object:
     from unidex_bench.evaluation.submission import prepare_policy
 
     torch.set_num_threads(1)  # one core per worker: intra-op threads would spin against the other workers
-    sim = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object, references)]))
+    sim = _Simulation(lambda: gym.vector.SyncVectorEnv([_make_env(obs_mode, control_mode, first_object, references,
+                                                                  task_version)]))
     return prepare_policy(**recipe), sim
 
 
 def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
-                  stop_when_decided: bool) -> None:
-    _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references)
+                  stop_when_decided: bool, task_version: int = TASK_VERSION) -> None:
+    _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references,
+                                                       task_version)
     _WORKER["stop_when_decided"] = stop_when_decided
 
 
@@ -476,7 +481,7 @@ class _NumpyVectorEnv:
 
 
 def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: dict, num_envs: int, progress: bool,
-                  references=None, stop_when_decided: bool = True):
+                  references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION):
     import gymnasium as gym
     from tqdm import tqdm
 
@@ -491,7 +496,7 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
         def make_venv(object_id=object_id, n=n):
             env = gym.make("UniDexGraspLift-v1", object_ids=[object_id], num_envs=n, obs_mode=policy.obs_mode,
                            control_mode=policy.control_mode, sim_backend="physx_cuda", reward_mode="none",
-                           reference=references)
+                           reference=references, task_version=task_version)
             return _NumpyVectorEnv(ManiSkillVectorEnv(env, ignore_terminations=True, auto_reset=False))
 
         sim = _Simulation(make_venv)
