@@ -450,7 +450,7 @@ def test_consistency_check_compares_placement_by_placement(tmp_path):
     assert summary["ideal"]["differ"] == 0 and summary["jitter"]["differ"] == 0 and summary["ideal"]["differ_from_batch1"] == 0
     assert summary["simulator"]["successes"] == 0
     run = json.loads((tmp_path / "run.json").read_text())
-    assert run["code_commit"] and run["settings"]["ideal"]["safety"]["arm_max_step"] > 1e6
+    assert run["code_commit"] and min(run["settings"]["ideal"]["safety"]["arm_max_step"]) > 1e6
     assert (tmp_path / "comparison.csv").read_text().count("\n") == 2
     assert len(load_records(tmp_path / "records" / "twin_ideal.jsonl")) == 1
 

@@ -119,6 +119,12 @@ class JointDevice(Device):
     def send_target(self, q: np.ndarray) -> None:
         """Stream one joint position target (the loop calls this at 20 Hz; it must not block)."""
 
+    def send_plan(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """Stream one tick's shaped targets: ``positions``/``velocities`` (substeps, joints), the loop's
+        target shaper's substeps (the simulator's physics substeps). A driver that streams at the tick
+        rate sends the last substep's position; the digital twin drives its simulation through every one."""
+        self.send_target(np.asarray(positions)[-1])
+
     @abc.abstractmethod
     def move_to(self, q: np.ndarray, max_speed: float) -> None:
         """Move slowly to ``q`` (blocking), no joint faster than ``max_speed`` rad/s: resets only."""

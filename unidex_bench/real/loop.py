@@ -11,7 +11,8 @@ its clock, and has nothing to fall back to. ``agent.py`` still offers the rig as
 
 One tick (period 1/20 s): check the operator stop and the tick's lateness; read the joints, the newest
 depth frame and tactile sample and check their age; build the observation; ask the policy (within a
-timeout); IK; safety filter; send; log; sleep to the next tick. Any watchdog fault, operator stop or
+timeout); IK; target shaping (the simulator's shaper, its limits and its five 100 Hz substeps: the
+drivers get the targets the simulated drives get); safety filter; send; log; sleep to the next tick. Any watchdog fault, operator stop or
 exception holds the robot and ends the trial; the log keeps every tick that ran.
 """
 
@@ -30,6 +31,7 @@ import torch
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS
 from unidex_bench.agents.robot_description import build_robot_description, joint_limits
+from unidex_bench.agents.target_shaping import JointLimits, TargetShaper, shaping_limits
 from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpaceIK, default_arm_ik, default_hand_ik
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.real.drivers import DeviceError, Rig
@@ -37,6 +39,7 @@ from unidex_bench.real.observation import ObservationBuilder, base_to_world
 from unidex_bench.real.safety import SafetyConfig, SafetyFilter, SafetyStop
 from unidex_bench.real.trial_log import TrialLog
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
+from unidex_bench.tasks.robot_table_scene import SIM_FREQ
 
 CONTROL_HZ = 20.0
 DEPLOYABLE_OBS_MODE = "visuotactile"
@@ -116,10 +119,26 @@ class LoopConfig:
     rate_hz: float = CONTROL_HZ
     max_steps: int = EPISODE_STEPS  # 10 s: the simulated episode's length
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    # The simulator's target shaping (task version 4): the same limits, shaped per physics substep.
+    # None sends the IK's targets unshaped (task version 3's controllers, for comparing with it).
+    shaping: JointLimits | None = field(default_factory=shaping_limits)
+    shaping_hz: float = SIM_FREQ
 
     @property
     def period(self) -> float:
         return 1.0 / self.rate_hz
+
+    @property
+    def substeps(self) -> int:
+        n = self.shaping_hz / self.rate_hz
+        if abs(n - round(n)) > 1e-9 or n < 1:
+            raise ValueError(f"the shaping rate ({self.shaping_hz:g} Hz) must be a whole multiple of the loop's "
+                             f"rate ({self.rate_hz:g} Hz), as the simulator's physics substeps are of its control steps")
+        return int(round(n))
+
+    def to_dict(self) -> dict:
+        return dict(rate_hz=self.rate_hz, max_steps=self.max_steps, safety=self.safety.to_dict(),
+                    shaping=None if self.shaping is None else self.shaping.to_dict(), shaping_hz=self.shaping_hz)
 
 
 @dataclass
@@ -197,6 +216,7 @@ class DeploymentLoop:
         self.root_world = torch.as_tensor(base_to_world())[None]
         self.safety = SafetyFilter(config.safety, self.ik.lower.numpy(), self.ik.upper.numpy(),
                                    observer.forward_kinematics, n_arm=len(ARM_JOINTS))
+        self.shaper = None if config.shaping is None else TargetShaper(config.shaping, config.period / config.substeps)
         self._pending_call: threading.Thread | None = None  # a timed-out policy call still running
 
     def _joint_states(self, now: float):
@@ -251,8 +271,7 @@ class DeploymentLoop:
         """One trial from the robot's current (reset) configuration; the robot holds at its end."""
         cfg, clock, period = self.config, self.clock, self.config.period
         wall0 = time.monotonic()
-        log = TrialLog(log_path, dict(meta or {}, policy=self.policy.metadata(), loop=dict(
-            rate_hz=cfg.rate_hz, max_steps=cfg.max_steps, safety=cfg.safety.to_dict()))) if log_path else None
+        log = TrialLog(log_path, dict(meta or {}, policy=self.policy.metadata(), loop=cfg.to_dict())) if log_path else None
         result = TrialResult(steps=0, stop_reason=None, log_path=str(log_path) if log_path else None)
         self.stop.clear()  # a stop belongs to the run it was given in
         contact_wrist_z = None
@@ -264,6 +283,8 @@ class DeploymentLoop:
                 arm, hand = self._joint_states(clock.now())
                 q_now = np.concatenate([arm.position, hand.position])
                 self.safety.reset(q_now)
+                if self.shaper is not None:
+                    self.shaper.reset(q_now[None])
                 ik_q = torch.as_tensor(q_now, dtype=torch.float64)[None]  # warm start, as the simulated controller
                 t0 = clock.now()
                 for k in range(cfg.max_steps):
@@ -284,13 +305,13 @@ class DeploymentLoop:
                     else:
                         ik_q = self.ik.solve(torch.as_tensor(action), ik_q, self.root_world)
                         q_ik = ik_q[0].numpy()
-                    check = self.safety.check(q_ik)
+                    plan = self._shape(q_ik)
+                    check = self.safety.check(q_ik if plan is None else plan[0][-1])
                     # The inputs were fresh when read; a slow policy or a stop during its call must not let a
                     # target computed from them out late.
                     self._check_in_time(scheduled, k)
                     self._inputs(clock.now())
-                    self.rig.arm.send_target(check.sent[: len(ARM_JOINTS)])
-                    self.rig.hand.send_target(check.sent[len(ARM_JOINTS):])
+                    self._send(check, plan)
                     result.rejected_ticks += bool(check.rejected)
                     result.limited_ticks += bool(check.limited)
                     # Lift estimate for the operator's record: the wrist's rise since two fingertips first
@@ -301,7 +322,7 @@ class DeploymentLoop:
                     result.max_lift_estimate_m = max(result.max_lift_estimate_m, lift)
                     if log is not None:
                         log.append(self._log_row(now, clock, policy_ms, frame, tactile, arm, hand, action, q_ik, check, ro,
-                                                 chunk, lift))
+                                                 chunk, lift, None if plan is None else plan[0][-1]))
                     result.steps = k + 1
                     if self.safety.too_many_rejections():
                         raise SafetyStop("rejected_targets", f"{cfg.safety.max_rejected_ticks} targets in a row failed the "
@@ -325,6 +346,30 @@ class DeploymentLoop:
             log.close(result.to_dict())
         return result
 
+    def _shape(self, q_ik: np.ndarray):
+        """The tick's shaped substeps (positions, velocities), each (substeps, 23), toward the IK's target;
+        None without shaping, or for a target the filter will reject anyway (not finite)."""
+        if self.shaper is None or not np.isfinite(q_ik).all() or q_ik.shape != self.shaper.position.shape[1:]:
+            return None
+        # inside the filter's joint-limit margins, so that the filter's routine clamp never cuts a plan
+        target = np.clip(q_ik, self.safety.lower, self.safety.upper)
+        positions, velocities = self.shaper.plan(target[None], self.config.substeps)
+        return positions[:, 0], velocities[:, 0]
+
+    def _send(self, check, plan) -> None:
+        """The shaped plan when the safety filter passed its end unchanged; else the filter's target, from
+        which the shaper then continues at rest (a filter that binds has stopped the motion)."""
+        n = len(ARM_JOINTS)
+        if plan is not None and not check.rejected and not check.limited:
+            positions, velocities = plan
+            self.rig.arm.send_plan(positions[:, :n], velocities[:, :n])
+            self.rig.hand.send_plan(positions[:, n:], velocities[:, n:])
+            return
+        if self.shaper is not None:
+            self.shaper.reset(check.sent[None])
+        self.rig.arm.send_target(check.sent[:n])
+        self.rig.hand.send_target(check.sent[n:])
+
     def _check_in_time(self, scheduled: float, k: int) -> None:
         if self.stop.is_set():
             raise SafetyStop("operator_stop", self.stop.reason)
@@ -344,7 +389,7 @@ class DeploymentLoop:
         self._pending_call = None
 
     @staticmethod
-    def _log_row(now, clock, policy_ms, frame, tactile, arm, hand, action, q_ik, check, ro, chunk, lift) -> dict:
+    def _log_row(now, clock, policy_ms, frame, tactile, arm, hand, action, q_ik, check, ro, chunk, lift, q_shaped) -> dict:
         pcd = ro.obs["pcd"][0]
         keep = np.linspace(0, len(pcd) - 5, LOG_CLOUD_POINTS).round().astype(int)  # spread over all camera points
         row = dict(
@@ -352,7 +397,7 @@ class DeploymentLoop:
             frame_age_ms=1e3 * (now - frame.timestamp), tactile_age_ms=1e3 * (now - tactile.timestamp),
             arm_q=arm.position, arm_dq=arm.velocity, hand_q=hand.position, hand_dq=hand.velocity,
             action=action.reshape(-1)[:ACTION_DIM] if action.size >= ACTION_DIM else np.full(ACTION_DIM, np.nan),
-            target_ik=q_ik, target_sent=check.sent, rejected=bool(check.rejected), limited=bool(check.limited),
+            target_ik=q_ik, target_shaped=q_ik if q_shaped is None else q_shaped, target_sent=check.sent, rejected=bool(check.rejected), limited=bool(check.limited),
             safety_events="; ".join(check.rejected + check.limited), tactile_counts=ro.counts, contact_bits=ro.bits,
             cloud=np.concatenate([pcd[keep], pcd[-4:]]), num_camera_points=ro.num_camera_points, lift_estimate_m=lift,
         )

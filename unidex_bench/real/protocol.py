@@ -180,7 +180,7 @@ class HardwareSession:
         self.identity = dict(
             protocol="hardware-table-1", policies={k: self.policies[k].metadata() for k in labels},
             schedule=[dict(key=p.key, seed=p.seed, order=list(p.order)) for p in schedule],
-            loop=dict(rate_hz=loop_config.rate_hz, max_steps=loop_config.max_steps, safety=loop_config.safety.to_dict()),
+            loop=loop_config.to_dict(),
             **(identity or {}))
         # one stop signal and one IK for the session: the operator's stop reaches whichever policy is running
         stop = stop or StopSignal()

@@ -18,11 +18,28 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-# Franka Panda joint velocity limits (rad/s, its datasheet). The Allegro's are not published; its light
-# fingers closing onto an object reach about 11 rad/s in the simulator under the per-tick step cap, so
-# the cap that means "something is wrong" sits above that.
-PANDA_MAX_JOINT_VELOCITY = (2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61)
+from unidex_bench.agents.target_shaping import (
+    ALLEGRO_MAX_VELOCITY, PANDA_MAX_VELOCITY, SHAPING_FRACTION,
+)
+
+# One set of limits, one order (each a fraction of the data sheet's velocity, ``agents.target_shaping``):
+# the shaper's targets (0.8) < the per-tick step cap on targets (0.875) < the arm's velocity watchdog on
+# measured velocities (0.95) < the robot's own reflexes (1.0). Shaped targets never meet the step cap; the
+# watchdog leaves room for the drives' tracking overshoot (measured joints reach up to 1.15x the shaped
+# velocity under random actions, 0.92 of the limit), so a cap that binds is a fault.
+STEP_CAP_FRACTION = 0.875
+WATCHDOG_FRACTION = 0.95
+CONTROL_PERIOD_S = 0.05  # the loop's 20 Hz tick, the period the step caps are per
+PANDA_MAX_JOINT_VELOCITY = PANDA_MAX_VELOCITY
+# The hand's watchdog is not derived from its 7 rad/s: PhysX reports finger velocities of 10-60 rad/s for
+# a substep when a finger strikes the object or another finger while its position moves at the shaped
+# speed (measured on the twin); on the real hand a finger that runs away is bounded by its PWM clamp.
 ALLEGRO_MAX_JOINT_VELOCITY = 15.0
+assert SHAPING_FRACTION < STEP_CAP_FRACTION < WATCHDOG_FRACTION < 1.0
+
+
+def _step_caps(velocity, fraction: float = STEP_CAP_FRACTION, period: float = CONTROL_PERIOD_S) -> tuple:
+    return tuple(fraction * v * period for v in velocity)
 
 
 class SafetyStop(RuntimeError):
@@ -37,9 +54,11 @@ class SafetyStop(RuntimeError):
 class SafetyConfig:
     arm_limit_margin: float = 0.02  # rad inside the Panda's limits (its reflexes fire at the limits)
     hand_limit_margin: float = 0.0  # the Allegro's limits are mechanical stops the hand rests on
-    arm_max_step: float = 0.10  # rad per tick (2 rad/s at 20 Hz) between consecutive targets
-    hand_max_step: float = 0.30  # rad per tick
-    arm_velocity_cap: tuple = tuple(0.9 * v for v in PANDA_MAX_JOINT_VELOCITY)
+    # rad per tick between consecutive targets, per joint: 0.875 x the data sheet's velocity x 50 ms
+    # (0.095 rad on joints 1-4, 0.114 on 5-7, 0.306 on the hand's), above what shaped targets move (0.8 x)
+    arm_max_step: tuple = _step_caps(PANDA_MAX_VELOCITY)
+    hand_max_step: float = _step_caps((ALLEGRO_MAX_VELOCITY,))[0]
+    arm_velocity_cap: tuple = tuple(WATCHDOG_FRACTION * v for v in PANDA_MAX_JOINT_VELOCITY)
     hand_velocity_cap: float = ALLEGRO_MAX_JOINT_VELOCITY
     # The box the wrist and the fingertips of a target must stay in (task world frame, m): over the table,
     # fingertips at most 2 cm below its top (a squeeze aims into the object, never deep into the table).
@@ -62,7 +81,7 @@ class SafetyConfig:
         velocity caps (the simulator's drives bound the motion); NaN, joint-range and workspace checks and
         the watchdog stay. For comparing the hardware path with the simulator, never for a real robot."""
         big = 1e9
-        return cls(**dict(dict(arm_limit_margin=0.0, hand_limit_margin=0.0, arm_max_step=big, hand_max_step=big,
+        return cls(**dict(dict(arm_limit_margin=0.0, hand_limit_margin=0.0, arm_max_step=(big,) * 7, hand_max_step=big,
                                arm_velocity_cap=(big,) * 7, hand_velocity_cap=big), **overrides))
 
 
@@ -89,7 +108,8 @@ class SafetyFilter:
         self.raw_lower, self.raw_upper = np.asarray(lower, float), np.asarray(upper, float)
         margin = np.array([config.arm_limit_margin] * n_arm + [config.hand_limit_margin] * (len(lower) - n_arm))
         self.lower, self.upper = self.raw_lower + margin, self.raw_upper - margin
-        self.max_step = np.array([config.arm_max_step] * n_arm + [config.hand_max_step] * (len(lower) - n_arm))
+        self.max_step = np.concatenate([np.broadcast_to(np.asarray(config.arm_max_step, float), (n_arm,)),
+                                        np.full(len(lower) - n_arm, float(config.hand_max_step))])
         self.velocity_cap = np.concatenate([np.asarray(config.arm_velocity_cap, float),
                                             np.full(len(lower) - n_arm, config.hand_velocity_cap)])
         self.last_safe: np.ndarray | None = None

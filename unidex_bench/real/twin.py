@@ -87,6 +87,7 @@ class _TwinJoints(_TwinDevice):
         self.twin, self.joint_names, self._index_attr = twin, list(names), index_attr
         self._connected = False
         self.target: np.ndarray | None = None
+        self.plan: tuple | None = None  # the tick's shaped substeps (positions, velocities), if sent as a plan
         self.held = False
 
     def _index(self):
@@ -105,13 +106,20 @@ class _TwinJoints(_TwinDevice):
         q = np.asarray(q, dtype=np.float64)
         if q.shape != (len(self.joint_names),) or not np.isfinite(q).all():
             raise DeviceError(f"{self.name}: target must be {len(self.joint_names)} finite joint positions, got {q.shape}")
-        self.target, self.held = q.copy(), False
+        self.target, self.held, self.plan = q.copy(), False, None
+
+    def send_plan(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        """The loop's shaped substeps: the simulation's drives follow every one (as the simulator's own
+        controller would have shaped them), not a second shaping of the tick's last target."""
+        positions, velocities = np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64)
+        self.send_target(positions[-1])
+        self.plan = (positions, velocities)
 
     def hold(self) -> None:
         # the hand keeps its last target, so a held object stays held; the arm stops where it is
         if self.name == "arm":
             self.target = self.get_state().position
-        self.held = True
+        self.held, self.plan = True, None
 
     def move_to(self, q: np.ndarray, max_speed: float) -> None:
         """Interpolate to q at ``max_speed`` rad/s, stepping the simulation with the clock."""
@@ -326,7 +334,12 @@ class DigitalTwin:
             self.step()
 
     def step(self) -> None:
-        """One control step with the current targets."""
+        """One control step with the current targets (through their shaped substeps, where sent as a plan)."""
+        controllers = getattr(self.agent.controller, "controllers", {})
+        for device in (self.arm, self.hand):
+            if device.plan is not None:
+                controllers[device.name].follow_plan(device.plan[0][:, None], device.plan[1][:, None])
+                device.plan = None  # one control step's plan; the target then holds
         action = np.concatenate([self.arm.target, self.hand.target]).astype(np.float32)
         _, _, _, _, info = self.env.step(action[None])
         self.outcome_tracker.update({k: np.asarray(v.cpu() if hasattr(v, "cpu") else v) for k, v in info.items()
