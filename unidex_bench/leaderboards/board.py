@@ -40,7 +40,7 @@ def _wide(results: list[dict]) -> pd.DataFrame:
     rows = []
     for r in results:
         row = {"run": r["run"], "policy": r["policy"].get("name", "?"), "protocol": protocol_label(r),
-               "references": reference_label(r), "trials": r["trials"],
+               "task": task_label(r), "references": reference_label(r), "trials": r["trials"],
                "macro %": 100 * r["groups"]["overall"]}
         for o in r["per_object"]:
             row[o["object_id"]] = 100 * o["rate"]
@@ -55,6 +55,12 @@ def protocol_label(result: dict) -> str:
     c = result["config"]
     version = c.get("protocol", {}).get("version", 1)
     return f"{c.get('seeds', len(result.get('eval_seeds', [])))}x{c.get('trials_per_seed', '?')} v{version}"
+
+
+def task_label(result: dict) -> str:
+    """e.g. "v4": the task version a run was scored on (runs written before versions were recorded are
+    version 1); runs of different task versions are never pooled."""
+    return f"v{result['config'].get('task', {}).get('version', 1)}"
 
 
 def reference_label(result: dict) -> str:
@@ -147,7 +153,7 @@ def _html(results: list[dict], has_plot: bool) -> str:
         cells = [f'<td class="run" data-v="{html.escape(r["run"])}"><a href="runs/{html.escape(r["run"])}.json">'
                  f'{html.escape(r["run"])}</a></td>',
                  f'<td data-v="{html.escape(protocol_label(r))}">{html.escape(protocol_label(r))}<br><small>'
-                 f'{html.escape(reference_label(r))}</small></td>',
+                 f'{html.escape(reference_label(r))}, task {task_label(r)}</small></td>',
                  f'<td data-v="{r["trials"]}">{r["trials"]}</td>']
         for m in macros:
             v = r["groups"].get(m)
