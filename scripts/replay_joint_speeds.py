@@ -62,13 +62,15 @@ def plot(results: dict, path: Path, object_id: str) -> None:
     fig, (ax_t, ax_j) = plt.subplots(1, 2, figsize=(12, 4.2))
     limits = results[3]["limits"]
     joint = int(np.argmax(results[3]["peak_of_limit"][:7]))  # the arm joint version 3 drives hardest
+    # the episode in which version 3 drives that joint fastest, the same seed under both versions
+    episode = int(np.argmax([e["speeds"][:, joint].max() for e in results[3]["episodes"]]))
     for version, r in results.items():
-        e = r["episodes"][0]
+        e = r["episodes"][episode]
         t = np.arange(len(e["speeds"])) * 0.01
-        ax_t.plot(t, e["speeds"][:, joint], color=colours[version], lw=1.2, label=f"task version {version}")
+        ax_t.plot(t, e["speeds"][:, joint], color=colours[version], lw=1.0, label=f"task version {version}")
     ax_t.axhline(limits[joint], color="k", ls="--", lw=1, label=f"Panda limit {limits[joint]:g} rad/s")
-    ax_t.set(xlabel="time (s)", ylabel=f"|joint {joint + 1} velocity| (rad/s)", xlim=(0, 4),
-             title=f"reference replay, {object_id}, seed {r['episodes'][0]['seed']}")
+    ax_t.set(xlabel="time (s)", ylabel=f"|joint {joint + 1} velocity| (rad/s)", xlim=(0, 6),
+             title=f"reference replay, {object_id}, seed {results[3]['episodes'][episode]['seed']}")
     ax_t.legend(frameon=False)
     x = np.arange(7)
     for k, (version, r) in enumerate(results.items()):

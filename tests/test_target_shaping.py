@@ -104,6 +104,26 @@ def test_numpy_and_torch_shape_alike_and_rows_independently():
         assert np.allclose(a.numpy(), b, atol=1e-12)
 
 
+def test_a_steadily_moving_stream_of_targets_is_followed_at_a_steady_speed():
+    """20 Hz targets moving at 1 rad/s: the first-order hold between them keeps the shaped joint at that
+    speed through every substep, where shaping each step's target alone stops and starts every step."""
+    limits, speed, period = shaping_limits(), 1.0, 5 * DT
+    held, alone = TargetShaper(limits, DT), TargetShaper(limits, DT)
+    held.reset(np.zeros((1, 23))), alone.reset(np.zeros((1, 23)))
+    held_v, alone_v = [], []
+    for k in range(1, 41):
+        target = np.full((1, 23), speed * period * k)
+        held_v.append(held.plan(target, 5)[1][:, 0])
+        alone_v.append(np.stack([alone.step(target)[1][0].copy() for _ in range(5)]))
+    steady_held, steady_alone = np.concatenate(held_v[20:]), np.concatenate(alone_v[20:])
+    assert np.abs(steady_held - speed).max() < 0.02 * speed
+    assert np.abs(steady_alone - speed).max() > 0.3 * speed  # the stop-and-go it replaces
+    # it still lands on a held target exactly, at rest
+    for _ in range(20):
+        p, v = held.plan(target, 5)
+    assert np.array_equal(p[-1], target) and not v[-1].any()
+
+
 def test_limits_are_the_published_ones_and_bad_limits_are_refused():
     assert PANDA_LIMITS.velocity == (2.175,) * 4 + (2.61,) * 3
     assert PANDA_LIMITS.acceleration == (15.0, 7.5, 10.0, 12.5, 15.0, 20.0, 20.0)
@@ -165,7 +185,8 @@ def test_measured_joint_speeds_stay_within_five_percent_of_the_limits_in_every_c
     PhysX's velocity of a link in contact carries its solver's correction (fingers read 10-60 rad/s for a
     substep while their positions move at the shaped speed), and a struck finger keeps the impact's speed
     for a few substeps after the contact ends: free motion is the substeps with no robot contact in the
-    control step (5 substeps) before them either. The shaper bounds the drives, not impacts."""
+    two control steps (10 substeps) before them either (a finger struck at 2.9x its limit still
+    moves at 1.1x six substeps after the contact ends). The shaper bounds the drives, not impacts."""
     speeds, free = _measured_speeds(4, mode, steps=30)
     assert free.sum() >= 40  # enough free motion to judge by
     assert speeds[free, :7].max() <= 1.05, f"an arm joint at {speeds[free, :7].max():.2f} x its limit"

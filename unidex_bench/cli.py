@@ -116,7 +116,8 @@ def main(argv=None) -> int:
     demo = sub.add_parser("demo", help="the main job on the embedded defaults: robot script, references, "
                           "reference replay and random on the seeded protocol, leaderboard page")
     demo.add_argument("--out", type=Path, default=Path("outputs/demo"), help="where the picture goes")
-    demo.add_argument("--seed", type=NON_NEGATIVE, default=0)
+    demo.add_argument("--seed", type=NON_NEGATIVE, default=None,
+                      help="the grasp episode's seed (default: one the reference fails and the specialist lifts)")
     demo.add_argument("--no-render", action="store_true", help="skip the picture (no Vulkan device needed)")
     demo.add_argument("--seeds", type=POSITIVE, default=1, help="evaluation seeds (the full protocol: 5)")
     demo.add_argument("--trials", type=POSITIVE, default=10, help="trials per seed (the full protocol: 100)")
@@ -326,7 +327,7 @@ def _dispatch(args) -> int:
         from unidex_bench.demo import run_main_job
 
         run_main_job(args.out, seeds=args.seeds, trials=args.trials, objects=args.objects, workers=args.workers,
-                     render=not args.no_render)
+                     render=not args.no_render, grasp_seed=args.seed)
     elif args.command == "assets":
         from tqdm import tqdm
 

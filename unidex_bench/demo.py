@@ -54,7 +54,13 @@ def _frame(env) -> np.ndarray:
     return frame[0].cpu().numpy() if isinstance(frame, torch.Tensor) else np.asarray(frame)[0]
 
 
-def run_demo(out: Path, seed: int = 0, render: bool = True) -> dict:
+# The grasp episode's seed: one whose mapped human reference does not lift the soup can under the current
+# task version and which the shipped specialist corrects (under task version 4, seeds 1, 5, 8 and 11 of
+# 0-11; the specialist, trained under version 3, lifts 11 of those 12 where replay lifts 7).
+DEMO_SEED = 1
+
+
+def run_demo(out: Path, seed: int = DEMO_SEED, render: bool = True) -> dict:
     import unidex_bench  # noqa: F401  (registers the agent and the scene)
 
     out.mkdir(parents=True, exist_ok=True)
@@ -110,13 +116,14 @@ SHIPPED_GENERALIST = REPO_ROOT / "assets" / "checkpoints" / "act_pcd_contact_cpu
 SHIPPED_SPECIALIST = REPO_ROOT / "leaderboards" / "specialists" / "005_tomato_soup_can_v2" / "checkpoint_u100"
 
 
-def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True):
+def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True,
+                 grasp_seed: int | None = None):
     """The main job on the embedded defaults: the robot script, the synthesized references, then reference
     replay and random (the floor) on the seeded protocol (smoke scale by default; flags scale it to the
     full 5 seeds x 100 trials), the per-object tables and the leaderboard page and plot."""
     from unidex_bench.cli import main as cli
 
-    run_demo(out, render=render)
+    run_demo(out, seed=DEMO_SEED if grasp_seed is None else grasp_seed, render=render)
     print()
     cli(["references", "build", "--out", str(out / "references")])
     board = out / "leaderboard"

@@ -2,7 +2,8 @@
 
 ``ShapedPDJointPosController`` is ManiSkill's ``PDJointPosController`` with one change: the target a
 control step sets is not written to the drives at once but approached over the step's physics substeps
-by ``TargetShaper`` (``target_shaping.py``: velocity, acceleration and jerk limits), each substep's shaped
+by ``TargetShaper`` (``target_shaping.py``: velocity, acceleration and jerk limits, along the line from
+the previous step's target), each substep's shaped
 position going to the drive with its shaped velocity as the drive's velocity target where the real robot's controller feeds velocity forward (the Panda's: the
 drive's damping then brakes deviations from the shaped motion, not the motion itself). The Allegro's
 driver is a PD loop on position targets alone (its damping acts on the measured velocity), so the hand's
@@ -119,7 +120,7 @@ class ShapedPDJointPosController(PDJointPosController):
                 self.shaper.follow(position, velocity)
                 self._plan = None
         else:
-            position, velocity = self.shaper.step(self._requested)
+            position, velocity = self.shaper.substep(self._requested, self._substep, self._sim_steps)
         self._substep += 1
         self._drive(position, velocity)
 
@@ -163,7 +164,7 @@ class ShapedPDJointPosController(PDJointPosController):
         super().set_state(state)
         if self.shaper is not None and state is not None and "shaped_position" in state:
             self.shaper.set_state({k: self._shaper_array(state[f"shaped_{k}"])
-                                   for k in ("position", "velocity", "acceleration")})
+                                   for k in ("position", "velocity", "acceleration", "held")})
             self._requested, self._plan = None, None
 
 

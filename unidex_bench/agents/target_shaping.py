@@ -16,7 +16,11 @@ held), with one addition: libfranka's limiter only bounds the rate of a stream t
 while the targets here jump every control step (IK solutions at 20 Hz), so the velocity asked of each
 substep is the largest from which the joint can still stop at its target under the acceleration limit
 (the discrete braking curve below). A stop therefore lands on the target without overshoot, as a
-time-optimal profile with zero target velocity does (``ruckig`` is the tests' oracle for it). Joints are
+time-optimal profile with zero target velocity does (``ruckig`` is the tests' oracle for it). Within a
+control step the substeps shape toward waypoints on the line from the previous step's target to this
+one's (a first-order hold, as a robot's 1 kHz loop upsamples a slower command stream): shaping each
+step's target alone would brake to a stop at every control step and start again, a 20 Hz sawtooth in
+every joint's speed. Joints are
 shaped independently, as limitRate does, not time-synchronized: each joint tracks its own target.
 
 Written here rather than taken from ``ruckig``: ruckig plans one robot at a time on the CPU, and a
@@ -52,8 +56,8 @@ ALLEGRO_MAX_JERK = 14000.0  # rad/s^3
 # The shaper runs below the robot's limits, and the deployment loop's safety caps sit between the two
 # (``unidex_bench.real.safety``): shaped targets < step cap < velocity watchdog < the robot's own reflexes,
 # so on the robot the safety layer binds only on faults. The margin also covers the drives' tracking:
-# measured joint velocities overshoot shaped ones by up to 15% under random actions (6% under a policy),
-# and stay within 5% of the limits (tested).
+# measured joint velocities in free motion reach up to 1.22x the shaped ones under random actions (an arm
+# joint at 0.98 of its limit in pd_joint_pos), and stay within 5% of the limits in every mode (tested).
 SHAPING_FRACTION = 0.8
 
 
@@ -157,6 +161,7 @@ class TargetShaper:
             as_array(limits.velocity), as_array(limits.acceleration), as_array(limits.jerk))
         zeros = as_array(np.zeros((self.num_envs, len(limits))))
         self.position, self.velocity, self.acceleration = zeros, zeros * 0, zeros * 0
+        self.held = zeros * 0  # the previous control step's target, where this step's waypoints start
 
     def reset(self, position, env_idx=None) -> None:
         """Sub-scenes ``env_idx`` (None: all) at rest at ``position`` ((num_envs or len(env_idx)), joints)."""
@@ -166,10 +171,12 @@ class TargetShaper:
                 else position.copy() if self.device is None else position.clone()
             self.velocity = self.position * 0
             self.acceleration = self.position * 0
+            self.held = self.position * 1
             return
         for array in (self.velocity, self.acceleration):
             array[env_idx] = 0.0
         self.position[env_idx] = position
+        self.held[env_idx] = position
 
     def step(self, target):
         """The next shaped (position, velocity) toward ``target`` (num_envs, joints)."""
@@ -178,10 +185,22 @@ class TargetShaper:
             self.max_velocity, self.max_acceleration, self.max_jerk, self.dt)
         return self.position, self.velocity
 
+    def substep(self, target, substep: int, substeps: int):
+        """Substep ``substep`` (0 .. substeps - 1) of a control step toward ``target``: shaped toward the
+        waypoint ``substep + 1`` of ``substeps`` along the line from the previous step's target (a
+        first-order hold, as a robot's 1 kHz loop upsamples a slower stream), so that a stream of targets
+        that moves steadily is followed at a steady speed, not in a stop and a start every control step."""
+        target = self._array(target)
+        waypoint = self.held + (target - self.held) * ((substep + 1) / substeps)
+        out = self.step(waypoint)
+        if substep == substeps - 1:
+            self.held = target * 1
+        return out
+
     def plan(self, target, substeps: int):
         """(positions, velocities), each (substeps, num_envs, joints): one control step toward ``target``."""
         target = self._array(target)
-        steps = [self.step(target) for _ in range(substeps)]
+        steps = [self.substep(target, i, substeps) for i in range(substeps)]
         stack = np.stack if self.device is None else torch.stack
         return stack([p for p, _ in steps]), stack([v for _, v in steps])
 
@@ -190,10 +209,11 @@ class TargetShaper:
         self.position, self.velocity = self._array(position).reshape(self.position.shape), \
             self._array(velocity).reshape(self.velocity.shape)
         self.acceleration = self.acceleration * 0
+        self.held = self.position * 1
 
     def get_state(self) -> dict:
-        return dict(position=self.position, velocity=self.velocity, acceleration=self.acceleration)
+        return dict(position=self.position, velocity=self.velocity, acceleration=self.acceleration, held=self.held)
 
     def set_state(self, state: dict) -> None:
-        for key in ("position", "velocity", "acceleration"):
+        for key in ("position", "velocity", "acceleration", "held"):
             setattr(self, key, self._array(state[key]).reshape(self.num_envs, len(self.limits)))

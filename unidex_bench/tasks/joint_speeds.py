@@ -39,7 +39,7 @@ class JointSpeedMonitor:
         """(substeps, 23): each joint's speed as a share of its limit."""
         return np.asarray(self.speeds).reshape(-1, len(self.limits)) / self.limits
 
-    def free_motion(self, settle_substeps: int = 5) -> np.ndarray:
+    def free_motion(self, settle_substeps: int = 10) -> np.ndarray:
         """(substeps,) True where no robot link touched anything in that substep or the ``settle_substeps``
         before it (a struck finger keeps the impact's speed for a few substeps after the contact ends)."""
         touching = np.asarray(self.touching, dtype=float)
