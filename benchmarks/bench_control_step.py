@@ -45,16 +45,19 @@ env = gym.make("UniDexGraspLift-v1", object_ids=[OBJECT], obs_mode="state", rewa
                **TASK_KWARGS)
 u = env.unwrapped
 physics = [0.0]
-scene_step = u.scene.step
-def timed_scene_step():
-    t = time.perf_counter()
-    scene_step()
-    physics[0] += time.perf_counter() - t
-u.scene.step = timed_scene_step
+
+def timed(scene_step):
+    def timed_scene_step():
+        t = time.perf_counter()
+        scene_step()
+        physics[0] += time.perf_counter() - t
+    return timed_scene_step
+
 zero = np.zeros(env.action_space.shape, np.float32)
 total, steps, successes = 0.0, 0, 0
 for seed in SEEDS:
     env.reset(seed=seed)
+    u.scene.step = timed(u.scene.step)  # each reset builds a new scene
     success = False
     for _ in range(200):
         t = time.perf_counter()
