@@ -232,6 +232,8 @@ def main(argv=None) -> int:
                         help="fine-tune: start the actor from this specialist checkpoint folder (its mean network "
                         "and normalizer; this run's exploration stds and a fresh critic)")
         _references_option(tr, DEFAULT_REFERENCE_SET)
+        tr.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
+                        help="the task version to train on (default: the current one); recorded in the checkpoint")
     cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
     cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
     cur.add_argument("--out", type=Path, default=Path("outputs/specialists/learning_curves.png"))
@@ -247,6 +249,8 @@ def main(argv=None) -> int:
     _executor_options(col, "the objects: --workers local processes, or one Ray job each on a cluster; each object's "
                       "collection resumes under either")
     _references_option(col, f"the set each specialist was trained on, else {DEFAULT_REFERENCE_SET}")
+    col.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
+                     help="the task version to roll out on (default: the current one); a dataset holds one")
     tb = sub.add_parser("train-baseline", help="train a generalist of the baseline zoo on collected demonstrations")
     which = tb.add_mutually_exclusive_group(required=True)
     which.add_argument("--baseline", help="a zoo name: act_pcd_contact, act_pcd_only, act_onehot_only, act_token_only, "
@@ -579,7 +583,7 @@ def _specialist_config(args, objects):
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references, residual_start_sd=args.residual_start_sd,
                      init_actor_from=None if args.init_actor_from is None else str(args.init_actor_from),
-                     critic_warmup_updates=args.critic_warmup_updates,
+                     critic_warmup_updates=args.critic_warmup_updates, task_version=args.task_version,
                      init_log_std_no_contact=None if args.exploration_std_no_contact is None
                      else math.log(args.exploration_std_no_contact))
     if args.reference_weights is not None:
@@ -624,7 +628,7 @@ def _collect(args) -> None:
         get_spec(object_id)
         jobs.append((object_id, spec))
     cfg = CollectConfig(per_object=args.per_object, verification=VerificationConfig(rollouts=args.verification_rollouts),
-                        references=args.references)
+                        references=args.references, **({} if args.task_version is None else dict(task_version=args.task_version)))
     if args.executor == "ray":
         from unidex_bench.evaluation.distributed import absolute_spec, map_on_ray
 

@@ -55,10 +55,12 @@ ALLEGRO_MAX_JERK = 14000.0  # rad/s^3
 
 # The shaper runs below the robot's limits, and the deployment loop's safety caps sit between the two
 # (``unidex_bench.real.safety``): shaped targets < step cap < velocity watchdog < the robot's own reflexes,
-# so on the robot the safety layer binds only on faults. The margin also covers the drives' tracking:
-# measured joint velocities in free motion reach up to 1.22x the shaped ones under random actions (an arm
-# joint at 0.98 of its limit in pd_joint_pos), and stay within 5% of the limits in every mode (tested).
-SHAPING_FRACTION = 0.8
+# so on the robot the safety layer binds only on faults. The margin also covers the drives' tracking: the
+# simulated arm's joint 1, which carries the whole arm, lags its shaped acceleration and then overshoots
+# the shaped speed by up to 30% (a large move with the other joints moving too; 11% alone), and under
+# random actions the fastest joint in free motion reaches 0.81 of its limit (tested: within 5%). At 0.8 the
+# digital twin's watchdog (0.95) stopped 12 of 30 runs of the shipped generalist on that overshoot.
+SHAPING_FRACTION = 0.7
 
 
 @dataclass(frozen=True)

@@ -23,10 +23,10 @@ from unidex_bench.agents.target_shaping import (
 )
 
 # One set of limits, one order (each a fraction of the data sheet's velocity, ``agents.target_shaping``):
-# the shaper's targets (0.8) < the per-tick step cap on targets (0.875) < the arm's velocity watchdog on
+# the shaper's targets (0.7) < the per-tick step cap on targets (0.875) < the arm's velocity watchdog on
 # measured velocities (0.95) < the robot's own reflexes (1.0). Shaped targets never meet the step cap; the
-# watchdog leaves room for the drives' tracking overshoot (measured joints reach up to 1.15x the shaped
-# velocity under random actions, 0.92 of the limit), so a cap that binds is a fault.
+# watchdog leaves room for the drives' tracking overshoot (the simulated arm's joint 1 up to 1.3x the
+# shaped velocity, 0.91 of the limit), so a cap that binds is a fault.
 STEP_CAP_FRACTION = 0.875
 WATCHDOG_FRACTION = 0.95
 CONTROL_PERIOD_S = 0.05  # the loop's 20 Hz tick, the period the step caps are per
@@ -55,7 +55,7 @@ class SafetyConfig:
     arm_limit_margin: float = 0.02  # rad inside the Panda's limits (its reflexes fire at the limits)
     hand_limit_margin: float = 0.0  # the Allegro's limits are mechanical stops the hand rests on
     # rad per tick between consecutive targets, per joint: 0.875 x the data sheet's velocity x 50 ms
-    # (0.095 rad on joints 1-4, 0.114 on 5-7, 0.306 on the hand's), above what shaped targets move (0.8 x)
+    # (0.095 rad on joints 1-4, 0.114 on 5-7, 0.306 on the hand's), above what shaped targets move (0.7 x)
     arm_max_step: tuple = _step_caps(PANDA_MAX_VELOCITY)
     hand_max_step: float = _step_caps((ALLEGRO_MAX_VELOCITY,))[0]
     arm_velocity_cap: tuple = tuple(WATCHDOG_FRACTION * v for v in PANDA_MAX_JOINT_VELOCITY)

@@ -31,7 +31,7 @@ from unidex_bench.real.drivers import (
 )
 from unidex_bench.real.observation import base_to_world
 from unidex_bench.tasks.observations.pointcloud import camera_intrinsics, sapien_to_opencv_camera
-from unidex_bench.tasks.robot_table_scene import CONTROL_FREQ
+from unidex_bench.tasks.robot_table_scene import CONTROL_FREQ, SIM_FREQ
 
 L515_DEPTH_UNIT = 0.00025  # m per z16 count: the L515's default depth unit
 
@@ -93,13 +93,21 @@ class _TwinJoints(_TwinDevice):
     def _index(self):
         return getattr(self.twin.agent, self._index_attr).cpu().numpy()
 
+    # Where the reported velocity comes from: PhysX's joint velocity, or ("differenced") the positions'
+    # change over the last physics substep, as a driver that differentiates its encoders reports it.
+    differenced_velocity = False
+
     def get_state(self) -> JointState:
         self._require_connected()
         robot = self.twin.agent.robot
         i = self._index()
-        return JointState(position=robot.get_qpos()[0].cpu().numpy()[i].astype(np.float64),
-                          velocity=robot.get_qvel()[0].cpu().numpy()[i].astype(np.float64),
-                          timestamp=self.twin.state_time)
+        q = robot.get_qpos()[0].cpu().numpy().astype(np.float64)
+        previous = self.twin.qpos_before_last_substep
+        if self.differenced_velocity and previous is not None:
+            velocity = (q - previous) / self.twin.substep_s
+        else:
+            velocity = robot.get_qvel()[0].cpu().numpy().astype(np.float64)
+        return JointState(position=q[i], velocity=velocity[i], timestamp=self.twin.state_time)
 
     def send_target(self, q: np.ndarray) -> None:
         self._require_connected()
@@ -146,6 +154,11 @@ class TwinArm(_TwinJoints, ArmDriver):
 
 class TwinHand(_TwinJoints, HandDriver):
     name = "hand"
+    # The Allegro's driver reports velocities differentiated from its encoders' positions (and filtered).
+    # PhysX's velocity of a finger in contact carries its solver's correction, 10-60 rad/s for a substep
+    # while the finger's position moves at the shaped speed: reported as is, it stopped 9 of 30 runs of
+    # the shipped generalist on the hand's velocity watchdog with no finger moving that fast.
+    differenced_velocity = True
 
     def __init__(self, twin):
         super().__init__(twin, HAND_JOINTS, "hand_qpos_index")
@@ -249,6 +262,7 @@ class DigitalTwin:
                             reconfiguration_freq=1, reward_mode="none")
         self.object_id = object_id
         self.period = 1.0 / CONTROL_FREQ
+        self.substep_s = 1.0 / SIM_FREQ
         self._physics = True
         self.arm, self.hand = TwinArm(self), TwinHand(self)
         self.camera = TwinCamera(self)
@@ -297,6 +311,7 @@ class DigitalTwin:
         """A fresh scene for the evaluator's trial ``seed`` of ``object_id``: the same placement, the
         robot at rest, the outcome counters cleared."""
         self.env.reset(seed=int(seed), options={"object_id": object_id})
+        self.qpos_before_last_substep = None  # at rest: PhysX's (zero) velocities until the first step
         self.object_id, self.seed = object_id, int(seed)
         self.state_time = self.clock.now()
         self._next_step = self.state_time + self.period
@@ -341,7 +356,19 @@ class DigitalTwin:
                 controllers[device.name].follow_plan(device.plan[0][:, None], device.plan[1][:, None])
                 device.plan = None  # one control step's plan; the target then holds
         action = np.concatenate([self.arm.target, self.hand.target]).astype(np.float32)
-        _, _, _, _, info = self.env.step(action[None])
+        scene, robot = self.task.scene, self.agent.robot
+        physics_step, before = scene.step, []
+
+        def substep():
+            before.append(robot.get_qpos()[0].cpu().numpy().astype(np.float64))
+            physics_step()
+
+        scene.step = substep  # the positions before each substep, for differenced velocities
+        try:
+            _, _, _, _, info = self.env.step(action[None])
+        finally:
+            scene.step = physics_step
+        self.qpos_before_last_substep = before[-1] if before else None
         self.outcome_tracker.update({k: np.asarray(v.cpu() if hasattr(v, "cpu") else v) for k, v in info.items()
                                      if k in ("success", "num_contacts", "lift_height")})
         self.steps += 1

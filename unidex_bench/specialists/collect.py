@@ -23,8 +23,11 @@ import numpy as np
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import reference_set_for_policy, same_reference_set
-from unidex_bench.specialists.trajectory_io import Episode, Shard, collected_reference_set, shards, stack_steps
+from unidex_bench.specialists.trajectory_io import (
+    Episode, Shard, collected_reference_set, collected_task_version, shards, stack_steps,
+)
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, can_still_succeed
+from unidex_bench.tasks.versions import TASK_VERSION
 
 COLLECT_SEED_BASE = 500_000  # candidate k of an object uses seed 500_000 + k: a training seed (< 10^6)
 TARGET_CONTROL_MODE = "pd_wrist_fingertip_target"
@@ -98,12 +101,13 @@ class CollectConfig:
     # once success is out of reach. The kept set is the same either way (``False``: every rollout runs
     # its 200 steps, the reference path of ``benchmarks/bench_pipeline.py``).
     stop_when_decided: bool = True
+    task_version: int = TASK_VERSION  # the task version rolled out on (recorded in every trajectory's env_kwargs)
 
 
 class RolloutEnv:
     """One CPU env in the specialist's observation and control mode, rolling out whole episodes."""
 
-    def __init__(self, object_id: str, references: str):
+    def __init__(self, object_id: str, references: str, task_version: int = TASK_VERSION):
         import gymnasium as gym
 
         import unidex_bench  # noqa: F401
@@ -111,7 +115,8 @@ class RolloutEnv:
         self.object_id = object_id
         self.env_kwargs = dict(object_ids=[object_id], obs_mode="state", control_mode="pd_wrist_fingertip_residual",
                                reconfiguration_freq=1, sim_backend="physx_cpu", reward_mode="none", reference=references,
-                               render_backend="none")  # state observations: no renderer (the scene builds faster)
+                               render_backend="none",  # state observations: no renderer (the scene builds faster)
+                               task_version=int(task_version))
         self.env = gym.make("UniDexGraspLift-v1", **self.env_kwargs)
         self.task = self.env.unwrapped
 
@@ -242,9 +247,13 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
         if not same_reference_set(made_with, references):
             raise ValueError(f"{folder} holds trajectories collected on the reference set {made_with!r}, not "
                              f"{references!r}; collect into another --out, or pass --references {made_with}")
+        if collected_task_version(meta) != cfg.task_version:
+            raise ValueError(f"{folder} holds trajectories collected on task version {collected_task_version(meta)}, "
+                             f"not {cfg.task_version}; collect into another --out, or pass --task-version "
+                             f"{collected_task_version(meta)}")
     references_info = reference_set_info([object_id], references)
     max_candidates = cfg.max_candidates or 20 * cfg.per_object
-    env = RolloutEnv(object_id, references)
+    env = RolloutEnv(object_id, references, cfg.task_version)
     bar = tqdm(total=cfg.per_object, initial=min(len(kept), cfg.per_object), desc=f"collect {object_id}",
                disable=not progress)
     source = dict(policy=policy_spec, policy_name=policy.name, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
@@ -283,7 +292,8 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     if len(kept) < cfg.per_object:
         print(f"{object_id}: only {len(kept)} of {cfg.per_object} kept after {state.candidates} candidates "
               f"(max_candidates {max_candidates})")
-    return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source, references=references_info)
+    return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source, references=references_info,
+                task_version=cfg.task_version)
 
 
 def _compare_with(previous: dict, rows: list[dict], cpu: str) -> dict:
@@ -319,6 +329,10 @@ def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -
     if len(set(set_ids.values())) > 1:
         raise ValueError(f"{out}: the objects were collected on different reference sets ({set_ids}); a dataset "
                          "holds one set: collect each set into its own --out, or pass one --references")
+    versions = {s["object_id"]: s.get("task_version", 3) for s in summaries}
+    if len(set(versions.values())) > 1:
+        raise ValueError(f"{out}: the objects were collected on different task versions ({versions}); a dataset "
+                         "holds one: collect each version into its own --out")
     rows = []
     for s in summaries:
         folder = out / s["object_id"]
@@ -329,7 +343,7 @@ def write_card(out: Path, summaries: list[dict], previous: dict | None = None) -
     card = dict(format="ManiSkill trajectory (.h5 + .json per shard); actions: 21-D final corrected targets "
                 "(control mode pd_wrist_fingertip_target); obs: pcd (512, 6), proprio (42), contact (4), "
                 "object_id (15), object_pose (7)", seed_base=COLLECT_SEED_BASE, objects=rows,
-                reference_set=next(iter(set_ids.values()), None),
+                reference_set=next(iter(set_ids.values()), None), task_version=next(iter(versions.values()), None),
                 total_kept=sum(r["kept"] for r in rows), total_bytes=sum(r["bytes"] for r in rows), cpu=cpu_model())
     compared = _compare_with(previous, rows, card["cpu"]) if previous is not None else {}
     if compared.get("previous_content_sha256"):  # some object of the earlier dataset was collected again

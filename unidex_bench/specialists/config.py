@@ -12,6 +12,7 @@ from dataclasses import asdict, dataclass, field, replace
 
 from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
 from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, canonical_name
+from unidex_bench.tasks.versions import SUPPORTED_TASK_VERSIONS, TASK_VERSION
 
 
 @dataclass
@@ -64,6 +65,9 @@ class SpecialistConfig:
     # weights were loaded (set when the run starts). None: the actor starts from scratch.
     init_actor_from: str | None = None
     init_actor_sha256: str | None = None
+    # The task version trained on (unidex_bench.tasks.versions; CHANGELOG.md). Checkpoints written before
+    # it was recorded were trained on version 3 or earlier; their runs do not resume under this field.
+    task_version: int = TASK_VERSION
     seed: int = 0
     save_every: int = 10  # updates between checkpoints
     snapshot_every: int = 50  # updates between kept copies of the actor (snapshots/update_NNNN), for model selection
@@ -87,6 +91,9 @@ class SpecialistConfig:
         from unidex_bench.tasks.grasp_lift import check_residual_start_sd
 
         check_residual_start_sd(self.residual_start_sd)
+        if self.task_version not in SUPPORTED_TASK_VERSIONS:
+            raise ValueError(f"task_version {self.task_version!r} is not one this release builds; choose one of "
+                             f"{SUPPORTED_TASK_VERSIONS}")
         if self.lr_schedule not in ("constant", "linear"):
             raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:

@@ -27,17 +27,19 @@ from torchrl.envs import EnvBase
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.evaluation.protocol import TRAIN_SEED_LIMIT
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
+from unidex_bench.tasks.versions import TASK_VERSION
 
 CONTROL_MODE = "pd_wrist_fingertip_residual"
 
 
 def _task_kwargs(domain_randomization, augment_references, reference, reference_weights=None,
-                 residual_start_sd=None):
+                 residual_start_sd=None, task_version=TASK_VERSION):
     # the config holds a list (JSON); the task is typed for a tuple
     return dict(obs_mode="state", control_mode=CONTROL_MODE, reward_mode="normalized_dense",
                 domain_randomization=domain_randomization, augment_references=augment_references,
                 reference=reference, reference_weights=reference_weights,
-                residual_start_sd=None if residual_start_sd is None else tuple(residual_start_sd))
+                residual_start_sd=None if residual_start_sd is None else tuple(residual_start_sd),
+                task_version=int(task_version))
 
 
 class _CPUWorker:
@@ -115,13 +117,14 @@ class GraspLiftTorchRLEnv(EnvBase):
     def __init__(self, object_ids: list[str], num_envs: int = 1, sim_backend: str = "physx_cpu", seed: int = 0,
                  domain_randomization: bool = True, augment_references: bool = True, reference=None,
                  reference_weights: dict[str, list[float]] | None = None,
-                 residual_start_sd: tuple[float, float, float] | None = None):
+                 residual_start_sd: tuple[float, float, float] | None = None, task_version: int = TASK_VERSION):
         import unidex_bench  # noqa: F401  (registers the tasks)
 
         self.object_ids = list(object_ids)
         self.gpu = sim_backend != "physx_cpu"
         kwargs = dict(domain_randomization=domain_randomization, augment_references=augment_references,
-                      reference=reference, reference_weights=reference_weights, residual_start_sd=residual_start_sd)
+                      reference=reference, reference_weights=reference_weights, residual_start_sd=residual_start_sd,
+                      task_version=task_version)
         if self.gpu:
             self._env = gym.make("UniDexGraspLift-v1", object_ids=self.object_ids, num_envs=num_envs,
                                  sim_backend=sim_backend, **_task_kwargs(**kwargs)).unwrapped

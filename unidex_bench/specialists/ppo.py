@@ -50,7 +50,8 @@ def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv
 
 def _env_kwargs(cfg: SpecialistConfig) -> dict:
     return dict(domain_randomization=cfg.domain_randomization, augment_references=cfg.augment_references,
-                reference=cfg.references, reference_weights=cfg.reference_weights, residual_start_sd=cfg.residual_start_sd)
+                reference=cfg.references, reference_weights=cfg.reference_weights, residual_start_sd=cfg.residual_start_sd,
+                task_version=cfg.task_version)
 
 
 def make_rollouts(cfg: SpecialistConfig, seed_offset: int = 0, loop: str | None = None):

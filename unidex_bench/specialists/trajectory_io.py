@@ -204,6 +204,12 @@ def collected_reference_set(meta: dict) -> str:
     return meta["env_info"]["env_kwargs"].get("reference", UNRECORDED_REFERENCE_SET)
 
 
+def collected_task_version(meta: dict) -> int:
+    """The task version a shard's episodes were collected on (shards written before collection recorded
+    it were collected on version 3 or earlier)."""
+    return int(meta["env_info"]["env_kwargs"].get("task_version", 3))
+
+
 def stack_steps(steps: list[dict]) -> dict:
     """A list of per-step nested dicts of arrays -> one nested dict of stacked arrays."""
     first = steps[0]
