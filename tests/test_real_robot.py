@@ -455,14 +455,23 @@ def test_consistency_check_compares_placement_by_placement(tmp_path):
     assert len(load_records(tmp_path / "records" / "twin_ideal.jsonl")) == 1
 
 
-def test_published_consistency_numbers_follow_from_their_records():
+@pytest.mark.parametrize("folder, settings", [
+    ("leaderboards/hardware_twin", ("ideal", "sensors", "hardware_safety", "batch1", "jitter")),
+    ("leaderboards/hardware_twin/task_version_4", ("ideal", "hardware_safety")),
+])
+def test_published_consistency_numbers_follow_from_their_records(folder, settings):
     from pathlib import Path
 
-    folder = Path("leaderboards/hardware_twin")
+    folder = Path(folder)
     run = json.loads((folder / "run.json").read_text())
     sim = load_records(folder / "records" / "simulator.jsonl")
-    files = {"ideal": "twin_ideal", "sensors": "twin_sensors", "hardware_safety": "twin_hardware_safety",
-             "batch1": "simulator_batch1", "jitter": "simulator_jitter"}
+    files = {k: v for k, v in {"ideal": "twin_ideal", "sensors": "twin_sensors", "hardware_safety": "twin_hardware_safety",
+             "batch1": "simulator_batch1", "jitter": "simulator_jitter"}.items() if k in settings}
+    if "task" in run and run["task"]["version"] >= 4:
+        # shaped targets: under the hardware safety defaults no run stops and no cap binds
+        safe = load_records(folder / "records" / "twin_hardware_safety.jsonl").values()
+        assert not any(r["stop_reason"] for r in safe) and not any(r["limited_ticks"] or r["rejected_ticks"] for r in safe)
+        assert run["summary"]["hardware_safety"]["stops"] == {}
     assert len(sim) == 30 and run["summary"]["simulator"]["successes"] == sum(r["success_once"] for r in sim.values())
     for setting, name in files.items():
         recs = load_records(folder / "records" / f"{name}.jsonl")

@@ -200,3 +200,29 @@ def test_task_version_3_is_unshaped_and_breaks_the_limits():
     assert speeds[free, :7].max() > 3.0
     with pytest.raises(ValueError, match="task_version"):
         gym.make("UniDexGraspLift-v1", object_ids=[OBJ], task_version=2)
+
+
+@pytest.mark.parametrize("folder", ["leaderboards/task_versions", "leaderboards/task_versions/specialists"])
+def test_published_task_version_numbers_follow_from_their_records(folder):
+    """Each published run's per-object successes are its records' count, its run file names the task
+    version its name says, and the two replay runs are the same trials under versions 3 and 4."""
+    import json
+    from pathlib import Path
+
+    from unidex_bench.evaluation.runner import load_records
+
+    runs = sorted(Path(folder, "runs").glob("*.json"))
+    assert runs
+    for path in runs:
+        run = json.loads(path.read_text())
+        records = load_records(Path(folder, "records", f"{run['run']}.jsonl"))
+        assert run["config"]["task"]["version"] == int(run["run"].rsplit("_v", 1)[1])
+        assert run["code_dirty"] is False
+        for row in run["per_object"]:
+            mine = [r for r in records.values() if r["object_id"] == row["object_id"]]
+            assert len(mine) == row["trials"] == 100 and sum(r["success_once"] for r in mine) == row["successes"]
+    if folder == "leaderboards/task_versions":
+        v3, v4 = (load_records(Path(folder, "records", f"replay_v{v}.jsonl")) for v in (3, 4))
+        assert sorted(v3) == sorted(v4) and all(v3[k]["seed"] == v4[k]["seed"] for k in v3)
+        compare = json.loads(Path(folder, "compare_v3_v4.json").read_text())
+        assert compare["task_versions"] == [3, 4]
