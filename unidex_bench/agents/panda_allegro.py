@@ -283,11 +283,8 @@ class PandaAllegro(BaseAgent):
         # The target shaper's state is controller state for restoring env states, not an observation: the
         # robot's qpos and qvel, observed, are what it shapes toward, and the observation keeps the layout
         # policies were trained on.
-        controller = obs.get("controller")
-        if isinstance(controller, dict):
-            controller = {k: (self._without_shaping(v) if isinstance(v, dict) else v)
-                          for k, v in self._without_shaping(controller).items()}
-            obs["controller"] = {k: v for k, v in controller.items() if not (isinstance(v, dict) and not v)}
+        if isinstance(obs.get("controller"), dict):
+            obs["controller"] = self._without_shaping(obs["controller"])
             if not obs["controller"]:
                 del obs["controller"]
         obs["proprio"] = proprioception(self)
@@ -295,4 +292,8 @@ class PandaAllegro(BaseAgent):
 
     @staticmethod
     def _without_shaping(state: dict) -> dict:
-        return {k: v for k, v in state.items() if not k.startswith("shaped_")}
+        """A controller state (or a combined controller's, by sub-controller) without the shaper's keys;
+        sub-controllers left with nothing are dropped."""
+        out = {k: PandaAllegro._without_shaping(v) if isinstance(v, dict) else v
+               for k, v in state.items() if not k.startswith("shaped_")}
+        return {k: v for k, v in out.items() if not (isinstance(v, dict) and not v)}

@@ -67,10 +67,6 @@ class ShapedPDJointPosController(PDJointPosController):
         self._plan: tuple | None = None  # a plan shaped elsewhere for the next control step (``follow_plan``)
         self._substep = 0
 
-    @property
-    def shaping(self) -> bool:
-        return self.shaper is not None
-
     def reset(self):
         super().reset()
         idx, self.pending_reset_idx = self.pending_reset_idx, None

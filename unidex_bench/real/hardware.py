@@ -20,6 +20,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from unidex_bench.agents.target_shaping import PANDA_MAX_VELOCITY
 from unidex_bench.real.drivers import (
     TACTILE_MAX_COUNT,
     ArmDriver,
@@ -39,7 +40,7 @@ PANDA_JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
 ALLEGRO_JOINT_NAMES = [f"joint_{i}.0" for i in range(16)]
 
 # The Panda's joint speed limits (rad/s, datasheet; panda-py plans its moves with these).
-_PANDA_MAX_JOINT_SPEED = np.array([2.175, 2.175, 2.175, 2.175, 2.61, 2.61, 2.61])
+_PANDA_MAX_JOINT_SPEED = np.array(PANDA_MAX_VELOCITY)
 
 _REAL_EXTRA = "pip install 'unidex-bench[real]'"
 _DOCS = "docs/real_robot_drivers.md"

@@ -30,11 +30,11 @@ from unidex_bench.agents.target_shaping import (
 STEP_CAP_FRACTION = 0.875
 WATCHDOG_FRACTION = 0.95
 CONTROL_PERIOD_S = 0.05  # the loop's 20 Hz tick, the period the step caps are per
-PANDA_MAX_JOINT_VELOCITY = PANDA_MAX_VELOCITY
-# The hand's watchdog is not derived from its 7 rad/s: PhysX reports finger velocities of 10-60 rad/s for
-# a substep when a finger strikes the object or another finger while its position moves at the shaped
-# speed (measured on the twin); on the real hand a finger that runs away is bounded by its PWM clamp.
-ALLEGRO_MAX_JOINT_VELOCITY = 15.0
+# The hand's watchdog is not derived from its 7 rad/s: a finger struck by the object or another finger is
+# moved by the contact faster than its drive moves it (PhysX's velocity of a finger in contact reads 10-60
+# rad/s for a substep; the twin now reports differenced positions, as the Allegro's driver does); on the
+# real hand a finger that runs away is bounded by its PWM clamp.
+HAND_VELOCITY_CAP = 15.0  # rad/s
 assert SHAPING_FRACTION < STEP_CAP_FRACTION < WATCHDOG_FRACTION < 1.0
 
 
@@ -58,8 +58,8 @@ class SafetyConfig:
     # (0.095 rad on joints 1-4, 0.114 on 5-7, 0.306 on the hand's), above what shaped targets move (0.7 x)
     arm_max_step: tuple = _step_caps(PANDA_MAX_VELOCITY)
     hand_max_step: float = _step_caps((ALLEGRO_MAX_VELOCITY,))[0]
-    arm_velocity_cap: tuple = tuple(WATCHDOG_FRACTION * v for v in PANDA_MAX_JOINT_VELOCITY)
-    hand_velocity_cap: float = ALLEGRO_MAX_JOINT_VELOCITY
+    arm_velocity_cap: tuple = tuple(WATCHDOG_FRACTION * v for v in PANDA_MAX_VELOCITY)
+    hand_velocity_cap: float = HAND_VELOCITY_CAP
     # The box the wrist and the fingertips of a target must stay in (task world frame, m): over the table,
     # fingertips at most 2 cm below its top (a squeeze aims into the object, never deep into the table).
     workspace_low: tuple = (-0.55, -0.50, -0.02)

@@ -9,6 +9,7 @@ its solver's correction, so a speed check judges free motion (``free_motion``) a
 from __future__ import annotations
 
 import numpy as np
+import torch
 
 from unidex_bench.agents.target_shaping import ROBOT_LIMITS
 
@@ -16,8 +17,7 @@ from unidex_bench.agents.target_shaping import ROBOT_LIMITS
 class JointSpeedMonitor:
     def __init__(self, task):
         agent = task.agent
-        names = [j.name for j in agent.robot.get_active_joints()]
-        self._index = [names.index(n) for n in agent.arm_joint_names + agent.hand_joint_names]
+        self._index = torch.cat([agent.arm_qpos_index, agent.hand_qpos_index]).cpu().numpy()
         self._task, self._step = task, task.scene.step
         self.limits = np.asarray(ROBOT_LIMITS.velocity)
         self.speeds: list[np.ndarray] = []
