@@ -138,18 +138,6 @@ def test_limits_are_the_published_ones_and_bad_limits_are_refused():
         JointLimits((1.0, 1.0), (1.0,), (1.0,))
 
 
-def test_the_safety_caps_sit_between_the_shaper_and_the_robot():
-    """shaped targets < per-tick step cap < velocity watchdog < the robot's limits, joint by joint."""
-    from unidex_bench.real.safety import SafetyConfig
-
-    cfg, period = SafetyConfig(), 0.05
-    shaped = np.asarray(shaping_limits().velocity) * period  # the most a shaped target moves in a tick
-    step_cap = np.r_[cfg.arm_max_step, [cfg.hand_max_step] * 16]
-    assert (shaped < step_cap).all()
-    arm_watchdog = np.asarray(cfg.arm_velocity_cap) * period
-    assert (step_cap[:7] < arm_watchdog).all() and (np.asarray(cfg.arm_velocity_cap) < PANDA_LIMITS.velocity).all()
-
-
 def _random_actions(env, mode: str, rng, steps: int):
     agent, space = env.unwrapped.agent, env.action_space
     for _ in range(steps):

@@ -57,8 +57,10 @@ class DepthFrame:
 
     depth: np.ndarray  # (H, W) uint16 (z16) or float32
     depth_scale: float
-    timestamp: float
+    timestamp: float  # when the camera captured it, on the loop's clock (not when it reached the process)
     intrinsics: CameraIntrinsics
+    arrival: float | None = None  # when it reached the process, where that differs from ``timestamp``
+    timestamp_domain: str = ""  # the device clock ``timestamp`` was converted from, where there is one
 
     def metres(self) -> np.ndarray:
         return self.depth.astype(np.float32) * np.float32(self.depth_scale)

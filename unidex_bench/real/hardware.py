@@ -6,8 +6,11 @@ import without any of them; a missing one raises ``DeviceError`` saying what to 
 arguments are plain values so that a rig file (JSON) can describe the devices, see ``build_driver``.
 ``docs/real_robot_drivers.md`` says how to install and connect each device.
 
-Timestamps are ``time.monotonic()`` taken when a sample reaches this process: that is the loop's wall
-clock on hardware. Device clocks are kept next to them where a library exposes one.
+Timestamps are on ``time.monotonic()``, the loop's wall clock on hardware, and say when a sample was
+taken, not when it reached this process, wherever the device says so: the camera's frames by the
+camera's own timestamp (``DeviceClock`` maps a device clock onto the monotonic one), the Panda's states by
+the robot's clock. A sample that only has its arrival time (the tactile board's lines, the hand's ROS
+messages) is stamped at arrival, and its driver reads so that nothing old waits before it is stamped.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from unidex_bench.agents.target_shaping import PANDA_MAX_VELOCITY
+from unidex_bench.agents.target_shaping import PANDA_LIMITS, PANDA_MAX_VELOCITY
 from unidex_bench.real.drivers import (
     TACTILE_MAX_COUNT,
     ArmDriver,
@@ -34,6 +37,7 @@ from unidex_bench.real.drivers import (
     TactileDriver,
     TactileFrame,
 )
+from unidex_bench.real.safety import STEP_CAP_FRACTION
 
 PANDA_JOINT_NAMES = [f"panda_joint{i}" for i in range(1, 8)]
 # allegro_hand_ros's order: index 0-3, middle 4-7, ring 8-11, thumb 12-15 (also the twin's).
@@ -71,6 +75,27 @@ def _checked_vector(q, n: int, what: str) -> np.ndarray:
     return v
 
 
+class DeviceClock:
+    """Maps a device's clock (seconds) onto ``time.monotonic()``, from samples stamped by both.
+
+    The offset kept is the smallest (arrival - device time) seen: the one with the least delivery delay,
+    so a sample's mapped time is never later than its arrival and a device clock that stops (a frozen
+    state stream) makes its samples age. The smallest delivery delay itself is not seen (a sample is at
+    least that much older than it looks); the clocks' relative drift (ppm) is negligible over a trial."""
+
+    def __init__(self):
+        self.offset: float | None = None
+
+    def reset(self) -> None:
+        self.offset = None
+
+    def to_monotonic(self, device_time: float, arrival: float) -> float:
+        offset = arrival - device_time
+        if self.offset is None or offset < self.offset:
+            self.offset = offset
+        return device_time + self.offset
+
+
 def _checked_speed(max_speed) -> float:
     try:
         speed = float(max_speed)
@@ -82,25 +107,116 @@ def _checked_speed(max_speed) -> float:
 
 
 # ------------------------------------------------------------------------------------------- arms
+def _checked_plan(positions, velocities, n: int) -> tuple[np.ndarray, np.ndarray]:
+    """A tick's shaped substeps as two finite (substeps, n) float64 arrays, or a DeviceError."""
+    p, v = np.asarray(positions, dtype=np.float64), np.asarray(velocities, dtype=np.float64)
+    if p.ndim != 2 or p.shape[1] != n or v.shape != p.shape or len(p) == 0:
+        raise DeviceError(f"a plan is (substeps, {n}) positions and velocities, got {p.shape} and {v.shape}")
+    if not (np.isfinite(p).all() and np.isfinite(v).all()):
+        raise DeviceError("a plan has non-finite positions or velocities")
+    return p, v
+
+
+def _robot_time(state) -> float | None:
+    """libfranka's ``RobotState.time`` in seconds (a ``Duration`` in panda-py and franky), if present."""
+    t = getattr(state, "time", None)
+    if t is None:
+        return None
+    return float(t.to_sec()) if hasattr(t, "to_sec") else float(t)
+
+
+class PlanStreamer:
+    """Hands one tick's shaped substeps to a streaming controller at their times, from its own thread.
+
+    ``submit`` starts a plan: substep i is sent ``i x dt`` after it, as the simulator's physics substeps
+    apply it, each position with its velocity; a newer plan preempts the rest of an older one, and
+    ``cancel`` stops one (the driver's ``hold``). Sends happen under the same lock as ``cancel``, so no
+    substep of a cancelled plan follows a hold. Written here because no library streams a 100 Hz plan
+    into panda-py's 1 kHz controller; the drivers that take a trajectory (franky) do not need it."""
+
+    def __init__(self, send, dt: float, name: str = "plan-streamer"):
+        self.send, self.dt = send, float(dt)
+        self.error: Exception | None = None  # the first error of a send, raised by the next submit
+        self._cond = threading.Condition()
+        self._plan = None
+        self._generation = 0
+        self._closed = False
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def submit(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        with self._cond:
+            if self.error is not None:
+                error, self.error = self.error, None
+                raise DeviceError(f"streaming the last plan failed: {error}") from error
+            self._generation += 1
+            self._plan = (positions, velocities, time.monotonic(), self._generation)
+            self._cond.notify_all()
+
+    def cancel(self, then=None) -> None:
+        """Stop the running plan; ``then()`` runs under the lock, before any later substep could."""
+        with self._cond:
+            self._generation += 1
+            self._plan = None
+            if then is not None:
+                then()
+            self._cond.notify_all()
+
+    def close(self) -> None:
+        with self._cond:
+            self._closed, self._plan = True, None
+            self._cond.notify_all()
+        self._thread.join(timeout=1.0)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                self._cond.wait_for(lambda: self._plan is not None or self._closed)
+                if self._closed:
+                    return
+                positions, velocities, t0, generation = self._plan
+                self._plan = None
+            for i in range(len(positions)):
+                with self._cond:
+                    self._cond.wait_for(lambda: self._generation != generation or self._closed,
+                                        timeout=max(0.0, t0 + i * self.dt - time.monotonic()))
+                    if self._generation != generation or self._closed:
+                        break  # preempted by a newer plan, cancelled, or closed
+                    try:
+                        self.send(positions[i], velocities[i])
+                    except Exception as e:  # noqa: BLE001 - raised to the loop by its next submit
+                        self.error = e
+                        break
+
+
 class PandaPyArm(ArmDriver):
     """Franka Panda (FER) or FR3 through panda-py (``panda-python``), a torque controller at 1 kHz.
 
-    Install: ``pip install panda-python`` (its PyPI wheels bundle libfranka 0.9.2, the one for a Panda
-    with system version >= 4.2.1; an FR3 needs the wheel for its libfranka from panda-py's releases).
+    Install: ``pip install panda-python==1.1.1`` (the ``real`` extra): its PyPI wheels bundle libfranka
+    0.9.2, the one for a Panda with system version >= 4.2.1 (robot server version 5); an FR3 needs the
+    wheel for its libfranka from panda-py's GitHub releases.
     Connect: the workstation is cabled to the Control's FCI port (e.g. robot ``172.16.0.2``, PC
     ``172.16.0.1/24``); in Desk (``https://<robot>``) open the brakes and activate FCI. That can
     be scripted with ``panda_py.Desk(hostname, username, password)``, ``.unlock()``,
     ``.activate_fci()``, or the ``panda-unlock <host> <user> <password>`` command (both steps); this
     driver does not touch Desk.
 
-    Streaming: ``connect()`` starts a ``panda_py.controllers.JointPosition`` (joint PD) holding the
-    current position; ``send_target`` only updates its target (``set_control``), so it never blocks.
-    ``filter_coeff`` is the controller's per-millisecond low-pass on the target: 0.05 smooths the
-    20 Hz steps over about 20 ms. ``move_to`` runs panda-py's ``move_to_joint_position`` (a
-    time-optimal trajectory) and then resumes streaming. ``hold`` sets the target to the measured
-    position. After a reflex the control loop stops: commands raise DeviceError until ``recover()``.
-    Note that panda-py itself runs libfranka's automatic error recovery whenever it starts a
-    controller.
+    Streaming: ``connect()`` starts a ``panda_py.controllers.JointPosition`` (joint PD, ``tau = K (q_d -
+    q) + D (dq_d - dq)``) holding the current position. ``send_plan`` streams the loop's shaped substeps
+    through a ``PlanStreamer``: every 10 ms a position target with its velocity (``set_control(q,
+    dq)``), so the arm moves as the simulated drives do instead of stopping at every 20 Hz target;
+    ``send_target`` sends one target at rest. ``filter_coeff`` is the controller's per-millisecond
+    low-pass on the targets (0.1 smooths each 10 ms substep over about 10 ms).
+
+    Faults: panda-py's control loop runs in its own thread; a reflex ends it, is stored, and surfaces
+    only through ``raise_error()`` (which clears it), while ``get_state()`` keeps returning the loop's
+    last state. This driver polls it on every call, keeps the fault, stops the dead loop so the robot's
+    state is read again, and refuses commands with DeviceError until ``recover()``.
+    ``move_to_joint_position`` returns False after a reflex instead of raising: ``move_to`` raises.
+    panda-py runs libfranka's automatic error recovery whenever it starts a controller or a motion, so
+    this driver starts neither while a fault is kept or the robot reports an error mode: clearing a
+    reflex is the operator's ``recover()`` alone. States are stamped from the robot's clock
+    (``RobotState.time``), so a frozen state ages and the loop's joint-age watchdog fires.
     """
 
     joint_names = list(PANDA_JOINT_NAMES)
@@ -108,26 +224,32 @@ class PandaPyArm(ArmDriver):
     def __init__(
         self,
         hostname: str,
-        filter_coeff: float = 0.05,
+        filter_coeff: float = 0.1,
         stiffness: list | None = None,
         damping: list | None = None,
         realtime: bool = False,
         move_tolerance: float = 0.05,
+        substep_s: float = 0.01,
     ):
         if not hostname:
             raise ValueError("PandaPyArm needs the robot's FCI hostname or IP address")
         if not 0.0 < float(filter_coeff) <= 1.0:
             raise ValueError(f"filter_coeff must be in (0, 1], got {filter_coeff}")
+        if float(substep_s) <= 0:
+            raise ValueError(f"substep_s must be positive, got {substep_s}")
         self.hostname = str(hostname)
         self.filter_coeff = float(filter_coeff)
         self.stiffness = None if stiffness is None else [float(k) for k in stiffness]
         self.damping = None if damping is None else [float(d) for d in damping]
         self.realtime = bool(realtime)  # libfranka's RealtimeConfig: Enforce needs a PREEMPT_RT kernel
         self.move_tolerance = float(move_tolerance)
+        self.substep_s = float(substep_s)  # the plan's substep, the simulator's physics step
         self._panda = None
         self._controllers = None
         self._ctrl = None  # the running JointPosition controller; None while not streaming
+        self._streamer: PlanStreamer | None = None
         self._fault: str | None = None
+        self._clock = DeviceClock()
 
     @property
     def is_connected(self) -> bool:
@@ -136,9 +258,9 @@ class PandaPyArm(ArmDriver):
     def connect(self) -> None:
         if self.is_connected:
             return
-        panda_py = _import_library("panda_py", "pip install panda-python")
-        controllers = _import_library("panda_py.controllers", "pip install panda-python")
-        libfranka = _import_library("panda_py.libfranka", "pip install panda-python")
+        panda_py = _import_library("panda_py", "pip install panda-python==1.1.1")
+        controllers = _import_library("panda_py.controllers", "pip install panda-python==1.1.1")
+        libfranka = _import_library("panda_py.libfranka", "pip install panda-python==1.1.1")
         rt = libfranka.RealtimeConfig.kEnforce if self.realtime else libfranka.RealtimeConfig.kIgnore
         try:
             panda = panda_py.Panda(self.hostname, realtime_config=rt)
@@ -146,9 +268,16 @@ class PandaPyArm(ArmDriver):
             raise DeviceError(
                 f"cannot connect to the Panda at {self.hostname}: {e}. Check the cable to the FCI port, "
                 "that the brakes are open and FCI is active in Desk, and that the wheel's libfranka "
-                "matches the robot's system version"
+                "matches the robot's system version (panda-python's PyPI wheel: libfranka 0.9.2, a Panda)"
             ) from e
         self._panda, self._controllers, self._fault = panda, controllers, None
+        self._clock.reset()
+        self._streamer = PlanStreamer(self._set_control, self.substep_s, name="panda-py-plan")
+        error = self._robot_error()
+        if error:
+            # Connected, but not streaming: starting a controller would clear the error unseen.
+            self._fault = f"the robot reports {error} at connect"
+            return
         try:
             self._start_streaming()
         except DeviceError:
@@ -156,12 +285,21 @@ class PandaPyArm(ArmDriver):
             raise
 
     def disconnect(self) -> None:
+        if self._streamer is not None:
+            self._streamer.close()
+            self._streamer = None
         if self._panda is not None:
             try:
                 self._panda.stop_controller()
             except Exception:  # the loop may already have died; nothing left to stop
                 pass
         self._panda = self._ctrl = None
+
+    def _robot_error(self) -> str:
+        """The robot's error mode ('' if none), read before a controller or motion starts."""
+        state = self._panda.get_state()
+        mode = str(getattr(state, "robot_mode", ""))
+        return f"robot mode {mode}" if mode.split(".")[-1] in ("kReflex", "kOther") else ""
 
     def _start_streaming(self) -> None:
         kwargs = {"filter_coeff": self.filter_coeff}
@@ -176,46 +314,77 @@ class PandaPyArm(ArmDriver):
             raise DeviceError(f"cannot start panda-py's JointPosition controller: {e}") from e
         self._ctrl = ctrl
 
-    def _check_fault(self) -> None:
-        # The 1 kHz loop runs in panda-py's thread: its errors surface only through raise_error().
+    def _poll_fault(self) -> None:
+        """Keep an error panda-py's loop stored (``raise_error`` hands it over once, then forgets it)."""
         try:
             self._panda.raise_error()
         except Exception as e:
-            self._ctrl = None
-            self._fault = str(e)
+            self._fault = str(e) or type(e).__name__
+            if self._ctrl is not None:
+                self._ctrl = None
+                try:
+                    self._panda.stop_controller()  # joins the dead loop: get_state reads the robot again
+                except Exception:
+                    pass
+
+    def _require_no_fault(self) -> None:
+        self._poll_fault()
         if self._fault is not None:
             raise DeviceError(f"the Panda's control loop stopped ({self._fault}): call recover() first")
 
     def get_state(self) -> JointState:
         self._require_connected()
+        self._require_no_fault()
         state = self._panda.get_state()
+        now = time.monotonic()
+        robot_time = _robot_time(state)
         return JointState(
             position=np.array(state.q, dtype=np.float64),
             velocity=np.array(state.dq, dtype=np.float64),
-            timestamp=time.monotonic(),
+            timestamp=now if robot_time is None else self._clock.to_monotonic(robot_time, now),
         )
+
+    def _set_control(self, q: np.ndarray, dq: np.ndarray) -> None:
+        ctrl = self._ctrl
+        if ctrl is None:
+            raise DeviceError("the Panda stopped streaming")
+        ctrl.set_control(q, dq)
 
     def send_target(self, q: np.ndarray) -> None:
         self._require_connected()
         q = _checked_vector(q, 7, "arm target")
-        self._check_fault()
+        self.send_plan(q[None], np.zeros((1, 7)))
+
+    def send_plan(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        self._require_connected()
+        positions, velocities = _checked_plan(positions, velocities, 7)
+        self._require_no_fault()
         if self._ctrl is None:
             raise DeviceError("the Panda is not streaming: call recover() first")
-        self._ctrl.set_control(q, np.zeros(7))
+        self._streamer.submit(positions, velocities)
 
     def move_to(self, q: np.ndarray, max_speed: float) -> None:
         self._require_connected()
         q = _checked_vector(q, 7, "arm target")
         speed = _checked_speed(max_speed)
-        self._check_fault()
+        self._require_no_fault()
+        error = self._robot_error()
+        if error:  # move_to_joint_position would run the automatic error recovery first
+            self._fault = error
+            raise DeviceError(f"the Panda reports {error}: call recover() first")
         # panda-py scales every joint's limit by speed_factor, so the fastest limit bounds them all.
         speed_factor = min(1.0, speed / float(_PANDA_MAX_JOINT_SPEED.max()))
+        self._streamer.cancel()
         self._ctrl = None  # move_to_joint_position stops the streaming controller first
         try:
-            self._panda.move_to_joint_position(q, speed_factor=speed_factor)
+            reached = self._panda.move_to_joint_position(q, speed_factor=speed_factor)
         except Exception as e:
             self._fault = str(e)
             raise DeviceError(f"the Panda's move_to failed: {e}") from e
+        if not reached:  # a reflex ended the motion: panda-py stored it and returned False
+            self._poll_fault()
+            self._fault = self._fault or "move_to_joint_position did not reach its goal"
+            raise DeviceError(f"the Panda's move_to stopped ({self._fault}): call recover() first")
         self._start_streaming()
         error = float(np.max(np.abs(self.get_state().position - q)))
         if error > self.move_tolerance:
@@ -224,15 +393,16 @@ class PandaPyArm(ArmDriver):
 
     def hold(self) -> None:
         self._require_connected()
-        try:
-            self._check_fault()
-        except DeviceError:
+        self._poll_fault()
+        if self._fault is not None or self._ctrl is None:
+            self._streamer.cancel()
             return  # after a reflex the robot has already stopped and holds itself
-        if self._ctrl is not None:
-            self._ctrl.set_control(self.get_state().position, np.zeros(7))
+        q = np.array(self._panda.get_state().q, dtype=np.float64)
+        self._streamer.cancel(then=lambda: self._ctrl.set_control(q, np.zeros(7)))
 
     def recover(self) -> None:
         self._require_connected()
+        self._streamer.cancel()
         try:
             self._panda.stop_controller()  # libfranka cannot recover while a control loop runs
         except Exception:
@@ -253,23 +423,34 @@ class PandaPyArm(ArmDriver):
 class FrankyArm(ArmDriver):
     """Franka Panda or FR3 through franky (``franky-control``), libfranka's joint position interface.
 
-    Install: ``pip install franky-control``. Its default wheel bundles libfranka 0.21.x, which only
-    talks to an FR3 with system >= 5.9; a Panda (FER, system >= 4.2.1, robot server version 5) needs
-    the wheel for its server version: ``pip install franky-control --extra-index-url
-    https://timschneider42.github.io/franky/whl/by-robot-server-version/5/``. franky wants a
-    PREEMPT_RT kernel and rtprio rights (``realtime=True``, its default); ``realtime=False`` passes
-    ``RealtimeConfig.Ignore``. Connect as for panda-py: FCI port, brakes open, FCI active in Desk
-    (from Python: ``franky.Desk(host, user, password)``, ``take_control()``, ``unlock_brakes()``,
-    ``enable_fci()``; on older system versions ``franky.DeskWebSession``).
+    Install (not in the ``real`` extra: franky's default wheel is not the one a Panda needs):
+    ``pip install franky-control==2.0.0`` bundles libfranka 0.21.x, which only talks to an FR3 with
+    system >= 5.9; a Panda (FER, system >= 4.2.1, robot server version 5) needs the libfranka 0.9.2
+    build: ``pip install franky-control==2.0.0 --extra-index-url
+    https://timschneider42.github.io/franky/whl/by-robot-server-version/5/``. A wrong build fails at
+    connect with libfranka's ``IncompatibleVersionException`` (server version vs library version).
+    franky wants a PREEMPT_RT kernel and rtprio rights (``realtime=True``, its default);
+    ``realtime=False`` passes ``RealtimeConfig.Ignore``. Connect as for panda-py: FCI port, brakes
+    open, FCI active in Desk (from Python: ``franky.Desk(host, user, password)``, ``take_control()``,
+    ``unlock_brakes()``, ``enable_fci()``; on older system versions ``franky.DeskWebSession``).
 
-    Streaming: each ``send_target`` hands franky a new ``JointMotion`` with
-    ``return_when_finished=False`` asynchronously; franky preempts the running one (same control
-    mode), so the 1 kHz loop keeps running and the motion is smoothed by Ruckig within
-    ``relative_dynamics_factor`` (the robot-wide scale of velocity, acceleration and jerk limits).
-    ``move_to`` runs one blocking ``JointMotion`` with its velocity factor set from ``max_speed``.
-    ``hold`` runs a ``JointStopMotion`` (decelerate and stop; the robot then holds itself).
-    Asynchronous errors are raised by franky on the next ``move``: commands then raise DeviceError
-    until ``recover()`` (``recover_from_errors``).
+    Limits: franky's default joint limits depend on its build (its libfranka 0.9.2 build defaults to
+    values above the Panda's: 2.62-5.26 rad/s, 10 rad/s^2 on joint 2), and ``move()`` does not
+    rate-limit. ``connect`` sets the robot's velocity, acceleration and jerk limits to the Panda's data
+    sheet (``agents.target_shaping``), and ``relative_dynamics_factor`` (the robot-wide share of them
+    that Ruckig plans within) may not exceed the loop's step cap (0.875): Ruckig then follows the
+    shaped targets (0.7) with room to catch up and stays below the velocity watchdog (0.95).
+
+    Streaming: each ``send_plan`` hands franky a new ``JointMotion`` toward the tick's last shaped
+    substep, ``JointState(q, dq)`` with its velocity (franky stops at a waypoint whose target velocity
+    is zero, the default), ``return_when_finished=False``, asynchronously; franky preempts the running
+    motion and re-plans (same control mode), so the 1 kHz loop keeps running. (franky's
+    ``JointImpedanceTracker`` is for references that change every 1 kHz cycle; these change at 20 Hz.)
+    ``send_target`` sends a target to stop at. ``move_to`` runs one blocking ``JointMotion`` with its
+    velocity factor set from ``max_speed``. ``hold`` runs a ``JointStopMotion`` (decelerate within the
+    limits and stop; the robot then holds itself). Asynchronous errors are raised by franky on the
+    next ``move``: commands then raise DeviceError until ``recover()`` (``recover_from_errors``).
+    States are stamped from the robot's clock (``robot.state.time``).
     """
 
     joint_names = list(PANDA_JOINT_NAMES)
@@ -277,14 +458,15 @@ class FrankyArm(ArmDriver):
     def __init__(
         self,
         hostname: str,
-        relative_dynamics_factor: float = 0.2,
+        relative_dynamics_factor: float = STEP_CAP_FRACTION,
         realtime: bool = True,
         move_tolerance: float = 0.05,
     ):
         if not hostname:
             raise ValueError("FrankyArm needs the robot's FCI hostname or IP address")
-        if not 0.0 < float(relative_dynamics_factor) <= 1.0:
-            raise ValueError(f"relative_dynamics_factor must be in (0, 1], got {relative_dynamics_factor}")
+        if not 0.0 < float(relative_dynamics_factor) <= STEP_CAP_FRACTION:
+            raise ValueError(f"relative_dynamics_factor must be in (0, {STEP_CAP_FRACTION}] (the loop's step cap, "
+                             f"as a share of the Panda's limits), got {relative_dynamics_factor}")
         self.hostname = str(hostname)
         self.relative_dynamics_factor = float(relative_dynamics_factor)
         self.realtime = bool(realtime)
@@ -292,6 +474,7 @@ class FrankyArm(ArmDriver):
         self._franky = None
         self._robot = None
         self._fault: str | None = None
+        self._clock = DeviceClock()
 
     @property
     def is_connected(self) -> bool:
@@ -300,18 +483,34 @@ class FrankyArm(ArmDriver):
     def connect(self) -> None:
         if self.is_connected:
             return
-        franky = _import_library("franky", "pip install franky-control")
+        franky = _import_library("franky", "pip install franky-control==2.0.0 (see docs for a Panda's build)")
         rt = franky.RealtimeConfig.Enforce if self.realtime else franky.RealtimeConfig.Ignore
         try:
             robot = franky.Robot(self.hostname, realtime_config=rt)
-            robot.relative_dynamics_factor = self.relative_dynamics_factor
         except Exception as e:
+            hint = (" franky's default wheel (libfranka 0.21) talks to an FR3 only; for a Panda install the build for "
+                    "robot server version 5 (see docs/real_robot_drivers.md)") if "version" in str(e).lower() else ""
             raise DeviceError(
-                f"cannot connect to the Franka at {self.hostname} through franky: {e}. Check the FCI "
+                f"cannot connect to the Franka at {self.hostname} through franky: {e}.{hint} Check the FCI "
                 "cable, brakes and FCI in Desk, the wheel's libfranka against the robot's server "
                 "version, and (with realtime=True) the PREEMPT_RT kernel and rtprio limits"
             ) from e
+        try:
+            self._set_panda_limits(robot)
+            robot.relative_dynamics_factor = self.relative_dynamics_factor
+        except Exception as e:
+            raise DeviceError(f"cannot set the Franka's joint limits through franky: {e}") from e
         self._franky, self._robot, self._fault = franky, robot, None
+        self._clock.reset()
+
+    @staticmethod
+    def _set_panda_limits(robot) -> None:
+        """The Panda data sheet's limits, or franky's maximum where that is lower (franky refuses more)."""
+        for name, limit in (("joint_velocity_limit", PANDA_LIMITS.velocity),
+                            ("joint_acceleration_limit", PANDA_LIMITS.acceleration),
+                            ("joint_jerk_limit", PANDA_LIMITS.jerk)):
+            dynamics = getattr(robot, name)
+            dynamics.set(np.minimum(np.asarray(limit, dtype=np.float64), np.asarray(dynamics.max, dtype=np.float64)).tolist())
 
     def disconnect(self) -> None:
         if self._robot is not None:
@@ -332,18 +531,26 @@ class FrankyArm(ArmDriver):
 
     def get_state(self) -> JointState:
         self._require_connected()
-        js = self._robot.current_joint_state
+        state = self._robot.state
+        now = time.monotonic()
+        robot_time = _robot_time(state)
         return JointState(
-            position=np.array(js.position, dtype=np.float64),
-            velocity=np.array(js.velocity, dtype=np.float64),
-            timestamp=time.monotonic(),
+            position=np.array(state.q, dtype=np.float64),
+            velocity=np.array(state.dq, dtype=np.float64),
+            timestamp=now if robot_time is None else self._clock.to_monotonic(robot_time, now),
         )
 
     def send_target(self, q: np.ndarray) -> None:
         self._require_connected()
         q = _checked_vector(q, 7, "arm target")
+        self.send_plan(q[None], np.zeros((1, 7)))
+
+    def send_plan(self, positions: np.ndarray, velocities: np.ndarray) -> None:
+        self._require_connected()
+        positions, velocities = _checked_plan(positions, velocities, 7)
         f = self._franky
-        self._move(f.JointMotion(f.JointState(q), return_when_finished=False), asynchronous=True)
+        target = f.JointState(positions[-1], velocities[-1])  # arrive moving on, not stopped
+        self._move(f.JointMotion(target, return_when_finished=False), asynchronous=True)
 
     def move_to(self, q: np.ndarray, max_speed: float) -> None:
         self._require_connected()
@@ -351,7 +558,7 @@ class FrankyArm(ArmDriver):
         speed = _checked_speed(max_speed)
         f = self._franky
         # Factors multiply (robot x motion): the motion's share that keeps every joint under max_speed.
-        v_max = float(np.max(np.asarray(self._robot.joint_velocity_limit.max, dtype=np.float64)))
+        v_max = float(np.max(np.asarray(self._robot.joint_velocity_limit.get(), dtype=np.float64)))  # as set at connect
         robot_factor = float(self._robot.relative_dynamics_factor.velocity)
         factor = float(min(1.0, speed / (v_max * robot_factor)))
         limits = f.RelativeDynamicsFactor(factor, factor, factor)  # velocity, acceleration, jerk
@@ -396,12 +603,21 @@ class RealSenseCamera(DepthCameraDriver):
     320x240, 640x480 and 1024x768 at 30 fps.
 
     A z16 depth stream is started with ``pipeline.start``; ``depth_scale`` comes from the depth
-    sensor and the intrinsics from the stream profile (L515 depth has no distortion; librealsense's
-    pixel convention is OpenCV's). A background thread keeps the newest frame, stamped with
-    ``time.monotonic()`` at arrival, so ``latest()`` never blocks; ``device_timestamp_ms`` and
-    ``frame_number`` keep the camera's own stamps of that frame. ``options`` sets ``rs.option``
-    values by name after start, e.g. ``{"visual_preset": "short_range", "laser_power": 100}`` (a
-    string value of ``visual_preset`` names an ``rs.l500_visual_preset``).
+    sensor and the intrinsics from the stream profile (librealsense's pixel convention is OpenCV's).
+    The observation deprojects with a pinhole model, as librealsense does for the L515's depth (model
+    ``none``; its coefficients are not applied) and the D400's (``brown_conrady`` with zeros): any other
+    model with non-zero coefficients is refused at connect. Points are in the depth sensor's optical
+    frame (no ``rs.align`` is run), so the rig's ``camera_to_base`` must be that frame's pose.
+
+    A background thread keeps the newest frame, so ``latest()`` never blocks. A frame is stamped with
+    its capture time: the camera's timestamp, in global time (librealsense's fit of the camera clock
+    to the host's wall clock, switched on at connect where the sensor has the option: the L515 ships
+    with it off) converted to ``time.monotonic()``; in the camera's own clock (global time not fitted
+    yet) through a ``DeviceClock``; the arrival time only where the domain is unknown.
+    ``timestamp_domain``, ``device_timestamp_ms`` and ``frame_number`` keep the camera's stamps, the
+    frame's ``arrival`` when it reached this process. ``options`` sets ``rs.option`` values by name
+    after start, e.g. ``{"visual_preset": "short_range", "laser_power": 100}`` (a string value of
+    ``visual_preset`` names an ``rs.l500_visual_preset``).
     """
 
     def __init__(
@@ -431,6 +647,9 @@ class RealSenseCamera(DepthCameraDriver):
         self.device_serial = ""
         self.usb_type = ""
         self.device_timestamp_ms = float("nan")  # the newest frame's stamp on the camera's clock
+        self.timestamp_domain = ""  # that stamp's rs.timestamp_domain (global_time, hardware_clock, ...)
+        self.distortion_model, self.distortion_coeffs = "", []
+        self._device_clock = DeviceClock()
         self.frame_number = -1
         self.frames_received = 0
         self.frame_errors = 0
@@ -466,9 +685,13 @@ class RealSenseCamera(DepthCameraDriver):
         try:
             device = profile.get_device()
             sensor = device.first_depth_sensor()
+            global_time = getattr(rs.option, "global_time_enabled", None)
+            if global_time is not None and sensor.supports(global_time):
+                sensor.set_option(global_time, 1.0)  # capture times on the host's clock (off on the L515)
             self._apply_options(rs, sensor)
             self._depth_scale = float(sensor.get_depth_scale())
             intr = profile.get_stream(rs.stream.depth).as_video_stream_profile().get_intrinsics()
+            self._check_lens_model(rs, intr, mode)
             self._intrinsics = CameraIntrinsics(width=int(intr.width), height=int(intr.height), fx=float(intr.fx),
                                                 fy=float(intr.fy), cx=float(intr.ppx), cy=float(intr.ppy))
             self.device_serial = str(device.get_info(rs.camera_info.serial_number))
@@ -481,6 +704,7 @@ class RealSenseCamera(DepthCameraDriver):
             raise DeviceError(f"the RealSense started but could not be configured ({mode}): {e}") from e
         self._pipeline = pipeline
         self._latest, self.last_error = None, ""
+        self._device_clock.reset()
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, args=(pipeline,), name="realsense-depth", daemon=True)
         self._thread.start()
@@ -492,6 +716,33 @@ class RealSenseCamera(DepthCameraDriver):
             self.disconnect()
             raise DeviceError(f"no depth frame from the RealSense within {self.first_frame_timeout} s ({mode})"
                               + (f": {error}" if error else ""))
+
+    def _check_lens_model(self, rs, intr, mode: str) -> None:
+        """The pinhole model the observation uses is the camera's, or connect fails naming the model."""
+        model = getattr(intr, "model", None)
+        coeffs = [float(c) for c in getattr(intr, "coeffs", [])]
+        self.distortion_model = str(getattr(model, "name", model)).split(".")[-1]
+        self.distortion_coeffs = coeffs
+        # librealsense applies coefficients only for these models; `none` (the L515's depth) is a pinhole
+        applied = {"brown_conrady", "inverse_brown_conrady", "modified_brown_conrady", "kannala_brandt4", "ftheta"}
+        if self.distortion_model in applied and any(abs(c) > 1e-9 for c in coeffs):
+            raise DeviceError(f"the RealSense depth stream ({mode}) has lens distortion ({self.distortion_model}, "
+                              f"coefficients {coeffs}), but depth is deprojected with a pinhole model: use a depth "
+                              "stream with no distortion (RealSense depth is rectified; the L515 reports 'none')")
+
+    def _capture_time(self, depth, arrival: float) -> float:
+        """The frame's capture time on ``time.monotonic()`` from its timestamp and domain (see the class)."""
+        ms = float(depth.get_timestamp())
+        domain = depth.get_frame_timestamp_domain()
+        name = str(getattr(domain, "name", domain)).split(".")[-1]
+        self.device_timestamp_ms, self.timestamp_domain = ms, name
+        if name in ("global_time", "system_time"):  # the host's wall clock, in ms since the epoch
+            capture = ms / 1000.0 - (time.time() - time.monotonic())
+        elif name == "hardware_clock":
+            capture = self._device_clock.to_monotonic(ms / 1000.0, arrival)
+        else:
+            return arrival
+        return min(capture, arrival)
 
     def _apply_options(self, rs, sensor) -> None:
         for name, value in self.options.items():
@@ -524,11 +775,11 @@ class RealSenseCamera(DepthCameraDriver):
             # Copy: the frame's memory goes back to librealsense's pool when `depth` is released.
             image = np.asanyarray(depth.get_data()).copy()
             image.flags.writeable = False
-            frame = DepthFrame(depth=image, depth_scale=self._depth_scale, timestamp=arrival,
-                               intrinsics=self._intrinsics)
             with self._lock:
-                self._latest = frame
-                self.device_timestamp_ms = float(depth.get_timestamp())
+                captured = self._capture_time(depth, arrival)
+                self._latest = DepthFrame(depth=image, depth_scale=self._depth_scale, timestamp=captured,
+                                          intrinsics=self._intrinsics, arrival=arrival,
+                                          timestamp_domain=self.timestamp_domain)
                 self.frame_number = int(depth.get_frame_number())
                 self.frames_received += 1
 
@@ -595,9 +846,18 @@ class AllegroRosHand(HandDriver):
 
     Topics (``topic_prefix`` is ``/allegroHand_<NUM>``): ``<prefix>/joint_states`` in,
     ``<prefix>/joint_cmd`` out, both sensor_msgs/JointState. The controllers read the command's
-    ``position`` by index (all 16, no ``effort``), in allegro_hand_ros's order, which is
-    ``joint_names``. ``move_to`` interpolates targets at ``command_rate`` Hz at a bounded joint speed
-    (blocking); ``hold`` re-sends the measured position.
+    ``position`` by index (all 16, no ``effort``: with both the node warns and keeps its last torques),
+    in allegro_hand_ros's order, which is ``joint_names``.
+
+    What the PD node does that a driver must answer: it applies zero torque (the hand is limp) until
+    the first ``joint_cmd`` arrives, so ``connect`` sends the measured position as the first command;
+    it publishes positions through its smoothing filter (``f = 0.6 f + 0.198 (q_prev + q)``, a
+    steady-state gain of 0.99: a joint at 1.5 rad reads 1.485), so reported positions and velocities are
+    divided by ``state_filter_gain`` (1.0 for a node without that filter); the filter's lag (two of the
+    node's cycles on a ramp) stays. ``effort`` in its states is the commanded torque, not a measurement.
+    ``move_to`` interpolates targets at ``command_rate`` Hz at a bounded joint speed (blocking);
+    ``hold`` re-sends the last target (a grasp squeezes by aiming inside the object), or the measured
+    position before any target.
     """
 
     joint_names = list(ALLEGRO_JOINT_NAMES)
@@ -608,7 +868,11 @@ class AllegroRosHand(HandDriver):
         node_name: str = "unidex_bench",
         connect_timeout: float = 5.0,
         command_rate: float = 50.0,
+        state_filter_gain: float = 0.99,
     ):
+        if not 0.5 <= float(state_filter_gain) <= 1.0:
+            raise ValueError(f"state_filter_gain is the node's steady-state filter gain in [0.5, 1], got {state_filter_gain}")
+        self.state_filter_gain = float(state_filter_gain)
         self.topic_prefix = "/" + str(topic_prefix).strip("/")
         self.node_name = str(node_name)
         self.connect_timeout = float(connect_timeout)
@@ -665,6 +929,9 @@ class AllegroRosHand(HandDriver):
             self.disconnect()
             raise DeviceError(f"the Allegro hand is not answering within {self.connect_timeout} s: {problem}. "
                               "Is allegro_hand.launch running with this NUM (topic_prefix)?")
+        # The PD node holds nothing until its first command: hold where the fingers are.
+        self._last_target = None
+        self._publish(self.get_state().position)
 
     def _on_state(self, msg) -> None:
         # Runs in rospy's receive thread.
@@ -674,7 +941,8 @@ class AllegroRosHand(HandDriver):
             if isinstance(result, str):
                 self._state_error = f"{self.state_topic}: {result}"
             else:
-                self._state = JointState(position=result[0], velocity=result[1], timestamp=arrival)
+                gain = self.state_filter_gain
+                self._state = JointState(position=result[0] / gain, velocity=result[1] / gain, timestamp=arrival)
                 self._state_error = ""
 
     def disconnect(self) -> None:
@@ -763,9 +1031,13 @@ class SerialTactileArray(TactileDriver):
 
     Protocol: one ASCII line per sample, the raw counts (0..8192) of every sensor separated by
     commas, in the order of ``sensor_ids``; ``sensor_fingers`` gives each sensor's finger (0 thumb,
-    1 index, 2 middle, 3 ring). A background thread parses lines and keeps the newest sample with its
-    ``time.monotonic()`` arrival time; malformed lines (including wrong sensor counts) are counted in
-    ``malformed_lines`` and skipped. The first line after opening may start mid-sample and is dropped.
+    1 index, 2 middle, 3 ring). A background thread reads everything the port holds at once
+    (``in_waiting``; pyserial's ``readline`` reads one byte per call, so a backlog would be worked
+    through line by line, each old line stamped as new) and keeps the newest complete line, stamped
+    with the ``time.monotonic()`` of the read that brought it; older lines of the same read are
+    counted in ``superseded_lines``, malformed ones (including wrong sensor counts) in
+    ``malformed_lines``. The first line after opening may start mid-sample and is dropped.
+    ``disconnect`` wakes a waiting read with ``cancel_read()`` before closing the port.
     """
 
     _MAX_LINE = 4096  # bytes without a newline before the buffer is dropped as garbage
@@ -799,6 +1071,7 @@ class SerialTactileArray(TactileDriver):
         self._lock = threading.Lock()
         self._latest: TactileFrame | None = None
         self.malformed_lines = 0
+        self.superseded_lines = 0
         self.samples_received = 0
         self.last_error = ""
 
@@ -827,31 +1100,29 @@ class SerialTactileArray(TactileDriver):
         n = len(self.sensor_ids)
         while not self._stop.is_set():
             try:
-                chunk = port.readline()
+                # Everything waiting, or the next byte (blocks up to read_timeout, or until cancel_read).
+                chunk = port.read(max(1, port.in_waiting))
             except Exception as e:  # unplugged (SerialException, OSError), or closed by disconnect()
                 if not self._stop.is_set():
                     self.last_error = str(e) or type(e).__name__
                 return
+            arrival = time.monotonic()
             if not chunk:
                 continue
-            if not chunk.endswith(b"\n"):  # the read timed out mid-line: keep the piece
-                partial += chunk
-                if len(partial) > self._MAX_LINE:
-                    partial = b""
-                    self.malformed_lines += 1
-                continue
-            line, partial = partial + chunk, b""
-            if first:
-                first = False
-                continue
-            counts = parse_tactile_line(line, n)
-            if counts is None:
+            *lines, partial = (partial + chunk).split(b"\n")
+            if len(partial) > self._MAX_LINE:  # no newline for too long: garbage
+                partial = b""
                 self.malformed_lines += 1
-                continue
-            frame = TactileFrame(counts=counts, timestamp=time.monotonic())
-            with self._lock:
-                self._latest = frame
-                self.samples_received += 1
+            if first and lines:
+                first = False
+                lines = lines[1:]
+            samples = [counts for counts in (parse_tactile_line(line, n) for line in lines) if counts is not None]
+            self.malformed_lines += len(lines) - len(samples)
+            if samples:
+                self.superseded_lines += len(samples) - 1
+                with self._lock:
+                    self._latest = TactileFrame(counts=samples[-1], timestamp=arrival)
+                    self.samples_received += len(samples)
 
     def read(self) -> TactileFrame:
         self._require_connected()
@@ -868,12 +1139,17 @@ class SerialTactileArray(TactileDriver):
         self._stop.set()
         if port is not None:
             try:
-                port.close()  # also ends a readline() in progress
+                port.cancel_read()  # wakes the reader's read(); close() alone would not
             except Exception:
                 pass
         if self._thread is not None:
             self._thread.join(timeout=self.read_timeout + 1.0)
             self._thread = None
+        if port is not None:
+            try:
+                port.close()
+            except Exception:
+                pass
 
 
 # --------------------------------------------------------------------------------------- registry

@@ -12,8 +12,9 @@ its clock, and has nothing to fall back to. ``agent.py`` still offers the rig as
 One tick (period 1/20 s): check the operator stop and the tick's lateness; read the joints, the newest
 depth frame and tactile sample and check their age; build the observation; ask the policy (within a
 timeout); IK; target shaping (the simulator's shaper, its limits and its five 100 Hz substeps: the
-drivers get the targets the simulated drives get); safety filter; send; log; sleep to the next tick. Any watchdog fault, operator stop or
-exception holds the robot and ends the trial; the log keeps every tick that ran.
+drivers get the targets the simulated drives get); safety filter; send; log; sleep to the next tick. On
+hardware a watchdog thread also polls the arm's velocities between ticks (200 Hz). Any watchdog fault,
+operator stop or exception holds the robot and ends the trial; the log keeps every tick that ran.
 """
 
 from __future__ import annotations
@@ -36,7 +37,7 @@ from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpace
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.real.drivers import DeviceError, Rig
 from unidex_bench.real.observation import ObservationBuilder, base_to_world
-from unidex_bench.real.safety import SafetyConfig, SafetyFilter, SafetyStop
+from unidex_bench.real.safety import ArmVelocityWatchdog, SafetyConfig, SafetyFilter, SafetyStop
 from unidex_bench.real.trial_log import TrialLog
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 from unidex_bench.tasks.robot_table_scene import SIM_FREQ
@@ -218,6 +219,18 @@ class DeploymentLoop:
                                    observer.forward_kinematics, n_arm=len(ARM_JOINTS))
         self.shaper = None if config.shaping is None else TargetShaper(config.shaping, config.period / config.substeps)
         self._pending_call: threading.Thread | None = None  # a timed-out policy call still running
+        # Between ticks on hardware: the arm's velocities polled faster than the loop runs (see safety.py).
+        self._send_lock = threading.Lock()
+        self.watchdog = None if clock.virtual or not config.safety.velocity_watchdog_hz else ArmVelocityWatchdog(
+            rig.arm, self.safety.velocity_cap[:len(ARM_JOINTS)], config.safety.velocity_watchdog_hz, self._watchdog_trip)
+
+    def _watchdog_trip(self, reason: str) -> None:
+        """From the watchdog's thread: hold the arm now; the loop sends nothing more and stops next check."""
+        with self._send_lock:
+            try:
+                self.rig.arm.hold()
+            except Exception:  # noqa: BLE001 - the loop holds every device again when it stops
+                pass
 
     def _joint_states(self, now: float):
         arm, hand = self.rig.arm.get_state(), self.rig.hand.get_state()
@@ -285,6 +298,8 @@ class DeploymentLoop:
                 self.safety.reset(q_now)
                 if self.shaper is not None:
                     self.shaper.reset(q_now[None])
+                if self.watchdog is not None:
+                    self.watchdog.start()
                 ik_q = torch.as_tensor(q_now, dtype=torch.float64)[None]  # warm start, as the simulated controller
                 t0 = clock.now()
                 for k in range(cfg.max_steps):
@@ -340,6 +355,8 @@ class DeploymentLoop:
                 log.close(result.to_dict(), complete=False)
             raise
         finally:
+            if self.watchdog is not None:
+                self.watchdog.stop()
             self.hold()  # after a stop, and at the end of every run: the operator judges the hold
         result.wall_s = time.monotonic() - wall0
         if log is not None:
@@ -357,20 +374,33 @@ class DeploymentLoop:
         return positions[:, 0], velocities[:, 0]
 
     def _send(self, check, plan) -> None:
-        """The shaped plan when the safety filter passed its end unchanged; else the filter's target, from
-        which the shaper then continues at rest (a filter that binds has stopped the motion)."""
+        """The shaped plan when the safety filter passed its end unchanged; else the filter's target (bounded,
+        or braking after a rejection) reached at the filter's constant rate over the tick, from which the
+        shaper then continues at that rate. Nothing is sent once the velocity watchdog has tripped."""
         n = len(ARM_JOINTS)
-        if plan is not None and not check.rejected and not check.limited:
+        if plan is None or check.rejected or check.limited:
+            if self.shaper is None:
+                plan = None  # unshaped (task version 3's controllers): the bare targets
+            else:
+                step = self.safety.last_step
+                fractions = np.arange(1, self.config.substeps + 1)[:, None] / self.config.substeps
+                plan = (check.sent - step + fractions * step, np.repeat(step[None] / self.config.period,
+                                                                          self.config.substeps, 0))
+                self.shaper.follow(check.sent[None], plan[1][-1][None])
+        with self._send_lock:
+            if self.watchdog is not None and self.watchdog.tripped:
+                raise SafetyStop("velocity", self.watchdog.tripped)
+            if plan is None:
+                self.rig.arm.send_target(check.sent[:n])
+                self.rig.hand.send_target(check.sent[n:])
+                return
             positions, velocities = plan
             self.rig.arm.send_plan(positions[:, :n], velocities[:, :n])
             self.rig.hand.send_plan(positions[:, n:], velocities[:, n:])
-            return
-        if self.shaper is not None:
-            self.shaper.reset(check.sent[None])
-        self.rig.arm.send_target(check.sent[:n])
-        self.rig.hand.send_target(check.sent[n:])
 
     def _check_in_time(self, scheduled: float, k: int) -> None:
+        if self.watchdog is not None and self.watchdog.tripped:
+            raise SafetyStop("velocity", self.watchdog.tripped)
         if self.stop.is_set():
             raise SafetyStop("operator_stop", self.stop.reason)
         late = self.clock.now() - scheduled
