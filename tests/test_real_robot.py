@@ -459,6 +459,7 @@ def test_consistency_check_compares_placement_by_placement(tmp_path):
     ("leaderboards/hardware_twin", ("ideal", "sensors", "hardware_safety", "batch1", "jitter")),
     ("leaderboards/hardware_twin/task_version_4", ("ideal", "hardware_safety")),
     ("leaderboards/hardware_twin/task_version_4/retrained", ("ideal", "hardware_safety")),
+    ("leaderboards/hardware_twin/task_version_4/retrained/braking_safety", ("ideal", "hardware_safety")),
 ])
 def test_published_consistency_numbers_follow_from_their_records(folder, settings):
     from pathlib import Path
@@ -481,4 +482,6 @@ def test_published_consistency_numbers_follow_from_their_records(folder, setting
         assert run["summary"][setting]["differ"] == len(differ)
         assert sorted(run["summary"][setting]["differing"]) == differ
         assert run["summary"][setting]["twin_successes"] == sum(r["success_once"] for r in recs.values())
-    assert run["code_dirty"] is False and run["policy"]["spec"] in (CHECKPOINT, str(folder / "checkpoint"))
+    # the policy is the shipped checkpoint, or the one published in this folder or the folder above it
+    assert run["code_dirty"] is False and run["policy"]["spec"] in (
+        CHECKPOINT, str(folder / "checkpoint"), str(folder.parent / "checkpoint"))

@@ -81,19 +81,23 @@ def cmd_check(rig_file, twin: bool, tactile_calibration: Path | None, seconds: f
         observer = ObservationBuilder(rig.camera_calibration, cal)
         for d in rig.devices:
             print(f"{d.name}: {type(d).__name__}, features {d.features}")
-        frame_ages, tactile_ages, frames, samples = [], [], set(), set()
+        frame_ages, tactile_ages, joint_ages, frames, samples = [], [], [], set(), set()
         end = clock.now() + seconds
         while clock.now() < end:
             now = clock.now()
             arm, hand, frame, tac = rig.arm.get_state(), rig.hand.get_state(), rig.camera.latest(), rig.tactile.read()
             frame_ages.append(now - frame.timestamp)
             tactile_ages.append(now - tac.timestamp)
+            joint_ages.append(now - min(arm.timestamp, hand.timestamp))
             frames.add(frame.timestamp)
             samples.add(tac.timestamp)
             clock.sleep(0.05)
         ro = observer.build(arm, hand, frame, tac)
+        domain = f", stamped in {frame.timestamp_domain}" if frame.timestamp_domain else ""
         print(f"depth: {frame.intrinsics.width}x{frame.intrinsics.height}, {len(frames) / seconds:.1f} new frames/s, "
-              f"age max {1e3 * max(frame_ages):.0f} ms; {ro.num_camera_points} points in the workspace crop")
+              f"age max {1e3 * max(frame_ages):.0f} ms (from capture{domain}); {ro.num_camera_points} points in the "
+              "workspace crop")
+        print(f"joints: state age max {1e3 * max(joint_ages):.0f} ms")
         print(f"tactile: {len(samples) / seconds:.1f} new samples/s, age max {1e3 * max(tactile_ages):.0f} ms, counts "
               f"{ro.counts.tolist()}, bits {ro.bits.astype(int).tolist()}")
         print(f"arm q {np.round(arm.position, 3).tolist()}\nhand q {np.round(hand.position, 3).tolist()}")
@@ -101,6 +105,9 @@ def cmd_check(rig_file, twin: bool, tactile_calibration: Path | None, seconds: f
         if max(frame_ages) > limits.max_frame_age_s:
             problems.append(f"depth frames up to {1e3 * max(frame_ages):.0f} ms old (the loop stops at "
                             f"{1e3 * limits.max_frame_age_s:.0f} ms)")
+        if max(joint_ages) > limits.max_joint_age_s:
+            problems.append(f"joint states up to {1e3 * max(joint_ages):.0f} ms old (limit "
+                            f"{1e3 * limits.max_joint_age_s:.0f} ms)")
         if max(tactile_ages) > limits.max_tactile_age_s:
             problems.append(f"tactile samples up to {1e3 * max(tactile_ages):.0f} ms old (limit "
                             f"{1e3 * limits.max_tactile_age_s:.0f} ms)")
