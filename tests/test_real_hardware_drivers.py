@@ -352,14 +352,27 @@ def test_panda_py_streams_the_shaped_plan_substep_by_substep_with_its_velocities
         np.testing.assert_allclose([t[0] for t in ctrl.targets], positions)
         np.testing.assert_allclose([t[1] for t in ctrl.targets], velocities)  # not a stop at every target
         assert ctrl.targets[-1][2] - ctrl.targets[0][2] >= 4 * arm.substep_s - 1e-3  # one substep apart each
-        # a hold cancels the rest of a plan: nothing of it follows the hold's target
+        # no next plan in time (a late tick): the arm brakes from the last substep, never coasting at 0.8 rad/s
+        assert _wait_for(lambda: not np.any(ctrl.targets[-1][1]))
+        _assert_brakes_within_the_cap(ctrl.targets[4:])
+        assert arm._streamer.late_brakes == 1
+        # a hold brakes at once, and the rest of the plan it interrupts never follows
         arm.send_plan(positions + 1.0, velocities)
+        assert _wait_for(lambda: len(ctrl.targets) > 12)
+        start = len(ctrl.targets)
         arm.hold()
-        time.sleep(6 * arm.substep_s)
-        np.testing.assert_allclose(ctrl.targets[-1][0], arm._panda.q)
-        np.testing.assert_allclose(ctrl.targets[-1][1], 0.0)
+        assert _wait_for(lambda: not np.any(ctrl.targets[-1][1]))
+        _assert_brakes_within_the_cap(ctrl.targets[start - 1:])
     finally:
         arm.disconnect()
+
+
+def _assert_brakes_within_the_cap(targets):
+    """Speeds fall to zero, by at most the loop's acceleration cap per substep, along the direction moved."""
+    speeds = np.array([t[1] for t in targets])
+    drops = speeds[:-1] - speeds[1:]
+    assert (drops >= -1e-12).all() and (drops <= hw._ARM_BRAKING_DECELERATION * 0.01 + 1e-9).all()
+    np.testing.assert_allclose(speeds[-1], 0.0)
 
 
 def test_panda_py_reflex_while_streaming_is_reported_and_never_cleared_unasked(fake_panda_py):
@@ -394,7 +407,7 @@ def test_panda_py_states_are_stamped_by_the_robots_clock(fake_panda_py):
         panda.frozen = panda._live()  # a state that stopped updating, with no error stored
         frozen = arm.get_state().timestamp
         time.sleep(0.03)
-        assert arm.get_state().timestamp == frozen  # it ages, so the loop's joint-age watchdog fires
+        assert arm.get_state().timestamp == pytest.approx(frozen, abs=1e-5)  # it ages: the joint-age check fires
     finally:
         arm.disconnect()
 
@@ -431,7 +444,7 @@ def test_panda_py_connect_to_a_robot_in_reflex_leaves_it_stopped(fake_panda_py, 
 
 def test_plan_streamer_preempts_an_older_plan():
     sent = []
-    streamer = hw.PlanStreamer(lambda q, dq: sent.append(float(q[0])), dt=0.02)
+    streamer = hw.PlanStreamer(lambda q, dq: sent.append(float(q[0])), dt=0.02, deceleration=10.0)
     try:
         streamer.submit(np.arange(5.0)[:, None], np.zeros((5, 1)))
         streamer.submit(np.arange(10.0, 12.0)[:, None], np.zeros((2, 1)))
@@ -448,6 +461,12 @@ def test_device_clock_keeps_the_least_delayed_offset_and_ages_a_stopped_clock():
     assert clock.to_monotonic(10.1, arrival=100.13) == pytest.approx(100.13)  # less delay: a new offset
     assert clock.to_monotonic(10.2, arrival=100.30) == pytest.approx(100.23)  # delivered late: still 10.2
     assert clock.to_monotonic(10.2, arrival=100.50) == pytest.approx(100.23)  # a stopped clock ages
+    # a device clock 50 ppm slower than the host's is followed, not aged by the hour
+    slow = hw.DeviceClock()
+    ages = [t - slow.to_monotonic(t * (1 - 5e-5), arrival=t) for t in np.arange(0.0, 7200.0, 0.05)]
+    assert max(ages) < 1e-3
+    # a counter that wraps (the camera's 32-bit microseconds) starts the mapping again
+    assert clock.to_monotonic(0.5, arrival=101.0) == pytest.approx(101.0)
 
 
 class _FakeSerialPort:
@@ -644,7 +663,12 @@ def fake_franky(monkeypatch):
     franky.RelativeDynamicsFactor = lambda velocity, acceleration, jerk: (velocity, acceleration, jerk)
     franky.JointMotion = lambda target, relative_dynamics_factor=1.0, return_when_finished=True: types.SimpleNamespace(
         kind="joint", target=target, relative_dynamics_factor=relative_dynamics_factor,
-        return_when_finished=return_when_finished)
+        return_when_finished=return_when_finished, minimum_time=None)
+    franky.Duration = lambda ms: _Duration(ms / 1000.0)
+    franky.JointWaypoint = lambda target, minimum_time=None: types.SimpleNamespace(target=target, minimum_time=minimum_time)
+    franky.JointWaypointMotion = lambda waypoints, relative_dynamics_factor=1.0, return_when_finished=True: (
+        types.SimpleNamespace(kind="joint", target=waypoints[-1].target, minimum_time=waypoints[-1].minimum_time,
+                              relative_dynamics_factor=relative_dynamics_factor, return_when_finished=return_when_finished))
     franky.JointStopMotion = lambda: types.SimpleNamespace(kind="stop", return_when_finished=True)
     monkeypatch.setitem(sys.modules, "franky", franky)
 
@@ -695,7 +719,13 @@ def test_franky_streams_shaped_targets_with_their_velocity(fake_franky):
     np.testing.assert_allclose(motion.target.position, positions[-1])
     np.testing.assert_allclose(motion.target.velocity, velocities[-1])
     assert robot.stops_at_waypoints == 0  # moving on through the target, not stopping at it
+    assert motion.minimum_time.to_sec() == pytest.approx(0.05)  # reached when the plan ends, not before
     assert abs(arm.get_state().timestamp - time.monotonic()) < 1.0
+    # no next plan in time (a late tick): a target at rest where the cap's brake would stop
+    assert _wait_for(lambda: arm.late_brakes == 1)
+    stop = robot.moves[-1][0].target
+    assert not np.any(stop.velocity) and (stop.position > positions[-1]).all()
+    assert (stop.position - positions[-1] < 0.8 ** 2 / (2 * 0.8 * hw._ARM_BRAKING_DECELERATION.min())).all()
     arm.disconnect()
 
 
@@ -708,6 +738,8 @@ def test_franky_runs_within_the_pandas_limits(fake_franky):
     assert robot.joint_velocity_limit.get() == list(PANDA_LIMITS.velocity)  # not franky's 2.62-5.26 rad/s
     assert robot.joint_acceleration_limit.get() == [min(a, 10.0) for a in PANDA_LIMITS.acceleration]
     assert robot.joint_acceleration_limit.get()[1] == 7.5 and robot.joint_jerk_limit.get()[1] == 3750.0
+    # the Panda build's 10 rad/s^2 and 5000 rad/s^3 are below what the shaper asks of joints 1 and 5-7
+    assert arm.lagging_joints == [0, 4, 5, 6]
     arm.disconnect()
     with pytest.raises(ValueError, match=r"\(0, 0.875\]"):
         hw.build_driver({**SPECS["franky"], "relative_dynamics_factor": 1.0})
@@ -855,9 +887,11 @@ def test_allegro_connect_holds_the_hand_and_reads_through_the_nodes_filter(monke
     hand = hw.build_driver(SPECS["allegro_ros"])
     hand.connect()
     assert not node.limp  # the first command went out at connect: the PD node holds the fingers
-    np.testing.assert_allclose(node.commands[0], node.q)
+    # the node drives its filtered position (0.99 of the real one) to the command: at connect, where it is
+    np.testing.assert_allclose(node.commands[0], 0.99 * node.q)
     np.testing.assert_allclose(hand.get_state().position, node.q)  # the filter's 0.99 gain is undone
     hand.send_target(node.q + 0.1)
+    np.testing.assert_allclose(node.commands[-1], 0.99 * (node.q + 0.1))
     hand.hold()  # the last target again (a grasp squeezes by aiming inside the object)
-    np.testing.assert_allclose(node.commands[-1], node.q + 0.1)
+    np.testing.assert_allclose(node.commands[-1], 0.99 * (node.q + 0.1))
     hand.disconnect()

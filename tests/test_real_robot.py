@@ -275,6 +275,26 @@ def test_out_of_workspace_targets_are_rejected(rig, twin, calibration):
     assert tips_z.min() > -0.03  # never deep into the table
 
 
+def test_a_rejected_dive_brakes_within_the_caps_and_stops_inside_the_box(rig, twin, calibration, tmp_path):
+    def dive(policy, action):
+        action = action.copy()
+        action[0, 2] = -0.5
+        return action
+
+    loop = make_loop(rig, twin, calibration, HoldStill(dive), steps=120)
+    result = loop.run_trial(tmp_path / "dive.h5")
+    assert result.stop_reason == "rejected_targets"
+    sent = read_trial_log(tmp_path / "dive.h5")["steps"]["target_sent"]
+    steps = np.diff(sent, axis=0)
+    cfg = SafetyConfig()
+    caps = np.r_[cfg.arm_max_step, [cfg.hand_max_step] * 16]
+    changes = np.r_[cfg.arm_max_step_change, [cfg.hand_max_step_change] * 16]
+    assert (np.abs(steps) <= caps + 1e-9).all()
+    assert (np.abs(np.diff(steps, axis=0)) <= changes + 1e-9).all()  # braked, never stopped in one tick
+    np.testing.assert_allclose(steps[-3:], 0.0, atol=1e-6)  # and it stands
+    assert twin.agent.tip_positions[0, :, 2].numpy().min() > -0.02
+
+
 def test_hung_policy_holds_the_robot(rig, twin, calibration):
     release = threading.Event()
 

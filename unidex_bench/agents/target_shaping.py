@@ -123,8 +123,11 @@ def shape_step(position, velocity, acceleration, target, max_velocity, max_accel
     # limitRate's band: where the velocity limit is close, the acceleration that can still be jerked
     # back to zero before crossing it; and the acceleration limit itself
     band = max_jerk / max_acceleration
-    upper = xp.minimum(band * (max_velocity - velocity), max_acceleration)
-    lower = xp.maximum(band * (-max_velocity - velocity), -max_acceleration)
+    # Clamped to the acceleration limit both ways: a state above the velocity limit (one the deployment
+    # loop's safety filter handed over, ``follow``) comes down at the limit, not at band x the excess. A
+    # state within the limits (every one the shaper makes itself) is not affected.
+    upper = xp.maximum(xp.minimum(band * (max_velocity - velocity), max_acceleration), -max_acceleration)
+    lower = xp.minimum(xp.maximum(band * (-max_velocity - velocity), -max_acceleration), max_acceleration)
     accel = xp.minimum(xp.maximum(accel, lower), upper)
     new_velocity = velocity + accel * dt
     return position + new_velocity * dt, new_velocity, accel

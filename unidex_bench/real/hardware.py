@@ -23,7 +23,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from unidex_bench.agents.target_shaping import PANDA_LIMITS, PANDA_MAX_VELOCITY
+from unidex_bench.agents.target_shaping import PANDA_LIMITS, PANDA_MAX_VELOCITY, JointLimits, shaping_limits
 from unidex_bench.real.drivers import (
     TACTILE_MAX_COUNT,
     ArmDriver,
@@ -45,6 +45,8 @@ ALLEGRO_JOINT_NAMES = [f"joint_{i}.0" for i in range(16)]
 
 # The Panda's joint speed limits (rad/s, datasheet; panda-py plans its moves with these).
 _PANDA_MAX_JOINT_SPEED = np.array(PANDA_MAX_VELOCITY)
+# How fast a driver brakes a streamed motion it must stop (a late tick, a hold): the loop's acceleration cap.
+_ARM_BRAKING_DECELERATION = STEP_CAP_FRACTION * np.array(PANDA_LIMITS.acceleration)
 
 _REAL_EXTRA = "pip install 'unidex-bench[real]'"
 _DOCS = "docs/real_robot_drivers.md"
@@ -80,19 +82,27 @@ class DeviceClock:
 
     The offset kept is the smallest (arrival - device time) seen: the one with the least delivery delay,
     so a sample's mapped time is never later than its arrival and a device clock that stops (a frozen
-    state stream) makes its samples age. The smallest delivery delay itself is not seen (a sample is at
-    least that much older than it looks); the clocks' relative drift (ppm) is negligible over a trial."""
+    state stream) makes its samples age. The kept offset may grow by ``drift`` (s/s, 100 ppm) with the
+    host's time, so a device clock a little slower than the host's is followed instead of ageing its
+    samples by hours; a device clock that jumps back by more than a second (a counter that wrapped)
+    starts the mapping again. The smallest delivery delay itself is not seen: a sample is at least that
+    much older than it looks."""
 
-    def __init__(self):
-        self.offset: float | None = None
+    def __init__(self, drift: float = 1e-4):
+        self.drift = float(drift)
+        self.reset()
 
     def reset(self) -> None:
-        self.offset = None
+        self.offset: float | None = None
+        self._since = self._last_device = 0.0
 
     def to_monotonic(self, device_time: float, arrival: float) -> float:
-        offset = arrival - device_time
-        if self.offset is None or offset < self.offset:
-            self.offset = offset
+        candidate = arrival - device_time
+        if self.offset is None or device_time < self._last_device - 1.0:
+            self.offset = candidate
+        else:
+            self.offset = min(candidate, self.offset + self.drift * max(0.0, arrival - self._since))
+        self._since, self._last_device = arrival, device_time
         return device_time + self.offset
 
 
@@ -125,18 +135,38 @@ def _robot_time(state) -> float | None:
     return float(t.to_sec()) if hasattr(t, "to_sec") else float(t)
 
 
+def braking_plan(position, velocity, deceleration, dt: float) -> tuple[np.ndarray, np.ndarray]:
+    """Substeps (positions, velocities), each (k, joints), from moving at ``velocity`` at ``position`` to
+    rest, every joint's speed falling by ``deceleration x dt`` per substep; at rest: one substep, there."""
+    q, v = np.array(position, dtype=np.float64), np.array(velocity, dtype=np.float64)
+    step = np.broadcast_to(np.asarray(deceleration, dtype=np.float64) * dt, v.shape)
+    positions, velocities = [], []
+    while np.any(v != 0.0) and len(positions) < 10_000:
+        v = np.sign(v) * np.maximum(np.abs(v) - step, 0.0)
+        q = q + v * dt
+        positions.append(q.copy())
+        velocities.append(v.copy())
+    if not positions:
+        positions, velocities = [q], [v]
+    return np.array(positions), np.array(velocities)
+
+
 class PlanStreamer:
     """Hands one tick's shaped substeps to a streaming controller at their times, from its own thread.
 
     ``submit`` starts a plan: substep i is sent ``i x dt`` after it, as the simulator's physics substeps
-    apply it, each position with its velocity; a newer plan preempts the rest of an older one, and
-    ``cancel`` stops one (the driver's ``hold``). Sends happen under the same lock as ``cancel``, so no
-    substep of a cancelled plan follows a hold. Written here because no library streams a 100 Hz plan
-    into panda-py's 1 kHz controller; the drivers that take a trajectory (franky) do not need it."""
+    apply it, each position with its velocity; a newer plan preempts the rest of an older one. A plan that
+    ends with no successor one substep later (a late tick) is followed by a brake from its last substep
+    (``braking_plan`` at ``deceleration``), so the arm never coasts on the last velocity it was given;
+    ``brake`` starts that brake at once (the driver's ``hold``), ``cancel`` stops streaming. Sends happen
+    under the same lock as ``cancel``, so no substep of a cancelled plan follows it. Written here because
+    no library streams a 100 Hz plan into panda-py's 1 kHz controller; franky plans its own motions."""
 
-    def __init__(self, send, dt: float, name: str = "plan-streamer"):
-        self.send, self.dt = send, float(dt)
+    def __init__(self, send, dt: float, deceleration, name: str = "plan-streamer"):
+        self.send, self.dt, self.deceleration = send, float(dt), np.asarray(deceleration, dtype=np.float64)
         self.error: Exception | None = None  # the first error of a send, raised by the next submit
+        self.late_brakes = 0  # plans that ended with no successor in time
+        self.last_sent: tuple[np.ndarray, np.ndarray] | None = None
         self._cond = threading.Condition()
         self._plan = None
         self._generation = 0
@@ -149,12 +179,23 @@ class PlanStreamer:
             if self.error is not None:
                 error, self.error = self.error, None
                 raise DeviceError(f"streaming the last plan failed: {error}") from error
-            self._generation += 1
-            self._plan = (positions, velocities, time.monotonic(), self._generation)
-            self._cond.notify_all()
+            self._start(positions, velocities, brake_after=True)
+
+    def _start(self, positions, velocities, brake_after: bool) -> None:
+        self._generation += 1
+        self._plan = (positions, velocities, time.monotonic(), self._generation, brake_after)
+        self._cond.notify_all()
+
+    def brake(self) -> bool:
+        """Brake from the last substep sent, at once; False (nothing started) when that was at rest."""
+        with self._cond:
+            if self.last_sent is None or not np.any(self.last_sent[1]):
+                return False
+            self._start(*braking_plan(*self.last_sent, self.deceleration, self.dt), brake_after=False)
+            return True
 
     def cancel(self, then=None) -> None:
-        """Stop the running plan; ``then()`` runs under the lock, before any later substep could."""
+        """Stop streaming; ``then()`` runs under the lock, before any later substep could."""
         with self._cond:
             self._generation += 1
             self._plan = None
@@ -168,25 +209,42 @@ class PlanStreamer:
             self._cond.notify_all()
         self._thread.join(timeout=1.0)
 
+    def _stream(self, positions, velocities, t0: float, generation: int) -> bool:
+        """Send every substep at its time; False when preempted, cancelled, closed or failed."""
+        for i in range(len(positions)):
+            with self._cond:
+                if not self._wait_until(t0 + i * self.dt, generation):
+                    return False
+                try:
+                    self.send(positions[i], velocities[i])
+                except Exception as e:  # noqa: BLE001 - raised to the loop by its next submit
+                    self.error = e
+                    return False
+                self.last_sent = (np.array(positions[i]), np.array(velocities[i]))
+        return True
+
+    def _wait_until(self, t: float, generation: int) -> bool:
+        """(Under the lock.) Wait until ``t``; False if a newer plan, a cancel or close came first."""
+        self._cond.wait_for(lambda: self._generation != generation or self._closed,
+                            timeout=max(0.0, t - time.monotonic()))
+        return self._generation == generation and not self._closed
+
     def _run(self) -> None:
         while True:
             with self._cond:
                 self._cond.wait_for(lambda: self._plan is not None or self._closed)
                 if self._closed:
                     return
-                positions, velocities, t0, generation = self._plan
+                positions, velocities, t0, generation, brake_after = self._plan
                 self._plan = None
-            for i in range(len(positions)):
-                with self._cond:
-                    self._cond.wait_for(lambda: self._generation != generation or self._closed,
-                                        timeout=max(0.0, t0 + i * self.dt - time.monotonic()))
-                    if self._generation != generation or self._closed:
-                        break  # preempted by a newer plan, cancelled, or closed
-                    try:
-                        self.send(positions[i], velocities[i])
-                    except Exception as e:  # noqa: BLE001 - raised to the loop by its next submit
-                        self.error = e
-                        break
+            if not self._stream(positions, velocities, t0, generation) or not brake_after:
+                continue
+            with self._cond:
+                # the next tick's plan is due one substep after this one's last: brake if it is late
+                if not self._wait_until(t0 + len(positions) * self.dt, generation) or not np.any(self.last_sent[1]):
+                    continue
+                self.late_brakes += 1
+                self._start(*braking_plan(*self.last_sent, self.deceleration, self.dt), brake_after=False)
 
 
 class PandaPyArm(ArmDriver):
@@ -272,7 +330,7 @@ class PandaPyArm(ArmDriver):
             ) from e
         self._panda, self._controllers, self._fault = panda, controllers, None
         self._clock.reset()
-        self._streamer = PlanStreamer(self._set_control, self.substep_s, name="panda-py-plan")
+        self._streamer = PlanStreamer(self._set_control, self.substep_s, _ARM_BRAKING_DECELERATION, name="panda-py-plan")
         error = self._robot_error()
         if error:
             # Connected, but not streaming: starting a controller would clear the error unseen.
@@ -392,13 +450,18 @@ class PandaPyArm(ArmDriver):
                               f"(tolerance {self.move_tolerance} rad)")
 
     def hold(self) -> None:
+        """Brake from the streamed motion to rest within the loop's acceleration cap (a target at rest at
+        once would be a stop in one tick); at rest, hold the measured position."""
         self._require_connected()
         self._poll_fault()
-        if self._fault is not None or self._ctrl is None:
+        ctrl = self._ctrl  # the watchdog's thread may clear it meanwhile
+        if self._fault is not None or ctrl is None:
             self._streamer.cancel()
             return  # after a reflex the robot has already stopped and holds itself
+        if self._streamer.brake():
+            return
         q = np.array(self._panda.get_state().q, dtype=np.float64)
-        self._streamer.cancel(then=lambda: self._ctrl.set_control(q, np.zeros(7)))
+        self._streamer.cancel(then=lambda: ctrl.set_control(q, np.zeros(7)))
 
     def recover(self) -> None:
         self._require_connected()
@@ -441,12 +504,14 @@ class FrankyArm(ArmDriver):
     that Ruckig plans within) may not exceed the loop's step cap (0.875): Ruckig then follows the
     shaped targets (0.7) with room to catch up and stays below the velocity watchdog (0.95).
 
-    Streaming: each ``send_plan`` hands franky a new ``JointMotion`` toward the tick's last shaped
-    substep, ``JointState(q, dq)`` with its velocity (franky stops at a waypoint whose target velocity
-    is zero, the default), ``return_when_finished=False``, asynchronously; franky preempts the running
-    motion and re-plans (same control mode), so the 1 kHz loop keeps running. (franky's
-    ``JointImpedanceTracker`` is for references that change every 1 kHz cycle; these change at 20 Hz.)
-    ``send_target`` sends a target to stop at. ``move_to`` runs one blocking ``JointMotion`` with its
+    Streaming: each ``send_plan`` hands franky a new ``JointWaypointMotion`` toward the tick's last
+    shaped substep, ``JointState(q, dq)`` with its velocity (franky stops at a waypoint whose target
+    velocity is zero, the default), reached no earlier than the plan's end (``minimum_time``: a moving
+    target reached early is held still, a velocity jump), ``return_when_finished=False``,
+    asynchronously; franky preempts the running motion and re-plans (same control mode), so the 1 kHz
+    loop keeps running. (franky's ``JointImpedanceTracker`` is for references that change every 1 kHz
+    cycle; these change at 20 Hz.) When the next plan is a substep late, a timer sends a target at rest
+    where the loop's acceleration cap would stop the arm. ``send_target`` sends a target to stop at. ``move_to`` runs one blocking ``JointMotion`` with its
     velocity factor set from ``max_speed``. ``hold`` runs a ``JointStopMotion`` (decelerate within the
     limits and stop; the robot then holds itself). Asynchronous errors are raised by franky on the
     next ``move``: commands then raise DeviceError until ``recover()`` (``recover_from_errors``).
@@ -471,6 +536,11 @@ class FrankyArm(ArmDriver):
         self.relative_dynamics_factor = float(relative_dynamics_factor)
         self.realtime = bool(realtime)
         self.move_tolerance = float(move_tolerance)
+        self.substep_s = 0.01  # the plans' substep (the simulator's physics step)
+        self.applied_limits = PANDA_LIMITS  # the limits set on the robot at connect
+        self.lagging_joints: list[int] = []  # joints whose applied limits are below the shaper's
+        self.late_brakes = 0
+        self._late_timer: threading.Timer | None = None
         self._franky = None
         self._robot = None
         self._fault: str | None = None
@@ -496,23 +566,34 @@ class FrankyArm(ArmDriver):
                 "version, and (with realtime=True) the PREEMPT_RT kernel and rtprio limits"
             ) from e
         try:
-            self._set_panda_limits(robot)
+            self.applied_limits = self._set_panda_limits(robot)
             robot.relative_dynamics_factor = self.relative_dynamics_factor
         except Exception as e:
             raise DeviceError(f"cannot set the Franka's joint limits through franky: {e}") from e
         self._franky, self._robot, self._fault = franky, robot, None
         self._clock.reset()
+        # franky's libfranka 0.9.2 build allows at most 10 rad/s^2 and 5000 rad/s^3 on every joint: below
+        # what the shaper asks of joints 1 and 5-7, which then follow the shaped targets late.
+        followed = self.applied_limits.scaled(self.relative_dynamics_factor)
+        shaped = shaping_limits()
+        self.lagging_joints = [j for j in range(7) if any(
+            getattr(followed, k)[j] < getattr(shaped, k)[j] - 1e-9 for k in ("velocity", "acceleration", "jerk"))]
 
     @staticmethod
-    def _set_panda_limits(robot) -> None:
+    def _set_panda_limits(robot) -> JointLimits:
         """The Panda data sheet's limits, or franky's maximum where that is lower (franky refuses more)."""
-        for name, limit in (("joint_velocity_limit", PANDA_LIMITS.velocity),
-                            ("joint_acceleration_limit", PANDA_LIMITS.acceleration),
-                            ("joint_jerk_limit", PANDA_LIMITS.jerk)):
+        applied = {}
+        for key, name, limit in (("velocity", "joint_velocity_limit", PANDA_LIMITS.velocity),
+                                 ("acceleration", "joint_acceleration_limit", PANDA_LIMITS.acceleration),
+                                 ("jerk", "joint_jerk_limit", PANDA_LIMITS.jerk)):
             dynamics = getattr(robot, name)
-            dynamics.set(np.minimum(np.asarray(limit, dtype=np.float64), np.asarray(dynamics.max, dtype=np.float64)).tolist())
+            value = np.minimum(np.asarray(limit, dtype=np.float64), np.asarray(dynamics.max, dtype=np.float64))
+            dynamics.set(value.tolist())
+            applied[key] = tuple(float(x) for x in value)
+        return JointLimits(**applied)
 
     def disconnect(self) -> None:
+        self._cancel_late_brake()
         if self._robot is not None:
             try:
                 self.hold()
@@ -549,13 +630,45 @@ class FrankyArm(ArmDriver):
         self._require_connected()
         positions, velocities = _checked_plan(positions, velocities, 7)
         f = self._franky
+        self._cancel_late_brake()
         target = f.JointState(positions[-1], velocities[-1])  # arrive moving on, not stopped
-        self._move(f.JointMotion(target, return_when_finished=False), asynchronous=True)
+        # Arrive when the plan does, not earlier: a moving target reached early is then held still, a
+        # velocity jump the robot answers with a reflex.
+        duration_ms = max(1, int(round(1e3 * len(positions) * self.substep_s)))
+        waypoint = f.JointWaypoint(target, minimum_time=f.Duration(duration_ms))
+        self._move(f.JointWaypointMotion([waypoint], return_when_finished=False), asynchronous=True)
+        if np.any(velocities[-1]):
+            # If the next tick's plan is late (one substep after this one ends), stop within the cap.
+            timer = threading.Timer(1e-3 * duration_ms + self.substep_s, self._late_brake,
+                                    args=(positions[-1], velocities[-1]))
+            timer.daemon = True
+            self._late_timer = timer
+            timer.start()
+
+    def _cancel_late_brake(self) -> None:
+        timer, self._late_timer = self._late_timer, None
+        if timer is not None:
+            timer.cancel()
+
+    def _late_brake(self, position: np.ndarray, velocity: np.ndarray) -> None:
+        """From the timer's thread: the loop's next target is late; a target at rest where braking from
+        the last one at the acceleration cap would stop (Ruckig decelerates to it within the limits)."""
+        stop = braking_plan(position, velocity, self._braking_deceleration(), self.substep_s)[0][-1]
+        try:
+            self._move(self._franky.JointMotion(self._franky.JointState(stop), return_when_finished=False),
+                       asynchronous=True)
+        except Exception:  # noqa: BLE001 - a fault (kept by _move): the loop sees it on its next command
+            pass
+        self.late_brakes += 1
+
+    def _braking_deceleration(self) -> np.ndarray:
+        return np.minimum(_ARM_BRAKING_DECELERATION, self.relative_dynamics_factor * np.asarray(self.applied_limits.acceleration))
 
     def move_to(self, q: np.ndarray, max_speed: float) -> None:
         self._require_connected()
         q = _checked_vector(q, 7, "arm target")
         speed = _checked_speed(max_speed)
+        self._cancel_late_brake()
         f = self._franky
         # Factors multiply (robot x motion): the motion's share that keeps every joint under max_speed.
         v_max = float(np.max(np.asarray(self._robot.joint_velocity_limit.get(), dtype=np.float64)))  # as set at connect
@@ -571,11 +684,13 @@ class FrankyArm(ArmDriver):
 
     def hold(self) -> None:
         self._require_connected()
+        self._cancel_late_brake()
         if self._fault is None and self._robot.is_in_control:
             self._move(self._franky.JointStopMotion(), asynchronous=False)
 
     def recover(self) -> None:
         self._require_connected()
+        self._cancel_late_brake()
         try:
             if self._robot.is_in_control:
                 self._robot.stop()
@@ -852,9 +967,10 @@ class AllegroRosHand(HandDriver):
     What the PD node does that a driver must answer: it applies zero torque (the hand is limp) until
     the first ``joint_cmd`` arrives, so ``connect`` sends the measured position as the first command;
     it publishes positions through its smoothing filter (``f = 0.6 f + 0.198 (q_prev + q)``, a
-    steady-state gain of 0.99: a joint at 1.5 rad reads 1.485), so reported positions and velocities are
-    divided by ``state_filter_gain`` (1.0 for a node without that filter); the filter's lag (two of the
-    node's cycles on a ramp) stays. ``effort`` in its states is the commanded torque, not a measurement.
+    steady-state gain of 0.99: a joint at 1.5 rad reads 1.485) and drives that filtered position to the
+    command, so reported positions and velocities are divided by ``state_filter_gain`` and commands
+    multiplied by it (1.0 for a node without that filter); the filter's lag (two of the node's cycles on
+    a ramp) stays. ``effort`` in its states is the commanded torque, not a measurement.
     ``move_to`` interpolates targets at ``command_rate`` Hz at a bounded joint speed (blocking);
     ``hold`` re-sends the last target (a grasp squeezes by aiming inside the object), or the measured
     position before any target.
@@ -970,7 +1086,8 @@ class AllegroRosHand(HandDriver):
         msg = self._msg_type()
         msg.header.stamp = self._rospy.Time.now()
         msg.name = list(self.joint_names)
-        msg.position = [float(x) for x in q]  # no velocity/effort: the PD node rejects position + effort
+        # The node's PD drives its filtered position (the gain times the real one) to the command.
+        msg.position = [float(x) * self.state_filter_gain for x in q]  # no effort: position + effort is refused
         self._pub.publish(msg)
 
     def send_target(self, q: np.ndarray) -> None:

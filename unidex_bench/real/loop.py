@@ -32,12 +32,12 @@ import torch
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS
 from unidex_bench.agents.robot_description import build_robot_description, joint_limits
-from unidex_bench.agents.target_shaping import JointLimits, TargetShaper, shaping_limits
+from unidex_bench.agents.target_shaping import ROBOT_LIMITS, JointLimits, TargetShaper, shaping_limits
 from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpaceIK, default_arm_ik, default_hand_ik
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.real.drivers import DeviceError, Rig
 from unidex_bench.real.observation import ObservationBuilder, base_to_world
-from unidex_bench.real.safety import ArmVelocityWatchdog, SafetyConfig, SafetyFilter, SafetyStop
+from unidex_bench.real.safety import STEP_CAP_FRACTION, ArmVelocityWatchdog, SafetyConfig, SafetyFilter, SafetyStop
 from unidex_bench.real.trial_log import TrialLog
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 from unidex_bench.tasks.robot_table_scene import SIM_FREQ
@@ -218,6 +218,10 @@ class DeploymentLoop:
         self.safety = SafetyFilter(config.safety, self.ik.lower.numpy(), self.ik.upper.numpy(),
                                    observer.forward_kinematics, n_arm=len(ARM_JOINTS))
         self.shaper = None if config.shaping is None else TargetShaper(config.shaping, config.period / config.substeps)
+        # The path toward a target the filter bounded or braked to: shaped too, at the filter's caps (0.875 of the
+        # robot's limits), so that within a tick as between ticks no substep asks for more than the caps allow.
+        self.cap_shaper = None if config.shaping is None else TargetShaper(
+            ROBOT_LIMITS.scaled(STEP_CAP_FRACTION), config.period / config.substeps)
         self._pending_call: threading.Thread | None = None  # a timed-out policy call still running
         # Between ticks on hardware: the arm's velocities polled faster than the loop runs (see safety.py).
         self._send_lock = threading.Lock()
@@ -357,6 +361,8 @@ class DeploymentLoop:
         finally:
             if self.watchdog is not None:
                 self.watchdog.stop()
+                result.extras.update(watchdog_polls=self.watchdog.polls,
+                                     watchdog_max_gap_ms=round(1e3 * self.watchdog.max_gap_s, 2))
             self.hold()  # after a stop, and at the end of every run: the operator judges the hold
         result.wall_s = time.monotonic() - wall0
         if log is not None:
@@ -370,23 +376,34 @@ class DeploymentLoop:
             return None
         # inside the filter's joint-limit margins, so that the filter's routine clamp never cuts a plan
         target = np.clip(q_ik, self.safety.lower, self.safety.upper)
+        self._shaper_before = {k: v.copy() for k, v in self.shaper.get_state().items()}  # if the filter binds
         positions, velocities = self.shaper.plan(target[None], self.config.substeps)
         return positions[:, 0], velocities[:, 0]
 
     def _send(self, check, plan) -> None:
-        """The shaped plan when the safety filter passed its end unchanged; else the filter's target (bounded,
-        or braking after a rejection) reached at the filter's constant rate over the tick, from which the
-        shaper then continues at that rate. Nothing is sent once the velocity watchdog has tripped."""
+        """The shaped plan when the safety filter passed its end unchanged; else a path shaped at the filter's
+        caps toward the filter's target (bounded, or braking after a rejection), which the next check starts
+        from. Nothing is sent once the velocity watchdog has tripped."""
         n = len(ARM_JOINTS)
         if plan is None or check.rejected or check.limited:
             if self.shaper is None:
                 plan = None  # unshaped (task version 3's controllers): the bare targets
             else:
-                step = self.safety.last_step
-                fractions = np.arange(1, self.config.substeps + 1)[:, None] / self.config.substeps
-                plan = (check.sent - step + fractions * step, np.repeat(step[None] / self.config.period,
-                                                                          self.config.substeps, 0))
-                self.shaper.follow(check.sent[None], plan[1][-1][None])
+                cap = self.cap_shaper
+                # from the tick's start: the shaper's own plan for it (if any) is not what is sent
+                cap.set_state(self._shaper_before if plan is not None else self.shaper.get_state())
+                if check.rejected:  # braking: straight for where the filter's brake stops, landing on it exactly
+                    target = np.clip(check.sent + self.safety.braking_distance(self.safety.last_step),
+                                     self.safety.lower, self.safety.upper)
+                    cap.held = cap.position * 0 + target
+                else:  # bounded: from where the path is, not from the IK's last (unreached) target
+                    target = check.sent
+                    cap.held = cap.position * 1
+                positions, velocities = cap.plan(target[None], self.config.substeps)
+                plan = (positions[:, 0], velocities[:, 0])
+                self.shaper.set_state(self.cap_shaper.get_state())  # it brings a faster state down at its limit
+                self.safety.moved_to(plan[0][-1])
+                check.sent = plan[0][-1].copy()
         with self._send_lock:
             if self.watchdog is not None and self.watchdog.tripped:
                 raise SafetyStop("velocity", self.watchdog.tripped)

@@ -170,6 +170,13 @@ class SafetyFilter:
         self._accept(q)
         return q
 
+    def moved_to(self, q: np.ndarray) -> None:
+        """The tick's target ended at ``q`` instead of the one the check sent (the loop's shaped path toward a
+        bounded or braking target, within the caps, may fall short of it): the next check starts there."""
+        previous = self.last_safe - self.last_step
+        self.last_safe = np.asarray(q, dtype=np.float64).copy()
+        self.last_step = self.last_safe - previous
+
     def _reject(self, why: str) -> TargetCheck:
         self.rejected_in_a_row += 1
         return TargetCheck(sent=self.brake(), rejected=[why])
@@ -238,7 +245,7 @@ class SafetyFilter:
 
     def check_velocity(self, dq: np.ndarray) -> str | None:
         dq = np.abs(np.asarray(dq, dtype=np.float64))
-        over = dq > self.velocity_cap
+        over = ~(dq <= self.velocity_cap)  # NaN is over
         if over.any():
             return f"joint velocity above its cap at joints {np.flatnonzero(over).tolist()} (max {dq.max():.2f} rad/s)"
         return None
@@ -258,11 +265,12 @@ class ArmVelocityWatchdog:
         self.arm, self.cap, self.period, self.on_trip = arm, np.asarray(velocity_cap, float), 1.0 / float(hz), on_trip
         self.tripped: str | None = None
         self.polls = 0
+        self.max_gap_s = 0.0  # the longest time between two polls (Python threads share the GIL)
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        self.tripped, self.polls = None, 0
+        self.tripped, self.polls, self.max_gap_s = None, 0, 0.0
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="arm-velocity-watchdog", daemon=True)
         self._thread.start()
@@ -274,15 +282,18 @@ class ArmVelocityWatchdog:
             self._thread = None
 
     def _run(self) -> None:
-        next_poll = time.monotonic()
+        next_poll, last = time.monotonic(), None
         while not self._stop.is_set():
             try:
                 dq = np.abs(np.asarray(self.arm.get_state().velocity, dtype=np.float64))
             except Exception:  # noqa: BLE001 - the loop reads the same driver next tick and stops on it
                 dq = None
             self.polls += 1
-            if dq is not None and dq.shape == self.cap.shape and (dq > self.cap).any():
-                over = np.flatnonzero(dq > self.cap).tolist()
+            now = time.monotonic()
+            self.max_gap_s = max(self.max_gap_s, now - last) if last is not None else 0.0
+            last = now
+            if dq is not None and dq.shape == self.cap.shape and (~(dq <= self.cap)).any():
+                over = np.flatnonzero(~(dq <= self.cap)).tolist()
                 self.tripped = (f"arm joint velocity above its cap at joints {over} (max {dq.max():.2f} rad/s), "
                                 f"seen between ticks")
                 self.on_trip(self.tripped)
