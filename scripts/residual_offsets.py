@@ -43,7 +43,7 @@ class ScriptedOffset(Policy):
         c = ResidualConfig()
         self.per_step = (c.scale() * c.dt).numpy().astype(np.float64)  # the residual's move at |u| = 1
 
-    def reset(self, num_envs, seeds=None):
+    def reset(self, num_envs, keys=None):
         self.n, self.lowest_wrist = num_envs, None
 
     def act(self, obs):

@@ -13,7 +13,7 @@ import pytest
 
 from unidex_bench.evaluation import results as res
 from unidex_bench.evaluation.policy import Policy, RandomPolicy, ReferenceReplayPolicy
-from unidex_bench.evaluation.protocol import EVAL_SEEDS, TRAIN_SEED_LIMIT, trials
+from unidex_bench.evaluation.protocol import EVAL_SEEDS, TRAIN_SEED_LIMIT, trial_key, trials
 from unidex_bench.evaluation.remote import RemotePolicy, serve
 from unidex_bench.evaluation.runner import check_action, evaluate, load_records
 from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, load_policy, save_checkpoint
@@ -104,14 +104,14 @@ def test_same_seeds_same_records_and_resume_loses_nothing(replay_runs):
 
 @dataclass
 class ReplayOrRandom(RandomPolicy):
-    """Replays the reference on the trials of ``replay_seeds`` and acts at random on the others."""
+    """Replays the reference on the trials whose keys are ``replay_keys`` and acts at random on the others."""
 
     name = "replay_or_random"
-    replay_seeds: tuple = ()
+    replay_keys: tuple = ()
 
-    def reset(self, num_envs: int, seeds=None) -> None:
-        super().reset(num_envs, seeds)
-        self._replay = np.array([s in self.replay_seeds for s in seeds])
+    def reset(self, num_envs: int, keys=None) -> None:
+        super().reset(num_envs, keys)
+        self._replay = np.array([k in self.replay_keys for k in keys])
 
     def act(self, obs):
         return np.where(self._replay[:, None], 0.0, super().act(obs)).astype(np.float32)
@@ -124,13 +124,14 @@ def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_th
     from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, HOLD_STEPS
 
     ts = trials(["005_tomato_soup_can"], 1, 2)
-    policy = ReplayOrRandom(replay_seeds=(ts[0].seed,))
+    secret = b"one trial-key secret for the three runs"  # so that the random trial draws alike in each
+    policy = ReplayOrRandom(replay_keys=(trial_key(secret, ts[0].seed),))
     refs = "scripted-v1"  # whose replay lifts the soup can: one trial succeeds, the other does not
     full = evaluate(policy, ts, tmp_path / "full.jsonl", workers=1, progress=False, stop_when_decided=False,
-                    identity=dict(policy=policy.name), references=refs)
+                    identity=dict(policy=policy.name), references=refs, key_secret=secret)
     batch2 = evaluate(policy, ts, tmp_path / "b2.jsonl", workers=2, progress=False, identity=dict(policy=policy.name),
-                      references=refs)
-    alone = evaluate(policy, ts, tmp_path / "b1.jsonl", workers=1, progress=False, references=refs)
+                      references=refs, key_secret=secret)
+    alone = evaluate(policy, ts, tmp_path / "b1.jsonl", workers=1, progress=False, references=refs, key_secret=secret)
     assert [full[t.key]["success_once"] for t in ts] == [True, False]  # both ends of the decision are covered
     for t in ts:
         assert batch2[t.key]["success_once"] == full[t.key]["success_once"]
@@ -299,11 +300,11 @@ import os
 import numpy as np
 
 class CrashOnSeed:
-    """Reference replay that kills its own process on the trial seeded CRASH_SEED."""
+    """Reference replay that kills its own process on the trial whose key is CRASH_KEY."""
     name, obs_mode, control_mode, action_dim = "crash_on_seed", "state", "pd_wrist_fingertip_residual", 18
 
-    def reset(self, num_envs, seeds=None):
-        if int(os.environ["CRASH_SEED"]) in list(seeds or []):
+    def reset(self, num_envs, keys=None):
+        if int(os.environ["CRASH_KEY"]) in list(keys or []):
             os._exit(3)
         self.n = num_envs
 
@@ -340,10 +341,11 @@ def test_the_policy_inside_each_worker_gives_a_single_process_records_trial_for_
     (tmp_path / "crashing_policy.py").write_text(CRASHING_POLICY)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
-    monkeypatch.setenv("CRASH_SEED", str(ts[1].seed))
+    secret = b"this test's trial-key secret"  # fixed, so that the policy can tell the trial by its key
+    monkeypatch.setenv("CRASH_KEY", str(trial_key(secret, ts[1].seed)))
     spec = "crashing_policy:CrashOnSeed"
     recs = evaluate_in_workers(dict(spec=spec), prepare_policy(spec), ts, tmp_path / "crash.jsonl", workers=2,
-                               progress=False)
+                               progress=False, key_secret=secret)
     assert set(recs) == {t.key for t in ts}
     assert recs[ts[1].key]["error"] == "worker process died running this trial alone" and not recs[ts[1].key]["success_once"]
     assert all(recs[t.key]["error"] is None for t in (ts[0], ts[2]))

@@ -11,7 +11,7 @@ import torch
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualController
 from unidex_bench.cli import main
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy
-from unidex_bench.evaluation.protocol import EVAL_SEEDS, MAX_SEED, TRAIN_SEED_LIMIT, Trial, trials
+from unidex_bench.evaluation.protocol import EVAL_SEEDS, MAX_SEED, PROTOCOL_VERSION, TRAIN_SEED_LIMIT, Trial, trials
 from unidex_bench.evaluation.run import run_evaluation
 from unidex_bench.evaluation.runner import EpisodeOutcome, RecordsMismatch, check_identity, evaluate
 from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, save_checkpoint
@@ -81,12 +81,13 @@ def test_two_checkpoints_of_one_name_make_two_results_with_provenance(tmp_path):
     results = [json.loads(f.read_text()) for f in files]
     assert results[0]["policy"]["checkpoint_sha256"] != results[1]["policy"]["checkpoint_sha256"]
     r = results[0]
-    assert r["config"]["protocol"]["version"] == 2 and r["config"]["task"]["version"] == TASK_VERSION
+    assert r["config"]["protocol"]["version"] == PROTOCOL_VERSION == 3 and r["config"]["task"]["version"] == TASK_VERSION
     assert r["config"]["references"]["id"] == "synthesized-v3" and len(r["config"]["references"]["sha256"]) == 64
     assert r["config"]["task"]["residual"]["wrist_pos_bound"] == 0.10 and r["config"]["device"].startswith("cpu")
     assert {"mani-skill", "sapien", "torch", "torchrl"} <= set(r["versions"]) and "code_diff_sha256" in r
     assert r["cpu"]  # the CPU model: PhysX's CPU results differ between models
     assert len(list((tmp_path / "lb" / "records").glob("*.identity.json"))) == 2
+    assert len(list((tmp_path / "lb" / "records").glob("*.trial_keys"))) == 2  # each run's own secret
 
 
 def test_publish_refuses_a_dirty_run_and_copies_a_clean_one(tmp_path):

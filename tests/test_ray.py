@@ -14,6 +14,7 @@ from unidex_bench.evaluation.policy import ReferenceReplayPolicy  # noqa: E402
 from unidex_bench.evaluation.protocol import trials  # noqa: E402
 from unidex_bench.evaluation.runner import evaluate_in_workers, load_records  # noqa: E402
 from unidex_bench.evaluation.submission import prepare_policy  # noqa: E402
+from ray_policies import TEST_KEY_SECRET  # noqa: E402  (tests/ is on the path, as the cluster's workers have it)
 
 TESTS = Path(__file__).parent
 
@@ -60,7 +61,7 @@ def test_a_killed_worker_is_retried_and_loses_or_repeats_nothing(cluster, local_
     ts = trials(["005_tomato_soup_can"], 1, 2)
     path = tmp_path / "r.jsonl"
     recs = evaluate_on_ray(dict(spec="ray_policies:dies_once"), prepare_policy("reference_replay"), ts, path,
-                           shard_size=2, progress=False)
+                           shard_size=2, progress=False, key_secret=TEST_KEY_SECRET)
     assert (cluster / "died").exists()  # the worker did die mid-trial
     assert recs == {t.key: local_records[t.key] for t in ts}
     assert len(path.read_text().splitlines()) == 2
@@ -130,7 +131,7 @@ def test_a_specialist_sweep_runs_one_resumable_job_per_object_on_the_cluster(clu
 def test_a_trial_that_always_kills_its_worker_fails_alone(cluster, local_records, tmp_path):
     ts = trials(["005_tomato_soup_can"], 1, 2)  # the first is KILL_SEED's trial
     recs = evaluate_on_ray(dict(spec="ray_policies:dies_always"), prepare_policy("reference_replay"), ts,
-                           tmp_path / "r.jsonl", shard_size=2, max_retries=1, progress=False)
+                           tmp_path / "r.jsonl", shard_size=2, max_retries=1, progress=False, key_secret=TEST_KEY_SECRET)
     assert recs[ts[0].key]["error"].startswith("worker process died running this trial alone")
     assert not recs[ts[0].key]["success_once"]
     assert recs[ts[1].key] == local_records[ts[1].key]  # its shard-mate ran alone and is unaffected

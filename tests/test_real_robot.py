@@ -67,7 +67,7 @@ class HoldStill(Policy):
     def __init__(self, fault=None, at: int = 3):
         self.fault, self.at = fault, at
 
-    def reset(self, num_envs, seeds=None):
+    def reset(self, num_envs, keys=None):
         self.t, self.target = 0, None
 
     def act(self, obs):

@@ -299,7 +299,7 @@ class _CountingPolicy:
     def __init__(self, residual):
         self.residual, self.steps = np.asarray(residual, np.float32), 0
 
-    def reset(self, num_envs, seeds=None):
+    def reset(self, num_envs, keys=None):
         self.n = num_envs
 
     def act(self, obs):

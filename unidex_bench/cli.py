@@ -186,6 +186,20 @@ def main(argv=None) -> int:
     ev.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
                     help="the task version to evaluate on (default: the current one; 4 shapes every joint target to "
                     "the robot's speed limits, 3 does not); recorded, and never pooled across")
+    ev.add_argument("--seed-set", default="public", metavar="public|private:FILE",
+                    help="public: the published evaluation seeds; private:FILE: --seeds x --trials trials per object "
+                    "drawn from the organizer's secret in FILE (never published; the records keep keyed digests)")
+    ar = sub.add_parser("artifacts", help="which published rows can be re-run from the repository: "
+                        "leaderboards/ARTIFACTS.md")
+    ar.add_argument("--out", type=Path, default=None, help="where to write it (default: leaderboards/ARTIFACTS.md)")
+    ve = sub.add_parser("verify", help="re-run K random trials of a published run from its artifact and compare them "
+                        "with its records, trial by trial (non-zero exit on a mismatch)")
+    ve.add_argument("run_file", type=Path, help="a published run file, <board>/runs/<run>.json")
+    ve.add_argument("--trials", type=POSITIVE, default=10, help="how many of its trials to re-run")
+    ve.add_argument("--seed", type=int, default=0, help="which trials: random.Random(seed) chooses them")
+    ve.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
+    ve.add_argument("--seed-set", default=None, metavar="private:FILE",
+                    help="a run on a private seed set: its secret (only the organizer has it)")
     srv = sub.add_parser("serve", help="serve a local policy over a websocket (msgpack arrays)")
     srv.add_argument("--policy", default="reference_replay")
     srv.add_argument("--host", default="127.0.0.1")
@@ -351,7 +365,25 @@ def _dispatch(args) -> int:
                        timeout=args.timeout, device=args.device, temporal_ensemble=args.temporal_ensemble,
                        videos=args.videos, references=args.references, precision=args.precision,
                        compile=args.compile, full_episodes=args.full_episodes, executor=args.executor,
-                       address=args.address, task_version=args.task_version)
+                       address=args.address, task_version=args.task_version, seed_set=args.seed_set)
+    elif args.command == "artifacts":
+        from unidex_bench.leaderboards.artifacts import write_inventory
+
+        print(f"wrote {write_inventory(args.out) if args.out else write_inventory()}")
+    elif args.command == "verify":
+        from unidex_bench.evaluation.verify import VerificationError, format_report, verify_run
+
+        secret = None
+        if args.seed_set is not None:
+            if not args.seed_set.startswith("private:"):
+                raise UserError(f"--seed-set {args.seed_set!r}: verify takes private:FILE (public runs need none)")
+            secret = args.seed_set[len("private:"):]
+        try:
+            report = verify_run(args.run_file, args.trials, args.seed, args.workers, secret)
+        except VerificationError as e:
+            raise UserError(str(e)) from None
+        print(format_report(report))
+        return 0 if report["ok"] else 1
     elif args.command == "serve":
         from unidex_bench.evaluation.remote import serve
         from unidex_bench.evaluation.submission import load_policy

@@ -24,6 +24,7 @@ import numpy as np
 import torch
 
 from unidex_bench.agents.panda_allegro import FINGER_NAMES
+from unidex_bench.evaluation.protocol import trial_key
 from unidex_bench.paths import REPO_ROOT
 from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix, rotation_angle
 
@@ -152,7 +153,7 @@ def run_grasp_demo(out: Path, seed: int = 0, render: bool = True, object_id: str
     env = gym.make(f"UniDexGraspLift-{object_id}-v1", **kwargs)
     obs, _ = env.reset(seed=seed)
     if policy is not None:
-        policy.reset(1, [seed])
+        policy.reset(1, [trial_key(b"demo", seed)])  # a key, never the seed (protocol version 3)
     u = env.unwrapped
     ref = u._reference_pools[object_id][int(u.ref_index[0])]
     starts = ref.provenance["phase_starts"]

@@ -128,9 +128,9 @@ class BaselinePolicy(Policy):
                         temporal_ensemble_k=self.cfg.temporal_ensemble_k if self.cfg.temporal_ensemble else None)
         return meta
 
-    def reset(self, num_envs: int, seeds=None) -> None:
+    def reset(self, num_envs: int, keys=None) -> None:
         self._n, self._t = num_envs, 0
-        self._generators = _generators(seeds, num_envs)
+        self._generators = _generators(keys, num_envs)
         self._chunks: deque = deque(maxlen=getattr(self.cfg, "chunk", 1))  # ACT: predictions, oldest first
         self._queue: list[torch.Tensor] = []  # open-loop actions still to execute
         self._history: deque | None = None  # DP / BC-T observation frames

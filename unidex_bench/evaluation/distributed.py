@@ -171,14 +171,15 @@ def run_shard(recipe: dict, obs_mode: str, control_mode: str, shard: list[Trial]
 
 def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, address: str | None = None,
                     shard_size: int = 10, max_retries: int = 3, progress: bool = True, identity: dict | None = None,
-                    references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
+                    references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION,
+                    key_secret: bytes | None = None) -> dict[str, dict]:
     """``runner.evaluate_in_workers`` with Ray tasks as the workers: every trial not yet in ``records_path``
     runs on the cluster at ``address`` (None: the one this process is connected to, else a new local
     one; "auto": the cluster of this machine); returns all records by key."""
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    done, todo = _open_records(records_path, trials, identity, stop_when_decided)
+    done, todo = _open_records(records_path, trials, identity, stop_when_decided, key_secret)
     if not todo:
         return done
     ray = connect(address)

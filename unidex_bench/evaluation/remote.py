@@ -1,9 +1,10 @@
 """Remote policies over a websocket with msgpack-encoded arrays (the openpi pattern, no pickle).
 
 Protocol: on connect the server sends its metadata (name, obs_mode, control_mode, action_dim). The
-client then sends {"id", "cmd": "reset", "num_envs", "seeds"} or {"id", "cmd": "act", "obs"} and gets back
+client then sends {"id", "cmd": "reset", "num_envs", "keys"} or {"id", "cmd": "act", "obs"} and gets back
 {"id", "ok": true} / {"id", "action": array} or {"id", "error": text}. Arrays travel as
-{"__ndarray__", dtype, shape}.
+{"__ndarray__", dtype, shape}. ``keys`` are the episodes' random keys (``Policy.reset``), never the trial
+seeds; a server that still reads "seeds" gets None and draws as for keys 0 .. n-1.
 
 Robustness (a late, lost or malformed reply must never become the answer to another request):
 - every request carries a fresh id and the server echoes it; replies with another id (a late answer to
@@ -67,7 +68,7 @@ def serve(policy: Policy, host: str = "127.0.0.1", port: int = 8765, ready=None,
                 req = unpack(message)
                 request_id = req.get("id")
                 if req.get("cmd") == "reset":
-                    policy.reset(int(req["num_envs"]), req.get("seeds"))
+                    policy.reset(int(req["num_envs"]), req.get("keys"))
                     ws.send(pack({"id": request_id, "ok": True}))
                 elif req.get("cmd") == "act":
                     ws.send(pack({"id": request_id, "action": np.asarray(policy.act(req["obs"]), dtype=np.float32)}))
@@ -190,8 +191,8 @@ class RemotePolicy(Policy):
             pass
         self._ws = None
 
-    def reset(self, num_envs: int, seeds=None) -> None:
-        self._call({"cmd": "reset", "num_envs": num_envs, "seeds": list(seeds) if seeds is not None else None},
+    def reset(self, num_envs: int, keys=None) -> None:
+        self._call({"cmd": "reset", "num_envs": num_envs, "keys": [int(k) for k in keys] if keys is not None else None},
                    retry_on_reconnect=True)
 
     def act(self, obs) -> np.ndarray:

@@ -5,13 +5,15 @@ from __future__ import annotations
 
 import os
 import sys
+from dataclasses import replace
 from pathlib import Path
 
-from unidex_bench.evaluation.protocol import protocol_info
+from unidex_bench.evaluation.protocol import (PRIVATE, load_private_secret, private_seed_set_id, private_trials,
+                                              protocol_info)
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers,
-                                            evaluation_identity, identity_hash, with_episode_end)
+                                            evaluation_identity, identity_hash, trial_key_secret, with_episode_end)
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
 from unidex_bench.references.sets import reference_set_for_policy
@@ -40,7 +42,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                    timeout: float = 30.0, quiet: bool = False, device: str = "cpu",
                    temporal_ensemble: bool | None = None, videos: int = 0, references=None,
                    precision: str = "fp32", compile: bool = False, full_episodes: bool = False,
-                   executor: str = "local", address: str | None = None, task_version: int | None = None):
+                   executor: str = "local", address: str | None = None, task_version: int | None = None,
+                   seed_set: str = "public"):
     """``temporal_ensemble``: switch ACT's temporal ensembling on or off (None: the checkpoint's setting);
     the setting is part of the policy's metadata in the result, and "_no_te" ends the default run name
     when it is off. ``videos``: record the first K trials per object as MP4 under ``out/videos/<run>``.
@@ -53,10 +56,19 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     ``executor``: "local" (``workers`` processes on this machine) or "ray" (the trials sharded as Ray tasks
     on the cluster at ``address``; the same records trial for trial, so a run resumes under either).
     ``task_version``: the task version to evaluate on (None: the current one, ``TASK_VERSION``); recorded
-    in the identity, so records of two versions never pool."""
+    in the identity, so records of two versions never pool. ``seed_set``: "public" (the published
+    evaluation seeds) or "private:<secret file>" (``seeds x trials`` trials per object drawn from the
+    organizer's secret; the records hold keyed digests instead of seeds, and the identity and the run
+    file name the set by a fingerprint of the secret)."""
     objects = list(objects or SEEN_OBJECTS)
     for object_id in objects:
         get_spec(object_id)  # an unknown id fails here, before any worker starts
+    if seed_set == "public":
+        private_secret = None
+    elif seed_set.startswith(f"{PRIVATE}:") and len(seed_set) > len(PRIVATE) + 1:
+        private_secret = load_private_secret(seed_set[len(PRIVATE) + 1:])
+    else:
+        raise ValueError(f"seed set {seed_set!r}: use 'public' or 'private:<secret file>'")
     if device not in ("cpu", "cuda"):
         raise ValueError(f"device {device!r}: choose 'cpu' (a fresh CPU scene per trial) or 'cuda' (batched GPU "
                          "simulation); the two are not bit-equal, so the choice is explicit and recorded")
@@ -80,12 +92,18 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     in_workers = device == "cpu" and not remote
     if in_workers:
         identity["execution"] = IN_WORKERS
+    if private_secret is not None:  # another set of trials: never pooled with the public ones
+        identity["protocol"] = dict(identity["protocol"], seed_set=private_seed_set_id(private_secret))
     identity = with_episode_end(identity, not full_episodes)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
-    run = run or f"{policy.name}_{seeds}x{trials}{tags}_{identity_hash(identity)[:8]}"
+    set_tag = "" if private_secret is None else f"_{PRIVATE}"
+    run = run or f"{policy.name}_{seeds}x{trials}{set_tag}{tags}_{identity_hash(identity)[:8]}"
     records_path = Path(out) / "records" / f"{run}.jsonl"
-    all_trials = protocol_trials(objects, seeds, trials)
+    if private_secret is None:
+        all_trials = protocol_trials(objects, seeds, trials)
+    else:
+        all_trials = private_trials(objects, private_secret, seeds * trials)
     if executor == "ray":
         from unidex_bench.evaluation.distributed import evaluate_on_ray
 
@@ -101,7 +119,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     wanted = {t.key for t in all_trials}
     records = {k: v for k, v in records.items() if k in wanted}
     table = per_object(records)
-    config = dict(objects=objects, seeds=seeds, trials_per_seed=trials, protocol=protocol_info(objects, seeds, trials),
+    seed_set_name = "public" if private_secret is None else identity["protocol"]["seed_set"]
+    config = dict(objects=objects, seeds=seeds, trials_per_seed=trials,
+                  protocol=protocol_info(objects, seeds, trials, seed_set_name),
                   task=identity["task"], references=identity["references"], device=_device_name(device),
                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu", workers=workers,
                   episodes="full" if full_episodes else END_WHEN_DECIDED, executor=_executor_info(executor, address),
@@ -110,7 +130,9 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 
-        record_videos(policy, protocol_trials(objects, seeds, trials), Path(out) / "videos" / run, per_object=videos,
+        secret = trial_key_secret(records_path)
+        keyed = [t if t.secret else replace(t, secret=secret) for t in all_trials]
+        record_videos(policy, keyed, Path(out) / "videos" / run, per_object=videos,
                       references=references)
     readme, page = rebuild(out)
     if not quiet:

@@ -25,6 +25,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+import secrets
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -234,19 +236,48 @@ def with_episode_end(identity: dict, stop_when_decided: bool) -> dict:
     return dict(identity, episodes=END_WHEN_DECIDED) if stop_when_decided else identity
 
 
+def trial_key_secret_path(records_path: Path) -> Path:
+    return Path(records_path).with_suffix(".trial_keys")
+
+
+def trial_key_secret(records_path: Path, secret: bytes | None = None) -> bytes:
+    """The secret the trial keys of ``records_path`` are derived with (``protocol.trial_key``), kept beside
+    the records and never sent to a policy: read it, or write ``secret`` (None: 32 random bytes) when the
+    records are new. A resumed run, and ``verify``, reuse it, so a stochastic policy draws the same noise."""
+    from unidex_bench.paths import atomic_write_text
+
+    path = trial_key_secret_path(records_path)
+    if path.is_file():
+        stored = bytes.fromhex(path.read_text().strip())
+        if secret is not None and secret != stored:
+            raise RecordsMismatch(f"{records_path}'s trials were keyed with another trial-key secret ({path}); "
+                                  "use another run name (--run) or --out")
+        return stored
+    secret = secrets.token_bytes(32) if secret is None else bytes(secret)
+    Path(records_path).parent.mkdir(parents=True, exist_ok=True)
+    atomic_write_text(path, secret.hex() + "\n")
+    return secret
+
+
 def _open_records(records_path: Path, trials: list[Trial], identity: dict | None,
-                  stop_when_decided: bool) -> tuple[dict, list[Trial]]:
-    """(the finished records by key, the trials still to run); checks or writes the identity first."""
+                  stop_when_decided: bool, key_secret: bytes | None = None) -> tuple[dict, list[Trial]]:
+    """(the finished records by key, the trials still to run, each with its trial-key secret); checks or
+    writes the identity first. Trials of a private set bring their own secret."""
     records_path.parent.mkdir(parents=True, exist_ok=True)
     if identity is not None:
         check_identity(records_path, with_episode_end(identity, stop_when_decided))
     done = load_records(records_path)
-    return done, [t for t in trials if t.key not in done]
+    todo = [t for t in trials if t.key not in done]
+    if any(not t.secret for t in todo):
+        secret = trial_key_secret(records_path, key_secret)
+        todo = [t if t.secret else replace(t, secret=secret) for t in todo]
+    return done, todo
 
 
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
              device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
-             references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
+             references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION,
+             key_secret: bytes | None = None) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
@@ -255,12 +286,13 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     ``references``: the reference set the trials draw from (a set name or folder; None: the default set),
     the one ``identity`` records; ``task_version`` the task's version, too. ``stop_when_decided``: end each trial once its outcome is decided
     (``EpisodeOutcome``); False: run all EPISODE_STEPS. ``identity`` is checked as ``with_episode_end`` marks it.
+    ``key_secret``: the trial-key secret of new records (None: a random one; see ``trial_key_secret``).
     """
     import gymnasium as gym
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    done, todo = _open_records(records_path, trials, identity, stop_when_decided)
+    done, todo = _open_records(records_path, trials, identity, stop_when_decided, key_secret)
     if not todo:
         return done
     if device == "cuda":
@@ -298,7 +330,8 @@ IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` fo
 
 def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
                         progress: bool = True, identity: dict | None = None, references=None,
-                        stop_when_decided: bool = True, task_version: int = TASK_VERSION) -> dict[str, dict]:
+                        stop_when_decided: bool = True, task_version: int = TASK_VERSION,
+                        key_secret: bytes | None = None) -> dict[str, dict]:
     """``evaluate`` on the CPU with the policy inside each of ``workers`` processes: every worker prepares
     its own copy from ``recipe`` (``submission.prepare_policy``'s arguments) and rolls out whole trials,
     one env each, so no control step waits on a round trip to this process, and a neural policy runs at
@@ -313,7 +346,7 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
     from tqdm import tqdm
 
     records_path = Path(records_path)
-    done, todo = _open_records(records_path, trials, identity, stop_when_decided)
+    done, todo = _open_records(records_path, trials, identity, stop_when_decided, key_secret)
     if not todo:
         return done
     workers = max(1, min(workers, len(todo)))
@@ -425,9 +458,10 @@ def _run_group(sim: _Simulation, policy: Policy, object_id: str, group: list[Tri
     seed), so only a trial that fails by itself is recorded as failed, with the error."""
     for start in range(0, len(group), n):
         batch = group[start : start + n]
-        seeds = [t.seed for t in batch] + [batch[-1].seed] * (n - len(batch))  # pad the last batch
+        padded = batch + [batch[-1]] * (n - len(batch))  # pad the last batch
         try:
-            recs = _run_batch(sim.venv, policy, object_id, seeds, n, stop_when_decided)
+            recs = _run_batch(sim.venv, policy, object_id, [t.seed for t in padded], [t.policy_key for t in padded], n,
+                              stop_when_decided)
         except Exception:
             sim.restart()
             recs = [_run_alone(sim, policy, object_id, t, n, stop_when_decided) for t in batch]
@@ -438,7 +472,7 @@ def _run_group(sim: _Simulation, policy: Policy, object_id: str, group: list[Tri
 def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n: int,
                stop_when_decided: bool = False) -> dict:
     try:
-        return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, n, stop_when_decided)[0]
+        return _run_batch(sim.venv, policy, object_id, [trial.seed] * n, [trial.policy_key] * n, n, stop_when_decided)[0]
     except Exception as e:
         sim.restart()
         return EpisodeOutcome(1).records([f"simulation failed: {type(e).__name__}: {e}"])[0]
@@ -447,7 +481,7 @@ def _run_alone(sim: _Simulation, policy: Policy, object_id: str, trial: Trial, n
 def _record(batch: list[Trial], recs: list[dict], records_path: Path, done: dict) -> None:
     recs = recs[: len(batch)]
     for t, rec in zip(batch, recs):
-        rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, seed=t.seed)
+        rec.update(key=t.key, object_id=t.object_id, eval_seed=t.eval_seed, index=t.index, **t.seed_record())
     append_records(records_path, recs)
     for rec in recs:
         done[rec["key"]] = rec
@@ -508,15 +542,17 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
     return done
 
 
-def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], n: int,
+def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], keys: list[int], n: int,
                stop_when_decided: bool = False) -> list[dict]:
+    """One batch of trials: the scenes reset with the trials' ``seeds``, the policy with their ``keys``
+    (never the seeds: a policy must not be able to tell which trial it is in)."""
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
     space = venv.single_action_space
     low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     outcome = EpisodeOutcome(n, stop_when_decided)
     errors: list[str | None] = [None] * n
     try:
-        policy.reset(n, seeds)
+        policy.reset(n, keys)
     except Exception as e:  # a failing policy fails its trials, not the run
         return outcome.records([f"policy reset failed: {type(e).__name__}: {e}"] * n)
     for _ in range(EPISODE_STEPS):

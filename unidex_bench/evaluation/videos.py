@@ -36,14 +36,15 @@ def record_videos(policy, trials, out_dir: Path, per_object: int, references=Non
         try:
             for t in tqdm(group, desc=f"videos {object_id}"):
                 obs, _ = env.reset(seed=t.seed)
-                policy.reset(1, [t.seed])
+                policy.reset(1, [t.policy_key])  # the run's keys (videos and records draw alike), not the seed
                 outcome = EpisodeOutcome(1)
                 for _ in range(EPISODE_STEPS):
                     action = np.asarray(policy.act(common.to_numpy(obs)), dtype=np.float32)
                     obs, _, _, _, info = env.step(torch.as_tensor(action))
                     outcome.update(common.to_numpy(info))
                 record = outcome.records([None])[0]
-                name = f"{object_id}_{t.seed}_{'success' if record['success_once'] else record['failure']}"
+                trial = t.seed if t.private_seed is None else f"private_{t.index}"  # a private seed is never written
+                name = f"{object_id}_{trial}_{'success' if record['success_once'] else record['failure']}"
                 env.flush_video(name=name)
                 written.append(out_dir / f"{name}.mp4")
         finally:

@@ -51,10 +51,16 @@ def _wide(results: list[dict]) -> pd.DataFrame:
 
 def protocol_label(result: dict) -> str:
     """e.g. "5x100 v2": evaluation seeds x trials per seed and the protocol version (runs written before
-    versions were recorded are version 1)."""
+    versions were recorded are version 1); "private 5x100 v3" on a private seed set."""
     c = result["config"]
     version = c.get("protocol", {}).get("version", 1)
-    return f"{c.get('seeds', len(result.get('eval_seeds', [])))}x{c.get('trials_per_seed', '?')} v{version}"
+    private = "private " if is_private(result) else ""
+    return f"{private}{c.get('seeds', len(result.get('eval_seeds', [])))}x{c.get('trials_per_seed', '?')} v{version}"
+
+
+def is_private(result: dict) -> bool:
+    """Scored on a private seed set: trials no submitter could have simulated beforehand."""
+    return str(result["config"].get("protocol", {}).get("seed_set", "public")).startswith("private")
 
 
 def task_label(result: dict) -> str:
@@ -104,10 +110,13 @@ def rebuild(out_dir: Path) -> tuple[Path, Path]:
           "Each run's file in `runs/` holds its provenance (policy, checkpoint sha256, config, code commit, "
           "seeds, trial counts, date). Rebuilt by `unidex-bench leaderboard`.", ""]
     if len(wide):
-        full = {r["run"] for r in results if is_full_protocol(r)}
-        for title, part in (("Full protocol (5 evaluation seeds x 100 trials per object)", wide[wide.run.isin(full)]),
+        full = {r["run"] for r in results if is_full_protocol(r) and not is_private(r)}
+        private = {r["run"] for r in results if is_private(r)}
+        for title, part in (("Private seed sets (trials no submission could have seen: the trusted scores)",
+                             wide[wide.run.isin(private)]),
+                            ("Full protocol (5 evaluation seeds x 100 trials per object)", wide[wide.run.isin(full)]),
                             ("Smaller runs (fewer seeds or trials: wider intervals, not the published protocol)",
-                             wide[~wide.run.isin(full)])):
+                             wide[~wide.run.isin(full | private)])):
             if len(part):
                 md += [f"## {title}", "", part.to_markdown(index=False, floatfmt=".1f"), ""]
         md += ["![success per object](success.png)", ""]
@@ -220,7 +229,7 @@ def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
                          f"{reference_label(others[0])!r} ({', '.join(r['run'] for r in others[:3])}); records of "
                          "different reference sets are never pooled: publish it into another leaderboard (--to)")
     files = [(run_file, dest / "runs" / run_file.name)]
-    for name in (f"{run}.jsonl", f"{run}.identity.json"):
+    for name in (f"{run}.jsonl", f"{run}.identity.json", f"{run}.trial_keys"):  # the keys: for `verify`
         if (source / "records" / name).is_file():
             files.append((source / "records" / name, dest / "records" / name))
     for src, dst in files:

@@ -30,7 +30,8 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
-from unidex_bench.evaluation.runner import append_records, check_identity, evaluate, evaluation_identity, load_records
+from unidex_bench.evaluation.runner import (append_records, check_identity, evaluate, evaluation_identity, load_records,
+                                            trial_key_secret)
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig
@@ -63,10 +64,10 @@ class JitteredPoints(Policy):
     def metadata(self) -> dict:
         return dict(self.policy.metadata(), camera_point_jitter_m=self.std)
 
-    def reset(self, num_envs: int, seeds=None) -> None:
-        seeds = list(seeds) if seeds is not None else list(range(num_envs))
-        self._rngs = [np.random.default_rng([int(s), 23]) for s in seeds]
-        self.policy.reset(num_envs, seeds)
+    def reset(self, num_envs: int, keys=None) -> None:
+        keys = list(keys) if keys is not None else list(range(num_envs))
+        self._rngs = [np.random.default_rng([int(k), 23]) for k in keys]
+        self.policy.reset(num_envs, keys)
 
     def act(self, obs):
         obs = dict(obs)
@@ -126,7 +127,8 @@ def run_twin(policy, trials: list[Trial], setting: str, records_path: Path, logs
             log = logs / f"{setting}_{trial.object_id}_{trial.eval_seed}_{trial.index}.h5"
             if log.exists():
                 log.unlink()  # an interrupted trial's partial log: its trial reruns from the start
-            result = loop.run_trial(log, meta=dict(trial=trial.key, setting=setting), seed=trial.seed)
+            result = loop.run_trial(log, meta=dict(trial=trial.key, setting=setting), seed=trial.seed,
+                                    policy_key=trial.policy_key)
             rec = dict(twin.outcome(), key=trial.key, object_id=trial.object_id, eval_seed=trial.eval_seed,
                        index=trial.index, seed=trial.seed, stop_reason=result.stop_reason, stop_detail=result.stop_detail,
                        rejected_ticks=result.rejected_ticks, limited_ticks=result.limited_ticks, log=log.name)
@@ -153,7 +155,9 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
     from unidex_bench.utils.provenance import provenance
 
     out = Path(out)
-    trials = [Trial(o, EVAL_SEEDS[0], i) for o in objects for i in range(per_object)]
+    # one trial-key secret for every path: a stochastic policy draws the same noise in each
+    secret = trial_key_secret(out / "records" / "simulator.jsonl")
+    trials = [Trial(o, EVAL_SEEDS[0], i, secret=secret) for o in objects for i in range(per_object)]
     identity = evaluation_identity(policy, policy_spec, objects)
     # full episodes: the twin runs all of its ticks, and its highest lift is compared with the simulator's
     t0 = time.time()

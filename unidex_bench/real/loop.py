@@ -19,6 +19,7 @@ operator stop or exception holds the robot and ends the trial; the log keeps eve
 
 from __future__ import annotations
 
+import secrets
 import signal
 import threading
 import time
@@ -35,6 +36,7 @@ from unidex_bench.agents.robot_description import build_robot_description, joint
 from unidex_bench.agents.target_shaping import ROBOT_LIMITS, JointLimits, TargetShaper, shaping_limits
 from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpaceIK, default_arm_ik, default_hand_ik
 from unidex_bench.evaluation.policy import Policy
+from unidex_bench.evaluation.protocol import trial_key
 from unidex_bench.real.drivers import DeviceError, Rig
 from unidex_bench.real.observation import ObservationBuilder, base_to_world
 from unidex_bench.real.safety import STEP_CAP_FRACTION, ArmVelocityWatchdog, SafetyConfig, SafetyFilter, SafetyStop
@@ -223,6 +225,7 @@ class DeploymentLoop:
         self.cap_shaper = None if config.shaping is None else TargetShaper(
             ROBOT_LIMITS.scaled(STEP_CAP_FRACTION), config.period / config.substeps)
         self._pending_call: threading.Thread | None = None  # a timed-out policy call still running
+        self._key_secret = secrets.token_bytes(32)  # the policies' trial keys (protocol.trial_key), never sent
         # Between ticks on hardware: the arm's velocities polled faster than the loop runs (see safety.py).
         self._send_lock = threading.Lock()
         self.watchdog = None if clock.virtual or not config.safety.velocity_watchdog_hz else ArmVelocityWatchdog(
@@ -284,8 +287,11 @@ class DeploymentLoop:
             except Exception:  # hold every device we can
                 pass
 
-    def run_trial(self, log_path: Path | None = None, meta: dict | None = None, seed: int = 0) -> TrialResult:
-        """One trial from the robot's current (reset) configuration; the robot holds at its end."""
+    def run_trial(self, log_path: Path | None = None, meta: dict | None = None, seed: int = 0,
+                  policy_key: int | None = None) -> TrialResult:
+        """One trial from the robot's current (reset) configuration; the robot holds at its end. The policy's
+        reset gets ``policy_key`` (None: a key derived from ``seed`` with this loop's own secret), never the
+        placement's seed, as in the evaluator."""
         cfg, clock, period = self.config, self.clock, self.config.period
         wall0 = time.monotonic()
         log = TrialLog(log_path, dict(meta or {}, policy=self.policy.metadata(), loop=cfg.to_dict())) if log_path else None
@@ -295,7 +301,7 @@ class DeploymentLoop:
         try:
             with self.stop.during_run():
                 self._check_policy_idle()
-                self.policy.reset(1, [seed])
+                self.policy.reset(1, [trial_key(self._key_secret, seed) if policy_key is None else int(policy_key)])
                 self.observer.reset()
                 arm, hand = self._joint_states(clock.now())
                 q_now = np.concatenate([arm.position, hand.position])

@@ -130,7 +130,7 @@ class RolloutEnv:
 
         options = {} if perturbation is None else {"placement_perturbation": perturbation}
         obs, _ = self.env.reset(seed=seed, options=options)
-        policy.reset(1, [seed])
+        policy.reset(1, [seed])  # training seeds are no secret: the key is the seed (evaluations hide theirs)
         steps_obs, states, actions, residuals, success, fail = [], [], [], [], [], []
         if record:
             steps_obs.append(_numpy(self.task.demonstration_obs()))

@@ -1,0 +1,190 @@
+"""What a submission can and cannot learn about its trials: policies get random keys, never trial seeds;
+a private seed set's trials cannot be looked up beforehand; `verify` re-runs published trials.
+
+The cheaters here are entry-point policies (Python objects in the evaluator's process), the strongest
+kind of submission short of reading the evaluator's memory, which no in-process policy can be kept from."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from unidex_bench.evaluation.policy import ReferenceReplayPolicy
+from unidex_bench.evaluation.protocol import (
+    EVAL_SEEDS, MAX_SEED, PUBLIC_SEED_BLOCKS, TRAIN_SEED_LIMIT, private_seed_set_id, private_trials, trial_key, trials,
+)
+from unidex_bench.evaluation.runner import evaluate, load_records, trial_key_secret_path
+from unidex_bench.evaluation.submission import prepare_policy
+
+OBJ = "005_tomato_soup_can"
+TEACHER = "leaderboards/reproduction/cpu/archive/files/specialists/005_tomato_soup_can"  # a published specialist
+
+
+class RecordsWhatResetGets(ReferenceReplayPolicy):
+    """Reference replay that writes down what every reset receives (a seed-keyed cheater's first step)."""
+
+    name = "records_reset"
+
+    def __init__(self):
+        self.received = []
+
+    def reset(self, num_envs, keys=None):
+        super().reset(num_envs, keys)
+        self.received += list(keys)
+
+
+def test_policies_get_keys_never_the_trial_seeds(tmp_path):
+    ts = trials([OBJ], 1, 2)
+    spy = RecordsWhatResetGets()
+    evaluate(spy, ts, tmp_path / "a.jsonl", workers=1, progress=False)
+    seeds = {t.seed for t in ts}
+    published = {s * 1000 + i for s in EVAL_SEEDS for i in range(1000)}
+    assert len(set(spy.received)) == 2 and not set(spy.received) & (seeds | published)
+    # the keys come from the run's own secret, kept beside its records: another run's keys are others,
+    # so a table of keys from one run says nothing in the next
+    secret = bytes.fromhex(trial_key_secret_path(tmp_path / "a.jsonl").read_text().strip())
+    assert sorted(spy.received) == sorted(trial_key(secret, s) for s in seeds)
+    other = RecordsWhatResetGets()
+    evaluate(other, ts, tmp_path / "b.jsonl", workers=1, progress=False)
+    assert not set(other.received) & set(spy.received)
+    # and the records keep the public seeds, as before
+    assert sorted(r["seed"] for r in load_records(tmp_path / "a.jsonl").values()) == sorted(seeds)
+
+
+def test_private_seed_sets_are_drawn_from_the_secret_outside_every_public_block():
+    from unidex_bench.real.protocol import HARDWARE_SEED_BASE
+
+    secret = b"an organizer's secret, 32 bytes."
+    a = private_trials([OBJ, "025_mug"], secret, 200)
+    assert [t.seed for t in a] == [t.seed for t in private_trials([OBJ, "025_mug"], secret, 200)]  # reproducible
+    assert not {t.seed for t in a} & {t.seed for t in private_trials([OBJ, "025_mug"], secret + b"!", 200)}
+    assert len({t.seed for t in a}) == 400
+    assert all(TRAIN_SEED_LIMIT <= t.seed <= MAX_SEED for t in a)
+    assert not any(low <= t.seed < high for t in a for low, high in PUBLIC_SEED_BLOCKS)
+    assert any(low <= HARDWARE_SEED_BASE < high for low, high in PUBLIC_SEED_BLOCKS)  # the robot's seeds are public
+    assert all(t.key == f"{t.object_id}/private/{t.index}" for t in a)
+    assert private_seed_set_id(secret).startswith("private:") and secret.hex() not in private_seed_set_id(secret)
+
+
+class FirstObservationCheater(ReferenceReplayPolicy):
+    """Looks its trial up by the first observation in a table made offline by running a specialist on the
+    public trials, and replays the specialist's actions there; on a trial it does not know it falls back to
+    the zero residual (reference replay)."""
+
+    name = "first_observation_cheater"
+
+    def __init__(self, table=None):
+        self.table = {} if table is None else table
+        self.teacher = None  # set while the table is made
+
+    def reset(self, num_envs, keys=None):
+        super().reset(num_envs, keys)
+        assert num_envs == 1
+        self.plan, self.t, self.recording = None, 0, None
+
+    def act(self, obs):
+        if self.t == 0:
+            trial = hashlib.sha256(np.asarray(obs).tobytes()).hexdigest()
+            if self.teacher is not None:
+                self.recording = self.table.setdefault(trial, [])
+            else:
+                self.plan = self.table.get(trial)
+        if self.teacher is not None:
+            action = self.teacher.act(obs)
+            self.recording.append(action)
+        elif self.plan is not None and self.t < len(self.plan):
+            action = self.plan[self.t]
+        else:
+            action = super().act(obs)
+        self.t += 1
+        return action
+
+
+class _Recorder(FirstObservationCheater):
+    def __init__(self, teacher, table):
+        super().__init__(table)
+        self.teacher = teacher
+
+    def reset(self, num_envs, keys=None):
+        super().reset(num_envs, keys)
+        self.teacher.reset(num_envs, keys)
+
+
+def _lifts(records, ts):
+    return [(bool(records[t.key]["success_once"]), records[t.key]["max_lift_m"]) for t in ts]
+
+
+def test_a_first_observation_cheater_scores_like_its_teacher_on_public_seeds_and_like_replay_on_a_private_set(tmp_path):
+    public = trials([OBJ], 1, 1)
+    teacher = prepare_policy(TEACHER)
+    refs = "synthesized-v3"
+    teacher_recs = evaluate(teacher, public, tmp_path / "teacher.jsonl", workers=1, progress=False, references=refs)
+    table: dict = {}
+    evaluate(_Recorder(prepare_policy(TEACHER), table), public, tmp_path / "offline.jsonl", workers=1, progress=False,
+             references=refs)  # the offline pass: the published seeds and the open-source task
+    assert len(table) == 1
+    cheater = FirstObservationCheater(table)
+    on_public = evaluate(cheater, public, tmp_path / "public.jsonl", workers=1, progress=False, references=refs)
+    assert _lifts(on_public, public) == _lifts(teacher_recs, public)  # trial for trial: the specialist's outcomes
+
+    secret = b"the organizer's private secret.."
+    private = private_trials([OBJ], secret, 1)
+    cheated = evaluate(cheater, private, tmp_path / "private.jsonl", workers=1, progress=False, references=refs)
+    replay = evaluate(ReferenceReplayPolicy(), private, tmp_path / "replay.jsonl", workers=1, progress=False,
+                      references=refs)
+    assert _lifts(cheated, private) == _lifts(replay, private)  # its table is no use: it scores as replay does
+    # a private set's records name their trials by digests: no seed is written anywhere
+    text = (tmp_path / "private.jsonl").read_text()
+    assert all("seed" not in r and len(r["seed_digest"]) == 32 for r in load_records(tmp_path / "private.jsonl").values())
+    assert not any(str(t.seed) in text for t in private)
+
+
+def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path, capsys):
+    from unidex_bench.cli import main
+    from unidex_bench.evaluation.run import run_evaluation
+    from unidex_bench.evaluation.verify import VerificationError, verify_run
+
+    board = tmp_path / "board"
+    run_evaluation("reference_replay", [OBJ], 1, 2, 1, board, run="replay", quiet=True)
+    run_file = board / "runs" / "replay.json"
+    report = verify_run(run_file, trials=2, workers=1, progress=False)
+    assert report["ok"] and report["mode"].startswith("exact") and all(r["match"] for r in report["trials"])
+
+    records = board / "records" / "replay.jsonl"
+    rows = [json.loads(line) for line in records.read_text().splitlines()]
+    rows[0]["success_once"] = not rows[0]["success_once"]  # a record that does not follow from the run
+    records.write_text("".join(json.dumps(r) + "\n" for r in rows))
+    assert main(["verify", str(run_file), "--trials", "2", "--workers", "1"]) == 1
+    out = capsys.readouterr().out
+    assert "NOT VERIFIED" in out and f"{rows[0]['key']}" in out.split("DIFFERS")[0].splitlines()[-1]
+
+    result = json.loads(run_file.read_text())
+    result["policy"]["spec"] = "outputs/nowhere/checkpoint"
+    run_file.write_text(json.dumps(result))
+    with pytest.raises(VerificationError, match="not in this checkout"):
+        verify_run(run_file, trials=1, workers=1, progress=False)
+
+
+def test_the_artifact_inventory_says_which_rows_can_be_re_run(tmp_path):
+    from unidex_bench.evaluation.submission import MLPPolicy, save_checkpoint
+    from unidex_bench.leaderboards.artifacts import inventory, write_inventory
+
+    runs = tmp_path / "leaderboards" / "board" / "runs"
+    runs.mkdir(parents=True)
+    ckpt = save_checkpoint(MLPPolicy(obs_dim=1, action_dim=18, hidden=(2,)), tmp_path / "ckpt", obs_dim=1,
+                           action_dim=18, hidden=[2])
+    sha = json.loads((ckpt / "config.json").read_text())["weights_sha256"]
+    rows = {"replay": dict(name="reference_replay", spec="reference_replay"),
+            "stored": dict(name="mlp", spec="ckpt", checkpoint_sha256=sha),
+            "changed": dict(name="mlp", spec="ckpt", checkpoint_sha256="0" * 64),
+            "gone": dict(name="mlp", spec="outputs/x", checkpoint_sha256=sha)}
+    for run, policy in rows.items():
+        (runs / f"{run}.json").write_text(json.dumps(dict(run=run, policy=policy, config=dict(protocol=dict(version=3)))))
+    status = {r["run"]: r["status"] for r in inventory(tmp_path)}
+    assert status == {"replay": "built-in", "stored": "in the repository", "changed": "changed", "gone": "missing"}
+    text = write_inventory(tmp_path / "ARTIFACTS.md", tmp_path).read_text()
+    assert "in the repository 1" in text and "MB a year" in text
