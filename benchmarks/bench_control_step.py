@@ -4,7 +4,10 @@ What a control step of ``UniDexGraspLift`` costs in the shape evaluations and co
 soup can, state observations, ``pd_wrist_fingertip_residual`` with a zero residual (reference replay),
 no reward, no renderer, one process. Each path runs in a fresh interpreter and times every step of
 ``--episodes`` full episodes (resets excluded), and the part of it spent in the scene's physics step
-(PhysX's five substeps plus the controllers' per-substep work, which is where version 4's shaping runs).
+(``scene.step``: PhysX's own five substeps; the controllers' per-substep work, where version 4's shaping
+runs, is outside it, in ``before_simulation_step``). With ``sim_freq``, substeps and PhysX's settings
+unchanged, that share is a floor: reference / (v4's physics) is the most any faster controller, IK or
+observation code could reach, and the script prints it beside the goal.
 
 Paths, alternated for ``--rounds`` rounds (this host's speed drifts by tens of percent within minutes;
 a round runs every path once, back to back), each ratio judged on the median of the rounds':
@@ -109,6 +112,9 @@ def main() -> None:
     print("median ms per step: " + ", ".join(f"{n} {m:.2f}" for n, m in med.items()))
     print(f"median reference / v4: {ref_v4:.2f}x (goal >= 1.5x: {'met' if ref_v4 >= 1.5 else 'not met'}); "
           f"median v3 / v4: {v3_v4:.2f}x (what shaping costs or saves)")
+    physics = _median([x["physics_ms"] for x in rows["v4"]])
+    print(f"ceiling with PhysX unchanged: reference / v4's physics = {med['reference'] / physics:.2f}x; 1.5x leaves "
+          f"{med['reference'] / 1.5 - physics:.2f} ms a step for everything else, which takes {med['v4'] - physics:.2f} ms now")
 
 
 if __name__ == "__main__":
