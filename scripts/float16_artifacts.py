@@ -31,7 +31,6 @@ def half_copy(src: Path, dst: Path) -> Path:
     state = load_file(str(src / "model.safetensors"))
     state = {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
     config = {k: v for k, v in json.loads((src / "config.json").read_text()).items() if k != "weights_sha256"}
-    config["weights_dtype"] = "float16 matrices"
     save_checkpoint_pair(dst, state, config)
     return dst
 
