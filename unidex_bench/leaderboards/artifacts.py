@@ -18,7 +18,8 @@ from pathlib import Path
 
 from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
 
-SIZE_BUDGET_MB_PER_YEAR = 60  # what git may take for checkpoints per year; beyond it, rows name a recipe instead
+SIZE_BUDGET_MB_PER_YEAR = 60
+FLOAT16_MEASUREMENT = Path("leaderboards/task_versions/specialists/float16/float16_artifacts.md")  # what git may take for checkpoints per year; beyond it, rows name a recipe instead
 BUILTIN_POLICIES = ("reference_replay", "replay", "random")
 
 
@@ -72,5 +73,10 @@ def write_inventory(out: Path = REPO_ROOT / "leaderboards" / "ARTIFACTS.md", roo
              f"{unique_mb:.1f} MB (the size budget for checkpoints in git: {SIZE_BUDGET_MB_PER_YEAR} MB a year; "
              "beyond it a row names its recipe instead of storing its weights).", "",
              table.drop(columns=["file"]).to_markdown(index=False) if len(table) else "No published runs.", ""]
+    measured = root / FLOAT16_MEASUREMENT
+    if measured.is_file():
+        lines += ["## Float16 weights", "",
+                  f"Whether float16 weight matrices keep a row inside its published interval, measured trial by trial "
+                  f"(`{FLOAT16_MEASUREMENT.parent}`, `scripts/float16_artifacts.py`):", "", measured.read_text(), ""]
     atomic_write_text(out, "\n".join(lines))
     return out
