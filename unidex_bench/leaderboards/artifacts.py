@@ -23,6 +23,17 @@ FLOAT16_MEASUREMENT = Path("leaderboards/task_versions/specialists/float16/float
 BUILTIN_POLICIES = ("reference_replay", "replay", "random")
 
 
+def _tracked(path: Path, root: Path) -> bool:
+    """In git (a checkpoint under outputs/ exists only on the machine that made it); True outside a checkout."""
+    import subprocess
+
+    if not (root / ".git").exists():
+        return True
+    done = subprocess.run(["git", "-C", str(root), "ls-files", "--error-unmatch", str(path.resolve().relative_to(root.resolve()))],
+                          capture_output=True)
+    return done.returncode == 0
+
+
 def _checkpoint_bytes(path: Path) -> int:
     return sum(f.stat().st_size for f in path.rglob("*") if f.is_file()) if path.is_dir() else path.stat().st_size
 
@@ -43,7 +54,7 @@ def artifact_status(run_file: Path, root: Path = REPO_ROOT) -> dict:
         return dict(row, status="remote (the submitter's server)")
     path = Path(spec) if Path(spec).is_absolute() else root / spec
     weights = path / "model.safetensors" if path.is_dir() else path
-    if not weights.is_file():
+    if not weights.is_file() or not _tracked(weights, root):
         return dict(row, status="missing")
     row["mb"] = round(_checkpoint_bytes(path) / 2**20, 2)
     recorded = meta.get("checkpoint_sha256")
