@@ -107,6 +107,15 @@ def test_publish_refuses_a_dirty_run_and_copies_a_clean_one(tmp_path):
     assert "Smaller runs" in readme.read_text() and "1x4 v1" in readme.read_text()
     with pytest.raises(FileNotFoundError, match="runs under"):
         publish(src, "missing", tmp_path / "pub")
+    # a policy recorded by a machine's absolute path is refused; one inside the checkout is recorded relative
+    run_file.write_text(json.dumps(dict(result, code_dirty=False, policy=dict(name="p", spec="/home/someone/ckpt"))))
+    with pytest.raises(ValueError, match="absolute path"):
+        publish(src, "r", tmp_path / "pub2")
+    from unidex_bench.evaluation.run import repository_relative
+    from unidex_bench.paths import REPO_ROOT
+
+    assert repository_relative(str(REPO_ROOT / "assets" / "checkpoints")) == "assets/checkpoints"
+    assert repository_relative("reference_replay") == "reference_replay"
 
 
 def test_a_run_is_dirty_for_edited_code_but_not_for_edited_results(tmp_path, monkeypatch):

@@ -16,6 +16,7 @@ from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evalua
                                             evaluation_identity, identity_hash, trial_key_secret, with_episode_end)
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.leaderboards.board import rebuild, write_result
+from unidex_bench.paths import REPO_ROOT
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
 from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
@@ -35,6 +36,18 @@ def format_table(table) -> str:
     if fails:
         lines.append("failed trials by mode: " + ", ".join(f"{k} {v}" for k, v in fails.items()))
     return "\n".join(lines)
+
+
+def repository_relative(spec: str) -> str:
+    """A checkpoint path inside this checkout as a path relative to it (run files must not record a machine's
+    absolute paths); any other spec as given."""
+    path = Path(spec)
+    if path.is_absolute() and path.exists():
+        try:
+            return str(path.resolve().relative_to(REPO_ROOT.resolve()))
+        except ValueError:
+            return spec  # outside the checkout: `publish` refuses it
+    return spec
 
 
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
@@ -78,13 +91,14 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     if executor == "ray" and (device != "cpu" or remote):
         raise ValueError("--executor ray runs a local policy (built-in, checkpoint or entry point) on the CPU "
                          "inside every Ray task; a remote policy or --device cuda runs with --executor local")
+    recorded_spec = repository_relative(policy_spec)  # what the identity and run file name; loading uses the given one
     recipe = dict(spec=policy_spec, timeout=timeout, temporal_ensemble=temporal_ensemble, precision=precision,
                   compile=compile)
     policy = prepare_policy(**recipe)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
     task_version = TASK_VERSION if task_version is None else int(task_version)
-    identity = evaluation_identity(policy, policy_spec, objects, references, task_version)
+    identity = evaluation_identity(policy, recorded_spec, objects, references, task_version)
     if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
         identity["sim_backend"] = "physx_cuda"
     # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the

@@ -223,6 +223,10 @@ def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
     if result.get("code_dirty") is not False:
         raise ValueError(f"{run}: made from a working tree that differed from commit {result.get('code_commit')} "
                          "(or outside a checkout); commit, evaluate again, then publish")
+    spec = str(result.get("policy", {}).get("spec", ""))
+    if Path(spec).is_absolute():
+        raise ValueError(f"{run}: its policy is recorded by an absolute path ({spec}), which names one machine; "
+                         "evaluate a checkpoint inside the repository (recorded relative to it) or by a relative path")
     others = [r for r in load_results(dest) if r["run"] != run and reference_label(r) != reference_label(result)]
     if others:
         raise ValueError(f"{run} drew from the reference set {reference_label(result)!r}, but {dest} holds runs on "
