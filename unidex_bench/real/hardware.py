@@ -52,14 +52,15 @@ _REAL_EXTRA = "pip install 'unidex-bench[real]'"
 _DOCS = "docs/real_robot_drivers.md"
 
 
-def _import_library(module: str, install: str):
+def _import_library(module: str, install: str, in_extra: bool = True):
     """Import ``module`` for a driver, or raise a DeviceError saying how to install it."""
     try:
         return importlib.import_module(module)
     except ImportError as e:
+        extra = (f"or every real-robot driver with `{_REAL_EXTRA}`" if in_extra else
+                 f"it is not in `{_REAL_EXTRA}`, which installs panda-python for a Panda")
         raise DeviceError(
-            f"the Python module {module!r} is not available ({e}): install it with `{install}` "
-            f"(or every real-robot driver with `{_REAL_EXTRA}`); see {_DOCS}"
+            f"the Python module {module!r} is not available ({e}): install it with `{install}` ({extra}); see {_DOCS}"
         ) from e
 
 
@@ -553,7 +554,8 @@ class FrankyArm(ArmDriver):
     def connect(self) -> None:
         if self.is_connected:
             return
-        franky = _import_library("franky", "pip install franky-control==2.0.0 (see docs for a Panda's build)")
+        franky = _import_library("franky", "pip install franky-control==2.0.0, for a Panda from franky's index for "
+                                 "robot server version 5", in_extra=False)
         rt = franky.RealtimeConfig.Enforce if self.realtime else franky.RealtimeConfig.Ignore
         try:
             robot = franky.Robot(self.hostname, realtime_config=rt)
