@@ -120,12 +120,11 @@ def _lifts(records, ts):
 
 def test_a_first_observation_cheater_scores_like_its_teacher_on_public_seeds_and_like_replay_on_a_private_set(tmp_path):
     public = trials([OBJ], 1, 1)
-    teacher = prepare_policy(TEACHER)
     refs = "synthesized-v3"
-    teacher_recs = evaluate(teacher, public, tmp_path / "teacher.jsonl", workers=1, progress=False, references=refs)
     table: dict = {}
-    evaluate(_Recorder(prepare_policy(TEACHER), table), public, tmp_path / "offline.jsonl", workers=1, progress=False,
-             references=refs)  # the offline pass: the published seeds and the open-source task
+    # the offline pass (the published seeds and the open-source task): the specialist plays, its actions are kept
+    teacher_recs = evaluate(_Recorder(prepare_policy(TEACHER), table), public, tmp_path / "offline.jsonl", workers=1,
+                            progress=False, references=refs)
     assert len(table) == 1
     cheater = FirstObservationCheater(table)
     on_public = evaluate(cheater, public, tmp_path / "public.jsonl", workers=1, progress=False, references=refs)
