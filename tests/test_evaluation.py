@@ -300,15 +300,27 @@ import os
 import numpy as np
 
 class CrashOnSeed:
-    """Reference replay that kills its own process on the trial whose key is CRASH_KEY."""
+    """Reference replay that misbehaves on the trials named in FAULT_KEYS (key=fault, comma-separated): kills
+    its own process, hangs, answers NaN or the wrong shape, or raises."""
     name, obs_mode, control_mode, action_dim = "crash_on_seed", "state", "pd_wrist_fingertip_residual", 18
 
     def reset(self, num_envs, keys=None):
-        if int(os.environ["CRASH_KEY"]) in list(keys or []):
+        faults = dict(item.split("=") for item in os.environ["FAULT_KEYS"].split(","))
+        self.fault = faults.get(str(list(keys or [None])[0]))
+        if self.fault == "crash":
             os._exit(3)
         self.n = num_envs
 
     def act(self, obs):
+        if self.fault == "hang":
+            import time
+            time.sleep(3600)
+        if self.fault == "nan":
+            return np.full((self.n, 18), np.nan, np.float32)
+        if self.fault == "shape":
+            return np.zeros((self.n, 5), np.float32)
+        if self.fault == "raise":
+            raise RuntimeError("no GPU here")
         return np.zeros((self.n, 18), np.float32)
 
     def metadata(self):
@@ -341,12 +353,20 @@ def test_the_policy_inside_each_worker_gives_a_single_process_records_trial_for_
     (tmp_path / "crashing_policy.py").write_text(CRASHING_POLICY)
     monkeypatch.syspath_prepend(str(tmp_path))
     monkeypatch.setenv("PYTHONPATH", f"{tmp_path}{os.pathsep}{os.environ.get('PYTHONPATH', '')}")
+    # an entry point's faults, one per trial, each failing its own trial with the reason (the remote ones
+    # are in test_remote_faults.py): a death, a hang, NaN, the wrong shape, an exception
+    ts = trials(["005_tomato_soup_can"], 1, 6)
     secret = b"this test's trial-key secret"  # fixed, so that the policy can tell the trial by its key
-    monkeypatch.setenv("CRASH_KEY", str(trial_key(secret, ts[1].seed)))
+    faults = dict(zip(("crash", "hang", "nan", "shape", "raise"), ts[1:]))
+    monkeypatch.setenv("FAULT_KEYS", ",".join(f"{trial_key(secret, t.seed)}={f}" for f, t in faults.items()))
     spec = "crashing_policy:CrashOnSeed"
     recs = evaluate_in_workers(dict(spec=spec), prepare_policy(spec), ts, tmp_path / "crash.jsonl", workers=2,
-                               progress=False, key_secret=secret)
+                               progress=False, key_secret=secret, trial_timeout_s=3.0)
     assert set(recs) == {t.key for t in ts}
-    assert recs[ts[1].key]["error"] == "worker process died running this trial alone" and not recs[ts[1].key]["success_once"]
-    assert all(recs[t.key]["error"] is None for t in (ts[0], ts[2]))
-    assert len(load_records(tmp_path / "crash.jsonl")) == 3 == len((tmp_path / "crash.jsonl").read_text().splitlines())
+    errors = {f: recs[t.key]["error"] or "" for f, t in faults.items()}
+    assert errors["crash"] == "worker process died running this trial alone"
+    assert errors["hang"].startswith("the trial did not finish within 3 s")
+    assert "NaN" in errors["nan"] and "shape" in errors["shape"] and "no GPU here" in errors["raise"]
+    assert not any(recs[t.key]["success_once"] for t in faults.values())
+    assert recs[ts[0].key]["error"] is None
+    assert len(load_records(tmp_path / "crash.jsonl")) == 6 == len((tmp_path / "crash.jsonl").read_text().splitlines())

@@ -26,6 +26,7 @@ import hashlib
 import json
 import os
 import secrets
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -325,20 +326,26 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
 
 
 IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` for evaluate_in_workers
+# A trial's wall-clock limit in the workers: a 200-step trial of the slowest zoo policy takes well under a
+# minute on 2 cores, so a trial still running after 10 minutes has a policy that hangs.
+TRIAL_TIMEOUT_S = 600.0
 
 
 
 def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
                         progress: bool = True, identity: dict | None = None, references=None,
                         stop_when_decided: bool = True, task_version: int = TASK_VERSION,
-                        key_secret: bytes | None = None) -> dict[str, dict]:
+                        key_secret: bytes | None = None,
+                        trial_timeout_s: float | None = TRIAL_TIMEOUT_S) -> dict[str, dict]:
     """``evaluate`` on the CPU with the policy inside each of ``workers`` processes: every worker prepares
     its own copy from ``recipe`` (``submission.prepare_policy``'s arguments) and rolls out whole trials,
     one env each, so no control step waits on a round trip to this process, and a neural policy runs at
     batch 1 whatever the worker count (its outcomes do not depend on it). ``policy`` (prepared here)
     names the run and its modes. Each finished trial is appended at once, as in ``evaluate``. When a
     worker process dies, the trials in flight then run again one at a time, each in a fresh worker, so
-    only a trial that kills its worker by itself is recorded as failed (with the reason)."""
+    only a trial that kills its worker by itself is recorded as failed (with the reason). A trial still
+    running after ``trial_timeout_s`` (a policy that hangs) fails with the reason; the workers are stopped
+    and the trials that ran beside it run again in fresh ones."""
     import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
@@ -361,7 +368,7 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
             with ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_worker_start,
                                      initargs=start) as pool:
                 # at most one trial per worker in flight, so a death leaves only those trials in doubt
-                queue, pending, lost, broken = list(batch), {}, [], False
+                queue, pending, lost, broken, started, timed_out = list(batch), {}, [], False, {}, None
                 while (queue or pending) and not lost:
                     while queue and len(pending) < size and not broken:
                         try:
@@ -369,10 +376,16 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
                         except BrokenProcessPool:  # a worker died since the last wait: its future names the trial
                             broken = True
                             break
-                        pending[future] = queue.pop(0)
+                        pending[future], started[future] = queue.pop(0), time.monotonic()
                     if not pending:  # broken with nothing in flight: a fresh pool takes the rest
                         break
-                    finished, _ = wait(pending, return_when=FIRST_COMPLETED)
+                    timeout = None if trial_timeout_s is None else max(
+                        0.0, min(started[f] for f in pending) + trial_timeout_s - time.monotonic())
+                    finished, _ = wait(pending, timeout=timeout, return_when=FIRST_COMPLETED)
+                    if not finished:  # the oldest trial is out of time: its policy hangs
+                        timed_out = pending.pop(min(pending, key=started.get))
+                        _stop_workers(pool)
+                        break
                     for fut in finished:
                         trial = pending.pop(fut)
                         try:
@@ -382,6 +395,15 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
                             continue
                         _record([trial], [rec], records_path, done)
                         bar.update(1)
+            if timed_out is not None:  # it fails; the trials beside it were cut short with their workers and run again
+                rec = EpisodeOutcome(1).records([f"the trial did not finish within {trial_timeout_s:g} s "
+                                                 "(the policy hangs?); its worker was stopped"])[0]
+                _record([timed_out], [rec], records_path, done)
+                bar.update(1)
+                if alone:
+                    suspects.pop(0)
+                todo = [t for t in todo if t.key not in done]
+                continue
             if alone and lost:  # it killed its worker by itself: that trial fails, with the reason
                 rec = EpisodeOutcome(1).records(["worker process died running this trial alone"])[0]
                 _record(alone, [rec], records_path, done)
@@ -397,6 +419,13 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
 
 
 _WORKER: dict = {}
+
+
+def _stop_workers(pool) -> None:
+    """Terminate a process pool's workers (one runs a policy that hangs). concurrent.futures has no public
+    call for it; its pool then reports itself broken and shuts down."""
+    for process in list(getattr(pool, "_processes", {}).values()):
+        process.terminate()
 
 
 def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object: str,
