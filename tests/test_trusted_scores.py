@@ -24,37 +24,6 @@ OBJ = "005_tomato_soup_can"
 TEACHER = "leaderboards/reproduction/cpu/archive/files/specialists/005_tomato_soup_can"  # a published specialist
 
 
-class RecordsWhatResetGets(ReferenceReplayPolicy):
-    """Reference replay that writes down what every reset receives (a seed-keyed cheater's first step)."""
-
-    name = "records_reset"
-
-    def __init__(self):
-        self.received = []
-
-    def reset(self, num_envs, keys=None):
-        super().reset(num_envs, keys)
-        self.received += list(keys)
-
-
-def test_policies_get_keys_never_the_trial_seeds(tmp_path):
-    ts = trials([OBJ], 1, 2)
-    spy = RecordsWhatResetGets()
-    evaluate(spy, ts, tmp_path / "a.jsonl", workers=1, progress=False)
-    seeds = {t.seed for t in ts}
-    published = {s * 1000 + i for s in EVAL_SEEDS for i in range(1000)}
-    assert len(set(spy.received)) == 2 and not set(spy.received) & (seeds | published)
-    # the keys come from the run's own secret, kept beside its records: another run's keys are others,
-    # so a table of keys from one run says nothing in the next
-    secret = bytes.fromhex(trial_key_secret_path(tmp_path / "a.jsonl").read_text().strip())
-    assert sorted(spy.received) == sorted(trial_key(secret, s) for s in seeds)
-    other = RecordsWhatResetGets()
-    evaluate(other, ts, tmp_path / "b.jsonl", workers=1, progress=False)
-    assert not set(other.received) & set(spy.received)
-    # and the records keep the public seeds, as before
-    assert sorted(r["seed"] for r in load_records(tmp_path / "a.jsonl").values()) == sorted(seeds)
-
-
 def test_private_seed_sets_are_drawn_from_the_secret_outside_every_public_block():
     from unidex_bench.real.protocol import HARDWARE_SEED_BASE
 
@@ -80,10 +49,12 @@ class FirstObservationCheater(ReferenceReplayPolicy):
     def __init__(self, table=None):
         self.table = {} if table is None else table
         self.teacher = None  # set while the table is made
+        self.received = []  # what every reset got: a seed-keyed cheater's first step
 
     def reset(self, num_envs, keys=None):
         super().reset(num_envs, keys)
         assert num_envs == 1
+        self.received += list(keys)
         self.plan, self.t, self.recording = None, 0, None
 
     def act(self, obs):
@@ -118,17 +89,27 @@ def _lifts(records, ts):
     return [(bool(records[t.key]["success_once"]), records[t.key]["max_lift_m"]) for t in ts]
 
 
-def test_a_first_observation_cheater_scores_like_its_teacher_on_public_seeds_and_like_replay_on_a_private_set(tmp_path):
-    public = trials([OBJ], 1, 1)
+def test_policies_get_keys_not_seeds_and_a_first_observation_cheater_scores_like_replay_on_a_private_set(tmp_path):
+    public = trials([OBJ], 1, 2)
     refs = "synthesized-v3"
     table: dict = {}
     # the offline pass (the published seeds and the open-source task): the specialist plays, its actions are kept
-    teacher_recs = evaluate(_Recorder(prepare_policy(TEACHER), table), public, tmp_path / "offline.jsonl", workers=1,
-                            progress=False, references=refs)
-    assert len(table) == 1
+    recorder = _Recorder(prepare_policy(TEACHER), table)
+    teacher_recs = evaluate(recorder, public, tmp_path / "offline.jsonl", workers=1, progress=False, references=refs)
+    assert len(table) == 2
     cheater = FirstObservationCheater(table)
     on_public = evaluate(cheater, public, tmp_path / "public.jsonl", workers=1, progress=False, references=refs)
     assert _lifts(on_public, public) == _lifts(teacher_recs, public)  # trial for trial: the specialist's outcomes
+
+    # what reset received: neither these trials' seeds nor any published seed, and another run's keys are
+    # others (each run's own secret, kept beside its records), so a table of keys is no use in the next run
+    seeds = {t.seed for t in public}
+    published = {s * 1000 + i for s in EVAL_SEEDS for i in range(1000)}
+    assert len(set(recorder.received)) == 2 and not set(recorder.received) & (seeds | published)
+    secret = bytes.fromhex(trial_key_secret_path(tmp_path / "offline.jsonl").read_text().strip())
+    assert sorted(recorder.received) == sorted(trial_key(secret, s) for s in seeds)
+    assert not set(cheater.received) & set(recorder.received)
+    assert sorted(r["seed"] for r in load_records(tmp_path / "offline.jsonl").values()) == sorted(seeds)  # public
 
     secret = b"the organizer's private secret.."
     private = private_trials([OBJ], secret, 1)
