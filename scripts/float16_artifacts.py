@@ -22,14 +22,13 @@ from pathlib import Path
 from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import REPO_ROOT, atomic_write_text
-from unidex_bench.utils.torch_state import save_checkpoint_pair
+from unidex_bench.utils.torch_state import half_matrices, save_checkpoint_pair
 
 
 def half_copy(src: Path, dst: Path) -> Path:
     from safetensors.torch import load_file
 
-    state = load_file(str(src / "model.safetensors"))
-    state = {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
+    state = half_matrices(load_file(str(src / "model.safetensors")))
     config = {k: v for k, v in json.loads((src / "config.json").read_text()).items() if k != "weights_sha256"}
     save_checkpoint_pair(dst, state, config)
     return dst

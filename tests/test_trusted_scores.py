@@ -17,7 +17,7 @@ from unidex_bench.evaluation.policy import ReferenceReplayPolicy
 from unidex_bench.evaluation.protocol import (
     EVAL_SEEDS, MAX_SEED, PUBLIC_SEED_BLOCKS, TRAIN_SEED_LIMIT, private_seed_set_id, private_trials, trial_key, trials,
 )
-from unidex_bench.evaluation.runner import evaluate, load_records, trial_key_secret_path
+from unidex_bench.evaluation.runner import evaluate, load_records, read_trial_key_secret
 from unidex_bench.evaluation.submission import prepare_policy
 
 OBJ = "005_tomato_soup_can"
@@ -106,7 +106,7 @@ def test_policies_get_keys_not_seeds_and_a_first_observation_cheater_scores_like
     seeds = {t.seed for t in public}
     published = {s * 1000 + i for s in EVAL_SEEDS for i in range(1000)}
     assert len(set(recorder.received)) == 2 and not set(recorder.received) & (seeds | published)
-    secret = bytes.fromhex(trial_key_secret_path(tmp_path / "offline.jsonl").read_text().strip())
+    secret = read_trial_key_secret(tmp_path / "offline.jsonl")
     assert sorted(recorder.received) == sorted(trial_key(secret, s) for s in seeds)
     assert not set(cheater.received) & set(recorder.received)
     assert sorted(r["seed"] for r in load_records(tmp_path / "offline.jsonl").values()) == sorted(seeds)  # public

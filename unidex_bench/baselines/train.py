@@ -31,7 +31,8 @@ from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.provenance import provenance
-from unidex_bench.utils.torch_state import flatten_optimizer, save_checkpoint_pair, save_tensors, unflatten_optimizer
+from unidex_bench.utils.torch_state import (flatten_optimizer, half_matrices, save_checkpoint_pair, save_tensors,
+                                           unflatten_optimizer)
 
 class StepBatches(torch.utils.data.Sampler):
     """Batch indices for steps ``start`` .. ``steps - 1``: step s takes positions s*B .. (s+1)*B - 1 of the
@@ -296,7 +297,7 @@ def export_deployable(src: Path, dst: Path, half: bool = True) -> Path:
     src, dst = Path(src), Path(dst)
     state = load_file(str(src / "model.safetensors"))
     if half:
-        state = {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
+        state = half_matrices(state)
     config = json.loads((src / "config.json").read_text())
     config["training"]["exported_from"] = str(src)
     config["training"]["weights_dtype"] = "float16 matrices" if half else "float32"

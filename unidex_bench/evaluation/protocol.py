@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import hashlib
 import hmac
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 
 PROTOCOL_VERSION = 3
@@ -83,6 +83,11 @@ class Trial:
         if self.private_seed is None:
             return dict(seed=self.seed)
         return dict(seed_digest=_hmac(self.secret, f"seed digest|{self.seed}").hex()[:32])
+
+
+def with_secret(trials, secret: bytes) -> list[Trial]:
+    """``trials`` with ``secret`` as the trial-key secret of those that have none yet."""
+    return [t if t.secret else replace(t, secret=secret) for t in trials]
 
 
 def load_private_secret(path) -> bytes:

@@ -5,11 +5,10 @@ from __future__ import annotations
 
 import os
 import sys
-from dataclasses import replace
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import (PRIVATE, load_private_secret, private_seed_set_id, private_trials,
-                                              protocol_info)
+                                              protocol_info, with_secret)
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers,
@@ -144,9 +143,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 
-        secret = trial_key_secret(records_path)
-        keyed = [t if t.secret else replace(t, secret=secret) for t in all_trials]
-        record_videos(policy, keyed, Path(out) / "videos" / run, per_object=videos,
+        record_videos(policy, with_secret(all_trials, trial_key_secret(records_path)), Path(out) / "videos" / run, per_object=videos,
                       references=references)
     readme, page = rebuild(out)
     if not quiet:

@@ -27,13 +27,12 @@ import json
 import os
 import secrets
 import time
-from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
-from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial
+from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial, with_secret
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import canonical_name
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed, task_info
@@ -241,6 +240,12 @@ def trial_key_secret_path(records_path: Path) -> Path:
     return Path(records_path).with_suffix(".trial_keys")
 
 
+def read_trial_key_secret(records_path: Path) -> bytes | None:
+    """The trial-key secret kept beside ``records_path``, or None where there is none."""
+    path = trial_key_secret_path(records_path)
+    return bytes.fromhex(path.read_text().strip()) if path.is_file() else None
+
+
 def trial_key_secret(records_path: Path, secret: bytes | None = None) -> bytes:
     """The secret the trial keys of ``records_path`` are derived with (``protocol.trial_key``), kept beside
     the records and never sent to a policy: read it, or write ``secret`` (None: 32 random bytes) when the
@@ -248,8 +253,8 @@ def trial_key_secret(records_path: Path, secret: bytes | None = None) -> bytes:
     from unidex_bench.paths import atomic_write_text
 
     path = trial_key_secret_path(records_path)
-    if path.is_file():
-        stored = bytes.fromhex(path.read_text().strip())
+    stored = read_trial_key_secret(records_path)
+    if stored is not None:
         if secret is not None and secret != stored:
             raise RecordsMismatch(f"{records_path}'s trials were keyed with another trial-key secret ({path}); "
                                   "use another run name (--run) or --out")
@@ -270,8 +275,7 @@ def _open_records(records_path: Path, trials: list[Trial], identity: dict | None
     done = load_records(records_path)
     todo = [t for t in trials if t.key not in done]
     if any(not t.secret for t in todo):
-        secret = trial_key_secret(records_path, key_secret)
-        todo = [t if t.secret else replace(t, secret=secret) for t in todo]
+        todo = with_secret(todo, trial_key_secret(records_path, key_secret))
     return done, todo
 
 

@@ -15,13 +15,12 @@ from __future__ import annotations
 import json
 import random
 import tempfile
-from dataclasses import replace
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import (PRIVATE, SEEDS_AS_KEYS, Trial, load_private_secret, private_seed_set_id,
-                                              private_trials)
+                                              private_trials, with_secret)
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers, identity_path,
-                                            load_records, trial_key_secret_path)
+                                            load_records, read_trial_key_secret, trial_key_secret_path)
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import REPO_ROOT
 from unidex_bench.utils.provenance import cpu_model
@@ -95,16 +94,16 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     chosen = sorted(random.Random(seed).sample(sorted(records), min(trials, len(records))))
     todo = _trials(records, chosen, result, private_secret_file)
     version = result["config"].get("protocol", {}).get("version", 1)
-    secret_file = trial_key_secret_path(records_path)
+    key_secret = read_trial_key_secret(records_path)
     if todo[0].secret:
         key_secret = None  # a private set's trials carry theirs
-    elif secret_file.is_file():
-        key_secret = bytes.fromhex(secret_file.read_text().strip())
+    elif key_secret is not None:
+        pass
     elif version <= 2:
         key_secret = None
-        todo = [replace(t, secret=SEEDS_AS_KEYS) for t in todo]
+        todo = with_secret(todo, SEEDS_AS_KEYS)
     else:
-        raise VerificationError(f"no trial-key secret {secret_file}: a protocol-{version} run publishes its keys' "
+        raise VerificationError(f"no trial-key secret {trial_key_secret_path(records_path)}: a protocol-{version} run publishes its keys' "
                                 "secret beside its records, or its stochastic policies cannot be re-run")
     config = result["config"]
     kwargs = dict(workers=workers, progress=progress, references=config.get("references", {}).get("id"),

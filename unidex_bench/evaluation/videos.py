@@ -8,12 +8,13 @@ from pathlib import Path
 
 import numpy as np
 
+from unidex_bench.evaluation.protocol import with_secret
+
 
 def record_videos(policy, trials, out_dir: Path, per_object: int, references=None) -> list[Path]:
     """``trials`` carry their run's trial-key secret (``evaluate`` attaches it), so that a stochastic policy
     draws in its videos what it drew in its records; trials without one get a fresh secret."""
     import secrets
-    from dataclasses import replace
 
     import gymnasium as gym
     import torch
@@ -27,8 +28,7 @@ def record_videos(policy, trials, out_dir: Path, per_object: int, references=Non
     from unidex_bench.tasks.grasp_lift import EPISODE_STEPS
 
     out_dir = Path(out_dir)
-    fresh = secrets.token_bytes(32)
-    trials = [t if t.secret else replace(t, secret=fresh) for t in trials]
+    trials = with_secret(trials, secrets.token_bytes(32))
     chosen: dict[str, list] = {}
     for t in trials:
         if len(chosen.setdefault(t.object_id, [])) < per_object:

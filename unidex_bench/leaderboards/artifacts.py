@@ -16,11 +16,12 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from unidex_bench.evaluation.policy import BUILTIN
+from unidex_bench.evaluation.runner import trial_key_secret_path
 from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
 
 SIZE_BUDGET_MB_PER_YEAR = 60
 FLOAT16_MEASUREMENT = Path("leaderboards/task_versions/specialists/float16/float16_artifacts.md")  # what git may take for checkpoints per year; beyond it, rows name a recipe instead
-BUILTIN_POLICIES = ("reference_replay", "replay", "random")
 
 
 def _tracked(path: Path, root: Path) -> bool:
@@ -46,9 +47,9 @@ def artifact_status(run_file: Path, root: Path = REPO_ROOT) -> dict:
     row = dict(run=result.get("run", Path(run_file).stem), file=str(Path(run_file).relative_to(root)),
                policy=meta.get("name", "?"), spec=spec, protocol=result.get("config", {}).get("protocol", {}).get("version", 1),
                mb=0.0)
-    records = Path(run_file).parent.parent / "records" / f"{row['run']}.trial_keys"
-    row["trial_keys"] = "published" if records.is_file() else ("seeds (protocol <= 2)" if row["protocol"] <= 2 else "missing")
-    if spec in BUILTIN_POLICIES or (meta.get("name") in BUILTIN_POLICIES and not meta.get("checkpoint_sha256")):
+    records = Path(run_file).parent.parent / "records" / f"{row['run']}.jsonl"
+    row["trial_keys"] = "published" if trial_key_secret_path(records).is_file() else ("seeds (protocol <= 2)" if row["protocol"] <= 2 else "missing")
+    if spec in BUILTIN or (meta.get("name") in BUILTIN and not meta.get("checkpoint_sha256")):
         return dict(row, status="built-in")
     if spec.startswith(("ws://", "wss://")):
         return dict(row, status="remote (the submitter's server)")

@@ -128,12 +128,15 @@ def _checked_plan(positions, velocities, n: int) -> tuple[np.ndarray, np.ndarray
     return p, v
 
 
-def _robot_time(state) -> float | None:
-    """libfranka's ``RobotState.time`` in seconds (a ``Duration`` in panda-py and franky), if present."""
+def _franka_joint_state(state, clock: DeviceClock) -> JointState:
+    """A libfranka ``RobotState`` (panda-py's or franky's) as a JointState stamped by the robot's clock
+    (``RobotState.time``, a ``Duration``), or at arrival where a state has no time."""
+    now = time.monotonic()
     t = getattr(state, "time", None)
-    if t is None:
-        return None
-    return float(t.to_sec()) if hasattr(t, "to_sec") else float(t)
+    if t is not None:
+        now = clock.to_monotonic(float(t.to_sec()) if hasattr(t, "to_sec") else float(t), now)
+    return JointState(position=np.array(state.q, dtype=np.float64), velocity=np.array(state.dq, dtype=np.float64),
+                      timestamp=now)
 
 
 def braking_plan(position, velocity, deceleration, dt: float) -> tuple[np.ndarray, np.ndarray]:
@@ -394,14 +397,7 @@ class PandaPyArm(ArmDriver):
     def get_state(self) -> JointState:
         self._require_connected()
         self._require_no_fault()
-        state = self._panda.get_state()
-        now = time.monotonic()
-        robot_time = _robot_time(state)
-        return JointState(
-            position=np.array(state.q, dtype=np.float64),
-            velocity=np.array(state.dq, dtype=np.float64),
-            timestamp=now if robot_time is None else self._clock.to_monotonic(robot_time, now),
-        )
+        return _franka_joint_state(self._panda.get_state(), self._clock)
 
     def _set_control(self, q: np.ndarray, dq: np.ndarray) -> None:
         ctrl = self._ctrl
@@ -614,14 +610,7 @@ class FrankyArm(ArmDriver):
 
     def get_state(self) -> JointState:
         self._require_connected()
-        state = self._robot.state
-        now = time.monotonic()
-        robot_time = _robot_time(state)
-        return JointState(
-            position=np.array(state.q, dtype=np.float64),
-            velocity=np.array(state.dq, dtype=np.float64),
-            timestamp=now if robot_time is None else self._clock.to_monotonic(robot_time, now),
-        )
+        return _franka_joint_state(self._robot.state, self._clock)
 
     def send_target(self, q: np.ndarray) -> None:
         self._require_connected()

@@ -411,8 +411,7 @@ class DeploymentLoop:
                 self.safety.moved_to(plan[0][-1])
                 check.sent = plan[0][-1].copy()
         with self._send_lock:
-            if self.watchdog is not None and self.watchdog.tripped:
-                raise SafetyStop("velocity", self.watchdog.tripped)
+            self._raise_if_watchdog_tripped()
             if plan is None:
                 self.rig.arm.send_target(check.sent[:n])
                 self.rig.hand.send_target(check.sent[n:])
@@ -421,9 +420,12 @@ class DeploymentLoop:
             self.rig.arm.send_plan(positions[:, :n], velocities[:, :n])
             self.rig.hand.send_plan(positions[:, n:], velocities[:, n:])
 
-    def _check_in_time(self, scheduled: float, k: int) -> None:
+    def _raise_if_watchdog_tripped(self) -> None:
         if self.watchdog is not None and self.watchdog.tripped:
             raise SafetyStop("velocity", self.watchdog.tripped)
+
+    def _check_in_time(self, scheduled: float, k: int) -> None:
+        self._raise_if_watchdog_tripped()
         if self.stop.is_set():
             raise SafetyStop("operator_stop", self.stop.reason)
         late = self.clock.now() - scheduled

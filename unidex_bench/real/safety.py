@@ -55,6 +55,11 @@ def _step_caps(velocity, fraction: float = STEP_CAP_FRACTION, period: float = CO
     return tuple(fraction * v * period for v in velocity)
 
 
+def joints_over_cap(dq, cap) -> list[int]:
+    """The joints whose measured speed is above its cap (a NaN speed is)."""
+    return np.flatnonzero(~(np.abs(np.asarray(dq, dtype=np.float64)) <= cap)).tolist()
+
+
 def _step_change_caps(acceleration, fraction: float = STEP_CAP_FRACTION, period: float = CONTROL_PERIOD_S) -> tuple:
     return tuple(fraction * a * period * period for a in acceleration)
 
@@ -244,10 +249,9 @@ class SafetyFilter:
         return self.rejected_in_a_row >= self.config.max_rejected_ticks
 
     def check_velocity(self, dq: np.ndarray) -> str | None:
-        dq = np.abs(np.asarray(dq, dtype=np.float64))
-        over = ~(dq <= self.velocity_cap)  # NaN is over
-        if over.any():
-            return f"joint velocity above its cap at joints {np.flatnonzero(over).tolist()} (max {dq.max():.2f} rad/s)"
+        over = joints_over_cap(dq, self.velocity_cap)
+        if over:
+            return f"joint velocity above its cap at joints {over} (max {np.abs(dq).max():.2f} rad/s)"
         return None
 
 
@@ -292,8 +296,8 @@ class ArmVelocityWatchdog:
             now = time.monotonic()
             self.max_gap_s = max(self.max_gap_s, now - last) if last is not None else 0.0
             last = now
-            if dq is not None and dq.shape == self.cap.shape and (~(dq <= self.cap)).any():
-                over = np.flatnonzero(~(dq <= self.cap)).tolist()
+            over = joints_over_cap(dq, self.cap) if dq is not None and dq.shape == self.cap.shape else []
+            if over:
                 self.tripped = (f"arm joint velocity above its cap at joints {over} (max {dq.max():.2f} rad/s), "
                                 f"seen between ticks")
                 self.on_trip(self.tripped)

@@ -17,6 +17,13 @@ def save_tensors(tensors: dict, path: Path, metadata: dict | None = None) -> Non
     atomic_write(Path(path), lambda tmp: save_file(cpu, tmp, metadata=metadata))
 
 
+def half_matrices(state: dict) -> dict:
+    """``state`` with every floating-point weight matrix in float16 (vectors, such as biases and
+    normalization statistics, keep their dtype): half a checkpoint's size; the evaluator loads it into the
+    float32 model."""
+    return {k: v.half() if v.is_floating_point() and v.dim() >= 2 else v for k, v in state.items()}
+
+
 def save_checkpoint_pair(folder: Path, tensors: dict, config: dict) -> None:
     """An evaluator checkpoint: ``model.safetensors``, then ``config.json`` naming the weights' sha256. The
     config is written last, so a save interrupted between the two files leaves a pair the loader
