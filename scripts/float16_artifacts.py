@@ -28,8 +28,11 @@ from unidex_bench.utils.torch_state import half_matrices, save_checkpoint_pair
 def half_copy(src: Path, dst: Path) -> Path:
     from safetensors.torch import load_file
 
+    from unidex_bench.paths import file_sha256
+
     state = half_matrices(load_file(str(src / "model.safetensors")))
     config = {k: v for k, v in json.loads((src / "config.json").read_text()).items() if k != "weights_sha256"}
+    config["float16_of"] = file_sha256(src / "model.safetensors")  # the artifact store serves the float32 row's sha256 from it
     save_checkpoint_pair(dst, state, config)
     return dst
 

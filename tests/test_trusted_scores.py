@@ -21,7 +21,8 @@ from unidex_bench.evaluation.runner import evaluate, load_records, read_trial_ke
 from unidex_bench.evaluation.submission import prepare_policy
 
 OBJ = "005_tomato_soup_can"
-TEACHER = "leaderboards/reproduction/cpu/archive/files/specialists/005_tomato_soup_can"  # a published specialist
+# a published specialist (the float16 copy the checkout keeps of it; its float32 weights are in git history)
+TEACHER = "leaderboards/task_versions/specialists/float16/checkpoints/specialist_005_tomato_soup_can_v4"
 
 
 def test_private_seed_sets_are_drawn_from_the_secret_outside_every_public_block():
@@ -149,22 +150,110 @@ def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path
         verify_run(run_file, trials=1, workers=1, progress=False)
 
 
-def test_the_artifact_inventory_says_which_rows_can_be_re_run(tmp_path):
+def _git(root, *args):
+    import subprocess
+
+    subprocess.run(["git", "-C", str(root), *args], check=True, capture_output=True)
+
+
+def _mlp_checkpoint(folder, seed=0, **extra):
+    import torch
+
     from unidex_bench.evaluation.submission import MLPPolicy, save_checkpoint
+
+    torch.manual_seed(seed)
+    ckpt = save_checkpoint(MLPPolicy(obs_dim=1, action_dim=18, hidden=(2,)), folder, obs_dim=1, action_dim=18,
+                           hidden=[2], **extra)
+    return ckpt, json.loads((ckpt / "config.json").read_text())["weights_sha256"]
+
+
+@pytest.fixture
+def repo(tmp_path):
+    _git(tmp_path, "init", "-q")
+    _git(tmp_path, "config", "user.email", "t@example.com")
+    _git(tmp_path, "config", "user.name", "t")
+    return tmp_path
+
+
+def test_the_artifact_store_finds_weights_by_sha256_in_the_checkout_history_or_a_float16_copy(repo):
+    from unidex_bench.evaluation.submission import load_checkpoint
+    from unidex_bench.utils.artifact_store import (HISTORY, copy_with_pruned, history_entries, locate, prune,
+                                                   restorable)
+
+    kept, kept_sha = _mlp_checkpoint(repo / "leaderboards" / "kept", seed=0)
+    pruned, pruned_sha = _mlp_checkpoint(repo / "leaderboards" / "archive" / "pruned", seed=1)
+    gone, only_half_sha = _mlp_checkpoint(repo / "outputs" / "gone", seed=2)
+    import shutil
+
+    shutil.rmtree(gone)
+    _mlp_checkpoint(repo / "leaderboards" / "half", seed=3, float16_of=only_half_sha)
+    _git(repo, "add", "leaderboards")
+    _git(repo, "commit", "-qm", "checkpoints")
+    [entry] = prune([pruned], "test", repo)
+    assert not (pruned / "model.safetensors").exists() and (pruned / "config.json").is_file()
+    assert history_entries(repo)[pruned_sha]["path"] == entry["path"] and (repo / HISTORY).is_file()
+
+    # a row that recorded another machine's path finds its weights by sha256 where the checkout keeps them
+    found = locate("/elsewhere/outputs/x", kept_sha, repo)
+    assert found.exact and found.folder == repo / "leaderboards" / "kept"
+    # pruned weights come back byte for byte from history, into outputs/artifacts/
+    found = locate(str(pruned), pruned_sha, repo, restore=True)
+    assert found.exact and "git history" in found.how and (found.folder / "model.safetensors").is_file()
+    assert found.folder.is_relative_to(repo / "outputs" / "artifacts")
+    # weights kept only as a float16 copy re-check a row as a rate, never as the same bytes
+    found = locate("outputs/gone", only_half_sha, repo)
+    assert not found.exact and found.folder == repo / "leaderboards" / "half"
+    assert locate("outputs/nowhere", "0" * 64, repo) is None
+    # a pipeline restoring an archived folder gets its pruned weights back
+    assert restorable(pruned.parent, repo)
+    copy_with_pruned(pruned.parent, repo / "outputs" / "restored", lambda a, b: shutil.copytree(a, b), repo)
+    assert load_checkpoint(repo / "outputs" / "restored" / "pruned").checkpoint_sha256 == pruned_sha
+    # a clone without that commit (shallow) cannot restore: restorable says so, the loader names the fix
+    book = json.loads((repo / HISTORY).read_text())
+    book["pruned"][0]["commit"] = "f" * 40
+    (repo / HISTORY).write_text(json.dumps(book))
+    assert not restorable(pruned.parent, repo)
+
+
+def test_a_pruned_checkpoint_loads_from_history_and_the_checkout_is_within_its_budget(capsys):
+    from unidex_bench.cli import main
+    from unidex_bench.evaluation.submission import load_checkpoint
+    from unidex_bench.utils.artifact_store import REPO_ROOT, budget_mb, history_entries, in_history
+    import datetime as dt
+
+    # the reproduction's soup-can specialist, pruned to the budget: a documented command still loads it
+    entry = next(e for e in history_entries().values() if e["path"].endswith("specialists/005_tomato_soup_can/model.safetensors"))
+    if in_history(entry):  # a full clone; a shallow one holds only the float16 copy
+        policy = load_checkpoint(REPO_ROOT / Path(entry["path"]).parent)
+        assert policy.checkpoint_sha256 == entry["sha256"]
+    assert budget_mb(dt.date(2026, 12, 24)) == 60 and budget_mb(dt.date(2027, 12, 12)) == 120
+    assert main(["artifacts", "--check"]) == 0, capsys.readouterr().out
+
+
+def test_the_artifact_inventory_says_which_rows_can_be_re_run(repo):
     from unidex_bench.leaderboards.artifacts import inventory, write_inventory
 
+    tmp_path = repo
     runs = tmp_path / "leaderboards" / "board" / "runs"
     runs.mkdir(parents=True)
-    ckpt = save_checkpoint(MLPPolicy(obs_dim=1, action_dim=18, hidden=(2,)), tmp_path / "ckpt", obs_dim=1,
-                           action_dim=18, hidden=[2])
-    sha = json.loads((ckpt / "config.json").read_text())["weights_sha256"]
+    ckpt, sha = _mlp_checkpoint(tmp_path / "ckpt")
+    manifest = tmp_path / "leaderboards" / "pipe" / "manifests" / "baselines" / "job.json"
+    manifest.parent.mkdir(parents=True)
+    manifest.write_text(json.dumps(dict(stage="baselines", job="job", key="k", inputs=dict(dataset="d1"),
+                                        outputs=dict(checkpoint_sha256="1" * 64), code=dict(code_commit="c" * 40))))
+    _git(tmp_path, "add", "ckpt")
+    _git(tmp_path, "commit", "-qm", "ckpt")
     rows = {"replay": dict(name="reference_replay", spec="reference_replay"),
             "stored": dict(name="mlp", spec="ckpt", checkpoint_sha256=sha),
             "changed": dict(name="mlp", spec="ckpt", checkpoint_sha256="0" * 64),
-            "gone": dict(name="mlp", spec="outputs/x", checkpoint_sha256=sha)}
+            "moved": dict(name="mlp", spec="outputs/x", checkpoint_sha256=sha),
+            "trained": dict(name="mlp", spec="outputs/y", checkpoint_sha256="1" * 64)}
     for run, policy in rows.items():
         (runs / f"{run}.json").write_text(json.dumps(dict(run=run, policy=policy, config=dict(protocol=dict(version=3)))))
-    status = {r["run"]: r["status"] for r in inventory(tmp_path)}
-    assert status == {"replay": "built-in", "stored": "in the repository", "changed": "changed", "gone": "missing"}
+    found = {r["run"]: r for r in inventory(tmp_path)}
+    assert {k: r["status"] for k, r in found.items()} == {
+        "replay": "built-in", "stored": "in the checkout", "changed": "missing", "moved": "in the checkout",
+        "trained": "regenerable"}
+    assert "manifests/baselines/job.json" in found["trained"]["recipe"] and "d1" in found["trained"]["recipe"]
     text = write_inventory(tmp_path / "ARTIFACTS.md", tmp_path).read_text()
-    assert "in the repository 1" in text and "MB a year" in text
+    assert "in the checkout 2" in text and "within the budget" in text

@@ -192,6 +192,10 @@ def main(argv=None) -> int:
     ar = sub.add_parser("artifacts", help="which published rows can be re-run from the repository: "
                         "leaderboards/ARTIFACTS.md")
     ar.add_argument("--out", type=Path, default=None, help="where to write it (default: leaderboards/ARTIFACTS.md)")
+    ar.add_argument("--check", action="store_true", help="exit 1 if the checkout holds more checkpoints than the size budget")
+    ar.add_argument("--restore", nargs="+", metavar="SHA256|all", default=None,
+                    help="restore weights pruned from the checkout (by sha256 or its first 12 digits, or all) from git "
+                    "history into outputs/artifacts/<sha256[:16]>/")
     ve = sub.add_parser("verify", help="re-run K random trials of a published run from its artifact and compare them "
                         "with its records, trial by trial (non-zero exit on a mismatch)")
     ve.add_argument("run_file", type=Path, help="a published run file, <board>/runs/<run>.json")
@@ -367,8 +371,30 @@ def _dispatch(args) -> int:
                        compile=args.compile, full_episodes=args.full_episodes, executor=args.executor,
                        address=args.address, task_version=args.task_version, seed_set=args.seed_set)
     elif args.command == "artifacts":
-        from unidex_bench.leaderboards.artifacts import write_inventory
+        from unidex_bench.leaderboards.artifacts import budget_report, write_inventory
+        from unidex_bench.paths import REPO_ROOT
+        from unidex_bench.utils.artifact_store import RESTORED, history_entries, restore_from_history
 
+        if args.restore:
+            entries = history_entries()
+            wanted = list(entries) if args.restore == ["all"] else [
+                next((s for s in entries if s.startswith(p)), p) for p in args.restore]
+            for sha in wanted:
+                if sha not in entries:
+                    raise SystemExit(f"no pruned weights with sha256 {sha} in the history file; known: "
+                                     + ", ".join(s[:12] for s in entries))
+                print(f"{entries[sha]['path']} -> {restore_from_history(entries[sha], REPO_ROOT / RESTORED / sha[:16])}")
+            return 0
+        if args.check:
+            report = budget_report()
+            print(f"checkpoints in the checkout: {report['mb']:.1f} MB of a {report['budget_mb']:.0f} MB budget")
+            if not report["ok"]:
+                for path, mb in sorted(report["files"].items(), key=lambda kv: -kv[1]):
+                    print(f"  {mb:8.2f} MB  {path}")
+                print("over the budget: prune weights to git history (unidex_bench.utils.artifact_store.prune) or "
+                      "keep a float16 copy where it is measured to hold the row's interval")
+                return 1
+            return 0
         print(f"wrote {write_inventory(args.out) if args.out else write_inventory()}")
     elif args.command == "verify":
         from unidex_bench.evaluation.verify import VerificationError, format_report, verify_run

@@ -60,15 +60,16 @@ def load_checkpoint(folder: Path) -> Policy:
 
     folder = Path(folder)
     config_path, weights = folder / "config.json", folder / "model.safetensors"
-    for f in (config_path, weights):
-        if not f.is_file():
-            raise CheckpointError(f"{f}: missing; a checkpoint directory holds config.json and model.safetensors")
+    if not config_path.is_file():
+        raise CheckpointError(f"{config_path}: missing; a checkpoint directory holds config.json and model.safetensors")
     try:
         config = json.loads(config_path.read_text())
     except json.JSONDecodeError as e:
         raise CheckpointError(f"{config_path}: not valid JSON ({e})") from None
     if not isinstance(config, dict):
         raise CheckpointError(f"{config_path}: expected a JSON object, got {type(config).__name__}")
+    if not weights.is_file():
+        weights = _weights_from_store(folder, config.get("weights_sha256"))
     arch = config.get("architecture")
     if arch not in ARCHITECTURES:
         raise CheckpointError(f"{config_path}: key 'architecture' is {arch!r}; known: {sorted(ARCHITECTURES)}")
@@ -78,7 +79,7 @@ def load_checkpoint(folder: Path) -> Policy:
         raise CheckpointError(f"{folder}: config.json names weights with sha256 {str(recorded)[:12]}..., but "
                               f"model.safetensors has {actual[:12]}...: the pair is torn (a save was interrupted, "
                               "or one file was replaced); save the checkpoint again")
-    kwargs = {k: v for k, v in config.items() if k not in ("architecture", "weights_sha256")}
+    kwargs = {k: v for k, v in config.items() if k not in ("architecture", "weights_sha256", "float16_of")}
     try:
         policy = ARCHITECTURES[arch](**kwargs)
     except CheckpointError:
@@ -95,6 +96,22 @@ def load_checkpoint(folder: Path) -> Policy:
         raise CheckpointError(f"{weights}: weights do not fit {config_path.name}: {e}") from None
     policy.checkpoint_sha256 = actual
     return policy
+
+
+def _weights_from_store(folder: Path, sha256: str | None) -> Path:
+    """The weights of a checkpoint folder whose model.safetensors was pruned from the checkout to the
+    artifact budget: restored, byte for byte, from git history (a full clone)."""
+    from unidex_bench.utils.artifact_store import locate, pruned_under
+
+    missing = folder / "model.safetensors"
+    if sha256 and pruned_under(missing):
+        try:
+            found = locate(str(folder.resolve()), sha256, restore=True)
+        except FileNotFoundError as e:
+            raise CheckpointError(f"{missing}: {e}") from None
+        if found is not None and found.exact and (found.folder / "model.safetensors").is_file():
+            return found.folder / "model.safetensors"
+    raise CheckpointError(f"{missing}: missing; a checkpoint directory holds config.json and model.safetensors")
 
 
 def save_checkpoint(policy: MLPPolicy, folder: Path, **config) -> Path:

@@ -3,11 +3,13 @@ trial by trial, whether the outcomes match the run's records.
 
 What a published run needs for this: its run file, records and records identity (what `publish` copies),
 its trial-key secret (``<run>.trial_keys``, for stochastic policies; runs of protocol version <= 2 keyed
-their policies by the trial seeds) and the policy behind it: a built-in policy, or a checkpoint whose
-sha256 equals the one recorded (a missing or changed artifact is an error that says so). On the CPU model
-the run file names, every chosen trial must repeat exactly (success, failure mode, highest lift); on
-another model floating-point rounding may flip a marginal grasp, so there the re-run's success rate must
-lie within the run's Wilson interval, and the report says which comparison it made.
+their policies by the trial seeds) and the policy behind it: a built-in policy, or a checkpoint found by
+the sha256 the run recorded in the artifact store (the checkout, git history, or a float16 copy; a
+missing artifact is an error that names its recipe where one is published). On the CPU model the run
+file names and with the recorded weights, every chosen trial must repeat exactly (success, failure mode,
+highest lift); on another model floating-point rounding may flip a marginal grasp, and a float16 copy
+flips some trials (measured), so there the re-run's success rate must lie within the run's Wilson
+interval, and the report says which comparison it made.
 """
 
 from __future__ import annotations
@@ -32,17 +34,23 @@ class VerificationError(ValueError):
     """A published run cannot be re-run: something it needs is missing or differs."""
 
 
-def _artifact(spec: str) -> str:
-    """The policy spec to load, after checking that a checkpoint artifact is in this checkout."""
+def _artifact(spec: str, sha256: str | None) -> tuple[str, bool, str]:
+    """(the policy spec to load, whether it holds the very weights the run recorded, where they were found):
+    a checkpoint is found by its recorded sha256 in the artifact store (the checkout, git history, or a
+    float16 copy); a missing one is an error that names its recipe where one is published."""
     from unidex_bench.evaluation.policy import BUILTIN
+    from unidex_bench.utils.artifact_store import locate, recipes
 
     if spec in BUILTIN or spec.startswith(("ws://", "wss://")) or (":" in spec and not Path(spec).exists()):
-        return spec  # built-in, remote (the organizer points it at the same server) or an entry point
-    path = Path(spec) if Path(spec).is_absolute() else REPO_ROOT / spec
-    if not path.exists():
-        raise VerificationError(f"the run's policy artifact {spec} is not in this checkout: it can be re-checked "
-                                "only once the artifact is restored (or regenerated from its recipe)")
-    return str(path)
+        return spec, True, "built-in or remote"  # the organizer points a remote spec at the same server
+    found = locate(spec, sha256, REPO_ROOT, restore=True)
+    if found is None:
+        recipe = recipes().get(sha256) if sha256 else None
+        hint = (f"; it is regenerable from {recipe['manifest']} (dataset {recipe['dataset']}, code "
+                f"{str(recipe['code_commit'])[:10]})") if recipe else ""
+        raise VerificationError(f"the run's policy artifact {spec} is not in this checkout, its git history or a "
+                                f"float16 copy: it can be re-checked only once the artifact is restored{hint}")
+    return str(found.folder), found.exact, found.how
 
 
 def _trials(records: dict, chosen: list[str], result: dict, private_secret_file) -> list[Trial]:
@@ -82,12 +90,12 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     ident_file = identity_path(records_path)
     identity = json.loads(ident_file.read_text()) if ident_file.is_file() else {}
     meta = result["policy"]
-    spec = _artifact(meta.get("spec", meta.get("name")))
+    spec, exact_weights, found_at = _artifact(meta.get("spec", meta.get("name")), meta.get("checkpoint_sha256"))
     recipe = dict(spec=spec, temporal_ensemble=meta.get("temporal_ensemble"),
                   precision=meta.get("inference_precision", "fp32"), compile=bool(meta.get("compiled", False)))
     policy = prepare_policy(**recipe)
     recorded, found = meta.get("checkpoint_sha256"), getattr(policy, "checkpoint_sha256", None)
-    if recorded and found != recorded:
+    if recorded and exact_weights and found != recorded:
         raise VerificationError(f"{spec}'s weights have sha256 {str(found)[:12]}..., the run recorded {recorded[:12]}...: "
                                 "not the checkpoint that made these records")
 
@@ -126,13 +134,15 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     total = sum(bool(r["success_once"]) for r in records.values())
     low, high = wilson_interval(total, len(records))
     rate = successes / len(chosen)
-    if same_cpu:
+    if same_cpu and exact_weights:
         ok, mode = all(r["match"] for r in rows), f"exact: the run's CPU model ({result.get('cpu')})"
     else:
         ok = low <= rate <= high
-        mode = (f"rate: this CPU ({cpu_model()}) is not the run's ({result.get('cpu')}), so the re-run's rate "
-                f"{100 * rate:.1f}% must lie in the run's 95% interval [{100 * low:.1f}, {100 * high:.1f}]")
-    return dict(run=result["run"], ok=ok, mode=mode, trials=rows, rerun_rate=rate,
+        why = (f"the weights are a {found_at}, not the recorded ones" if not exact_weights else
+               f"this CPU ({cpu_model()}) is not the run's ({result.get('cpu')})")
+        mode = (f"rate: {why}, so the re-run's rate {100 * rate:.1f}% must lie in the run's 95% interval "
+                f"[{100 * low:.1f}, {100 * high:.1f}]")
+    return dict(run=result["run"], ok=ok, mode=mode, artifact=found_at, trials=rows, rerun_rate=rate,
                 published_rate=total / len(records), published_interval=[low, high], seed=seed)
 
 
@@ -147,7 +157,7 @@ def _outcome(rec: dict) -> str:
 
 def format_report(report: dict) -> str:
     lines = [f"verify {report['run']}: {len(report['trials'])} trials re-run (chosen with seed {report['seed']}); "
-             f"comparison {report['mode']}"]
+             f"weights {report['artifact']}; comparison {report['mode']}"]
     for r in report["trials"]:
         mark = "match" if r["match"] else f"DIFFERS in {', '.join(r['differs_in'])}"
         lines.append(f"  {r['trial']:<36} published {r['published']:<34} now {r['now']:<34} {mark}")

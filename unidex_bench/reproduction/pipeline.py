@@ -28,6 +28,7 @@ from typing import Callable
 from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
+from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
 
 # The dataset's card and README: published with the tables (the dataset itself is regenerated, not archived)
 DATASET_CARD_FILES = ("dataset/dataset_card.json", "dataset/README.md")
@@ -95,10 +96,10 @@ class Pipeline:
             if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
                 continue  # a run under other inputs is in progress here: its files are not overwritten
             portable = m.get("portable") or []
-            if not portable or not all((self.archive / "files" / rel).exists() for rel in portable):
+            if not portable or not all(restorable(self.archive / "files" / rel) for rel in portable):
                 continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
-            for rel in portable:
-                _copy(self.archive / "files" / rel, self.out / rel)
+            for rel in portable:  # weights pruned to the artifact budget come back from git history
+                copy_with_pruned(self.archive / "files" / rel, self.out / rel, _copy)
             here.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(here, path.read_text())
             restored += 1
