@@ -53,3 +53,22 @@ class DiesAlways(DiesOnce):
 
 def dies_always():
     return DiesAlways()
+
+
+class HangsOnKillSeed(ReferenceReplayPolicy):
+    """Reference replay that hangs at its first step of KILL_SEED's trial."""
+
+    def reset(self, num_envs, keys=None):
+        super().reset(num_envs, keys)
+        self._keys = list(keys or [])
+
+    def act(self, obs):
+        if KILL_KEY in self._keys:
+            import time
+
+            time.sleep(3600)
+        return super().act(obs)
+
+
+def hangs():
+    return HangsOnKillSeed()

@@ -226,6 +226,52 @@ def test_checkpoints_load_without_pickle_and_malformed_ones_say_why(tmp_path):
         load_policy("nope")
 
 
+def test_a_checkpoint_submission_that_acts_badly_fails_its_trials_and_one_that_cannot_load_records_nothing(tmp_path, capsys):
+    """Checkpoints through the evaluator: weights that answer NaN, or a network built for another
+    observation size, fail every trial with the reason; a torn, unreadable or mis-configured checkpoint is
+    refused by ``unidex-bench evaluate`` before any trial runs, with the reason and no records."""
+    import torch
+
+    from unidex_bench.agents.residual_controller import RESIDUAL_DIM
+    from unidex_bench.cli import main
+    from unidex_bench.tasks.grasp_lift import state_layout
+
+    obs_dim = sum(n for _, n in state_layout("pd_wrist_fingertip_residual"))
+    ts = trials(["005_tomato_soup_can"], 1, 1)
+    nan = MLPPolicy(obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=(4,))
+    with torch.no_grad():
+        for p in nan.net.parameters():
+            p.fill_(float("nan"))
+    wrong = MLPPolicy(obs_dim=obs_dim + 3, action_dim=RESIDUAL_DIM, hidden=(4,))
+    specs = {"nan": save_checkpoint(nan, tmp_path / "nan", obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=[4]),
+             "wrong_obs": save_checkpoint(wrong, tmp_path / "wrong_obs", obs_dim=obs_dim + 3, action_dim=RESIDUAL_DIM, hidden=[4])}
+    errors = {}
+    for name, ckpt in specs.items():
+        recs = evaluate(load_policy(str(ckpt)), ts, tmp_path / f"{name}.jsonl", workers=1, progress=False)
+        errors[name] = recs[ts[0].key]["error"] or ""
+        assert not recs[ts[0].key]["success_once"]
+    assert "NaN or inf" in errors["nan"] and "shape" in errors["wrong_obs"]
+
+    torn = tmp_path / "torn"
+    shutil.copytree(specs["nan"], torn)
+    (torn / "model.safetensors").write_bytes((torn / "model.safetensors").read_bytes()[:-7])
+    unreadable = tmp_path / "unreadable"
+    shutil.copytree(specs["nan"], unreadable)
+    (unreadable / "model.safetensors").write_bytes(b"not safetensors")
+    config = json.loads((unreadable / "config.json").read_text())
+    (unreadable / "config.json").write_text(json.dumps({k: v for k, v in config.items() if k != "weights_sha256"}))
+    misconfigured = tmp_path / "misconfigured"
+    shutil.copytree(specs["nan"], misconfigured)
+    (misconfigured / "config.json").write_text(json.dumps(dict(config, architecture="transformer9000")))
+    for ckpt, reason in ((torn, "the pair is torn"), (unreadable, "not a readable safetensors file"),
+                         (misconfigured, "key 'architecture' is 'transformer9000'")):
+        out = tmp_path / "runs" / ckpt.name
+        assert main(["evaluate", "--policy", str(ckpt), "--objects", "005_tomato_soup_can", "--seeds", "1", "--trials",
+                     "1", "--out", str(out), "--run", ckpt.name]) != 0
+        assert reason in capsys.readouterr().err
+        assert not list(out.rglob("*.jsonl"))
+
+
 def _chromium_dom(chromium: str, page: Path, profile: Path, width: int = 1280) -> str:
     return subprocess.run(
         [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

@@ -25,7 +25,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
-from unidex_bench.evaluation.runner import EpisodeOutcome, _open_records, _record, _run_alone, prepare_worker
+from unidex_bench.evaluation.runner import (TRIAL_TIMEOUT_S, EpisodeOutcome, _open_records, _record, _run_alone,
+                                            prepare_worker)
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
 
 _CACHE: dict = {}  # per Ray worker process: the policy and simulation of the last recipe it ran
@@ -172,10 +173,17 @@ def run_shard(recipe: dict, obs_mode: str, control_mode: str, shard: list[Trial]
 def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, address: str | None = None,
                     shard_size: int = 10, max_retries: int = 3, progress: bool = True, identity: dict | None = None,
                     references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION,
-                    key_secret: bytes | None = None) -> dict[str, dict]:
+                    key_secret: bytes | None = None, trial_timeout_s: float | None = TRIAL_TIMEOUT_S) -> dict[str, dict]:
     """``runner.evaluate_in_workers`` with Ray tasks as the workers: every trial not yet in ``records_path``
     runs on the cluster at ``address`` (None: the one this process is connected to, else a new local
-    one; "auto": the cluster of this machine); returns all records by key."""
+    one; "auto": the cluster of this machine); returns all records by key.
+
+    A shard still running ``trial_timeout_s`` after it was submitted (a policy that hangs; at most as many
+    shards are in flight as the cluster has CPUs, so a submitted shard starts at once) is cancelled, its
+    worker killed, and its trials run alone under the same limit; a lone trial that exceeds it fails
+    with the reason, as in ``evaluate_in_workers``."""
+    import time
+
     from tqdm import tqdm
 
     records_path = Path(records_path)
@@ -186,33 +194,53 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
     recipe = dict(recipe, spec=absolute_spec(recipe["spec"]))
     task = ray.remote(num_cpus=1, max_retries=max_retries)(run_shard)
     modes = (policy.obs_mode, policy.control_mode)
+    in_flight = max(1, int(ray.cluster_resources().get("CPU", 1)))
+    queue = shards(todo, shard_size)
+    pending: dict = {}  # ref -> (shard, submitted at)
 
-    def submit(shard: list[Trial]):
-        return task.remote(recipe, *modes, shard, references, stop_when_decided, task_version)
+    def refill():
+        while queue and len(pending) < in_flight:
+            shard = queue.pop(0)
+            pending[task.remote(recipe, *modes, shard, references, stop_when_decided, task_version)] = (shard, time.monotonic())
 
-    pending = {submit(s): s for s in shards(todo, shard_size)}
+    def split_or_fail(shard: list[Trial], reason: str) -> None:
+        if len(shard) > 1:  # run its trials next, one at a time, to find the one at fault
+            queue[:0] = [[t] for t in shard]
+        else:
+            _record(shard, EpisodeOutcome(1).records([reason]), records_path, done)
+            bar.update(1)
+        refill()
+
     errors: list[str] = []
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name} (ray)",
                disable=not progress)
     try:
+        refill()
         while pending:
-            (ref,), _ = ray.wait(list(pending), num_returns=1)
-            shard = pending.pop(ref)
+            timeout = None if trial_timeout_s is None else max(
+                0.0, min(at for _, at in pending.values()) + trial_timeout_s - time.monotonic())
+            ready, _ = ray.wait(list(pending), num_returns=1, timeout=timeout)
+            if not ready:  # the oldest shard ran out of time
+                ref = min(pending, key=lambda r: pending[r][1])
+                shard, _ = pending.pop(ref)
+                ray.cancel(ref, force=True)
+                split_or_fail(shard, f"the trial did not finish within {trial_timeout_s:g} s (the policy hangs?); "
+                                     "its worker was killed")
+                continue
+            ref = ready[0]
+            shard, _ = pending.pop(ref)
             try:
                 recs = ray.get(ref)
             except ray.exceptions.WorkerCrashedError as e:
-                if len(shard) > 1:  # find the trial that kills its worker: each runs alone
-                    pending.update({submit([t]): [t] for t in shard})
-                else:
-                    reason = f"worker process died running this trial alone ({type(e).__name__})"
-                    _record(shard, EpisodeOutcome(1).records([reason]), records_path, done)
-                    bar.update(1)
+                split_or_fail(shard, f"worker process died running this trial alone ({type(e).__name__})")
                 continue
             except ray.exceptions.RayError as e:
                 errors.append(f"{shard[0].key}..{shard[-1].key} ({len(shard)} trials): {e}")
+                refill()
                 continue
             _record(shard, recs, records_path, done)
             bar.update(len(shard))
+            refill()
     finally:
         bar.close()
     if errors:
