@@ -272,6 +272,31 @@ def test_a_checkpoint_submission_that_acts_badly_fails_its_trials_and_one_that_c
         assert not list(out.rglob("*.jsonl"))
 
 
+def test_a_policy_that_hangs_in_the_evaluators_own_process_fails_its_batch_after_the_call_limit(tmp_path, monkeypatch):
+    """The batched paths (CPU batches, the GPU) run the policy in the evaluator's process: a call past the
+    limit fails the batch's trials with the reason, and the next batch runs."""
+    import time
+
+    from unidex_bench.evaluation import runner
+
+    class HangsOnce(ReferenceReplayPolicy):
+        calls = 0
+
+        def act(self, obs):
+            HangsOnce.calls += 1
+            if HangsOnce.calls == 3:
+                time.sleep(3600)
+            return super().act(obs)
+
+    monkeypatch.setattr(runner, "POLICY_CALL_TIMEOUT_S", 1.0)
+    ts = trials(["005_tomato_soup_can"], 1, 2)
+    started = time.monotonic()
+    recs = evaluate(HangsOnce(), ts, tmp_path / "hang.jsonl", workers=1, progress=False)
+    assert time.monotonic() - started < 120
+    assert recs[ts[0].key]["error"].startswith("policy act failed: PolicyTimeout: the policy's act did not return within 1 s")
+    assert recs[ts[1].key]["error"] is None and recs[ts[1].key]["steps"] > 3
+
+
 def _chromium_dom(chromium: str, page: Path, profile: Path, width: int = 1280) -> str:
     return subprocess.run(
         [chromium, "--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",

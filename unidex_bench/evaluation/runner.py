@@ -22,6 +22,8 @@ identity is refused with the differences named, so two policies never share one 
 
 from __future__ import annotations
 
+import contextlib
+
 import hashlib
 import json
 import os
@@ -575,22 +577,58 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
     return done
 
 
+POLICY_CALL_TIMEOUT_S = TRIAL_TIMEOUT_S
+
+
+class PolicyTimeout(TimeoutError):
+    """A policy's reset or act did not return within POLICY_CALL_TIMEOUT_S."""
+
+
+@contextlib.contextmanager
+def policy_call_limit(what: str):
+    """Raise PolicyTimeout in this (main) thread if the block runs past POLICY_CALL_TIMEOUT_S: the batched
+    CPU and GPU paths run the policy in the evaluator's own process, where no worker can be killed instead.
+    A real-time timer's signal interrupts Python code and sleeps; a call blocked inside C code that never
+    returns to the interpreter is not interrupted (the worker paths' limits kill their process instead)."""
+    import signal
+    import threading
+
+    limit = POLICY_CALL_TIMEOUT_S
+    if limit is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+
+    def expired(signum, frame):
+        raise PolicyTimeout(f"the policy's {what} did not return within {limit:g} s (the policy hangs?)")
+
+    previous = signal.signal(signal.SIGALRM, expired)
+    signal.setitimer(signal.ITIMER_REAL, limit)
+    try:
+        yield
+    finally:
+        signal.setitimer(signal.ITIMER_REAL, 0)
+        signal.signal(signal.SIGALRM, previous)
+
+
 def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], keys: list[int], n: int,
                stop_when_decided: bool = False) -> list[dict]:
     """One batch of trials: the scenes reset with the trials' ``seeds``, the policy with their ``keys``
-    (never the seeds: a policy must not be able to tell which trial it is in)."""
+    (never the seeds: a policy must not be able to tell which trial it is in). A policy call running
+    past POLICY_CALL_TIMEOUT_S fails the batch's undecided trials with the reason."""
     obs, _ = venv.reset(seed=seeds, options={"object_id": object_id})
     space = venv.single_action_space
     low, high = np.asarray(space.low, np.float32), np.asarray(space.high, np.float32)
     outcome = EpisodeOutcome(n, stop_when_decided)
     errors: list[str | None] = [None] * n
     try:
-        policy.reset(n, keys)
+        with policy_call_limit("reset"):
+            policy.reset(n, keys)
     except Exception as e:  # a failing policy fails its trials, not the run
         return outcome.records([f"policy reset failed: {type(e).__name__}: {e}"] * n)
     for _ in range(EPISODE_STEPS):
         try:
-            raw = policy.act(obs)
+            with policy_call_limit("act"):
+                raw = policy.act(obs)
         except Exception as e:
             errors = [errors[i] or f"policy act failed: {type(e).__name__}: {e}" for i in range(n)]
             break
