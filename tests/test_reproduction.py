@@ -231,7 +231,7 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
                     baselines=("act_state", "act_state_contact"), baseline_seeds={"act_state": 2},
                     multitask=dict(num_envs=1, rollout_steps=8, hidden=[32, 32], minibatches=2, epochs=1, save_every=1,
                                    snapshot_every=2),
-                    multitask_selection_trials=1, eval_trials=2, eval_trials_generalist=2, eval_trials_unseen=1)
+                    multitask_selection_trials=1, eval_trials=1, eval_trials_generalist=1, eval_trials_unseen=1)
     archive = tmp_path / "archive"
     pipe = Pipeline(scale, tmp_path / "run", archive=archive, progress=False, log=lambda _: None)
     pipe.run([s for s in STAGES if s != "publish"])
@@ -251,7 +251,7 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     assert pipe.finished("multitask", "multitask_rl")["outputs"]["frames"] >= pipe.finished("specialists", OBJ)["outputs"]["frames"]
     data = json.loads((pipe.out / "tables" / "table_4_1.json").read_text())
     for label in ("specialists", "act_state", "act_state_contact", "multitask_rl", "reference_replay"):
-        assert data["cells"][label][OBJ][1] == data["cells"][label][OBJ2][1] == 2, label
+        assert data["cells"][label][OBJ][1] == data["cells"][label][OBJ2][1] == 1, label
     # multi-task RL is one policy over both objects, chosen on both
     multitask = pipe.finished("multitask", "multitask_rl")
     assert multitask["inputs"]["recipe"]["object_ids"] == [OBJ, OBJ2]

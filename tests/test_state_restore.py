@@ -109,7 +109,8 @@ def test_a_specialist_trained_on_another_layout_is_refused(tmp_path):
 
     from unidex_bench.evaluation.submission import CheckpointError, load_checkpoint
 
-    shipped = Path(__file__).parents[1] / "leaderboards" / "specialists" / "021_bleach_cleanser" / "checkpoint_u120"
+    shipped = (Path(__file__).parents[1] / "leaderboards" / "task_versions" / "specialists" / "float16" / "checkpoints"
+               / "specialist_021_bleach_cleanser_v4")  # a published specialist, as the checkout keeps it
     policy = load_checkpoint(shipped)
     assert policy.metadata()["obs_layout"][5] == ["agent/proprio", 42]
     shutil.copytree(shipped, tmp_path / "ck")

@@ -104,7 +104,9 @@ def _weights_from_store(folder: Path, sha256: str | None) -> Path:
     from unidex_bench.utils.artifact_store import locate, pruned_under
 
     missing = folder / "model.safetensors"
-    if sha256 and pruned_under(missing):
+    entries = pruned_under(missing)
+    if entries:
+        sha256 = sha256 or entries[0]["sha256"]  # older configs do not name their weights; the history entry does
         try:
             found = locate(str(folder.resolve()), sha256, restore=True)
         except FileNotFoundError as e:
