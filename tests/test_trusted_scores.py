@@ -124,8 +124,9 @@ def test_policies_get_keys_not_seeds_and_a_first_observation_cheater_scores_like
     assert not any(str(t.seed) in text for t in private)
 
 
-def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path, capsys):
+def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path, capsys, monkeypatch):
     from unidex_bench.cli import main
+    from unidex_bench.evaluation import verify
     from unidex_bench.evaluation.run import run_evaluation
     from unidex_bench.evaluation.verify import VerificationError, verify_run
 
@@ -142,6 +143,11 @@ def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path
     assert main(["verify", str(run_file), "--trials", "2", "--workers", "1"]) == 1
     out = capsys.readouterr().out
     assert "NOT VERIFIED" in out and f"{rows[0]['key']}" in out.split("DIFFERS")[0].splitlines()[-1]
+    # on another CPU model a flip of a marginal trial is allowed, a shift of the rate is not
+    monkeypatch.setattr(verify, "cpu_model", lambda: "another CPU")
+    report = verify_run(run_file, trials=2, workers=1, progress=False)
+    assert report["ok"] and report["mode"].startswith("rate: this CPU (another CPU)") and "McNemar" in report["mode"]
+    assert verify.no_shift_p(1, 0) >= verify.VERIFY_ALPHA > verify.no_shift_p(0, 6)
 
     result = json.loads(run_file.read_text())
     result["policy"]["spec"] = "outputs/nowhere/checkpoint"

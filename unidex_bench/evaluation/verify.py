@@ -8,8 +8,8 @@ the sha256 the run recorded in the artifact store (the checkout, git history, or
 missing artifact is an error that names its recipe where one is published). On the CPU model the run
 file names and with the recorded weights, every chosen trial must repeat exactly (success, failure mode,
 highest lift); on another model floating-point rounding may flip a marginal grasp, and a float16 copy
-flips some trials (measured), so there the re-run's success rate must lie within the run's Wilson
-interval, and the report says which comparison it made.
+flips some trials (measured), so there the re-run is paired with the records on the same trials and
+must show no shift (exact McNemar test, p >= 0.05), and the report says which comparison it made.
 """
 
 from __future__ import annotations
@@ -23,11 +23,12 @@ from unidex_bench.evaluation.protocol import (PRIVATE, SEEDS_AS_KEYS, Trial, loa
                                               private_trials, with_secret)
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers, identity_path,
                                             load_records, read_trial_key_secret, trial_key_secret_path)
-from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import REPO_ROOT
 from unidex_bench.utils.provenance import cpu_model
 
 COMPARED = ("success_once", "failure", "max_lift_m")
+VERIFY_ALPHA = 0.05
 
 
 class VerificationError(ValueError):
@@ -134,16 +135,28 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     total = sum(bool(r["success_once"]) for r in records.values())
     low, high = wilson_interval(total, len(records))
     rate = successes / len(chosen)
+    only_published = sum(bool(records[k]["success_once"]) and not now[k]["success_once"] for k in chosen)
+    only_now = sum(bool(now[k]["success_once"]) and not records[k]["success_once"] for k in chosen)
+    p_paired = no_shift_p(only_published, only_now)
     if same_cpu and exact_weights:
         ok, mode = all(r["match"] for r in rows), f"exact: the run's CPU model ({result.get('cpu')})"
     else:
-        ok = low <= rate <= high
+        # The same trials, paired: a few marginal grasps may flip either way, a shift of the rate may not.
+        # (A K-trial rate against the whole run's interval would fail by sampling noise alone.)
+        ok = p_paired >= VERIFY_ALPHA
         why = (f"the weights are a {found_at}, not the recorded ones" if not exact_weights else
                f"this CPU ({cpu_model()}) is not the run's ({result.get('cpu')})")
-        mode = (f"rate: {why}, so the re-run's rate {100 * rate:.1f}% must lie in the run's 95% interval "
-                f"[{100 * low:.1f}, {100 * high:.1f}]")
+        mode = (f"rate: {why}, so the re-run is paired with the records on the same trials: {only_published} "
+                f"succeeded only as published, {only_now} only now, exact McNemar p = {p_paired:.3f} "
+                f"(verified at p >= {VERIFY_ALPHA})")
     return dict(run=result["run"], ok=ok, mode=mode, artifact=found_at, trials=rows, rerun_rate=rate,
                 published_rate=total / len(records), published_interval=[low, high], seed=seed)
+
+
+def no_shift_p(only_published: int, only_now: int) -> float:
+    """The exact McNemar p-value of the re-run's flips against the records on the same trials: a rate
+    comparison is verified when it is at least VERIFY_ALPHA (no evidence that the rate moved)."""
+    return paired_exact_test(only_published, only_now)
 
 
 def _value(rec: dict, field: str):
