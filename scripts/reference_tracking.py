@@ -78,7 +78,7 @@ def main(argv=None) -> int:
     from unidex_bench.paths import atomic_write_text
     from unidex_bench.references.sets import DEFAULT_REFERENCE_SET
     from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
-    from unidex_bench.utils.provenance import cpu_model, provenance
+    from unidex_bench.utils.provenance import provenance
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--out", type=Path, default=Path("outputs/reference_tracking"))
@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     args = parser.parse_args(argv)
     rows = [e for o in tqdm(SEEN_OBJECTS, desc="objects") for e in track(o, args.seeds)]
     atomic_write_text(args.out / "reference_tracking.json",
-                      json.dumps(dict(command=" ".join(sys.argv), **provenance(), cpu=cpu_model(), task_version=4,
+                      json.dumps(dict(command=" ".join(sys.argv), **provenance(), task_version=4,
                                       references=DEFAULT_REFERENCE_SET, seeds=args.seeds, episodes=rows), indent=1))
     lines = ["| object | episodes | lifted | approach: max lag (rad) | approach: saturated steps | from first contact: "
              "max lag (rad) | from first contact: saturated steps |", "|---|---|---|---|---|---|---|"]
