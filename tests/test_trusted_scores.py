@@ -263,3 +263,28 @@ def test_the_artifact_inventory_says_which_rows_can_be_re_run(repo):
     assert "manifests/baselines/job.json" in found["trained"]["recipe"] and "d1" in found["trained"]["recipe"]
     text = write_inventory(tmp_path / "ARTIFACTS.md", tmp_path).read_text()
     assert "in the checkout 2" in text and "within the budget" in text
+
+
+def test_the_front_page_lists_every_board_and_puts_private_runs_first(tmp_path):
+    from unidex_bench.leaderboards.front_page import is_front, write_front_page
+    from unidex_bench.paths import REPO_ROOT
+
+    def run(board, name, seed_set, successes):
+        folder = tmp_path / "leaderboards" / board
+        (folder / "runs").mkdir(parents=True, exist_ok=True)
+        per_object = [dict(object_id=OBJ, successes=successes, trials=10)]
+        (folder / "runs" / f"{name}.json").write_text(json.dumps(dict(
+            run=name, policy=dict(name="reference_replay", spec="reference_replay"), per_object=per_object,
+            groups=dict(overall=successes / 10), config=dict(seeds=1, trials_per_seed=10, task=dict(version=4),
+                                                            protocol=dict(version=3, seed_set=seed_set)))))
+        return folder
+
+    (run("zoo", "public_row", "public", 7) / "HOW.md").write_text("# The zoo's board\n")
+    run("organizer", "private_row", "private:0123abcd", 4)
+    run("reproduction/cpu/archive/files/evaluation", "archived_copy", "public", 1)
+    text = write_front_page(tmp_path).read_text()
+    trusted, public = text.split("## Every published run")
+    assert "private_row" in trusted and "public_row" not in trusted and "None yet" not in trusted
+    assert "### `zoo`: The zoo's board" in public and "70" in public and "[39.7, 89.2]" in public
+    assert "archived_copy" not in text  # the reproduction archive's copies are not published rows
+    assert is_front(REPO_ROOT / "leaderboards") and not is_front(tmp_path / "leaderboards")

@@ -1,0 +1,143 @@
+"""The front page, ``leaderboards/README.md``: what the published results are, on one page.
+
+It is written from what the boards hold: the cpu reproduction's Table 4.1 (``tables/table_4_1.json``) and
+every published run file (``leaderboards/**/runs/*.json``; the reproduction archive's copies are left
+out), one row per run with its macro success rate, pooled 95% Wilson interval, task and protocol
+versions, seed set and whether its artifact can be re-run (the inventory of ``artifacts.py``). Private
+runs, the only scores no submission could have trained on, come first. The root board's own runs
+(``leaderboards/runs``) are one board among the others; its ``index.html`` is still that board's page.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.leaderboards.artifacts import inventory
+from unidex_bench.leaderboards.board import is_private, protocol_label, reference_label, task_label
+from unidex_bench.paths import REPO_ROOT, atomic_write_text
+
+TABLE_4_1 = Path("leaderboards/reproduction/cpu/tables/table_4_1.json")
+ROW_LABELS = {"specialists": "Specialist RL", "act_pcd_contact": "PCD+Contact", "act_pcd_only": "PCD Only",
+              "act_onehot_only": "One-hot Only", "act_token_only": "Token Only", "act_state": "State",
+              "act_state_contact": "State+Contact", "diffusion_policy": "DP", "bc_transformer": "BC-T",
+              "multitask_rl": "Multi-task RL", "reference_replay": "Reference replay (zero residual)"}
+
+
+def is_front(folder: Path, root: Path = REPO_ROOT) -> bool:
+    """Whether ``folder`` is the repository's leaderboards/ (whose README.md is the front page)."""
+    return Path(folder).resolve() == (Path(root) / "leaderboards").resolve()
+
+
+def _boards(root: Path) -> list[Path]:
+    return sorted({p.parent.parent for p in (root / "leaderboards").rglob("runs/*.json") if "archive" not in p.parts})
+
+
+BOARD_ORDER = ("reproduction", "zoo_v4", "task_versions", "references", "specialists", "baselines", ".")  # most read first
+FRONT_TITLE = "unidex-bench results"
+
+
+def _title(board: Path, root: Path) -> str:
+    """The first heading of the board's HOW.md or README.md (or, failing those, its parent folder's)."""
+    for folder in (board, board.parent):
+        if folder == root / "leaderboards":
+            break
+        for name in ("HOW.md", "README.md", "SPECIALIST.md"):
+            page = folder / name
+            if page.is_file():
+                for line in page.read_text().splitlines():
+                    if line.startswith("# ") and line[2:].strip() not in ("Leaderboards", FRONT_TITLE):
+                        return line[2:].strip()
+    return ""
+
+
+def _order(board: str) -> tuple:
+    first = board.split("/")[0]
+    return (BOARD_ORDER.index(first) if first in BOARD_ORDER else len(BOARD_ORDER), board)
+
+
+def _pooled(result: dict) -> tuple[int, int]:
+    rows = result.get("per_object", [])
+    return sum(int(r.get("successes", 0)) for r in rows), sum(int(r.get("trials", 0)) for r in rows)
+
+
+def run_rows(root: Path = REPO_ROOT) -> list[dict]:
+    """One row per published run: where it is, what it scored and whether it can be re-run."""
+    status = {r["file"]: r["status"] for r in inventory(root)}
+    rows = []
+    for board in _boards(root):
+        for path in sorted((board / "runs").glob("*.json")):
+            result = json.loads(path.read_text())
+            successes, trials = _pooled(result)
+            low, high = wilson_interval(successes, trials)
+            macro = result.get("groups", {}).get("overall")
+            rel = str(path.relative_to(root))
+            rows.append(dict(board=str(board.relative_to(root / "leaderboards")) if board != root / "leaderboards" else ".",
+                             run=result.get("run", path.stem), policy=result.get("policy", {}).get("name", "?"),
+                             task=task_label(result), protocol=protocol_label(result), references=reference_label(result),
+                             private=is_private(result), objects=len(result.get("per_object", [])), trials=trials,
+                             macro=None if macro is None else round(100 * macro, 1),
+                             interval=f"[{100 * low:.1f}, {100 * high:.1f}]" if trials else "",
+                             artifact=status.get(rel, "?"), file=rel))
+    return rows
+
+
+def _table_4_1(root: Path) -> list[str]:
+    path = root / TABLE_4_1
+    if not path.is_file():
+        return []
+    data = json.loads(path.read_text())
+    lines = ["## Table 4.1 at the cpu scale (task version 3, one published seed)", "",
+             "From `leaderboards/reproduction/cpu/` (per-object cells, unseen objects, training seeds and the "
+             "paired tests are in `tables/table_4_1.md`; the budget and where it went in `plan.md` and "
+             "`costs.md`). Specialists: 100 trials per object; generalists: 50. **This is the cpu scale**: "
+             "specialists trained for minutes, 30 demonstrations per object against the paper's 1,000, so no "
+             "generalist reaches reference replay; it is not the paper's scale.", "",
+             "| row | macro % (ours) | pooled 95% interval | paper |", "|---|---|---|---|"]
+    paper = data.get("paper", {}).get("macros", {})
+    for key, m in data.get("macros", {}).items():
+        theirs = f"{paper[key]:.1f}" if isinstance(paper.get(key), (int, float)) else "—"
+        lines.append(f"| {ROW_LABELS.get(key, key)} | {100 * m['macro']:.1f} | [{100 * m['ci_low']:.1f}, "
+                     f"{100 * m['ci_high']:.1f}] | {theirs} |")
+    return lines + [""]
+
+
+def write_front_page(root: Path = REPO_ROOT) -> Path:
+    """Write ``leaderboards/README.md``."""
+    import pandas as pd
+
+    rows = run_rows(root)
+    lines = [f"# {FRONT_TITLE}", "",
+             "Everything published here, on one page. Each row links to its run file (provenance: clean commit, "
+             "configuration, reference set, backend, versions, the command) beside its per-trial records; each "
+             "board's `HOW.md` says how it was made. Every number is from a 2-core CPU at the **cpu scale** unless "
+             "its board says otherwise. Re-check any row with `unidex-bench verify <run file> --trials 10`; "
+             "`ARTIFACTS.md` says which rows can be re-run and from what. Rebuilt by `unidex-bench leaderboard`.", ""]
+    lines += _table_4_1(root)
+    private = [r for r in rows if r["private"]]
+    lines += ["## Trusted scores: private seed sets", ""]
+    lines += [_runs_table(pd, private), ""] if private else [
+        "None yet. A private run's trials come from the organizer's secret (`evaluate --seed-set private:FILE`), "
+        "so no submission can have seen them; every row below is on the published seeds, which a submission "
+        "could in principle have trained on.", ""]
+    lines += ["## Every published run (public seeds)", "",
+              "Macro = unweighted mean over the run's objects; the interval is the pooled Wilson 95% interval over "
+              "its trials. Rows of different task versions, protocol versions or reference sets are never pooled. "
+              "`artifact`: whether the policy can be re-run (`ARTIFACTS.md`).", ""]
+    public = [r for r in rows if not r["private"]]
+    for board in sorted({r["board"] for r in public}, key=_order):
+        mine = [r for r in public if r["board"] == board]
+        title = _title(root / "leaderboards" / board, root)
+        name = "the root board, `runs/`" if board == "." else f"`{board}`"
+        lines += [f"### {name}" + (f": {title}" if title else ""), "", _runs_table(pd, mine), ""]
+    out = root / "leaderboards" / "README.md"
+    atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
+    return out
+
+
+def _runs_table(pd, rows: list[dict]) -> str:
+    table = pd.DataFrame(rows)[["run", "policy", "task", "protocol", "references", "objects", "trials", "macro",
+                                "interval", "artifact", "file"]]
+    table["file"] = [f"[run file]({Path(f).relative_to('leaderboards')})" for f in table.file]
+    return table.rename(columns={"macro": "macro %", "interval": "95% interval"}).to_markdown(index=False)
