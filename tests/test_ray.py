@@ -143,7 +143,7 @@ def test_a_trial_that_hangs_fails_alone_after_the_time_limit(cluster, local_reco
     # shards of one, side by side on the two nodes (a longer shard is split as for a worker that dies)
     recs = evaluate_on_ray(dict(spec="ray_policies:hangs"), prepare_policy("reference_replay"), ts,
                            tmp_path / "r.jsonl", shard_size=1, progress=False, key_secret=TEST_KEY_SECRET,
-                           trial_timeout_s=15.0)
-    assert recs[ts[0].key]["error"].startswith("the trial did not finish within 15 s")
+                           trial_timeout_s=12.0)
+    assert recs[ts[0].key]["error"].startswith("the trial did not finish within 12 s")
     assert recs[ts[1].key] == local_records[ts[1].key]  # the trial beside it is unaffected
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 2
