@@ -85,6 +85,16 @@ def test_every_baseline_trains_on_the_real_observation_shapes(name, demos):
     assert torch.isfinite(loss) and parts
     grads = [p.grad for p in net.parameters() if p.requires_grad]
     assert sum(g is not None and bool(g.abs().sum() > 0) for g in grads) > 0.8 * len(grads)
+    # validation also measures the prediction deployment runs, which the loss does not
+    net.eval()
+    deployed = net.deployed_error(batch)
+    assert np.isfinite(deployed) and deployed > 0
+    if cfg.family == "act":  # z at the prior mean: exactly the chunk the policy executes
+        chunk = net.normalizer.zscore("action", net.predict_chunk(batch))
+        target = net.normalizer.zscore("action", batch["action"])
+        valid = (~batch["action_is_pad"]).unsqueeze(-1).float()
+        expected = float(((chunk - target).abs() * valid).sum() / (valid.sum() * chunk.shape[-1]))
+        assert deployed == pytest.approx(expected, rel=1e-5)
 
 
 def test_act_variants_see_what_the_paper_defines():
@@ -180,6 +190,11 @@ def test_training_resumes_to_the_same_result(name, demos, tmp_path):
     rows = (part / "logs" / "scalars" / "train_loss.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in rows] == [3, 6]  # every 10th step and at each stop, once each
     assert (part / "loss_curve.png").is_file()
+    from unidex_bench.baselines.train import read_scalar
+
+    deployed = read_scalar(part, "val_deployed_error")  # what deployment runs, beside the loss
+    assert [s for s, _ in deployed] == [s for s, _ in read_scalar(part, "val_loss")] != []
+    assert all(np.isfinite(v) and v > 0 for _, v in deployed)
     other = tiny(name, steps=7)
     with pytest.raises(ValueError, match="another configuration.*steps"):
         train(other, demos, part, progress=False)
@@ -374,3 +389,18 @@ def test_act_inference_in_bf16_and_compiled_stays_close_and_is_recorded(demos, t
     dp = load_policy(str(train(tiny("diffusion_policy", steps=2), demos, tmp_path / "dp", progress=False)))
     with pytest.raises(ValueError, match="ACT settings.*diffusion"):
         dp.configure_inference("bf16")
+
+
+def test_selection_chooses_an_act_checkpoints_ensembling_on_training_seeds_and_deploys_it(demos, tmp_path):
+    from unidex_bench.evaluation.select import select_checkpoint
+
+    out = train(tiny("act_state", steps=2), demos, tmp_path / "run", progress=False)
+    summary = select_checkpoint(out, ["005_tomato_soup_can"], trials=1, workers=1, progress=False)
+    rows = {r["checkpoint"]: r for r in summary["checkpoints"]}
+    assert set(rows) == {"last_not_ensembled", "last_ensembled"} and summary["last_settings"] == list(rows)
+    assert [rows[k]["temporal_ensemble"] for k in ("last_not_ensembled", "last_ensembled")] == [False, True]
+    assert all(r["trials"] == 1 for r in rows.values())
+    chosen = load_policy(summary["selected"])  # what deploys is what was chosen, with the same weights
+    assert chosen.temporal_ensemble is summary["temporal_ensemble"] == rows[summary["chosen"]]["temporal_ensemble"]
+    assert chosen.checkpoint_sha256 == load_policy(str(out)).checkpoint_sha256
+    assert json.loads((tmp_path / "run" / "selected" / "config.json").read_text())["selection"]["chosen"] == summary["chosen"]

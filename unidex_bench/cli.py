@@ -459,6 +459,8 @@ def _dispatch(args) -> int:
             print(f"{'reference replay':<16} {row['successes']:>4}/{row['trials']:<4} {100 * row['rate']:5.1f}%  "
                   f"[{100 * row['ci_low']:.1f}, {100 * row['ci_high']:.1f}] (the same trials, zero residual)"
                   f"{by_reference(row)}")
+        if summary.get("selected"):
+            print(f"chosen temporal ensembling: {'on' if summary['temporal_ensemble'] else 'off'}; deploy {summary['selected']}")
         print(f"selection {args.run / 'selection' / 'selection.json'}")
     elif args.command == "compare":
         import json

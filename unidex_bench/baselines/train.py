@@ -110,10 +110,10 @@ def plot_loss_curve(out: Path) -> Path:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for name in ("train_loss", "val_loss"):
+    for name in ("train_loss", "val_loss", "val_deployed_error"):
         pts = read_scalar(out, name)
         if pts:
-            ax.plot(*zip(*pts), label=name.replace("_", " "), marker="o" if name == "val_loss" else None, ms=3)
+            ax.plot(*zip(*pts), label=name.replace("_", " "), marker="o" if name.startswith("val") else None, ms=3)
     ax.set_xlabel("gradient step")
     ax.set_ylabel("loss (log scale)")
     ax.set_yscale("log")  # the first steps' KL term is 1000x the later loss: a linear axis hides the rest
@@ -143,13 +143,16 @@ def _fixed(d: dict) -> dict:
     return d
 
 
-def _evaluate_val(net, val, cfg: BaselineConfig, ema) -> float | None:
+def _evaluate_val(net, val, cfg: BaselineConfig, ema) -> tuple[float, float] | None:
+    """(validation loss, deployed error) with the EMA weights: the training objective, and the error of
+    the prediction deployment runs (``deployed_error``: ACT's z = 0 chunk, DP's full denoising, BC-T's
+    likeliest mode), which the loss does not measure."""
     if val is None:
         return None
     ema.store(net.parameters())
     ema.copy_to(net.parameters())
     net.eval()
-    losses = []
+    losses, deployed = [], []
     loader = torch.utils.data.DataLoader(val, batch_size=cfg.train.batch_size, shuffle=False)
     with torch.no_grad():
         torch.manual_seed(cfg.train.seed)
@@ -157,9 +160,10 @@ def _evaluate_val(net, val, cfg: BaselineConfig, ema) -> float | None:
             if i >= cfg.train.val_batches:
                 break
             losses.append(float(net.compute_loss(batch)[0]))
+            deployed.append(net.deployed_error(batch))
     ema.restore(net.parameters())
     net.train()
-    return float(np.mean(losses))
+    return float(np.mean(losses)), float(np.mean(deployed))
 
 
 def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, logger: str = "csv",
@@ -270,7 +274,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
             if step % tc.val_every == 0 or step == end:
                 v = _evaluate_val(net, val_ds, cfg, ema)
                 if v is not None:
-                    log.log_scalar("val_loss", v, step=step)
+                    log.log_scalar("val_loss", v[0], step=step)
+                    log.log_scalar("val_deployed_error", v[1], step=step)
             bar.update(1)
             elapsed = wall + time.monotonic() - t0
             # the budget is this run's: a resumed run gets its own minutes (a total across runs would

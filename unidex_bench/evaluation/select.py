@@ -65,7 +65,12 @@ def score_checkpoint(policy, source: str, label: str, objects, trials: int, out:
 def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
                       references=None) -> dict:
     """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
-    ``references``: the reference set (default: the one each checkpoint was trained on)."""
+    ``references``: the reference set (default: the one each checkpoint was trained on).
+
+    An ACT checkpoint is scored with temporal ensembling off and on, and the setting is chosen with it
+    (ensembling has moved a row by 14 points either way, so it is part of what is deployed). The chosen
+    checkpoint is written to ``<run>/selected/`` with the chosen setting in its config, so what deploys
+    is what was chosen."""
     run, objects = Path(run), list(objects)
     out = run / "selection"
 
@@ -74,18 +79,44 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
 
     rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):
+        name = "last" if ckpt == run else ckpt.name
         policy = load_policy(str(ckpt))
-        sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
-        modes.append(getattr(policy, "control_mode", None))
-        rows.append(score(policy, str(ckpt), "last" if ckpt == run else ckpt.name, sets[-1]))
-    best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))  # ties: the later checkpoint
+        settings = [False, True] if getattr(policy, "temporal_ensemble", None) is not None else [None]
+        for ensembled in settings:
+            if ensembled is not None:
+                policy.temporal_ensemble = ensembled
+            sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
+            modes.append(getattr(policy, "control_mode", None))
+            label = name if ensembled is None else f"{name}_{'ensembled' if ensembled else 'not_ensembled'}"
+            rows.append(dict(score(policy, str(ckpt), label, sets[-1]), temporal_ensemble=ensembled))
+    # ties: the later checkpoint, and at one checkpoint the setting listed later (ensembling on)
+    best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))
     replay = None
     if modes[best] == RESIDUAL_CONTROL:
         replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best])
+    last = [r["checkpoint"] for r in rows if r["path"] == rows[-1]["path"]]  # the last checkpoint, each setting
     summary = dict(objects=objects, trials_per_object=trials,
                    seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],
-                   chosen=rows[best]["checkpoint"], last=rows[-1]["checkpoint"], checkpoints=rows,
+                   chosen=rows[best]["checkpoint"], temporal_ensemble=rows[best]["temporal_ensemble"],
+                   last=rows[-1]["checkpoint"], last_settings=last, checkpoints=rows,
                    references=rows[best]["references"], reference_replay=replay,
-                   rule="most successes on the selection seeds; ties go to the later checkpoint")
+                   rule="most successes on the selection seeds; ties go to the later checkpoint (and, at one "
+                        "checkpoint, to ensembling on)")
+    if rows[best]["temporal_ensemble"] is not None:
+        summary["selected"] = str(write_selected(Path(rows[best]["path"]), run / "selected", summary))
     atomic_write_text(out / "selection.json", json.dumps(summary, indent=1))
     return summary
+
+
+def write_selected(source: Path, dest: Path, summary: dict) -> Path:
+    """The chosen checkpoint as deployed: its weights, and its config with the chosen ensembling setting and
+    how it was chosen (the weights' sha256 is unchanged, so its runs name the same checkpoint)."""
+    from unidex_bench.paths import atomic_write_bytes
+
+    config = json.loads((source / "config.json").read_text())
+    config["model"]["temporal_ensemble"] = bool(summary["temporal_ensemble"])
+    config["selection"] = {k: summary[k] for k in ("chosen", "temporal_ensemble", "objects", "trials_per_object",
+                                                    "seeds", "rule")}
+    atomic_write_bytes(dest / "model.safetensors", (source / "model.safetensors").read_bytes())
+    atomic_write_text(dest / "config.json", json.dumps(config, indent=1))  # last: a torn pair is refused
+    return dest

@@ -120,6 +120,16 @@ class ACTModel(nn.Module):
         loss = l1 + self.cfg.kl_weight * kl
         return loss, dict(l1=l1.item(), kl=kl.item())
 
+    @torch.no_grad()
+    def deployed_error(self, batch: dict[str, torch.Tensor]) -> float:
+        """The masked L1 (z-scored, as ``compute_loss``'s l1) of what runs at deployment, the chunk decoded
+        with z at the prior mean, against the demonstration; the training l1 uses the posterior's z."""
+        actions_n = self.normalizer.zscore("action", batch["action"])
+        z = torch.zeros(actions_n.shape[0], self.cfg.latent_dim, device=actions_n.device, dtype=self.dtype)
+        pred = self.decode(self.observation_tokens(batch), z).float()
+        valid = (~batch["action_is_pad"]).unsqueeze(-1).float()
+        return float(((pred - actions_n).abs() * valid).sum() / (valid.sum() * pred.shape[-1]).clamp(min=1.0))
+
     def compile_dense_blocks(self) -> None:
         """torch.compile (inductor, static shapes) the dense blocks: each PointNet++ level's shared MLP with
         its max-pool, the encoder and the decoder. Sampling and grouping stay eager (farthest-point

@@ -63,6 +63,13 @@ class BCTModel(nn.Module):
         return nll, dict(nll=nll.item())
 
     @torch.no_grad()
+    def deployed_error(self, batch: dict[str, torch.Tensor]) -> float:
+        """The L1 (z-scored) of the deployed action, the most likely mode's mean for the last frame, against
+        the demonstration's; the training loss is the mixture's negative log-likelihood."""
+        pred = self.normalizer.zscore("action", self.act(batch))
+        return float((pred - self.normalizer.zscore("action", batch["action"][:, -1])).abs().mean())
+
+    @torch.no_grad()
     def act(self, obs: dict[str, torch.Tensor], generators: list[torch.Generator] | None = None) -> torch.Tensor:
         """(B, action_dim) absolute targets for the last frame of each context."""
         dist = self.distribution(self.features(obs)[:, -1], low_noise=self.cfg.low_noise_eval)

@@ -116,6 +116,14 @@ class DiffusionModel(nn.Module):
         loss = F.mse_loss(pred, target)
         return loss, dict(mse=loss.item())
 
+    @torch.no_grad()
+    def deployed_error(self, batch: dict[str, torch.Tensor], seed: int = 0) -> float:
+        """The L1 (min-max scaled) of a full denoising run, what deployment executes, against the
+        demonstration's actions; the training loss measures one noise level's prediction instead."""
+        generators = [torch.Generator().manual_seed(seed + i) for i in range(batch["action"].shape[0])]
+        pred = self.normalizer.minmax("action", self.sample_actions(batch, generators))
+        return float((pred - self.normalizer.minmax("action", batch["action"])).abs().mean())
+
     def inference_scheduler(self):
         if self.cfg.inference_scheduler == "ddim":
             s = DDIMScheduler(num_train_timesteps=self.cfg.num_train_timesteps, beta_schedule=self.cfg.beta_schedule,
