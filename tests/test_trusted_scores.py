@@ -111,6 +111,10 @@ def test_policies_get_keys_not_seeds_and_a_first_observation_cheater_scores_like
     assert sorted(recorder.received) == sorted(trial_key(secret, s) for s in seeds)
     assert not set(cheater.received) & set(recorder.received)
     assert sorted(r["seed"] for r in load_records(tmp_path / "offline.jsonl").values()) == sorted(seeds)  # public
+    from unidex_bench.tasks.grasp_lift import placement_from_seed
+
+    for r in load_records(tmp_path / "offline.jsonl").values():  # with the placement each seed draws, for binning
+        assert [r["placement"][k] for k in ("dx_m", "dy_m", "yaw_rad")] == pytest.approx(placement_from_seed(r["seed"]), abs=1e-5)
 
     secret = b"the organizer's private secret.."
     private = private_trials([OBJ], secret, 1)
@@ -120,7 +124,8 @@ def test_policies_get_keys_not_seeds_and_a_first_observation_cheater_scores_like
     assert _lifts(cheated, private) == _lifts(replay, private)  # its table is no use: it scores as replay does
     # a private set's records name their trials by digests: no seed is written anywhere
     text = (tmp_path / "private.jsonl").read_text()
-    assert all("seed" not in r and len(r["seed_digest"]) == 32 for r in load_records(tmp_path / "private.jsonl").values())
+    assert all("seed" not in r and "placement" not in r and len(r["seed_digest"]) == 32
+               for r in load_records(tmp_path / "private.jsonl").values())
     assert not any(str(t.seed) in text for t in private)
 
 

@@ -79,9 +79,15 @@ class Trial:
         return self.seed if self.secret == SEEDS_AS_KEYS else trial_key(self.secret, self.seed)
 
     def seed_record(self) -> dict:
-        """How the records name the trial's seed: the seed itself, or for a private trial a keyed digest."""
+        """How the records name the trial's seed: the seed itself with the object's placement it draws (dx,
+        dy in m from the nominal place, yaw in rad: what success is binned by), or for a private trial a
+        keyed digest only: its placement with its reference index would let a submission simulate the
+        trial offline should the organizer reuse the set."""
         if self.private_seed is None:
-            return dict(seed=self.seed)
+            from unidex_bench.tasks.grasp_lift import placement_from_seed
+
+            dx, dy, yaw = placement_from_seed(self.seed)
+            return dict(seed=self.seed, placement=dict(dx_m=round(dx, 5), dy_m=round(dy, 5), yaw_rad=round(yaw, 5)))
         return dict(seed_digest=_hmac(self.secret, f"seed digest|{self.seed}").hex()[:32])
 
 
