@@ -404,3 +404,37 @@ def test_selection_chooses_an_act_checkpoints_ensembling_on_training_seeds_and_d
     assert chosen.temporal_ensemble is summary["temporal_ensemble"] == rows[summary["chosen"]]["temporal_ensemble"]
     assert chosen.checkpoint_sha256 == load_policy(str(out)).checkpoint_sha256
     assert json.loads((tmp_path / "run" / "selected" / "config.json").read_text())["selection"]["chosen"] == summary["chosen"]
+
+
+def test_a_dataset_larger_than_its_cache_streams_window_by_window(demos):
+    """Below the dataset's size the cache thrashes under a global shuffle (a whole trajectory read per
+    item); the windowed epoch order reads each trajectory once per epoch and still serves every item once."""
+    from unidex_bench.baselines.dataset import windowed_order
+
+    rng = np.random.default_rng(0)
+    lengths, sizes = rng.integers(5, 40, size=30), rng.integers(10, 100, size=30)
+    order = windowed_order(lengths, sizes, 250, np.random.default_rng(1))
+    assert sorted(order) == list(range(int(lengths.sum())))  # every item once
+    owner = np.repeat(np.arange(30), lengths)[order]
+    blocks, seen = [], set()
+    for t in owner:  # each trajectory's items form part of one window, and windows fit the budget
+        if not blocks or t not in blocks[-1] and sum(sizes[list(blocks[-1] | {t})]) > 250:
+            assert t not in seen
+            blocks.append(set())
+        blocks[-1].add(t)
+        seen.add(t)
+    assert all(sum(sizes[list(b)]) <= 250 for b in blocks) and len(blocks) > 1
+
+    whole = DemonstrationDataset(demos, "all", normalize=False)
+    one = whole.trajectory_bytes(0)
+    ds = DemonstrationDataset(demos, "all", normalize=False, cache_bytes=max(one, whole.trajectory_bytes(1)))
+    assert whole.fits_cache() and not ds.fits_cache()
+    reads = []
+    load = ds._load
+    ds._load = lambda i, keys=("actions",): reads.append(i) or load(i, keys)
+    items = [ds[int(k)] for k in ds.epoch_order(np.random.default_rng(0))]
+    assert len(items) == len(ds) and sorted(reads) == [0, 1]  # one read per trajectory per epoch
+    reads.clear()
+    for k in np.random.default_rng(0).permutation(len(ds))[:40]:  # what a global shuffle does to this cache
+        ds[int(k)]
+    assert len(reads) > 10

@@ -63,6 +63,27 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
     return refs
 
 
+def windowed_order(lengths, sizes, budget: int, rng: np.random.Generator) -> np.ndarray:
+    """One epoch's item order when the trajectories do not fit the cache: the trajectories, shuffled, are
+    packed into windows that each fit ``budget`` bytes, and each window's items are shuffled together, so
+    every item comes once per epoch and a window's trajectories are read once and then served from the
+    cache (a shuffle buffer, as streaming loaders such as WebDataset use). Items are numbered as the
+    dataset's index: trajectory by trajectory, step by step."""
+    lengths, sizes = np.asarray(lengths, dtype=np.int64), np.asarray(sizes, dtype=np.int64)
+    first = np.concatenate([[0], np.cumsum(lengths)[:-1]])
+    windows, current, used = [], [], 0
+    for i in rng.permutation(len(lengths)):
+        if current and used + sizes[i] > budget:
+            windows.append(current)
+            current, used = [], 0
+        current.append(i)
+        used += sizes[i]
+    if current:
+        windows.append(current)
+    order = [rng.permutation(np.concatenate([first[i] + np.arange(lengths[i]) for i in w])) for w in windows]
+    return np.concatenate(order) if order else np.zeros(0, dtype=np.int64)
+
+
 class DemonstrationDataset(Dataset):
     """Items of collected demonstrations for every baseline family.
 
@@ -73,8 +94,10 @@ class DemonstrationDataset(Dataset):
     repeated before the start, as the frame stacks of DP and robomimic do at rollout time).
 
     Reading: a trajectory's arrays are read whole on first use and kept in a per-process LRU cache of at
-    most ``cache_bytes`` (the paper's 10,000 trajectories do not fit in memory; a CPU-scale set does);
-    beyond it, items are read row by row from HDF5.
+    most ``cache_bytes`` (the paper's 10,000 trajectories do not fit in memory; a CPU-scale set does). A
+    split larger than the cache is streamed: training draws its items in windows of trajectories that fit
+    the cache (``epoch_order``), so each trajectory is read once per epoch instead of once per item. A
+    single trajectory larger than the whole cache is read row by row from HDF5.
     """
 
     def __init__(self, root: Path, split: str = "train", val_fraction: float = 0.1, chunk: int = 30,
@@ -148,6 +171,19 @@ class DemonstrationDataset(Dataset):
         self._cache[key] = arrays
         self._cached_bytes += size
         return arrays
+
+    def trajectory_bytes(self, i: int) -> int:
+        """What trajectory ``i``'s arrays take in the cache."""
+        g = self._group(i)
+        return int(g["actions"].nbytes + sum(g["obs"][k].nbytes for k in self.obs_keys))
+
+    def fits_cache(self) -> bool:
+        return sum(self.trajectory_bytes(i) for i in range(len(self.trajectories))) <= self.cache_bytes
+
+    def epoch_order(self, rng: np.random.Generator) -> np.ndarray:
+        """An epoch's item order that streams through the cache (``windowed_order``)."""
+        sizes = [self.trajectory_bytes(i) for i in range(len(self.trajectories))]
+        return windowed_order([r.length for r in self.trajectories], sizes, self.cache_bytes, rng)
 
     def compute_stats(self) -> dict[str, np.ndarray]:
         """Over this split: mean and std (floored at 1e-2) and min and max of the actions and of every

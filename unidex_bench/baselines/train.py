@@ -37,15 +37,18 @@ from unidex_bench.utils.torch_state import (flatten_optimizer, half_matrices, sa
 class StepBatches(torch.utils.data.Sampler):
     """Batch indices for steps ``start`` .. ``steps - 1``: step s takes positions s*B .. (s+1)*B - 1 of the
     concatenated per-epoch permutations drawn from (seed, epoch), so any step's batch is known without
-    replaying the ones before it (exact resume)."""
+    replaying the ones before it (exact resume). ``order``: how an epoch's permutation is drawn from its
+    generator (default a plain permutation; a dataset larger than its cache streams, ``epoch_order``)."""
 
-    def __init__(self, n: int, batch_size: int, seed: int, start: int, steps: int):
+    def __init__(self, n: int, batch_size: int, seed: int, start: int, steps: int, order=None):
         self.n, self.batch_size, self.seed, self.start, self.steps = n, batch_size, seed, start, steps
+        self.order = order
         self._perms: dict[int, np.ndarray] = {}
 
     def _perm(self, epoch: int) -> np.ndarray:
         if epoch not in self._perms:
-            self._perms = {epoch: np.random.default_rng([self.seed, epoch]).permutation(self.n)}
+            rng = np.random.default_rng([self.seed, epoch])
+            self._perms = {epoch: rng.permutation(self.n) if self.order is None else self.order(rng)}
         return self._perms[epoch]
 
     def batch(self, step: int) -> list[int]:
@@ -249,7 +252,10 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
         ema.restore(net.parameters())
 
     end = tc.steps if max_steps is None else min(tc.steps, max_steps)
-    sampler = StepBatches(len(train_ds), tc.batch_size, tc.seed, start, end)
+    # a split that fits the cache is drawn by a plain permutation (as every published run was); a larger
+    # one streams through the cache window by window
+    sampler = StepBatches(len(train_ds), tc.batch_size, tc.seed, start, end,
+                          order=None if train_ds.fits_cache() else train_ds.epoch_order)
     loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=tc.num_workers,
                                          persistent_workers=False)
     bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", disable=not progress)
