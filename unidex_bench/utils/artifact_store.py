@@ -133,9 +133,11 @@ def locate(spec: str, sha256: str | None, root: Path = REPO_ROOT, restore: bool 
     entry = history_entries(root).get(sha256)
     if entry is not None and in_history(entry, root):
         target = root / RESTORED / sha256[:16]
-        if restore or (target / WEIGHTS).is_file():
-            return Located(restore_from_history(entry, target, root), f"restored from git history ({entry['commit'][:10]}:{entry['path']})", True)
-        return Located(root / Path(entry["path"]).parent, f"in git history ({entry['commit'][:10]}), not restored", True)
+        where = f"in git history ({entry['commit'][:10]}:{entry['path']})"
+        if restore:
+            return Located(restore_from_history(entry, target, root), where + ", restored to outputs/artifacts", True)
+        # (the same words whether or not this machine restored it already: the inventory is published)
+        return Located(target if (target / WEIGHTS).is_file() else root / Path(entry["path"]).parent, where, True)
     if sha256 in (copies := float16_copies(root)):
         return Located(root / copies[sha256], f"float16 copy at {copies[sha256]}", False)
     return None
