@@ -151,8 +151,9 @@ def test_verify_re_runs_a_published_run_and_names_a_record_that_differs(tmp_path
     # on another CPU model a flip of a marginal trial is allowed, a shift of the rate is not
     monkeypatch.setattr(verify, "cpu_model", lambda: "another CPU")
     report = verify_run(run_file, trials=2, workers=1, progress=False)
-    assert report["ok"] and report["mode"].startswith("rate: this CPU (another CPU)") and "McNemar" in report["mode"]
-    assert verify.no_shift_p(1, 0) >= verify.VERIFY_ALPHA > verify.no_shift_p(0, 6)
+    assert report["ok"] and report["mode"].startswith("flips: this CPU (another CPU)") and "1 of 2 flip" in report["mode"]
+    # at K = 10: three flips pass at the measured 10% rounding rate, four do not (10/10 -> 5/10 cannot pass)
+    assert verify.flips_p(3, 10) >= verify.VERIFY_ALPHA > verify.flips_p(4, 10) > verify.flips_p(5, 10)
 
     result = json.loads(run_file.read_text())
     result["policy"]["spec"] = "outputs/nowhere/checkpoint"
@@ -219,6 +220,19 @@ def test_the_artifact_store_finds_weights_by_sha256_in_the_checkout_history_or_a
     assert restorable(pruned.parent, repo)
     copy_with_pruned(pruned.parent, repo / "outputs" / "restored", lambda a, b: shutil.copytree(a, b), repo)
     assert load_checkpoint(repo / "outputs" / "restored" / "pruned").checkpoint_sha256 == pruned_sha
+    # a manifest may name the weights file itself: pruned, it is still restorable, byte for byte
+    weights = pruned / "model.safetensors"
+    assert not weights.exists() and restorable(weights, repo)
+    copy_with_pruned(weights, repo / "outputs" / "file" / "model.safetensors", shutil.copy2, repo)
+    from unidex_bench.paths import file_sha256
+
+    assert file_sha256(repo / "outputs" / "file" / "model.safetensors") == pruned_sha
+    # the restored config is the one committed beside those weights, not what the folder holds now
+    committed = (pruned / "config.json").read_text()
+    (pruned / "config.json").write_text(json.dumps(dict(json.loads(committed), weights_sha256="e" * 64)))
+    shutil.rmtree(repo / "outputs" / "artifacts")
+    found = locate(str(pruned), pruned_sha, repo, restore=True)
+    assert (found.folder / "config.json").read_text() == committed
     # a clone without that commit (shallow) cannot restore: restorable says so, the loader names the fix
     book = json.loads((repo / HISTORY).read_text())
     book["pruned"][0]["commit"] = "f" * 40

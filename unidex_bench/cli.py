@@ -377,8 +377,13 @@ def _dispatch(args) -> int:
 
         if args.restore:
             entries = history_entries()
-            wanted = list(entries) if args.restore == ["all"] else [
-                next((s for s in entries if s.startswith(p)), p) for p in args.restore]
+            wanted = list(entries) if args.restore == ["all"] else []
+            for prefix in ([] if args.restore == ["all"] else args.restore):
+                matches = [s for s in entries if s.startswith(prefix)]
+                if len(matches) > 1:
+                    raise SystemExit(f"{prefix} names {len(matches)} pruned weights ({', '.join(s[:12] for s in matches)}): "
+                                     "give more digits")
+                wanted.append(matches[0] if matches else prefix)
             for sha in wanted:
                 if sha not in entries:
                     raise SystemExit(f"no pruned weights with sha256 {sha} in the history file; known: "

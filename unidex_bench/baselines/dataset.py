@@ -96,8 +96,9 @@ class DemonstrationDataset(Dataset):
     Reading: a trajectory's arrays are read whole on first use and kept in a per-process LRU cache of at
     most ``cache_bytes`` (the paper's 10,000 trajectories do not fit in memory; a CPU-scale set does). A
     split larger than the cache is streamed: training draws its items in windows of trajectories that fit
-    the cache (``epoch_order``), so each trajectory is read once per epoch instead of once per item. A
-    single trajectory larger than the whole cache is read row by row from HDF5.
+    the cache (``epoch_order``), so each trajectory is read once per epoch instead of once per item (once
+    per DataLoader worker and epoch with workers, each of which holds a cache of its own). A single
+    trajectory larger than the whole cache is read row by row from HDF5.
     """
 
     def __init__(self, root: Path, split: str = "train", val_fraction: float = 0.1, chunk: int = 30,

@@ -148,8 +148,8 @@ def _fixed(d: dict) -> dict:
 
 def _evaluate_val(net, val, cfg: BaselineConfig, ema) -> tuple[float, float] | None:
     """(validation loss, deployed error) with the EMA weights: the training objective, and the error of
-    the prediction deployment runs (``deployed_error``: ACT's z = 0 chunk, DP's full denoising, BC-T's
-    likeliest mode), which the loss does not measure."""
+    the prediction deployment runs (``deployed_error``: ACT's z = 0 chunk, DP's full denoising over the
+    executed steps, BC-T's sampled mode), which the loss does not measure."""
     if val is None:
         return None
     ema.store(net.parameters())

@@ -178,10 +178,13 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
     runs on the cluster at ``address`` (None: the one this process is connected to, else a new local
     one; "auto": the cluster of this machine); returns all records by key.
 
-    A shard still running ``trial_timeout_s`` after it was submitted (a policy that hangs; at most as many
-    shards are in flight as the cluster has CPUs, so a submitted shard starts at once) is cancelled, its
-    worker killed, and its trials run alone under the same limit; a lone trial that exceeds it fails
-    with the reason, as in ``evaluate_in_workers``."""
+    A shard still running ``trial_timeout_s`` after it was submitted (a policy that hangs) is cancelled,
+    its worker killed, and its trials run alone under the same limit; a lone trial that exceeds it fails
+    with the reason, as in ``evaluate_in_workers``. At most as many shards are in flight as the cluster
+    has CPUs, so on a cluster of its own a shard starts when it is submitted (on a shared one, queueing
+    counts against the limit). A whole shard gets one trial's limit: a healthy policy slow enough to
+    need more (10 trials past 10 minutes) has its shards split and run trial by trial, which costs time
+    and changes no record."""
     import time
 
     from tqdm import tqdm

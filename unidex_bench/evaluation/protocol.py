@@ -86,6 +86,8 @@ class Trial:
         if self.private_seed is None:
             from unidex_bench.tasks.grasp_lift import placement_from_seed
 
+            if not 0 <= self.seed < 2**32:  # no scene is drawn from it (the trial fails as a simulation error)
+                return dict(seed=self.seed)
             dx, dy, yaw = placement_from_seed(self.seed)
             return dict(seed=self.seed, placement=dict(dx_m=round(dx, 5), dy_m=round(dy, 5), yaw_rad=round(yaw, 5)))
         return dict(seed_digest=_hmac(self.secret, f"seed digest|{self.seed}").hex()[:32])

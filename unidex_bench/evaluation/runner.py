@@ -580,8 +580,9 @@ def _evaluate_gpu(policy: Policy, todo: list[Trial], records_path: Path, done: d
 POLICY_CALL_TIMEOUT_S = TRIAL_TIMEOUT_S
 
 
-class PolicyTimeout(TimeoutError):
-    """A policy's reset or act did not return within POLICY_CALL_TIMEOUT_S."""
+class PolicyTimeout(BaseException):
+    """A policy's reset or act did not return within POLICY_CALL_TIMEOUT_S. A BaseException, as
+    KeyboardInterrupt is, so that a policy's own ``except Exception`` does not swallow it."""
 
 
 @contextlib.contextmanager
@@ -602,12 +603,16 @@ def policy_call_limit(what: str):
         raise PolicyTimeout(f"the policy's {what} did not return within {limit:g} s (the policy hangs?)")
 
     previous = signal.signal(signal.SIGALRM, expired)
-    signal.setitimer(signal.ITIMER_REAL, limit)
+    # re-armed every second after it first fires, in case the policy swallows one; the timer it replaces
+    # (if any) is put back after
+    outer = signal.setitimer(signal.ITIMER_REAL, limit, 1.0)
     try:
         yield
     finally:
         signal.setitimer(signal.ITIMER_REAL, 0)
         signal.signal(signal.SIGALRM, previous)
+        if outer[0] > 0:
+            signal.setitimer(signal.ITIMER_REAL, *outer)
 
 
 def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], keys: list[int], n: int,
@@ -623,13 +628,13 @@ def _run_batch(venv, policy: Policy, object_id: str, seeds: list[int], keys: lis
     try:
         with policy_call_limit("reset"):
             policy.reset(n, keys)
-    except Exception as e:  # a failing policy fails its trials, not the run
+    except (Exception, PolicyTimeout) as e:  # a failing policy fails its trials, not the run
         return outcome.records([f"policy reset failed: {type(e).__name__}: {e}"] * n)
     for _ in range(EPISODE_STEPS):
         try:
             with policy_call_limit("act"):
                 raw = policy.act(obs)
-        except Exception as e:
+        except (Exception, PolicyTimeout) as e:
             errors = [errors[i] or f"policy act failed: {type(e).__name__}: {e}" for i in range(n)]
             break
         action, bad = check_action(raw, n, policy.action_dim)

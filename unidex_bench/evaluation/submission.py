@@ -106,7 +106,8 @@ def _weights_from_store(folder: Path, sha256: str | None) -> Path:
     missing = folder / "model.safetensors"
     entries = pruned_under(missing)
     if entries:
-        sha256 = sha256 or entries[0]["sha256"]  # older configs do not name their weights; the history entry does
+        # older configs do not name their weights: then the latest entry for this path does
+        sha256 = sha256 if any(e["sha256"] == sha256 for e in entries) else entries[-1]["sha256"]
         try:
             found = locate(str(folder.resolve()), sha256, restore=True)
         except FileNotFoundError as e:

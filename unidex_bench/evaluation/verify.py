@@ -8,8 +8,9 @@ the sha256 the run recorded in the artifact store (the checkout, git history, or
 missing artifact is an error that names its recipe where one is published). On the CPU model the run
 file names and with the recorded weights, every chosen trial must repeat exactly (success, failure mode,
 highest lift); on another model floating-point rounding may flip a marginal grasp, and a float16 copy
-flips some trials (measured), so there the re-run is paired with the records on the same trials and
-must show no shift (exact McNemar test, p >= 0.05), and the report says which comparison it made.
+flips some trials (measured), so there the re-run is paired with the records on the same trials and may
+flip no more of them than the measured rounding rate allows (one-sided binomial, p >= 0.05), and the
+report says which comparison it made.
 """
 
 from __future__ import annotations
@@ -29,6 +30,11 @@ from unidex_bench.utils.provenance import cpu_model
 
 COMPARED = ("success_once", "failure", "max_lift_m")
 VERIFY_ALPHA = 0.05
+# How often a trial's outcome flips under rounding alone, measured: float16 weights flipped 52 of 1,000
+# specialist trials (leaderboards/task_versions/specialists/float16), a batch of 2 against 1 flipped 3 of 30
+# generalist trials (leaderboards/hardware_twin/HOW.md). A re-run that flips more than this rate allows
+# is not the published run.
+ROUNDING_FLIP_RATE = 0.10
 
 
 class VerificationError(ValueError):
@@ -137,26 +143,31 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     rate = successes / len(chosen)
     only_published = sum(bool(records[k]["success_once"]) and not now[k]["success_once"] for k in chosen)
     only_now = sum(bool(now[k]["success_once"]) and not records[k]["success_once"] for k in chosen)
-    p_paired = no_shift_p(only_published, only_now)
+    p_flips = flips_p(only_published + only_now, len(chosen))
     if same_cpu and exact_weights:
         ok, mode = all(r["match"] for r in rows), f"exact: the run's CPU model ({result.get('cpu')})"
     else:
-        # The same trials, paired: a few marginal grasps may flip either way, a shift of the rate may not.
-        # (A K-trial rate against the whole run's interval would fail by sampling noise alone.)
-        ok = p_paired >= VERIFY_ALPHA
+        # The same trials, paired: a few marginal grasps may flip under rounding, more may not. (A K-trial
+        # rate against the whole run's interval would fail by sampling noise alone, and a test of "no
+        # shift" cannot fail at K = 10.)
+        ok = p_flips >= VERIFY_ALPHA
         why = (f"the weights are a {found_at}, not the recorded ones" if not exact_weights else
                f"this CPU ({cpu_model()}) is not the run's ({result.get('cpu')})")
-        mode = (f"rate: {why}, so the re-run is paired with the records on the same trials: {only_published} "
-                f"succeeded only as published, {only_now} only now, exact McNemar p = {p_paired:.3f} "
-                f"(verified at p >= {VERIFY_ALPHA})")
+        mode = (f"flips: {why}, so the re-run is paired with the records on the same trials: "
+                f"{only_published + only_now} of {len(chosen)} flip ({only_published} succeeded only as published, "
+                f"{only_now} only now); that many flips or more at the measured rounding rate "
+                f"({ROUNDING_FLIP_RATE:.0%} of trials) has p = {p_flips:.3f} (verified at p >= {VERIFY_ALPHA}); "
+                f"exact McNemar p of the split = {paired_exact_test(only_published, only_now):.3f}")
     return dict(run=result["run"], ok=ok, mode=mode, artifact=found_at, trials=rows, rerun_rate=rate,
                 published_rate=total / len(records), published_interval=[low, high], seed=seed)
 
 
-def no_shift_p(only_published: int, only_now: int) -> float:
-    """The exact McNemar p-value of the re-run's flips against the records on the same trials: a rate
-    comparison is verified when it is at least VERIFY_ALPHA (no evidence that the rate moved)."""
-    return paired_exact_test(only_published, only_now)
+def flips_p(flips: int, trials: int, rate: float = ROUNDING_FLIP_RATE) -> float:
+    """P(at least ``flips`` of ``trials`` flip) if each flips at the measured rounding ``rate``: a re-run on
+    other arithmetic is verified when this is at least VERIFY_ALPHA (one-sided binomial, scipy)."""
+    from scipy.stats import binom
+
+    return float(binom.sf(flips - 1, trials, rate)) if flips > 0 else 1.0
 
 
 def _value(rec: dict, field: str):

@@ -6,8 +6,8 @@ For every published run file (``leaderboards/**/runs/*.json``) the policy behind
 - ``in the checkout``: its weights (found by sha256, at the recorded path or elsewhere), re-checked
   trial for trial by ``unidex-bench verify``;
 - ``in git history``: pruned from the checkout to the budget; a full clone restores them exactly;
-- ``float16 copy``: only a float16 copy is kept; ``verify`` re-checks the row as a rate within its
-  interval (measured to hold for the rows it serves);
+- ``float16 copy``: only a float16 copy is kept; ``verify`` re-checks the row by how many trials flip
+  (float16 flips 5.2% of trials, measured on the rows it serves);
 - ``regenerable``: no weights, but a published pipeline manifest names the recipe (configuration,
   dataset key, code commit) that trained them;
 - ``missing``: none of these; only the evaluation command in the run's provenance remains.
@@ -79,8 +79,8 @@ def write_inventory(out: Path = REPO_ROOT / "leaderboards" / "ARTIFACTS.md", roo
     lines = ["# Published rows and the artifacts behind them", "",
              "Written by `unidex-bench artifacts` from every published run file. Weights are found by the sha256 "
              "their run recorded (`unidex_bench/utils/artifact_store.py`): in the checkout, in git history (pruned "
-             "to the size budget; `unidex-bench artifacts restore` or `verify` brings them back in a full clone), "
-             "or as a float16 copy (re-checked as a rate). A `regenerable` row names the pipeline manifest whose "
+             "to the size budget; `unidex-bench artifacts --restore` or `verify` brings them back in a full clone), "
+             "or as a float16 copy (re-checked by how many trials flip). A `regenerable` row names the pipeline manifest whose "
              "configuration, dataset key and code commit trained its weights; a `missing` row keeps only its "
              "evaluation command.", "",
              "Counts: " + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())) + ".", "",

@@ -31,7 +31,8 @@ def is_front(folder: Path, root: Path = REPO_ROOT) -> bool:
 
 
 def _boards(root: Path) -> list[Path]:
-    return sorted({p.parent.parent for p in (root / "leaderboards").rglob("runs/*.json") if "archive" not in p.parts})
+    boards = root / "leaderboards"
+    return sorted({p.parent.parent for p in boards.rglob("runs/*.json") if "archive" not in p.relative_to(boards).parts})
 
 
 BOARD_ORDER = ("reproduction", "zoo_v4", "task_versions", "references", "specialists", "baselines", ".")  # most read first

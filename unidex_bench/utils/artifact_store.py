@@ -8,11 +8,11 @@ sha256 names the weights. They are found, best first:
 - **in the checkout**: any tracked checkpoint folder whose ``model.safetensors`` has that sha256;
 - **in git history**: weights taken out of the checkout to keep it within the size budget are listed in
   ``leaderboards/artifacts/history.json`` with the last commit that holds them. A full clone restores
-  them byte for byte (``unidex-bench artifacts restore``, or ``verify`` does it itself) into
+  them byte for byte (``unidex-bench artifacts --restore``, or ``verify`` does it itself) into
   ``outputs/artifacts/``; a shallow clone has no such commit and cannot;
 - **as a float16 copy**: a tracked checkpoint whose ``config.json`` says ``float16_of: <sha256>``; it
-  re-checks a row as a rate within its interval, not trial for trial (measured in
-  ``leaderboards/task_versions/specialists/float16/``).
+  re-checks a row by how many trials flip, not trial for trial (float16 flips 5.2% of trials, measured
+  in ``leaderboards/task_versions/specialists/float16/``).
 
 Git is the store because nothing may be downloaded at run time beyond the package registries. The budget
 (``SIZE_BUDGET_MB_PER_YEAR`` for every year since ``PROJECT_START``) bounds the checkpoints a checkout
@@ -154,9 +154,10 @@ def restore_from_history(entry: dict, target: Path, root: Path = REPO_ROOT) -> P
                                 "does not hold that commit (a shallow clone?): fetch the full history "
                                 "(git fetch --unshallow) or regenerate it from its recipe")
     blob = _git(root, "show", f"{entry['commit']}:{entry['path']}", text=False).stdout
-    config = Path(entry["path"]).parent / "config.json"
-    if (root / config).is_file():
-        atomic_write_text(target / "config.json", (root / config).read_text())
+    config = (Path(entry["path"]).parent / "config.json").as_posix()
+    shown = _git(root, "show", f"{entry['commit']}:{config}", check=False)  # the config that named these weights
+    if shown.returncode == 0:
+        atomic_write_text(target / "config.json", shown.stdout)
     atomic_write_bytes(target / WEIGHTS, blob)
     if weights_sha256(target / WEIGHTS) != entry["sha256"]:
         raise ValueError(f"the weights restored from {entry['commit'][:10]}:{entry['path']} do not have the recorded "
@@ -166,17 +167,19 @@ def restore_from_history(entry: dict, target: Path, root: Path = REPO_ROOT) -> P
 
 def prune(folders: list[Path], why: str, root: Path = REPO_ROOT) -> list[dict]:
     """Take the weights of checkpoint ``folders`` out of the checkout (their config.json stays), listing them
-    in the history file with HEAD, which must hold them as they are; commit the result."""
+    in the history file with HEAD, which must hold them byte for byte; the caller commits the result."""
     head = _git(root, "rev-parse", "HEAD").stdout.strip()
     path = root / HISTORY
     book = json.loads(path.read_text()) if path.is_file() else dict(
         about="Weights taken out of the checkout to keep it within the artifact size budget; each is held by the "
-              "commit named. Restore with `unidex-bench artifacts restore`.", pruned=[])
+              "commit named. Restore with `unidex-bench artifacts --restore`.", pruned=[])
     entries = []
     for folder in folders:
         rel = (Path(folder).resolve() / WEIGHTS).relative_to(Path(root).resolve())
-        if _git(root, "diff", "--quiet", "HEAD", "--", str(rel), check=False).returncode != 0:
-            raise ValueError(f"{rel} differs from HEAD: commit it before pruning, so the commit named holds these bytes")
+        committed = _git(root, "rev-parse", "--verify", "--quiet", f"HEAD:{rel.as_posix()}", check=False).stdout.strip()
+        if not committed or committed != _git(root, "hash-object", str(rel)).stdout.strip():
+            raise ValueError(f"{rel} is not in HEAD as it is here: commit it before pruning, so the commit named "
+                             "holds these bytes")
         sha = weights_sha256(root / rel)
         entry = dict(sha256=sha, path=str(rel), commit=head, mb=round((root / rel).stat().st_size / 2**20, 2), why=why)
         book["pruned"] = [e for e in book["pruned"] if e["sha256"] != sha] + [entry]
@@ -226,18 +229,36 @@ def pruned_under(folder: Path, root: Path = REPO_ROOT) -> list[dict]:
     return [e for e in history_entries(root).values() if Path(e["path"]) == rel or rel in Path(e["path"]).parents]
 
 
+def _missing_pruned(src: Path, root: Path) -> list[tuple[dict, Path]]:
+    """(history entry, its path relative to ``src``) for the pruned weights under ``src`` that are not in the
+    checkout (a path that holds weights again is never restored over); the latest entry per path."""
+    src = Path(src)
+    rel_src = src.resolve().relative_to(Path(root).resolve()) if src.resolve().is_relative_to(Path(root).resolve()) else None
+    latest = {}
+    for entry in pruned_under(src, root):
+        latest[entry["path"]] = entry  # the file lists entries in pruning order
+    out = []
+    for path, entry in latest.items():
+        if (Path(root) / path).exists():
+            continue
+        inner = Path(path).relative_to(rel_src) if Path(path) != rel_src else Path()
+        out.append((entry, inner))
+    return out
+
+
 def copy_with_pruned(src: Path, dst: Path, copy, root: Path = REPO_ROOT) -> None:
-    """``copy(src, dst)``, then restore from git history the weights pruned from under ``src`` to their
-    places under ``dst``: a copied checkpoint is whole again."""
-    copy(src, dst)
-    entries = pruned_under(src, root)
-    rel_src = Path(src).resolve().relative_to(Path(root).resolve()) if entries else None
-    for entry in entries:
-        inner = Path(entry["path"]).relative_to(rel_src) if Path(entry["path"]) != rel_src else Path()
-        target = (Path(dst) / inner).parent if inner != Path() else Path(dst).parent
-        restore_from_history(entry, target, root)
+    """``copy(src, dst)`` (a file or folder of the checkout), with the weights pruned from it restored from
+    git history to their places under ``dst``: a copied checkpoint is whole again."""
+    if Path(src).exists():
+        copy(src, dst)
+    for entry, inner in _missing_pruned(src, root):
+        target = Path(dst) / inner if inner != Path() else Path(dst)
+        if not target.exists():
+            restore_from_history(entry, target.parent, root)
 
 
 def restorable(path: Path, root: Path = REPO_ROOT) -> bool:
-    """Whether ``path`` exists and every weights file pruned from under it is in this clone's history."""
-    return Path(path).exists() and all(in_history(e, root) for e in pruned_under(path, root))
+    """Whether ``path`` (a file or folder) can be copied whole: it is in the checkout or pruned from it, and
+    every pruned weights file under it is in this clone's history."""
+    missing = _missing_pruned(path, root)
+    return (Path(path).exists() or bool(missing)) and all(in_history(e, root) for e, _ in missing)

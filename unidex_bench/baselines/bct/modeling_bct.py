@@ -63,10 +63,12 @@ class BCTModel(nn.Module):
         return nll, dict(nll=nll.item())
 
     @torch.no_grad()
-    def deployed_error(self, batch: dict[str, torch.Tensor]) -> float:
-        """The L1 (z-scored) of the deployed action, the most likely mode's mean for the last frame, against
-        the demonstration's; the training loss is the mixture's negative log-likelihood."""
-        pred = self.normalizer.zscore("action", self.act(batch))
+    def deployed_error(self, batch: dict[str, torch.Tensor], seed: int = 0) -> float:
+        """The L1 (z-scored) of the deployed action against the demonstration's: as the evaluator runs it, a
+        mode sampled with one seeded generator per sample and that mode's mean, for the last frame (the
+        training loss is the mixture's negative log-likelihood)."""
+        generators = [torch.Generator().manual_seed(seed + i) for i in range(batch["action"].shape[0])]
+        pred = self.normalizer.zscore("action", self.act(batch, generators))
         return float((pred - self.normalizer.zscore("action", batch["action"][:, -1])).abs().mean())
 
     @torch.no_grad()

@@ -118,11 +118,14 @@ class DiffusionModel(nn.Module):
 
     @torch.no_grad()
     def deployed_error(self, batch: dict[str, torch.Tensor], seed: int = 0) -> float:
-        """The L1 (min-max scaled) of a full denoising run, what deployment executes, against the
-        demonstration's actions; the training loss measures one noise level's prediction instead."""
+        """The L1 (min-max scaled) of a full denoising run against the demonstration's actions, over the steps
+        deployment executes (``action_horizon`` from the current observation); the training loss measures
+        one noise level's prediction instead."""
         generators = [torch.Generator().manual_seed(seed + i) for i in range(batch["action"].shape[0])]
-        pred = self.normalizer.minmax("action", self.sample_actions(batch, generators))
-        return float((pred - self.normalizer.minmax("action", batch["action"])).abs().mean())
+        start = self.cfg.obs_horizon - 1  # the plan starts at the oldest observation step
+        steps = slice(start, start + self.cfg.action_horizon)
+        pred = self.normalizer.minmax("action", self.sample_actions(batch, generators))[:, steps]
+        return float((pred - self.normalizer.minmax("action", batch["action"])[:, steps]).abs().mean())
 
     def inference_scheduler(self):
         if self.cfg.inference_scheduler == "ddim":
