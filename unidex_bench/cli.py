@@ -716,25 +716,14 @@ def _references(args) -> None:
     from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
     if args.action == "build":
-        import json
-
-        from unidex_bench.paths import atomic_write_text, cache_dir
-        from unidex_bench.references.sets import SET_CARD, describe_reference_sets, is_named_set, resolve_reference_set
+        from unidex_bench.references.sets import SET_CARD, describe_reference_sets, is_named_set, write_reference_set
 
         if not is_named_set(args.reference_set):
             raise UserError(f"--set {args.reference_set!r}: not a generated reference set; the registered sets are "
                             f"{describe_reference_sets()}")
-        refs = resolve_reference_set(args.reference_set)
-        out = args.out or cache_dir("references", refs.id)
-        pools = {}
-        for object_id in tqdm(args.objects or list(OBJECTS), desc=f"{refs.id} references"):
-            pools[object_id] = refs.generate(object_id, args.seed) if args.regenerate else refs.pool(object_id, args.seed)
-            for i, ref in enumerate(pools[object_id]):
-                ref.save(out / f"{object_id}_{i}")
-        card = refs.card(pools, args.seed)
-        atomic_write_text(out / SET_CARD, json.dumps(card, indent=1))
-        print(f"{sum(card['objects'].values())} references of {refs.id} in {out} (sha256 {card['sha256'][:12]}, "
-              f"card {SET_CARD})")
+        card, out = write_reference_set(args.reference_set, args.out, args.objects, args.seed, args.regenerate)
+        print(f"{sum(card['objects'].values())} references of {card.get('id', args.reference_set)} in {out} "
+              f"(sha256 {card['sha256'][:12]}, card {SET_CARD})")
     elif args.action == "dexycb":
         from unidex_bench.references.dexycb import load_references
 

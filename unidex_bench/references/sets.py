@@ -145,6 +145,32 @@ def _sha256(pools: dict[str, list]) -> str:
     return h.hexdigest()
 
 
+def write_reference_set(name: str, out: Path | None = None, objects=None, seed: int = 0, regenerate: bool = False,
+                        progress: bool = True) -> tuple[dict, Path]:
+    """Write the generated set ``name``'s references (npz + json per reference) and its card into ``out``
+    (default: the cache's ``references/<set>``); ``regenerate`` runs the generator even where the set is
+    shipped. Returns (card, out)."""
+    import json
+
+    from tqdm import tqdm
+
+    from unidex_bench.paths import atomic_write_text, cache_dir
+    from unidex_bench.tasks.objects.specs import OBJECTS
+
+    if not is_named_set(name):
+        raise ValueError(f"{name!r}: not a generated reference set; the registered sets are {describe_reference_sets()}")
+    refs = resolve_reference_set(name)
+    out = Path(out) if out is not None else cache_dir("references", refs.id)
+    pools = {}
+    for object_id in tqdm(objects or list(OBJECTS), desc=f"{refs.id} references", disable=not progress):
+        pools[object_id] = refs.generate(object_id, seed) if regenerate else refs.pool(object_id, seed)
+        for i, ref in enumerate(pools[object_id]):
+            ref.save(out / f"{object_id}_{i}")
+    card = refs.card(pools, seed)
+    atomic_write_text(out / SET_CARD, json.dumps(card, indent=1))
+    return card, out
+
+
 def resolve_reference_set(spec=None) -> ReferenceSet:
     """``spec``: None (DEFAULT_REFERENCE_SET), a registered name or alias, a folder of references, one
     reference file (``.npz``/``.json``), an HOIReference, a list of these, or a ReferenceSet."""
