@@ -301,7 +301,10 @@ def test_the_front_page_lists_every_board_and_puts_private_runs_first(tmp_path):
     (run("zoo", "public_row", "public", 7) / "HOW.md").write_text("# The zoo's board\n")
     run("organizer", "private_row", "private:0123abcd", 4)
     run("reproduction/cpu/archive/files/evaluation", "archived_copy", "public", 1)
+    (tmp_path / "leaderboards" / "bins").mkdir()
+    (tmp_path / "leaderboards" / "bins" / "HOW.md").write_text("# Success by placement\n")
     text = write_front_page(tmp_path).read_text()
+    assert "- `bins`: Success by placement" in text and "- `zoo`" not in text  # a measurement, not a board
     trusted, public = text.split("## Every published run")
     assert "private_row" in trusted and "public_row" not in trusted and "None yet" not in trusted
     assert "### `zoo`: The zoo's board" in public and "70" in public and "[39.7, 89.2]" in public

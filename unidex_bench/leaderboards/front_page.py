@@ -39,6 +39,14 @@ BOARD_ORDER = ("reproduction", "zoo_v4", "task_versions", "references", "special
 FRONT_TITLE = "unidex-bench results"
 
 
+def _analyses(root: Path) -> list[Path]:
+    """Published folders with a HOW.md but no runs of their own (measurements read from records)."""
+    boards = root / "leaderboards"
+    with_runs = set(_boards(root))
+    return sorted(p.parent for p in boards.rglob("HOW.md")
+                  if "archive" not in p.relative_to(boards).parts and p.parent not in with_runs)
+
+
 def _title(board: Path, root: Path) -> str:
     """The first heading of the board's HOW.md or README.md (or, failing those, its parent folder's)."""
     for folder in (board, board.parent):
@@ -132,6 +140,12 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
         title = _title(root / "leaderboards" / board, root)
         name = "the root board, `runs/`" if board == "." else f"`{board}`"
         lines += [f"### {name}" + (f": {title}" if title else ""), "", _runs_table(pd, mine), ""]
+    analyses = _analyses(root)
+    if analyses:
+        lines += ["## Measurements from the records", "",
+                  "Folders that analyse published records or runs (each `HOW.md` gives its command, commit and data):", ""]
+        lines += [f"- `{a.relative_to(root / 'leaderboards')}`: {_title(a, root) or 'see its HOW.md'}" for a in analyses]
+        lines.append("")
     out = root / "leaderboards" / "README.md"
     atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
     return out
