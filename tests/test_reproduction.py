@@ -230,7 +230,7 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
                     demonstrations_per_object=2, min_candidates=2, candidate_margin=1.0, max_candidates_per_kept=3,
                     baselines=("act_state", "act_state_contact"), baseline_seeds={"act_state": 2},
                     multitask=dict(num_envs=1, rollout_steps=8, hidden=[32, 32], minibatches=2, epochs=1, save_every=1,
-                                   snapshot_every=2),
+                                   snapshot_every=4),
                     multitask_selection_trials=1, eval_trials=1, eval_trials_generalist=1, eval_trials_unseen=1)
     archive = tmp_path / "archive"
     pipe = Pipeline(scale, tmp_path / "run", archive=archive, progress=False, log=lambda _: None)
