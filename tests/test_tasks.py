@@ -25,9 +25,15 @@ def test_every_object_has_a_registered_task():
         assert task_id in gym.registry
 
 
+# Per task, the modes whose observations depend on the object (its cloud, its one-hot id and pose, its
+# state); state_dict (the flat state, unflattened) and state_baseline (state_baseline_contact without the
+# contact bits) are object-independent reshapes, checked in every mode on the mug by the env checker below.
+PER_TASK_OBS_MODES = ("state", "visuotactile", "state_baseline_contact")
+
+
 @pytest.mark.parametrize("task_id", TASK_IDS)
-def test_every_task_makes_resets_and_steps_in_every_obs_mode(task_id):
-    for mode in OBS_MODES:
+def test_every_task_makes_resets_and_steps_in_its_object_dependent_obs_modes(task_id):
+    for mode in PER_TASK_OBS_MODES:
         env = gym.make(task_id, obs_mode=mode)
         obs, info = env.reset(seed=1)
         hold = env.unwrapped.agent.current_target()
