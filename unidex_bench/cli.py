@@ -713,17 +713,15 @@ def _collect(args) -> None:
 def _references(args) -> None:
     from tqdm import tqdm
 
-    from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
+    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
 
     if args.action == "build":
-        from unidex_bench.references.sets import SET_CARD, describe_reference_sets, is_named_set, write_reference_set
+        from unidex_bench.references.sets import describe_reference_sets, is_named_set, write_reference_set
 
         if not is_named_set(args.reference_set):
             raise UserError(f"--set {args.reference_set!r}: not a generated reference set; the registered sets are "
                             f"{describe_reference_sets()}")
-        card, out = write_reference_set(args.reference_set, args.out, args.objects, args.seed, args.regenerate)
-        print(f"{sum(card['objects'].values())} references of {card.get('id', args.reference_set)} in {out} "
-              f"(sha256 {card['sha256'][:12]}, card {SET_CARD})")
+        print(write_reference_set(args.reference_set, args.out, args.objects, args.seed, args.regenerate))
     elif args.action == "dexycb":
         from unidex_bench.references.dexycb import load_references
 

@@ -122,13 +122,11 @@ def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, work
     """The main job on the embedded defaults: the robot script, the synthesized references, then reference
     replay and random (the floor) on the seeded protocol (smoke scale by default; flags scale it to the
     full 5 seeds x 100 trials), the per-object tables and the leaderboard page and plot."""
-    from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, SET_CARD, write_reference_set
+    from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, write_reference_set
 
     run_demo(out, seed=DEMO_SEED if grasp_seed is None else grasp_seed, render=render)
     print()
-    card, written = write_reference_set(DEFAULT_REFERENCE_SET, out / "references")
-    print(f"{sum(card['objects'].values())} references of {DEFAULT_REFERENCE_SET} in {written} "
-          f"(sha256 {card['sha256'][:12]}, card {SET_CARD})")
+    print(write_reference_set(DEFAULT_REFERENCE_SET, out / "references"))
     board = out / "leaderboard"
     tables = {}
     from unidex_bench.evaluation.run import run_evaluation

@@ -10,6 +10,7 @@ training split) are z-score, as in ACT.
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import os
 from collections import OrderedDict
@@ -178,13 +179,16 @@ class DemonstrationDataset(Dataset):
         g = self._group(i)
         return int(g["actions"].nbytes + sum(g["obs"][k].nbytes for k in self.obs_keys))
 
+    @functools.cached_property
+    def _trajectory_sizes(self) -> list[int]:  # read once: every epoch's order needs them
+        return [self.trajectory_bytes(i) for i in range(len(self.trajectories))]
+
     def fits_cache(self) -> bool:
-        return sum(self.trajectory_bytes(i) for i in range(len(self.trajectories))) <= self.cache_bytes
+        return sum(self._trajectory_sizes) <= self.cache_bytes
 
     def epoch_order(self, rng: np.random.Generator) -> np.ndarray:
         """An epoch's item order that streams through the cache (``windowed_order``)."""
-        sizes = [self.trajectory_bytes(i) for i in range(len(self.trajectories))]
-        return windowed_order([r.length for r in self.trajectories], sizes, self.cache_bytes, rng)
+        return windowed_order([r.length for r in self.trajectories], self._trajectory_sizes, self.cache_bytes, rng)
 
     def compute_stats(self) -> dict[str, np.ndarray]:
         """Over this split: mean and std (floored at 1e-2) and min and max of the actions and of every

@@ -26,7 +26,7 @@ from pathlib import Path
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import Trial
 from unidex_bench.evaluation.runner import (TRIAL_TIMEOUT_S, EpisodeOutcome, _open_records, _record, _run_alone,
-                                            prepare_worker)
+                                            hang_reason, prepare_worker, seconds_left)
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
 
 _CACHE: dict = {}  # per Ray worker process: the policy and simulation of the last recipe it ran
@@ -212,23 +212,20 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
         else:
             _record(shard, EpisodeOutcome(1).records([reason]), records_path, done)
             bar.update(1)
-        refill()
 
     errors: list[str] = []
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name} (ray)",
                disable=not progress)
     try:
-        refill()
-        while pending:
-            timeout = None if trial_timeout_s is None else max(
-                0.0, min(at for _, at in pending.values()) + trial_timeout_s - time.monotonic())
+        while queue or pending:
+            refill()
+            timeout = seconds_left([at for _, at in pending.values()], trial_timeout_s)
             ready, _ = ray.wait(list(pending), num_returns=1, timeout=timeout)
             if not ready:  # the oldest shard ran out of time
                 ref = min(pending, key=lambda r: pending[r][1])
                 shard, _ = pending.pop(ref)
                 ray.cancel(ref, force=True)
-                split_or_fail(shard, f"the trial did not finish within {trial_timeout_s:g} s (the policy hangs?); "
-                                     "its worker was killed")
+                split_or_fail(shard, hang_reason(trial_timeout_s))
                 continue
             ref = ready[0]
             shard, _ = pending.pop(ref)
@@ -239,11 +236,9 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
                 continue
             except ray.exceptions.RayError as e:
                 errors.append(f"{shard[0].key}..{shard[-1].key} ({len(shard)} trials): {e}")
-                refill()
                 continue
             _record(shard, recs, records_path, done)
             bar.update(len(shard))
-            refill()
     finally:
         bar.close()
     if errors:

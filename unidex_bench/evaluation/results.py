@@ -11,6 +11,15 @@ import pandas as pd
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
 
+# The rows of Table 4.1 / Fig. 3: our evaluation label, the paper's name, the paper's macro-average (%)
+# (Sec. "Observation configurations" and "Contact-fusion design"; Multi-task RL's 56.0 is the paper's
+# training-time endpoint, Fig. 7, not an evaluation)
+TABLE_4_1_ROWS = [("specialists", "Specialist RL", 94.3), ("act_pcd_contact", "PCD+Contact", 68.3),
+                  ("act_pcd_only", "PCD Only", 55.5), ("act_onehot_only", "One-hot Only", 56.8),
+                  ("act_token_only", "Token Only", 56.4), ("act_state", "State", 53.4),
+                  ("act_state_contact", "State+Contact", 58.4), ("diffusion_policy", "DP", 45.2),
+                  ("bc_transformer", "BC-T", 20.2), ("multitask_rl", "Multi-task RL (paper: training endpoint)", 56.0),
+                  ("reference_replay", "Reference replay (not in the paper)", None)]
 # How a failed trial failed (records made before failure modes were recorded count in none of them)
 FAILURE_MODES = ("never_touched", "touched_not_lifted", "lifted_below_0.20m", "dropped_before_3s", "error")
 

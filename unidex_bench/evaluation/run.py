@@ -143,8 +143,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     if videos:
         from unidex_bench.evaluation.videos import record_videos
 
-        record_videos(policy, with_secret(all_trials, trial_key_secret(records_path)), Path(out) / "videos" / run, per_object=videos,
-                      references=references)
+        record_videos(policy, with_secret(all_trials, trial_key_secret(records_path)), Path(out) / "videos" / run,
+                      per_object=videos, references=references)
     readme, page = rebuild(out)
     if not quiet:
         print(f"\n{policy.name} ({seeds} seed(s) x {trials} trials per object)")

@@ -23,11 +23,12 @@ identity is refused with the differences named, so two policies never share one 
 from __future__ import annotations
 
 import contextlib
-
 import hashlib
 import json
 import os
 import secrets
+import signal
+import threading
 import time
 from pathlib import Path
 
@@ -337,6 +338,17 @@ IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` fo
 TRIAL_TIMEOUT_S = 600.0
 
 
+def seconds_left(started: list[float], limit_s: float | None) -> float | None:
+    """How long to wait before the oldest of the trials (or shards) started at ``started`` (monotonic
+    clock) runs out of ``limit_s``; None: no limit."""
+    return None if limit_s is None else max(0.0, min(started) + limit_s - time.monotonic())
+
+
+def hang_reason(limit_s: float) -> str:
+    """The failure recorded for a trial still running after ``limit_s``."""
+    return f"the trial did not finish within {limit_s:g} s (the policy hangs?); its worker was stopped"
+
+
 
 def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2,
                         progress: bool = True, identity: dict | None = None, references=None,
@@ -385,9 +397,8 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
                         pending[future], started[future] = queue.pop(0), time.monotonic()
                     if not pending:  # broken with nothing in flight: a fresh pool takes the rest
                         break
-                    timeout = None if trial_timeout_s is None else max(
-                        0.0, min(started[f] for f in pending) + trial_timeout_s - time.monotonic())
-                    finished, _ = wait(pending, timeout=timeout, return_when=FIRST_COMPLETED)
+                    finished, _ = wait(pending, timeout=seconds_left([started[f] for f in pending], trial_timeout_s),
+                                       return_when=FIRST_COMPLETED)
                     if not finished:  # the oldest trial is out of time: its policy hangs
                         timed_out = pending.pop(min(pending, key=started.get))
                         _stop_workers(pool)
@@ -402,8 +413,7 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
                         _record([trial], [rec], records_path, done)
                         bar.update(1)
             if timed_out is not None:  # it fails; the trials beside it were cut short with their workers and run again
-                rec = EpisodeOutcome(1).records([f"the trial did not finish within {trial_timeout_s:g} s "
-                                                 "(the policy hangs?); its worker was stopped"])[0]
+                rec = EpisodeOutcome(1).records([hang_reason(trial_timeout_s)])[0]
                 _record([timed_out], [rec], records_path, done)
                 bar.update(1)
                 if alone:
@@ -591,9 +601,6 @@ def policy_call_limit(what: str):
     CPU and GPU paths run the policy in the evaluator's own process, where no worker can be killed instead.
     A real-time timer's signal interrupts Python code and sleeps; a call blocked inside C code that never
     returns to the interpreter is not interrupted (the worker paths' limits kill their process instead)."""
-    import signal
-    import threading
-
     limit = POLICY_CALL_TIMEOUT_S
     if limit is None or threading.current_thread() is not threading.main_thread():
         yield

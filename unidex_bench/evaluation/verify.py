@@ -20,7 +20,7 @@ import random
 import tempfile
 from pathlib import Path
 
-from unidex_bench.evaluation.protocol import (PRIVATE, SEEDS_AS_KEYS, Trial, load_private_secret, private_seed_set_id,
+from unidex_bench.evaluation.protocol import (SEEDS_AS_KEYS, Trial, load_private_secret, private_seed_set_id,
                                               private_trials, with_secret)
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers, identity_path,
                                             load_records, read_trial_key_secret, trial_key_secret_path)
@@ -112,14 +112,12 @@ def verify_run(run_file: Path, trials: int = 10, seed: int = 0, workers: int = 2
     key_secret = read_trial_key_secret(records_path)
     if todo[0].secret:
         key_secret = None  # a private set's trials carry theirs
-    elif key_secret is not None:
-        pass
-    elif version <= 2:
-        key_secret = None
-        todo = with_secret(todo, SEEDS_AS_KEYS)
-    else:
-        raise VerificationError(f"no trial-key secret {trial_key_secret_path(records_path)}: a protocol-{version} run publishes its keys' "
-                                "secret beside its records, or its stochastic policies cannot be re-run")
+    elif key_secret is None:
+        if version > 2:
+            raise VerificationError(f"no trial-key secret {trial_key_secret_path(records_path)}: a protocol-{version} "
+                                    "run publishes its keys' secret beside its records, or its stochastic policies "
+                                    "cannot be re-run")
+        todo = with_secret(todo, SEEDS_AS_KEYS)  # protocol <= 2 keyed its policies by the seeds
     config = result["config"]
     kwargs = dict(workers=workers, progress=progress, references=config.get("references", {}).get("id"),
                   stop_when_decided=config.get("episodes", identity.get("episodes")) == END_WHEN_DECIDED,

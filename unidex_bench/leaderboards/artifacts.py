@@ -50,11 +50,8 @@ def artifact_status(run_file: Path, root: Path = REPO_ROOT, known_recipes: dict 
         row["recipe"] = f"{recipe['manifest']} (dataset {recipe['dataset']}, code {str(recipe['code_commit'])[:10]})"
     if found is None:
         return dict(row, status="regenerable" if recipe else "missing", where=f"recorded at {spec}")
-    if "git history" in found.how:
-        return dict(row, status="in git history", where=found.how)
-    if not found.exact:
-        return dict(row, status="float16 copy", where=found.how)
-    return dict(row, status="in the checkout", where=found.how)
+    status = {"history": "in git history", "float16": "float16 copy"}.get(found.kind, "in the checkout")
+    return dict(row, status=status, where=found.how)
 
 
 def inventory(root: Path = REPO_ROOT) -> list[dict]:

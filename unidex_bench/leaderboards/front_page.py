@@ -13,16 +13,13 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+from unidex_bench.evaluation.results import TABLE_4_1_ROWS
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.leaderboards.artifacts import inventory
 from unidex_bench.leaderboards.board import is_private, protocol_label, reference_label, task_label
 from unidex_bench.paths import REPO_ROOT, atomic_write_text
 
 TABLE_4_1 = Path("leaderboards/reproduction/cpu/tables/table_4_1.json")
-ROW_LABELS = {"specialists": "Specialist RL", "act_pcd_contact": "PCD+Contact", "act_pcd_only": "PCD Only",
-              "act_onehot_only": "One-hot Only", "act_token_only": "Token Only", "act_state": "State",
-              "act_state_contact": "State+Contact", "diffusion_policy": "DP", "bc_transformer": "BC-T",
-              "multitask_rl": "Multi-task RL", "reference_replay": "Reference replay (zero residual)"}
 
 
 def is_front(folder: Path, root: Path = REPO_ROOT) -> bool:
@@ -105,9 +102,10 @@ def _table_4_1(root: Path) -> list[str]:
              "generalist reaches reference replay; it is not the paper's scale.", "",
              "| row | macro % (ours) | pooled 95% interval | paper |", "|---|---|---|---|"]
     paper = data.get("paper", {}).get("macros", {})
+    names = {label: name for label, name, _ in TABLE_4_1_ROWS}
     for key, m in data.get("macros", {}).items():
         theirs = f"{paper[key]:.1f}" if isinstance(paper.get(key), (int, float)) else "—"
-        lines.append(f"| {ROW_LABELS.get(key, key)} | {100 * m['macro']:.1f} | [{100 * m['ci_low']:.1f}, "
+        lines.append(f"| {names.get(key, key)} | {100 * m['macro']:.1f} | [{100 * m['ci_low']:.1f}, "
                      f"{100 * m['ci_high']:.1f}] | {theirs} |")
     return lines + [""]
 

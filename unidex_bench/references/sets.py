@@ -146,10 +146,10 @@ def _sha256(pools: dict[str, list]) -> str:
 
 
 def write_reference_set(name: str, out: Path | None = None, objects=None, seed: int = 0, regenerate: bool = False,
-                        progress: bool = True) -> tuple[dict, Path]:
+                        progress: bool = True) -> str:
     """Write the generated set ``name``'s references (npz + json per reference) and its card into ``out``
     (default: the cache's ``references/<set>``); ``regenerate`` runs the generator even where the set is
-    shipped. Returns (card, out)."""
+    shipped. Returns what was written, in a line."""
     import json
 
     from tqdm import tqdm
@@ -168,7 +168,8 @@ def write_reference_set(name: str, out: Path | None = None, objects=None, seed: 
             ref.save(out / f"{object_id}_{i}")
     card = refs.card(pools, seed)
     atomic_write_text(out / SET_CARD, json.dumps(card, indent=1))
-    return card, out
+    return (f"{sum(card['objects'].values())} references of {refs.id} in {out} (sha256 {card['sha256'][:12]}, "
+            f"card {SET_CARD})")
 
 
 def resolve_reference_set(spec=None) -> ReferenceSet:

@@ -12,6 +12,7 @@ import shutil
 from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records, records_device
+from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, the paper's name, its macro)
 from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import atomic_write_text
@@ -24,15 +25,6 @@ PAPER_SPECIALIST = {"002_master_chef_can": 98.2, "004_sugar_box": 89.8, "005_tom
 PAPER_GENERALIST = {"002_master_chef_can": 68.0, "004_sugar_box": 56.0, "005_tomato_soup_can": 65.8,
                     "006_mustard_bottle": 88.0, "008_pudding_box": 48.0, "010_potted_meat_can": 55.0,
                     "021_bleach_cleanser": 94.0, "025_mug": 48.0, "035_power_drill": 94.0, "036_wood_block": 66.0}
-# The rows of Table 4.1 / Fig. 3: our evaluation label, the paper's name, the paper's macro-average (%)
-# (Sec. "Observation configurations" and "Contact-fusion design"; Multi-task RL's 56.0 is the paper's
-# training-time endpoint, Fig. 7, not an evaluation)
-ROWS = [("specialists", "Specialist RL", 94.3), ("act_pcd_contact", "PCD+Contact", 68.3),
-        ("act_pcd_only", "PCD Only", 55.5), ("act_onehot_only", "One-hot Only", 56.8),
-        ("act_token_only", "Token Only", 56.4), ("act_state", "State", 53.4),
-        ("act_state_contact", "State+Contact", 58.4), ("diffusion_policy", "DP", 45.2),
-        ("bc_transformer", "BC-T", 20.2), ("multitask_rl", "Multi-task RL (paper: training endpoint)", 56.0),
-        ("reference_replay", "Reference replay (not in the paper)", None)]
 # The paper's orderings that paired trials can test: (better, worse, where the paper says it)
 ORDERINGS = [("act_pcd_contact", "act_pcd_only", "PCD+Contact 68.3 > PCD Only 55.5 (RQ2)"),
              ("act_state_contact", "act_state", "State+Contact 58.4 > State 53.4 (RQ2)"),

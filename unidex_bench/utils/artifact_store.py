@@ -109,11 +109,17 @@ def _is_tracked(path: Path, root: Path) -> bool:
 
 @dataclass(frozen=True)
 class Located:
-    """Where a row's weights are: ``folder`` to load, ``how`` in words, ``exact`` (the same bytes) or not."""
+    """Where a row's weights are: ``folder`` to load, ``how`` in words, and ``kind``: "path" (at the recorded
+    path), "checkout" (elsewhere in it), "history" (in git history) or "float16" (a float16 copy)."""
 
     folder: Path
     how: str
-    exact: bool
+    kind: str
+
+    @property
+    def exact(self) -> bool:
+        """The very bytes the run recorded (all but a float16 copy)."""
+        return self.kind != "float16"
 
 
 def locate(spec: str, sha256: str | None, root: Path = REPO_ROOT, restore: bool = False,
@@ -125,21 +131,21 @@ def locate(spec: str, sha256: str | None, root: Path = REPO_ROOT, restore: bool 
     weights = path / WEIGHTS if path.is_dir() or not path.suffix else path
     usable = weights.is_file() and (not tracked_only or _is_tracked(weights, root))
     if usable and (sha256 is None or weights_sha256(weights) == sha256):
-        return Located(weights.parent, "at its recorded path", True)
+        return Located(weights.parent, "at its recorded path", "path")
     if sha256 is None:
         return None
     if sha256 in (stored := tracked_weights(root)):
-        return Located(root / stored[sha256], f"in the checkout at {stored[sha256]}", True)
+        return Located(root / stored[sha256], f"in the checkout at {stored[sha256]}", "checkout")
     entry = history_entries(root).get(sha256)
     if entry is not None and in_history(entry, root):
         target = root / RESTORED / sha256[:16]
         where = f"in git history ({entry['commit'][:10]}:{entry['path']})"
         if restore:
-            return Located(restore_from_history(entry, target, root), where + ", restored to outputs/artifacts", True)
+            return Located(restore_from_history(entry, target, root), where + ", restored to outputs/artifacts", "history")
         # (the same words whether or not this machine restored it already: the inventory is published)
-        return Located(target if (target / WEIGHTS).is_file() else root / Path(entry["path"]).parent, where, True)
+        return Located(target if (target / WEIGHTS).is_file() else root / Path(entry["path"]).parent, where, "history")
     if sha256 in (copies := float16_copies(root)):
-        return Located(root / copies[sha256], f"float16 copy at {copies[sha256]}", False)
+        return Located(root / copies[sha256], f"float16 copy at {copies[sha256]}", "float16")
     return None
 
 
@@ -232,11 +238,10 @@ def pruned_under(folder: Path, root: Path = REPO_ROOT) -> list[dict]:
 def _missing_pruned(src: Path, root: Path) -> list[tuple[dict, Path]]:
     """(history entry, its path relative to ``src``) for the pruned weights under ``src`` that are not in the
     checkout (a path that holds weights again is never restored over); the latest entry per path."""
-    src = Path(src)
-    rel_src = src.resolve().relative_to(Path(root).resolve()) if src.resolve().is_relative_to(Path(root).resolve()) else None
-    latest = {}
-    for entry in pruned_under(src, root):
-        latest[entry["path"]] = entry  # the file lists entries in pruning order
+    latest = {e["path"]: e for e in pruned_under(src, root)}  # the file lists entries in pruning order
+    if not latest:
+        return []
+    rel_src = Path(src).resolve().relative_to(Path(root).resolve())  # inside the checkout: it has entries
     out = []
     for path, entry in latest.items():
         if (Path(root) / path).exists():
