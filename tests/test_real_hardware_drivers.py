@@ -218,6 +218,19 @@ class _FakeJointPosition:
         self.targets.append((np.array(position), np.array(velocity), time.monotonic()))
 
 
+class _FakeErrors:
+    """libfranka's Errors as panda-py binds it: true when any flag is set, its repr lists the set flags."""
+
+    def __init__(self, *flags):
+        self.flags = list(flags)
+
+    def __bool__(self):
+        return bool(self.flags)
+
+    def __repr__(self):
+        return "[" + ", ".join(self.flags) + "]"
+
+
 class _FakePanda:
     """panda-py 1.1.1: the control loop's errors are stored and handed over once by raise_error(); a reflex
     ends move_to_joint_position with False; while a controller is believed running, get_state() returns the
@@ -225,17 +238,19 @@ class _FakePanda:
     a controller or a motion runs libfranka's automatic error recovery first."""
 
     initial_mode = "RobotMode.kIdle"
+    initial_errors: tuple = ()
 
     def __init__(self, hostname, realtime_config=None):
         self.hostname, self.q, self.dq = hostname, np.linspace(-0.5, 0.5, 7), np.zeros(7)
         self.controllers, self.moves, self.recovered, self.auto_recoveries = [], [], 0, 0
         self.last_error, self.reflex_on_move = None, None
         self.mode, self.running, self.frozen = self.initial_mode, False, None
+        self.errors = _FakeErrors(*self.initial_errors)
         self.t0 = time.monotonic()
 
     def _live(self):
         return types.SimpleNamespace(q=list(self.q), dq=list(self.dq), robot_mode=self.mode,
-                                     time=_Duration(time.monotonic() - self.t0))
+                                     current_errors=self.errors, time=_Duration(time.monotonic() - self.t0))
 
     def get_state(self):
         return self.frozen if (self.running and self.frozen is not None) else self._live()
@@ -245,9 +260,9 @@ class _FakePanda:
         self.frozen, self.last_error, self.mode = self._live(), error, "RobotMode.kReflex"
 
     def _automatic_error_recovery(self):
-        if self.mode in ("RobotMode.kReflex", "RobotMode.kOther"):
+        if self.mode in ("RobotMode.kReflex", "RobotMode.kOther") or self.errors:
             self.auto_recoveries += 1
-            self.mode = "RobotMode.kIdle"
+            self.mode, self.errors = "RobotMode.kIdle", _FakeErrors()
 
     def start_controller(self, ctrl):
         self.stop_controller()
@@ -267,7 +282,7 @@ class _FakePanda:
 
     def recover(self):
         self.recovered += 1
-        self.mode = "RobotMode.kIdle"
+        self.mode, self.errors = "RobotMode.kIdle", _FakeErrors()
 
     def move_to_joint_position(self, positions, speed_factor=0.2):
         self.stop_controller()
@@ -438,6 +453,22 @@ def test_panda_py_connect_to_a_robot_in_reflex_leaves_it_stopped(fake_panda_py, 
         arm.send_target(np.zeros(7))
     arm.recover()  # the operator's decision, after checking the robot
     assert len(panda.controllers) == 1
+    arm.send_target(np.zeros(7))
+    arm.disconnect()
+
+
+def test_panda_py_error_flags_without_a_reflex_mode_are_never_cleared_unasked(fake_panda_py, monkeypatch):
+    # current_errors can be set while robot_mode reads idle: starting a controller would clear them unseen
+    monkeypatch.setattr(_FakePanda, "initial_errors", ("joint_position_limits_violation",))
+    arm = hw.build_driver(SPECS["panda_py"])
+    arm.connect()
+    panda = arm._panda
+    assert panda.controllers == [] and panda.auto_recoveries == 0
+    with pytest.raises(DeviceError, match="joint_position_limits_violation.*recover"):
+        arm.move_to(np.zeros(7), max_speed=0.2)
+    assert panda.moves == [] and panda.auto_recoveries == 0
+    arm.recover()
+    assert len(panda.controllers) == 1 and not panda.errors
     arm.send_target(np.zeros(7))
     arm.disconnect()
 

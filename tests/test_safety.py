@@ -128,3 +128,29 @@ def test_the_arm_velocity_watchdog_trips_between_ticks():
         watchdog.stop()
     with pytest.raises(ValueError, match="positive"):
         ArmVelocityWatchdog(arm, cfg.arm_velocity_cap, 0.0, print)
+
+
+class _StallingArm(_Arm):
+    """An arm whose state read stalls once (another thread holding the interpreter, a slow driver call)."""
+
+    def __init__(self, stall_s):
+        super().__init__()
+        self.stall_s, self.reads = stall_s, 0
+
+    def get_state(self):
+        self.reads += 1
+        if self.reads == 3:
+            time.sleep(self.stall_s)
+        return super().get_state()
+
+
+def test_the_arm_velocity_watchdog_counts_polls_later_than_its_guarantee():
+    cfg = SafetyConfig()
+    watchdog = ArmVelocityWatchdog(_StallingArm(0.03), cfg.arm_velocity_cap, cfg.velocity_watchdog_hz, print)
+    assert watchdog.safe_gap_s == pytest.approx(1.0 / slowest_safe_watchdog_hz())  # 6.5 ms on the Panda
+    watchdog.start()
+    try:
+        time.sleep(0.08)
+    finally:
+        watchdog.stop()
+    assert watchdog.late_polls >= 1 and watchdog.max_gap_s >= 0.03 and watchdog.tripped is None

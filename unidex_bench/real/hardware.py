@@ -358,10 +358,16 @@ class PandaPyArm(ArmDriver):
         self._panda = self._ctrl = None
 
     def _robot_error(self) -> str:
-        """The robot's error mode ('' if none), read before a controller or motion starts."""
+        """The robot's error ('' if none), read before a controller or motion starts: an error mode, or
+        error flags set in ``current_errors`` (libfranka's ``Errors``, true when any flag is; panda-py binds
+        its ``__bool__`` and its ``__repr__`` lists the flags set)."""
         state = self._panda.get_state()
         mode = str(getattr(state, "robot_mode", ""))
-        return f"robot mode {mode}" if mode.split(".")[-1] in ("kReflex", "kOther") else ""
+        problems = [f"robot mode {mode}"] if mode.split(".")[-1] in ("kReflex", "kOther") else []
+        errors = getattr(state, "current_errors", None)
+        if errors is not None and bool(errors):
+            problems.append(f"errors {errors!r}")
+        return " with ".join(problems)
 
     def _start_streaming(self) -> None:
         kwargs = {"filter_coeff": self.filter_coeff}

@@ -367,7 +367,7 @@ class DeploymentLoop:
         finally:
             if self.watchdog is not None:
                 self.watchdog.stop()
-                result.extras.update(watchdog_polls=self.watchdog.polls,
+                result.extras.update(watchdog_polls=self.watchdog.polls, watchdog_late_polls=self.watchdog.late_polls,
                                      watchdog_max_gap_ms=round(1e3 * self.watchdog.max_gap_s, 2))
             self.hold()  # after a stop, and at the end of every run: the operator judges the hold
         result.wall_s = time.monotonic() - wall0

@@ -108,6 +108,10 @@ class TerminalOperator:
         # the stop's reason only, never its detail: a policy's error text could tell which policy ran
         self.print(f"the loop ran {result.steps} ticks" + (f", stopped: {result.stop_reason}" if result.stop_reason else "")
                    + f"; lift estimate {100 * result.max_lift_estimate_m:.1f} cm")
+        late = result.extras.get("watchdog_late_polls", 0)
+        if late:
+            self.print(f"warning: the velocity watchdog polled late {late} times (longest gap "
+                       f"{result.extras.get('watchdog_max_gap_ms')} ms): see the drivers' checklist")
         success = self.confirm("Lifted >= 20 cm and held >= 3 s? [y/N] ")
         failure = None
         if not success:
@@ -217,6 +221,8 @@ class HardwareSession:
                     note=judged.get("note", ""), lift_estimate_m=round(result.max_lift_estimate_m, 4),
                     stop_reason=result.stop_reason, stop_detail=result.stop_detail, steps=result.steps,
                     rejected_ticks=result.rejected_ticks, limited_ticks=result.limited_ticks,
+                    watchdog_late_polls=result.extras.get("watchdog_late_polls"),
+                    watchdog_max_gap_ms=result.extras.get("watchdog_max_gap_ms"),
                     log=str(log.relative_to(self.out)), started=started)
                 if "twin" in judged:
                     record["twin"] = judged["twin"]

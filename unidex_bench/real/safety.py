@@ -261,20 +261,27 @@ class ArmVelocityWatchdog:
     On the first velocity above its cap it calls ``on_trip(reason)`` once, from its own thread (the loop
     then holds the arm at once and ends the trial at its next check); ``tripped`` keeps the reason. A
     driver error while polling is the loop's to see on its next tick, not a trip. The digital twin's
-    virtual clock has no time between ticks, so there the loop's per-tick check is the only one."""
+    virtual clock has no time between ticks, so there the loop's per-tick check is the only one.
 
-    def __init__(self, arm, velocity_cap, hz: float, on_trip):
+    Python threads share the interpreter, so a poll can come late. ``late_polls`` counts the gaps longer
+    than ``safe_gap_s`` (the inverse of ``slowest_safe_watchdog_hz``: 6.5 ms on the Panda), the polls after
+    which the guarantee above did not hold; a late poll is reported, not a stop, as the robot's own
+    velocity reflex stays the last layer."""
+
+    def __init__(self, arm, velocity_cap, hz: float, on_trip, safe_gap_s: float | None = None):
         if hz <= 0:
             raise ValueError(f"the velocity watchdog's rate must be positive, got {hz} Hz")
         self.arm, self.cap, self.period, self.on_trip = arm, np.asarray(velocity_cap, float), 1.0 / float(hz), on_trip
+        self.safe_gap_s = 1.0 / slowest_safe_watchdog_hz() if safe_gap_s is None else float(safe_gap_s)
         self.tripped: str | None = None
         self.polls = 0
-        self.max_gap_s = 0.0  # the longest time between two polls (Python threads share the GIL)
+        self.late_polls = 0
+        self.max_gap_s = 0.0  # the longest time between two polls
         self._stop = threading.Event()
         self._thread: threading.Thread | None = None
 
     def start(self) -> None:
-        self.tripped, self.polls, self.max_gap_s = None, 0, 0.0
+        self.tripped, self.polls, self.late_polls, self.max_gap_s = None, 0, 0, 0.0
         self._stop.clear()
         self._thread = threading.Thread(target=self._run, name="arm-velocity-watchdog", daemon=True)
         self._thread.start()
@@ -294,7 +301,9 @@ class ArmVelocityWatchdog:
                 dq = None
             self.polls += 1
             now = time.monotonic()
-            self.max_gap_s = max(self.max_gap_s, now - last) if last is not None else 0.0
+            if last is not None:
+                self.max_gap_s = max(self.max_gap_s, now - last)
+                self.late_polls += (now - last) > self.safe_gap_s
             last = now
             over = joints_over_cap(dq, self.cap) if dq is not None and dq.shape == self.cap.shape else []
             if over:
