@@ -1,6 +1,6 @@
 """Physics settings: grasp stability and speed of the scripted top grasp under two contact offsets.
 
-For each setting, every seen object is grasped by `unidex_bench.tasks.scripted_grasp` on a few seeds;
+For each setting, every seen object is grasped by `unidex_bench.references.scripted_grasp` on a few seeds;
 the script prints the lift-and-hold success and control steps/s, so the task's physics choice
 (100 Hz simulation, 20 Hz control, 5 mm contact offset) is measured against ManiSkill's default offset
 (2 cm) in the same run.
@@ -16,8 +16,8 @@ import gymnasium as gym
 import torch
 
 import unidex_bench  # noqa: F401
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
-from unidex_bench.tasks.scripted_grasp import run_top_grasp
+from unidex_bench.objects.specs import SEEN_OBJECTS
+from unidex_bench.references.scripted_grasp import run_top_grasp
 
 
 def measure(contact_offset: float, seeds: int) -> tuple[dict, float]:

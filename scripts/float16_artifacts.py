@@ -19,9 +19,9 @@ import json
 import sys
 from pathlib import Path
 
-from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import REPO_ROOT, atomic_write_text
+from unidex_bench.runs.records import load_records
 from unidex_bench.utils.torch_state import half_matrices, save_checkpoint_pair
 
 

@@ -52,8 +52,8 @@ def split(records: dict, fam: dict[int, str]) -> dict[str, list[int]]:
 
 
 def main(argv=None) -> int:
-    from unidex_bench.evaluation.runner import load_records
     from unidex_bench.paths import atomic_write_text
+    from unidex_bench.runs.records import load_records
     from unidex_bench.utils.provenance import provenance
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -75,9 +75,9 @@ def track(object_id: str, seeds, steps: int = 200) -> list[dict]:
 def main(argv=None) -> int:
     from tqdm import tqdm
 
+    from unidex_bench.objects.specs import SEEN_OBJECTS
     from unidex_bench.paths import atomic_write_text
     from unidex_bench.references.sets import DEFAULT_REFERENCE_SET
-    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
     from unidex_bench.utils.provenance import provenance
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -15,9 +15,11 @@ from unidex_bench.evaluation import results as res
 from unidex_bench.evaluation.policy import Policy, RandomPolicy, ReferenceReplayPolicy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, TRAIN_SEED_LIMIT, trial_key, trials
 from unidex_bench.evaluation.remote import RemotePolicy, serve
-from unidex_bench.evaluation.runner import check_action, evaluate, load_records
+from unidex_bench.evaluation.results import write_result
+from unidex_bench.evaluation.runner import check_action, evaluate
 from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, load_policy, save_checkpoint
-from unidex_bench.leaderboards.board import rebuild, write_result
+from unidex_bench.leaderboards.board import rebuild
+from unidex_bench.runs.records import load_records
 
 GOLDEN = Path(__file__).parent / "golden"
 SEEN = ["002_master_chef_can", "004_sugar_box", "005_tomato_soup_can", "006_mustard_bottle", "008_pudding_box",
@@ -120,7 +122,8 @@ class ReplayOrRandom(RandomPolicy):
 def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_their_batch(tmp_path):
     """Ending a trial at its decision leaves success_once as the full episode has it; its record stops at
     the decision, so in a batch of 2 whose trials end at different steps each records what it does alone."""
-    from unidex_bench.evaluation.runner import END_WHEN_DECIDED, identity_path
+    from unidex_bench.evaluation.runner import END_WHEN_DECIDED
+    from unidex_bench.runs.records import identity_path
     from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, HOLD_STEPS
 
     ts = trials(["005_tomato_soup_can"], 1, 2)
@@ -311,7 +314,7 @@ def test_leaderboard_page_in_headless_chromium(tmp_path):
     chromium = shutil.which("chromium")
     if chromium is None:
         pytest.fail("Debian's chromium is required for this test: `make setup` installs it")
-    from unidex_bench.tasks.objects.specs import OBJECTS
+    from unidex_bench.objects.specs import OBJECTS
 
     # a full board: every object, seen and unseen, and six runs with long names
     names = ["alpha", "beta"] + [f"act_pcd_contact_cpu_step5000_1x50_no_te_{i}" for i in range(4)]

@@ -8,6 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from unidex_bench.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS
 from unidex_bench.references import human_grasps as hg
 from unidex_bench.references.human_hand import FINGERS, HandShape, pose_hand, solve_finger
 from unidex_bench.references.reference import ARRAYS
@@ -15,7 +16,6 @@ from unidex_bench.references.retarget import TIP_KEYPOINTS, human_to_robot, huma
 from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, SET_CARD, resolve_reference_set
 from unidex_bench.references.synthesize import REFERENCES_PER_OBJECT
 from unidex_bench.tasks.grasp_lift import PLACEMENT_XY, PLACEMENT_YAW
-from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS
 
 OBJ = "005_tomato_soup_can"
 ROOT = Path(__file__).resolve().parents[1]

@@ -12,15 +12,17 @@ from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualContro
 from unidex_bench.cli import main
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, MAX_SEED, PROTOCOL_VERSION, TRAIN_SEED_LIMIT, Trial, trials
+from unidex_bench.evaluation.results import write_result
 from unidex_bench.evaluation.run import run_evaluation
-from unidex_bench.evaluation.runner import EpisodeOutcome, RecordsMismatch, check_identity, evaluate
+from unidex_bench.evaluation.runner import EpisodeOutcome, evaluate
 from unidex_bench.evaluation.submission import CheckpointError, MLPPolicy, load_checkpoint, save_checkpoint
-from unidex_bench.leaderboards.board import publish, write_result
+from unidex_bench.leaderboards.board import publish
+from unidex_bench.objects.specs import OBJECTS
 from unidex_bench.references.pool import load_reference_pool
 from unidex_bench.references.reference import HOIReference, ReferenceFormatError
 from unidex_bench.references.synthesize import synthesize_reference
+from unidex_bench.runs.records import RecordsMismatch, check_identity
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
-from unidex_bench.tasks.objects.specs import OBJECTS
 
 OBJ = "005_tomato_soup_can"
 
@@ -206,14 +208,15 @@ def test_command_line_starts_without_torch_and_lazy_specs_match_maniskills():
     assert out.split() == ["False", "False"]
     compare = (
         "import gymnasium as gym, unidex_bench\n"
-        "from unidex_bench.registration import task_ids, load\n"
+        "from unidex_bench.registration import load\n"
+        "from unidex_bench.tasks.ids import task_ids\n"
         "def specs():\n"
         "    return {i: (gym.spec(i).max_episode_steps, gym.spec(i).kwargs, gym.spec(i).disable_env_checker,\n"
         "                [(w.name, w.entry_point, w.kwargs) for w in gym.spec(i).additional_wrappers]) for i in task_ids()}\n"
         "lazy = specs(); load(); real = specs()\n"
         "from mani_skill.utils.registration import REGISTERED_ENVS\n"
         "from unidex_bench.tasks.grasp_lift import EPISODE_STEPS\n"
-        "from unidex_bench.registration import GRASP_LIFT_STEPS\n"
+        "from unidex_bench.tasks.ids import GRASP_LIFT_STEPS\n"
         "print(lazy == real, set(task_ids()) <= set(REGISTERED_ENVS), EPISODE_STEPS == GRASP_LIFT_STEPS)\n"
     )
     out = subprocess.run([sys.executable, "-c", compare], capture_output=True, text=True, check=True)

@@ -5,11 +5,11 @@ import numpy as np
 import pytest
 import trimesh
 
-from unidex_bench.tasks.objects import library
-from unidex_bench.tasks.objects.library import SHIPPED_DIR, asset_folder_name, object_asset
-from unidex_bench.tasks.objects.loader import real_ycb_dir
-from unidex_bench.tasks.objects.proxies import build_proxy
-from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS, get_spec
+from unidex_bench.objects import library
+from unidex_bench.objects.library import SHIPPED_DIR, asset_folder_name, object_asset
+from unidex_bench.objects.loader import real_ycb_dir
+from unidex_bench.objects.proxies import build_proxy
+from unidex_bench.objects.specs import OBJECTS, SEEN_OBJECTS, UNSEEN_OBJECTS, get_spec
 
 
 @pytest.mark.parametrize("object_id", list(OBJECTS))
@@ -63,7 +63,7 @@ def test_metadata_and_groups():
 
 
 def test_missing_real_ycb_assets_say_how_to_get_them(monkeypatch, tmp_path):
-    from unidex_bench.tasks.objects import loader
+    from unidex_bench.objects import loader
 
     monkeypatch.setattr(loader, "YCB_DIR", tmp_path / "mani_skill2_ycb")
     with pytest.raises(FileNotFoundError, match="download_asset ycb"):
@@ -76,7 +76,7 @@ def test_real_ycb_option_loads_the_real_files_with_the_real_mass(monkeypatch, tm
     """A tiny mani_skill2_ycb tree in the real layout (collision.ply + textured.obj per model)."""
     import gymnasium as gym
 
-    from unidex_bench.tasks.objects import loader
+    from unidex_bench.objects import loader
 
     folder = tmp_path / "mani_skill2_ycb" / "models" / "005_tomato_soup_can"
     folder.mkdir(parents=True)

@@ -12,8 +12,9 @@ ray = pytest.importorskip("ray")
 from unidex_bench.evaluation.distributed import LocalCluster, ShardsFailed, evaluate_on_ray, shards  # noqa: E402
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy  # noqa: E402
 from unidex_bench.evaluation.protocol import trials  # noqa: E402
-from unidex_bench.evaluation.runner import evaluate_in_workers, load_records  # noqa: E402
+from unidex_bench.evaluation.runner import evaluate_in_workers  # noqa: E402
 from unidex_bench.evaluation.submission import prepare_policy  # noqa: E402
+from unidex_bench.runs.records import load_records
 from ray_policies import TEST_KEY_SECRET  # noqa: E402  (tests/ is on the path, as the cluster's workers have it)
 
 TESTS = Path(__file__).parent

@@ -12,7 +12,6 @@ import torch
 
 from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS
 from unidex_bench.evaluation.policy import Policy
-from unidex_bench.evaluation.runner import RecordsMismatch, load_records
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.consistency import twin_calibration
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig, StopSignal, check_deployable
@@ -24,6 +23,7 @@ from unidex_bench.real.safety import SafetyConfig
 from unidex_bench.real.tactile import CalibrationError, TactileCalibration, calibrate
 from unidex_bench.real.trial_log import read_trial_log
 from unidex_bench.real.twin import DigitalTwin, TwinSensors
+from unidex_bench.runs.records import RecordsMismatch, load_records
 from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 
 OBJECT = "005_tomato_soup_can"

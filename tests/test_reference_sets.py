@@ -11,13 +11,15 @@ import pytest
 
 from unidex_bench.cli import main as cli_main
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy
-from unidex_bench.evaluation.runner import RecordsMismatch, check_identity, evaluation_identity, identity_path
+from unidex_bench.evaluation.results import write_result
+from unidex_bench.evaluation.runner import evaluation_identity
 from unidex_bench.evaluation.submission import MLPPolicy, save_checkpoint
-from unidex_bench.leaderboards.board import publish, write_result
+from unidex_bench.leaderboards.board import publish
 from unidex_bench.references import sets
 from unidex_bench.references.pool import load_reference_pool, reference_set_info
 from unidex_bench.references.sets import DEFAULT_REFERENCE_SET, reference_set_for_policy, resolve_reference_set
 from unidex_bench.references.synthesize import default_references, synthesize_reference
+from unidex_bench.runs.records import RecordsMismatch, check_identity, identity_path
 from unidex_bench.specialists.collect import write_card
 
 OBJ = "005_tomato_soup_can"

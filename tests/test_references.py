@@ -5,6 +5,7 @@ import pytest
 import yaml
 from scipy.spatial.transform import Rotation
 
+from unidex_bench.objects.specs import OBJECTS
 from unidex_bench.references import dexycb
 from unidex_bench.references.align import align_to_placement, augment, rigid_transform, yaw_of
 from unidex_bench.references.reference import HOIReference, ReferenceFormatError
@@ -12,7 +13,6 @@ from unidex_bench.references.retarget import (
     HUMAN_TO_ALLEGRO, HUMAN_TO_ROBOT, RetargetConfig, human_to_robot, human_wrist_frame, robot_to_human,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, default_references, synthesize_reference
-from unidex_bench.tasks.objects.specs import OBJECTS
 
 
 def right_hand_keypoints(R=np.eye(3), origin=np.zeros(3)):

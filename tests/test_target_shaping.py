@@ -197,7 +197,7 @@ def test_published_task_version_numbers_follow_from_their_records(folder):
     import json
     from pathlib import Path
 
-    from unidex_bench.evaluation.runner import load_records
+    from unidex_bench.runs.records import load_records
 
     runs = sorted(Path(folder, "runs").glob("*.json"))
     assert runs

@@ -7,12 +7,12 @@ from gymnasium.utils.env_checker import check_env
 
 from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
+from unidex_bench.agents.residual_controller import ResidualConfig
+from unidex_bench.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 from unidex_bench.tasks.grasp_lift import (
     CUSTOM_OBS_MODES, HOLD_STEPS, NOMINAL_OBJECT_XY, PLACEMENT_XY, PLACEMENT_YAW, OBJECT_IDS, state_slice,
 )
 from unidex_bench.tasks.observations.pointcloud import LABEL_CAMERA, LABEL_TIP, LABEL_TIP_CONTACT
-from unidex_bench.agents.residual_controller import ResidualConfig
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 from unidex_bench.utils.rotations import quaternion_to_matrix, rotation_6d_to_matrix
 
 OBS_MODES = ["state", "state_dict", *CUSTOM_OBS_MODES]
@@ -296,7 +296,7 @@ def test_domain_randomization_is_off_by_default_and_varies_when_on():
 
 def test_scripted_top_grasp_lifts_and_holds_the_soup_can():
     """The physics holds a real grasp: the scripted top grasp lifts the can 0.2+ m and holds it 3 s."""
-    from unidex_bench.tasks.scripted_grasp import run_top_grasp
+    from unidex_bench.references.scripted_grasp import run_top_grasp
 
     env = gym.make("UniDexGraspLift-005_tomato_soup_can-v1", obs_mode="state")
     info = run_top_grasp(env, seed=0)

@@ -17,8 +17,9 @@ from unidex_bench.evaluation.policy import ReferenceReplayPolicy
 from unidex_bench.evaluation.protocol import (
     EVAL_SEEDS, MAX_SEED, PUBLIC_SEED_BLOCKS, TRAIN_SEED_LIMIT, private_seed_set_id, private_trials, trial_key, trials,
 )
-from unidex_bench.evaluation.runner import evaluate, load_records, read_trial_key_secret
+from unidex_bench.evaluation.runner import evaluate
 from unidex_bench.evaluation.submission import prepare_policy
+from unidex_bench.runs.records import load_records, read_trial_key_secret
 
 OBJ = "005_tomato_soup_can"
 # a published specialist (the float16 copy the checkout keeps of it; its float32 weights are in git history)

@@ -353,8 +353,8 @@ def _dispatch(args) -> int:
     elif args.command == "assets":
         from tqdm import tqdm
 
-        from unidex_bench.tasks.objects.library import SHIPPED_DIR, object_asset
-        from unidex_bench.tasks.objects.specs import OBJECTS
+        from unidex_bench.objects.library import SHIPPED_DIR, object_asset
+        from unidex_bench.objects.specs import OBJECTS
 
         into = args.into or SHIPPED_DIR
         for object_id in tqdm(list(OBJECTS), desc="object assets"):
@@ -370,6 +370,7 @@ def _dispatch(args) -> int:
                        videos=args.videos, references=args.references, precision=args.precision,
                        compile=args.compile, full_episodes=args.full_episodes, executor=args.executor,
                        address=args.address, task_version=args.task_version, seed_set=args.seed_set)
+        _rebuild_board(args.out)
     elif args.command == "artifacts":
         from unidex_bench.leaderboards.artifacts import budget_report, write_inventory
         from unidex_bench.paths import REPO_ROOT
@@ -444,7 +445,7 @@ def _dispatch(args) -> int:
         print(f"wrote {readme} and {page}")
     elif args.command == "select":
         from unidex_bench.evaluation.select import select_checkpoint
-        from unidex_bench.tasks.objects.specs import get_spec
+        from unidex_bench.objects.specs import get_spec
 
         for object_id in args.objects:
             get_spec(object_id)
@@ -592,7 +593,7 @@ def _hardware(args) -> int:
 
 
 def _train(args) -> None:
-    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+    from unidex_bench.objects.specs import SEEN_OBJECTS
 
     if args.command == "train-specialist" and len(args.object) > 1:
         return _sweep(args)
@@ -607,7 +608,7 @@ def _train(args) -> None:
 def _sweep(args) -> None:
     """One specialist per object of ``--object``, each in specialist_<object> under --out (default
     outputs/specialists), each resumable: here one after another, or as one Ray job each."""
-    from unidex_bench.tasks.objects.specs import get_spec
+    from unidex_bench.objects.specs import get_spec
 
     for object_id in args.object:
         get_spec(object_id)  # an unknown id fails before any job starts
@@ -681,8 +682,8 @@ def _collect(args) -> None:
     import multiprocessing as mp
 
     from unidex_bench.evaluation.submission import load_policy
+    from unidex_bench.objects.specs import get_spec
     from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object, write_card
-    from unidex_bench.tasks.objects.specs import get_spec
 
     jobs = []
     for item in args.policy:
@@ -713,7 +714,7 @@ def _collect(args) -> None:
 def _references(args) -> None:
     from tqdm import tqdm
 
-    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS
+    from unidex_bench.objects.specs import SEEN_OBJECTS
 
     if args.action == "build":
         from unidex_bench.references.sets import describe_reference_sets, is_named_set, write_reference_set
@@ -751,6 +752,15 @@ def _references(args) -> None:
                f"reference_replay_{name}_1x{args.trials}" if name else None)
         run_evaluation("reference_replay", args.objects, 1, args.trials, args.workers, args.out, run=run,
                        references=spec)
+        _rebuild_board(args.out)
+
+
+def _rebuild_board(out: Path) -> None:
+    """The board pages of ``out`` from its run files, after an evaluation wrote one there."""
+    from unidex_bench.leaderboards.board import rebuild
+
+    readme, page = rebuild(out)
+    print(f"leaderboard {readme}, {page}")
 
 
 if __name__ == "__main__":

@@ -138,6 +138,9 @@ def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, work
     mine = [o for o in (objects or trained_on) if o in trained_on] or trained_on
     # the default run name ends in the evaluation's identity hash: a new shipped checkpoint is a new run
     tables["act_pcd_contact"] = run_evaluation(str(SHIPPED_GENERALIST), mine, seeds, trials, workers, board)
+    from unidex_bench.leaderboards.board import rebuild
+
+    rebuild(board)
     print(f"\nleaderboard page: {board / 'index.html'} (plot {board / 'success.png'})")
     return tables
 

@@ -6,26 +6,15 @@ time limit, default kwargs and ManiSkill time-limit wrapper as ManiSkill's ``reg
 first ``gym.make`` of one of them imports the agents and tasks, which register with ManiSkill for real
 (replacing the placeholders), and then makes the env through ManiSkill's ``make``, as ManiSkill's own
 gymnasium entry point does. ``load()`` does the real registration directly (ManiSkill tools that read
-ManiSkill's registry call it first).
+ManiSkill's registry call it first). The ids, and how a task module drops its placeholders, are in
+``tasks.ids``: this module sits above the tasks it registers, and they never import it.
 """
 
 from __future__ import annotations
 
 from functools import partial
 
-from unidex_bench.tasks.objects.specs import OBJECTS
-
-GRASP_LIFT_STEPS = 200  # = tasks.grasp_lift.EPISODE_STEPS (a test keeps the two equal)
-ROBOT_TABLE_STEPS = 100
-
-
-def task_ids() -> dict[str, tuple[int, dict]]:
-    """Every task id with its time limit and default kwargs."""
-    ids = {"UniDexRobotTable-v1": (ROBOT_TABLE_STEPS, {}), "UniDexGraspLift-v1": (GRASP_LIFT_STEPS, {})}
-    for object_id in OBJECTS:
-        ids[f"UniDexGraspLift-{object_id}-v1"] = (GRASP_LIFT_STEPS, {"object_ids": [object_id]})
-    return ids
-
+from unidex_bench.tasks.ids import PLACEHOLDER_MARK, task_ids
 
 _loaded = False
 
@@ -40,18 +29,6 @@ def load() -> None:
     import unidex_bench.tasks.robot_table_scene  # noqa: F401
 
     _loaded = True
-
-
-def drop_placeholders(env_ids=None) -> None:
-    """Remove the placeholder specs of ``env_ids`` (default: all); a task module calls this for its own ids
-    just before ManiSkill registers them for real, which gymnasium would otherwise report as overriding.
-    Only its own: a module imported on its own must leave the other tasks' placeholders in place."""
-    import gymnasium as gym
-
-    for env_id in env_ids if env_ids is not None else task_ids():
-        spec = gym.registry.get(env_id)
-        if spec is not None and isinstance(spec.entry_point, partial) and spec.entry_point.func is _make:
-            del gym.registry[env_id]
 
 
 def _make(env_id: str, **kwargs):
@@ -75,7 +52,9 @@ def register_lazily() -> None:
     for env_id, (steps, kwargs) in task_ids().items():
         if env_id in gym.registry:
             continue
-        gym.register(env_id, entry_point=partial(_make, env_id), vector_entry_point=partial(_make_vec, env_id),
+        entry_point = partial(_make, env_id)
+        setattr(entry_point, PLACEHOLDER_MARK, True)  # what tasks.ids.drop_placeholders looks for
+        gym.register(env_id, entry_point=entry_point, vector_entry_point=partial(_make_vec, env_id),
                      max_episode_steps=steps, disable_env_checker=True, kwargs=dict(kwargs),
                      additional_wrappers=[WrapperSpec("MSTimeLimit",
                                                       entry_point="mani_skill.utils.registration:TimeLimitWrapper",

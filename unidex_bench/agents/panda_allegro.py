@@ -15,15 +15,16 @@ from mani_skill.agents.robots.allegro_hand.allegro import AllegroHandRight
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.building.urdf_loader import URDFLoader
 
+from unidex_bench.agents.action_layout import ACTION_DIM
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.robot_description import WRIST_LINK, build_robot_description
 from unidex_bench.agents.sensors import FingertipContactSensor, proprioception
 from unidex_bench.agents.shaped_joint_controller import ShapedPDJointPosControllerConfig
 from unidex_bench.agents.target_shaping import JointLimits, shaping_limits
-from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 from unidex_bench.agents.wrist_fingertip_controller import (
-    ACTION_DIM, PDWristFingertipControllerConfig, PDWristFingertipResidualControllerConfig,
+    PDWristFingertipControllerConfig, PDWristFingertipResidualControllerConfig,
 )
+from unidex_bench.utils.rotations import matrix_to_rotation_6d, quaternion_to_matrix
 
 ARM_JOINTS = [f"panda_joint{i}" for i in range(1, 8)]
 # Allegro joints in name order: index 0-3, middle 4-7, ring 8-11, thumb 12-15. (The articulation's own

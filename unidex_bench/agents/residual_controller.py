@@ -21,7 +21,7 @@ from dataclasses import dataclass
 
 import torch
 
-from unidex_bench.agents.wrist_fingertip_controller import TIPS, WRIST_POS, WRIST_ROT6D
+from unidex_bench.agents.action_layout import TIPS, WRIST_POS, WRIST_ROT6D
 from unidex_bench.utils.rotations import euler_to_matrix, matrix_to_rotation_6d, rotation_6d_to_matrix
 
 RESIDUAL_DIM = 18

@@ -14,13 +14,12 @@ import torch
 from gymnasium import spaces
 
 
+from unidex_bench.agents.action_layout import TIPS, WRIST_POS, WRIST_ROT6D
 from unidex_bench.agents.ik import DLSConfig, FingertipIK, WristIK
 from unidex_bench.agents.kinematics import ArmHandKinematics
+from unidex_bench.agents.residual_controller import RESIDUAL_DIM, ResidualConfig, ResidualController
 from unidex_bench.agents.shaped_joint_controller import ShapedPDJointPosController, ShapedPDJointPosControllerConfig
 from unidex_bench.utils.rotations import rotation_6d_to_matrix
-
-ACTION_DIM = 21
-WRIST_POS, WRIST_ROT6D, TIPS = slice(0, 3), slice(3, 9), slice(9, 21)
 
 
 # Per control step, warm-started from the last solution: a few iterations track a moving target, and
@@ -168,14 +167,8 @@ PDWristFingertipControllerConfig.controller_cls = PDWristFingertipController
 
 @dataclass
 class PDWristFingertipResidualControllerConfig(PDWristFingertipControllerConfig):
-    residual: "ResidualConfig" = None  # set in __post_init__ (imported lazily: no cycle)
+    residual: ResidualConfig = field(default_factory=ResidualConfig)
     controller_cls = None  # set below
-
-    def __post_init__(self):
-        if self.residual is None:
-            from unidex_bench.agents.residual_controller import ResidualConfig
-
-            self.residual = ResidualConfig()
 
 
 class PDWristFingertipResidualController(PDWristFingertipController):
@@ -188,15 +181,11 @@ class PDWristFingertipResidualController(PDWristFingertipController):
 
     def _initialize_joints(self):
         super()._initialize_joints()
-        from unidex_bench.agents.residual_controller import ResidualController
-
         self.residual = ResidualController(self.scene.num_envs, self.config.residual, device=self.device)
         self.reference_source = None
         self.last_target = None
 
     def _initialize_action_space(self):
-        from unidex_bench.agents.residual_controller import RESIDUAL_DIM
-
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(RESIDUAL_DIM,), dtype=np.float32)
 
     def attach_reference(self, source) -> None:

@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import json
 import shutil
-import time
 from pathlib import Path
 
 import numpy as np
@@ -30,6 +29,7 @@ from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_o
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.runs.run_dir import TimeBudget, check_resumable
 from unidex_bench.utils.provenance import provenance
 from unidex_bench.utils.torch_state import (flatten_optimizer, half_matrices, save_checkpoint_pair, save_tensors,
                                            unflatten_optimizer)
@@ -188,11 +188,7 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
                 saved = f.metadata()
         except Exception as e:
             raise ValueError(f"{state_path}: not a readable trainer state ({e}); delete it to start afresh") from None
-        old = json.loads(saved["config"])
-        if _fixed(old) != _fixed(cfg.to_dict()):
-            diffs = [f"{k}: {old.get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items() if _fixed(old).get(k) != v]
-            raise ValueError(f"{out} holds a run with another configuration; use another --out, or the same "
-                             f"configuration to resume it. Differences: {'; '.join(diffs)}")
+        check_resumable(out, _fixed(json.loads(saved["config"])), _fixed(cfg.to_dict()))
 
     train_ds, val_ds = datasets(cfg, data, model_config(cfg.family, cfg.model))
     fingerprint = dataset_fingerprint(train_ds)
@@ -259,7 +255,7 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
     loader = torch.utils.data.DataLoader(train_ds, batch_sampler=sampler, num_workers=tc.num_workers,
                                          persistent_workers=False)
     bar = tqdm(total=tc.steps, initial=start, desc=f"train {cfg.name}", disable=not progress)
-    t0 = time.monotonic()
+    budget = TimeBudget(tc.time_budget_min)  # this session's minutes
     step = start
     net.train()
     try:
@@ -283,10 +279,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
                     log.log_scalar("val_loss", v[0], step=step)
                     log.log_scalar("val_deployed_error", v[1], step=step)
             bar.update(1)
-            elapsed = wall + time.monotonic() - t0
-            # the budget is this run's: a resumed run gets its own minutes (a total across runs would
-            # stop every resume after one step once the first run had used the budget)
-            budget_over = tc.time_budget_min is not None and time.monotonic() - t0 > 60 * tc.time_budget_min
+            elapsed = wall + budget.elapsed_s()
+            budget_over = budget.over()
             if step % tc.save_every == 0 or step == end or budget_over:
                 checkpoint(step, elapsed)
             if budget_over:

@@ -25,8 +25,8 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from unidex_bench.evaluation.runner import identity_path, load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
+from unidex_bench.runs.records import identity_path, load_records
 
 
 def _identity(records: Path) -> dict:

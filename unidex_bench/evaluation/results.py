@@ -1,15 +1,20 @@
 """Results: pooled per-object success with Wilson 95% intervals, the unweighted macro-average, seen and
-unseen groups, and the paper's table layouts (pandas: markdown, CSV, LaTeX) and Fig. 3-style bars."""
+unseen groups, and the paper's table layouts (pandas: markdown, CSV, LaTeX) and Fig. 3-style bars; and an
+evaluation's run file (``write_result``), which the leaderboards read."""
 
 from __future__ import annotations
 
+import json
+from datetime import datetime, timezone
 from pathlib import Path
 
 import numpy as np
 import pandas as pd
 
 from unidex_bench.evaluation.stats import wilson_interval
-from unidex_bench.tasks.objects.specs import OBJECTS, SEEN_OBJECTS
+from unidex_bench.objects.specs import OBJECTS, SEEN_OBJECTS
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.utils.provenance import provenance
 
 # The rows of Table 4.1 / Fig. 3: our evaluation label, the paper's name, the paper's macro-average (%)
 # (Sec. "Observation configurations" and "Contact-fusion design"; Multi-task RL's 56.0 is the paper's
@@ -150,4 +155,18 @@ def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success
     path.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110, bbox_inches="tight")
     plt.close(fig)
+    return path
+
+
+def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict, config: dict) -> Path:
+    """One result file with provenance: policy, checkpoint sha256, config, code commit, seeds, counts, date."""
+    table = per_object(records)
+    seeds = sorted({r["eval_seed"] for r in records.values()})
+    result = dict(
+        run=run_name, policy=policy_meta, config=config, **provenance(),
+        date=datetime.now(timezone.utc).isoformat(timespec="seconds"), eval_seeds=seeds,
+        trials=int(table["trials"].sum()), groups=groups(table), per_object=table.to_dict(orient="records"),
+    )
+    path = Path(out_dir) / "runs" / f"{run_name}.json"
+    atomic_write_text(path, json.dumps(result, indent=1))
     return path

@@ -1,5 +1,6 @@
-"""`unidex-bench evaluate`: run a policy on the protocol, print the per-object table, write the result
-file and rebuild the leaderboard pages."""
+"""`unidex-bench evaluate`: run a policy on the protocol, print the per-object table and write the run
+file (``<out>/runs/<run>.json``) beside its records; the command then rebuilds the board pages from the
+run files (the leaderboards read runs; evaluation never writes a board)."""
 
 from __future__ import annotations
 
@@ -10,15 +11,15 @@ from pathlib import Path
 from unidex_bench.evaluation.protocol import (PRIVATE, load_private_secret, private_seed_set_id, private_trials,
                                               protocol_info, with_secret)
 from unidex_bench.evaluation.protocol import trials as protocol_trials
-from unidex_bench.evaluation.results import failure_counts, groups, per_object
+from unidex_bench.evaluation.results import failure_counts, groups, per_object, write_result
 from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers,
-                                            evaluation_identity, identity_hash, trial_key_secret, with_episode_end)
+                                            evaluation_identity, with_episode_end)
 from unidex_bench.evaluation.submission import prepare_policy
-from unidex_bench.leaderboards.board import rebuild, write_result
+from unidex_bench.objects.specs import SEEN_OBJECTS, get_spec
 from unidex_bench.paths import REPO_ROOT
 from unidex_bench.references.sets import reference_set_for_policy
+from unidex_bench.runs.records import identity_hash, trial_key_secret
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, get_spec
 from unidex_bench.utils.provenance import cpu_model
 
 DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
@@ -145,11 +146,10 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
 
         record_videos(policy, with_secret(all_trials, trial_key_secret(records_path)), Path(out) / "videos" / run,
                       per_object=videos, references=references)
-    readme, page = rebuild(out)
     if not quiet:
         print(f"\n{policy.name} ({seeds} seed(s) x {trials} trials per object)")
         print(format_table(table))
-        print(f"result {result}; leaderboard {readme}, {page}")
+        print(f"result {result}")
     return table
 
 

@@ -23,10 +23,6 @@ identity is refused with the differences named, so two policies never share one 
 from __future__ import annotations
 
 import contextlib
-import hashlib
-import json
-import os
-import secrets
 import signal
 import threading
 import time
@@ -37,31 +33,12 @@ import numpy as np
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial, with_secret
 from unidex_bench.references.pool import reference_set_info
-from unidex_bench.references.sets import canonical_name
+from unidex_bench.runs.records import append_records, check_identity, load_records, trial_key_secret
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed, task_info
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
 # the identity's ``episodes`` when trials end at their decision (``with_episode_end``)
 END_WHEN_DECIDED = "end when decided"
-
-
-class RecordsMismatch(ValueError):
-    """Existing records were made under another identity (another policy, protocol, task or references)."""
-
-
-def identity_hash(identity: dict) -> str:
-    return hashlib.sha256(json.dumps(identity, sort_keys=True, default=str).encode()).hexdigest()
-
-
-def _flatten(d, prefix: str = "") -> dict:
-    out = {}
-    for k, v in (d.items() if isinstance(d, dict) else []):
-        key = f"{prefix}{k}"
-        if isinstance(v, dict):
-            out.update(_flatten(v, key + "."))
-        else:
-            out[key] = v
-    return out
 
 
 def evaluation_identity(policy, policy_spec: str, objects, references=None, task_version: int = TASK_VERSION) -> dict:
@@ -72,32 +49,6 @@ def evaluation_identity(policy, policy_spec: str, objects, references=None, task
     return dict(policy=meta, protocol=dict(version=PROTOCOL_VERSION),
                 task=task_info(policy.obs_mode, policy.control_mode, task_version),
                 references=reference_set_info(objects, references))
-
-
-def identity_path(records_path: Path) -> Path:
-    return Path(records_path).with_suffix(".identity.json")
-
-
-def check_identity(records_path: Path, identity: dict) -> None:
-    """Write the identity of a new records file, or refuse to resume one made under another identity."""
-    from unidex_bench.paths import atomic_write_text
-
-    records_path, ident_path = Path(records_path), identity_path(records_path)
-    normal = json.loads(json.dumps(identity, default=str))
-    if ident_path.is_file():
-        old = json.loads(ident_path.read_text())
-        if isinstance(old.get("references"), dict) and "id" in old["references"]:  # synthesized-v1 is scripted-v1
-            old["references"]["id"] = canonical_name(old["references"]["id"])
-        if old != normal:
-            a, b = _flatten(old), _flatten(normal)
-            diffs = [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
-            raise RecordsMismatch(f"{records_path} holds trials of another evaluation; refusing to mix them. "
-                                  f"Differences: {'; '.join(diffs[:12])}. Use another run name (--run) or --out.")
-        return
-    if records_path.is_file() and records_path.stat().st_size > 0:
-        raise RecordsMismatch(f"{records_path} holds trials without an identity file (an older version wrote "
-                              "them), so nothing says which policy made them; move them away or use another --run")
-    atomic_write_text(ident_path, json.dumps(normal, indent=1, sort_keys=True))
 
 
 def failure_mode(success: bool, error: str | None, touched: bool, max_lift: float) -> str | None:
@@ -189,35 +140,6 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str, references=No
     return thunk
 
 
-def load_records(path: Path) -> dict[str, dict]:
-    """Finished trials by key; a torn last line (a run killed while writing) is ignored."""
-    out = {}
-    if path.is_file():
-        for line in path.read_text().splitlines():
-            try:
-                rec = json.loads(line)
-            except json.JSONDecodeError:
-                continue
-            out[rec["key"]] = rec
-    return out
-
-
-def append_records(path: Path, records: list[dict]) -> None:
-    # A run killed mid-write leaves a torn last line: start on a fresh line so it stays the only loss.
-    torn = False
-    if path.is_file() and path.stat().st_size > 0:
-        with open(path, "rb") as f:
-            f.seek(-1, os.SEEK_END)
-            torn = f.read(1) != b"\n"
-    with open(path, "a") as f:
-        if torn:
-            f.write("\n")
-        for rec in records:
-            f.write(json.dumps(rec) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
 def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, list[str | None]]:
     """(a usable action, per-env error or None). Bad rows are replaced by zeros and reported."""
     try:
@@ -237,35 +159,6 @@ def with_episode_end(identity: dict, stop_when_decided: bool) -> dict:
     (the identities, and run-name hashes, of the runs made before trials could end early)."""
     identity = {k: v for k, v in identity.items() if k != "episodes"}
     return dict(identity, episodes=END_WHEN_DECIDED) if stop_when_decided else identity
-
-
-def trial_key_secret_path(records_path: Path) -> Path:
-    return Path(records_path).with_suffix(".trial_keys")
-
-
-def read_trial_key_secret(records_path: Path) -> bytes | None:
-    """The trial-key secret kept beside ``records_path``, or None where there is none."""
-    path = trial_key_secret_path(records_path)
-    return bytes.fromhex(path.read_text().strip()) if path.is_file() else None
-
-
-def trial_key_secret(records_path: Path, secret: bytes | None = None) -> bytes:
-    """The secret the trial keys of ``records_path`` are derived with (``protocol.trial_key``), kept beside
-    the records and never sent to a policy: read it, or write ``secret`` (None: 32 random bytes) when the
-    records are new. A resumed run, and ``verify``, reuse it, so a stochastic policy draws the same noise."""
-    from unidex_bench.paths import atomic_write_text
-
-    path = trial_key_secret_path(records_path)
-    stored = read_trial_key_secret(records_path)
-    if stored is not None:
-        if secret is not None and secret != stored:
-            raise RecordsMismatch(f"{records_path}'s trials were keyed with another trial-key secret ({path}); "
-                                  "use another run name (--run) or --out")
-        return stored
-    secret = secrets.token_bytes(32) if secret is None else bytes(secret)
-    Path(records_path).parent.mkdir(parents=True, exist_ok=True)
-    atomic_write_text(path, secret.hex() + "\n")
-    return secret
 
 
 def _open_records(records_path: Path, trials: list[Trial], identity: dict | None,

@@ -21,8 +21,8 @@ import json
 from pathlib import Path
 
 from unidex_bench.evaluation.policy import BUILTIN
-from unidex_bench.evaluation.runner import trial_key_secret_path
 from unidex_bench.paths import REPO_ROOT, atomic_write_text
+from unidex_bench.runs.records import trial_key_secret_path
 from unidex_bench.utils.artifact_store import (SIZE_BUDGET_MB_PER_YEAR, budget_mb, checkout_checkpoint_mb, locate,
                                                recipes)
 

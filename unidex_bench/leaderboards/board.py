@@ -6,30 +6,13 @@ from __future__ import annotations
 
 import html
 import json
-from datetime import datetime, timezone
 from pathlib import Path
 
 import pandas as pd
 
-from unidex_bench.evaluation.results import bar_chart, groups, per_object
+from unidex_bench.evaluation.results import bar_chart
 from unidex_bench.paths import atomic_write_bytes, atomic_write_text
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, canonical_name
-from unidex_bench.tasks.objects.specs import OBJECTS
-from unidex_bench.utils.provenance import provenance
-
-
-def write_result(records: dict, out_dir: Path, run_name: str, policy_meta: dict, config: dict) -> Path:
-    """One result file with provenance: policy, checkpoint sha256, config, code commit, seeds, counts, date."""
-    table = per_object(records)
-    seeds = sorted({r["eval_seed"] for r in records.values()})
-    result = dict(
-        run=run_name, policy=policy_meta, config=config, **provenance(),
-        date=datetime.now(timezone.utc).isoformat(timespec="seconds"), eval_seeds=seeds,
-        trials=int(table["trials"].sum()), groups=groups(table), per_object=table.to_dict(orient="records"),
-    )
-    path = Path(out_dir) / "runs" / f"{run_name}.json"
-    atomic_write_text(path, json.dumps(result, indent=1))
-    return path
 
 
 def load_results(out_dir: Path) -> list[dict]:
@@ -147,7 +130,7 @@ def short_name(object_id: str) -> str:
 def _html(results: list[dict], has_plot: bool) -> str:
     """A page that fits a laptop screen (1280 px): short object names under seen/unseen headers, each
     rate with its Wilson 95% interval, macro columns, and each run's name linking to its run file."""
-    from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+    from unidex_bench.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 
     present = {o["object_id"] for r in results for o in r["per_object"]}
     seen = [o for o in SEEN_OBJECTS if o in present]

@@ -185,8 +185,8 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
 
 
 def cmd_table(session: Path, out: Path | None) -> list[Path]:
-    from unidex_bench.evaluation.runner import load_records
     from unidex_bench.real.protocol import hardware_table, write_hardware_table
+    from unidex_bench.runs.records import load_records
 
     records = load_records(Path(session) / "records.jsonl")
     table = hardware_table(records)

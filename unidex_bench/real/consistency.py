@@ -30,8 +30,7 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
-from unidex_bench.evaluation.runner import (append_records, check_identity, evaluate, evaluation_identity, load_records,
-                                            trial_key_secret)
+from unidex_bench.evaluation.runner import evaluate, evaluation_identity
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig
@@ -40,6 +39,7 @@ from unidex_bench.real.safety import SafetyConfig
 from unidex_bench.real.tactile import TactileCalibration, calibrate
 from unidex_bench.real.trial_log import read_trial_log
 from unidex_bench.real.twin import DigitalTwin, TwinSensors
+from unidex_bench.runs.records import append_records, check_identity, load_records, trial_key_secret
 
 SETTINGS = {
     "ideal": (TwinSensors.ideal, SafetyConfig.simulation_bounds),

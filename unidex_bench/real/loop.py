@@ -30,11 +30,12 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from unidex_bench.agents.action_layout import ACTION_DIM
 from unidex_bench.agents.kinematics import ArmHandKinematics
 from unidex_bench.agents.panda_allegro import ARM_JOINTS, HAND_JOINTS
 from unidex_bench.agents.robot_description import build_robot_description, joint_limits
 from unidex_bench.agents.target_shaping import ROBOT_LIMITS, JointLimits, TargetShaper, shaping_limits
-from unidex_bench.agents.wrist_fingertip_controller import ACTION_DIM, TaskSpaceIK, default_arm_ik, default_hand_ik
+from unidex_bench.agents.wrist_fingertip_controller import TaskSpaceIK, default_arm_ik, default_hand_ik
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import trial_key
 from unidex_bench.real.drivers import DeviceError, Rig

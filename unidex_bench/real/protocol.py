@@ -28,12 +28,12 @@ import numpy as np
 import pandas as pd
 
 from unidex_bench.evaluation.results import table_1
-from unidex_bench.evaluation.runner import append_records, check_identity, load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
-from unidex_bench.real.table1 import TABLE1_SEEN, TABLE1_UNSEEN, TRIALS_PER_OBJECT  # noqa: F401 (re-exported)
+from unidex_bench.objects.specs import get_spec
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig, StopSignal, TrialResult, reset_robot, task_space_ik
+from unidex_bench.real.table1 import TABLE1_SEEN, TABLE1_UNSEEN, TRIALS_PER_OBJECT  # noqa: F401 (re-exported)
+from unidex_bench.runs.records import append_records, check_identity, load_records
 from unidex_bench.tasks.grasp_lift import placement_from_seed
-from unidex_bench.tasks.objects.specs import get_spec
 
 # Placement seeds: above the training range (< 10^6) and outside the evaluation seeds' blocks.
 HARDWARE_SEED_BASE = 600_000_000

@@ -24,12 +24,12 @@ import numpy as np
 import yaml
 from scipy.spatial.transform import Rotation, Slerp
 
+from unidex_bench.objects.specs import OBJECTS, get_spec
 from unidex_bench.references.reference import CONTROL_HZ, HOIReference
 from unidex_bench.references.retarget import (
     HUMAN_TO_ALLEGRO, TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS
-from unidex_bench.tasks.objects.specs import OBJECTS, get_spec
 
 log = logging.getLogger(__name__)
 DEXYCB_FPS = 25.0

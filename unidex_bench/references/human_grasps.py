@@ -42,13 +42,13 @@ import numpy as np
 import torch
 from scipy.spatial.transform import Rotation, Slerp
 
+from unidex_bench.objects.specs import get_spec
 from unidex_bench.references.human_hand import FINGERS, MAX_REACH, PAD_COMPRESSION, HandShape, open_hand, pose_hand, solve_finger
 from unidex_bench.references.reference import ARRAYS, CONTROL_HZ, HOIReference
 from unidex_bench.references.retarget import (
     HUMAN_TO_ALLEGRO, TIP_KEYPOINTS, RetargetConfig, human_to_robot, human_wrist_frame, quat_wxyz, robot_to_human,
 )
 from unidex_bench.references.synthesize import NOMINAL_OBJECT_POS, REFERENCES_PER_OBJECT
-from unidex_bench.tasks.objects.specs import get_spec
 
 GENERATOR_VERSION = 3  # the latest version
 GENERATOR_VERSIONS = (2, 3)  # the versions this module still generates, each as its own reference set
@@ -212,7 +212,7 @@ def _mesh(object_id: str):
     """The object's proxy mesh, object frame: bottom on z = 0, centred in x and y."""
     import trimesh
 
-    from unidex_bench.tasks.objects.library import object_asset
+    from unidex_bench.objects.library import object_asset
 
     return trimesh.load(object_asset(object_id).visual, force="mesh", process=False)
 
@@ -690,8 +690,8 @@ def clean_references(object_id: str, seed: int = 0, version: int = GENERATOR_VER
 
 def generator_parameters(version: int = GENERATOR_VERSION) -> dict:
     """What a set's card records of how version ``version`` draws its references."""
+    from unidex_bench.objects.specs import OBJECTS
     from unidex_bench.references.human_hand import MAX_REACH, PAD_COMPRESSION, PAD_TO_TIP_KEYPOINT
-    from unidex_bench.tasks.objects.specs import OBJECTS
 
     return dict(
         families={o: [asdict(f) for f in families_of(o, version)] for o in OBJECTS},

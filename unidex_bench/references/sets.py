@@ -154,8 +154,8 @@ def write_reference_set(name: str, out: Path | None = None, objects=None, seed: 
 
     from tqdm import tqdm
 
+    from unidex_bench.objects.specs import OBJECTS
     from unidex_bench.paths import atomic_write_text, cache_dir
-    from unidex_bench.tasks.objects.specs import OBJECTS
 
     if not is_named_set(name):
         raise ValueError(f"{name!r}: not a generated reference set; the registered sets are {describe_reference_sets()}")

@@ -4,7 +4,7 @@ For every object, five grasp-and-lift references generated from the object's geo
 a seed: reach towards the object, pre-shape the open hand above it, descend, close onto the surface
 with the thumb opposing the index, middle and ring fingers, lift 0.30 m and hold. Keyframes are joined
 by minimum-jerk profiles (Flash & Hogan 1985), the usual model of human reaching. The hand comes
-palm down with the fingers along +y (the top grasp of `unidex_bench.tasks.scripted_grasp`); the
+palm down with the fingers along +y (the top grasp of `unidex_bench.references.scripted_grasp`); the
 robot targets are turned into a human wrist and fingertips by inverting the retargeting, so the file
 has exactly the fields, frames and rate of a DexYCB-derived reference and retargets back to the
 same robot targets.
@@ -17,10 +17,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from unidex_bench.objects.specs import ObjectSpec, get_spec
 from unidex_bench.references.reference import HOIReference
 from unidex_bench.references.retarget import RetargetConfig, quat_wxyz, robot_to_human
-from unidex_bench.tasks.objects.specs import ObjectSpec, get_spec
-from unidex_bench.tasks.scripted_grasp import GRASP_CENTRE_IN_WRIST, TOP_GRASP_ROTATION, grasp_tips
+from unidex_bench.references.scripted_grasp import GRASP_CENTRE_IN_WRIST, TOP_GRASP_ROTATION, grasp_tips
 
 REFERENCES_PER_OBJECT = 5
 NOMINAL_OBJECT_POS = (-0.08, 0.0, 0.0)  # the task's nominal placement; alignment moves it per episode
@@ -141,7 +141,7 @@ def generator_parameters(version: int = SYNTH_VERSION) -> dict:
     `synthesize_reference`)."""
     from dataclasses import asdict
 
-    from unidex_bench.tasks.objects.specs import OBJECTS
+    from unidex_bench.objects.specs import OBJECTS
 
     return dict(grasp_sites={o: asdict(grasp_site(get_spec(o))) for o in OBJECTS}, retarget=asdict(RetargetConfig()))
 

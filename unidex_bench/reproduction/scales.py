@@ -11,7 +11,7 @@ from __future__ import annotations
 from dataclasses import asdict, dataclass, field, replace
 
 from unidex_bench.baselines.registry import ZOO
-from unidex_bench.tasks.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
+from unidex_bench.objects.specs import SEEN_OBJECTS, UNSEEN_OBJECTS
 
 # Measured on this 2-core machine; each names where it was measured. Projections divide work by them.
 RATES = dict(

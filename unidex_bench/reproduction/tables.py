@@ -13,10 +13,10 @@ from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records, records_device
 from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, the paper's name, its macro)
-from unidex_bench.evaluation.runner import load_records
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.reproduction.scales import baseline_label
+from unidex_bench.runs.records import load_records
 
 # Table 4.1 of the paper (500 trials per object, 5 seeds x 100): specialists and the PCD+Contact generalist
 PAPER_SPECIALIST = {"002_master_chef_can": 98.2, "004_sugar_box": 89.8, "005_tomato_soup_can": 98.0,

@@ -75,7 +75,7 @@ class SpecialistConfig:
     def __post_init__(self):
         if not self.object_ids:
             raise ValueError("SpecialistConfig.object_ids is empty; name at least one object")
-        from unidex_bench.tasks.objects.specs import get_spec
+        from unidex_bench.objects.specs import get_spec
 
         for object_id in self.object_ids:
             get_spec(object_id)  # a clear error for an unknown id

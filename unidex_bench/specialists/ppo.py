@@ -19,7 +19,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import time
 from pathlib import Path
 
 import torch
@@ -31,6 +30,7 @@ from torchrl.objectives.value import GAE
 from unidex_bench.paths import atomic_write, file_sha256
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
+from unidex_bench.runs.run_dir import TimeBudget, check_resumable
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
@@ -157,11 +157,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         state["config"].setdefault("lr_schedule", "constant")
     if cfg.init_actor_from is not None and cfg.init_actor_sha256 is None:
         cfg = SpecialistConfig.from_dict({**cfg.to_dict(), "init_actor_sha256": _init_actor_sha256(cfg)})
-    if state is not None and _fixed(state["config"]) != _fixed(cfg.to_dict()):
-        raise ValueError(f"{out} holds a run with a different configuration; use another --out, or the same "
-                         "flags to resume it. Differences: " + ", ".join(
-                             f"{k}: {state['config'].get(k)!r} -> {v!r}" for k, v in _fixed(cfg.to_dict()).items()
-                             if state["config"].get(k) != v))
+    if state is not None:
+        check_resumable(out, _fixed(state["config"]), _fixed(cfg.to_dict()))
     start = state["update"] if state else 0
     # the checkpoints record the set's identity; resolving it here names a wrong set before workers start
     reference_set = reference_set_info(cfg.object_ids, cfg.references)
@@ -197,7 +194,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
     meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name, reference_set=reference_set)
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
-    t0, update = time.monotonic(), start
+    budget, update = TimeBudget(cfg.time_budget_min), start
     try:
         stop = cfg.updates if until_update is None else min(cfg.updates, until_update)
         while update < stop:
@@ -207,13 +204,12 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
                               train_actor=update >= cfg.critic_warmup_updates)
             update += 1
             frames += batch.numel()
-            elapsed = wall + time.monotonic() - t0
+            elapsed = wall + budget.elapsed_s()
             row.update(update=update, frames=frames, wall_s=round(elapsed, 1))
             progress.write(row)
             bar.update(1)
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
-            # this run's minutes, not the total across resumed runs (which would stop each resume at once)
-            budget_over = cfg.time_budget_min is not None and time.monotonic() - t0 >= 60 * cfg.time_budget_min
+            budget_over = budget.over()
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
             if update % cfg.save_every == 0 or snapshot_due or update >= stop or budget_over:
                 _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())

@@ -29,15 +29,15 @@ from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
-from unidex_bench.tasks.objects.loader import build_object
-from unidex_bench.tasks.objects.specs import OBJECTS, get_spec
+from unidex_bench.objects.loader import build_object
+from unidex_bench.objects.specs import OBJECTS, get_spec
+from unidex_bench.references.align import align_to_placement, augment
+from unidex_bench.references.sets import resolve_reference_set
 from unidex_bench.tasks.observations.pointcloud import (
     NUM_CAMERA_POINTS, DepthCameraSpec, RaycastCamera, WorkspaceCrop, farthest_point_sample, labeled_point_cloud,
 )
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import SIM_FREQ, TASK_VERSION, RobotTableEnv
-from unidex_bench.references.align import align_to_placement, augment
-from unidex_bench.references.sets import resolve_reference_set
 from unidex_bench.utils.rotations import (
     matrix_to_quaternion, quaternion_angle, quaternion_to_matrix, rotation_6d_to_matrix,
 )
@@ -627,7 +627,7 @@ def _unflatten_like(template: dict, flat: torch.Tensor, start: int = 0) -> dict:
 
 
 def _register():
-    from unidex_bench.registration import drop_placeholders, task_ids
+    from unidex_bench.tasks.ids import drop_placeholders, task_ids
 
     drop_placeholders([i for i in task_ids() if i.startswith("UniDexGraspLift")])
     register_env("UniDexGraspLift-v1", max_episode_steps=EPISODE_STEPS)(UniDexGraspLiftEnv)

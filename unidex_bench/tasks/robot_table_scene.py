@@ -24,7 +24,7 @@ from mani_skill.utils.structs.types import GPUMemoryConfig, SceneConfig, SimConf
 
 from unidex_bench.agents.panda_allegro import ROBOT_BASE_POSE, PandaAllegro
 from unidex_bench.agents.target_shaping import shaping_limits
-from unidex_bench.registration import drop_placeholders
+from unidex_bench.tasks.ids import drop_placeholders
 from unidex_bench.tasks.versions import SUPPORTED_TASK_VERSIONS, TASK_VERSION
 
 SIM_FREQ, CONTROL_FREQ = 100, 20
@@ -43,7 +43,7 @@ def unidex_sim_config(num_envs: int = 1) -> SimConfig:
     )
 
 
-drop_placeholders(["UniDexRobotTable-v1"])  # the lazy placeholder of this id (see unidex_bench.registration)
+drop_placeholders(["UniDexRobotTable-v1"])  # the lazy placeholder of this id (see unidex_bench.tasks.ids)
 
 
 @register_env("UniDexRobotTable-v1", max_episode_steps=100)

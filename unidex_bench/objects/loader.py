@@ -8,8 +8,8 @@ import sapien
 
 from mani_skill import ASSET_DIR
 
-from unidex_bench.tasks.objects.library import object_asset
-from unidex_bench.tasks.objects.specs import ObjectSpec
+from unidex_bench.objects.library import object_asset
+from unidex_bench.objects.specs import ObjectSpec
 
 YCB_DIR = Path(ASSET_DIR) / "assets" / "mani_skill2_ycb"
 # The proxies' colours: muted tints so the objects read apart in pictures.

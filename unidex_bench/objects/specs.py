@@ -13,7 +13,7 @@ from dataclasses import asdict, dataclass, field
 @dataclass(frozen=True)
 class ObjectSpec:
     object_id: str
-    shape: str  # a builder in unidex_bench.tasks.objects.proxies
+    shape: str  # a builder in unidex_bench.objects.proxies
     size: tuple[float, float, float]  # bounding box (m): x, y, z
     mass: float  # kg
     seen: bool

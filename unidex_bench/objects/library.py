@@ -17,9 +17,9 @@ from pathlib import Path
 import numpy as np
 import trimesh
 
-from unidex_bench.paths import atomic_write, atomic_write_text, cache_dir
-from unidex_bench.tasks.objects.proxies import build_proxy
-from unidex_bench.tasks.objects.specs import ObjectSpec, get_spec
+from unidex_bench.objects.proxies import build_proxy
+from unidex_bench.objects.specs import ObjectSpec, get_spec
+from unidex_bench.paths import REPO_ROOT, atomic_write, atomic_write_text, cache_dir
 
 log = logging.getLogger(__name__)
 
@@ -62,7 +62,7 @@ def _convex_parts(mesh: trimesh.Trimesh) -> list[trimesh.Trimesh]:
 
 
 # Assets shipped with the repository (CoACD takes minutes on the mugs): <repo>/assets/objects.
-SHIPPED_DIR = Path(os.environ.get("UNIDEX_BENCH_ASSETS", Path(__file__).resolve().parents[3] / "assets")) / "objects"
+SHIPPED_DIR = Path(os.environ.get("UNIDEX_BENCH_ASSETS", REPO_ROOT / "assets")) / "objects"
 
 
 def asset_folder_name(spec: ObjectSpec) -> str:

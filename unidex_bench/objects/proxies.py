@@ -11,7 +11,7 @@ import numpy as np
 import trimesh
 from trimesh import creation
 
-from unidex_bench.tasks.objects.specs import ObjectSpec
+from unidex_bench.objects.specs import ObjectSpec
 
 SECTIONS = 48  # facets around round solids
 

@@ -1,5 +1,5 @@
 """A scripted top grasp from the object's geometry: the task's physics check, and the shape that the
-synthesized references (references issue) refine.
+synthesized references refine.
 
 The hand comes from above with the palm down and the fingers pointing along +y, so the thumb closes on
 the object's -y side and the index, middle and ring fingers on its +y side, then lifts 0.30 m and
