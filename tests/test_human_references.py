@@ -209,7 +209,7 @@ def test_v3_is_v2_but_for_the_wood_blocks_oblique_grasps_held_closer():
     # v2 is still generated as published. On the CPU model that published it, that is the hash its soup-can
     # specialist's checkpoint recorded. The last bits of its float64 arrays (and so the hash) depend on the
     # CPU, so on another model its arrays are checked against the shipped v3 files (v2 rounded to float32)
-    published = json.loads((ROOT / "leaderboards/specialists/005_tomato_soup_can_v2/checkpoint_u100/config.json").read_text())
+    published = json.loads((ROOT / "assets/checkpoints/specialist_005_tomato_soup_can_v2_u100/config.json").read_text())
     if resolve_reference_set("synthesized-v2").info([OBJ]) != published["reference_set"]:
         shipped_v3 = resolve_reference_set("synthesized-v3").pool(OBJ)
         for v2, v3 in zip(hg.default_references(OBJ, version=2), shipped_v3, strict=True):

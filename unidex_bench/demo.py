@@ -114,7 +114,8 @@ def run_demo(out: Path, seed: int = DEMO_SEED, render: bool = True) -> dict:
 # A small visuo-tactile ACT (PCD+Contact) trained at the cpu scale, weights in float16 (see its config.json)
 SHIPPED_GENERALIST = REPO_ROOT / "assets" / "checkpoints" / "act_pcd_contact_cpu"
 # The soup-can residual specialist trained on synthesized-v2, whose soup-can references the default set keeps
-SHIPPED_SPECIALIST = REPO_ROOT / "leaderboards" / "specialists" / "005_tomato_soup_can_v2" / "checkpoint_u100"
+# (published in leaderboards/specialists/005_tomato_soup_can_v2/, its checkpoint shipped here)
+SHIPPED_SPECIALIST = REPO_ROOT / "assets" / "checkpoints" / "specialist_005_tomato_soup_can_v2_u100"
 
 
 def run_main_job(out: Path, seeds: int = 1, trials: int = 10, objects=None, workers: int = 2, render: bool = True,
