@@ -149,14 +149,14 @@ def test_joint_messages_are_mapped_by_name_or_by_index():
     names = hw.ALLEGRO_JOINT_NAMES
     q = np.arange(16) * 0.1
     shuffled = list(reversed(names))
-    mapped_q, mapped_dq = hw._joint_message_to_order(shuffled, q[::-1], -q[::-1], names)
+    mapped_q, mapped_dq = hw.joint_message_to_order(shuffled, q[::-1], -q[::-1], names)
     np.testing.assert_allclose(mapped_q, q)
     np.testing.assert_allclose(mapped_dq, -q)
-    by_index_q, by_index_dq = hw._joint_message_to_order([], q, [], names)
+    by_index_q, by_index_dq = hw.joint_message_to_order([], q, [], names)
     np.testing.assert_allclose(by_index_q, q)
     np.testing.assert_allclose(by_index_dq, np.zeros(16))
-    assert "lacks" in hw._joint_message_to_order(names[:15] + ["other"], q, q, names)
-    assert "15 unnamed" in hw._joint_message_to_order([], q[:15], [], names)
+    assert "lacks" in hw.joint_message_to_order(names[:15] + ["other"], q, q, names)
+    assert "15 unnamed" in hw.joint_message_to_order([], q[:15], [], names)
 
 
 def _all_drivers():
@@ -386,7 +386,7 @@ def _assert_brakes_within_the_cap(targets):
     """Speeds fall to zero, by at most the loop's acceleration cap per substep, along the direction moved."""
     speeds = np.array([t[1] for t in targets])
     drops = speeds[:-1] - speeds[1:]
-    assert (drops >= -1e-12).all() and (drops <= hw._ARM_BRAKING_DECELERATION * 0.01 + 1e-9).all()
+    assert (drops >= -1e-12).all() and (drops <= hw.ARM_BRAKING_DECELERATION * 0.01 + 1e-9).all()
     np.testing.assert_allclose(speeds[-1], 0.0)
 
 
@@ -756,7 +756,7 @@ def test_franky_streams_shaped_targets_with_their_velocity(fake_franky):
     assert _wait_for(lambda: arm.late_brakes == 1)
     stop = robot.moves[-1][0].target
     assert not np.any(stop.velocity) and (stop.position > positions[-1]).all()
-    assert (stop.position - positions[-1] < 0.8 ** 2 / (2 * 0.8 * hw._ARM_BRAKING_DECELERATION.min())).all()
+    assert (stop.position - positions[-1] < 0.8 ** 2 / (2 * 0.8 * hw.ARM_BRAKING_DECELERATION.min())).all()
     arm.disconnect()
 
 

@@ -2,7 +2,7 @@
 
 Modelled on LeRobot's ``Robot``: every device has ``connect()`` / ``disconnect()``, ``is_connected``,
 typed ``features`` (name -> shape and dtype of what it reports) and, where it needs one, a calibration
-file. Hardware implementations live in ``hardware.py``, the digital twin's in ``twin.py``; the deployment
+file. Hardware implementations live in ``hardware/``, the digital twin's in ``twin.py``; the deployment
 loop sees only these interfaces, so both run the same loop code.
 
 Timestamps are seconds on the loop's clock (``clock.py``): the wall clock on hardware, the twin's
