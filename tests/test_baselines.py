@@ -12,7 +12,7 @@ from unidex_bench.baselines.act.modeling_act import ACTModel
 from unidex_bench.baselines.act.pointnet2 import PointNet2Encoder, farthest_point_sample
 from unidex_bench.baselines.common import BaselineConfig, LayoutError, TrainConfig
 from unidex_bench.baselines.dataset import DemonstrationDataset
-from unidex_bench.baselines.policy import temporal_ensemble
+from unidex_bench.baselines.act.modeling_act import temporal_ensemble
 from unidex_bench.baselines.registry import ZOO, build_model, family
 from unidex_bench.baselines.train import train
 from unidex_bench.evaluation.runner import failure_mode

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import dataclasses
 import json
+from collections import deque
 from pathlib import Path
 
 import numpy as np
@@ -192,3 +193,19 @@ def typed_config(cls, d: dict):
     if unknown:
         raise ValueError(f"unknown {cls.__name__} keys {sorted(unknown)}; known: {sorted(known)}")
     return cls(**d)
+
+
+class ObservationFrames:
+    """The last ``length`` observations of every environment, stacked on dim 1 (B, length, ...): the
+    first observation of a trial repeated to fill the stack, as the Dataset pads a trajectory's start."""
+
+    def __init__(self, length: int):
+        self.length = int(length)
+        self._frames: deque | None = None
+
+    def push(self, obs: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
+        if self._frames is None:
+            self._frames = deque([obs] * self.length, maxlen=self.length)
+        else:
+            self._frames.append(obs)
+        return {k: torch.stack([f[k] for f in self._frames], 1) for k in obs}

@@ -1,14 +1,10 @@
 """Baseline checkpoints as evaluator policies, batched over the evaluator's environments.
 
-One adapter per family keeps the per-environment state a rollout needs, reset per trial so that
-outcomes do not depend on how trials are batched:
-- ACT: one chunk prediction per control step combined by temporal ensembling (weights exp(-k i),
-  i = 0 the oldest prediction, k = 0.01; Zhao et al. 2023), or, with ensembling off, each chunk
-  executed open loop before the next query.
-- Diffusion Policy: the last ``obs_horizon`` observations; a plan of ``horizon`` actions is sampled
-  and its ``action_horizon`` actions from the current step on are executed before replanning.
-- BC-Transformer: the frame stack of the last ``context`` observations (the first repeated at reset).
-The same adapters run under the deployment loop on hardware.
+Each family's modeling module owns its deployment (LeRobot's ``select_action``): the state a rollout keeps
+between control steps (``ACTDeployment``: temporal ensembling or open-loop chunks; ``DiffusionDeployment``:
+observation frames and the plan; ``BCTDeployment``: the frame stack), reset per trial so that outcomes do
+not depend on how trials are batched. This adapter checks the observations against the checkpoint's
+layout and hands them to it; the same adapter runs under the deployment loop on hardware.
 
 ACT policies can run faster (``configure_inference``): weights in bf16 (the CPU's AMX / AVX512-BF16
 matrix units; normalization and the returned targets stay fp32) and the dense blocks compiled by
@@ -18,27 +14,13 @@ evaluation with them is its own run.
 
 from __future__ import annotations
 
-from collections import deque
-
 import numpy as np
 import torch
 
 from unidex_bench.baselines.common import ACTION_DIM, CONTROL_MODE, cast_weights, check_layout, layout_of
-from unidex_bench.baselines.registry import build_model
+from unidex_bench.baselines.registry import build_model, family as family_of
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
-
-
-def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor:
-    """The current action from the chunks predicted at the last ``len(predictions)`` steps.
-
-    ``predictions`` are (B, chunk, D), oldest first, one per control step, the last made now: the one
-    made j steps ago contributes its element j. Weights exp(-k i) with i = 0 the oldest, normalized."""
-    m = len(predictions)
-    acts = torch.stack([p[:, m - 1 - j] for j, p in enumerate(predictions)])  # (m, B, D), oldest first
-    w = torch.exp(-k * torch.arange(m, dtype=acts.dtype))
-    w = w / w.sum()
-    return (w[:, None, None] * acts).sum(0)
 
 
 PRECISIONS = {"fp32": torch.float32, "bf16": torch.bfloat16}
@@ -78,6 +60,7 @@ class BaselinePolicy(Policy):
         if temporal_ensemble is not None and family == "act":
             self.cfg.temporal_ensemble = bool(temporal_ensemble)
         self.precision, self.compiled = "fp32", False
+        self.deployment = family_of(family).deployment_cls(self.net, self.cfg)
         self._n = 0
 
     @property
@@ -129,19 +112,13 @@ class BaselinePolicy(Policy):
         return meta
 
     def reset(self, num_envs: int, keys=None) -> None:
-        self._n, self._t = num_envs, 0
-        self._generators = _generators(keys, num_envs)
-        self._chunks: deque = deque(maxlen=getattr(self.cfg, "chunk", 1))  # ACT: predictions, oldest first
-        self._queue: list[torch.Tensor] = []  # open-loop actions still to execute
-        self._history: deque | None = None  # DP / BC-T observation frames
-        self.last_chunk = None  # ACT: the newest predicted chunk (B, chunk, 21)
+        self._n = num_envs
+        self.deployment.reset(_generators(keys, num_envs))
 
-    def _frames(self, obs: dict[str, torch.Tensor], length: int) -> dict[str, torch.Tensor]:
-        if self._history is None:
-            self._history = deque([obs] * length, maxlen=length)  # the first frame repeated (as at training)
-        else:
-            self._history.append(obs)
-        return {k: torch.stack([f[k] for f in self._history], 1) for k in obs}
+    @property
+    def last_chunk(self):
+        """ACT: the newest predicted chunk (B, chunk, 21), which the deployment loop logs; None otherwise."""
+        return getattr(self.deployment, "last_chunk", None)
 
     def act(self, obs) -> np.ndarray:
         check_layout(obs, self.layout, self.obs_mode)
@@ -150,29 +127,5 @@ class BaselinePolicy(Policy):
             raise ValueError(f"observations for {n} envs; reset() was called for {self._n}")
         x = _obs_tensors(obs, self.cfg.obs_keys)
         with torch.inference_mode():
-            action = getattr(self, f"_act_{self.family}")(x)
-        self._t += 1
+            action = self.deployment.select_action(x)
         return action.numpy().astype(np.float32)
-
-    def _act_act(self, x):
-        if self.cfg.temporal_ensemble:
-            chunk = self.net.predict_chunk(x)
-            self.last_chunk = chunk.numpy()  # the deployment loop logs it
-            self._chunks.append(chunk)
-            return temporal_ensemble(list(self._chunks), self.cfg.temporal_ensemble_k)
-        if not self._queue:
-            chunk = self.net.predict_chunk(x)
-            self.last_chunk = chunk.numpy()
-            self._queue = list(chunk.unbind(1))
-        return self._queue.pop(0)
-
-    def _act_diffusion(self, x):
-        frames = self._frames(x, self.cfg.obs_horizon)
-        if not self._queue:
-            plan = self.net.sample_actions(frames, self._generators)
-            start = self.cfg.obs_horizon - 1  # the plan starts at the oldest observation step
-            self._queue = list(plan[:, start:start + self.cfg.action_horizon].unbind(1))
-        return self._queue.pop(0)
-
-    def _act_bct(self, x):
-        return self.net.act(self._frames(x, self.cfg.context), self._generators)

@@ -1,4 +1,5 @@
-"""The baseline families: each one's configuration class, model class and the Dataset view it trains on."""
+"""The baseline families: each one's configuration class, model class, deployment (the state it keeps between
+control steps of a trial, in its modeling module) and the Dataset view it trains on."""
 
 from __future__ import annotations
 
@@ -9,26 +10,27 @@ from torch import nn
 
 from unidex_bench.baselines.act.configuration_act import VARIANTS as ACT_VARIANTS
 from unidex_bench.baselines.act.configuration_act import ACTConfig
-from unidex_bench.baselines.act.modeling_act import ACTModel
+from unidex_bench.baselines.act.modeling_act import ACTDeployment, ACTModel
 from unidex_bench.baselines.bct.configuration_bct import BCTConfig
-from unidex_bench.baselines.bct.modeling_bct import BCTModel
+from unidex_bench.baselines.bct.modeling_bct import BCTDeployment, BCTModel
 from unidex_bench.baselines.common import typed_config
 from unidex_bench.baselines.diffusion.configuration_diffusion import DiffusionConfig
-from unidex_bench.baselines.diffusion.modeling_diffusion import DiffusionModel
+from unidex_bench.baselines.diffusion.modeling_diffusion import DiffusionDeployment, DiffusionModel
 
 
 @dataclass(frozen=True)
 class Family:
     config_cls: type
     model_cls: type
+    deployment_cls: type  # (model, config) -> reset(generators), select_action(observation tensors)
     dataset_view: Callable  # model config -> DemonstrationDataset keyword arguments
 
 
 FAMILIES = {
-    "act": Family(ACTConfig, ACTModel, lambda c: dict(chunk=c.chunk, obs_horizon=1, action_offset=0, obs_keys=c.obs_keys)),
-    "diffusion": Family(DiffusionConfig, DiffusionModel, lambda c: dict(
+    "act": Family(ACTConfig, ACTModel, ACTDeployment, lambda c: dict(chunk=c.chunk, obs_horizon=1, action_offset=0, obs_keys=c.obs_keys)),
+    "diffusion": Family(DiffusionConfig, DiffusionModel, DiffusionDeployment, lambda c: dict(
         chunk=c.horizon, obs_horizon=c.obs_horizon, action_offset=-(c.obs_horizon - 1), obs_keys=c.obs_keys)),
-    "bct": Family(BCTConfig, BCTModel, lambda c: dict(
+    "bct": Family(BCTConfig, BCTModel, BCTDeployment, lambda c: dict(
         chunk=c.context if c.supervise_all_steps else 1, obs_horizon=c.context,
         action_offset=-(c.context - 1) if c.supervise_all_steps else 0, obs_keys=c.obs_keys)),
 }

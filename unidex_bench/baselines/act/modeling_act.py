@@ -6,7 +6,10 @@ variants replace the cloud by a linear token of the one-hot object id and its gr
 the CVAE latent z they form the encoder's input; a transformer decoder with one learned query per
 future step predicts the 30-step chunk of the 21-D action. Training: L1 on the z-scored actions over
 the non-padded steps plus ``kl_weight`` x KL(q(z | p_t, a_{t:t+30}) || N(0, I)); the CVAE encoder sees
-proprioception and the demonstrated chunk (its padded steps masked). Deployment: z = 0, the prior mean.
+proprioception and the demonstrated chunk (its padded steps masked). Deployment (``ACTDeployment``): z = 0,
+the prior mean; one chunk predicted per control step and combined by temporal ensembling (weights
+exp(-k i), i = 0 the oldest prediction, k = 0.01; Zhao et al. 2023), or, with ensembling off, each chunk
+executed open loop before the next query.
 
 Inference may run with the weights in bf16 (``common.cast_weights``): inputs are normalized in fp32 by
 the checkpoint's statistics and cast to the weights' dtype at each token's projection; the chunk is
@@ -14,6 +17,8 @@ returned to fp32 before it is un-normalized, so targets keep fp32 precision.
 """
 
 from __future__ import annotations
+
+from collections import deque
 
 import torch
 from torch import nn
@@ -23,6 +28,18 @@ from unidex_bench.baselines.act.pointnet2 import PointNet2Encoder
 from unidex_bench.baselines.common import Normalizer, mlp
 from unidex_bench.tasks.grasp_lift import OBJECT_IDS
 from unidex_bench.tasks.observations.pointcloud import LABEL_TIP, NUM_CAMERA_POINTS
+
+
+def temporal_ensemble(predictions: list[torch.Tensor], k: float) -> torch.Tensor:
+    """The current action from the chunks predicted at the last ``len(predictions)`` steps.
+
+    ``predictions`` are (B, chunk, D), oldest first, one per control step, the last made now: the one
+    made j steps ago contributes its element j. Weights exp(-k i) with i = 0 the oldest, normalized."""
+    m = len(predictions)
+    acts = torch.stack([p[:, m - 1 - j] for j, p in enumerate(predictions)])  # (m, B, D), oldest first
+    w = torch.exp(-k * torch.arange(m, dtype=acts.dtype))
+    w = w / w.sum()
+    return (w[:, None, None] * acts).sum(0)
 
 
 def _encoder(cfg: ACTConfig, layers: int) -> nn.TransformerEncoder:
@@ -152,3 +169,31 @@ class ACTModel(nn.Module):
         B = obs["proprio"].shape[0]
         z = torch.zeros(B, self.cfg.latent_dim, device=obs["proprio"].device, dtype=self.dtype)
         return self.normalizer.unzscore("action", self.decode(self.observation_tokens(obs), z).float())
+
+
+class ACTDeployment:
+    """What an ACT policy keeps between control steps of a trial (LeRobot's ``select_action``): the chunks
+    predicted at the last ``chunk`` steps (temporal ensembling) or the rest of the chunk being executed
+    open loop. ``last_chunk`` is the newest prediction, which the deployment loop logs."""
+
+    def __init__(self, net: ACTModel, cfg: ACTConfig):
+        self.net, self.cfg = net, cfg
+        self.reset()
+
+    def reset(self, generators=None) -> None:
+        self._chunks: deque = deque(maxlen=self.cfg.chunk)  # predictions, oldest first
+        self._queue: list[torch.Tensor] = []  # open-loop actions still to execute
+        self.last_chunk = None  # (B, chunk, 21)
+
+    def _predict(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        chunk = self.net.predict_chunk(obs)
+        self.last_chunk = chunk.numpy()
+        return chunk
+
+    def select_action(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        if self.cfg.temporal_ensemble:
+            self._chunks.append(self._predict(obs))
+            return temporal_ensemble(list(self._chunks), self.cfg.temporal_ensemble_k)
+        if not self._queue:
+            self._queue = list(self._predict(obs).unbind(1))
+        return self._queue.pop(0)

@@ -13,7 +13,7 @@ from torch import distributions as D
 from torch import nn
 
 from unidex_bench.baselines.bct.configuration_bct import BCTConfig
-from unidex_bench.baselines.common import Normalizer
+from unidex_bench.baselines.common import Normalizer, ObservationFrames
 from unidex_bench.tasks.grasp_lift import OBJECT_IDS
 
 
@@ -83,3 +83,20 @@ class BCTModel(nn.Module):
         means = dist.component_distribution.base_dist.loc
         action = means[torch.arange(means.shape[0]), mode]
         return self.normalizer.unzscore("action", action)
+
+
+class BCTDeployment:
+    """What a BC-Transformer keeps between control steps of a trial: the frame stack of the last
+    ``context`` observations (the first repeated at reset); each step samples its action with the
+    trial's own generator."""
+
+    def __init__(self, net: BCTModel, cfg: BCTConfig):
+        self.net, self.cfg = net, cfg
+        self.reset()
+
+    def reset(self, generators=None) -> None:
+        self.generators = generators
+        self._frames = ObservationFrames(self.cfg.context)
+
+    def select_action(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        return self.net.act(self._frames.push(obs), self.generators)

@@ -19,7 +19,7 @@ from diffusers import DDIMScheduler, DDPMScheduler
 from diffusers.models.embeddings import TimestepEmbedding, Timesteps
 from diffusers.utils.torch_utils import randn_tensor
 
-from unidex_bench.baselines.common import Normalizer
+from unidex_bench.baselines.common import Normalizer, ObservationFrames
 from unidex_bench.baselines.diffusion.configuration_diffusion import DiffusionConfig
 from unidex_bench.tasks.grasp_lift import OBJECT_IDS
 
@@ -148,3 +148,27 @@ class DiffusionModel(nn.Module):
             eps = self.unet(x, t.reshape(1).to(cond.device), cond)
             x = scheduler.step(eps, t, x, generator=generators).prev_sample
         return self.normalizer.unminmax("action", x.clamp(-1.0, 1.0))
+
+
+class DiffusionDeployment:
+    """What a Diffusion Policy keeps between control steps of a trial: the last ``obs_horizon``
+    observations, and the plan being executed. A plan of ``horizon`` actions is sampled (each trial's
+    own generator) and its ``action_horizon`` actions from the current step on are executed before
+    replanning."""
+
+    def __init__(self, net: DiffusionModel, cfg: DiffusionConfig):
+        self.net, self.cfg = net, cfg
+        self.reset()
+
+    def reset(self, generators=None) -> None:
+        self.generators = generators
+        self._frames = ObservationFrames(self.cfg.obs_horizon)
+        self._queue: list[torch.Tensor] = []
+
+    def select_action(self, obs: dict[str, torch.Tensor]) -> torch.Tensor:
+        frames = self._frames.push(obs)
+        if not self._queue:
+            plan = self.net.sample_actions(frames, self.generators)
+            start = self.cfg.obs_horizon - 1  # the plan starts at the oldest observation step
+            self._queue = list(plan[:, start:start + self.cfg.action_horizon].unbind(1))
+        return self._queue.pop(0)
