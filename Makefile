@@ -20,7 +20,7 @@ demo: setup
 	$(PY) -m unidex_bench.cli demo --out outputs/demo
 
 test: setup
-	$(PY) -m pytest -q tests
+	$(PY) -m pytest -q --durations=15 tests
 
 bench: setup
 	$(PY) benchmarks/bench_robot.py

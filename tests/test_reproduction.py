@@ -8,7 +8,8 @@ from dataclasses import replace
 import pytest
 
 from unidex_bench.cli import main
-from unidex_bench.reproduction.pipeline import STAGES, Job, Pipeline, _manifests, format_plan
+from unidex_bench.reproduction.jobs import Job, manifests
+from unidex_bench.reproduction.pipeline import STAGES, Pipeline
 from unidex_bench.reproduction.scales import CPU, RATES, get_scale, load_rates
 from unidex_bench.reproduction.tables import publish
 
@@ -114,7 +115,7 @@ def test_stages_skip_when_unchanged_rerun_when_changed_and_restore_from_an_archi
     assert changed.restore() == 0
     assert (pipe.out / "specialists" / OBJ / "model.safetensors").stat().st_mtime_ns == stamp
     (tmp_path / "finished.json").rename(pipe.out / "manifests" / "specialists" / f"{OBJ}.json")
-    changed._begin(changed.jobs("specialists")[0])  # what a (re)start does first
+    changed.begin_job(changed.jobs("specialists")[0])  # what a (re)start does first
     assert not (tmp_path / "archive" / "manifests" / "specialists" / f"{OBJ}.json").exists()
     changed.run(["specialists"])
     assert changed.finished("specialists", OBJ)["key"] == new_key != spec["key"]
@@ -235,7 +236,7 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     archive = tmp_path / "archive"
     pipe = Pipeline(scale, tmp_path / "run", archive=archive, progress=False, log=lambda _: None)
     pipe.run([s for s in STAGES if s != "publish"])
-    done = {m["job"] for _, m in _manifests(pipe.out)}
+    done = {m["job"] for _, m in manifests(pipe.out, STAGES)}
     assert {OBJ, "act_state", "act_state_seed1", "act_state_contact", "multitask_rl", "act_state_seed1_unseen",
             "specialist_" + OBJ, "table_4_1"} <= done
     assert [pipe.finished("demonstrations", o)["outputs"]["kept"] for o in (OBJ, OBJ2)] == [2, 2]
@@ -332,7 +333,7 @@ def test_parallel_jobs_each_leave_their_manifest(tmp_path):
     back and each gets its manifest, in order."""
     pipe = Pipeline(replace(tiny_scale(), workers=2), tmp_path / "run", progress=False, log=lambda _: None)
     jobs = [Job("demonstrations", f"object_{i}", dict(i=i), json.loads, (json.dumps(dict(kept=i)),)) for i in range(3)]
-    pipe._run_parallel(jobs)
+    pipe.run_parallel(jobs, pipe.scale.workers)
     assert [pipe.finished("demonstrations", f"object_{i}")["outputs"]["kept"] for i in range(3)] == [0, 1, 2]
     assert all(pipe.is_done(j) for j in jobs)
 
@@ -340,7 +341,7 @@ def test_parallel_jobs_each_leave_their_manifest(tmp_path):
 def test_costs_show_a_training_clock_above_the_recorded_wall_as_a_lower_bound(tmp_path):
     """A job whose earlier part was killed without recording its time: costs.md shows the training's own
     clock (kept across resumes), marked as a lower bound, not the smaller recorded wall."""
-    from unidex_bench.reproduction.pipeline import format_costs
+    from unidex_bench.reproduction.costs import format_costs
 
     pipe = Pipeline(tiny_scale(), tmp_path / "run", progress=False, log=lambda _: None)
     folder = pipe.out / "manifests" / "specialists"
@@ -374,14 +375,14 @@ def test_only_named_jobs_run_from_their_first_stage_on_and_the_stages_before_it_
     logs = []
     pipe = _NamedJobsPipeline(replace(tiny_scale(), baselines=()), tmp_path / "run", progress=False, log=logs.append)
     pipe.run(only=["b"])
-    ran = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
+    ran = {(m["stage"], m["job"]) for _, m in manifests(pipe.out, STAGES)}
     # the references run (upstream of b); of the specialists only b; nothing after them
     assert ran == {("references", "set"), ("specialists", "b")}
     assert "[specialists] only b (as asked); not now: a" in logs
     assert "[evaluation] only nothing (as asked); not now: a, c" in logs
     # a name held by two stages runs from the first of them; later stages run only that name
     pipe.run(["specialists", "evaluation", "tables"], only=["a"])
-    ran = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
+    ran = {(m["stage"], m["job"]) for _, m in manifests(pipe.out, STAGES)}
     assert {("specialists", "a"), ("evaluation", "a")} <= ran and ("evaluation", "c") not in ran
     assert ("tables", "table_4_1") not in ran
     with pytest.raises(ValueError, match="no job named nope in the stages run"):

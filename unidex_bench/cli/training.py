@@ -256,7 +256,8 @@ def _train_baseline(args) -> int:
 
 
 def _reproduce(args) -> int:
-    from unidex_bench.reproduction.pipeline import STAGES, Pipeline, format_plan
+    from unidex_bench.reproduction.costs import format_plan
+    from unidex_bench.reproduction.pipeline import STAGES, Pipeline
     from unidex_bench.reproduction.scales import get_scale, load_rates
 
     stages = args.stages or list(STAGES)

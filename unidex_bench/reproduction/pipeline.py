@@ -4,14 +4,13 @@
     -> multi-task RL -> evaluation -> tables -> publish
 
 A plain ordered list, not a DAG engine: each stage is a list of jobs (one per object, baseline or
-policy). A job's *inputs* (its configuration, the reference set's hash, the code's outcome versions and
-the hashes of the upstream artifacts it reads) are hashed into its key. A finished job writes
-``manifests/<stage>/<job>.json`` with its key, its outputs, its wall time and the code's provenance,
-and is skipped while the key is unchanged and its outputs exist. A job that stopped part way resumes,
-because every command under it resumes (training from its checkpoint, collection from its shards,
-evaluation trial by trial). A job whose inputs changed moves its old outputs aside (``stale/<path>.stale-<key>``)
-and starts again. ``--dry-run`` prints every job, its configuration and its projected cost from
-``scales.RATES`` without running anything.
+policy), run by ``jobs.JobRunner`` with their manifests. A job's *inputs* (its configuration, the
+reference set's hash, the code's outcome versions and the hashes of the upstream artifacts it reads) are
+hashed into its key; it is skipped while the key is unchanged and its outputs exist. A job that stopped
+part way resumes, because every command under it resumes (training from its checkpoint, collection from
+its shards, evaluation trial by trial). This module is what Table 4.1 runs: its stages, their jobs and
+what each job does; ``costs`` writes the plan and the costs (``--dry-run`` prints every job, its
+configuration and its projected cost from ``scales.RATES`` without running anything).
 """
 
 from __future__ import annotations
@@ -20,15 +19,15 @@ import hashlib
 import json
 import math
 import shutil
-import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 from unidex_bench.paths import atomic_write_text, file_sha256
+from unidex_bench.reproduction.costs import format_costs, format_plan, format_revision
+from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
-from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
 
 # The dataset's card and README: published with the tables (the dataset itself is regenerated, not archived)
 DATASET_CARD_FILES = ("dataset/dataset_card.json", "dataset/README.md")
@@ -36,26 +35,7 @@ STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask
 
 
 @dataclass
-class Job:
-    """One unit of a stage. ``inputs`` decide its key; ``fn(*args)`` does the work (resumable) and returns
-    its outputs (JSON); ``paths`` are the files or folders it writes, moved aside when its inputs change."""
-
-    stage: str
-    name: str
-    inputs: dict
-    fn: Callable | None
-    args: tuple = ()
-    paths: tuple = ()
-    projected_s: float = 0.0
-    waits_for: str | None = None  # an upstream stage not finished yet: inputs not known, the job cannot run
-
-    @property
-    def key(self) -> str:
-        return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
-
-
-@dataclass
-class Pipeline:
+class Pipeline(JobRunner):
     """The stages of one scale under ``out``. ``archive``: a folder (committed with the repository) where
     each finished job's portable files go, and from where a fresh machine restores them, so a run that
     spans machines loses only what is cheap to redo (the dataset, regenerated exactly from the archived
@@ -70,111 +50,22 @@ class Pipeline:
     rates: dict = field(default_factory=lambda: dict(RATES))  # the projections' rates (``--rates``: measured elsewhere)
     rates_source: str = "the rates in `unidex_bench/reproduction/scales.py` (measured on 2 CPU cores)"
 
-    # ---- manifests -------------------------------------------------------------------------------------
-    def manifest_path(self, job: Job, started: bool = False, root: Path | None = None) -> Path:
-        return Path(root or self.out) / "manifests" / job.stage / (f"{job.name}.started.json" if started else f"{job.name}.json")
+    stage_order = STAGES
 
-    def finished(self, stage: str, name: str) -> dict | None:
-        """The manifest of a finished job under ``out``, or None."""
-        path = self.out / "manifests" / stage / f"{name}.json"
-        return json.loads(path.read_text()) if path.is_file() else None
-
-    def is_done(self, job: Job) -> bool:
-        m = self.finished(job.stage, job.name)
-        return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)
+    def stage_command(self, stage: str) -> str:
+        return f"`unidex-bench reproduce --scale {self.scale.name} --stages {stage}`"
 
     def restore(self) -> int:
-        """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
+        """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``), and the card of
+        a dataset collected on another machine; returns how many jobs."""
         if self.archive is None or not (self.archive / "manifests").is_dir():
             return 0
-        restored = 0
-        for path, m in _manifests(self.archive):
-            here = self.out / "manifests" / m["stage"] / path.name
-            if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
-                continue
-            started = here.with_name(path.name[: -len(".json")] + ".started.json")
-            if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
-                continue  # a run under other inputs is in progress here: its files are not overwritten
-            portable = m.get("portable") or []
-            if not portable or not all(restorable(self.archive / "files" / rel) for rel in portable):
-                continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
-            for rel in portable:  # weights pruned to the artifact budget come back from git history
-                copy_with_pruned(self.archive / "files" / rel, self.out / rel, _copy)
-            here.parent.mkdir(parents=True, exist_ok=True)
-            atomic_write_text(here, path.read_text())
-            restored += 1
+        restored = self.restore_jobs()
         if not self._dataset_complete():  # the card of the dataset collected on another machine, for publishing
             for rel in DATASET_CARD_FILES:
                 if (self.archive / "files" / rel).is_file():
-                    _copy(self.archive / "files" / rel, self.out / rel)
+                    copy_path(self.archive / "files" / rel, self.out / rel)
         return restored
-
-    def _begin(self, job: Job) -> float:
-        """Checks, moves aside what changed inputs made, records the start; returns earlier wall seconds."""
-        if job.waits_for:
-            raise ValueError(f"{job.stage}/{job.name} needs the {job.waits_for} stage finished first; run "
-                               f"`unidex-bench reproduce --scale {self.scale.name} --stages {job.waits_for}`")
-        started = self.manifest_path(job, started=True)
-        before = json.loads(started.read_text()) if started.is_file() else None
-        done = self.finished(job.stage, job.name)
-        stale = before["key"] if before and before["key"] != job.key else (
-            done["key"] if done and done["key"] != job.key else None)
-        if stale:  # the inputs changed: what the old inputs made is kept aside, not resumed into
-            self._move_aside(job, stale, "inputs changed")
-        resumed = before is not None and before["key"] == job.key
-        atomic_write_text(started, json.dumps(dict(key=job.key, inputs=job.inputs, started=_now()), indent=1, default=str))
-        return float(before.get("wall_s", 0.0)) if resumed else 0.0
-
-    def _move_aside(self, job: Job, key: str, why: str) -> None:
-        """What ``job`` made under ``key`` goes under stale/ (outside the folders later stages read, the
-        dataset's say), and its manifest is removed, so it runs again."""
-        for rel in job.paths:
-            p = self.out / rel
-            if p.exists():
-                aside = self.out / "stale" / f"{rel}.stale-{key}"
-                aside.parent.mkdir(parents=True, exist_ok=True)
-                p.rename(aside)
-                self.log(f"{job.stage}/{job.name}: {why}; moved {rel} aside to {aside.relative_to(self.out)}")
-        self.manifest_path(job).unlink(missing_ok=True)
-        archived = self.manifest_path(job, root=self.archive) if self.archive is not None else None
-        if archived is not None and archived.is_file() and json.loads(archived.read_text())["key"] == key:
-            archived.unlink()  # nor is it restored from the archive (on this machine or a fresh one)
-
-    def _finish(self, job: Job, outputs: dict, wall_s: float) -> dict:
-        from unidex_bench.utils.provenance import provenance
-
-        # portable: what restores the job on another machine; record_files: archived for the record, not
-        # restored (a job's own outputs may use any other name, e.g. a collection's "kept" count)
-        portable = [p for p in outputs.pop("portable", []) if (self.out / p).exists()]
-        record_files = [p for p in outputs.pop("record_files", []) if (self.out / p).exists()]
-        manifest = dict(stage=job.stage, job=job.name, key=job.key, inputs=job.inputs, outputs=outputs,
-                        portable=portable, record_files=record_files, wall_s=round(wall_s, 1), projected_s=round(job.projected_s, 1),
-                        finished=_now(), code=provenance())
-        text = json.dumps(manifest, indent=1, default=str)
-        atomic_write_text(self.manifest_path(job), text)
-        self.manifest_path(job, started=True).unlink(missing_ok=True)
-        if self.archive is not None:
-            for rel in portable + record_files:
-                _copy(self.out / rel, self.archive / "files" / rel)
-            atomic_write_text(self.manifest_path(job, root=self.archive), text)
-        return outputs
-
-    def run_job(self, job: Job) -> dict:
-        if self.is_done(job):
-            return self.finished(job.stage, job.name)["outputs"]
-        earlier = self._begin(job)
-        t0 = time.monotonic()
-        try:
-            outputs = job.fn(*job.args)
-        except BaseException:  # interrupted or failed: keep the time spent, for the cost report
-            self._record_wall(job, earlier + time.monotonic() - t0)
-            raise
-        return self._finish(job, outputs, earlier + time.monotonic() - t0)
-
-    def _record_wall(self, job: Job, wall_s: float) -> None:
-        started = self.manifest_path(job, started=True)
-        if started.is_file():
-            atomic_write_text(started, json.dumps(dict(json.loads(started.read_text()), wall_s=round(wall_s, 1)), indent=1))
 
     # ---- the stages' jobs ----------------------------------------------------------------------------
     def jobs(self, stage: str) -> list[Job]:
@@ -384,7 +275,7 @@ class Pipeline:
         done = self.finished("tables", "table_4_1") if self.is_done(tables) else None
         dest = self.publish_to / self.scale.name
         # the manifests of jobs that ran on another machine and were not restored here (a trained baseline)
-        archived = [str(p) for p in _archived_only(self)] if done else []
+        archived = [str(p) for p in self.archived_only()] if done else []
         return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
                     (self.out, dest, archived), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
 
@@ -402,7 +293,7 @@ class Pipeline:
             if trained and _scored_checkpoint(self.out / ev.paths[1]) in (None, sha):
                 continue  # nothing yet, or this checkpoint's records: they resume
             if self.manifest_path(ev).is_file() or any((self.out / rel).exists() for rel in ev.paths):
-                self._move_aside(ev, ev.key, f"made by another checkpoint of {job.name}" if trained else
+                self.move_aside(ev, ev.key, f"made by another checkpoint of {job.name}" if trained else
                                  f"made by an earlier checkpoint of {job.name}, which trains again")
                 self.manifest_path(ev, started=True).unlink(missing_ok=True)  # its time is not the new one's
                 if self.archive is not None:
@@ -469,7 +360,7 @@ class Pipeline:
             if added:
                 atomic_write_text(plan_md, text.rstrip("\n") + "\n\n" + format_revision(self, added))
         if archived_plan is not None:
-            _copy(plan_md, archived_plan)
+            copy_path(plan_md, archived_plan)
         for stage in selected:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]
@@ -496,7 +387,7 @@ class Pipeline:
                     self.log(f"[{stage}] only {', '.join(j.name for j in todo) or 'nothing'} (as asked); "
                              f"not now: {', '.join(skipped)}")
             if stage == "demonstrations" and len(todo) > 1 and self.scale.workers > 1:
-                self._run_parallel(todo)  # one object per process, as `collect --workers` does
+                self.run_parallel(todo, self.scale.workers)  # one object per process, as `collect --workers` does
             else:
                 for job in tqdm(todo, desc=stage, disable=not self.progress or len(todo) < 2):
                     if stage == "baselines":
@@ -522,36 +413,27 @@ class Pipeline:
                              "trained there; the dataset card says so")
                 if self.archive is not None:  # the card is published; the dataset is regenerated, not archived
                     for rel in DATASET_CARD_FILES:
-                        _copy(self.out / rel, self.archive / "files" / rel)
+                        copy_path(self.out / rel, self.archive / "files" / rel)
             atomic_write_text(self.out / "costs.md", format_costs(self))
 
-    def _run_parallel(self, jobs: list[Job]) -> None:
-        from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
+    def finished_manifests(self) -> list[dict]:
+        """Every finished job's manifest under ``out``, and the archive's for jobs not finished here (a fresh
+        machine does not restore what it does not need: a trained baseline, the dataset), in stage order."""
+        here = {(m["stage"], m["job"]): m for _, m in manifests(self.out, STAGES)}
+        for m in self.archived_only().values():
+            here[(m["stage"], m["job"])] = m
+        order = {s: i for i, s in enumerate(STAGES)}
+        return sorted(here.values(), key=lambda m: (order.get(m["stage"], len(STAGES)), m["job"]))
 
-        earlier = {job.name: self._begin(job) for job in jobs}  # raises first for a job that waits
-        t0 = time.monotonic()
-        pool = ProcessPoolExecutor(min(self.scale.workers, len(jobs)), mp_context=mp.get_context("spawn"))
-        try:
-            futures = {job.name: pool.submit(_timed, job.fn, *job.args) for job in jobs}
-            for job in jobs:  # manifests in order; each job's wall is its own, in its worker
-                try:
-                    outputs, seconds = futures[job.name].result()
-                except BaseException:  # the stage's time so far, split among the jobs it ran side by side
-                    share = (time.monotonic() - t0) * min(self.scale.workers, len(jobs)) / len(jobs)
-                    for j in jobs:
-                        if not self.is_done(j):
-                            self._record_wall(j, earlier[j.name] + share)
-                    # stopped or failed: the queued jobs are cancelled and the running ones stopped (each
-                    # resumes from its shards), instead of running the whole queue out before exiting
-                    processes = list((getattr(pool, "_processes", None) or {}).values())
-                    pool.shutdown(wait=False, cancel_futures=True)
-                    for proc in processes:
-                        proc.terminate()
-                    raise
-                self._finish(job, outputs, earlier[job.name] + seconds)
-        finally:
-            pool.shutdown(wait=True)
+    def archived_only(self) -> dict[Path, dict]:
+        """The archive's manifests (path: manifest) of jobs not finished under ``out`` whose keys are the
+        current plan's (a job dropped from the scale, or made under other inputs, is not counted)."""
+        if self.archive is None or not (self.archive / "manifests").is_dir():
+            return {}
+        keys = {(j.stage, j.name): j.key for j in self.plan(STAGES[:-1])}  # publish's own job asks for these
+        local = {(m["stage"], m["job"]) for _, m in manifests(self.out, STAGES)}
+        return {path: m for path, m in manifests(self.archive, STAGES)
+                if (m["stage"], m["job"]) not in local and keys.get((m["stage"], m["job"])) == m["key"]}
 
 
 def _scored_checkpoint(identity: Path) -> str | None:
@@ -559,54 +441,6 @@ def _scored_checkpoint(identity: Path) -> str | None:
     if not identity.is_file():
         return None
     return (json.loads(identity.read_text()).get("policy") or {}).get("checkpoint_sha256")
-
-
-def _timed(fn: Callable, *args) -> tuple[dict, float]:
-    """``fn(*args)`` and the seconds it took (in a worker process, so each job's cost is its own)."""
-    t0 = time.monotonic()
-    return fn(*args), time.monotonic() - t0
-
-
-def _now() -> str:
-    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
-
-
-def _copy(src: Path, dst: Path) -> None:
-    """A file or a folder (merged into an existing one)."""
-    dst.parent.mkdir(parents=True, exist_ok=True)
-    if src.is_dir():
-        shutil.copytree(src, dst, dirs_exist_ok=True)
-    else:
-        shutil.copy2(src, dst)
-
-
-def _manifests(root: Path):
-    """(path, manifest) of every finished job under ``root``, in stage order."""
-    order = {s: i for i, s in enumerate(STAGES)}
-    paths = [p for p in (root / "manifests").glob("*/*.json") if not p.name.endswith(".started.json")]
-    for path in sorted(paths, key=lambda p: (order.get(p.parent.name, len(STAGES)), p.name)):
-        yield path, json.loads(path.read_text())
-
-
-def _finished_manifests(pipe: Pipeline) -> list[dict]:
-    """Every finished job's manifest under ``out``, and the archive's for jobs not finished here (a fresh
-    machine does not restore what it does not need: a trained baseline, the dataset), in stage order."""
-    here = {(m["stage"], m["job"]): m for _, m in _manifests(pipe.out)}
-    for m in _archived_only(pipe).values():
-        here[(m["stage"], m["job"])] = m
-    order = {s: i for i, s in enumerate(STAGES)}
-    return sorted(here.values(), key=lambda m: (order.get(m["stage"], len(STAGES)), m["job"]))
-
-
-def _archived_only(pipe: Pipeline) -> dict[Path, dict]:
-    """The archive's manifests (path: manifest) of jobs not finished under ``out`` whose keys are the
-    current plan's (a job dropped from the scale, or made under other inputs, is not counted)."""
-    if pipe.archive is None or not (pipe.archive / "manifests").is_dir():
-        return {}
-    keys = {(j.stage, j.name): j.key for j in pipe.plan(STAGES[:-1])}  # publish's own job asks for these
-    local = {(m["stage"], m["job"]) for _, m in _manifests(pipe.out)}
-    return {path: m for path, m in _manifests(pipe.archive)
-            if (m["stage"], m["job"]) not in local and keys.get((m["stage"], m["job"])) == m["key"]}
 
 
 # ---- what the jobs do (module level: the demonstrations run them in worker processes) ----------------
@@ -715,131 +549,3 @@ def _evaluate(policy: str, objects: list, seeds: int, trials: int, workers: int,
     return dict(per_object=per, records=f"evaluation/records/{label}.jsonl",
                 portable=[f"evaluation/records/{label}.jsonl", f"evaluation/records/{label}.identity.json",
                           f"evaluation/runs/{label}.json"])
-
-
-# ---- the plan and the costs ----------------------------------------------------------------------------
-def _hours(seconds: float) -> str:
-    if seconds >= 100 * 3600:
-        return f"{seconds / 3600:,.0f} h"
-    return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
-
-
-def _config_line(job: Job) -> str:
-    i = job.inputs
-    if job.stage in ("specialists", "multitask"):
-        r = i["recipe"]
-        return (f"{r['updates']} updates x {r['num_envs']} envs x {r['rollout_steps']} steps, lr {r['lr']:g}"
-                f"{' (linear)' if r.get('lr_schedule') == 'linear' else ''}, {r['sim_backend']}; select on "
-                f"{i['selection_trials']} training-seed trials per object")
-    if job.stage == "demonstrations":
-        return f"{i['per_object']} verified (5 verification rollouts), at most {i['max_candidates']} candidates"
-    if job.stage == "baselines":
-        t = i["config"]["train"]
-        return f"{i['config']['name']} ({i['config']['scale']}): {t['steps']} steps x batch {t['batch_size']}, seed {t['seed']}"
-    if job.stage == "evaluation":
-        return f"{len(i['objects'])} objects x {i['seeds']} seed(s) x {i['trials']} trials"
-    return ""
-
-
-def _share(pipe: Pipeline, job: Job) -> float:
-    """A job's part of the plan's wall time: the demonstrations stage runs ``workers`` objects at a time."""
-    return job.projected_s / (pipe.scale.workers if job.stage == "demonstrations" else 1)
-
-
-def format_plan(pipe: Pipeline, jobs: list[Job]) -> str:
-    """Every stage and job with its configuration and projected cost (single-process stages add up;
-    the demonstrations stage runs ``workers`` objects at a time)."""
-    s = pipe.scale
-    lines = [f"# Reproduction plan: scale {s.name}", "", *[f"- {n}" for n in s.notes], "",
-             f"Projected from {pipe.rates_source}.", "",
-             "| stage | job | configuration | projected | status |", "|---|---|---|---|---|"]
-    total, by_stage = 0.0, {}
-    for j in jobs:
-        share = _share(pipe, j)
-        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + share
-        total += share
-        status = "done" if pipe.is_done(j) else (f"after {j.waits_for}" if j.waits_for else "to run")
-        lines.append(f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} | {status} |")
-    lines += ["", "| stage | projected |", "|---|---|"]
-    lines += [f"| {k} | {_hours(v)} |" for k, v in by_stage.items()]
-    lines += [f"| **total** | **{_hours(total)}** |", ""]
-    if s.name == "paper":
-        lines += [_paper_gpu_note(pipe), ""]
-    return "\n".join(lines)
-
-
-def _paper_gpu_note(pipe: Pipeline) -> str:
-    from unidex_bench.reproduction.scales import PAPER_GPU_SPECIALISTS_AND_COLLECTION_H
-
-    measured = pipe.rates != RATES
-    return ((f"These are the paper's sizes at {pipe.rates_source}. " if measured else
-             "These are the paper's sizes at this repository's 2-core CPU rates, which no GPU run has replaced: "
-             "physx_cuda and the zoo on a GPU have not been measured here. Measure the rates on the GPU machine "
-             "(`python benchmarks/measure_rates.py --scale paper --out rates.json`) and project with "
-             "`unidex-bench reproduce --scale paper --dry-run --rates rates.json`. ") +
-            f"The paper reports about {PAPER_GPU_SPECIALISTS_AND_COLLECTION_H:.0f} h on one RTX 5090 for the ten "
-            "specialists and their rollouts together.")
-
-
-def format_revision(pipe: Pipeline, added: list[Job]) -> str:
-    """Jobs added to the scale after its plan was written, and what they add to the budget."""
-    lines = [f"## Revision {_now()[:10]}: {len(added)} jobs added after the plan was written", "",
-             "| stage | job | configuration | projected |", "|---|---|---|---|"]
-    lines += [f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} |" for j in added]
-    extra = sum(_share(pipe, j) for j in added)
-    total = sum(_share(pipe, j) for j in pipe.plan())
-    lines += ["", f"They add {_hours(extra)}; the whole plan is now {_hours(total)} (before early stopping).", ""]
-    return "\n".join(lines)
-
-
-def format_costs(pipe: Pipeline) -> str:
-    """The budget against what each finished job cost, and from it the paper scale's cost."""
-    lines = [f"# Reproduction costs: scale {pipe.scale.name}", "", "| stage | job | projected | measured | ratio |",
-             "|---|---|---|---|---|"]
-    measured, projected, floors = {}, {}, False
-    for m in _finished_manifests(pipe):
-        # a run stopped by a signal that left no time behind (before `reproduce` caught SIGTERM) recorded
-        # less than it cost: the training's own clock, kept across resumes, bounds it from below
-        wall, floor = _measured_wall(m)
-        floors |= floor
-        ratio = f"{wall / m['projected_s']:.2f}" if m.get("projected_s") else "-"
-        lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {'>= ' if floor else ''}{_hours(wall)} | "
-                     f"{'>= ' if floor else ''}{ratio} |")
-        measured[m["stage"]] = measured.get(m["stage"], 0.0) + wall
-        projected[m["stage"]] = projected.get(m["stage"], 0.0) + m["projected_s"]
-    if floors:
-        lines += ["", "`>=`: the job's recorded wall time was less than its training's own clock (a part of it was stopped "
-                  "by a signal that did not record its time); the training clock is shown, a lower bound."]
-    if pipe.scale.name != "paper" and measured:
-        lines += ["", *_paper_projection(pipe, measured, projected)]
-    return "\n".join(lines) + "\n"
-
-
-def _measured_wall(manifest: dict) -> tuple[float, bool]:
-    """A finished job's wall seconds, and whether they are a lower bound (its training clock)."""
-    wall, train = manifest["wall_s"], (manifest.get("outputs") or {}).get("train_wall_s") or 0.0
-    return (train, True) if train > wall else (wall, False)
-
-
-def _paper_projection(pipe: Pipeline, measured: dict, projected: dict) -> list[str]:
-    """The paper scale's plan at the same rates, each stage corrected by what this scale's finished jobs
-    measured against their projection (stages with none finished: uncorrected)."""
-    from unidex_bench.reproduction.scales import get_scale
-
-    paper = Pipeline(get_scale("paper"), pipe.out / "paper-projection-not-written", rates=pipe.rates,
-                     rates_source=pipe.rates_source)
-    by_stage: dict[str, float] = {}
-    for j in paper.plan():
-        by_stage[j.stage] = by_stage.get(j.stage, 0.0) + _share(paper, j)
-    lines = ["## The paper scale from these costs", "",
-             "`--scale paper`'s jobs at the same rates, times the measured / projected ratio of this scale's finished "
-             "jobs in that stage (1 where none has finished).", "",
-             "| stage | measured / projected here | paper scale at these rates |", "|---|---|---|"]
-    total = 0.0
-    for stage, seconds in by_stage.items():
-        ratio = measured[stage] / projected[stage] if projected.get(stage) else None
-        cost = seconds * (ratio if ratio else 1.0)
-        total += cost
-        lines.append(f"| {stage} | {'-' if ratio is None else f'{ratio:.2f}'} | {_hours(cost)} |")
-    lines += [f"| **total** | | **{_hours(total)}** |", "", _paper_gpu_note(paper)]
-    return lines

@@ -1,0 +1,213 @@
+"""Resumable jobs with manifests: the engine under ``unidex-bench reproduce``.
+
+A job's *inputs* are hashed into its key. A finished job writes ``manifests/<stage>/<job>.json`` with its
+key, its outputs, its wall time and the code's provenance, and is skipped while the key is unchanged and
+its outputs exist; a started one keeps ``<job>.started.json`` (its key and the time spent so far). A job
+whose inputs changed moves its old outputs aside (``stale/<path>.stale-<key>``) and starts again. With an
+archive (a folder committed with the repository), each finished job's portable files and manifest are
+copied there, and a fresh machine restores them. Which stages exist and what their jobs do is the
+caller's (``pipeline``: Table 4.1's).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import shutil
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable
+
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
+
+
+@dataclass
+class Job:
+    """One unit of a stage. ``inputs`` decide its key; ``fn(*args)`` does the work (resumable) and returns
+    its outputs (JSON); ``paths`` are the files or folders it writes, moved aside when its inputs change."""
+
+    stage: str
+    name: str
+    inputs: dict
+    fn: Callable | None
+    args: tuple = ()
+    paths: tuple = ()
+    projected_s: float = 0.0
+    waits_for: str | None = None  # an upstream stage not finished yet: inputs not known, the job cannot run
+
+    @property
+    def key(self) -> str:
+        return hashlib.sha256(json.dumps(self.inputs, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
+class JobRunner:
+    """Runs jobs under ``self.out`` with their manifests (and ``self.archive``, where set), logging through
+    ``self.log``. A subclass gives ``stage_order`` (the stages, in order) and ``stage_command(stage)`` (how
+    a user runs one stage, named when a job waits for it)."""
+
+    out: Path
+    archive: Path | None
+    log: Callable[[str], None]
+    stage_order: tuple = ()
+
+    def stage_command(self, stage: str) -> str:
+        return f"the {stage} stage"
+
+    def manifest_path(self, job: Job, started: bool = False, root: Path | None = None) -> Path:
+        return Path(root or self.out) / "manifests" / job.stage / (f"{job.name}.started.json" if started else f"{job.name}.json")
+
+    def finished(self, stage: str, name: str) -> dict | None:
+        """The manifest of a finished job under ``out``, or None."""
+        path = self.out / "manifests" / stage / f"{name}.json"
+        return json.loads(path.read_text()) if path.is_file() else None
+
+    def is_done(self, job: Job) -> bool:
+        m = self.finished(job.stage, job.name)
+        return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)
+
+    def restore_jobs(self) -> int:
+        """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
+        if self.archive is None or not (self.archive / "manifests").is_dir():
+            return 0
+        restored = 0
+        for path, m in manifests(self.archive, self.stage_order):
+            here = self.out / "manifests" / m["stage"] / path.name
+            if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
+                continue
+            started = here.with_name(path.name[: -len(".json")] + ".started.json")
+            if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
+                continue  # a run under other inputs is in progress here: its files are not overwritten
+            portable = m.get("portable") or []
+            if not portable or not all(restorable(self.archive / "files" / rel) for rel in portable):
+                continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
+            for rel in portable:  # weights pruned to the artifact budget come back from git history
+                copy_with_pruned(self.archive / "files" / rel, self.out / rel, copy_path)
+            here.parent.mkdir(parents=True, exist_ok=True)
+            atomic_write_text(here, path.read_text())
+            restored += 1
+        return restored
+
+    def begin_job(self, job: Job) -> float:
+        """Checks, moves aside what changed inputs made, records the start; returns earlier wall seconds."""
+        if job.waits_for:
+            raise ValueError(f"{job.stage}/{job.name} needs the {job.waits_for} stage finished first; run "
+                               f"{self.stage_command(job.waits_for)}")
+        started = self.manifest_path(job, started=True)
+        before = json.loads(started.read_text()) if started.is_file() else None
+        done = self.finished(job.stage, job.name)
+        stale = before["key"] if before and before["key"] != job.key else (
+            done["key"] if done and done["key"] != job.key else None)
+        if stale:  # the inputs changed: what the old inputs made is kept aside, not resumed into
+            self.move_aside(job, stale, "inputs changed")
+        resumed = before is not None and before["key"] == job.key
+        atomic_write_text(started, json.dumps(dict(key=job.key, inputs=job.inputs, started=now()), indent=1, default=str))
+        return float(before.get("wall_s", 0.0)) if resumed else 0.0
+
+    def move_aside(self, job: Job, key: str, why: str) -> None:
+        """What ``job`` made under ``key`` goes under stale/ (outside the folders later stages read, the
+        dataset's say), and its manifest is removed, so it runs again."""
+        for rel in job.paths:
+            p = self.out / rel
+            if p.exists():
+                aside = self.out / "stale" / f"{rel}.stale-{key}"
+                aside.parent.mkdir(parents=True, exist_ok=True)
+                p.rename(aside)
+                self.log(f"{job.stage}/{job.name}: {why}; moved {rel} aside to {aside.relative_to(self.out)}")
+        self.manifest_path(job).unlink(missing_ok=True)
+        archived = self.manifest_path(job, root=self.archive) if self.archive is not None else None
+        if archived is not None and archived.is_file() and json.loads(archived.read_text())["key"] == key:
+            archived.unlink()  # nor is it restored from the archive (on this machine or a fresh one)
+
+    def finish_job(self, job: Job, outputs: dict, wall_s: float) -> dict:
+        from unidex_bench.utils.provenance import provenance
+
+        # portable: what restores the job on another machine; record_files: archived for the record, not
+        # restored (a job's own outputs may use any other name, e.g. a collection's "kept" count)
+        portable = [p for p in outputs.pop("portable", []) if (self.out / p).exists()]
+        record_files = [p for p in outputs.pop("record_files", []) if (self.out / p).exists()]
+        manifest = dict(stage=job.stage, job=job.name, key=job.key, inputs=job.inputs, outputs=outputs,
+                        portable=portable, record_files=record_files, wall_s=round(wall_s, 1), projected_s=round(job.projected_s, 1),
+                        finished=now(), code=provenance())
+        text = json.dumps(manifest, indent=1, default=str)
+        atomic_write_text(self.manifest_path(job), text)
+        self.manifest_path(job, started=True).unlink(missing_ok=True)
+        if self.archive is not None:
+            for rel in portable + record_files:
+                copy_path(self.out / rel, self.archive / "files" / rel)
+            atomic_write_text(self.manifest_path(job, root=self.archive), text)
+        return outputs
+
+    def run_job(self, job: Job) -> dict:
+        if self.is_done(job):
+            return self.finished(job.stage, job.name)["outputs"]
+        earlier = self.begin_job(job)
+        t0 = time.monotonic()
+        try:
+            outputs = job.fn(*job.args)
+        except BaseException:  # interrupted or failed: keep the time spent, for the cost report
+            self.record_wall(job, earlier + time.monotonic() - t0)
+            raise
+        return self.finish_job(job, outputs, earlier + time.monotonic() - t0)
+
+    def record_wall(self, job: Job, wall_s: float) -> None:
+        started = self.manifest_path(job, started=True)
+        if started.is_file():
+            atomic_write_text(started, json.dumps(dict(json.loads(started.read_text()), wall_s=round(wall_s, 1)), indent=1))
+
+    def run_parallel(self, jobs: list[Job], workers: int) -> None:
+        """Run ``jobs`` side by side in ``workers`` processes, finishing them in order."""
+        from concurrent.futures import ProcessPoolExecutor
+        import multiprocessing as mp
+
+        earlier = {job.name: self.begin_job(job) for job in jobs}  # raises first for a job that waits
+        t0 = time.monotonic()
+        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"))
+        try:
+            futures = {job.name: pool.submit(timed, job.fn, *job.args) for job in jobs}
+            for job in jobs:  # manifests in order; each job's wall is its own, in its worker
+                try:
+                    outputs, seconds = futures[job.name].result()
+                except BaseException:  # the stage's time so far, split among the jobs it ran side by side
+                    share = (time.monotonic() - t0) * min(workers, len(jobs)) / len(jobs)
+                    for j in jobs:
+                        if not self.is_done(j):
+                            self.record_wall(j, earlier[j.name] + share)
+                    # stopped or failed: the queued jobs are cancelled and the running ones stopped (each
+                    # resumes from its shards), instead of running the whole queue out before exiting
+                    processes = list((getattr(pool, "_processes", None) or {}).values())
+                    pool.shutdown(wait=False, cancel_futures=True)
+                    for proc in processes:
+                        proc.terminate()
+                    raise
+                self.finish_job(job, outputs, earlier[job.name] + seconds)
+        finally:
+            pool.shutdown(wait=True)
+
+
+def timed(fn: Callable, *args) -> tuple[dict, float]:
+    """``fn(*args)`` and the seconds it took (in a worker process, so each job's cost is its own)."""
+    t0 = time.monotonic()
+    return fn(*args), time.monotonic() - t0
+
+
+def now() -> str:
+    return time.strftime("%Y-%m-%dT%H:%M:%S%z")
+
+
+def copy_path(src: Path, dst: Path) -> None:
+    """A file or a folder (merged into an existing one)."""
+    dst.parent.mkdir(parents=True, exist_ok=True)
+    if src.is_dir():
+        shutil.copytree(src, dst, dirs_exist_ok=True)
+    else:
+        shutil.copy2(src, dst)
+
+
+def manifests(root: Path, stages: tuple):
+    """(path, manifest) of every finished job under ``root``, in the order of ``stages``."""
+    order = {s: i for i, s in enumerate(stages)}
+    paths = [p for p in (root / "manifests").glob("*/*.json") if not p.name.endswith(".started.json")]
+    for path in sorted(paths, key=lambda p: (order.get(p.parent.name, len(stages)), p.name)):
+        yield path, json.loads(path.read_text())
