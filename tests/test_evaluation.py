@@ -2,6 +2,7 @@ import json
 import os
 import shutil
 import subprocess
+import sys
 import threading
 import time
 from dataclasses import dataclass
@@ -227,6 +228,17 @@ def test_checkpoints_load_without_pickle_and_malformed_ones_say_why(tmp_path):
         load_checkpoint(tmp_path / "bad")
     with pytest.raises(ValueError, match="unknown policy 'nope'"):
         load_policy("nope")
+
+
+def test_an_entry_point_in_the_working_directory_loads_as_module_factory(tmp_path, monkeypatch):
+    (tmp_path / "my_zero_policy.py").write_text(
+        "from unidex_bench.evaluation.policy import ReferenceReplayPolicy\n"
+        "def make_policy():\n    return ReferenceReplayPolicy()\n")
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(sys, "path", [p for p in sys.path if p not in ("", str(tmp_path))])
+    assert load_policy("my_zero_policy:make_policy").name == "reference_replay"
+    with pytest.raises(ValueError, match="cannot load the entry point 'my_zero_policy:nothing'"):
+        load_policy("my_zero_policy:nothing")
 
 
 def test_a_checkpoint_submission_that_acts_badly_fails_its_trials_and_one_that_cannot_load_records_nothing(tmp_path, capsys):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import importlib
 import json
+import os
+import sys
 from pathlib import Path
 
 import numpy as np
@@ -154,6 +156,10 @@ def load_policy(spec: str, timeout: float = 30.0) -> Policy:
         return load_checkpoint(Path(spec))
     if ":" in spec:
         module, _, factory = spec.partition(":")
+        # a module in the working directory imports as `python -m` would import it (as uvicorn's app-dir
+        # does); kept on the path, which spawned workers inherit
+        if os.getcwd() not in sys.path:
+            sys.path.insert(0, os.getcwd())
         try:
             policy = getattr(importlib.import_module(module), factory)()
         except (ImportError, AttributeError) as e:
