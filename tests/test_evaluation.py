@@ -456,3 +456,9 @@ def test_the_policy_inside_each_worker_gives_a_single_process_records_trial_for_
     assert not any(recs[t.key]["success_once"] for t in faults.values())
     assert recs[ts[0].key]["error"] is None
     assert len(load_records(tmp_path / "crash.jsonl")) == 6 == len((tmp_path / "crash.jsonl").read_text().splitlines())
+
+
+def test_every_row_of_a_chart_gets_its_own_colour():
+    for n in (1, 10, 11, 12, 20, 21, 30):  # Fig. 3 of the cpu reproduction has 12 rows
+        colours = [tuple(round(c, 6) for c in colour[:3]) for colour in res.row_colours(n)]
+        assert len(colours) == n and len(set(colours)) == n

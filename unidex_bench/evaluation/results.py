@@ -128,6 +128,18 @@ def write_tables(df: pd.DataFrame, stem: Path) -> list[Path]:
     return out
 
 
+def row_colours(n: int) -> list:
+    """``n`` distinct colours, one per row: matplotlib's tab10 up to 10 rows (its default cycle, which
+    repeats from the eleventh), tab20 up to 20, evenly spaced on turbo beyond."""
+    import matplotlib
+
+    if n <= 10:
+        return list(matplotlib.colormaps["tab10"].colors[:n])
+    if n <= 20:
+        return list(matplotlib.colormaps["tab20"].colors[:n])
+    return [matplotlib.colormaps["turbo"](i / (n - 1)) for i in range(n)]
+
+
 def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success per object") -> Path:
     """Fig. 3 style: grouped bars per object, one colour per policy, Wilson 95% whiskers."""
     import matplotlib
@@ -139,11 +151,12 @@ def bar_chart(tables: dict[str, pd.DataFrame], path: Path, title: str = "Success
     width = 0.8 / max(1, len(tables))
     fig, ax = plt.subplots(figsize=(max(6, 0.9 * len(objects) + 2), 4))
     x = np.arange(len(objects))
+    colours = row_colours(len(tables))
     for i, (name, t) in enumerate(tables.items()):
         t = t.set_index("object_id").loc[objects]
         rate = 100 * t["rate"].to_numpy()
         err = np.clip(np.stack([rate - 100 * t["ci_low"].to_numpy(), 100 * t["ci_high"].to_numpy() - rate]), 0, None)
-        ax.bar(x + (i - (len(tables) - 1) / 2) * width, rate, width, yerr=err, capsize=2,
+        ax.bar(x + (i - (len(tables) - 1) / 2) * width, rate, width, yerr=err, capsize=2, color=colours[i],
                label=f"{name} ({100 * t['rate'].mean():.1f}%)")
     ax.set_xticks(x, [o.split("_", 1)[1] if o[:3].isdigit() else o for o in objects], rotation=40, ha="right")
     ax.set_ylabel("success (%)")
