@@ -262,3 +262,16 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     # and per reference of the set: which references each checkpoint lifts
     refs = by["last"]["per_reference"][OBJ]
     assert sum(n for _, n in refs.values()) == 2 and sum(k for k, _ in refs.values()) == by["last"]["successes"]
+
+
+def test_a_resume_is_refused_under_any_other_configuration_and_the_difference_named(tmp_path):
+    from unidex_bench.runs.run_dir import check_resumable
+
+    check_resumable(tmp_path, {"lr": 1e-3, "model": {"hidden": [32]}}, {"lr": 1e-3, "model": {"hidden": [32]}})
+    for saved, config, named in (({"a": 1}, {"a": 1, "init_actor_sha256": None}, "init_actor_sha256: (absent) -> None"),
+                                 ({"weights": {}}, {"weights": None}, "weights: {} -> None"),
+                                 ({"model": {"x": None}}, {"model": None}, "model.x: None -> (absent)"),
+                                 ({"train": {"steps": 3}}, {"train": {"steps": 4}}, "train.steps: 3 -> 4")):
+        with pytest.raises(ValueError, match="another configuration") as refused:
+            check_resumable(tmp_path, saved, config)
+        assert named in str(refused.value)

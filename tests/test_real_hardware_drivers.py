@@ -62,7 +62,8 @@ def blocked(monkeypatch):
 
 
 def test_importing_the_module_needs_no_hardware_library(blocked, monkeypatch):
-    monkeypatch.delitem(sys.modules, "unidex_bench.real.hardware")
+    for name in [n for n in sys.modules if n == "unidex_bench.real.hardware" or n.startswith("unidex_bench.real.hardware.")]:
+        monkeypatch.delitem(sys.modules, name)  # the package and every driver module run again under the blocker
     module = importlib.import_module("unidex_bench.real.hardware")
     assert blocked.attempts == []
     assert set(module.HARDWARE_DRIVERS) == set(SPECS)

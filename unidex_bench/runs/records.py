@@ -28,21 +28,31 @@ def identity_hash(identity: dict) -> str:
 
 
 def flatten(d, prefix: str = "") -> dict:
-    """A nested dict as one level of dotted keys ("task.version": 4)."""
+    """A nested dict as one level of dotted keys ("task.version": 4); an empty dict is a value."""
     out = {}
     for k, v in (d.items() if isinstance(d, dict) else []):
         key = f"{prefix}{k}"
-        if isinstance(v, dict):
+        if isinstance(v, dict) and v:
             out.update(flatten(v, key + "."))
         else:
             out[key] = v
     return out
 
 
+class _Absent:
+    def __repr__(self) -> str:
+        return "(absent)"
+
+
+_ABSENT = _Absent()
+
+
 def differences(old: dict, new: dict) -> list[str]:
-    """The dotted keys in which two nested dicts differ, as "key: old -> new"."""
+    """The dotted keys in which two nested dicts differ, as "key: old -> new" (a key only one has reads
+    "(absent)" on the other side, never as None)."""
     a, b = flatten(old), flatten(new)
-    return [f"{k}: {a.get(k)!r} -> {b.get(k)!r}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+    return [f"{k}: {a.get(k, _ABSENT)!r} -> {b.get(k, _ABSENT)!r}" for k in sorted(set(a) | set(b))
+            if a.get(k, _ABSENT) != b.get(k, _ABSENT)]
 
 
 def identity_path(records_path: Path) -> Path:

@@ -13,8 +13,8 @@ from unidex_bench.runs.records import differences
 def check_resumable(out: Path, saved: dict, config: dict, what: str = "configuration") -> None:
     """Refuse to continue the run in ``out`` (saved with ``saved``) under another ``config``, naming the
     differences; both are the settings a resume must share (what may change between sessions left out)."""
-    diffs = differences(saved, config)
-    if diffs:
+    if saved != config:
+        diffs = differences(saved, config) or [f"{type(saved).__name__} -> {type(config).__name__}"]
         raise ValueError(f"{out} holds a run with another {what}; use another --out, or the same "
                          f"{what} to resume it. Differences: {'; '.join(diffs)}")
 
