@@ -289,24 +289,27 @@ def test_the_front_page_lists_every_board_and_puts_private_runs_first(tmp_path):
     from unidex_bench.leaderboards.front_page import is_front, write_front_page
     from unidex_bench.paths import REPO_ROOT
 
-    def run(board, name, seed_set, successes):
+    def run(board, name, seed_set, successes, task_version=4):
         folder = tmp_path / "leaderboards" / board
         (folder / "runs").mkdir(parents=True, exist_ok=True)
         per_object = [dict(object_id=OBJ, successes=successes, trials=10)]
         (folder / "runs" / f"{name}.json").write_text(json.dumps(dict(
             run=name, policy=dict(name="reference_replay", spec="reference_replay"), per_object=per_object,
-            groups=dict(overall=successes / 10), config=dict(seeds=1, trials_per_seed=10, task=dict(version=4),
+            groups=dict(overall=successes / 10), config=dict(seeds=1, trials_per_seed=10, task=dict(version=task_version),
                                                             protocol=dict(version=3, seed_set=seed_set)))))
         return folder
 
     (run("zoo", "public_row", "public", 7) / "HOW.md").write_text("# The zoo's board\n")
     run("organizer", "private_row", "private:0123abcd", 4)
     run("reproduction/cpu/archive/files/evaluation", "archived_copy", "public", 1)
+    run("task_versions", "replay_v3", "public", 5, task_version=3)
     (tmp_path / "leaderboards" / "bins").mkdir()
     (tmp_path / "leaderboards" / "bins" / "HOW.md").write_text("# Success by placement\n")
     text = write_front_page(tmp_path).read_text()
     assert "- `bins`: Success by placement" in text and "- `zoo`" not in text  # a measurement, not a board
     trusted, public = text.split("## Every published run")
+    public, history = public.split("## History: runs on earlier task versions")
+    assert "replay_v3" in history and "replay_v3" not in public and "public_row" not in history
     assert "private_row" in trusted and "public_row" not in trusted and "None yet" not in trusted
     assert "### `zoo`: The zoo's board" in public and "70" in public and "[39.7, 89.2]" in public
     assert "archived_copy" not in text  # the reproduction archive's copies are not published rows

@@ -4,7 +4,8 @@ It is written from what the boards hold: the cpu reproduction's Table 4.1 (``tab
 every published run file (``leaderboards/**/runs/*.json``; the reproduction archive's copies are left
 out), one row per run with its macro success rate, pooled 95% Wilson interval, task and protocol
 versions, seed set and whether its artifact can be re-run (the inventory of ``artifacts.py``). Private
-runs, the only scores no submission could have trained on, come first. The root board's own runs
+runs, the only scores no submission could have trained on, come first; then the current task version's
+boards; runs on earlier task versions under a history heading. The root board's own runs
 (``leaderboards/runs``) are one board among the others; its ``index.html`` is still that board's page.
 """
 
@@ -18,6 +19,7 @@ from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.leaderboards.artifacts import inventory
 from unidex_bench.leaderboards.board import is_private, protocol_label, reference_label, task_label
 from unidex_bench.paths import REPO_ROOT, atomic_write_text
+from unidex_bench.tasks.versions import TASK_VERSION
 
 TABLE_4_1 = Path("leaderboards/reproduction/cpu/tables/table_4_1.json")
 
@@ -128,16 +130,19 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
         "None yet. A private run's trials come from the organizer's secret (`evaluate --seed-set private:FILE`), "
         "so no submission can have seen them; every row below is on the published seeds, which a submission "
         "could in principle have trained on.", ""]
-    lines += ["## Every published run (public seeds)", "",
+    current = f"v{TASK_VERSION}"
+    public = [r for r in rows if not r["private"]]
+    lines += [f"## Every published run on the current task ({current}, public seeds)", "",
               "Macro = unweighted mean over the run's objects; the interval is the pooled Wilson 95% interval over "
               "its trials. Rows of different task versions, protocol versions or reference sets are never pooled. "
               "`artifact`: whether the policy can be re-run (`ARTIFACTS.md`).", ""]
-    public = [r for r in rows if not r["private"]]
-    for board in sorted({r["board"] for r in public}, key=_order):
-        mine = [r for r in public if r["board"] == board]
-        title = _title(root / "leaderboards" / board, root)
-        name = "the root board, `runs/`" if board == "." else f"`{board}`"
-        lines += [f"### {name}" + (f": {title}" if title else ""), "", _runs_table(pd, mine), ""]
+    lines += _board_sections(pd, [r for r in public if r["task"] == current], root)
+    older = [r for r in public if r["task"] != current]
+    if older:
+        lines += ["## History: runs on earlier task versions", "",
+                  f"Scored on task versions before {current} (`CHANGELOG.md` says what each changed), kept with "
+                  "their records; never pooled with the rows above.", ""]
+        lines += _board_sections(pd, older, root)
     analyses = _analyses(root)
     if analyses:
         lines += ["## Measurements from the records", "",
@@ -147,6 +152,17 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
     out = root / "leaderboards" / "README.md"
     atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
     return out
+
+
+def _board_sections(pd, rows: list[dict], root: Path) -> list[str]:
+    """One table per board (most read first), each under its board's title."""
+    lines = []
+    for board in sorted({r["board"] for r in rows}, key=_order):
+        title = _title(root / "leaderboards" / board, root)
+        name = "the root board, `runs/`" if board == "." else f"`{board}`"
+        lines += [f"### {name}" + (f": {title}" if title else ""), "",
+                  _runs_table(pd, [r for r in rows if r["board"] == board]), ""]
+    return lines
 
 
 def _runs_table(pd, rows: list[dict]) -> str:
