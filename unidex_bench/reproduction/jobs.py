@@ -67,9 +67,14 @@ class JobRunner:
         m = self.finished(job.stage, job.name)
         return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)
 
+    @property
+    def has_archive(self) -> bool:
+        """Whether an archive is set and holds manifests (a new archive holds none yet)."""
+        return self.archive is not None and (self.archive / "manifests").is_dir()
+
     def restore_jobs(self) -> int:
         """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
-        if self.archive is None or not (self.archive / "manifests").is_dir():
+        if not self.has_archive:
             return 0
         restored = 0
         for path, m in manifests(self.archive, self.stage_order):

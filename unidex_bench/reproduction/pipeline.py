@@ -58,7 +58,7 @@ class Pipeline(JobRunner):
     def restore(self) -> int:
         """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``), and the card of
         a dataset collected on another machine; returns how many jobs."""
-        if self.archive is None or not (self.archive / "manifests").is_dir():
+        if not self.has_archive:
             return 0
         restored = self.restore_jobs()
         if not self._dataset_complete():  # the card of the dataset collected on another machine, for publishing
@@ -428,7 +428,7 @@ class Pipeline(JobRunner):
     def archived_only(self) -> dict[Path, dict]:
         """The archive's manifests (path: manifest) of jobs not finished under ``out`` whose keys are the
         current plan's (a job dropped from the scale, or made under other inputs, is not counted)."""
-        if self.archive is None or not (self.archive / "manifests").is_dir():
+        if not self.has_archive:
             return {}
         keys = {(j.stage, j.name): j.key for j in self.plan(STAGES[:-1])}  # publish's own job asks for these
         local = {(m["stage"], m["job"]) for _, m in manifests(self.out, STAGES)}
