@@ -390,6 +390,12 @@ class CrashOnSeed:
     its own process, hangs, answers NaN or the wrong shape, or raises."""
     name, obs_mode, control_mode, action_dim = "crash_on_seed", "state", "pd_wrist_fingertip_residual", 18
 
+    def __init__(self):
+        import multiprocessing
+        import time
+        if multiprocessing.parent_process() is not None:  # a slow start, in the workers only
+            time.sleep(float(os.environ.get("START_DELAY_S", "0")))
+
     def reset(self, num_envs, keys=None):
         faults = dict(item.split("=") for item in os.environ["FAULT_KEYS"].split(","))
         self.fault = faults.get(str(list(keys or [None])[0]))
@@ -447,15 +453,22 @@ def test_the_policy_inside_each_worker_gives_a_single_process_records_trial_for_
     monkeypatch.setenv("FAULT_KEYS", ",".join(f"{trial_key(secret, t.seed)}={f}" for f, t in faults.items()))
     spec = "crashing_policy:CrashOnSeed"
     recs = evaluate_in_workers(dict(spec=spec), prepare_policy(spec), ts, tmp_path / "crash.jsonl", workers=2,
-                               progress=False, key_secret=secret, trial_timeout_s=3.0)
+                               progress=False, key_secret=secret, trial_timeout_s=8.0)
     assert set(recs) == {t.key for t in ts}
     errors = {f: recs[t.key]["error"] or "" for f, t in faults.items()}
     assert errors["crash"] == "worker process died running this trial alone"
-    assert errors["hang"].startswith("the trial did not finish within 3 s")
+    assert errors["hang"].startswith("the trial did not finish within 8 s")
     assert "NaN" in errors["nan"] and "shape" in errors["shape"] and "no GPU here" in errors["raise"]
     assert not any(recs[t.key]["success_once"] for t in faults.values())
     assert recs[ts[0].key]["error"] is None
     assert len(load_records(tmp_path / "crash.jsonl")) == 6 == len((tmp_path / "crash.jsonl").read_text().splitlines())
+    # a worker's start (imports, the policy, its scene) is not its first trial's time: a policy slower to
+    # load than the trial limit still has its trial run (one that fails at its first step, by NaN)
+    monkeypatch.setenv("START_DELAY_S", "2.5")
+    nan = faults["nan"]
+    recs = evaluate_in_workers(dict(spec=spec), prepare_policy(spec), [nan], tmp_path / "slow_start.jsonl", workers=1,
+                               progress=False, key_secret=secret, trial_timeout_s=2.0)
+    assert "NaN" in recs[nan.key]["error"]
 
 
 def test_every_row_of_a_chart_gets_its_own_colour():

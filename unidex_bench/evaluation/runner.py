@@ -178,7 +178,7 @@ def _open_records(records_path: Path, trials: list[Trial], identity: dict | None
 def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: int = 2, progress: bool = True,
              device: str = "cpu", gpu_envs: int = 256, identity: dict | None = None,
              references=None, stop_when_decided: bool = True, task_version: int = TASK_VERSION,
-             key_secret: bytes | None = None) -> dict[str, dict]:
+             key_secret: bytes | None = None, simulations: "Simulations | None" = None) -> dict[str, dict]:
     """Run every trial not yet in ``records_path``; returns all records by key.
 
     device "cpu": ``workers`` AsyncVectorEnv processes. device "cuda": ``gpu_envs`` sub-scenes batched in
@@ -188,6 +188,8 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
     the one ``identity`` records; ``task_version`` the task's version, too. ``stop_when_decided``: end each trial once its outcome is decided
     (``EpisodeOutcome``); False: run all EPISODE_STEPS. ``identity`` is checked as ``with_episode_end`` marks it.
     ``key_secret``: the trial-key secret of new records (None: a random one; see ``trial_key_secret``).
+    ``simulations``: keep the CPU simulation open in it for the next call with the same modes (see
+    ``Simulations``); None: it is built for this call and closed at its end.
     """
     import gymnasium as gym
     from tqdm import tqdm
@@ -213,16 +215,48 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
              for _ in range(workers)],
             context="spawn")
 
-    sim = _Simulation(make_venv)
+    if simulations is None:
+        sim = _Simulation(make_venv)
+    else:
+        sim = simulations.get((policy.obs_mode, policy.control_mode, str(references), task_version, workers), make_venv)
     bar = tqdm(total=len(trials), initial=len(trials) - len(todo), desc=f"evaluate {policy.name}", disable=not progress)
     try:
         for object_id, group in _by_object(todo).items():
             _run_group(sim, policy, object_id, group, workers, records_path, done, bar, stop_when_decided)
     finally:
         bar.close()
-        sim.close()
+        if simulations is None:
+            sim.close()
         torch.set_num_threads(threads)
     return done
+
+
+class Simulations:
+    """CPU simulations kept open across ``evaluate`` calls in this process, one per (observation mode,
+    control mode, reference set, task version, worker count): what scores several checkpoints in a row
+    (``select.select_checkpoint``) builds its worker processes and scenes once instead of once per
+    checkpoint (seconds each, more than a checkpoint's few selection trials take). Records do not depend
+    on it: every trial resets a fresh scene from its seed, as the trials of one call do. Use as a context
+    manager; leaving it closes every simulation."""
+
+    def __init__(self):
+        self._open: dict[tuple, _Simulation] = {}
+
+    def get(self, key: tuple, make) -> "_Simulation":
+        if key not in self._open:
+            self._open[key] = _Simulation(make)
+        return self._open[key]
+
+    def close(self) -> None:
+        for sim in self._open.values():
+            sim.close()
+        self._open.clear()
+
+    def __enter__(self) -> "Simulations":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
 
 
 IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` for evaluate_in_workers
@@ -276,8 +310,10 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
             alone = suspects[:1]
             batch = alone or [t for t in todo if t not in suspects]
             size = 1 if alone else workers
-            with ProcessPoolExecutor(size, mp_context=mp.get_context("spawn"), initializer=_worker_start,
-                                     initargs=start) as pool:
+            context = mp.get_context("spawn")
+            with ProcessPoolExecutor(size, mp_context=context, initializer=_worker_start,
+                                     initargs=(*start, context.Barrier(size))) as pool:
+                _wait_until_started(pool, size)
                 # at most one trial per worker in flight, so a death leaves only those trials in doubt
                 queue, pending, lost, broken, started, timed_out = list(batch), {}, [], False, {}, None
                 while (queue or pending) and not lost:
@@ -353,10 +389,31 @@ def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object:
 
 
 def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
-                  stop_when_decided: bool, task_version: int = TASK_VERSION) -> None:
+                  stop_when_decided: bool, task_version: int, started) -> None:
     _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references,
                                                        task_version)
-    _WORKER["stop_when_decided"] = stop_when_decided
+    _WORKER["stop_when_decided"], _WORKER["started"] = stop_when_decided, started
+
+
+# How long a pool's workers may take to import, load the policy and build their env before the trial
+# clocks start anyway (a policy whose constructor hangs then fails its trials by the trial limit).
+WORKER_START_TIMEOUT_S = 600.0
+
+
+def _worker_ready() -> None:
+    """Return once every worker of the pool has started: each blocks on the pool's barrier, so each of the
+    pool's ``size`` ready calls runs in a different worker."""
+    _WORKER["started"].wait(WORKER_START_TIMEOUT_S)
+
+
+def _wait_until_started(pool, size: int) -> None:
+    """Start all of ``pool``'s workers before any trial is submitted, so that a trial's time limit counts
+    the trial alone: a pool starts its workers on demand, and a worker's start (imports, the policy, the
+    env: tens of seconds on a slow machine) would otherwise count against the first trial it runs. A
+    worker that fails to start breaks the pool, which the trial loop handles as a death."""
+    from concurrent.futures import wait
+
+    wait([pool.submit(_worker_ready) for _ in range(size)], timeout=WORKER_START_TIMEOUT_S)
 
 
 def _worker_trial(trial: Trial) -> dict:

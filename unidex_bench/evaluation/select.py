@@ -17,7 +17,7 @@ from pathlib import Path
 
 from unidex_bench.evaluation.protocol import MAX_TRIALS_PER_SEED, TRAIN_SEED_LIMIT, Trial
 from unidex_bench.evaluation.results import per_object, per_reference
-from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+from unidex_bench.evaluation.runner import Simulations, evaluate, evaluation_identity
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text
@@ -46,13 +46,14 @@ def checkpoints(run: Path) -> list[Path]:
 
 
 def score_checkpoint(policy, source: str, label: str, objects, trials: int, out: Path, references, workers: int = 2,
-                     progress: bool = True) -> dict:
+                     progress: bool = True, simulations: Simulations | None = None) -> dict:
     """One checkpoint on the selection trials: records under ``out/records/<label>.jsonl`` (resumable, so
-    a checkpoint scored once, e.g. for early stopping, is not run again by ``select_checkpoint``)."""
+    a checkpoint scored once, e.g. for early stopping, is not run again by ``select_checkpoint``).
+    ``simulations``: reuse the simulation of an earlier call (``runner.Simulations``)."""
     objects = list(objects)
     identity = dict(evaluation_identity(policy, source, objects, references), selection_block=SELECTION_BLOCK)
     recs = evaluate(policy, selection_trials(objects, trials), Path(out) / "records" / f"{label}.jsonl", workers=workers,
-                    progress=progress, identity=identity, references=references)
+                    progress=progress, identity=identity, references=references, simulations=simulations)
     k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
     lo, hi = wilson_interval(k, n)
     table = per_object(recs)
@@ -71,11 +72,16 @@ def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, pr
     (ensembling has moved a row by 14 points either way, so it is part of what is deployed). The chosen
     checkpoint is written to ``<run>/selected/`` with the chosen setting in its config, so what deploys
     is what was chosen."""
-    run, objects = Path(run), list(objects)
+    with Simulations() as simulations:  # every checkpoint scored in one simulation per observation mode
+        return _select_checkpoint(Path(run), list(objects), trials, workers, progress, references, simulations)
+
+
+def _select_checkpoint(run: Path, objects: list, trials: int, workers: int, progress: bool, references,
+                       simulations: Simulations) -> dict:
     out = run / "selection"
 
     def score(policy, source: str, label: str, used) -> dict:
-        return score_checkpoint(policy, source, label, objects, trials, out, used, workers, progress)
+        return score_checkpoint(policy, source, label, objects, trials, out, used, workers, progress, simulations)
 
     rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):
