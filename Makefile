@@ -19,8 +19,10 @@ $(STAMP): setup.cfg pyproject.toml scripts/setup_system.sh
 demo: setup
 	$(PY) -m unidex_bench.cli demo --out outputs/demo
 
+# Two pytest workers, one per core (most tests spend their time in one simulation process); a test
+# module runs on one worker, beside its module-scoped fixtures.
 test: setup
-	$(PY) -m pytest -q --durations=15 tests
+	$(PY) -m pytest -q -n 2 --dist loadfile --durations=15 tests
 
 bench: setup
 	$(PY) benchmarks/bench_robot.py

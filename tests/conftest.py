@@ -5,6 +5,15 @@ import torch
 
 import unidex_bench  # noqa: F401  (registers the agent and tasks)
 
+# The modules that take longest (minutes: the reproduction's stages end to end), collected first, so
+# that under `pytest -n 2 --dist loadfile` (`make test`) one worker starts them while the other takes the
+# rest, instead of one starting them last and running on alone.
+SLOWEST_MODULES = ("test_reproduction.py",)
+
+
+def pytest_collection_modifyitems(items):
+    items.sort(key=lambda item: item.path.name not in SLOWEST_MODULES)  # stable: the order is otherwise kept
+
 
 
 @pytest.fixture(scope="module")
