@@ -113,11 +113,15 @@ def test_publish_refuses_a_dirty_run_and_copies_a_clean_one(tmp_path):
     run_file.write_text(json.dumps(dict(result, code_dirty=False, policy=dict(name="p", spec="/home/someone/ckpt"))))
     with pytest.raises(ValueError, match="absolute path"):
         publish(src, "r", tmp_path / "pub2")
-    from unidex_bench.evaluation.run import repository_relative
-    from unidex_bench.paths import REPO_ROOT
+    from unidex_bench.paths import REPO_ROOT, command_line, repository_relative
 
     assert repository_relative(str(REPO_ROOT / "assets" / "checkpoints")) == "assets/checkpoints"
     assert repository_relative("reference_replay") == "reference_replay"
+    # the command a run file records names the program and the checkout's paths, not this machine's
+    argv = [str(REPO_ROOT / ".venv/bin/unidex-bench"), "reproduce", "--out", str(REPO_ROOT / "outputs/r"),
+            f"--archive={REPO_ROOT / 'leaderboards/a'}", "/elsewhere/x"]
+    assert command_line(argv) == "unidex-bench reproduce --out outputs/r --archive=leaderboards/a /elsewhere/x"
+    assert command_line([str(REPO_ROOT / "unidex_bench/cli/__main__.py"), "evaluate"]) == "python -m unidex_bench.cli evaluate"
 
 
 def test_a_run_is_dirty_for_edited_code_but_not_for_edited_results(tmp_path, monkeypatch):
@@ -275,3 +279,35 @@ def test_a_resume_is_refused_under_any_other_configuration_and_the_difference_na
         with pytest.raises(ValueError, match="another configuration") as refused:
             check_resumable(tmp_path, saved, config)
         assert named in str(refused.value)
+
+
+def test_published_files_name_no_machines_absolute_paths():
+    """Every published JSON file records paths relative to the repository (run files, identities,
+    manifests, selections, dataset cards): an absolute path names one machine's checkout, which no one
+    else can follow. Device paths (/dev/...) name hardware, not a checkout."""
+    import subprocess
+
+    from unidex_bench.paths import REPO_ROOT
+
+    tracked = subprocess.run(["git", "ls-files", "leaderboards"], cwd=REPO_ROOT, check=True, capture_output=True,
+                             text=True).stdout.split()
+    found = []
+
+    def walk(value, where):
+        if isinstance(value, dict):
+            for k, v in value.items():
+                walk(v, f"{where}.{k}")
+        elif isinstance(value, list):
+            for v in value:
+                walk(v, where)
+        elif isinstance(value, str) and "/" in value:
+            for token in value.split():
+                token = token.rpartition("=")[2]
+                if token.startswith("/") and token.count("/") >= 2 and not token.startswith("/dev/"):
+                    found.append(f"{where}: {token}")
+
+    names = [n for n in tracked if n.endswith(".json")]
+    assert len(names) > 300  # the published tree is there to check
+    for name in names:
+        walk(json.loads((REPO_ROOT / name).read_text()), name)
+    assert not found, found[:5]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import sys
 import tempfile
 from pathlib import Path
 
@@ -16,6 +17,49 @@ def cache_dir(*parts: str) -> Path:
 
 
 REPO_ROOT = Path(__file__).resolve().parent.parent
+
+
+def _inside_checkout(path: Path) -> Path | None:
+    """``path`` (absolute) relative to this checkout, or None when it lies outside."""
+    try:
+        return path.resolve().relative_to(REPO_ROOT.resolve())
+    except ValueError:
+        return None
+
+
+def repository_relative(spec: str) -> str:
+    """A checkpoint path inside this checkout as a path relative to it (run files must not record a machine's
+    absolute paths); any other spec as given."""
+    path = Path(spec)
+    if path.is_absolute() and path.exists():
+        inside = _inside_checkout(path)
+        return spec if inside is None else str(inside)  # outside the checkout: `publish` refuses it
+    return spec
+
+
+def command_line(argv: list[str] | None = None) -> str:
+    """The running command (``sys.argv``) as run files record it, naming no machine's paths: the program by
+    its name (``unidex-bench``, not the path of a virtual environment's script; ``python -m
+    unidex_bench.cli`` for the module), and each argument that is an absolute path inside this checkout
+    (alone or as ``--option=PATH``) relative to the checkout."""
+    argv = list(sys.argv if argv is None else argv)
+    if not argv:
+        return ""
+
+    def relative(arg: str) -> str:
+        option, eq, value = arg.partition("=") if arg.startswith("--") and "=" in arg else ("", "", arg)
+        if Path(value).is_absolute() and (inside := _inside_checkout(Path(value))) is not None:
+            value = str(inside) or "."
+        return option + eq + value
+
+    program = Path(argv[0])
+    if program.parts[-3:] == ("unidex_bench", "cli", "__main__.py"):
+        name = "python -m unidex_bench.cli"
+    elif program.is_absolute() and _inside_checkout(program) is None or program.parent.name == "bin":
+        name = program.name  # a console script (unidex-bench, pytest) by its name
+    else:
+        name = relative(argv[0])
+    return " ".join([name, *map(relative, argv[1:])])
 
 
 def baseline_config_path(name: str, scale: str) -> Path:

@@ -5,7 +5,6 @@ run files (the leaderboards read runs; evaluation never writes a board)."""
 from __future__ import annotations
 
 import os
-import sys
 from pathlib import Path
 
 from unidex_bench.evaluation.protocol import (PRIVATE, load_private_secret, private_seed_set_id, private_trials,
@@ -16,7 +15,7 @@ from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evalua
                                             evaluation_identity, with_episode_end)
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.objects.specs import SEEN_OBJECTS, get_spec
-from unidex_bench.paths import REPO_ROOT
+from unidex_bench.paths import command_line, repository_relative
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.runs.records import identity_hash, trial_key_secret
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
@@ -36,18 +35,6 @@ def format_table(table) -> str:
     if fails:
         lines.append("failed trials by mode: " + ", ".join(f"{k} {v}" for k, v in fails.items()))
     return "\n".join(lines)
-
-
-def repository_relative(spec: str) -> str:
-    """A checkpoint path inside this checkout as a path relative to it (run files must not record a machine's
-    absolute paths); any other spec as given."""
-    path = Path(spec)
-    if path.is_absolute() and path.exists():
-        try:
-            return str(path.resolve().relative_to(REPO_ROOT.resolve()))
-        except ValueError:
-            return spec  # outside the checkout: `publish` refuses it
-    return spec
 
 
 def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: int, out: Path = DEFAULT_OUT,
@@ -139,7 +126,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
                   task=identity["task"], references=identity["references"], device=_device_name(device),
                   sim_backend="physx_cuda" if device == "cuda" else "physx_cpu", workers=workers,
                   episodes="full" if full_episodes else END_WHEN_DECIDED, executor=_executor_info(executor, address),
-                  identity_sha256=identity_hash(identity), command=" ".join(sys.argv))
+                  identity_sha256=identity_hash(identity), command=command_line())
     result = write_result(records, out, run, identity["policy"], config)
     if videos:
         from unidex_bench.evaluation.videos import record_videos

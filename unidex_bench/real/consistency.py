@@ -22,7 +22,6 @@ records per setting, a comparison table and a run file with provenance.
 from __future__ import annotations
 
 import json
-import sys
 import time
 from pathlib import Path
 
@@ -31,7 +30,7 @@ import numpy as np
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
 from unidex_bench.evaluation.runner import evaluate, evaluation_identity
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.paths import atomic_write_text, command_line
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig
 from unidex_bench.real.observation import ObservationBuilder
@@ -214,6 +213,6 @@ def consistency_check(policy, policy_spec: str, objects, per_object: int, out: P
                              if s in SETTINGS else dict(simulator=True, workers=1) if s == "batch1"
                              else dict(simulator=True, camera_point_jitter_m=JITTER_M)) for s in settings},
                summary=summary, task=identity["task"], references=identity["references"], wall_s=round(time.time() - t0, 1),
-               command=" ".join(sys.argv), **provenance())
+               command=command_line(), **provenance())
     atomic_write_text(out / "run.json", json.dumps(run, indent=1, default=str))
     return dict(summary=summary, table=table, run=run)
