@@ -198,9 +198,9 @@ def ppo_rate(object_id: str, updates: int, rollout_steps: int, root: Path, loop:
     """(transitions/s, s per update) of ``unidex-bench train-specialist``'s loop with 2 workers at the CPU
     defaults otherwise, between the end of the first update and the last (start-up not counted).
     ``loop``: "workers" (the shipped CPU loop) or "collector" (the loop before it, the reference)."""
-    import csv
 
     from unidex_bench.specialists.config import SpecialistConfig
+    from unidex_bench.specialists.curves import read_progress
     from unidex_bench.specialists.ppo import train
 
     out = root / f"ppo_{loop}"
@@ -208,7 +208,7 @@ def ppo_rate(object_id: str, updates: int, rollout_steps: int, root: Path, loop:
     cfg = SpecialistConfig(object_ids=[object_id], num_envs=2, rollout_steps=rollout_steps, updates=updates,
                            save_every=updates, snapshot_every=updates)
     train(cfg, out, progress_bar=False, loop=loop)
-    rows = list(csv.DictReader(open(out / "progress.csv")))
+    rows = read_progress(out)
     frames = float(rows[-1]["frames"]) - float(rows[0]["frames"])
     wall = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
     return frames / wall, wall / (len(rows) - 1)

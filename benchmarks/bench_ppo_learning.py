@@ -36,7 +36,6 @@ points: met; Welch's p over the seeds 0.52). Over all five seeds: collector 184/
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import sys
 from pathlib import Path
@@ -53,8 +52,10 @@ def config(object_id: str, updates: int, rollout_steps: int, seed: int):
 
 
 def rate(run: Path) -> tuple[float, float]:
-    """(transitions/s, s per update) from progress.csv, between the first update's end and the last."""
-    rows = list(csv.DictReader(open(run / "progress.csv")))
+    """(transitions/s, s per update) from the learning curve, between the first update's end and the last."""
+    from unidex_bench.specialists.curves import read_progress
+
+    rows = read_progress(run)
     frames = float(rows[-1]["frames"]) - float(rows[0]["frames"])
     wall = float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"])
     return frames / wall, wall / (len(rows) - 1)

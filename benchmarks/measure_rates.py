@@ -8,7 +8,7 @@ here. This is how a lab with a GPU gets the paper scale's cost on its GPU: the s
 
 Each rate is measured with the scale's own configuration on small amounts of work:
 - ``ppo_transitions_per_s``: the scale's specialist recipe on the soup can for ``--updates`` updates,
-  between the end of the first update and the last (progress.csv);
+  between the end of the first update and the last (the learning curve's log);
 - ``state_trials_per_min`` and ``visuotactile_trials_per_min``: the evaluator on the scale's evaluation
   device, reference replay and the shipped PCD+Contact checkpoint, ``--trials`` trials each, start-up
   included (an evaluation job starts its workers once, as the shipped rates counted it);
@@ -23,7 +23,6 @@ It prints each measured rate against the shipped one (measured on 2 CPU cores) a
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import multiprocessing as mp
 import sys
@@ -46,12 +45,13 @@ VISUOTACTILE_CHECKPOINT = ROOT / "assets" / "checkpoints" / "act_pcd_contact_cpu
 
 def ppo_rate(scale, updates: int, root: Path) -> float:
     from unidex_bench.specialists.config import SpecialistConfig
+    from unidex_bench.specialists.curves import read_progress
     from unidex_bench.specialists.ppo import train
 
     recipe = dict(scale.specialist_config(OBJECT), updates=updates, save_every=updates, snapshot_every=updates)
     cfg = SpecialistConfig(object_ids=[OBJECT], references=scale.references, **recipe)
     train(cfg, root / "ppo", progress_bar=False)
-    rows = list(csv.DictReader(open(root / "ppo" / "progress.csv")))
+    rows = read_progress(root / "ppo")
     return (float(rows[-1]["frames"]) - float(rows[0]["frames"])) / (float(rows[-1]["wall_s"]) - float(rows[0]["wall_s"]))
 
 

@@ -190,7 +190,7 @@ def test_training_resumes_to_the_same_result(name, demos, tmp_path):
     rows = (part / "logs" / "scalars" / "train_loss.csv").read_text().splitlines()
     assert [int(r.split(",")[0]) for r in rows] == [3, 6]  # every 10th step and at each stop, once each
     assert (part / "loss_curve.png").is_file()
-    from unidex_bench.baselines.train import read_scalar
+    from unidex_bench.runs.logs import read_scalar
 
     deployed = read_scalar(part, "val_deployed_error")  # what deployment runs, beside the loss
     assert [s for s, _ in deployed] == [s for s, _ in read_scalar(part, "val_loss")] != []

@@ -13,7 +13,8 @@ from unidex_bench.specialists.collect import (
     COLLECT_SEED_BASE, CollectConfig, VerificationConfig, collect_object, kept_seeds, verify, write_card,
 )
 from unidex_bench.specialists.config import SpecialistConfig
-from unidex_bench.specialists.ppo import read_progress, train
+from unidex_bench.specialists.curves import read_progress
+from unidex_bench.specialists.ppo import train
 from unidex_bench.specialists.trajectory_io import TrajectoryFileError, shards
 
 OBJ = "005_tomato_soup_can"
@@ -28,8 +29,8 @@ def tiny_config(**kw):
 
 def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     out = train(tiny_config(), tmp_path / "run", progress_bar=False)
-    rows = read_progress(out / "progress.csv")
-    assert [int(r["update"]) for r in rows] == [1, 2]
+    rows = read_progress(out)  # TorchRL's CSV logger: one file per scalar
+    assert [int(r["update"]) for r in rows] == [1, 2] and (out / "logs" / "scalars" / "frames.csv").is_file()
     for r in rows:
         assert math.isfinite(float(r["loss_objective"])) and math.isfinite(float(r["loss_critic"]))
     assert (out / "learning_curve.png").stat().st_size > 0
@@ -51,10 +52,23 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     saved = load_trainer_state(out)
     assert saved["torch_rng"] is not None and len(saved["env_rng"]) == tiny_config().num_envs
     assert saved["env_rng"][0]["episodes"]["bit_generator"] == "PCG64" and saved["env_rng"][0]["actions"]
-    # resuming with more updates continues the count, from the saved weights
+    # resuming with more updates continues the count, from the saved weights; a run made before the
+    # specialists logged through TorchRL (a progress.csv, no logs/) continues its curve in the logger's files
+    import csv
+    import shutil
+
+    from unidex_bench.specialists.curves import PROGRESS_FIELDS
+
+    with open(out / "progress.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
+        writer.writeheader()
+        writer.writerows(rows)
+    shutil.rmtree(out / "logs")
     cfg3 = SpecialistConfig(**{**tiny_config().to_dict(), "updates": 3})
     train(cfg3, out, progress_bar=False)
-    assert [int(r["update"]) for r in read_progress(out / "progress.csv")] == [1, 2, 3]
+    resumed = read_progress(out)
+    assert [int(r["update"]) for r in resumed] == [1, 2, 3] and not (out / "progress.csv").exists()
+    assert resumed[:2] == rows  # the older rows, as they were logged
     # a different configuration is refused, naming the difference
     with pytest.raises(ValueError, match="lr"):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)

@@ -28,7 +28,7 @@ from safetensors.torch import load_file
 from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_of
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.runs.logs import read_scalar, training_logger, trim_scalars
 from unidex_bench.runs.run_dir import TimeBudget, check_resumable
 from unidex_bench.utils.provenance import provenance
 from unidex_bench.utils.torch_state import (flatten_optimizer, half_matrices, save_checkpoint_pair, save_tensors,
@@ -84,26 +84,6 @@ def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
 
 def _seed_step(seed: int, step: int) -> None:
     torch.manual_seed((seed * 1_000_003 + step) % (2**63))
-
-
-def _logger(kind: str, out: Path):
-    from torchrl.record.loggers import get_logger
-
-    return get_logger(kind, logger_name=str(out), experiment_name="logs")
-
-
-def _trim_csv_logs(out: Path, step: int) -> None:
-    """Drop logged rows past the step being resumed (they will be logged again)."""
-    for f in (out / "logs" / "scalars").glob("*.csv"):
-        rows = [r for r in f.read_text().splitlines() if r and int(float(r.split(",")[0])) <= step]
-        atomic_write_text(f, "".join(r + "\n" for r in rows))
-
-
-def read_scalar(out: Path, name: str) -> list[tuple[int, float]]:
-    f = Path(out) / "logs" / "scalars" / f"{name}.csv"
-    if not f.is_file():
-        return []
-    return [(int(float(a)), float(b)) for a, b in (r.split(",") for r in f.read_text().splitlines() if r)]
 
 
 def plot_loss_curve(out: Path) -> Path:
@@ -214,8 +194,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
         ema.load_state_dict(ema_state)
         start, wall = int(saved["step"]), float(saved["wall_s"])
         if logger == "csv":
-            _trim_csv_logs(out, start)
-    log = _logger(logger, out)
+            trim_scalars(out, start)
+    log = training_logger(logger, out)
     # one entry per training session (a resumed run may span commits): which code trained which steps
     segments = json.loads(saved.get("segments", "[]")) if saved is not None else []
     if start > 0 and not segments:  # a state written before segments were recorded

@@ -8,6 +8,7 @@ import os
 from pathlib import Path
 
 from unidex_bench.cli.options import NON_NEGATIVE, POSITIVE, POSITIVE_FLOAT, UserError, executor_options, references_option, three_floats, weights
+from unidex_bench.runs.logs import LOGGERS
 
 
 def add_commands(sub) -> None:
@@ -38,6 +39,8 @@ def add_commands(sub) -> None:
                         help="the actor's learning rate falls linearly to 0 at --updates")
         tr.add_argument("--snapshot-every", type=POSITIVE, default=None,
                         help="updates between kept copies of the actor, for model selection (default 50)")
+        tr.add_argument("--logger", default="csv", choices=LOGGERS,
+                        help="TorchRL logger for the learning curve (csv: logs/scalars/, read by learning-curve)")
         tr.add_argument("--seed", type=NON_NEGATIVE, default=0)
         tr.add_argument("--no-domain-randomization", action="store_true", help="nominal mass, friction and scale")
         tr.add_argument("--no-reference-augmentation", action="store_true",
@@ -60,7 +63,7 @@ def add_commands(sub) -> None:
                         help="the task version to train on (default: the current one); recorded in the checkpoint")
         tr.set_defaults(command_handler=_train)
     cur = sub.add_parser("curves", help="Fig. 7-style learning curves of several training runs in one plot")
-    cur.add_argument("runs", nargs="+", type=Path, help="run directories (each with progress.csv)")
+    cur.add_argument("runs", nargs="+", type=Path, help="training run directories (logged with --logger csv)")
     cur.add_argument("--out", type=Path, default=Path("outputs/specialists/learning_curves.png"))
     cur.add_argument("--line", type=float, default=None, help="a dashed reference line, in % (paper: 68.3)")
     cur.set_defaults(command_handler=_curves)
@@ -96,7 +99,7 @@ def add_commands(sub) -> None:
     tb.add_argument("--seed", type=NON_NEGATIVE, default=None, help="training seed (initialization, batch order, "
                     "noise; the validation split is fixed by the trajectories); a seed other than the "
                     "configuration's trains into <name>_<scale>_seed<N> by default")
-    tb.add_argument("--logger", default="csv", choices=["csv", "tensorboard", "wandb"], help="TorchRL logger")
+    tb.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger")
     tb.set_defaults(command_handler=_train_baseline)
     rep = sub.add_parser("reproduce", help="Table 4.1 end to end: references, specialists, demonstrations, the zoo, "
                          "multi-task RL, evaluation, tables, publish; resumable stages (--dry-run: the plan and its cost)")
@@ -156,12 +159,13 @@ def _run_training(jobs: list[tuple], args) -> None:
 
     if getattr(args, "executor", "local") != "ray":  # train-multitask has no --executor
         for cfg, out, name in jobs:
-            train(cfg, out, name=name)
+            train(cfg, out, name=name, logger=args.logger)
         return
     from unidex_bench.evaluation.distributed import map_on_ray
 
     gpu = jobs[0][0].sim_backend == "physx_cuda"
-    map_on_ray(train, [(cfg, Path(out).resolve(), False, name) for cfg, out, name in jobs], [j[2] for j in jobs],
+    map_on_ray(train, [(cfg, Path(out).resolve(), False, name, None, None, args.logger) for cfg, out, name in jobs],
+               [j[2] for j in jobs],
                args.address, cpus_per_job=1 if gpu else jobs[0][0].num_envs, gpus_per_job=1 if gpu else 0,
                desc="train")
 
@@ -191,13 +195,14 @@ def _specialist_config(args, objects):
 
 
 def _curves(args) -> int:
-    from unidex_bench.specialists.curves import plot_learning_curve
+    from unidex_bench.specialists.curves import has_progress, plot_learning_curve
 
-    missing = [str(r) for r in args.runs if not (r / "progress.csv").is_file()]
+    missing = [str(r) for r in args.runs if not has_progress(r)]
     if missing:
-        raise UserError(f"no progress.csv in {', '.join(missing)}: pass training run directories")
+        raise UserError(f"no learning curve in {', '.join(missing)} (logs/scalars/ of TorchRL's CSV logger, or the "
+                        "progress.csv of an older run): pass training run directories trained with --logger csv")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    png = plot_learning_curve({r.name: r / "progress.csv" for r in args.runs}, args.out, reference_line=args.line)
+    png = plot_learning_curve({r.name: r for r in args.runs}, args.out, reference_line=args.line)
     print(f"wrote {png}")
     return 0
 

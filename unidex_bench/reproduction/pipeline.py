@@ -517,7 +517,7 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
                 updates=state["update"], frames=state["frames"], train_wall_s=state["wall_s"],
                 stopped_early=json.loads(marker.read_text()) if marker.is_file() else None,
                 portable=[f"{chosen_rel}/config.json", f"{chosen_rel}/model.safetensors", f"{rel}/selection/selection.json",
-                          f"{rel}/selection/records", f"{rel}/progress.csv"])
+                          f"{rel}/selection/records", f"{rel}/logs/scalars"])
 
 
 def _collect(object_id: str, policy: str, dataset: Path, per_object: int, max_candidates: int, references,

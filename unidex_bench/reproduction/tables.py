@@ -270,18 +270,17 @@ def _figure_3(tables: dict, png: Path) -> None:
 
 def _figure_7(out: Path, objects, generalist_macro, png: Path) -> None:
     """Learning curves of the specialists and of multi-task RL (the paper's Fig. 7 a and b)."""
-    from unidex_bench.specialists.curves import plot_learning_curve
+    from unidex_bench.specialists.curves import has_progress, plot_learning_curve
 
     line = None if generalist_macro is None else 100 * generalist_macro["macro"]
     # the curves are training-episode success; the dashed line is the generalist's evaluation (the paper's
     # Fig. 7 dashes its final generalist's 68.3%), labelled so that the two are not read as one measure
     label = "PCD+Contact, evaluated (macro):"
-    curves = {o.split("_", 1)[1]: out / "specialists" / o / "progress.csv" for o in objects
-              if (out / "specialists" / o / "progress.csv").is_file()}
+    curves = {o.split("_", 1)[1]: out / "specialists" / o for o in objects if has_progress(out / "specialists" / o)}
     if curves:
         plot_learning_curve(curves, png, title="(a) specialists", reference_line=line, reference_label=label)
-    multitask = out / "multitask" / "progress.csv"
-    if multitask.is_file():
+    multitask = out / "multitask"
+    if has_progress(multitask):
         plot_learning_curve({"multi-task RL": multitask}, png.with_name("figure_7b.png"), title="(b) multi-task RL",
                             reference_line=line, reference_label=label)
 

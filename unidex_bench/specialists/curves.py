@@ -5,6 +5,40 @@ from __future__ import annotations
 import csv
 from pathlib import Path
 
+from unidex_bench.runs.logs import read_scalar_table, scalars_dir
+
+# one row per policy update: what PPO logs (``ppo.train``, through TorchRL's logger)
+PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
+                   "loss_critic", "approx_kl", "epochs_run", "action_std"]
+_COUNTS = ("update", "frames", "episodes", "epochs_run")
+PROGRESS_CSV = "progress.csv"  # the table runs wrote before the specialists logged through TorchRL
+
+
+def _number(field: str, value):
+    if value in ("", None):
+        return None
+    return int(float(value)) if field in _COUNTS else float(value)
+
+
+def read_progress(run: Path) -> list[dict]:
+    """A training run's learning curve, one row per update (``PROGRESS_FIELDS``; None where nothing was
+    logged, e.g. the success rate of an update in which no episode finished): from the CSV logger's files,
+    or from the ``progress.csv`` of a run made before the specialists logged through TorchRL (as the
+    published runs of then are). ``run``: the run directory, or its progress.csv."""
+    run = Path(run)
+    legacy = run if run.name == PROGRESS_CSV else run / PROGRESS_CSV
+    if legacy.is_file():
+        with open(legacy, newline="") as f:
+            return [{k: _number(k, r.get(k)) for k in PROGRESS_FIELDS} for r in csv.DictReader(f)]
+    return [{k: _number(k, r.get(k)) for k in PROGRESS_FIELDS} for r in read_scalar_table(run, step_name="update")]
+
+
+def has_progress(run: Path) -> bool:
+    """Whether ``run`` holds a learning curve ``read_progress`` can read."""
+    run = Path(run)
+    return (run / PROGRESS_CSV).is_file() or run.name == PROGRESS_CSV and run.is_file() or \
+        (scalars_dir(run) / "frames.csv").is_file()  # logged at every update
+
 
 def smoothed(values: list[float], window: int) -> list[float]:
     out, acc = [], []
@@ -15,25 +49,26 @@ def smoothed(values: list[float], window: int) -> list[float]:
     return out
 
 
-def plot_learning_curve(csv_paths, png: Path, title: str = "", window: int = 20, reference_line: float | None = None,
+def plot_learning_curve(runs, png: Path, title: str = "", window: int = 20, reference_line: float | None = None,
                         reference_label: str = ""):
-    """One or several progress.csv files (one line each) into a PNG; returns the path. ``reference_line``:
-    a success rate (%) drawn across, labelled ``reference_label`` and its value."""
+    """The learning curves of one run or several (``{label: run}``; a run is its directory or its
+    progress.csv, one line each) into a PNG; returns the path. ``reference_line``: a success rate (%)
+    drawn across, labelled ``reference_label`` and its value."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    if isinstance(csv_paths, (str, Path)):
-        csv_paths = {Path(csv_paths).parent.name: csv_paths}
+    if isinstance(runs, (str, Path)):
+        run = Path(runs)
+        runs = {(run.parent if run.name == PROGRESS_CSV else run).name: run}
     fig, ax = plt.subplots(figsize=(6, 3.6))
-    for label, path in csv_paths.items():
-        with open(path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if r["success_rate"] not in ("", None)]
+    for label, run in runs.items():
+        rows = [r for r in read_progress(run) if r["success_rate"] is not None]
         if not rows:
             continue
-        x = [int(r["update"]) for r in rows]
-        y = [100 * float(r["success_rate"]) for r in rows]
+        x = [r["update"] for r in rows]
+        y = [100 * r["success_rate"] for r in rows]
         ax.plot(x, smoothed(y, window), label=label)
     if reference_line is not None:
         ax.axhline(reference_line, ls="--", color="gray", label=f"{reference_label} {reference_line:.1f}%".strip())

@@ -3,22 +3,25 @@
 
 The loop is CleanRL-shaped: collect ``frames_per_batch`` transitions (``rollouts``: worker processes that
 own an env and a copy of the actor on the CPU backend, TorchRL's collector on the GPU one), compute
-GAE advantages, run ``epochs`` x ``minibatches`` steps of ClipPPOLoss, log one CSV row, checkpoint
-every ``save_every`` updates. A run directory holds
+GAE advantages, run ``epochs`` x ``minibatches`` steps of ClipPPOLoss, log the update's scalars
+through TorchRL's logger, checkpoint every ``save_every`` updates. A run directory holds
 
     config.json + model.safetensors   the actor: a checkpoint the evaluator loads (``architecture: specialist``)
     snapshots/update_NNNN/            copies of it every ``snapshot_every`` updates
     trainer_state.safetensors         actor, critic, optimizer and counters, for resuming
-    progress.csv, learning_curve.png  the learning curve (success of finished training episodes)
+    logs/scalars/*.csv                TorchRL's CSV logger, one file per scalar of ``PROGRESS_FIELDS``
+                                      (``curves.read_progress`` reads them as one table; ``--logger
+                                      tensorboard`` or ``wandb`` log there instead)
+    learning_curve.png                the learning curve (success of finished training episodes)
 
 Running the same command again on the same directory resumes from the last checkpoint.
 """
 
 from __future__ import annotations
 
-import csv
 import json
 import math
+import shutil
 from pathlib import Path
 
 import torch
@@ -27,19 +30,19 @@ from torchrl.modules import ProbabilisticActor, TanhNormal, ValueOperator
 from torchrl.objectives import ClipPPOLoss
 from torchrl.objectives.value import GAE
 
-from unidex_bench.paths import atomic_write, file_sha256
+from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
+from unidex_bench.runs.logs import scalars_dir, training_logger, trim_scalars
 from unidex_bench.runs.run_dir import TimeBudget, check_resumable
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
+from unidex_bench.specialists.curves import PROGRESS_CSV, PROGRESS_FIELDS, plot_learning_curve, read_progress
 from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
 from unidex_bench.specialists.networks import Actor, Critic
 from unidex_bench.specialists.rollouts import CollectorRollouts, WorkerRollouts
 from unidex_bench.tasks.grasp_lift import state_slice
 
-PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
-                   "loss_critic", "approx_kl", "epochs_run", "action_std"]
 
 
 def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv:
@@ -106,45 +109,36 @@ def actor_lr(cfg: SpecialistConfig, update: int) -> float:
     return cfg.lr
 
 
-class Progress:
-    """progress.csv, appended one row per update and flushed (a resumed run continues the file)."""
+def log_update(log, row: dict) -> None:
+    """One update's scalars (``PROGRESS_FIELDS``) through the TorchRL logger ``log``, at step ``update``."""
+    for name in PROGRESS_FIELDS[1:]:
+        if row.get(name) is not None:  # e.g. no success rate in an update in which no episode finished
+            log.log_scalar(name, float(row[name]), step=int(row["update"]))
 
-    def __init__(self, path: Path):
-        self.path = path
-        new = not path.is_file()
-        self._f = open(path, "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=PROGRESS_FIELDS)
-        if new:
-            self._w.writeheader()
 
-    def truncate_after(self, update: int) -> None:
-        """Drop rows past the checkpoint being resumed (they will be recomputed)."""
-        self._f.close()
-        with open(self.path, newline="") as f:
-            rows = [r for r in csv.DictReader(f) if int(r["update"]) <= update]
-        def write(tmp):
-            with open(tmp, "w", newline="") as f:
-                w = csv.DictWriter(f, fieldnames=PROGRESS_FIELDS)
-                w.writeheader()
-                w.writerows(rows)
-
-        atomic_write(self.path, write)
-        self._f = open(self.path, "a", newline="")
-        self._w = csv.DictWriter(self._f, fieldnames=PROGRESS_FIELDS)
-
-    def write(self, row: dict) -> None:
-        self._w.writerow({k: row.get(k) for k in PROGRESS_FIELDS})
-        self._f.flush()
-
-    def close(self):
-        self._f.close()
+def continue_logs(out: Path, update: int) -> None:
+    """Before a run resumed at ``update`` opens its CSV logger: drop the lines logged past it; the
+    progress.csv of a run made before the specialists logged through TorchRL becomes the logger's files
+    (its rows up to ``update``, in the CSV logger's ``step,value`` lines), then goes. A conversion cut
+    short is made again from the progress.csv, which goes last."""
+    legacy = Path(out) / PROGRESS_CSV
+    if legacy.is_file():
+        rows = [r for r in read_progress(legacy) if r["update"] <= update]
+        shutil.rmtree(scalars_dir(out), ignore_errors=True)
+        for name in PROGRESS_FIELDS[1:]:
+            lines = "".join(f"{r['update']},{float(r[name])}\n" for r in rows if r[name] is not None)
+            atomic_write_text(scalars_dir(out) / f"{name}.csv", lines)
+        legacy.unlink()
+    trim_scalars(out, update)  # (before the logger holds the files open: they are replaced)
 
 
 def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str | None = None,
-          loop: str | None = None, until_update: int | None = None) -> Path:
+          loop: str | None = None, until_update: int | None = None, logger: str = "csv") -> Path:
     """Train (or resume) into ``out``; returns ``out``. ``loop``: see ``make_rollouts`` (the default is
     the fast one for the backend). ``until_update``: stop and save there, as an interruption would,
-    without changing the run's configuration (its schedule, its length); resuming goes on from it."""
+    without changing the run's configuration (its schedule, its length); resuming goes on from it.
+    ``logger``: TorchRL's logger for the learning curve (``runs.logs.LOGGERS``; only the CSV one's is
+    read back, for learning_curve.png and the reproduction's figures)."""
     from tqdm import tqdm
 
     out = Path(out)
@@ -183,9 +177,9 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         _load_initial_actor(cfg, actor_net)
     if continued:
         torch.set_rng_state(state["torch_rng"])  # after the networks are built, which drew from it
-    progress = Progress(out / "progress.csv")
-    if state:
-        progress.truncate_after(start)
+    if logger == "csv":
+        continue_logs(out, start)
+    log = training_logger(logger, out)
 
     if isinstance(rollouts, CollectorRollouts):
         rollouts.bind(actor, cfg.rollout_steps)
@@ -206,7 +200,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             frames += batch.numel()
             elapsed = wall + budget.elapsed_s()
             row.update(update=update, frames=frames, wall_s=round(elapsed, 1))
-            progress.write(row)
+            log_update(log, row)
             bar.update(1)
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
             budget_over = budget.over()
@@ -217,11 +211,9 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
                 break
     finally:
         bar.close()
-        progress.close()
         rollouts.close()
-    from unidex_bench.specialists.curves import plot_learning_curve
-
-    plot_learning_curve(out / "progress.csv", out / "learning_curve.png", title=name)
+    if logger == "csv":
+        plot_learning_curve(out, out / "learning_curve.png", title=name)
     return out
 
 
@@ -328,8 +320,3 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
                loss_critic=round(sum(critics) / len(critics), 5), approx_kl=round(kls[-1], 5),
                epochs_run=epochs_run)
     return row
-
-
-def read_progress(path: Path) -> list[dict]:
-    with open(path, newline="") as f:
-        return list(csv.DictReader(f))
