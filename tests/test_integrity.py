@@ -282,15 +282,15 @@ def test_a_resume_is_refused_under_any_other_configuration_and_the_difference_na
 
 
 def test_published_files_name_no_machines_absolute_paths():
-    """Every published JSON file records paths relative to the repository (run files, identities,
-    manifests, selections, dataset cards): an absolute path names one machine's checkout, which no one
-    else can follow. Device paths (/dev/...) name hardware, not a checkout."""
+    """Every published JSON file (and every one of the tuning runs in experiments/) records paths relative
+    to the repository (run files, identities, manifests, selections, dataset cards): an absolute path names
+    one machine's checkout, which no one else can follow. Device paths (/dev/...) name hardware."""
     import subprocess
 
     from unidex_bench.paths import REPO_ROOT
 
-    tracked = subprocess.run(["git", "ls-files", "leaderboards"], cwd=REPO_ROOT, check=True, capture_output=True,
-                             text=True).stdout.split()
+    tracked = subprocess.run(["git", "ls-files", "leaderboards", "experiments"], cwd=REPO_ROOT, check=True,
+                             capture_output=True, text=True).stdout.split()
     found = []
 
     def walk(value, where):

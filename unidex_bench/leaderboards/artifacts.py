@@ -1,7 +1,8 @@
 """Which published rows can be re-run from what the repository holds: the artifact inventory and the
 size budget (the store itself is ``unidex_bench.utils.artifact_store``).
 
-For every published run file (``leaderboards/**/runs/*.json``) the policy behind it is one of:
+For every published run file (``leaderboards/**/runs/*.json``), and every run file of the tuning runs kept
+in ``experiments/``, the policy behind it is one of:
 - ``built-in``: reference replay or random, nothing to store; ``remote``: the submitter's server;
 - ``in the checkout``: its weights (found by sha256, at the recorded path or elsewhere), re-checked
   trial for trial by ``unidex-bench verify``;
@@ -27,6 +28,8 @@ from unidex_bench.utils.artifact_store import (SIZE_BUDGET_MB_PER_YEAR, budget_m
                                                recipes)
 
 FLOAT16_MEASUREMENT = Path("leaderboards/task_versions/specialists/float16/float16_artifacts.md")
+# where run files are kept: the boards, and the tuning runs the documentation cites (never on the boards)
+PUBLISHED_FOLDERS = ("leaderboards", "experiments")
 
 
 def artifact_status(run_file: Path, root: Path = REPO_ROOT, known_recipes: dict | None = None) -> dict:
@@ -56,7 +59,8 @@ def artifact_status(run_file: Path, root: Path = REPO_ROOT, known_recipes: dict 
 
 def inventory(root: Path = REPO_ROOT) -> list[dict]:
     known = recipes(root)
-    return [artifact_status(f, root, known) for f in sorted((root / "leaderboards").rglob("runs/*.json"))]
+    return [artifact_status(f, root, known) for folder in PUBLISHED_FOLDERS
+            for f in sorted((root / folder).rglob("runs/*.json"))]
 
 
 def budget_report(root: Path = REPO_ROOT) -> dict:

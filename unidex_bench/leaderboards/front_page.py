@@ -149,6 +149,11 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
                   "Folders that analyse published records or runs (each `HOW.md` gives its command, commit and data):", ""]
         lines += [f"- `{a.relative_to(root / 'leaderboards')}`: {_title(a, root) or 'see its HOW.md'}" for a in analyses]
         lines.append("")
+    if (root / "experiments" / "README.md").is_file():
+        lines += ["## Experiments", "",
+                  "Tuning and development runs that the documentation cites (recipe searches, diagnostics) are kept, "
+                  "with their records, in `experiments/` (see its `README.md`), apart from these boards: none of them "
+                  "is a published result.", ""]
     out = root / "leaderboards" / "README.md"
     atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
     return out
