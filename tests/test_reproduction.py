@@ -8,6 +8,7 @@ from dataclasses import replace
 import pytest
 
 from unidex_bench.cli import main
+from unidex_bench.paths import REPO_ROOT
 from unidex_bench.reproduction.jobs import Job, manifests
 from unidex_bench.reproduction.pipeline import STAGES, Pipeline
 from unidex_bench.reproduction.scales import CPU, RATES, get_scale, load_rates
@@ -390,3 +391,39 @@ def test_only_named_jobs_run_from_their_first_stage_on_and_the_stages_before_it_
     assert main(["reproduce", "--scale", "cpu", "--out", str(tmp_path / "cli"), "--stages", "references",
                  "--jobs", "act_state"]) == 2  # not a job of the references stage: a clear error, nothing runs
     assert not (tmp_path / "cli" / "manifests").exists()
+
+
+def test_the_archive_keeps_no_second_copy_of_what_is_published_and_restores_it_from_there(tmp_path):
+    """A job's files and manifest that the published folder holds byte for byte leave the archive, which
+    names the folder; a fresh machine restores them from it, and what differs stays archived. On the
+    committed cpu reproduction, a fresh restore still brings back every job."""
+    from unidex_bench.reproduction.jobs import JobRunner
+
+    class Runner(JobRunner):
+        stage_order = ("evaluation",)
+
+        def __init__(self, out, archive):
+            self.out, self.archive, self.log = out, archive, lambda _: None
+
+    archive, published = tmp_path / "pub" / "archive", tmp_path / "pub"
+    made = Runner(tmp_path / "made", archive)
+    for name, text in (("same", "published as made\n"), ("redrawn", "as made\n")):
+        (made.out / "evaluation").mkdir(parents=True, exist_ok=True)
+        (made.out / "evaluation" / f"{name}.jsonl").write_text(text)
+        job = Job("evaluation", name, dict(n=name), None)
+        made.finish_job(job, dict(portable=[f"evaluation/{name}.jsonl"]), 1.0)
+        shutil.copytree(made.out / "manifests", published / "manifests", dirs_exist_ok=True)
+    shutil.copytree(made.out / "evaluation", published / "evaluation")
+    (published / "evaluation" / "redrawn.jsonl").write_text("redrawn after the run\n")
+    assert made.drop_archived_duplicates(published) == 3  # same's file and both manifests
+    assert not (archive / "files" / "evaluation" / "same.jsonl").exists()
+    assert (archive / "files" / "evaluation" / "redrawn.jsonl").read_text() == "as made\n"
+    fresh = Runner(tmp_path / "fresh", archive)
+    assert fresh.restore_jobs() == 2
+    assert (fresh.out / "evaluation" / "same.jsonl").read_text() == "published as made\n"
+    assert (fresh.out / "evaluation" / "redrawn.jsonl").read_text() == "as made\n"  # the archive's, as the job made it
+    assert {m["job"] for _, m in manifests(fresh.out, ("evaluation",))} == {"same", "redrawn"}
+
+    cpu = Pipeline(get_scale("cpu"), tmp_path / "cpu", archive=REPO_ROOT / "leaderboards/reproduction/cpu/archive",
+                   progress=False, log=lambda _: None)
+    assert cpu.published is not None and cpu.restore() == len(cpu.finished_manifests()) == 49

@@ -5,14 +5,17 @@ key, its outputs, its wall time and the code's provenance, and is skipped while 
 its outputs exist; a started one keeps ``<job>.started.json`` (its key and the time spent so far). A job
 whose inputs changed moves its old outputs aside (``stale/<path>.stale-<key>``) and starts again. With an
 archive (a folder committed with the repository), each finished job's portable files and manifest are
-copied there, and a fresh machine restores them. Which stages exist and what their jobs do is the
-caller's (``pipeline``: Table 4.1's).
+copied there, and a fresh machine restores them. A published copy of the results (the publish stage's)
+is not kept twice: what it holds byte for byte goes from the archive, which then names the published
+folder (``published.json``) and restores those files from it. Which stages exist and what their jobs do
+is the caller's (``pipeline``: Table 4.1's).
 """
 
 from __future__ import annotations
 
 import hashlib
 import json
+import os
 import shutil
 import time
 from dataclasses import dataclass
@@ -21,6 +24,9 @@ from typing import Callable
 
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
+
+
+PUBLISHED_POINTER = "published.json"  # in an archive: the published folder that holds what it does not keep twice
 
 
 @dataclass
@@ -68,16 +74,70 @@ class JobRunner:
         return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)
 
     @property
+    def published(self) -> Path | None:
+        """The published folder that holds the files the archive does not keep twice (its ``published.json``,
+        a path relative to the archive), or None."""
+        pointer = self.archive / PUBLISHED_POINTER if self.archive is not None else None
+        if pointer is None or not pointer.is_file():
+            return None
+        return self.archive / json.loads(pointer.read_text())["published"]
+
+    @property
     def has_archive(self) -> bool:
         """Whether an archive is set and holds manifests (a new archive holds none yet)."""
-        return self.archive is not None and (self.archive / "manifests").is_dir()
+        return self.archive is not None and bool(self.archived_manifests())
+
+    def archived_manifests(self) -> list[tuple[Path, dict]]:
+        """(path, manifest) of every archived job, in stage order: the archive's own, and those of its
+        published folder that it does not keep twice (the archive's copy, where both are, is the later)."""
+        found = {}
+        for root in (self.archive, self.published):
+            if root is not None and (root / "manifests").is_dir():
+                for path, m in manifests(root, self.stage_order):
+                    found.setdefault((m["stage"], path.name), (path, m))
+        order = {s: i for i, s in enumerate(self.stage_order)}
+        return sorted(found.values(), key=lambda pm: (order.get(pm[1]["stage"], len(order)), pm[0].name))
+
+    def archived_file(self, rel: str) -> Path:
+        """The archive's copy of ``rel`` (a file or folder of a job's), or its published copy when the
+        archive does not keep it twice."""
+        kept = self.archive / "files" / rel
+        published = self.published / rel if self.published is not None else None
+        if not restorable(kept) and published is not None and published.exists():
+            return published
+        return kept
+
+    def drop_archived_duplicates(self, published: Path, also: tuple = ()) -> int:
+        """Remove from the archive each job's file or folder (and those of ``also``), and each manifest,
+        that ``published`` holds byte for byte (at the same path under it), and name ``published`` in the
+        archive, so that a fresh machine restores those from there; returns how many went. A folder goes
+        only whole."""
+        published, dropped = Path(published), 0
+        for path, m in list(manifests(self.archive, self.stage_order)):
+            for rel in (m.get("portable") or []) + (m.get("record_files") or []):
+                kept = self.archive / "files" / rel
+                if kept.exists() and same_contents(kept, published / rel):
+                    shutil.rmtree(kept) if kept.is_dir() else kept.unlink()
+                    dropped += 1
+            twin = published / "manifests" / m["stage"] / path.name
+            if twin.is_file() and twin.read_bytes() == path.read_bytes():
+                path.unlink()
+                dropped += 1
+        for rel in also:
+            if same_contents(self.archive / "files" / rel, published / rel):
+                (self.archive / "files" / rel).unlink()
+                dropped += 1
+        if dropped:
+            relative = Path(os.path.relpath(published.resolve(), self.archive.resolve()))
+            atomic_write_text(self.archive / PUBLISHED_POINTER, json.dumps(dict(published=str(relative)), indent=1) + "\n")
+        return dropped
 
     def restore_jobs(self) -> int:
         """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
         if not self.has_archive:
             return 0
         restored = 0
-        for path, m in manifests(self.archive, self.stage_order):
+        for path, m in self.archived_manifests():
             here = self.out / "manifests" / m["stage"] / path.name
             if here.is_file() and json.loads(here.read_text())["key"] == m["key"]:
                 continue
@@ -85,10 +145,10 @@ class JobRunner:
             if started.is_file() and json.loads(started.read_text())["key"] != m["key"]:
                 continue  # a run under other inputs is in progress here: its files are not overwritten
             portable = m.get("portable") or []
-            if not portable or not all(restorable(self.archive / "files" / rel) for rel in portable):
+            if not portable or not all(restorable(self.archived_file(rel)) for rel in portable):
                 continue  # not restorable (e.g. a trained baseline, whose checkpoint stays out of git): redone
             for rel in portable:  # weights pruned to the artifact budget come back from git history
-                copy_with_pruned(self.archive / "files" / rel, self.out / rel, copy_path)
+                copy_with_pruned(self.archived_file(rel), self.out / rel, copy_path)
             here.parent.mkdir(parents=True, exist_ok=True)
             atomic_write_text(here, path.read_text())
             restored += 1
@@ -208,6 +268,16 @@ def copy_path(src: Path, dst: Path) -> None:
         shutil.copytree(src, dst, dirs_exist_ok=True)
     else:
         shutil.copy2(src, dst)
+
+
+def same_contents(a: Path, b: Path) -> bool:
+    """Whether ``a`` and ``b`` are the same file byte for byte, or folders of the same files, each so."""
+    if a.is_file() or b.is_file():
+        return a.is_file() and b.is_file() and a.read_bytes() == b.read_bytes()
+    if not (a.is_dir() and b.is_dir()):
+        return False
+    names = lambda root: sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
+    return names(a) == names(b) and all((a / n).read_bytes() == (b / n).read_bytes() for n in names(a))
 
 
 def manifests(root: Path, stages: tuple):

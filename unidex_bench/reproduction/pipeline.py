@@ -63,8 +63,8 @@ class Pipeline(JobRunner):
         restored = self.restore_jobs()
         if not self._dataset_complete():  # the card of the dataset collected on another machine, for publishing
             for rel in DATASET_CARD_FILES:
-                if (self.archive / "files" / rel).is_file():
-                    copy_path(self.archive / "files" / rel, self.out / rel)
+                if self.archived_file(rel).is_file():
+                    copy_path(self.archived_file(rel), self.out / rel)
         return restored
 
     # ---- the stages' jobs ----------------------------------------------------------------------------
@@ -276,8 +276,17 @@ class Pipeline(JobRunner):
         dest = self.publish_to / self.scale.name
         # the manifests of jobs that ran on another machine and were not restored here (a trained baseline)
         archived = [str(p) for p in self.archived_only()] if done else []
-        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), publish,
-                    (self.out, dest, archived), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), self._publish,
+                    (dest, archived), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
+
+    def _publish(self, dest: Path, archived: list[str]) -> dict:
+        """Publish into ``dest``; then the archive keeps no second copy of what ``dest`` holds byte for byte
+        (a fresh machine restores those files from ``dest``)."""
+        outputs = publish(self.out, dest, archived)
+        if self.archive is not None and (self.archive / "manifests").is_dir():
+            # (the dataset's card is archived outside any job's files)
+            outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(dest, also=DATASET_CARD_FILES)
+        return outputs
 
     def _train_baseline_then_evaluate(self, job: Job, evaluate: bool) -> None:
         """Train a baseline, then (``evaluate``) run its evaluations at once: their records (archived) are
@@ -398,7 +407,7 @@ class Pipeline(JobRunner):
                 from unidex_bench.specialists.collect import write_card
 
                 # the card of the dataset this one regenerates (collected on another machine, say)
-                earlier = self.archive / "files" / "dataset" / "dataset_card.json" if self.archive is not None else None
+                earlier = self.archived_file("dataset/dataset_card.json") if self.archive is not None else None
                 previous = json.loads(earlier.read_text()) if earlier is not None and earlier.is_file() else None
                 if previous is not None:  # compared: the objects collected again now, not those kept as they were
                     made = {j.name for j in todo}
@@ -432,7 +441,7 @@ class Pipeline(JobRunner):
             return {}
         keys = {(j.stage, j.name): j.key for j in self.plan(STAGES[:-1])}  # publish's own job asks for these
         local = {(m["stage"], m["job"]) for _, m in manifests(self.out, STAGES)}
-        return {path: m for path, m in manifests(self.archive, STAGES)
+        return {path: m for path, m in self.archived_manifests()
                 if (m["stage"], m["job"]) not in local and keys.get((m["stage"], m["job"])) == m["key"]}
 
 
