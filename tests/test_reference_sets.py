@@ -199,7 +199,7 @@ def test_train_references_reaches_the_config_and_the_training_env(folder, tmp_pa
     import unidex_bench.specialists.ppo as ppo
 
     runs = []
-    monkeypatch.setattr(ppo, "train", lambda cfg, out, name=None: runs.append(cfg))
+    monkeypatch.setattr(ppo, "train", lambda cfg, out, name=None, logger="csv": runs.append(cfg))
     assert cli_main(["train-specialist", "--object", OBJ, "--num-envs", "1", "--references", str(folder),
                      "--out", str(tmp_path / "s")]) == 0
     assert cli_main(["train-multitask", "--objects", OBJ, "025_mug", "--references", "synthesized-v1",
