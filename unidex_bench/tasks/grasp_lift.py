@@ -19,7 +19,6 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
-import sapien
 import torch
 
 from mani_skill.sensors.camera import CameraConfig
@@ -31,16 +30,14 @@ from mani_skill.utils.structs.pose import Pose
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.objects.loader import build_object
 from unidex_bench.objects.specs import OBJECTS, get_spec
-from unidex_bench.references.align import align_to_placement, augment
 from unidex_bench.references.sets import resolve_reference_set
-from unidex_bench.tasks.observations.pointcloud import (
-    NUM_CAMERA_POINTS, DepthCameraSpec, RaycastCamera, WorkspaceCrop, farthest_point_sample, labeled_point_cloud,
-)
+from unidex_bench.tasks.depth_camera_views import CAMERA_EYE, CAMERA_TARGET, DepthCameraViews
+from unidex_bench.tasks.full_state import FullState, state_leaves
+from unidex_bench.tasks.observations.pointcloud import DepthCameraSpec, WorkspaceCrop
+from unidex_bench.tasks.reference_tracking import ReferenceTracking
 from unidex_bench.tasks.reward import RewardConfig, tracking_reward
 from unidex_bench.tasks.robot_table_scene import SIM_FREQ, TASK_VERSION, RobotTableEnv
-from unidex_bench.utils.rotations import (
-    matrix_to_quaternion, quaternion_angle, quaternion_to_matrix, rotation_6d_to_matrix,
-)
+from unidex_bench.utils.rotations import quaternion_angle
 
 OBJECT_IDS = list(OBJECTS)  # the one-hot identity order
 NOMINAL_OBJECT_XY = (-0.08, 0.0)  # in front of the hand's rest position, 0.54 m from the robot base
@@ -50,7 +47,6 @@ LIFT_SUCCESS = 0.20  # m
 HOLD_STEPS = 60  # 3 s at 20 Hz
 EPISODE_STEPS = 200  # 10 s: approach, grasp, lift and hold
 # A tabletop L515-like depth camera: front-left of the workspace, looking down at it.
-CAMERA_EYE, CAMERA_TARGET = (0.30, -0.40, 0.50), (-0.10, 0.0, 0.05)
 CUSTOM_OBS_MODES = ("visuotactile", "state_baseline", "state_baseline_contact")
 
 
@@ -144,7 +140,12 @@ class DomainRandomization:
     scale: tuple[float, float] = (0.9, 1.1)
 
 
-class UniDexGraspLiftEnv(RobotTableEnv):
+class UniDexGraspLiftEnv(ReferenceTracking, FullState, DepthCameraViews, RobotTableEnv):
+    """The grasp-and-lift task in ManiSkill's shape: the scene (``_load_scene``), the episode's placement
+    (``_initialize_episode``), success (``evaluate``), the reward (``compute_dense_reward``) and the
+    observations here; which reference an episode follows and its goals in ``ReferenceTracking``, the
+    full saved state in ``FullState``, the depth camera's points in ``DepthCameraViews``."""
+
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "sensor_data", "pointcloud", "rgb", "depth", "rgbd",
                            *CUSTOM_OBS_MODES)
 
@@ -231,20 +232,6 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         self.agent.contact_sensor.watch([self.obj, self.table_scene.table, self.table_scene.ground])
         self._nominal_xy = torch.tensor(NOMINAL_OBJECT_XY, device=self.device)
         self._raycasters = None
-
-    def _check_reference_weights(self, weights: dict[str, list[float]]) -> dict[str, np.ndarray]:
-        out = {}
-        for object_id, w in weights.items():
-            if object_id not in self._reference_pools:
-                raise ValueError(f"reference_weights names {object_id!r}, which this task does not hold "
-                                 f"(its objects: {sorted(self._reference_pools)})")
-            w = np.asarray(w, dtype=np.float64)
-            n = len(self._reference_pools[object_id])
-            if w.shape != (n,) or (w < 0).any() or not w.sum() > 0:
-                raise ValueError(f"reference_weights[{object_id!r}] must be {n} non-negative weights (one per "
-                                 f"reference of its set), not all zero; got {w.tolist()}")
-            out[object_id] = np.cumsum(w) / w.sum()
-        return out
 
     def _after_reconfigure(self, options):
         super()._after_reconfigure(options)
@@ -343,89 +330,6 @@ class UniDexGraspLiftEnv(RobotTableEnv):
             reference_index=self.ref_index.clone(),  # which reference of the set the episode follows
         )
 
-    # ------------------------------------------------------------------ goals and reward
-    # ------------------------------------------------------------------ references
-    def _choose_references(self, env_idx: torch.Tensor, obj_pos: torch.Tensor, yaw: torch.Tensor) -> None:
-        """Per reset sub-scene: a reference of its object, drawn from the seed, moved to the placement."""
-        n, specs = self.num_envs, [self.object_specs[i % len(self.object_specs)] for i in range(self.num_envs)]
-        horizon = max(len(r) for s in specs for r in self._reference_pools[s.object_id])
-        if not hasattr(self, "ref_actions") or self.ref_actions.shape[:2] != (n, horizon):
-            self.ref_actions = torch.zeros(n, horizon, 21, device=self.device)
-            self.ref_object_pos = torch.zeros(n, horizon, 3, device=self.device)
-            self.ref_object_quat = torch.zeros(n, horizon, 4, device=self.device)
-            self.ref_index = torch.zeros(n, dtype=torch.long, device=self.device)
-            self.goal_lift_raise = torch.zeros(n, horizon, device=self.device)
-        picks = self._batched_episode_rng[env_idx].randint(0, 2**31, size=())
-        for j, i in enumerate(env_idx.tolist()):
-            pool = self._reference_pools[specs[i].object_id]
-            pick = int(np.asarray(picks).reshape(-1)[j])
-            cdf = self.reference_weights.get(specs[i].object_id)
-            # training's reference weights (a curriculum); uniform otherwise, as evaluations draw
-            k = pick % len(pool) if cdf is None else min(int(np.searchsorted(cdf, pick / 2**31, side="right")), len(pool) - 1)
-            ref = align_to_placement(pool[k], obj_pos[j].cpu().numpy(), float(yaw[j]))
-            if self.augment_references:  # after alignment: the reference is then off the object a little
-                ref = augment(ref, np.random.default_rng(pick))
-            actions = ref.robot_actions().to(self.device)
-            pad = horizon - len(actions)  # shorter references hold their last frame
-            self.ref_actions[i] = torch.cat([actions, actions[-1:].expand(pad, -1)])
-            pos = torch.as_tensor(ref.object_pose[:, :3], dtype=torch.float32, device=self.device)
-            self.ref_object_pos[i] = torch.cat([pos, pos[-1:].expand(pad, -1)])
-            quat = torch.as_tensor(ref.object_pose[:, 3:], dtype=torch.float32, device=self.device)
-            self.ref_object_quat[i] = torch.cat([quat, quat[-1:].expand(pad, -1)])
-            self.ref_index[i] = k
-            self.goal_lift_raise[i] = self._goal_lift_raise(self.ref_object_pos[i, :, 2])
-        self._update_goal_table(env_idx)
-        if hasattr(self.agent.controller, "attach_reference"):
-            self.agent.controller.attach_reference(self.reference_targets)
-
-    def _goal_lift_raise(self, ref_object_z: torch.Tensor) -> torch.Tensor:
-        """(horizon,) how far the reward's goals rise above one reference's, per step: a reference that lifts
-        the object less than ``RewardConfig.min_goal_lift`` has its lift profile scaled up to that lift."""
-        lift = ref_object_z - ref_object_z[0]
-        least, final = self.reward_config.min_goal_lift, float(lift[-1])
-        if least is None or final >= least or final <= 0.01:  # lifts enough, or lifts nothing to scale
-            return torch.zeros_like(lift)
-        return lift.clamp(min=0.0) * (least / final - 1.0)
-
-    def _ref_step(self) -> torch.Tensor:
-        return self.elapsed_steps.clamp(max=self.ref_actions.shape[1] - 1).long()
-
-    def reference_targets(self) -> torch.Tensor:
-        """(N, 21) the mapped reference's robot targets at the current control step."""
-        return self.ref_actions[torch.arange(self.num_envs, device=self.device), self._ref_step()]
-
-    def _update_goal_table(self, env_idx: torch.Tensor) -> None:
-        """Every step's tracking goals (N, horizon, ...) of the reset sub-scenes' references, computed once
-        per reset: the reward reads one row a step instead of converting rotations each step. Only the
-        reset rows are computed (a batched GPU scene resets a few sub-scenes at a time)."""
-        target = self.ref_actions[env_idx]
-        b, horizon = target.shape[:2]
-        R = rotation_6d_to_matrix(target[..., 3:9])
-        up = torch.zeros(b, horizon, 3, device=self.device)
-        up[..., 2] = self.goal_lift_raise[env_idx]
-        wrist = target[..., :3] + up
-        tips = target[..., 9:].reshape(b, horizon, 4, 3) @ R.transpose(-1, -2) + wrist[..., None, :]
-        rows = dict(obj=self.ref_object_pos[env_idx] + up, obj_quat=self.ref_object_quat[env_idx], wrist=wrist,
-                    wrist_rot=R, wrist_quat=matrix_to_quaternion(R), tips=tips)
-        table = getattr(self, "_goal_table", None)
-        if table is None or table["obj"].shape[:2] != (self.num_envs, horizon):
-            self._goal_table = table = {k: torch.zeros((self.num_envs, *v.shape[1:]), device=self.device)
-                                        for k, v in rows.items()}
-        for k, v in rows.items():
-            table[k][env_idx] = v
-
-    def goals(self) -> dict[str, torch.Tensor]:
-        """The reward's tracking goals: the reference's object pose, wrist pose and fingertips now,
-        raised where the reference lifts less than ``RewardConfig.min_goal_lift`` (the hand carries the
-        object, so all three rise alike)."""
-        g = self._goals_now()
-        return dict(obj=g["obj"], obj_rot=quaternion_to_matrix(g["obj_quat"]), wrist=g["wrist"], wrist_rot=g["wrist_rot"],
-                    tips=g["tips"])
-
-    def _goals_now(self) -> dict[str, torch.Tensor]:
-        rows, step = torch.arange(self.num_envs, device=self.device), self._ref_step()
-        return {k: v[rows, step] for k, v in self._goal_table.items()}
-
     def compute_dense_reward(self, obs, action, info):
         return self.reward_terms()["reward"]
 
@@ -453,7 +357,7 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         """The ``state`` vector: ManiSkill's flatten_state_dict (leaves in order, 1-D ones as columns, its
         float64 groups cast to float32) as one concatenation instead of one per nested dict."""
         if self._obs_mode == "state":
-            leaves = list(_leaves(obs))
+            leaves = list(state_leaves(obs))
             if all(torch.is_tensor(v) and v.ndim in (1, 2) for v in leaves):
                 return torch.hstack([v[:, None] if v.ndim == 1 else v for v in leaves]).to(torch.float32)
         return super()._flatten_raw_obs(obs)
@@ -490,48 +394,6 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         return dict(pcd=self.point_cloud(contact), proprio=self.agent.proprioception_vector(), contact=contact,
                     object_id=self.obj_onehot.clone(), object_pose=self.object_pose())
 
-    # ------------------------------------------------------------------ states
-    TASK_STATE = ("tip_forces", "body_force", "hold_steps", "init_obj_pos", "tip_vel")
-
-    def get_state_dict(self):
-        """ManiSkill's state (actors, articulations, controller) plus what the task keeps between steps:
-        the contact measurement, the hold counter, the initial object position and the step count, so
-        that ``set_state_dict`` restores observations (up to the last float32 bit of link poses that PhysX
-        recomputes from the joints; the episode's reference comes from its reset seed)."""
-        state = super().get_state_dict()
-        # every leaf (N, d), as ManiSkill's state leaves are (its trajectory tools index them so)
-        state["task"] = {k: getattr(self, k).clone().float().reshape(self.num_envs, -1) for k in self.TASK_STATE}
-        state["task"]["elapsed_steps"] = self.elapsed_steps.clone().float().reshape(self.num_envs, 1)
-        return state
-
-    def set_state_dict(self, state: dict, env_idx=None):
-        state = dict(state)
-        task, controller = state.pop("task", None), state.pop("controller", None)
-        super().set_state_dict(state, env_idx)
-        if controller is not None:
-            self.agent.set_controller_state(controller)
-        if task is not None:
-            as_t = lambda v: torch.as_tensor(np.asarray(v) if not torch.is_tensor(v) else v, device=self.device)
-            for k in self.TASK_STATE:
-                old = getattr(self, k)
-                setattr(self, k, as_t(task[k]).to(old.dtype).reshape(old.shape))
-            self._elapsed_steps[:] = as_t(task["elapsed_steps"]).to(self._elapsed_steps.dtype).reshape(-1)
-
-    def set_state(self, state, env_idx=None):
-        """The flat state vector of ``get_state()`` restored in full: ManiSkill's ``set_state`` reads only
-        actors and articulations from it, so the controller's IK and residual state and the task's state
-        (reference progress, hold counter, contacts) would be lost. The vector is split following the
-        layout of ``get_state_dict()``, which ``get_state()`` flattens in order."""
-        state = torch.as_tensor(np.asarray(state) if not torch.is_tensor(state) else state, device=self.device)
-        if state.ndim == 1:
-            state = state[None]
-        template = self.get_state_dict()
-        size = sum(_width(v) for v in _leaves(template))
-        if state.shape[-1] != size:
-            raise ValueError(f"state vector has {state.shape[-1]} values; this task's get_state() has {size} "
-                             "(was it recorded with another object set or control mode?)")
-        self.set_state_dict(_unflatten_like(template, state), env_idx)
-
     def get_obs(self, info=None, unflattened: bool = False):
         if self.custom_obs_mode is None:
             return super().get_obs(info, unflattened)
@@ -545,85 +407,6 @@ class UniDexGraspLiftEnv(RobotTableEnv):
         if self.custom_obs_mode == "state_baseline_contact":
             obs["contact"] = contact
         return obs
-
-    def camera_points(self) -> list[np.ndarray]:
-        """Per sub-scene, the world points the depth camera sees inside the workspace crop."""
-        if self.pcd_source == "camera":
-            obs = super().get_obs(unflattened=True)
-            xyzw = obs["pointcloud"]["xyzw"].cpu().numpy()
-            out = []
-            for cloud in xyzw:
-                pts = cloud[cloud[:, 3] > 0, :3]
-                out.append(pts[self.workspace.mask(pts)])
-            return out
-        if self._raycasters is None:
-            self._raycasters = self._build_raycasters()
-        out = []
-        for caster in self._raycasters:
-            pts = caster.points()
-            out.append(pts[self.workspace.mask(pts)])
-        return out
-
-    def depth_images(self) -> list[np.ndarray]:
-        """Per sub-scene, the (H, W) depth image in metres of the task's depth camera (0: no return), as
-        a real depth camera at ``depth_camera_pose()`` would see the robot and the object."""
-        if self._raycasters is None:
-            self._raycasters = self._build_raycasters()
-        return [caster.depth_image() for caster in self._raycasters]
-
-    @staticmethod
-    def depth_camera_pose() -> np.ndarray:
-        """The depth camera's pose (4, 4) in the world frame, SAPIEN's camera convention."""
-        return sapien_utils.look_at(CAMERA_EYE, CAMERA_TARGET).sp.to_transformation_matrix()
-
-    def _build_raycasters(self) -> list[RaycastCamera]:
-        cam_T = self.depth_camera_pose()
-        casters = []
-        for i in range(self.num_envs):
-            # The table is left out: everything it hides lies below its top, which the crop drops anyway,
-            # and it would cover most pixels (a 6x cheaper cast without it).
-            bodies = [link._bodies[i] for link in self.agent.robot.get_links()] + [self.obj._bodies[i]]
-            casters.append(RaycastCamera(cam_T, self.depth_camera, bodies))
-        return casters
-
-    def point_cloud(self, contact: torch.Tensor | None = None) -> torch.Tensor:
-        """P_t (N, 512, 6): 508 FPS camera points and the 4 FK fingertips with one-hot labels."""
-        if contact is None:
-            contact = self.contact_bits.float()
-        sampled = np.stack([farthest_point_sample(p, NUM_CAMERA_POINTS) for p in self.camera_points()])
-        cam = torch.as_tensor(sampled, device=self.device)
-        return labeled_point_cloud(cam, self.agent.tip_positions, contact)
-
-
-def _leaves(d: dict):
-    for v in d.values():
-        if isinstance(v, dict):
-            yield from _leaves(v)
-        else:
-            yield v
-
-
-def _width(v) -> int:
-    return 1 if v.ndim == 1 else v.shape[-1]
-
-
-def _unflatten_like(template: dict, flat: torch.Tensor, start: int = 0) -> dict:
-    """The nested dict of ``template``'s layout cut from ``flat`` (N, D), as flatten_state_dict orders it."""
-
-    def cut(t: dict) -> dict:
-        nonlocal start
-        out = {}
-        for k, v in t.items():
-            if isinstance(v, dict):
-                out[k] = cut(v)
-                continue
-            w = _width(v)
-            piece = flat[:, start : start + w]
-            out[k] = (piece[:, 0] if v.ndim == 1 else piece).to(v.dtype)
-            start += w
-        return out
-
-    return cut(template)
 
 
 def _register():
