@@ -23,6 +23,7 @@ identity is refused with the differences named, so two policies never share one 
 from __future__ import annotations
 
 import contextlib
+import os
 import signal
 import threading
 import time
@@ -123,7 +124,11 @@ class EpisodeOutcome:
 
 
 def _make_env(obs_mode: str, control_mode: str, first_object: str, references=None, task_version: int = TASK_VERSION):
+    environ = dict(os.environ)  # a worker forked from the fork server takes this process's (see worker_context)
+
     def thunk():
+        os.environ.clear()
+        os.environ.update(environ)
         import gymnasium as gym
 
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
@@ -213,7 +218,7 @@ def evaluate(policy: Policy, trials: list[Trial], records_path: Path, workers: i
         return gym.vector.AsyncVectorEnv(
             [_make_env(policy.obs_mode, policy.control_mode, todo[0].object_id, references, task_version)
              for _ in range(workers)],
-            context="spawn")
+            context=worker_context().get_start_method())
 
     if simulations is None:
         sim = _Simulation(make_venv)
@@ -291,7 +296,6 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
     only a trial that kills its worker by itself is recorded as failed (with the reason). A trial still
     running after ``trial_timeout_s`` (a policy that hangs) fails with the reason; the workers are stopped
     and the trials that ran beside it run again in fresh ones."""
-    import multiprocessing as mp
     from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
     from concurrent.futures.process import BrokenProcessPool
 
@@ -310,9 +314,9 @@ def evaluate_in_workers(recipe: dict, policy: Policy, trials: list[Trial], recor
             alone = suspects[:1]
             batch = alone or [t for t in todo if t not in suspects]
             size = 1 if alone else workers
-            context = mp.get_context("spawn")
+            context = worker_context()
             with ProcessPoolExecutor(size, mp_context=context, initializer=_worker_start,
-                                     initargs=(*start, context.Barrier(size))) as pool:
+                                     initargs=(*start, context.Barrier(size), dict(os.environ))) as pool:
                 _wait_until_started(pool, size)
                 # at most one trial per worker in flight, so a death leaves only those trials in doubt
                 queue, pending, lost, broken, started, timed_out = list(batch), {}, [], False, {}, None
@@ -388,8 +392,26 @@ def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object:
     return prepare_policy(**recipe), sim
 
 
+def worker_context():
+    """The start method of the evaluator's worker processes: a fork server that has imported the
+    simulation and policy stack once (torch, ManiSkill, SAPIEN: about 4 s per process when each worker
+    spawns a fresh interpreter), so that every later pool starts in milliseconds (the pipeline's and a
+    selection's many evaluations, the fresh pools that replace a dead or hung worker); "spawn" where
+    there is no fork server. A forked worker inherits the server's environment variables, not this
+    process's, so ``_worker_start`` takes this process's with its recipe."""
+    import multiprocessing as mp
+
+    if "forkserver" not in mp.get_all_start_methods():
+        return mp.get_context("spawn")
+    context = mp.get_context("forkserver")
+    context.set_forkserver_preload(["unidex_bench.evaluation.runner"])  # no effect once the server runs
+    return context
+
+
 def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
-                  stop_when_decided: bool, task_version: int, started) -> None:
+                  stop_when_decided: bool, task_version: int, started, environ: dict) -> None:
+    os.environ.clear()
+    os.environ.update(environ)  # the evaluating process's, not the fork server's (see worker_context)
     _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references,
                                                        task_version)
     _WORKER["stop_when_decided"], _WORKER["started"] = stop_when_decided, started
