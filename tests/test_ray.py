@@ -141,10 +141,12 @@ def test_a_trial_that_always_kills_its_worker_fails_alone(cluster, local_records
 
 def test_a_trial_that_hangs_fails_alone_after_the_time_limit(cluster, local_records, tmp_path):
     ts = trials(["005_tomato_soup_can"], 1, 2)  # the first is KILL_SEED's trial
-    # shards of one, side by side on the two nodes (a longer shard is split as for a worker that dies)
+    # shards of one, side by side on the two nodes (a longer shard is split as for a worker that dies);
+    # the limit counts from submission, so the healthy trial's also holds its worker's start (imports, the
+    # policy, the scene: 12 s was too little under coverage on 2 cores)
     recs = evaluate_on_ray(dict(spec="ray_policies:hangs"), prepare_policy("reference_replay"), ts,
                            tmp_path / "r.jsonl", shard_size=1, progress=False, key_secret=TEST_KEY_SECRET,
-                           trial_timeout_s=12.0)
-    assert recs[ts[0].key]["error"].startswith("the trial did not finish within 12 s")
+                           trial_timeout_s=30.0)
+    assert recs[ts[0].key]["error"].startswith("the trial did not finish within 30 s")
     assert recs[ts[1].key] == local_records[ts[1].key]  # the trial beside it is unaffected
     assert len((tmp_path / "r.jsonl").read_text().splitlines()) == 2

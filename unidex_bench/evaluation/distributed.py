@@ -182,7 +182,8 @@ def evaluate_on_ray(recipe: dict, policy: Policy, trials: list[Trial], records_p
     its worker killed, and its trials run alone under the same limit; a lone trial that exceeds it fails
     with the reason, as in ``evaluate_in_workers``. At most as many shards are in flight as the cluster
     has CPUs, so on a cluster of its own a shard starts when it is submitted (on a shared one, queueing
-    counts against the limit). A whole shard gets one trial's limit: a healthy policy slow enough to
+    counts against the limit, and so does a worker's start, its imports, policy and scene, on its first
+    shard: seconds, which the 10-minute default leaves room for). A whole shard gets one trial's limit: a healthy policy slow enough to
     need more (10 trials past 10 minutes) has its shards split and run trial by trial, which costs time
     and changes no record."""
     import time
