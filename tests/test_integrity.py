@@ -311,3 +311,29 @@ def test_published_files_name_no_machines_absolute_paths():
     for name in names:
         walk(json.loads((REPO_ROOT / name).read_text()), name)
     assert not found, found[:5]
+
+
+def test_every_published_run_files_numbers_follow_from_its_records():
+    """Each published run file's per-object successes and trials, and its macro-averages, are what its
+    per-trial records give (the records beside it, ``records/<run>.jsonl``): no number on a board is
+    typed in or left stale."""
+    import math
+    import subprocess
+
+    from unidex_bench.evaluation import results as res
+    from unidex_bench.paths import REPO_ROOT
+    from unidex_bench.runs.records import load_records
+
+    tracked = subprocess.run(["git", "ls-files", "leaderboards", "experiments"], cwd=REPO_ROOT, check=True,
+                             capture_output=True, text=True).stdout.split()
+    runs = [REPO_ROOT / n for n in tracked if "/runs/" in n and n.endswith(".json")]
+    assert len(runs) > 100
+    for run in runs:
+        records = run.parent.parent / "records" / f"{run.stem}.jsonl"
+        assert records.is_file(), f"{run}: no records beside it"
+        result = json.loads(run.read_text())
+        table = res.per_object(load_records(records))
+        made = {r["object_id"]: (int(r["successes"]), int(r["trials"])) for _, r in table.iterrows()}
+        assert made == {r["object_id"]: (int(r["successes"]), int(r["trials"])) for r in result["per_object"]}, run
+        macros = res.groups(table)
+        assert all(math.isclose(macros[k], v) for k, v in result["groups"].items()), run
