@@ -111,13 +111,12 @@ def rebuild(out_dir: Path) -> tuple[Path, Path]:
         md.append("No results yet.")
     from unidex_bench.leaderboards.front_page import is_front, write_front_page
 
-    readme = out_dir / "README.md"
-    if is_front(out_dir):  # the repository's leaderboards/: its README is the front page, this board a part
+    readme, page = out_dir / "README.md", out_dir / "index.html"
+    if is_front(out_dir):  # the repository's leaderboards/: its pages are the front page, this board a part
         write_front_page(Path(out_dir).resolve().parent)
     else:
         atomic_write_text(readme, "\n".join(md) + "\n")
-    page = out_dir / "index.html"
-    atomic_write_text(page, _html(results, plot is not None))
+        atomic_write_text(page, _html(results, plot is not None))
     return readme, page
 
 

@@ -6,7 +6,7 @@ out), one row per run with its macro success rate, pooled 95% Wilson interval, t
 versions, seed set and whether its artifact can be re-run (the inventory of ``artifacts.py``). Private
 runs, the only scores no submission could have trained on, come first; then the current task version's
 boards; runs on earlier task versions under a history heading. The root board's own runs
-(``leaderboards/runs``) are one board among the others; its ``index.html`` is still that board's page.
+(``leaderboards/runs``) are one board among the others. ``index.html`` is the same page in HTML.
 """
 
 from __future__ import annotations
@@ -155,8 +155,31 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
                   "with their records, in `experiments/` (see its `README.md`), apart from these boards: none of them "
                   "is a published result.", ""]
     out = root / "leaderboards" / "README.md"
-    atomic_write_text(out, "\n".join(lines).rstrip() + "\n")
+    text = "\n".join(lines).rstrip() + "\n"
+    atomic_write_text(out, text)
+    atomic_write_text(out.with_name("index.html"), front_page_html(text))
     return out
+
+
+# wide tables scroll inside their own box, so the page itself never scrolls sideways at 1280 px
+FRONT_PAGE_STYLE = (
+    "body{font-family:sans-serif;margin:1em auto;max-width:1260px;padding:0 10px}"
+    "table{border-collapse:collapse;font-size:13px;display:block;overflow-x:auto;max-width:100%}"
+    "th,td{border:1px solid #ccc;padding:3px 6px;white-space:nowrap}th{background:#f0f0f0}"
+    "code{background:#f4f4f4;padding:0 2px}p,li{max-width:1000px;line-height:1.4}"
+)
+
+
+def front_page_html(markdown_text: str) -> str:
+    """``leaderboards/index.html``: the front page's markdown as one HTML page (Python-Markdown, tables
+    extension), its links to run files and records relative to leaderboards/ as in the markdown."""
+    import html
+
+    import markdown
+
+    body = markdown.markdown(markdown_text, extensions=["tables"])
+    return (f"<!doctype html><html><head><meta charset=\"utf-8\"><title>{html.escape(FRONT_TITLE)}</title>"
+            f"<style>{FRONT_PAGE_STYLE}</style></head><body>\n{body}\n</body></html>\n")
 
 
 def _board_sections(pd, rows: list[dict], root: Path) -> list[str]:
