@@ -496,6 +496,10 @@ window.addEventListener('load', () => document.body.setAttribute('data-fit', JSO
 </script></body>"""))
     dom = _chromium_dom(chromium, probe, tmp_path / "profile")
     assert "Table 4.1 at the cpu scale" in dom and "History: runs on earlier task versions" in dom
-    assert 'href="zoo_v4/runs/' in dom and "Experiments" in dom
+    assert 'href="zoo_v4/runs/' in dom and 'href="zoo_v4/records/' in dom and "Experiments" in dom
+    import re  # every row's run file and records are there to follow
+
+    links = re.findall(r"\]\(([^)]+\.jsonl?)\)", (front / "README.md").read_text())
+    assert len(links) > 200 and all((front / link).is_file() for link in links)
     fit = json.loads(html_unescape(dom.split("data-fit=\"", 1)[1].split("\"", 1)[0]))
     assert fit["iw"] == 1280 and fit["sw"] <= fit["iw"], fit

@@ -119,7 +119,7 @@ def write_front_page(root: Path = REPO_ROOT) -> Path:
     rows = run_rows(root)
     lines = [f"# {FRONT_TITLE}", "",
              "Everything published here, on one page. Each row links to its run file (provenance: clean commit, "
-             "configuration, reference set, backend, versions, the command) beside its per-trial records; each "
+             "configuration, reference set, backend, versions, the command) and to its per-trial records; each "
              "board's `HOW.md` says how it was made. Every number is from a 2-core CPU at the **cpu scale** unless "
              "its board says otherwise. Re-check any row with `unidex-bench verify <run file> --trials 10`; "
              "`ARTIFACTS.md` says which rows can be re-run and from what. Rebuilt by `unidex-bench leaderboard`.", ""]
@@ -196,5 +196,11 @@ def _board_sections(pd, rows: list[dict], root: Path) -> list[str]:
 def _runs_table(pd, rows: list[dict]) -> str:
     table = pd.DataFrame(rows)[["run", "policy", "task", "protocol", "references", "objects", "trials", "macro",
                                 "interval", "artifact", "file"]]
-    table["file"] = [f"[run file]({Path(f).relative_to('leaderboards')})" for f in table.file]
+    table["file"] = [_links(Path(f).relative_to("leaderboards")) for f in table.file]
     return table.rename(columns={"macro": "macro %", "interval": "95% interval"}).to_markdown(index=False)
+
+
+def _links(run_file: Path) -> str:
+    """A row's links, relative to leaderboards/: its run file and the per-trial records beside it."""
+    records = run_file.parent.parent / "records" / f"{run_file.stem}.jsonl"
+    return f"[run file]({run_file}) · [records]({records})"
