@@ -127,8 +127,7 @@ def _make_env(obs_mode: str, control_mode: str, first_object: str, references=No
     environ = dict(os.environ)  # a worker forked from the fork server takes this process's (see worker_context)
 
     def thunk():
-        os.environ.clear()
-        os.environ.update(environ)
+        take_environment(environ)
         import gymnasium as gym
 
         from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
@@ -398,7 +397,7 @@ def worker_context():
     spawns a fresh interpreter), so that every later pool starts in milliseconds (the pipeline's and a
     selection's many evaluations, the fresh pools that replace a dead or hung worker); "spawn" where
     there is no fork server. A forked worker inherits the server's environment variables, not this
-    process's, so ``_worker_start`` takes this process's with its recipe."""
+    process's, so each worker takes this process's (``take_environment``)."""
     import multiprocessing as mp
 
     if "forkserver" not in mp.get_all_start_methods():
@@ -408,10 +407,16 @@ def worker_context():
     return context
 
 
+def take_environment(environ: dict) -> None:
+    """Make ``environ`` (the evaluating process's variables) this worker's: one forked from the fork server
+    inherits the server's instead (see ``worker_context``)."""
+    os.environ.clear()
+    os.environ.update(environ)
+
+
 def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,
                   stop_when_decided: bool, task_version: int, started, environ: dict) -> None:
-    os.environ.clear()
-    os.environ.update(environ)  # the evaluating process's, not the fork server's (see worker_context)
+    take_environment(environ)
     _WORKER["policy"], _WORKER["sim"] = prepare_worker(recipe, obs_mode, control_mode, first_object, references,
                                                        task_version)
     _WORKER["stop_when_decided"], _WORKER["started"] = stop_when_decided, started

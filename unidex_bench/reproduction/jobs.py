@@ -85,7 +85,8 @@ class JobRunner:
     @property
     def has_archive(self) -> bool:
         """Whether an archive is set and holds manifests (a new archive holds none yet)."""
-        return self.archive is not None and bool(self.archived_manifests())
+        return self.archive is not None and any(
+            root is not None and (root / "manifests").is_dir() for root in (self.archive, self.published))
 
     def archived_manifests(self) -> list[tuple[Path, dict]]:
         """(path, manifest) of every archived job, in stage order: the archive's own, and those of its
@@ -101,10 +102,9 @@ class JobRunner:
     def archived_file(self, rel: str) -> Path:
         """The archive's copy of ``rel`` (a file or folder of a job's), or its published copy when the
         archive does not keep it twice."""
-        kept = self.archive / "files" / rel
-        published = self.published / rel if self.published is not None else None
-        if not restorable(kept) and published is not None and published.exists():
-            return published
+        kept, published = self.archive / "files" / rel, self.published
+        if not restorable(kept) and published is not None and (published / rel).exists():
+            return published / rel
         return kept
 
     def drop_archived_duplicates(self, published: Path, also: tuple = ()) -> int:
@@ -113,19 +113,16 @@ class JobRunner:
         archive, so that a fresh machine restores those from there; returns how many went. A folder goes
         only whole."""
         published, dropped = Path(published), 0
-        for path, m in list(manifests(self.archive, self.stage_order)):
-            for rel in (m.get("portable") or []) + (m.get("record_files") or []):
-                kept = self.archive / "files" / rel
-                if kept.exists() and same_contents(kept, published / rel):
-                    shutil.rmtree(kept) if kept.is_dir() else kept.unlink()
-                    dropped += 1
-            twin = published / "manifests" / m["stage"] / path.name
-            if twin.is_file() and twin.read_bytes() == path.read_bytes():
-                path.unlink()
+        archived = list(manifests(self.archive, self.stage_order))
+        files = [rel for _, m in archived for rel in (m.get("portable") or []) + (m.get("record_files") or [])]
+        for rel in [*files, *also]:
+            kept = self.archive / "files" / rel
+            if kept.exists() and same_contents(kept, published / rel):
+                shutil.rmtree(kept) if kept.is_dir() else kept.unlink()
                 dropped += 1
-        for rel in also:
-            if same_contents(self.archive / "files" / rel, published / rel):
-                (self.archive / "files" / rel).unlink()
+        for path, m in archived:
+            if same_contents(path, published / "manifests" / m["stage"] / path.name):
+                path.unlink()
                 dropped += 1
         if dropped:
             relative = Path(os.path.relpath(published.resolve(), self.archive.resolve()))
@@ -277,7 +274,8 @@ def same_contents(a: Path, b: Path) -> bool:
     if not (a.is_dir() and b.is_dir()):
         return False
     names = lambda root: sorted(str(p.relative_to(root)) for p in root.rglob("*") if p.is_file())
-    return names(a) == names(b) and all((a / n).read_bytes() == (b / n).read_bytes() for n in names(a))
+    inside = names(a)
+    return inside == names(b) and all((a / n).read_bytes() == (b / n).read_bytes() for n in inside)
 
 
 def manifests(root: Path, stages: tuple):

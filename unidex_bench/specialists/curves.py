@@ -25,19 +25,24 @@ def read_progress(run: Path) -> list[dict]:
     logged, e.g. the success rate of an update in which no episode finished): from the CSV logger's files,
     or from the ``progress.csv`` of a run made before the specialists logged through TorchRL (as the
     published runs of then are). ``run``: the run directory, or its progress.csv."""
-    run = Path(run)
-    legacy = run if run.name == PROGRESS_CSV else run / PROGRESS_CSV
+    legacy = _legacy_table(run)
     if legacy.is_file():
         with open(legacy, newline="") as f:
-            return [{k: _number(k, r.get(k)) for k in PROGRESS_FIELDS} for r in csv.DictReader(f)]
-    return [{k: _number(k, r.get(k)) for k in PROGRESS_FIELDS} for r in read_scalar_table(run, step_name="update")]
+            rows = list(csv.DictReader(f))
+    else:
+        rows = read_scalar_table(run, step_name="update")
+    return [{k: _number(k, r.get(k)) for k in PROGRESS_FIELDS} for r in rows]
 
 
 def has_progress(run: Path) -> bool:
     """Whether ``run`` holds a learning curve ``read_progress`` can read."""
+    return _legacy_table(run).is_file() or (scalars_dir(run) / "frames.csv").is_file()  # logged every update
+
+
+def _legacy_table(run: Path) -> Path:
+    """Where ``run`` (a run directory, or its progress.csv) keeps an older run's progress.csv."""
     run = Path(run)
-    return (run / PROGRESS_CSV).is_file() or run.name == PROGRESS_CSV and run.is_file() or \
-        (scalars_dir(run) / "frames.csv").is_file()  # logged at every update
+    return run if run.name == PROGRESS_CSV else run / PROGRESS_CSV
 
 
 def smoothed(values: list[float], window: int) -> list[float]:

@@ -44,7 +44,6 @@ from unidex_bench.specialists.rollouts import CollectorRollouts, WorkerRollouts
 from unidex_bench.tasks.grasp_lift import state_slice
 
 
-
 def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv:
     """``num_envs`` CPU workers, or one batched physx_cuda env of ``num_envs`` sub-scenes."""
     return GraspLiftTorchRLEnv(cfg.object_ids, num_envs=cfg.num_envs, sim_backend=cfg.sim_backend,
