@@ -286,7 +286,7 @@ def test_the_artifact_inventory_says_which_rows_can_be_re_run(repo):
 
 
 def test_the_front_page_lists_every_board_and_puts_private_runs_first(tmp_path):
-    from unidex_bench.leaderboards.front_page import is_front, write_front_page
+    from unidex_bench.leaderboards.front_page import in_front, is_front, write_front_page
     from unidex_bench.paths import REPO_ROOT
 
     def run(board, name, seed_set, successes, task_version=4):
@@ -314,3 +314,8 @@ def test_the_front_page_lists_every_board_and_puts_private_runs_first(tmp_path):
     assert "### `zoo`: The zoo's board" in public and "70" in public and "[39.7, 89.2]" in public
     assert "archived_copy" not in text  # the reproduction archive's copies are not published rows
     assert is_front(REPO_ROOT / "leaderboards") and not is_front(tmp_path / "leaderboards")
+    # publishing into a board of the repository's leaderboards/ rebuilds the index and the front page
+    assert in_front(REPO_ROOT / "leaderboards" / "zoo_v4") and not in_front(tmp_path / "leaderboards" / "zoo")
+    assert not in_front(REPO_ROOT / "leaderboards")
+    index = json.loads((tmp_path / "leaderboards" / "index.json").read_text())
+    assert {r["run"] for r in index["runs"]} == {"public_row", "private_row", "replay_v3"}

@@ -11,7 +11,7 @@ from pathlib import Path
 import pandas as pd
 
 from unidex_bench.evaluation.results import bar_chart
-from unidex_bench.paths import atomic_write_bytes, atomic_write_text
+from unidex_bench.paths import REPO_ROOT, atomic_write_bytes, atomic_write_text
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET, canonical_name
 
 
@@ -198,7 +198,8 @@ function sortBy(col) {{
 
 def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
     """Copy one evaluated run (its run file, records and records identity) from ``source`` into the published
-    leaderboard ``dest`` and rebuild its pages. Refused for a run made from a tree that differed from its
+    leaderboard ``dest`` and rebuild its pages (and, for a board of the repository's leaderboards/, the index
+    and the front page). Refused for a run made from a tree that differed from its
     commit, for a name ``dest`` already holds with other contents, and for a run on another reference set
     than the runs ``dest`` holds (records of different reference sets are never pooled)."""
     source, dest = Path(source), Path(dest)
@@ -228,4 +229,9 @@ def publish(source: Path, run: str, dest: Path) -> tuple[Path, Path]:
             raise ValueError(f"{dst} exists with other contents; publish under another run name")
     for src, dst in files:
         atomic_write_bytes(dst, src.read_bytes())
-    return rebuild(dest)
+    pages = rebuild(dest)
+    from unidex_bench.leaderboards.front_page import in_front, write_front_page
+
+    if in_front(dest):  # a board of the repository's leaderboards/: the index and the front page list the run
+        write_front_page(REPO_ROOT)
+    return pages

@@ -23,7 +23,8 @@ from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from unidex_bench.paths import atomic_write_text, file_sha256
+from unidex_bench.leaderboards.front_page import in_front, write_front_page
+from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
 from unidex_bench.reproduction.costs import format_costs, format_plan, format_revision
 from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
@@ -281,11 +282,14 @@ class Pipeline(JobRunner):
 
     def _publish(self, dest: Path, archived: list[str]) -> dict:
         """Publish into ``dest``; then the archive keeps no second copy of what ``dest`` holds byte for byte
-        (a fresh machine restores those files from ``dest``)."""
+        (a fresh machine restores those files from ``dest``), and the front page is rebuilt where ``dest`` is
+        one of the repository's boards."""
         outputs = publish(self.out, dest, archived)
         if self.archive is not None and (self.archive / "manifests").is_dir():
             # (the dataset's card is archived outside any job's files)
             outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(dest, also=DATASET_CARD_FILES)
+        if in_front(dest):  # into the repository's leaderboards/: the index and the front page list the new rows
+            write_front_page(REPO_ROOT)
         return outputs
 
     def _train_baseline_then_evaluate(self, job: Job, evaluate: bool) -> None:
