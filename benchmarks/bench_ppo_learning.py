@@ -71,7 +71,8 @@ def main(argv=None) -> int:
     ap.add_argument("--out", type=Path, default=Path("outputs/bench_ppo_learning"))
     args = ap.parse_args(argv)
 
-    from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+    from unidex_bench.evaluation.runner import evaluate
+    from unidex_bench.runs.identity import evaluation_identity
     from unidex_bench.evaluation.select import SELECTION_BLOCK, selection_trials
     from unidex_bench.evaluation.stats import wilson_interval
     from unidex_bench.evaluation.submission import load_policy

@@ -95,7 +95,8 @@ def trials_of_reference(object_id: str, reference: int, block: int, count: int, 
 
 
 def main() -> None:
-    from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+    from unidex_bench.evaluation.runner import evaluate
+    from unidex_bench.runs.identity import evaluation_identity
     from unidex_bench.utils.provenance import provenance
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

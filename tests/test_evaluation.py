@@ -123,7 +123,7 @@ class ReplayOrRandom(RandomPolicy):
 def test_trials_that_end_once_decided_keep_their_success_and_do_not_depend_on_their_batch(tmp_path):
     """Ending a trial at its decision leaves success_once as the full episode has it; its record stops at
     the decision, so in a batch of 2 whose trials end at different steps each records what it does alone."""
-    from unidex_bench.evaluation.runner import END_WHEN_DECIDED
+    from unidex_bench.runs.identity import END_WHEN_DECIDED
     from unidex_bench.runs.records import identity_path
     from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, HOLD_STEPS
 

@@ -12,7 +12,7 @@ import pytest
 from unidex_bench.cli import main as cli_main
 from unidex_bench.evaluation.policy import ReferenceReplayPolicy
 from unidex_bench.evaluation.results import write_result
-from unidex_bench.evaluation.runner import evaluation_identity
+from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.evaluation.submission import MLPPolicy, save_checkpoint
 from unidex_bench.leaderboards.board import publish
 from unidex_bench.references import sets

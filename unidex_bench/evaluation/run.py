@@ -11,12 +11,12 @@ from unidex_bench.evaluation.protocol import (PRIVATE, load_private_secret, priv
                                               protocol_info, with_secret)
 from unidex_bench.evaluation.protocol import trials as protocol_trials
 from unidex_bench.evaluation.results import failure_counts, groups, per_object, write_result
-from unidex_bench.evaluation.runner import (END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers,
-                                            evaluation_identity, with_episode_end)
+from unidex_bench.evaluation.runner import evaluate, evaluate_in_workers
 from unidex_bench.evaluation.submission import prepare_policy
 from unidex_bench.objects.specs import SEEN_OBJECTS, get_spec
 from unidex_bench.paths import command_line, repository_relative
 from unidex_bench.references.sets import reference_set_for_policy
+from unidex_bench.runs.identity import END_WHEN_DECIDED, evaluation_identity
 from unidex_bench.runs.records import identity_hash, trial_key_secret
 from unidex_bench.tasks.grasp_lift import TASK_VERSION
 from unidex_bench.utils.provenance import cpu_model
@@ -85,17 +85,13 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
     task_version = TASK_VERSION if task_version is None else int(task_version)
-    identity = evaluation_identity(policy, recorded_spec, objects, references, task_version)
-    if device == "cuda":  # GPU and CPU PhysX differ: their records never pool (CPU identities keep their hash)
-        identity["sim_backend"] = "physx_cuda"
     # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the
     # worker count); a remote one stays behind one connection in this process
     in_workers = device == "cpu" and not remote
-    if in_workers:
-        identity["execution"] = IN_WORKERS
-    if private_secret is not None:  # another set of trials: never pooled with the public ones
-        identity["protocol"] = dict(identity["protocol"], seed_set=private_seed_set_id(private_secret))
-    identity = with_episode_end(identity, not full_episodes)
+    identity = evaluation_identity(policy, recorded_spec, objects, references, task_version,
+                                   gpu_simulation=device == "cuda", in_workers=in_workers,
+                                   seed_set=None if private_secret is None else private_seed_set_id(private_secret),
+                                   stop_when_decided=not full_episodes)
     # the identity's hash ends the default name: two checkpoints of one policy name get two runs
     tags = ("_no_te" if te_off else "") + ("" if precision == "fp32" else f"_{precision}") + ("_compiled" if compile else "")
     set_tag = "" if private_secret is None else f"_{PRIVATE}"

@@ -32,24 +32,12 @@ from pathlib import Path
 import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
-from unidex_bench.evaluation.protocol import PROTOCOL_VERSION, Trial, with_secret
-from unidex_bench.references.pool import reference_set_info
+from unidex_bench.evaluation.protocol import Trial, with_secret
+from unidex_bench.runs.identity import with_episode_end
 from unidex_bench.runs.records import append_records, check_identity, load_records, trial_key_secret
-from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed, task_info
+from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
-# the identity's ``episodes`` when trials end at their decision (``with_episode_end``)
-END_WHEN_DECIDED = "end when decided"
-
-
-def evaluation_identity(policy, policy_spec: str, objects, references=None, task_version: int = TASK_VERSION) -> dict:
-    """What the records of an evaluation depend on: the policy (its metadata, where it came from, the
-    checkpoint's sha256 or the server's metadata), the protocol, the task (its version among them) and
-    the reference set the trials draw from (``references``: a set name or folder; None: the default set)."""
-    meta = dict(policy.metadata(), spec=policy_spec, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
-    return dict(policy=meta, protocol=dict(version=PROTOCOL_VERSION),
-                task=task_info(policy.obs_mode, policy.control_mode, task_version),
-                references=reference_set_info(objects, references))
 
 
 def failure_mode(success: bool, error: str | None, touched: bool, max_lift: float) -> str | None:
@@ -158,13 +146,6 @@ def check_action(action, num_envs: int, action_dim: int) -> tuple[np.ndarray, li
     return arr, errors
 
 
-def with_episode_end(identity: dict, stop_when_decided: bool) -> dict:
-    """``identity`` naming how its trials end: ``episodes`` END_WHEN_DECIDED, or no key for full episodes
-    (the identities, and run-name hashes, of the runs made before trials could end early)."""
-    identity = {k: v for k, v in identity.items() if k != "episodes"}
-    return dict(identity, episodes=END_WHEN_DECIDED) if stop_when_decided else identity
-
-
 def _open_records(records_path: Path, trials: list[Trial], identity: dict | None,
                   stop_when_decided: bool, key_secret: bytes | None = None) -> tuple[dict, list[Trial]]:
     """(the finished records by key, the trials still to run, each with its trial-key secret); checks or
@@ -263,7 +244,6 @@ class Simulations:
         self.close()
 
 
-IN_WORKERS = "policy in each worker, batch 1"  # the identity's ``execution`` for evaluate_in_workers
 # A trial's wall-clock limit in the workers: a 200-step trial of the slowest zoo policy takes well under a
 # minute on 2 cores, so a trial still running after 10 minutes has a policy that hangs.
 TRIAL_TIMEOUT_S = 600.0

@@ -17,7 +17,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.protocol import MAX_TRIALS_PER_SEED, TRAIN_SEED_LIMIT, Trial
 from unidex_bench.evaluation.results import per_object, per_reference
-from unidex_bench.evaluation.runner import Simulations, evaluate, evaluation_identity
+from unidex_bench.evaluation.runner import Simulations, evaluate
+from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text

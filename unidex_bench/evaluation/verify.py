@@ -22,7 +22,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.protocol import (SEEDS_AS_KEYS, Trial, load_private_secret, private_seed_set_id,
                                               private_trials, with_secret)
-from unidex_bench.evaluation.runner import END_WHEN_DECIDED, IN_WORKERS, evaluate, evaluate_in_workers
+from unidex_bench.evaluation.runner import evaluate, evaluate_in_workers
+from unidex_bench.runs.identity import END_WHEN_DECIDED, IN_WORKERS
 from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.paths import REPO_ROOT
 from unidex_bench.runs.records import identity_path, load_records, read_trial_key_secret, trial_key_secret_path

@@ -144,6 +144,7 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
     from unidex_bench.real.observation import ObservationBuilder
     from unidex_bench.real.protocol import HardwareSession, TerminalOperator, TwinOperator, placement_schedule
     from unidex_bench.real.safety import SafetyConfig
+    from unidex_bench.runs.identity import hardware_session_identity
 
     if not twin and (twin_realistic or simulation_bounds):
         raise ValueError("--twin-realistic-sensors and --twin-simulation-bounds are for the digital twin (--twin) only; "
@@ -166,15 +167,16 @@ def cmd_trial(rig_file, twin: bool, policy_specs: list[str], objects, trials: in
         if sim is None:  # one reader of the terminal: prompts' answers, and 's' as a stop during a run
             console = ConsoleInput(stop)
         operator = TwinOperator(sim) if sim is not None else TerminalOperator(input_fn=console.input)
-        identity = dict(rig=rig.extra.get("name", "digital twin" if sim else ""), specs=specs,
-                        simulation_bounds=simulation_bounds,
-                        twin_sensors=sim.sensors.to_dict() if sim else None,
-                        # the twin recalibrates on every start (same thresholds): its date must not block a resume
-                        tactile_calibration=dict(sensor_ids=cal.sensor_ids, thresholds=cal.thresholds,
-                                                 date=None if sim is not None else cal.date),
-                        camera_calibration=rig.camera_calibration.camera_to_base)
+        loop = LoopConfig(max_steps=max_steps, safety=safety)
+        identity = hardware_session_identity(
+            policies, schedule, loop.to_dict(), rig=rig.extra.get("name", "digital twin" if sim else ""), specs=specs,
+            simulation_bounds=simulation_bounds, twin_sensors=sim.sensors.to_dict() if sim else None,
+            # the twin recalibrates on every start (same thresholds): its date must not block a resume
+            tactile_calibration=dict(sensor_ids=cal.sensor_ids, thresholds=cal.thresholds,
+                                     date=None if sim is not None else cal.date),
+            camera_calibration=rig.camera_calibration.camera_to_base)
         session = HardwareSession(out, policies, rig, clock, observer, operator, schedule, (REST_ARM_QPOS, REST_HAND_QPOS),
-                                  LoopConfig(max_steps=max_steps, safety=safety), identity=identity, stop=stop)
+                                  loop, identity=identity, stop=stop)
         if sim is None:
             print("Type s + Enter (or Ctrl-C) during a run to stop it; the robot then holds.")
         done = session.run()

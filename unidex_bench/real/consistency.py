@@ -29,7 +29,8 @@ import numpy as np
 
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
-from unidex_bench.evaluation.runner import evaluate, evaluation_identity
+from unidex_bench.evaluation.runner import evaluate
+from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.paths import atomic_write_text, command_line
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig

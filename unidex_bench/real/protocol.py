@@ -32,6 +32,7 @@ from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
 from unidex_bench.objects.specs import get_spec
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig, StopSignal, TrialResult, reset_robot, task_space_ik
 from unidex_bench.real.table1 import TABLE1_SEEN, TABLE1_UNSEEN, TRIALS_PER_OBJECT  # noqa: F401 (re-exported)
+from unidex_bench.runs.identity import hardware_session_identity
 from unidex_bench.runs.records import append_records, check_identity, load_records
 from unidex_bench.tasks.grasp_lift import placement_from_seed
 
@@ -171,7 +172,8 @@ def _log_path(folder: Path, placement: Placement, run: int) -> Path:
 
 
 class HardwareSession:
-    """One session of the protocol in ``out``: ``records.jsonl`` (+ its identity) and ``logs/*.h5``."""
+    """One session of the protocol in ``out``: ``records.jsonl`` (+ its identity, ``hardware_session_identity``)
+    and ``logs/*.h5``."""
 
     def __init__(self, out: Path, policies: dict, rig, clock, observer, operator, schedule: list[Placement],
                  start_q: tuple, loop_config: LoopConfig = LoopConfig(), identity: dict | None = None, stop=None):
@@ -180,12 +182,8 @@ class HardwareSession:
         self.start_arm_q, self.start_hand_q = (np.asarray(q, dtype=float) for q in start_q)
         self.loop_config = loop_config
         self.records_path = self.out / "records.jsonl"
-        labels = sorted(self.policies)
-        self.identity = dict(
-            protocol="hardware-table-1", policies={k: self.policies[k].metadata() for k in labels},
-            schedule=[dict(key=p.key, seed=p.seed, order=list(p.order)) for p in schedule],
-            loop=loop_config.to_dict(),
-            **(identity or {}))
+        # the command builds it with what it knows of the rig; a bare session names its policies, schedule, loop
+        self.identity = identity or hardware_session_identity(self.policies, schedule, loop_config.to_dict())
         # one stop signal and one IK for the session: the operator's stop reaches whichever policy is running
         stop = stop or StopSignal()
         ik = task_space_ik(observer.kinematics)
