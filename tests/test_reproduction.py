@@ -393,6 +393,20 @@ def test_only_named_jobs_run_from_their_first_stage_on_and_the_stages_before_it_
     assert not (tmp_path / "cli" / "manifests").exists()
 
 
+def test_the_archive_keeps_no_second_copy_of_the_published_plan_and_a_fresh_machine_reads_it_there(tmp_path):
+    archive, published = tmp_path / "pub" / "archive", tmp_path / "pub"
+    pipe = Pipeline(tiny_scale(), tmp_path / "run", archive=archive, progress=False, log=lambda _: None)
+    pipe.run([])  # no stage: the plan is written and archived
+    assert (archive / "plan.md").read_text() == (pipe.out / "plan.md").read_text()
+    shutil.copy2(pipe.out / "plan.md", published / "plan.md")
+    (archive / "published.json").write_text(json.dumps(dict(published="..")))
+    pipe.run([])
+    assert not (archive / "plan.md").exists()
+    fresh = Pipeline(tiny_scale(), tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
+    fresh.run([])
+    assert (fresh.out / "plan.md").read_text() == (published / "plan.md").read_text()
+
+
 def test_the_archive_keeps_no_second_copy_of_what_is_published_and_restores_it_from_there(tmp_path):
     """A job's files and manifest that the published folder holds byte for byte leave the archive, which
     names the folder; a fresh machine restores them from it, and what differs stays archived. On the
@@ -417,6 +431,12 @@ def test_the_archive_keeps_no_second_copy_of_what_is_published_and_restores_it_f
     (published / "evaluation" / "redrawn.jsonl").write_text("redrawn after the run\n")
     assert made.drop_archived_duplicates(published) == 3  # same's file and both manifests
     assert not (archive / "files" / "evaluation" / "same.jsonl").exists()
+    # a file made identical later (published again) goes too, though its job's manifest left the archive before
+    shutil.copy2(archive / "files" / "evaluation" / "redrawn.jsonl", archive / "files" / "evaluation" / "same.jsonl")
+    (published / "evaluation" / "same.jsonl").write_text("as made\n")
+    assert made.drop_archived_duplicates(published) == 1
+    assert not (archive / "files" / "evaluation" / "same.jsonl").exists()
+    (published / "evaluation" / "same.jsonl").write_text("published as made\n")
     assert (archive / "files" / "evaluation" / "redrawn.jsonl").read_text() == "as made\n"
     fresh = Runner(tmp_path / "fresh", archive)
     assert fresh.restore_jobs() == 2

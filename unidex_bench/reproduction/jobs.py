@@ -114,7 +114,9 @@ class JobRunner:
         only whole."""
         published, dropped = Path(published), 0
         archived = list(manifests(self.archive, self.stage_order))
-        files = [rel for _, m in archived for rel in (m.get("portable") or []) + (m.get("record_files") or [])]
+        # the files of every job: those whose manifest went earlier (``published`` holds it) are archived too
+        jobs = archived + (list(manifests(published, self.stage_order)) if (published / "manifests").is_dir() else [])
+        files = list(dict.fromkeys(rel for _, m in jobs for rel in (m.get("portable") or []) + (m.get("record_files") or [])))
         for rel in [*files, *also]:
             kept = self.archive / "files" / rel
             if kept.exists() and same_contents(kept, published / rel):
