@@ -33,6 +33,10 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     assert [int(r["update"]) for r in rows] == [1, 2] and (out / "logs" / "scalars" / "frames.csv").is_file()
     for r in rows:
         assert math.isfinite(float(r["loss_objective"])) and math.isfinite(float(r["loss_critic"]))
+        assert 0 <= r["clip_fraction"] <= 1 and r["explained_variance"] <= 1  # PPO's diagnostics
+    # the actor's zeroed last layer ignores its inputs, so while it is untrained (the critic's warm-up
+    # update, then the first actor update) a normalizer update moves nothing
+    assert rows[0]["normalizer_kl"] == rows[1]["normalizer_kl"] == 0
     assert (out / "learning_curve.png").stat().st_size > 0
     assert load_policy(str(out / "snapshots" / "update_0002")).obs_dim > 0
     before = load_policy(str(out))
@@ -69,6 +73,7 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     resumed = read_progress(out)
     assert [int(r["update"]) for r in resumed] == [1, 2, 3] and not (out / "progress.csv").exists()
     assert resumed[:2] == rows  # the older rows, as they were logged
+    assert resumed[2]["normalizer_kl"] > 0  # trained once, the actor's policy moves with the normalizer
     # a different configuration is refused, naming the difference
     with pytest.raises(ValueError, match="lr"):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)
@@ -610,3 +615,17 @@ def test_fine_tuning_starts_from_a_checkpoints_actor_with_this_runs_exploration(
     with pytest.raises(ValueError, match="hidden"):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "init_actor_from": str(first), "hidden": [16, 16]}),
               tmp_path / "bad2", progress_bar=False)
+
+
+def test_the_logged_kl_of_two_policies_is_torchs_kl_of_their_gaussians():
+    from unidex_bench.specialists.ppo import explained_variance, gaussian_kl
+
+    g = torch.Generator().manual_seed(0)
+    loc_p, loc_q = torch.randn(5, 3, generator=g), torch.randn(5, 3, generator=g)
+    scale_p, scale_q = torch.rand(5, 3, generator=g) + 0.1, torch.rand(5, 3, generator=g) + 0.1
+    expected = torch.distributions.kl_divergence(torch.distributions.Normal(loc_p, scale_p),
+                                                 torch.distributions.Normal(loc_q, scale_q)).sum(-1)
+    assert torch.allclose(gaussian_kl(loc_p, scale_p, loc_q, scale_q), expected, atol=1e-6)
+    assert gaussian_kl(loc_p, scale_p, loc_p, scale_p).abs().max() < 1e-6
+    targets = torch.randn(100, generator=g)
+    assert explained_variance(targets, targets) == 1.0 and abs(explained_variance(targets * 0 + targets.mean(), targets)) < 1e-6

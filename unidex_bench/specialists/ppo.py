@@ -276,18 +276,23 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
     row = dict(episodes=int(done.sum()), success_rate=round(finished.float().mean().item(), 4) if done.any() else None,
                reward_mean=round(batch["next", "reward"].mean().item(), 4),
                action_std=round(actor_net.log_std.exp().mean().item(), 4))
+    with torch.no_grad():  # the policy that acted: the statistics the batch was collected under
+        acted = actor_net(batch["observation"])
     # Normalization statistics move with the data; the old log-probs are recomputed under them so that
-    # the first PPO ratio is exactly 1.
+    # the first PPO ratio is exactly 1. That move changes the policy with no objective behind it: its KL
+    # (``normalizer_kl``) is logged beside the update's own (``approx_kl``), to tell the two apart.
     actor_net.norm.update(batch["observation"])
     critic_net.norm.load_state_dict(actor_net.norm.state_dict())
     with torch.no_grad():
+        row["normalizer_kl"] = gaussian_kl(*acted, *actor_net(batch["observation"])).mean().item()
         dist = actor.get_dist(batch.clone())
         batch.set(loss_fn.tensor_keys.sample_log_prob, dist.log_prob(batch["action"]))
         gae(batch)
+        row["explained_variance"] = round(explained_variance(batch["state_value"], batch["value_target"]), 4)
     flat = batch.reshape(-1)
     n = flat.numel()
     mb = n // cfg.minibatches
-    kls, objectives, critics = [], [], []
+    kls, objectives, critics, clipped = [], [], [], []
     epochs_run = 0
     for _ in range(cfg.epochs):
         perm = torch.randperm(n, device=flat.device)
@@ -309,6 +314,8 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
             objectives.append(losses["loss_objective"].item())
             critics.append(losses["loss_critic"].item())
             epoch_kl.append(losses["kl_approx"].item() if "kl_approx" in losses.keys() else 0.0)
+            if "clip_fraction" in losses.keys():
+                clipped.append(losses["clip_fraction"].item())
         epochs_run += 1
         kls.append(sum(epoch_kl) / len(epoch_kl))
         if cfg.target_kl is not None and kls[-1] > cfg.target_kl:
@@ -317,5 +324,19 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
         raise FloatingPointError("PPO produced a non-finite loss; lower SpecialistConfig.lr")
     row.update(loss_objective=round(sum(objectives) / len(objectives), 5),
                loss_critic=round(sum(critics) / len(critics), 5), approx_kl=round(kls[-1], 5),
-               epochs_run=epochs_run)
+               epochs_run=epochs_run, clip_fraction=round(sum(clipped) / len(clipped), 4) if clipped else None)
     return row
+
+
+def gaussian_kl(loc_p: torch.Tensor, scale_p: torch.Tensor, loc_q: torch.Tensor, scale_q: torch.Tensor) -> torch.Tensor:
+    """KL(p || q) of two diagonal Gaussians, summed over the last dimension: also the KL of the
+    tanh-squashed policies (an invertible map leaves it unchanged)."""
+    ratio = (scale_p / scale_q) ** 2
+    return 0.5 * (ratio + ((loc_p - loc_q) / scale_q) ** 2 - 1.0 - ratio.log()).sum(-1)
+
+
+def explained_variance(values: torch.Tensor, targets: torch.Tensor) -> float:
+    """1 - Var(targets - values) / Var(targets), as CleanRL's and ManiSkill's PPO log it: 1 for a critic
+    that predicts its targets, 0 for one no better than their mean (nan when the targets are constant)."""
+    var = targets.var()
+    return float("nan") if var == 0 else (1.0 - (targets - values).var() / var).item()
