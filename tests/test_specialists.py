@@ -74,6 +74,10 @@ def test_tiny_ppo_updates_saves_reloads_and_resumes(tmp_path):
     assert [int(r["update"]) for r in resumed] == [1, 2, 3] and not (out / "progress.csv").exists()
     assert resumed[:2] == rows  # the older rows, as they were logged
     assert resumed[2]["normalizer_kl"] > 0  # trained once, the actor's policy moves with the normalizer
+    # the checkpoint says which code trained which updates: one segment per session, with its CPU model
+    training = json.loads((out / "config.json").read_text())["training"]
+    assert [seg["from_step"] for seg in training["segments"]] == [0, 2] and training["versions"]["torch"]
+    assert all(seg["code_commit"] and seg["cpu"] for seg in training["segments"])
     # a different configuration is refused, naming the difference
     with pytest.raises(ValueError, match="lr"):
         train(SpecialistConfig(**{**tiny_config().to_dict(), "lr": 1e-3}), out, progress_bar=False)

@@ -29,8 +29,8 @@ from unidex_bench.baselines.common import CONTROL_MODE, BaselineConfig, layout_o
 from unidex_bench.baselines.dataset import DemonstrationDataset
 from unidex_bench.baselines.registry import build_model, family, model_config
 from unidex_bench.runs.logs import read_scalar, training_logger, trim_scalars
-from unidex_bench.runs.run_dir import TimeBudget, check_resumable
-from unidex_bench.utils.provenance import provenance
+from unidex_bench.runs.run_dir import TimeBudget, check_resumable, training_segments
+from unidex_bench.utils.provenance import versions
 from unidex_bench.utils.torch_state import (flatten_optimizer, half_matrices, save_checkpoint_pair, save_tensors,
                                            unflatten_optimizer)
 
@@ -197,14 +197,9 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
             trim_scalars(out, start)
     log = training_logger(logger, out)
     # one entry per training session (a resumed run may span commits): which code trained which steps
-    segments = json.loads(saved.get("segments", "[]")) if saved is not None else []
-    if start > 0 and not segments:  # a state written before segments were recorded
-        segments = [dict(from_step=0, code_commit="unrecorded")]
-    here = provenance()
-    segments.append(dict(from_step=start, code_commit=here["code_commit"], code_dirty=here["code_dirty"],
-                         code_diff_sha256=here["code_diff_sha256"]))
+    segments = training_segments(json.loads(saved.get("segments", "[]")) if saved is not None else None, start)
     meta = dict(training=dict(config=cfg.to_dict(), dataset=fingerprint, samples_per_step=tc.batch_size,
-                              versions=here["versions"], segments=segments, torch=torch.__version__))
+                              versions=versions(), segments=segments, torch=torch.__version__))
 
     def checkpoint(step: int, elapsed: float) -> None:
         tensors = {f"model.{k}": v for k, v in net.state_dict().items()}

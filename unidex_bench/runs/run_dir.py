@@ -1,6 +1,7 @@
-"""A training run's directory: what a resume must share with the run it continues, and this run's
-time budget. The specialists' PPO and the baselines' training both resume by running the same command
-on the same directory; both stop at a time budget that is each session's own."""
+"""A training run's directory: what a resume must share with the run it continues, this run's time
+budget, and which code trained which steps. The specialists' PPO and the baselines' training both resume
+by running the same command on the same directory; both stop at a time budget that is each session's
+own, and both record one provenance segment per session."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import time
 from pathlib import Path
 
 from unidex_bench.runs.records import differences
+from unidex_bench.utils.provenance import provenance
 
 
 def check_resumable(out: Path, saved: dict, config: dict, what: str = "configuration") -> None:
@@ -32,3 +34,18 @@ class TimeBudget:
 
     def over(self) -> bool:
         return self.minutes is not None and self.elapsed_s() >= 60.0 * self.minutes
+
+
+def training_segments(saved: list | None, start: int) -> list[dict]:
+    """A run's provenance, one segment per training session: ``saved`` (the segments of the run being
+    resumed, None for a fresh one or a state written before segments were recorded) and this session's,
+    from step ``start`` (a PPO update, a baseline's optimizer step): its commit, whether the tree
+    differed from it and the sha256 of that difference, and the CPU model. A resumed run may span commits
+    and machines; each step is trained by the segment with the last ``from_step`` at or before it."""
+    segments = list(saved or [])
+    if start > 0 and not segments:
+        segments = [dict(from_step=0, code_commit="unrecorded")]
+    here = provenance()
+    segments.append(dict(from_step=start, code_commit=here["code_commit"], code_dirty=here["code_dirty"],
+                         code_diff_sha256=here["code_diff_sha256"], cpu=here["cpu"]))
+    return segments

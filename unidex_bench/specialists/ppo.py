@@ -34,7 +34,7 @@ from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.references.pool import reference_set_info
 from unidex_bench.references.sets import UNRECORDED_REFERENCE_SET
 from unidex_bench.runs.logs import scalars_dir, training_logger, trim_scalars
-from unidex_bench.runs.run_dir import TimeBudget, check_resumable
+from unidex_bench.runs.run_dir import TimeBudget, check_resumable, training_segments
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.curves import PROGRESS_CSV, PROGRESS_FIELDS, plot_learning_curve, read_progress
@@ -42,6 +42,7 @@ from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
 from unidex_bench.specialists.networks import Actor, Critic
 from unidex_bench.specialists.rollouts import CollectorRollouts, WorkerRollouts
 from unidex_bench.tasks.grasp_lift import state_slice
+from unidex_bench.utils.provenance import versions
 
 
 def make_env(cfg: SpecialistConfig, seed_offset: int = 0) -> GraspLiftTorchRLEnv:
@@ -185,7 +186,10 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
-    meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name, reference_set=reference_set)
+    # which code trained which updates: a resumed run may span commits and machines
+    segments = training_segments(state.get("segments") if state else None, start)
+    meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name, reference_set=reference_set,
+                segments=segments, versions=versions())
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
     budget, update = TimeBudget(cfg.time_budget_min), start
     try:
@@ -205,7 +209,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             budget_over = budget.over()
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
             if update % cfg.save_every == 0 or snapshot_due or update >= stop or budget_over:
-                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states(),
+                      segments)
             if budget_over:
                 break
     finally:
@@ -254,11 +259,13 @@ def _fixed(config: dict) -> dict:
     return fixed
 
 
-def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
+def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None, segments=None):
     from unidex_bench.tasks.grasp_lift import state_layout
 
-    policy_meta = dict(meta, obs_layout=state_layout(meta.get("control_mode", "pd_wrist_fingertip_residual")),
-                       training=dict(cfg.to_dict(), updates_done=update, frames=frames))
+    provenance = {k: meta[k] for k in ("segments", "versions") if k in meta}
+    policy_meta = dict({k: v for k, v in meta.items() if k not in provenance},
+                       obs_layout=state_layout(meta.get("control_mode", "pd_wrist_fingertip_residual")),
+                       training=dict(cfg.to_dict(), updates_done=update, frames=frames, **provenance))
     # the trainer state last: a resume starts from it, so a stop between these writes redoes the update
     # (and its snapshot) instead of resuming past a snapshot that was never written
     if cfg.snapshot_every and update % cfg.snapshot_every == 0:
@@ -266,7 +273,8 @@ def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, 
         snap.mkdir(parents=True, exist_ok=True)
         save_policy(snap, actor_net, policy_meta)
     save_policy(out, actor_net, policy_meta)
-    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states)
+    save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states,
+                       segments)
 
 
 def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:
