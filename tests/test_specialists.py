@@ -633,3 +633,19 @@ def test_the_logged_kl_of_two_policies_is_torchs_kl_of_their_gaussians():
     assert gaussian_kl(loc_p, scale_p, loc_p, scale_p).abs().max() < 1e-6
     targets = torch.randn(100, generator=g)
     assert explained_variance(targets, targets) == 1.0 and abs(explained_variance(targets * 0 + targets.mean(), targets)) < 1e-6
+
+
+def test_a_checkpoint_runs_on_the_task_version_it_was_trained_on_unless_asked(capsys):
+    from unidex_bench.specialists.policy import SpecialistPolicy
+    from unidex_bench.tasks.grasp_lift import state_layout
+    from unidex_bench.tasks.versions import TASK_VERSION, task_version_for_policy
+
+    layout = state_layout("pd_wrist_fingertip_residual")
+    size = sum(n for _, n in layout)
+    v3 = SpecialistPolicy(size, 18, [8], training=dict(task_version=3), obs_layout=layout)
+    assert v3.trained_task_version == 3 and task_version_for_policy(v3) == 3
+    assert task_version_for_policy(v3, 4) == 4 and "trained on task version 3" in capsys.readouterr().err
+    unrecorded = SpecialistPolicy(size, 18, [8], obs_layout=layout)  # trained before runs recorded it
+    assert unrecorded.trained_task_version is None and task_version_for_policy(unrecorded) == TASK_VERSION
+    with pytest.raises(ValueError, match="task version 2"):
+        task_version_for_policy(unrecorded, 2)

@@ -44,7 +44,8 @@ def add_commands(sub) -> None:
                     "batched GPU simulation, recorded as another backend (GPU and CPU PhysX are not bit-equal)")
     references_option(ev, f"the set a specialist checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
     ev.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
-                    help="the task version to evaluate on (default: the current one; 4 shapes every joint target to "
+                    help="the task version to evaluate on (default: the one a checkpoint was trained on where its "
+                    "training recorded it, else the current one; 4 shapes every joint target to "
                     "the robot's speed limits, 3 does not); recorded, and never pooled across")
     ev.add_argument("--seed-set", default="public", metavar="public|private:FILE",
                     help="public: the published evaluation seeds; private:FILE: --seeds x --trials trials per object "
@@ -71,6 +72,9 @@ def add_commands(sub) -> None:
     sel.add_argument("--trials", type=POSITIVE, default=50, help="selection trials per object (seeds 700000 + i)")
     sel.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
     references_option(sel, f"the set each checkpoint was trained on, else {DEFAULT_REFERENCE_SET}")
+    sel.add_argument("--task-version", type=int, choices=SUPPORTED_TASK_VERSIONS, default=None,
+                     help="the task version to select on (default: the one each checkpoint was trained on, where "
+                          "its training recorded it, else the current one)")
     sel.set_defaults(command_handler=_select)
     cmp_ = sub.add_parser("compare", help="two policies' records on the same trials, trial by trial: successes "
                           "with Wilson intervals, discordant pairs and the exact McNemar p, per object")
@@ -129,7 +133,8 @@ def _select(args) -> int:
 
     for object_id in args.objects:
         get_spec(object_id)
-    summary = select_checkpoint(args.run, args.objects, args.trials, args.workers, references=args.references)
+    summary = select_checkpoint(args.run, args.objects, args.trials, args.workers, references=args.references,
+                                task_version=args.task_version)
 
     def by_reference(row) -> str:  # "by reference 0: 12/12, 1: 10/10, ..." per object, where records say
         parts = [f"{o if len(args.objects) > 1 else ''} " + ", ".join(f"{i}: {k}/{n}" for i, (k, n) in refs.items())

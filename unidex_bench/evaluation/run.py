@@ -18,7 +18,7 @@ from unidex_bench.paths import command_line, repository_relative
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.runs.identity import END_WHEN_DECIDED, evaluation_identity
 from unidex_bench.runs.records import identity_hash, trial_key_secret
-from unidex_bench.tasks.grasp_lift import TASK_VERSION
+from unidex_bench.tasks.versions import task_version_for_policy
 from unidex_bench.utils.provenance import cpu_model
 
 DEFAULT_OUT = Path("outputs/leaderboard")  # publishing into leaderboards/ is the explicit `publish` step
@@ -55,7 +55,8 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     whole episode, for analyses that need them); recorded in the identity, so the two never pool.
     ``executor``: "local" (``workers`` processes on this machine) or "ray" (the trials sharded as Ray tasks
     on the cluster at ``address``; the same records trial for trial, so a run resumes under either).
-    ``task_version``: the task version to evaluate on (None: the current one, ``TASK_VERSION``); recorded
+    ``task_version``: the task version to evaluate on (None: the one a checkpoint was trained on where its
+    training recorded it, else the current one, ``TASK_VERSION``: ``task_version_for_policy``); recorded
     in the identity, so records of two versions never pool. ``seed_set``: "public" (the published
     evaluation seeds) or "private:<secret file>" (``seeds x trials`` trials per object drawn from the
     organizer's secret; the records hold keyed digests instead of seeds, and the identity and the run
@@ -84,7 +85,7 @@ def run_evaluation(policy_spec: str, objects, seeds: int, trials: int, workers: 
     policy = prepare_policy(**recipe)
     te_off = getattr(policy, "temporal_ensemble", None) is False
     references = reference_set_for_policy(policy, references)
-    task_version = TASK_VERSION if task_version is None else int(task_version)
+    task_version = task_version_for_policy(policy, task_version)  # by default the version it was trained on
     # a local policy runs inside each simulation worker (no per-step round trip, batch 1 whatever the
     # worker count); a remote one stays behind one connection in this process
     in_workers = device == "cpu" and not remote

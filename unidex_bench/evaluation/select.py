@@ -23,6 +23,7 @@ from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.sets import reference_set_for_policy
+from unidex_bench.tasks.versions import TASK_VERSION, task_version_for_policy
 
 SELECTION_BLOCK = 700  # trial seeds 700000 + i
 REPLAY_POLICY = "reference_replay"
@@ -47,60 +48,67 @@ def checkpoints(run: Path) -> list[Path]:
 
 
 def score_checkpoint(policy, source: str, label: str, objects, trials: int, out: Path, references, workers: int = 2,
-                     progress: bool = True, simulations: Simulations | None = None) -> dict:
+                     progress: bool = True, simulations: Simulations | None = None,
+                     task_version: int = TASK_VERSION) -> dict:
     """One checkpoint on the selection trials: records under ``out/records/<label>.jsonl`` (resumable, so
     a checkpoint scored once, e.g. for early stopping, is not run again by ``select_checkpoint``).
     ``simulations``: reuse the simulation of an earlier call (``runner.Simulations``)."""
     objects = list(objects)
-    identity = dict(evaluation_identity(policy, source, objects, references), selection_block=SELECTION_BLOCK)
+    identity = dict(evaluation_identity(policy, source, objects, references, task_version),
+                    selection_block=SELECTION_BLOCK)
     recs = evaluate(policy, selection_trials(objects, trials), Path(out) / "records" / f"{label}.jsonl", workers=workers,
-                    progress=progress, identity=identity, references=references, simulations=simulations)
+                    progress=progress, identity=identity, references=references, simulations=simulations,
+                    task_version=task_version)
     k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
     lo, hi = wilson_interval(k, n)
     table = per_object(recs)
     return dict(checkpoint=label, path=source, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None), successes=k,
-                trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"],
+                trials=n, rate=k / n, ci_low=lo, ci_high=hi, references=identity["references"], task_version=task_version,
                 per_object={r["object_id"]: int(r["successes"]) for _, r in table.iterrows()},
                 per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
 
 
 def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
-                      references=None) -> dict:
+                      references=None, task_version: int | None = None) -> dict:
     """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
-    ``references``: the reference set (default: the one each checkpoint was trained on).
+    ``references``: the reference set (default: the one each checkpoint was trained on); ``task_version``
+    likewise (default: the version each was trained on, where its training recorded one; else the current).
 
     An ACT checkpoint is scored with temporal ensembling off and on, and the setting is chosen with it
     (ensembling has moved a row by 14 points either way, so it is part of what is deployed). The chosen
     checkpoint is written to ``<run>/selected/`` with the chosen setting in its config, so what deploys
     is what was chosen."""
     with Simulations() as simulations:  # every checkpoint scored in one simulation per observation mode
-        return _select_checkpoint(Path(run), list(objects), trials, workers, progress, references, simulations)
+        return _select_checkpoint(Path(run), list(objects), trials, workers, progress, references, task_version,
+                                  simulations)
 
 
 def _select_checkpoint(run: Path, objects: list, trials: int, workers: int, progress: bool, references,
-                       simulations: Simulations) -> dict:
+                       task_version: int | None, simulations: Simulations) -> dict:
     out = run / "selection"
 
-    def score(policy, source: str, label: str, used) -> dict:
-        return score_checkpoint(policy, source, label, objects, trials, out, used, workers, progress, simulations)
+    def score(policy, source: str, label: str, used, version: int) -> dict:
+        return score_checkpoint(policy, source, label, objects, trials, out, used, workers, progress, simulations,
+                                version)
 
     rows, sets, modes = [], [], []
     for ckpt in checkpoints(run):
         name = "last" if ckpt == run else ckpt.name
         policy = load_policy(str(ckpt))
         settings = [False, True] if getattr(policy, "temporal_ensemble", None) is not None else [None]
+        version = task_version_for_policy(policy, task_version)  # by default the version it was trained on
         for ensembled in settings:
             if ensembled is not None:
                 policy.temporal_ensemble = ensembled
             sets.append(reference_set_for_policy(policy, references))  # by default the set it was trained on
             modes.append(getattr(policy, "control_mode", None))
             label = name if ensembled is None else f"{name}_{'ensembled' if ensembled else 'not_ensembled'}"
-            rows.append(dict(score(policy, str(ckpt), label, sets[-1]), temporal_ensemble=ensembled))
+            rows.append(dict(score(policy, str(ckpt), label, sets[-1], version), temporal_ensemble=ensembled))
     # ties: the later checkpoint, and at one checkpoint the setting listed later (ensembling on)
     best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))
     replay = None
     if modes[best] == RESIDUAL_CONTROL:
-        replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best])
+        replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best], rows[best]["task_version"])
     last = [r["checkpoint"] for r in rows if r["path"] == rows[-1]["path"]]  # the last checkpoint, each setting
     summary = dict(objects=objects, trials_per_object=trials,
                    seeds=[SELECTION_BLOCK * 1000, SELECTION_BLOCK * 1000 + trials - 1],

@@ -504,6 +504,7 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
     from unidex_bench.specialists.checkpoint import load_trainer_state
     from unidex_bench.specialists.config import SpecialistConfig
     from unidex_bench.specialists.ppo import train
+    from unidex_bench.tasks.versions import task_version_for_policy
 
     cfg = SpecialistConfig.from_dict(recipe)
     run = Path(out) / rel
@@ -517,7 +518,8 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
             return
         policy = load_policy(str(snap))
         row = score_checkpoint(policy, str(snap), snap.name, cfg.object_ids, trials, run / "selection",
-                               reference_set_for_policy(policy), workers, progress)
+                               reference_set_for_policy(policy), workers, progress,
+                               task_version=task_version_for_policy(policy))  # as `select` scores it
         if row["rate"] >= early_stop_rate:
             atomic_write_text(marker, json.dumps(dict(update=update, rate=row["rate"], rule=f"a snapshot at "
                               f">= {early_stop_rate} on the selection trials stops training"), indent=1))

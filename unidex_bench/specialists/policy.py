@@ -34,6 +34,11 @@ class SpecialistPolicy(Policy):
         """The reference set (a name or folder) it was trained on: the evaluator's default for it."""
         return self.training.get("references", UNRECORDED_REFERENCE_SET)
 
+    @property
+    def trained_task_version(self) -> int | None:
+        """The task version it was trained on (None for runs made before training recorded it)."""
+        return self.training.get("task_version")
+
     def metadata(self) -> dict:
         return dict(super().metadata(), obs_layout=self.obs_layout or "unrecorded")
 

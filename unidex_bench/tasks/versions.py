@@ -11,3 +11,21 @@
 # ``-v1``: they name the task family, and the version each run file records is what keeps outcomes apart.
 TASK_VERSION = 4
 SUPPORTED_TASK_VERSIONS = (3, 4)
+
+
+def task_version_for_policy(policy, requested: int | None = None) -> int:
+    """The task version to run ``policy`` on: ``requested`` when given, else the version it was trained on
+    (a checkpoint's ``trained_task_version``, where its training recorded one), else TASK_VERSION, as
+    the reference set defaults to the trained one. A requested version other than the trained one is
+    used, with a warning: a policy scored on another task than it learned is a transfer measurement."""
+    import sys
+
+    trained = getattr(policy, "trained_task_version", None)
+    if requested is None:
+        return int(trained) if trained is not None else TASK_VERSION
+    if int(requested) not in SUPPORTED_TASK_VERSIONS:
+        raise ValueError(f"task version {requested} is not one this release builds: {SUPPORTED_TASK_VERSIONS}")
+    if trained is not None and int(trained) != int(requested):
+        print(f"warning: {policy.name} was trained on task version {trained}; running it on version {requested} "
+              "as asked", file=sys.stderr)
+    return int(requested)
