@@ -649,3 +649,18 @@ def test_a_checkpoint_runs_on_the_task_version_it_was_trained_on_unless_asked(ca
     assert unrecorded.trained_task_version is None and task_version_for_policy(unrecorded) == TASK_VERSION
     with pytest.raises(ValueError, match="task version 2"):
         task_version_for_policy(unrecorded, 2)
+
+
+def test_the_command_lines_exploration_stds_set_the_actors_starting_log_stds():
+    import argparse
+
+    from unidex_bench.cli import training as training_commands
+
+    parser = argparse.ArgumentParser()
+    training_commands.add_commands(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train-specialist", "--object", OBJ, "--exploration-std", "0.02",
+                              "--exploration-std-no-contact", "0.15"])
+    cfg = training_commands._specialist_config(args, [OBJ])
+    assert math.isclose(math.exp(cfg.init_log_std), 0.02) and math.isclose(math.exp(cfg.init_log_std_no_contact), 0.15)
+    default = training_commands._specialist_config(parser.parse_args(["train-specialist", "--object", OBJ]), [OBJ])
+    assert default.init_log_std == SpecialistConfig().init_log_std and default.init_log_std_no_contact is None

@@ -48,8 +48,12 @@ def add_commands(sub) -> None:
         tr.add_argument("--reference-weights", type=weights, default=None, metavar="W0,W1,...",
                         help="one object's references drawn in proportion to these weights in training (one per "
                         "reference of the set; default uniform, as evaluations draw). Set them on training seeds only")
+        tr.add_argument("--exploration-std", type=POSITIVE_FLOAT, default=None, metavar="STD",
+                        help="the exploration std of the residual's actions at the start (default 0.05; the "
+                        "residual controller integrates the noise, so it costs grasps: scripts/exploration_cost.py "
+                        "measures how many)")
         tr.add_argument("--exploration-std-no-contact", type=POSITIVE_FLOAT, default=None, metavar="STD",
-                        help="the exploration std where no fingertip touches (default: the one std everywhere, 0.05)")
+                        help="the exploration std where no fingertip touches (default: the one std everywhere)")
         tr.add_argument("--residual-start-sd", type=three_floats, default=None, metavar="POS_M,ROT_DEG,TIP_M",
                         help="half the training episodes start from a random accumulated residual of these standard "
                         "deviations, e.g. 0.02,5,0.005 (exploration of offsets; default: all start at zero)")
@@ -184,6 +188,7 @@ def _specialist_config(args, objects):
                      references=args.references, residual_start_sd=args.residual_start_sd,
                      init_actor_from=None if args.init_actor_from is None else str(args.init_actor_from),
                      critic_warmup_updates=args.critic_warmup_updates, task_version=args.task_version,
+                     init_log_std=None if args.exploration_std is None else math.log(args.exploration_std),
                      init_log_std_no_contact=None if args.exploration_std_no_contact is None
                      else math.log(args.exploration_std_no_contact))
     if args.reference_weights is not None:
