@@ -187,9 +187,8 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
     # which code trained which updates: a resumed run may span commits and machines
-    segments = training_segments(state.get("segments") if state else None, start)
     meta = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.hidden, name=name, reference_set=reference_set,
-                segments=segments, versions=versions())
+                segments=training_segments(state.get("segments") if state else None, start), versions=versions())
     bar = tqdm(total=cfg.updates, initial=start, desc=f"train {name}", disable=not progress_bar)
     budget, update = TimeBudget(cfg.time_budget_min), start
     try:
@@ -209,8 +208,7 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             budget_over = budget.over()
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
             if update % cfg.save_every == 0 or snapshot_due or update >= stop or budget_over:
-                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states(),
-                      segments)
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())
             if budget_over:
                 break
     finally:
@@ -259,7 +257,7 @@ def _fixed(config: dict) -> dict:
     return fixed
 
 
-def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None, segments=None):
+def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
     from unidex_bench.tasks.grasp_lift import state_layout
 
     provenance = {k: meta[k] for k in ("segments", "versions") if k in meta}
@@ -274,7 +272,7 @@ def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, 
         save_policy(snap, actor_net, policy_meta)
     save_policy(out, actor_net, policy_meta)
     save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states,
-                       segments)
+                       meta.get("segments"))
 
 
 def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:
