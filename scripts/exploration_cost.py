@@ -14,33 +14,32 @@ from __future__ import annotations
 
 import argparse
 import json
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from unidex_bench.evaluation.policy import RESIDUAL_DIM, Policy
+from unidex_bench.evaluation.policy import RESIDUAL_DIM, RandomPolicy
 from unidex_bench.evaluation.results import per_reference
 from unidex_bench.evaluation.runner import Simulations, evaluate
 from unidex_bench.evaluation.select import SELECTION_BLOCK, selection_trials
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text, command_line
 from unidex_bench.runs.identity import evaluation_identity
+from unidex_bench.tasks.versions import TASK_VERSION
 from unidex_bench.utils.provenance import provenance
 
 
-class NoisyZeroResidual(Policy):
-    """The untrained specialist's stochastic policy: tanh(std * e) per step, one generator per trial key."""
+@dataclass
+class NoisyZeroResidual(RandomPolicy):
+    """The untrained specialist's stochastic policy: tanh(std * e) per step, drawn (as ``RandomPolicy``
+    draws) from one generator per trial key."""
 
-    obs_mode = "state"
-    control_mode = "pd_wrist_fingertip_residual"
+    std: float = 0.05
 
-    def __init__(self, std: float, seed: int = 0):
-        self.std, self.seed = float(std), int(seed)
+    def __post_init__(self):
+        self.std = float(self.std)
         self.name = f"zero_residual_noise_{self.std:g}"
-
-    def reset(self, num_envs: int, keys=None) -> None:
-        keys = keys if keys is not None else range(num_envs)
-        self._rngs = [np.random.default_rng([self.seed, int(k)]) for k in keys]
 
     def act(self, obs) -> np.ndarray:
         return np.tanh(self.std * np.stack([r.standard_normal(RESIDUAL_DIM) for r in self._rngs])).astype(np.float32)
@@ -59,14 +58,12 @@ def main() -> None:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--out", type=Path, default=Path("outputs/exploration_cost"))
     args = parser.parse_args()
-    from unidex_bench.tasks.versions import TASK_VERSION
-
     version = TASK_VERSION if args.task_version is None else args.task_version
     trials = selection_trials([args.object], args.trials)
     rows = []
     with Simulations() as simulations:
         for std in args.stds:
-            policy = NoisyZeroResidual(std)
+            policy = NoisyZeroResidual(std=std)
             label = f"std_{std:g}"
             identity = dict(evaluation_identity(policy, policy.name, [args.object], args.references, version),
                             selection_block=SELECTION_BLOCK)

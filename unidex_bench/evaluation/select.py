@@ -18,11 +18,11 @@ from pathlib import Path
 from unidex_bench.evaluation.protocol import MAX_TRIALS_PER_SEED, TRAIN_SEED_LIMIT, Trial
 from unidex_bench.evaluation.results import per_object, per_reference
 from unidex_bench.evaluation.runner import Simulations, evaluate
-from unidex_bench.runs.identity import evaluation_identity
-from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.references.sets import reference_set_for_policy
+from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.tasks.versions import TASK_VERSION, task_version_for_policy
 
 SELECTION_BLOCK = 700  # trial seeds 700000 + i

@@ -30,7 +30,6 @@ import numpy as np
 from unidex_bench.evaluation.policy import Policy
 from unidex_bench.evaluation.protocol import EVAL_SEEDS, Trial
 from unidex_bench.evaluation.runner import evaluate
-from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.paths import atomic_write_text, command_line
 from unidex_bench.real.clock import VirtualClock
 from unidex_bench.real.loop import DeploymentLoop, LoopConfig
@@ -39,6 +38,7 @@ from unidex_bench.real.safety import SafetyConfig
 from unidex_bench.real.tactile import TactileCalibration, calibrate
 from unidex_bench.real.trial_log import read_trial_log
 from unidex_bench.real.twin import DigitalTwin, TwinSensors
+from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.runs.records import append_records, check_identity, load_records, trial_key_secret
 
 SETTINGS = {

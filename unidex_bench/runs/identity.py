@@ -4,8 +4,9 @@ Records are keyed by their identity (``records.check_identity`` refuses a resume
 the differences) and an evaluation's default run name ends with its hash, so an identity must be built the
 same way wherever a run is made: ``evaluation_identity`` for an evaluation in simulation (the evaluator,
 checkpoint selection, the twin's consistency check, scripts and benchmarks) and
-``hardware_session_identity`` for a session of the hardware protocol. Both describe a policy by
-``policy_identity``.
+``hardware_session_identity`` for a session of the hardware protocol. An evaluation describes its
+policy by ``policy_identity``; a hardware session each of its policies by its metadata, with their specs
+among what the command knows of the rig (the keys sessions have always recorded, so they resume).
 """
 
 from __future__ import annotations
