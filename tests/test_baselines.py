@@ -403,6 +403,8 @@ def test_selection_chooses_an_act_checkpoints_ensembling_on_training_seeds_and_d
     chosen = load_policy(summary["selected"])  # what deploys is what was chosen, with the same weights
     assert chosen.temporal_ensemble is summary["temporal_ensemble"] == rows[summary["chosen"]]["temporal_ensemble"]
     assert chosen.checkpoint_sha256 == load_policy(str(out)).checkpoint_sha256
+    assert chosen.trained_task_version == json.loads((demos / OBJ / "shard_000.json").read_text())[
+        "env_info"]["env_kwargs"]["task_version"]  # evaluated on the task its demonstrations came from
     assert json.loads((tmp_path / "run" / "selected" / "config.json").read_text())["selection"]["chosen"] == summary["chosen"]
 
 
@@ -438,3 +440,30 @@ def test_a_dataset_larger_than_its_cache_streams_window_by_window(demos):
     for k in np.random.default_rng(0).permutation(len(ds))[:40]:  # what a global shuffle does to this cache
         ds[int(k)]
     assert len(reads) > 10
+
+
+def test_per_object_takes_each_objects_first_kept_demonstrations_and_refuses_more_than_it_holds(demos):
+    """A data-scaling curve's points are nested: N per object is the first N that collection kept."""
+    first = DemonstrationDataset(demos, "all", normalize=False, per_object=1)
+    assert [t.seed for t in first.trajectories] == kept_seeds(demos / OBJ)[:1]
+    both = DemonstrationDataset(demos, "all", normalize=False, per_object=2)
+    assert [t.seed for t in both.trajectories] == kept_seeds(demos / OBJ)
+    with pytest.raises(ValueError, match=r"per_object=3 .*'005_tomato_soup_can': 2.*--per-object 3"):
+        DemonstrationDataset(demos, "all", normalize=False, per_object=3)
+    cfg = tiny("act_state", steps=1)
+    cfg.train.per_object = 1
+    cfg.train.val_fraction = 0.0
+    from unidex_bench.baselines.train import dataset_fingerprint, datasets
+
+    train_ds, val_ds = datasets(cfg, demos, build_model(cfg.family, cfg.model)[0])
+    assert val_ds is None and dataset_fingerprint(train_ds)["per_object"] == 1
+    assert dataset_fingerprint(train_ds)["trajectories"] == 1
+    # the task version the demonstrations were collected on travels with the checkpoint
+    import dataclasses
+
+    from unidex_bench.tasks.versions import TASK_VERSION
+
+    assert dataset_fingerprint(train_ds)["task_version"] == TASK_VERSION
+    train_ds.trajectories = train_ds.trajectories + [dataclasses.replace(train_ds.trajectories[0], task_version=3)]
+    with pytest.raises(ValueError, match=r"task versions \[3, 4\].*one version"):
+        dataset_fingerprint(train_ds)

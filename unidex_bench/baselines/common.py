@@ -150,6 +150,7 @@ class TrainConfig:
     num_workers: int = 0
     seed: int = 0
     val_fraction: float = 0.1
+    per_object: int | None = None  # the first N kept demonstrations of each object (None: all of them)
     time_budget_min: float | None = None  # stop (and save) after this many minutes of one run; resume continues
 
 

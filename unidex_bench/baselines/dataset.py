@@ -22,7 +22,8 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from unidex_bench.specialists.trajectory_io import TrajectoryFileError, collected_reference_set, shards
+from unidex_bench.specialists.trajectory_io import (TrajectoryFileError, collected_reference_set,
+                                                    collected_task_version, shards)
 
 OBS_KEYS = ("pcd", "proprio", "contact", "object_id", "object_pose")
 
@@ -45,6 +46,7 @@ class TrajectoryRef:
     seed: int
     length: int
     reference_set: str  # the set it was collected on
+    task_version: int  # the task version it was collected on
 
 
 def index_trajectories(root: Path) -> list[TrajectoryRef]:
@@ -58,10 +60,25 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
             for e in meta["episodes"]:
                 path, _ = shard.episode_location(e)  # its part while the shard is open
                 refs.append(TrajectoryRef(path, e["episode_id"], folder.name, e["episode_seed"], e["elapsed_steps"],
-                                          collected_reference_set(meta)))
+                                          collected_reference_set(meta), collected_task_version(meta)))
     if not refs:
         raise FileNotFoundError(f"{root}: no trajectories (shard_*.h5 + .json under one folder per object)")
     return refs
+
+
+def first_per_object(refs: list[TrajectoryRef], per_object: int, root: Path) -> list[TrajectoryRef]:
+    """The first ``per_object`` trajectories of every object in the order they were kept (collection
+    appends in candidate order, so a smaller set is a prefix of a larger one: the points of a
+    data-scaling curve are nested). An object with fewer is an error, not a smaller point."""
+    by_object: dict[str, list[TrajectoryRef]] = {}
+    for r in refs:
+        by_object.setdefault(r.object_id, []).append(r)
+    short = {o: len(v) for o, v in by_object.items() if len(v) < per_object}
+    if short:
+        raise ValueError(f"{root}: per_object={per_object} asks for more trajectories than these objects hold: {short}; "
+                         f"collect more (`unidex-bench collect --per-object {per_object} --out {root} ...` resumes) "
+                         "or ask for fewer")
+    return [r for v in by_object.values() for r in v[:per_object]]
 
 
 def windowed_order(lengths, sizes, budget: int, rng: np.random.Generator) -> np.ndarray:
@@ -104,7 +121,8 @@ class DemonstrationDataset(Dataset):
 
     def __init__(self, root: Path, split: str = "train", val_fraction: float = 0.1, chunk: int = 30,
                  obs_keys=("pcd", "proprio", "contact"), normalize: bool = True, stats: dict | None = None,
-                 obs_horizon: int = 1, action_offset: int = 0, cache_bytes: int = 2 << 30):
+                 obs_horizon: int = 1, action_offset: int = 0, cache_bytes: int = 2 << 30,
+                 per_object: int | None = None):
         if split not in ("train", "val", "all"):
             raise ValueError(f"split must be 'train', 'val' or 'all', got {split!r}")
         unknown = set(obs_keys) - set(OBS_KEYS)
@@ -115,6 +133,11 @@ class DemonstrationDataset(Dataset):
         self.root, self.split, self.chunk, self.obs_keys = Path(root), split, chunk, tuple(obs_keys)
         self.obs_horizon, self.action_offset, self.cache_bytes = obs_horizon, action_offset, cache_bytes
         every = index_trajectories(self.root)
+        if per_object is not None:
+            if per_object < 1:
+                raise ValueError(f"per_object must be >= 1 (or None for every trajectory), got {per_object}")
+            every = first_per_object(every, per_object, self.root)
+        self.per_object = per_object
         self.val_fraction = val_fraction
         if split == "all":
             self.trajectories = every

@@ -73,6 +73,12 @@ class BaselinePolicy(Policy):
         return dataset.get("reference_set") or UNRECORDED_REFERENCE_SET
 
     @property
+    def trained_task_version(self) -> int | None:
+        """The task version its demonstrations were collected on: the evaluator's and select's default
+        for it (None for checkpoints from before training recorded it: they run on the current version)."""
+        return self.provenance.get("training", {}).get("dataset", {}).get("task_version")
+
+    @property
     def temporal_ensemble(self) -> bool | None:
         return self.cfg.temporal_ensemble if self.family == "act" else None
 

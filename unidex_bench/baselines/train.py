@@ -65,8 +65,9 @@ class StepBatches(torch.utils.data.Sampler):
 
 def datasets(cfg: BaselineConfig, data: Path, model_cfg) -> tuple[DemonstrationDataset, DemonstrationDataset | None]:
     view = family(cfg.family).dataset_view(model_cfg)
-    train = DemonstrationDataset(data, "train", cfg.train.val_fraction, normalize=False, **view)
-    val = DemonstrationDataset(data, "val", cfg.train.val_fraction, normalize=False, **view)
+    common = dict(normalize=False, per_object=cfg.train.per_object, **view)
+    train = DemonstrationDataset(data, "train", cfg.train.val_fraction, **common)
+    val = DemonstrationDataset(data, "val", cfg.train.val_fraction, **common)
     return train, (val if len(val) else None)
 
 
@@ -75,11 +76,21 @@ def dataset_fingerprint(ds: DemonstrationDataset) -> dict:
     import hashlib
 
     ids = sorted(f"{t.object_id}/{t.seed}/{t.length}" for t in ds.trajectories)
-    return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds),
+    return dict(root=str(ds.root), trajectories=len(ids), samples=len(ds), per_object=ds.per_object,
                 objects=sorted({t.object_id for t in ds.trajectories}),
                 sha256=hashlib.sha256("\n".join(ids).encode()).hexdigest(),
                 # the set the demonstrations were collected on (objects of different sets joined with '+')
-                reference_set="+".join(sorted({t.reference_set for t in ds.trajectories})) or None)
+                reference_set="+".join(sorted({t.reference_set for t in ds.trajectories})) or None,
+                task_version=_one_task_version(ds))
+
+
+def _one_task_version(ds: DemonstrationDataset) -> int | None:
+    """The task version the demonstrations were collected on: the policy is evaluated on it by default."""
+    found = sorted({t.task_version for t in ds.trajectories})
+    if len(found) > 1:
+        raise ValueError(f"{ds.root} holds demonstrations of task versions {found}; a generalist learns one task: "
+                         "train on a folder collected on one version")
+    return found[0] if found else None
 
 
 def _seed_step(seed: int, step: int) -> None:

@@ -103,6 +103,9 @@ def add_commands(sub) -> None:
     tb.add_argument("--seed", type=NON_NEGATIVE, default=None, help="training seed (initialization, batch order, "
                     "noise; the validation split is fixed by the trajectories); a seed other than the "
                     "configuration's trains into <name>_<scale>_seed<N> by default")
+    tb.add_argument("--per-object", type=POSITIVE, default=None, help="train on the first N kept demonstrations of "
+                    "each object only (the points of a data-scaling curve, each a subset of the next); trains into "
+                    "<name>_<scale>_<N>per_object by default")
     tb.add_argument("--logger", default="csv", choices=LOGGERS, help="TorchRL logger")
     tb.set_defaults(command_handler=_train_baseline)
     rep = sub.add_parser("reproduce", help="Table 4.1 end to end: references, specialists, demonstrations, the zoo, "
@@ -254,12 +257,14 @@ def _train_baseline(args) -> int:
 
     cfg = BaselineConfig.load(args.config or baseline_config_path(args.baseline, args.scale))
     default_seed = cfg.train.seed
-    overrides = dict(steps=args.steps, time_budget_min=args.time_budget_min, num_workers=args.workers, seed=args.seed)
+    overrides = dict(steps=args.steps, time_budget_min=args.time_budget_min, num_workers=args.workers, seed=args.seed,
+                     per_object=args.per_object)
     for k, v in overrides.items():
         if v is not None:
             setattr(cfg.train, k, v)
     seed_tag = "" if cfg.train.seed == default_seed else f"_seed{cfg.train.seed}"
-    out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}{seed_tag}"
+    data_tag = "" if cfg.train.per_object is None else f"_{cfg.train.per_object}per_object"
+    out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}{data_tag}{seed_tag}"
     train(cfg, args.data, out, logger=args.logger, max_steps=args.stop_at)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects ...)")
     return 0
