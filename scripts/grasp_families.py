@@ -2,9 +2,9 @@
 families and how a specialist's (and reference replay's) successes split between them, from published
 records.
 
-A reference's family is the side its wrist closes on: the wrist's offset from the object at the start of
-its ``close`` phase (the reference's own coordinates, object at the nominal place), ``+y`` / ``-y`` where
-the lateral offset is at least 3 cm, else ``+x`` / ``-x``. Records name each trial's reference
+A reference's family is the side its wrist closes on (``unidex_bench.references.families``: the wrist's
+offset from the object at the start of its ``close`` phase, ``+y`` / ``-y`` from 3 cm to the side, else
+``+x`` / ``-x``). Records name each trial's reference
 (``reference_index``), so each trial is assigned its reference's family. The specialists' successes are the
 pool their demonstrations are drawn from (collection keeps verified successes), so their split is the mix
 a generalist is taught. Writes ``<out>/grasp_families.json`` and ``.md``:
@@ -21,23 +21,18 @@ import sys
 from collections import defaultdict
 from pathlib import Path
 
-import numpy as np
-
-LATERAL_M = 0.03
-
 
 def families(folder: Path) -> dict[str, dict[int, str]]:
     """object id -> reference index -> family, from a folder of references (npz + json)."""
+    from unidex_bench.references.families import reference_family
+    from unidex_bench.references.reference import HOIReference
+
     out: dict[str, dict[int, str]] = defaultdict(dict)
     for meta_path in sorted(Path(folder).glob("*.json")):
-        meta = json.loads(meta_path.read_text())
-        if "object_id" not in meta or not meta_path.with_suffix(".npz").is_file():
+        if not meta_path.with_suffix(".npz").is_file():
             continue  # the set's card
-        arrays = np.load(meta_path.with_suffix(".npz"))
-        close = int(meta["provenance"]["phase_starts"]["close"])
-        dx, dy = (arrays["robot_wrist_pos"][close] - arrays["object_pose"][close, :3])[:2]
-        family = ("+y" if dy > 0 else "-y") if abs(dy) >= LATERAL_M else ("+x" if dx > 0 else "-x")
-        out[meta["object_id"]][int(meta_path.stem.rsplit("_", 1)[1])] = family
+        ref = HOIReference.load(meta_path)
+        out[ref.object_id][int(meta_path.stem.rsplit("_", 1)[1])] = reference_family(ref)
     return dict(out)
 
 
@@ -53,6 +48,7 @@ def split(records: dict, fam: dict[int, str]) -> dict[str, list[int]]:
 
 def main(argv=None) -> int:
     from unidex_bench.paths import atomic_write_text
+    from unidex_bench.references.families import LATERAL_M
     from unidex_bench.runs.records import load_records
     from unidex_bench.utils.provenance import provenance
 

@@ -467,3 +467,58 @@ def test_per_object_takes_each_objects_first_kept_demonstrations_and_refuses_mor
     train_ds.trajectories = train_ds.trajectories + [dataclasses.replace(train_ds.trajectories[0], task_version=3)]
     with pytest.raises(ValueError, match=r"task versions \[3, 4\].*one version"):
         dataset_fingerprint(train_ds)
+
+
+def test_grasp_families_count_what_the_demonstrations_teach_and_what_the_deployed_prediction_commands(demos, tmp_path):
+    """A policy that commands the demonstration's own targets follows its family at the closing step with
+    no error; one that commands them mirrored through the object follows another side; a trained
+    checkpoint's real deployment runs through the same measurement."""
+    import importlib.util
+
+    from unidex_bench.agents.action_layout import WRIST_POS
+    from unidex_bench.baselines.grasp_modes import demonstration_families, deployed_families
+    from unidex_bench.references.families import set_families
+    from unidex_bench.references.sets import resolve_reference_set
+
+    ds = DemonstrationDataset(demos, "all", normalize=False, obs_keys=("proprio", "object_pose"))
+    pools = {OBJ: resolve_reference_set("scripted-v1").pool(OBJ)}
+    taught = demonstration_families(ds, pools)
+    refs = [t.reference_index for t in ds.trajectories]
+    assert taught == {OBJ: {set_families(pools)[OBJ][refs[0]]: 2}}
+
+    class Replays:  # the demonstrations' own targets, optionally mirrored through the object
+        layout = {"proprio": [42]}
+
+        def __init__(self, mirrored):
+            self.arrays = [ds._load(i, ("actions", "object_pose")) for i in range(len(ds.trajectories))]
+            self.mirrored = mirrored
+
+        def reset(self, n, keys=None):
+            self.t = 0
+
+        def act(self, obs):
+            out = np.stack([a["actions"][min(self.t, len(a["actions"]) - 1)] for a in self.arrays]).astype(np.float64)
+            if self.mirrored:
+                centre = np.stack([a["object_pose"][min(self.t, len(a["actions"]) - 1), :3] for a in self.arrays])
+                out[:, 0:2] = 2 * centre[:, 0:2] - out[:, 0:2]
+            self.t += 1
+            return out
+
+    (row,) = deployed_families(Replays(False), ds, pools)
+    assert (row["same"], row["other"] + row["neither"], row["demonstration_follows_reference"]) == (2, 0, 2)
+    assert row["median_wrist_error_m"] == 0.0
+    (row,) = deployed_families(Replays(True), ds, pools)
+    assert row["same"] == 0 and row["other"] + row["neither"] == 2 and row["median_wrist_error_m"] > 0.05
+    with pytest.raises(ValueError, match="object_pose"):
+        deployed_families(Replays(False), DemonstrationDataset(demos, "all", normalize=False, obs_keys=("proprio",)),
+                          pools)
+
+    out = train(tiny("act_pcd_contact", steps=2), demos, tmp_path / "run", progress=False)
+    spec = importlib.util.spec_from_file_location("deployed", "scripts/deployed_grasp_families.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    result = script.measure(out, demos, split="val")
+    assert result["reference_set"] == "scripted-v1" and sum(result["taught"][OBJ].values()) == 1
+    (row,) = result["deployed"]
+    assert row["trajectories"] == 1 and row["same"] + row["other"] + row["neither"] == 1
+    assert "| 005_tomato_soup_can |" in script.table(result)

@@ -47,6 +47,7 @@ class TrajectoryRef:
     length: int
     reference_set: str  # the set it was collected on
     task_version: int  # the task version it was collected on
+    reference_index: int | None = None  # which of its object's references the episode followed
 
 
 def index_trajectories(root: Path) -> list[TrajectoryRef]:
@@ -60,7 +61,8 @@ def index_trajectories(root: Path) -> list[TrajectoryRef]:
             for e in meta["episodes"]:
                 path, _ = shard.episode_location(e)  # its part while the shard is open
                 refs.append(TrajectoryRef(path, e["episode_id"], folder.name, e["episode_seed"], e["elapsed_steps"],
-                                          collected_reference_set(meta), collected_task_version(meta)))
+                                          collected_reference_set(meta), collected_task_version(meta),
+                                          e.get("info", {}).get("reference")))
     if not refs:
         raise FileNotFoundError(f"{root}: no trajectories (shard_*.h5 + .json under one folder per object)")
     return refs
