@@ -8,7 +8,7 @@ from unidex_bench.reproduction.jobs import Job, now
 from unidex_bench.reproduction.scales import RATES
 
 
-def _hours(seconds: float) -> str:
+def hours(seconds: float) -> str:
     if seconds >= 100 * 3600:
         return f"{seconds / 3600:,.0f} h"
     return f"{seconds / 3600:.1f} h" if seconds >= 3600 else f"{seconds / 60:.0f} min"
@@ -49,10 +49,10 @@ def format_plan(pipe, jobs: list[Job]) -> str:
         by_stage[j.stage] = by_stage.get(j.stage, 0.0) + share
         total += share
         status = "done" if pipe.is_done(j) else (f"after {j.waits_for}" if j.waits_for else "to run")
-        lines.append(f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} | {status} |")
+        lines.append(f"| {j.stage} | {j.name} | {_config_line(j)} | {hours(j.projected_s)} | {status} |")
     lines += ["", "| stage | projected |", "|---|---|"]
-    lines += [f"| {k} | {_hours(v)} |" for k, v in by_stage.items()]
-    lines += [f"| **total** | **{_hours(total)}** |", ""]
+    lines += [f"| {k} | {hours(v)} |" for k, v in by_stage.items()]
+    lines += [f"| **total** | **{hours(total)}** |", ""]
     if s.name == "paper":
         lines += [_paper_gpu_note(pipe), ""]
     return "\n".join(lines)
@@ -75,10 +75,10 @@ def format_revision(pipe, added: list[Job]) -> str:
     """Jobs added to the scale after its plan was written, and what they add to the budget."""
     lines = [f"## Revision {now()[:10]}: {len(added)} jobs added after the plan was written", "",
              "| stage | job | configuration | projected |", "|---|---|---|---|"]
-    lines += [f"| {j.stage} | {j.name} | {_config_line(j)} | {_hours(j.projected_s)} |" for j in added]
+    lines += [f"| {j.stage} | {j.name} | {_config_line(j)} | {hours(j.projected_s)} |" for j in added]
     extra = sum(_share(pipe, j) for j in added)
     total = sum(_share(pipe, j) for j in pipe.plan())
-    lines += ["", f"They add {_hours(extra)}; the whole plan is now {_hours(total)} (before early stopping).", ""]
+    lines += ["", f"They add {hours(extra)}; the whole plan is now {hours(total)} (before early stopping).", ""]
     return "\n".join(lines)
 
 
@@ -93,7 +93,7 @@ def format_costs(pipe) -> str:
         wall, floor = _measured_wall(m)
         floors |= floor
         ratio = f"{wall / m['projected_s']:.2f}" if m.get("projected_s") else "-"
-        lines.append(f"| {m['stage']} | {m['job']} | {_hours(m['projected_s'])} | {'>= ' if floor else ''}{_hours(wall)} | "
+        lines.append(f"| {m['stage']} | {m['job']} | {hours(m['projected_s'])} | {'>= ' if floor else ''}{hours(wall)} | "
                      f"{'>= ' if floor else ''}{ratio} |")
         measured[m["stage"]] = measured.get(m["stage"], 0.0) + wall
         projected[m["stage"]] = projected.get(m["stage"], 0.0) + m["projected_s"]
@@ -130,6 +130,6 @@ def _paper_projection(pipe, measured: dict, projected: dict) -> list[str]:
         ratio = measured[stage] / projected[stage] if projected.get(stage) else None
         cost = seconds * (ratio if ratio else 1.0)
         total += cost
-        lines.append(f"| {stage} | {'-' if ratio is None else f'{ratio:.2f}'} | {_hours(cost)} |")
-    lines += [f"| **total** | | **{_hours(total)}** |", "", _paper_gpu_note(paper)]
+        lines.append(f"| {stage} | {'-' if ratio is None else f'{ratio:.2f}'} | {hours(cost)} |")
+    lines += [f"| **total** | | **{hours(total)}** |", "", _paper_gpu_note(paper)]
     return lines
