@@ -18,25 +18,13 @@ from pathlib import Path
 
 
 def measure(policy_dir: Path, data: Path, split: str = "val", temporal_ensemble: bool | None = None) -> dict:
-    from unidex_bench.baselines.dataset import DemonstrationDataset
-    from unidex_bench.baselines.grasp_modes import demonstration_families, deployed_families
+    from unidex_bench.baselines.grasp_modes import measure_families
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.references.sets import resolve_reference_set
 
     policy = load_policy(str(policy_dir))
     if temporal_ensemble is not None:
         policy.temporal_ensemble = temporal_ensemble
-    train_cfg = policy.provenance["training"]["config"]["train"]
-    subset = dict(val_fraction=train_cfg["val_fraction"], per_object=train_cfg.get("per_object"), normalize=False)
-    keys = tuple(dict.fromkeys((*policy.layout, "object_pose")))
-    taught = DemonstrationDataset(data, "train", obs_keys=keys, **subset)
-    held_out = DemonstrationDataset(data, split, obs_keys=keys, **subset)
-    references = resolve_reference_set(policy.trained_reference_set)
-    objects = sorted({t.object_id for t in taught.trajectories + held_out.trajectories})
-    pools = {o: references.pool(o) for o in objects}
-    return dict(policy=str(policy_dir), data=str(data), split=split, reference_set=references.id,
-                temporal_ensemble=policy.temporal_ensemble, taught=demonstration_families(taught, pools),
-                deployed=deployed_families(policy, held_out, pools))
+    return dict(policy=str(policy_dir), data=str(data), **measure_families(policy, data, split))
 
 
 def table(result: dict) -> str:

@@ -15,6 +15,7 @@ the demonstration's observations, not the states its own actions would reach.
 from __future__ import annotations
 
 from collections import Counter
+from pathlib import Path
 
 import numpy as np
 
@@ -86,3 +87,22 @@ def deployed_families(policy, ds: DemonstrationDataset, pools: dict) -> list[dic
                          demonstration_follows_reference=counts["demonstration_follows_reference"],
                          median_wrist_error_m=float(np.median(misses)), deployed_offsets_m=offsets))
     return rows
+
+
+def measure_families(policy, data: Path, split: str = "val") -> dict:
+    """``demonstration_families`` on a checkpoint's training split and ``deployed_families`` on ``split``
+    (its split and subset, ``per_object``, as its training recorded them), on the references of the set
+    its demonstrations were collected on."""
+    from unidex_bench.references.sets import resolve_reference_set
+
+    train_cfg = policy.provenance["training"]["config"]["train"]
+    subset = dict(val_fraction=train_cfg["val_fraction"], per_object=train_cfg.get("per_object"), normalize=False)
+    keys = tuple(dict.fromkeys((*policy.layout, "object_pose")))
+    taught = DemonstrationDataset(data, "train", obs_keys=keys, **subset)
+    held_out = DemonstrationDataset(data, split, obs_keys=keys, **subset)
+    references = resolve_reference_set(policy.trained_reference_set)
+    objects = sorted({t.object_id for t in taught.trajectories + held_out.trajectories})
+    pools = {o: references.pool(o) for o in objects}
+    return dict(split=split, reference_set=references.id, temporal_ensemble=policy.temporal_ensemble,
+                per_object=train_cfg.get("per_object"), taught=demonstration_families(taught, pools),
+                deployed=deployed_families(policy, held_out, pools))

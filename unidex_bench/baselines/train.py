@@ -267,7 +267,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
             bar.update(1)
             elapsed = wall + budget.elapsed_s()
             budget_over = budget.over()
-            if step % tc.save_every == 0 or step == end or budget_over:
+            snapshot_due = bool(tc.snapshot_every) and step % tc.snapshot_every == 0  # whatever save_every says
+            if step % tc.save_every == 0 or snapshot_due or step == end or budget_over:
                 checkpoint(step, elapsed)
             if budget_over:
                 break

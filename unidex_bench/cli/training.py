@@ -128,6 +128,21 @@ def add_commands(sub) -> None:
                      help="project costs from rates measured on this machine (JSON from benchmarks/measure_rates.py) "
                      "instead of the shipped 2-core CPU rates")
     rep.set_defaults(command_handler=_reproduce)
+    sc = sub.add_parser("scaling-curve", help="the generalists' data-scaling curve: demonstrations from a published "
+                        "reproduction's teachers, each point trained, selected on training seeds and evaluated "
+                        "beside replay and the teachers; resumable (--dry-run: the plan and its cost)")
+    sc.add_argument("--scale", choices=["cpu", "paper"], default="cpu",
+                    help="cpu: 3 baselines at 30/100/200 per object (about 20 h on 2 cores); paper: the paper's sizes")
+    sc.add_argument("--points", nargs="+", default=None, metavar="POINT",
+                    help="run only these points (names as --dry-run lists them, e.g. act_pcd_contact_200per_object)")
+    sc.add_argument("--out", type=Path, default=None, help="working folder (default outputs/scaling/<scale>)")
+    sc.add_argument("--archive", type=Path, default=None,
+                    help="where finished jobs' records go and are restored from on another machine (commit it)")
+    sc.add_argument("--publish-to", type=Path, default=None,
+                    help="once every point is done, copy the report, records and selections into <this>/<scale> "
+                    "(e.g. leaderboards/baselines/scaling; only from a clean commit)")
+    sc.add_argument("--dry-run", action="store_true", help="print every job and its projected cost")
+    sc.set_defaults(command_handler=_scaling_curve)
 
 
 def _train(args) -> int:
@@ -267,6 +282,30 @@ def _train_baseline(args) -> int:
     out = args.out or Path("outputs/baselines") / f"{cfg.name}_{cfg.scale}{data_tag}{seed_tag}"
     train(cfg, args.data, out, logger=args.logger, max_steps=args.stop_at)
     print(f"checkpoint {out} (evaluate with: unidex-bench evaluate --policy {out} --objects ...)")
+    return 0
+
+
+def _scaling_curve(args) -> int:
+    from unidex_bench.reproduction.scaling import ScalingCurve, get_scale
+
+    kwargs = {} if args.publish_to is None else dict(publish_to=args.publish_to)
+    curve = ScalingCurve(get_scale(args.scale), args.out or Path("outputs/scaling") / args.scale, archive=args.archive,
+                         **kwargs)
+    if args.dry_run:
+        print(curve.format_plan())
+        return 0
+    import signal
+
+    def stop(*_):  # `kill` stops it as Ctrl-C does: the job in progress records the time it spent
+        signal.signal(signal.SIGTERM, signal.SIG_DFL)
+        raise KeyboardInterrupt("SIGTERM")
+
+    signal.signal(signal.SIGTERM, stop)
+    try:
+        curve.run(only_points=args.points, publish=args.publish_to is not None)
+    except (ValueError, FileNotFoundError) as e:
+        raise UserError(str(e)) from None
+    print(f"scaling curve {args.scale}: {curve.out} (plan.md, costs.md, report/)")
     return 0
 
 

@@ -20,7 +20,7 @@ from unidex_bench.evaluation.results import per_object, per_reference
 from unidex_bench.evaluation.runner import Simulations, evaluate
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.evaluation.submission import load_policy
-from unidex_bench.paths import atomic_write_text
+from unidex_bench.paths import atomic_write_text, file_sha256
 from unidex_bench.references.sets import reference_set_for_policy
 from unidex_bench.runs.identity import evaluation_identity
 from unidex_bench.tasks.versions import TASK_VERSION, task_version_for_policy
@@ -39,12 +39,16 @@ def selection_trials(objects, trials: int, block: int = SELECTION_BLOCK) -> list
 
 
 def checkpoints(run: Path) -> list[Path]:
-    """The run's snapshots in training order, then its last checkpoint."""
+    """The run's snapshots in training order, then its last checkpoint (a final snapshot of the same
+    weights is not listed twice)."""
     run = Path(run)
     snaps = sorted(p for p in (run / "snapshots").glob("*") if (p / "model.safetensors").is_file())
     if not (run / "model.safetensors").is_file() and not snaps:
         raise FileNotFoundError(f"{run}: no checkpoint (model.safetensors) and no snapshots/ to select from")
-    return snaps + ([run] if (run / "model.safetensors").is_file() else [])
+    last = [run] if (run / "model.safetensors").is_file() else []
+    if last and snaps and file_sha256(snaps[-1] / "model.safetensors") == file_sha256(run / "model.safetensors"):
+        snaps = snaps[:-1]  # the snapshot at the last step holds the last checkpoint's weights: scored once, as "last"
+    return snaps + last
 
 
 def score_checkpoint(policy, source: str, label: str, objects, trials: int, out: Path, references, workers: int = 2,

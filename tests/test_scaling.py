@@ -1,0 +1,77 @@
+"""The data-scaling curve end to end on one object at test size: nested demonstrations, every point
+trained, selected on training seeds and evaluated beside replay and the teacher on the same trials, the
+report from the records, and a fresh machine that restores the results from the archive instead of
+training again."""
+
+import json
+
+import pytest
+
+from unidex_bench.reproduction.scaling import ScalingCurve, ScalingScale, get_scale
+
+OBJ = "005_tomato_soup_can"
+TINY = ScalingScale("test", baselines=("act_state_contact",), per_object=(1, 2), steps=2, longer=2, snapshot_every=2,
+                    selection_trials=1, eval_trials=1, eval_trials_unseen=0, objects=(OBJ,), unseen_objects=(),
+                    teachers={OBJ: "reference_replay"}, task_version=4, references="scripted-v1",
+                    verification_rollouts=1, workers=1, notes=("test size",))
+
+
+@pytest.fixture(scope="module")
+def curve(tmp_path_factory):
+    root = tmp_path_factory.mktemp("scaling")
+    c = ScalingCurve(TINY, root / "out", archive=root / "archive", progress=False, log=lambda _: None)
+    c.run()
+    return c
+
+
+def test_every_point_is_trained_on_nested_demonstrations_selected_and_reported(curve):
+    labels = [curve.label(p) for p in curve.points()]
+    assert labels == ["act_state_contact_1per_object", "act_state_contact_2per_object",
+                      "act_state_contact_2per_object_4steps"]
+    kept = [e["episode_seed"] for e in json.loads((curve.out / "dataset" / OBJ / "shard_000.json").read_text())["episodes"]]
+    for label, n, steps in zip(labels, (1, 2, 2), (2, 2, 4)):
+        config = json.loads((curve.out / "runs" / label / "config.json").read_text())["training"]
+        assert config["step"] == steps and config["dataset"]["per_object"] == n
+        assert config["dataset"]["trajectories"] == n  # the first n kept (val_fraction keeps them all in train)
+    first = json.loads((curve.out / "runs" / labels[0] / "config.json").read_text())["training"]["dataset"]
+    assert first["trajectories"] == 1 and len(kept) == 2
+    # the final snapshot is the last checkpoint: selection scores it once
+    rows = json.loads((curve.out / "runs" / labels[2] / "selection" / "selection.json").read_text())["checkpoints"]
+    assert [r["checkpoint"] for r in rows] == ["step_000002_not_ensembled", "step_000002_ensembled",
+                                               "last_not_ensembled", "last_ensembled"]
+    report = json.loads((curve.out / "report" / "scaling.json").read_text())
+    assert [r["point"] for r in report["points"]] == labels
+    for r in report["points"]:
+        assert r["seen"]["trials"] == 1 and r["modes"]["trajectories"] >= 0
+        assert set(r["compute_s"]) == {"training", "selection", "evaluation", "modes"}
+    assert report["reference_replay"]["trials"] == 1 and report["teachers"]["trials"] == 1
+    md = (curve.out / "report" / "scaling.md").read_text()
+    assert "| act_state_contact_2per_object_4steps | 2 | 4 |" in md and (curve.out / "report" / "scaling.png").is_file()
+    # each evaluation ran on the task version and reference set the demonstrations came from
+    identity = json.loads((curve.out / "evaluation" / "records" / f"{labels[0]}_selected.identity.json").read_text())
+    assert identity["task"]["version"] == 4 and identity["references"]["id"] == "scripted-v1"
+
+
+def test_a_second_run_does_nothing_and_a_fresh_machine_restores_the_results_without_training(curve, tmp_path):
+    before = {p: p.stat().st_mtime_ns for p in (curve.out / "manifests").rglob("*.json")}
+    curve.run()
+    assert {p: p.stat().st_mtime_ns for p in (curve.out / "manifests").rglob("*.json")} == before
+    fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=curve.archive, progress=False, log=lambda _: None)
+    fresh.run()
+    assert not (tmp_path / "fresh" / "runs").exists() or not any((tmp_path / "fresh" / "runs").rglob("model.safetensors"))
+    assert not (tmp_path / "fresh" / "dataset").exists()  # nothing to collect: every point's records are archived
+    a = json.loads((curve.out / "report" / "scaling.json").read_text())["points"]
+    b = json.loads((tmp_path / "fresh" / "report" / "scaling.json").read_text())["points"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "compute_s"} for r in rows]
+    assert strip(a) == strip(b)
+
+
+def test_the_cpu_scale_plans_the_issue_points_and_unknown_points_are_refused(tmp_path):
+    cpu = ScalingCurve(get_scale("cpu"), tmp_path / "cpu", progress=False)
+    labels = [cpu.label(p) for p in cpu.points()]
+    assert len(labels) == 12 and "act_pcd_contact_200per_object_15000steps" in labels
+    assert all(json.loads(json.dumps(cpu.config(p)))["train"]["steps"] in (5000, 15000) for p in cpu.points())
+    with pytest.raises(ValueError, match="no point named act_pcd_contact_7per_object"):
+        cpu.run(only_points=["act_pcd_contact_7per_object"])
+    with pytest.raises(ValueError, match="unknown scaling scale"):
+        get_scale("gpu")

@@ -1,0 +1,209 @@
+"""The data-scaling curve's report, from its archived records alone: ``report/scaling.json``, ``scaling.md``
+and ``scaling.png``.
+
+Per point (a baseline at N demonstrations per object and S steps): the chosen checkpoint's macro success
+on the seen objects (the mean of per-object rates, as Table 4.1) with the pooled successes' Wilson
+interval, the paired exact test against reference replay on the same trials, the ratio to the teachers'
+macro on the same trials, the unseen objects, the last checkpoint beside the chosen one, success by
+placement offset, the grasp modes of its deployment, and what the point cost.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+from unidex_bench.evaluation.compare import compare_records
+from unidex_bench.evaluation.placements import BINS_CM, format_bin, placement_bins
+from unidex_bench.evaluation.stats import wilson_interval
+from unidex_bench.paths import atomic_write_text
+from unidex_bench.reproduction.costs import hours
+from unidex_bench.runs.records import load_records
+
+GOAL_RATIO = 0.70  # of the teachers' macro (the paper: 68.3 / 94.3 = 72%)
+GOAL_P = 0.05
+
+
+def _records(out: Path, name: str) -> dict:
+    return load_records(Path(out) / "evaluation" / "records" / f"{name}.jsonl")
+
+
+def summarize(records: dict) -> dict:
+    """Per-object successes, their macro, and the pooled successes with a Wilson interval."""
+    per: dict[str, list[int]] = {}
+    for r in records.values():
+        kn = per.setdefault(r["object_id"], [0, 0])
+        kn[0] += bool(r["success_once"])
+        kn[1] += 1
+    k, n = sum(v[0] for v in per.values()), sum(v[1] for v in per.values())
+    lo, hi = wilson_interval(k, n)
+    macro = sum(a / b for a, b in per.values()) / len(per) if per else math.nan
+    return dict(per_object=dict(sorted(per.items())), macro=macro, successes=k, trials=n, ci_low=lo, ci_high=hi)
+
+
+def _manifest(curve, point, stage: str, name: str) -> dict:
+    job = next(j for j in curve.point_jobs(point) if (j.stage, j.name) == (stage, name))
+    m = curve.current(job)
+    if m is None:
+        raise ValueError(f"{stage}/{name} has not finished under its current inputs: run the point first")
+    return m
+
+
+def point_rows(curve) -> list[dict]:
+    out, s = curve.out, curve.scale
+    replay = out / "evaluation" / "records" / "reference_replay.jsonl"
+    teachers = {}
+    for o in s.seen:
+        teachers.update(_records(out, f"teacher_{o}"))
+    teacher = summarize(teachers)
+    rows = []
+    for p in curve.points():
+        label = curve.label(p)
+        selection = _manifest(curve, p, "selection", label)["outputs"]
+        training = _manifest(curve, p, "training", label)["outputs"]
+        chosen_path = out / "evaluation" / "records" / f"{label}_selected.jsonl"
+        chosen = summarize(load_records(chosen_path))
+        last = chosen if selection["last_is_chosen"] else summarize(_records(out, f"{label}_last"))
+        paired = compare_records(chosen_path, replay)
+        unseen = summarize(_records(out, f"{label}_selected_unseen")) if s.unseen and s.eval_trials_unseen else None
+        modes = json.loads((out / "modes" / f"{label}.json").read_text())
+        totals = {k: sum(r[k] for r in modes["deployed"]) for k in ("trajectories", "same", "other", "neither",
+                                                                     "within_lateral_of_middle")}
+        evaluations = [j.name for j in curve.point_jobs(p) if j.stage == "evaluation"]
+        rows.append(dict(
+            point=label, baseline=p.baseline, per_object=p.per_object, steps=p.steps,
+            chosen=selection["chosen"], temporal_ensemble=selection["temporal_ensemble"], last=selection["last"],
+            selection_rate=selection["chosen_rate"], selection_last_rate=selection["last_rate"],
+            seen=chosen, last_checkpoint=last, unseen=unseen,
+            vs_replay=dict(only_point=paired["all"]["only_a"], only_replay=paired["all"]["only_b"],
+                           p_value=paired["all"]["p_value"], warning=paired["warning"]),
+            ratio_to_teachers=chosen["macro"] / teacher["macro"] if teacher["macro"] else None,
+            placement_bins=placement_bins(load_records(chosen_path)), modes=totals,
+            training=dict(trajectories=training["dataset"]["trajectories"], samples=training["samples"],
+                          train_wall_s=training["train_wall_s"]),
+            compute_s=dict(training=_manifest(curve, p, "training", label)["wall_s"],
+                           selection=_manifest(curve, p, "selection", label)["wall_s"],
+                           evaluation=sum(_manifest(curve, p, "evaluation", n)["wall_s"] for n in evaluations),
+                           modes=_manifest(curve, p, "modes", label)["wall_s"])))
+    return rows
+
+
+def goals(curve, rows: list[dict]) -> list[dict]:
+    """The curve's goal at its largest count for the visuo-tactile ACT at the common step count: above
+    replay with a paired p < 0.05, and at least 70% of the teachers' macro."""
+    s, found = curve.scale, []
+    for r in rows:
+        if r["baseline"] == "act_pcd_contact" and r["per_object"] == max(s.per_object) and \
+                r["steps"] == curve.default_steps(r["baseline"]):
+            above = r["vs_replay"]["only_point"] > r["vs_replay"]["only_replay"] and r["vs_replay"]["p_value"] < GOAL_P
+            found.append(dict(point=r["point"], above_replay=above, p_value=r["vs_replay"]["p_value"],
+                              ratio_to_teachers=r["ratio_to_teachers"],
+                              ratio_met=r["ratio_to_teachers"] is not None and r["ratio_to_teachers"] >= GOAL_RATIO))
+    return found
+
+
+def _pct(x) -> str:
+    return "—" if x is None or (isinstance(x, float) and math.isnan(x)) else f"{100 * x:.1f}%"
+
+
+def _interval(summary: dict) -> str:
+    return (f"{_pct(summary['macro'])} ({summary['successes']}/{summary['trials']}, "
+            f"[{100 * summary['ci_low']:.1f}, {100 * summary['ci_high']:.1f}])")
+
+
+def format_markdown(curve, result: dict) -> str:
+    s = curve.scale
+    replay, teacher = result["reference_replay"], result["teachers"]
+    lines = [f"# Data-scaling curve, scale {s.name} (task version {s.task_version}, {s.references})", "",
+             *[f"- {n}" for n in s.notes], "",
+             f"Reference replay on the same trials: {_interval(replay)}; the teachers: {_interval(teacher)}. "
+             "Macro = the mean of the seen objects' success rates; in brackets the pooled successes' Wilson 95% "
+             "interval. Chosen = the checkpoint (and ensembling) chosen on training seeds; last = the last "
+             "checkpoint, its ensembling chosen the same way.", "",
+             "| point | demos/object | steps | chosen | seen: chosen | seen: last | vs replay (point only / replay only, p) "
+             "| / teachers | unseen: chosen | training | compute |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
+    for r in result["points"]:
+        c = r["compute_s"]
+        te = "" if r["temporal_ensemble"] is None else (", ensembled" if r["temporal_ensemble"] else ", not ensembled")
+        lines.append(
+            f"| {r['point']} | {r['per_object']} | {r['steps']:,} | {r['chosen']}{te} | {_interval(r['seen'])} | "
+            f"{_interval(r['last_checkpoint'])} | {r['vs_replay']['only_point']} / {r['vs_replay']['only_replay']}, "
+            f"p = {r['vs_replay']['p_value']:.3g} | {_pct(r['ratio_to_teachers'])} | "
+            f"{_interval(r['unseen']) if r['unseen'] else '—'} | {r['training']['trajectories']} trajectories, "
+            f"{hours(r['training']['train_wall_s'])} | {hours(sum(c.values()))} |")
+    head = [f"{a:g}-{b:g} cm" for a, b in zip(BINS_CM[:-1], BINS_CM[1:])]
+    lines += ["", "## Success by placement offset (chosen checkpoints, seen objects)", "",
+              "| point | " + " | ".join(head) + " |", "|---|" + "---|" * len(head)]
+    lines.append("| reference replay | " + " | ".join(format_bin(b) for b in result["reference_replay_bins"]) + " |")
+    for r in result["points"]:
+        lines.append(f"| {r['point']} | " + " | ".join(format_bin(b) for b in r["placement_bins"]) + " |")
+    lines += ["", "## Grasp modes of the chosen checkpoints (validation demonstrations, teacher-forced)", "",
+              "Which family the commanded wrist follows at the reference's closing step "
+              "(`unidex_bench.baselines.grasp_modes`).", "",
+              "| point | trajectories | same family | other family | neither | within 3 cm of the middle |",
+              "|---|---|---|---|---|---|"]
+    for r in result["points"]:
+        m = r["modes"]
+        lines.append(f"| {r['point']} | {m['trajectories']} | {m['same']} | {m['other']} | {m['neither']} | "
+                     f"{m['within_lateral_of_middle']} |")
+    lines += ["", "## Goals", ""]
+    for g in result["goals"]:
+        lines.append(f"- {g['point']}: above replay with p < {GOAL_P}: **{'met' if g['above_replay'] else 'not met'}** "
+                     f"(p = {g['p_value']:.3g}); >= {GOAL_RATIO:.0%} of the teachers' macro: "
+                     f"**{'met' if g['ratio_met'] else 'not met'}** ({_pct(g['ratio_to_teachers'])}).")
+    warnings = sorted({r["vs_replay"]["warning"] for r in result["points"] if r["vs_replay"]["warning"]})
+    lines += [f"- Warning: {w}" for w in warnings]
+    return "\n".join(lines) + "\n"
+
+
+def plot(curve, result: dict, png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(6.4, 4.0))
+    for baseline in curve.scale.baselines:
+        mine = [r for r in result["points"] if r["baseline"] == baseline]
+        common = [r for r in mine if r["steps"] == curve.default_steps(baseline)]
+        xs = [r["per_object"] for r in common]
+        ys = [100 * r["seen"]["macro"] for r in common]
+        err = [[100 * (r["seen"]["successes"] / r["seen"]["trials"] - r["seen"]["ci_low"]) for r in common],
+               [100 * (r["seen"]["ci_high"] - r["seen"]["successes"] / r["seen"]["trials"]) for r in common]]
+        line = ax.errorbar(xs, ys, yerr=err, marker="o", capsize=3, label=baseline)
+        for r in mine:
+            if r not in common:  # the same data at more steps: hollow
+                ax.plot([r["per_object"]], [100 * r["seen"]["macro"]], marker="o", mfc="none", ms=9,
+                        color=line[0].get_color(), label=f"{baseline}, {r['steps']:,} steps")
+    ax.axhline(100 * result["reference_replay"]["macro"], color="grey", ls="--", label="reference replay")
+    ax.axhline(100 * result["teachers"]["macro"], color="black", ls=":", label="teachers")
+    ax.set_xscale("log")
+    ax.set_xticks(list(curve.scale.per_object), [str(n) for n in curve.scale.per_object])
+    ax.set_xlabel("verified demonstrations per object")
+    ax.set_ylabel("macro success, seen objects (%)")
+    ax.set_title(f"Data scaling ({curve.scale.name} scale, task v{curve.scale.task_version})")
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def write_report(curve) -> dict:
+    from unidex_bench.utils.provenance import provenance
+
+    out = curve.out
+    teachers = {}
+    for o in curve.scale.seen:
+        teachers.update(_records(out, f"teacher_{o}"))
+    rows = point_rows(curve)
+    result = dict(scale=curve.scale.to_dict(), reference_replay=summarize(_records(out, "reference_replay")),
+                  reference_replay_bins=placement_bins(_records(out, "reference_replay")),
+                  teachers=summarize(teachers), points=rows, **provenance())
+    result["goals"] = goals(curve, rows)
+    folder = out / "report"
+    atomic_write_text(folder / "scaling.json", json.dumps(result, indent=1, default=str))
+    atomic_write_text(folder / "scaling.md", format_markdown(curve, result))
+    plot(curve, result, folder / "scaling.png")
+    return dict(goals=result["goals"], record_files=["report/scaling.json", "report/scaling.md", "report/scaling.png"])
