@@ -35,6 +35,12 @@ def test_every_point_is_trained_on_nested_demonstrations_selected_and_reported(c
         assert config["dataset"]["trajectories"] == n  # the first n kept (val_fraction keeps them all in train)
     first = json.loads((curve.out / "runs" / labels[0] / "config.json").read_text())["training"]["dataset"]
     assert first["trajectories"] == 1 and len(kept) == 2
+    # each count's first N are hashed, so a published dataset of N per object can be checked against them
+    from unidex_bench.specialists.collect import trajectories_sha256
+
+    prefixes = curve.finished("demonstrations", OBJ)["outputs"]["prefix_sha256"]
+    assert prefixes["2"] == trajectories_sha256(curve.out / "dataset" / OBJ) != prefixes["1"]
+    assert prefixes["1"] == trajectories_sha256(curve.out / "dataset" / OBJ, limit=1)
     # the final snapshot is the last checkpoint: selection scores it once
     rows = json.loads((curve.out / "runs" / labels[2] / "selection" / "selection.json").read_text())["checkpoints"]
     assert [r["checkpoint"] for r in rows] == ["step_000002_not_ensembled", "step_000002_ensembled",

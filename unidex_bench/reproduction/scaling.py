@@ -219,7 +219,7 @@ class ScalingCurve(JobRunner):
             kept_per_min = self.rates["kept_per_min_at_full_success"] / 2 * 0.6  # a teacher keeps ~60% of candidates
             jobs.append(Job("demonstrations", o, inputs, _collect,
                             (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
-                             s.references, s.task_version, s.verification_rollouts, self.progress),
+                             s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress),
                             paths=(f"dataset/{o}",), projected_s=60 * n / kept_per_min))
         return jobs
 
@@ -435,17 +435,22 @@ def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]
 
 # ---- what the jobs do (module level: collection runs them in worker processes) -------------------------
 def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_object: int, max_candidates: int,
-             references: str, task_version: int, rollouts: int, progress: bool) -> dict:
+             references: str, task_version: int, rollouts: int, counts: list, progress: bool) -> dict:
+    """Collect, and record the content sha256 of each point's first N (``counts``): a published dataset of
+    the same teachers can be compared with the prefix it should equal."""
     from unidex_bench.evaluation.submission import load_policy
     from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object
 
     cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references,
                         task_version=task_version, verification=VerificationConfig(rollouts=rollouts))
     policy = _teacher_dir(dict(spec=spec, sha256=sha256))
+    from unidex_bench.specialists.collect import trajectories_sha256
+
     summary = collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
     if summary["kept"] < per_object:
         raise RuntimeError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
                            "the teacher admits too few (raise max_candidates_per_kept)")
+    summary["prefix_sha256"] = {str(n): trajectories_sha256(Path(dataset) / object_id, n) for n in counts}
     return summary
 
 

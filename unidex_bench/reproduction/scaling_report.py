@@ -89,6 +89,27 @@ def point_rows(curve) -> list[dict]:
     return rows
 
 
+def published_prefixes(curve) -> list[dict]:
+    """Per object: whether the first K demonstrations here are those of the teachers' published dataset of
+    K per object (its card's content sha256), for the K among the curve's counts."""
+    from unidex_bench.paths import REPO_ROOT
+
+    if isinstance(curve.scale.teachers, dict):
+        return []
+    folder = Path(curve.scale.teachers)
+    card = (folder if folder.is_absolute() else REPO_ROOT / folder) / "dataset" / "dataset_card.json"
+    if not card.is_file():
+        return []
+    rows = []
+    for o in json.loads(card.read_text())["objects"]:
+        job = next((j for j in curve.jobs("demonstrations") if j.name == o["object_id"]), None)
+        m = curve.current(job) if job is not None else None
+        here = ((m or {}).get("outputs") or {}).get("prefix_sha256", {}).get(str(o["kept"]))
+        if here is not None:
+            rows.append(dict(object_id=o["object_id"], kept=o["kept"], same=here == o["content_sha256"]))
+    return rows
+
+
 def goals(curve, rows: list[dict]) -> list[dict]:
     """The curve's goal at its largest count for the visuo-tactile ACT at the common step count: above
     replay with a paired p < 0.05, and at least 70% of the teachers' macro."""
@@ -148,6 +169,13 @@ def format_markdown(curve, result: dict) -> str:
         m = r["modes"]
         lines.append(f"| {r['point']} | {m['trajectories']} | {m['same']} | {m['other']} | {m['neither']} | "
                      f"{m['within_lateral_of_middle']} |")
+    prefixes = result.get("published_prefixes") or []
+    if prefixes:
+        same = [p["object_id"] for p in prefixes if p["same"]]
+        lines += ["", f"The first {prefixes[0]['kept']} demonstrations per object are the teachers' published dataset's, "
+                  f"bit for bit, for {len(same)} of {len(prefixes)} objects"
+                  + ("." if len(same) == len(prefixes) else
+                     f" (not: {', '.join(p['object_id'] for p in prefixes if not p['same'])}).")]
     lines += ["", "## Goals", ""]
     for g in result["goals"]:
         lines.append(f"- {g['point']}: above replay with p < {GOAL_P}: **{'met' if g['above_replay'] else 'not met'}** "
@@ -202,6 +230,7 @@ def write_report(curve) -> dict:
                   reference_replay_bins=placement_bins(_records(out, "reference_replay")),
                   teachers=summarize(teachers), points=rows, **provenance())
     result["goals"] = goals(curve, rows)
+    result["published_prefixes"] = published_prefixes(curve)
     folder = out / "report"
     atomic_write_text(folder / "scaling.json", json.dumps(result, indent=1, default=str))
     atomic_write_text(folder / "scaling.md", format_markdown(curve, result))

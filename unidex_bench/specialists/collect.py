@@ -182,27 +182,29 @@ def kept_seeds(folder: Path) -> list[int]:
     return [e["episode_seed"] for s in shards(folder) for e in s.episodes()]
 
 
-def trajectories_sha256(folder: Path) -> str:
+def trajectories_sha256(folder: Path, limit: int | None = None) -> str:
     """sha256 of what an object's kept trajectories hold: each episode's arrays (by name, dtype and shape)
     in the shards' order, not the files' bytes (the same arrays may sit in another HDF5 layout). PhysX on
     the CPU may compute other bits on another processor model, so a dataset regenerated on another machine
-    is compared with the one it replaces through this hash."""
+    is compared with the one it replaces through this hash. ``limit``: over the first N kept only (a
+    larger collection's prefix against a smaller one's whole)."""
     import hashlib
+    import itertools
 
     import h5py
 
     digest = hashlib.sha256()
-    for shard in shards(folder):
-        for episode in shard.read_json()["episodes"]:
-            path, group = shard.episode_location(episode)
-            digest.update(f"{episode['episode_seed']}|".encode())
-            with h5py.File(path, "r") as f:
-                names = []
-                f[group].visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
-                for name in sorted(names):
-                    array = np.ascontiguousarray(f[group][name][()])
-                    digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
-                    digest.update(array.tobytes())
+    episodes = ((shard, e) for shard in shards(folder) for e in shard.read_json()["episodes"])
+    for shard, episode in itertools.islice(episodes, limit):
+        path, group = shard.episode_location(episode)
+        digest.update(f"{episode['episode_seed']}|".encode())
+        with h5py.File(path, "r") as f:
+            names = []
+            f[group].visititems(lambda name, obj: names.append(name) if isinstance(obj, h5py.Dataset) else None)
+            for name in sorted(names):
+                array = np.ascontiguousarray(f[group][name][()])
+                digest.update(f"{name}|{array.dtype.str}|{array.shape}|".encode())
+                digest.update(array.tobytes())
     return digest.hexdigest()
 
 
