@@ -9,7 +9,8 @@ one forward), on one core. Three paths are timed against it: ``fp32`` (the evalu
 ``BaselinePolicy.act`` in inference mode), and for the ACT baselines named by ``--fast`` ``bf16``
 (weights cast to bf16, ``evaluate --precision bf16``) and ``bf16+compile`` (also the dense blocks
 compiled, ``evaluate --precision bf16 --compile``; its compile time is printed, not timed). Ratios are
-eager ms / path ms. Goal: the fast path of PCD+Contact at paper size >= 1.5x the eager reference and
+eager ms / path ms. Training of the baselines named by ``--fast-train`` is also timed in fp32 (today's
+path, the reference) and under bf16 autocast (``train.precision: bf16``), alternating. Goal: the fast path of PCD+Contact at paper size >= 1.5x the eager reference and
 <= 25 ms per step on one core, batch 1. bf16 is fast only where the CPU has bf16 matrix units (AMX or
 AVX512-BF16); the first line says which features this CPU has.
 
@@ -58,7 +59,9 @@ def fake_batch(cfg: BaselineConfig, batch_size: int, rng) -> dict:
     return b
 
 
-def train_rate(cfg: BaselineConfig, rng, steps: int = 3) -> float:
+def train_rate(cfg: BaselineConfig, rng, steps: int = 3, precision: str = "fp32") -> float:
+    """Training samples/s of one AdamW step as ``baselines.train`` takes it (``precision`` "bf16": the
+    forward pass under CPU autocast, ``train.precision``)."""
     torch.manual_seed(0)
     _, net = build_model(cfg.family, cfg.model)
     batch = fake_batch(cfg, cfg.train.batch_size, rng)
@@ -66,7 +69,8 @@ def train_rate(cfg: BaselineConfig, rng, steps: int = 3) -> float:
     net.train()
 
     def step():
-        loss = net.compute_loss(batch)[0]
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=precision == "bf16"):
+            loss = net.compute_loss(batch)[0]
         opt.zero_grad()
         loss.backward()
         opt.step()
@@ -122,6 +126,9 @@ def main() -> None:
     ap.add_argument("--only", nargs="*", default=None)
     ap.add_argument("--fast", nargs="*", default=["act_pcd_contact"],
                     help="ACT baselines whose bf16 and bf16+compile paths are timed too")
+    ap.add_argument("--fast-train", nargs="*", default=["act_pcd_contact"],
+                    help="baselines whose training is timed in fp32 and under bf16 autocast, alternating")
+    ap.add_argument("--rounds", type=int, default=3, help="--fast-train: alternations (median reported)")
     ap.add_argument("--reps", type=int, default=20)
     ap.add_argument("--workers", type=int, default=2, help="the evaluator's batch")
     args = ap.parse_args()
@@ -135,6 +142,14 @@ def main() -> None:
             cfg = BaselineConfig.load(baseline_config_path(name, scale))
             torch.set_num_threads(2)
             rate = train_rate(cfg, rng)
+            if name in args.fast_train:  # the reference (fp32, today's) and bf16 autocast, alternated
+                rates = {p: [] for p in ("fp32", "bf16")}
+                for _ in range(args.rounds):
+                    for p in rates:
+                        rates[p].append(train_rate(cfg, rng, precision=p))
+                fp32, bf16 = (float(np.median(rates[p])) for p in ("fp32", "bf16"))
+                print(f"{name:<18} {scale:<6} training samples/s over {args.rounds} rounds: fp32 {fp32:.1f} (reference), "
+                      f"bf16 autocast {bf16:.1f} -> {bf16 / fp32:.2f}x", flush=True)
             torch.set_num_threads(1)  # inference: one core (the simulation needs the other)
             paths = [("fp32", "fp32", False)]
             if name in args.fast and cfg.family == "act":

@@ -522,3 +522,16 @@ def test_grasp_families_count_what_the_demonstrations_teach_and_what_the_deploye
     (row,) = result["deployed"]
     assert row["trajectories"] == 1 and row["same"] + row["other"] + row["neither"] == 1
     assert "| 005_tomato_soup_can |" in script.table(result)
+
+
+def test_training_under_bf16_autocast_keeps_fp32_weights_and_records_its_precision(demos, tmp_path):
+    from safetensors.torch import load_file
+
+    cfg = tiny("act_pcd_contact", steps=2)
+    cfg.train.precision = "bf16"
+    out = train(cfg, demos, tmp_path / "bf16", progress=False)
+    assert json.loads((out / "config.json").read_text())["training"]["config"]["train"]["precision"] == "bf16"
+    assert {v.dtype for v in load_file(str(out / "model.safetensors")).values() if v.is_floating_point()} == {torch.float32}
+    cfg.train.precision = "fp16"
+    with pytest.raises(ValueError, match="train.precision 'fp16'"):
+        train(cfg, demos, tmp_path / "fp16", progress=False)

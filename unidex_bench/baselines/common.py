@@ -151,6 +151,9 @@ class TrainConfig:
     seed: int = 0
     val_fraction: float = 0.1
     per_object: int | None = None  # the first N kept demonstrations of each object (None: all of them)
+    # "bf16": the training forward pass under CPU autocast (bf16 matrix products where the CPU has bf16
+    # units; weights, optimizer and validation stay fp32): a different rounding, so its own runs
+    precision: str = "fp32"
     time_budget_min: float | None = None  # stop (and save) after this many minutes of one run; resume continues
 
 

@@ -1,7 +1,7 @@
 """One training loop for every baseline family (CleanRL-shaped: read it top to bottom).
 
 AdamW with linear warm-up then cosine decay (diffusers' ``get_scheduler``), EMA weights (diffusers'
-``EMAModel``), gradient clipping, a validation loss on the Dataset's trajectory split, tqdm progress,
+``EMAModel``), gradient clipping, optionally the forward pass under bf16 CPU autocast (``train.precision``), a validation loss on the Dataset's trajectory split, tqdm progress,
 TorchRL's logger (CSV by default; TensorBoard or W&B when installed) and a PNG loss curve. The unit of
 training is gradient steps x batch size. A run directory holds
 
@@ -169,6 +169,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
     from tqdm import tqdm
 
     tc = cfg.train
+    if tc.precision not in ("fp32", "bf16"):
+        raise ValueError(f"train.precision {tc.precision!r}: choose 'fp32' or 'bf16' (CPU autocast)")
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     state_path = out / "trainer_state.safetensors"
@@ -247,7 +249,8 @@ def train(cfg: BaselineConfig, data: Path, out: Path, progress: bool = True, log
     try:
         for step, batch in enumerate(loader, start=start + 1):
             _seed_step(tc.seed, step)
-            loss, parts = net.compute_loss(batch)
+            with torch.autocast("cpu", dtype=torch.bfloat16, enabled=tc.precision == "bf16"):
+                loss, parts = net.compute_loss(batch)
             optim.zero_grad(set_to_none=True)
             loss.backward()
             grad_norm = torch.nn.utils.clip_grad_norm_(params, tc.grad_clip)

@@ -52,6 +52,7 @@ class ScalingScale:
     longer: int | None = 3  # the largest count also at this many times the steps (None: no such point)
     baseline_scale: str = "cpu"  # which configuration files (baselines/configs/<name>_<scale>.json)
     snapshot_every: int = 2500  # the selection's checkpoints (and the last)
+    train_precision: str = "fp32"  # or "bf16" (CPU autocast; ``train.precision``): every point alike
     selection_trials: int = 10  # per seen object, training seeds (700000 + i)
     eval_seeds: int = 1  # published seeds
     eval_trials: int = 50  # per seen object and seed
@@ -142,7 +143,7 @@ class ScalingCurve(JobRunner):
 
         cfg = BaselineConfig.load(baseline_config_path(point.baseline, self.scale.baseline_scale))
         train = replace(cfg.train, steps=point.steps, per_object=point.per_object,
-                        snapshot_every=self.scale.snapshot_every)
+                        snapshot_every=self.scale.snapshot_every, precision=self.scale.train_precision)
         return replace(cfg, train=train).to_dict()
 
     def default_steps(self, baseline: str) -> int:
