@@ -24,7 +24,10 @@ def measure(policy_dir: Path, data: Path, split: str = "val", temporal_ensemble:
     policy = load_policy(str(policy_dir))
     if temporal_ensemble is not None:
         policy.temporal_ensemble = temporal_ensemble
-    return dict(policy=str(policy_dir), data=str(data), **measure_families(policy, data, split))
+    from unidex_bench.paths import repository_relative
+
+    return dict(policy=repository_relative(str(Path(policy_dir).resolve())),
+                data=repository_relative(str(Path(data).resolve())), **measure_families(policy, data, split))
 
 
 def table(result: dict) -> str:
@@ -40,7 +43,7 @@ def table(result: dict) -> str:
 
 
 def main(argv=None) -> int:
-    from unidex_bench.paths import atomic_write_text
+    from unidex_bench.paths import atomic_write_text, command_line
     from unidex_bench.utils.provenance import provenance
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -54,7 +57,7 @@ def main(argv=None) -> int:
     te = None if args.temporal_ensemble is None else args.temporal_ensemble == "on"
     result = measure(args.policy, args.data, args.split, te)
     atomic_write_text(args.out / "deployed_grasp_families.json",
-                      json.dumps(dict(command=" ".join(sys.argv), **provenance(), **result), indent=1))
+                      json.dumps(dict(command=command_line(), **provenance(), **result), indent=1))
     atomic_write_text(args.out / "deployed_grasp_families.md", table(result))
     print(table(result))
     return 0

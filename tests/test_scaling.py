@@ -47,8 +47,11 @@ def test_every_point_is_trained_on_nested_demonstrations_selected_and_reported(c
                                                "last_not_ensembled", "last_ensembled"]
     report = json.loads((curve.out / "report" / "scaling.json").read_text())
     assert [r["point"] for r in report["points"]] == labels
-    for r in report["points"]:
-        assert r["seen"]["trials"] == 1 and r["modes"]["trajectories"] >= 0
+    from unidex_bench.baselines.dataset import is_validation
+
+    for r, n in zip(report["points"], (1, 2, 2)):
+        # the grasp modes ran on the point's own validation split of its first n demonstrations
+        assert r["seen"]["trials"] == 1 and r["modes"]["trajectories"] == sum(is_validation(OBJ, k, 0.1) for k in kept[:n])
         assert set(r["compute_s"]) == {"training", "selection", "evaluation", "modes"}
     assert report["reference_replay"]["trials"] == 1 and report["teachers"]["trials"] == 1
     md = (curve.out / "report" / "scaling.md").read_text()
@@ -81,3 +84,31 @@ def test_the_cpu_scale_plans_the_issue_points_and_unknown_points_are_refused(tmp
         cpu.run(only_points=["act_pcd_contact_7per_object"])
     with pytest.raises(ValueError, match="unknown scaling scale"):
         get_scale("gpu")
+
+
+def test_a_point_trained_again_on_a_fresh_machine_is_selected_afresh_and_scores_the_same(curve, tmp_path):
+    """One evaluation missing from the archive: the fresh machine collects, trains that point again, scores
+    its checkpoints afresh instead of resuming the other machine's selection records, and evaluates."""
+    import shutil
+
+    label = curve.label(curve.points()[0])
+    archive = tmp_path / "archive"
+    shutil.copytree(curve.archive, archive)
+    gone = f"{label}_selected"
+    (archive / "manifests" / "evaluation" / f"{gone}.json").unlink()
+    for f in (archive / "files" / "evaluation").rglob(f"{gone}.*"):
+        f.unlink()
+    fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
+    fresh.run(only_points=[label])
+    assert (fresh.out / "runs" / label / "model.safetensors").is_file()
+    # the other machine's selection records went aside, and the checkpoints trained here were scored
+    assert list((fresh.out / "stale" / "runs" / label).glob("selection.stale-*"))
+    assert (fresh.out / "runs" / label / "selected" / "model.safetensors").is_file()
+    assert fresh.current(next(j for j in fresh.point_jobs(fresh.points()[0]) if j.stage == "selection"))
+    from unidex_bench.runs.records import load_records
+
+    records = lambda c: {k: r["success_once"] for k, r in load_records(
+        c.out / "evaluation" / "records" / f"{gone}.jsonl").items()}
+    assert records(fresh) == records(curve)  # one processor model: the same weights, the same trials
+    other = curve.points()[1]  # a point whose results were restored is not trained
+    assert not (fresh.out / "runs" / curve.label(other) / "model.safetensors").exists()

@@ -21,8 +21,11 @@ object, each point trained for the same number of gradient steps, so that more d
   grasp modes, and each point's compute.
 
 A point runs start to finish (train, select, evaluate, modes) before the next starts: a trained checkpoint
-stays out of the archive, so a run that moves between machines loses at most the point in progress; the
-records, selections and mode counts it archives are what the report reads. Jobs, keys, manifests and the
+stays out of the archive, so a run that moves between machines loses the point in progress (and, for
+the points still to run, the demonstrations, collected again on the new machine: the same bits on the
+same processor model); the records, selections and mode counts it archives are what the report reads.
+A point trained again on another machine is selected afresh, and its selection's key names the trained
+weights, so new weights re-run its evaluations too. Jobs, keys, manifests and the
 archive are ``jobs.JobRunner``'s, as for ``reproduce``.
 """
 
@@ -33,7 +36,7 @@ from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
-from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
+from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256, repository_relative
 from unidex_bench.reproduction.costs import hours
 from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES
@@ -170,6 +173,9 @@ class ScalingCurve(JobRunner):
         """object id -> dict(spec, sha256): the policy that collects its demonstrations."""
         t = self.scale.teachers
         if isinstance(t, dict):
+            missing = [o for o in self.scale.seen if o not in t]
+            if missing:
+                raise ValueError(f"the scale's teachers name no policy for {missing}: give one per seen object")
             return {o: dict(spec=t[o], sha256=None) for o in self.scale.seen}
         folder = Path(t) if Path(t).is_absolute() else REPO_ROOT / t
         found = {}
@@ -183,18 +189,22 @@ class ScalingCurve(JobRunner):
             found[o] = dict(spec=str(Path(t) / "archive" / "files" / chosen["checkpoint"]), sha256=chosen["checkpoint_sha256"])
         return found
 
-    def _references_sha(self) -> str:
+    def _references_sha(self, objects) -> str:
+        """The reference set's sha256 over ``objects`` only: a job's key names the references it uses, so
+        that adding an object to the scale re-keys no job of the others."""
         from unidex_bench.references.pool import reference_set_info
 
-        if not hasattr(self, "_refs_sha"):
-            self._refs_sha = reference_set_info(self.scale.seen + self.scale.unseen, self.scale.references)["sha256"]
-        return self._refs_sha
+        cache = self.__dict__.setdefault("_refs_sha", {})
+        key = tuple(sorted(objects))
+        if key not in cache:
+            cache[key] = reference_set_info(list(key), self.scale.references)["sha256"]
+        return cache[key]
 
     def _data_identity(self) -> dict:
         """What decides each object's first N demonstrations, whatever N: the teachers, the references,
         the task and the admission test (not the largest count, so that collecting more changes no point)."""
         return dict(teachers={o: t["sha256"] or t["spec"] for o, t in self.teachers().items()},
-                    references=self._references_sha(), task_version=self.scale.task_version,
+                    references=self._references_sha(self.scale.seen), task_version=self.scale.task_version,
                     verification_rollouts=self.scale.verification_rollouts)
 
     # ---- jobs ----------------------------------------------------------------------------------------
@@ -215,7 +225,7 @@ class ScalingCurve(JobRunner):
         jobs = []
         for o, teacher in self.teachers().items():
             # not the count: a larger one resumes the collection (``is_done`` compares the count kept)
-            inputs = dict(teacher=identity["teachers"][o], references=identity["references"],
+            inputs = dict(teacher=identity["teachers"][o], references=self._references_sha([o]),
                           task_version=s.task_version, verification_rollouts=s.verification_rollouts)
             kept_per_min = self.rates["kept_per_min_at_full_success"] / 2 * 0.6  # a teacher keeps ~60% of candidates
             jobs.append(Job("demonstrations", o, inputs, _collect,
@@ -247,7 +257,9 @@ class ScalingCurve(JobRunner):
                     waits_for=None if self._dataset_ready() else "demonstrations")
         checkpoints = cfg["train"]["steps"] // s.snapshot_every if s.snapshot_every else 1
         settings = 2 if cfg["family"] == "act" else 1
-        select = Job("selection", label, dict(training=train.key, trials=s.selection_trials, objects=s.seen),
+        trained = self.current(train)  # the weights it selects among (a retrain with other bits re-keys it)
+        select = Job("selection", label, dict(training=train.key, trials=s.selection_trials, objects=s.seen,
+                                              checkpoint_sha256=trained and trained["outputs"]["checkpoint_sha256"]),
                      _select, (self.out, rel, s.seen, s.selection_trials, s.workers, self.progress),
                      # (selected/ holds weights, which stay out of the archive: a fresh machine that must
                      # evaluate again trains and selects again, the selection resuming its archived records)
@@ -274,7 +286,7 @@ class ScalingCurve(JobRunner):
                         trials_per_min: float, waits=None) -> Job:
         s = self.scale
         inputs = dict(policy_inputs, objects=list(objects), seeds=s.eval_seeds, trials=trials,
-                      references=self._references_sha(), task_version=s.task_version)
+                      references=self._references_sha(objects), task_version=s.task_version)
         return Job("evaluation", name, inputs, _evaluate,
                    (policy, list(objects), s.eval_seeds, trials, s.workers, self.out / "evaluation", name, s.references,
                     s.task_version, temporal_ensemble, self.progress),
@@ -353,8 +365,15 @@ class ScalingCurve(JobRunner):
                 self.run_job(job)
         for point in needed:
             self.log(f"[points] {self.label(point)}")
+            trained_before = [self.is_done(j) for j in self.point_jobs(point) if j.stage == "training"][0]
             for stage in POINT_STAGES:  # rebuilt per stage: each job's inputs name the one before it
                 for job in (j for j in self.point_jobs(point) if j.stage == stage):
+                    if stage == "selection" and not trained_before and not self.is_done(job) and \
+                            (self.out / job.paths[0]).exists():
+                        # records restored from another machine scored checkpoint files that were trained
+                        # there: the checkpoints trained here are scored afresh
+                        self.move_aside(job, job.key, "its checkpoints were trained again on this machine")
+                        self.manifest_path(job, started=True).unlink(missing_ok=True)
                     self.run_job(job)
             atomic_write_text(self.out / "costs.md", self.format_costs())
         report = self._report_job()
@@ -424,7 +443,7 @@ def _teacher_dir(teacher: dict) -> str:
         raise FileNotFoundError(f"the teacher {teacher['spec']} (sha256 {teacher['sha256'][:12]}...) is in neither the "
                                 "checkout, its git history nor a float16 copy: fetch the full history "
                                 "(git fetch --unshallow) or train the reproduction's specialists")
-    return str(found.path)
+    return repository_relative(str(found.path))  # what the demonstrations and records name as their source
 
 
 def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]:
@@ -449,8 +468,8 @@ def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_o
 
     summary = collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
     if summary["kept"] < per_object:
-        raise RuntimeError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
-                           "the teacher admits too few (raise max_candidates_per_kept)")
+        raise ValueError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
+                         "the teacher admits too few (raise the scale's max_candidates_per_kept)")
     summary["prefix_sha256"] = {str(n): trajectories_sha256(Path(dataset) / object_id, n) for n in counts}
     return summary
 
@@ -461,8 +480,9 @@ def _train(config: dict, out: Path, rel: str, progress: bool) -> dict:
 
     run = train(BaselineConfig.from_dict(config), Path(out) / "dataset", Path(out) / rel, progress=progress)
     training = json.loads((run / "config.json").read_text())["training"]
+    dataset = dict(training["dataset"], root=repository_relative(str(Path(training["dataset"]["root"]).resolve())))
     return dict(checkpoint_sha256=file_sha256(run / "model.safetensors"), step=training["step"],
-                samples=training["samples"], train_wall_s=training["wall_s"], dataset=training["dataset"],
+                samples=training["samples"], train_wall_s=training["wall_s"], dataset=dataset,
                 record_files=[f"{rel}/logs", f"{rel}/loss_curve.png", f"{rel}/config.json"])
 
 
