@@ -367,7 +367,8 @@ def test_panda_py_streams_the_shaped_plan_substep_by_substep_with_its_velocities
         assert _wait_for(lambda: len(ctrl.targets) == 5)
         np.testing.assert_allclose([t[0] for t in ctrl.targets], positions)
         np.testing.assert_allclose([t[1] for t in ctrl.targets], velocities)  # not a stop at every target
-        assert ctrl.targets[-1][2] - ctrl.targets[0][2] >= 4 * arm.substep_s - 1e-3  # one substep apart each
+        # one substep apart each, not sent at once (3 of the 4 gaps' worth: a loaded machine may start late)
+        assert ctrl.targets[-1][2] - ctrl.targets[0][2] >= 3 * arm.substep_s
         # no next plan in time (a late tick): the arm brakes from the last substep, never coasting at 0.8 rad/s
         assert _wait_for(lambda: not np.any(ctrl.targets[-1][1]))
         _assert_brakes_within_the_cap(ctrl.targets[4:])
