@@ -664,3 +664,54 @@ def test_the_command_lines_exploration_stds_set_the_actors_starting_log_stds():
     assert math.isclose(math.exp(cfg.init_log_std), 0.02) and math.isclose(math.exp(cfg.init_log_std_no_contact), 0.15)
     default = training_commands._specialist_config(parser.parse_args(["train-specialist", "--object", OBJ]), [OBJ])
     assert default.init_log_std == SpecialistConfig().init_log_std and default.init_log_std_no_contact is None
+
+
+def test_the_ablation_knobs_reach_the_update_and_a_reward_scale_scales_the_critics_targets_only():
+    """--gamma, --max-grad-norm and --reward-scale set the configuration; the scale multiplies the rewards GAE
+    reads (so the critic's targets), the logged reward stays unscaled; a run from before the setting
+    resumes under its default and one with another scale does not."""
+    import argparse
+
+    from tensordict import TensorDict
+    from torchrl.data import Bounded
+    from torchrl.objectives import ClipPPOLoss
+    from torchrl.objectives.value import GAE
+
+    from unidex_bench.cli import training as training_commands
+    from unidex_bench.specialists.ppo import _fixed, _ppo_update, build_modules, make_optimizer
+
+    parser = argparse.ArgumentParser()
+    training_commands.add_commands(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train-specialist", "--object", OBJ, "--gamma", "0.95", "--max-grad-norm", "0.5",
+                              "--reward-scale", "0.1"])
+    cfg = training_commands._specialist_config(args, [OBJ])
+    assert (cfg.gamma, cfg.max_grad_norm, cfg.reward_scale) == (0.95, 0.5, 0.1)
+    with pytest.raises(ValueError, match="reward_scale must be positive"):
+        SpecialistConfig(reward_scale=0.0)
+
+    def targets(scale: float):
+        c = SpecialistConfig(hidden=[8], minibatches=2, reward_scale=scale)
+        torch.manual_seed(0)
+        actor_net, critic_net, actor, critic = build_modules(c, 5, 3, Bounded(-1.0, 1.0, shape=(1, 3)))
+        g = torch.Generator().manual_seed(1)
+        obs = torch.randn(1, 8, 5, generator=g)
+        flags = torch.zeros(1, 8, 1, dtype=torch.bool)
+        batch = TensorDict(observation=obs, action=torch.rand(1, 8, 3, generator=g) * 1.8 - 0.9, success_once=flags,
+                           done=flags, terminated=flags.clone(), truncated=flags.clone(),
+                           next=TensorDict(observation=torch.randn(1, 8, 5, generator=g),
+                                           reward=torch.rand(1, 8, 1, generator=g), done=flags.clone(),
+                                           terminated=flags.clone(), truncated=flags.clone(), success_once=flags.clone(),
+                                           batch_size=(1, 8)), batch_size=(1, 8))
+        gae = GAE(gamma=c.gamma, lmbda=c.gae_lambda, value_network=critic, average_gae=False)
+        loss = ClipPPOLoss(actor, critic, normalize_advantage=True)
+        row = _ppo_update(c, batch, actor_net, critic_net, actor, gae, loss, make_optimizer(c, actor_net, critic_net),
+                          train_actor=False)
+        return row["reward_mean"], batch["next", "reward"], batch["value_target"] - batch["state_value"]
+
+    mean1, reward1, adv1 = targets(1.0)
+    mean10, reward10, adv10 = targets(10.0)
+    assert mean1 == mean10  # logged unscaled
+    assert torch.allclose(reward10, 10 * reward1) and not torch.allclose(adv10, adv1)
+    old = {k: v for k, v in SpecialistConfig().to_dict().items() if k != "reward_scale"}
+    assert _fixed(old) == _fixed(SpecialistConfig().to_dict())
+    assert _fixed(SpecialistConfig(reward_scale=0.5).to_dict()) != _fixed(SpecialistConfig().to_dict())

@@ -35,6 +35,11 @@ def add_commands(sub) -> None:
         tr.add_argument("--rollout-steps", type=POSITIVE, default=None, help="control steps per env per update")
         tr.add_argument("--lr", type=POSITIVE_FLOAT, default=None, help="the actor's learning rate")
         tr.add_argument("--critic-lr", type=POSITIVE_FLOAT, default=None, help="the critic's learning rate")
+        tr.add_argument("--gamma", type=POSITIVE_FLOAT, default=None, help="the discount (default 0.99)")
+        tr.add_argument("--max-grad-norm", type=POSITIVE_FLOAT, default=None,
+                        help="gradient clipping (default 1.0; ManiSkill's and CleanRL's PPO use 0.5)")
+        tr.add_argument("--reward-scale", type=POSITIVE_FLOAT, default=None,
+                        help="multiply the rewards by this before GAE: the scale of the critic's targets (default 1)")
         tr.add_argument("--anneal-lr", action="store_true",
                         help="the actor's learning rate falls linearly to 0 at --updates")
         tr.add_argument("--snapshot-every", type=POSITIVE, default=None,
@@ -206,6 +211,7 @@ def _specialist_config(args, objects):
                      references=args.references, residual_start_sd=args.residual_start_sd,
                      init_actor_from=None if args.init_actor_from is None else str(args.init_actor_from),
                      critic_warmup_updates=args.critic_warmup_updates, task_version=args.task_version,
+                     gamma=args.gamma, max_grad_norm=args.max_grad_norm, reward_scale=args.reward_scale,
                      init_log_std=None if args.exploration_std is None else math.log(args.exploration_std),
                      init_log_std_no_contact=None if args.exploration_std_no_contact is None
                      else math.log(args.exploration_std_no_contact))

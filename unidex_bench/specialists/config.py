@@ -39,6 +39,10 @@ class SpecialistConfig:
     # loss was still falling after 176 updates (31 -> 1.6, the bleach run on synthesized-v3), and GAE
     # bootstrapped from that unfitted value all run. None: the actor's rate (runs made before this setting).
     critic_lr: float | None = 3e-4
+    # The rewards (normalized_dense, in [0, 1]) times this before GAE: the scale of the critic's targets
+    # (returns reach ~50 at gamma 0.99; CleanRL normalizes them, ManiSkill keeps gamma 0.8). Logged
+    # rewards stay unscaled.
+    reward_scale: float = 1.0
     entropy_coeff: float = 0.0
     critic_coeff: float = 0.5
     max_grad_norm: float = 1.0
@@ -82,6 +86,10 @@ class SpecialistConfig:
         self.references = canonical_name(str(self.references))
         if self.sim_backend not in ("physx_cpu", "physx_cuda"):
             raise ValueError(f"sim_backend must be 'physx_cpu' or 'physx_cuda', got {self.sim_backend!r}")
+        if not self.reward_scale > 0:
+            raise ValueError(f"reward_scale must be positive, got {self.reward_scale}")
+        if not 0 < self.gamma <= 1 or not self.max_grad_norm > 0:
+            raise ValueError(f"gamma must be in (0, 1] and max_grad_norm positive, got {self.gamma}, {self.max_grad_norm}")
         if self.critic_lr is not None and not self.critic_lr > 0:
             raise ValueError(f"critic_lr must be positive (or None for the actor's lr), got {self.critic_lr}")
         if self.reference_weights is not None:

@@ -252,6 +252,8 @@ def _fixed(config: dict) -> dict:
     """The settings a resumed run must share (how long to train may change, except under a linear
     schedule, whose length is part of it)."""
     fixed = {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
+    if fixed.get("reward_scale", 1.0) == 1.0:  # runs from before the setting existed resume under its default
+        fixed.pop("reward_scale", None)
     if config.get("lr_schedule") == "linear":
         fixed["updates"] = config["updates"]
     return fixed
@@ -293,6 +295,8 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
         row["normalizer_kl"] = gaussian_kl(*acted, *actor_net(batch["observation"])).mean().item()
         dist = actor.get_dist(batch.clone())
         batch.set(loss_fn.tensor_keys.sample_log_prob, dist.log_prob(batch["action"]))
+        if cfg.reward_scale != 1.0:  # the critic's target scale (the row above logged the unscaled reward)
+            batch.set(("next", "reward"), batch["next", "reward"] * cfg.reward_scale)
         gae(batch)
         row["explained_variance"] = round(explained_variance(batch["state_value"], batch["value_target"]), 4)
     flat = batch.reshape(-1)
