@@ -67,6 +67,9 @@ def test_a_second_run_does_nothing_and_a_fresh_machine_restores_the_results_with
     assert {p: p.stat().st_mtime_ns for p in (curve.out / "manifests").rglob("*.json")} == before
     fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=curve.archive, progress=False, log=lambda _: None)
     fresh.run()
+    # the budget written before the first job travels with the archive, unchanged
+    assert (tmp_path / "fresh" / "plan.md").read_bytes() == (curve.out / "plan.md").read_bytes() == \
+        (curve.archive / "plan.md").read_bytes()
     assert not (tmp_path / "fresh" / "runs").exists() or not any((tmp_path / "fresh" / "runs").rglob("model.safetensors"))
     assert not (tmp_path / "fresh" / "dataset").exists()  # nothing to collect: every point's records are archived
     a = json.loads((curve.out / "report" / "scaling.json").read_text())["points"]

@@ -344,8 +344,13 @@ class ScalingCurve(JobRunner):
         restored = self.restore_jobs()
         if restored:
             self.log(f"restored {restored} finished jobs from {self.archive}")
-        if not (self.out / "plan.md").is_file():  # the budget, written down before the first job runs
-            atomic_write_text(self.out / "plan.md", self.format_plan())
+        plan, kept = self.out / "plan.md", (self.archive / "plan.md" if self.archive is not None else None)
+        if not plan.is_file() and kept is not None and kept.is_file():
+            copy_path(kept, plan)  # a fresh machine: the budget written before the first job, kept as it was
+        if not plan.is_file():  # the budget, written down before the first job runs
+            atomic_write_text(plan, self.format_plan())
+        if kept is not None and not kept.is_file():
+            copy_path(plan, kept)
         labels = {self.label(p): p for p in self.points()}
         unknown = sorted(set(only_points or ()) - set(labels))
         if unknown:
