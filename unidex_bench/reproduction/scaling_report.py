@@ -226,7 +226,10 @@ def write_report(curve) -> dict:
     for o in curve.scale.seen:
         teachers.update(_records(out, f"teacher_{o}"))
     rows = point_rows(curve)
-    result = dict(scale=curve.scale.to_dict(), reference_replay=summarize(_records(out, "reference_replay")),
+    from unidex_bench.paths import command_line
+
+    result = dict(command=command_line(), scale=curve.scale.to_dict(),
+                  reference_replay=summarize(_records(out, "reference_replay")),
                   reference_replay_bins=placement_bins(_records(out, "reference_replay")),
                   teachers=summarize(teachers), points=rows, **provenance())
     result["goals"] = goals(curve, rows)
