@@ -147,9 +147,8 @@ def format_markdown(curve, result: dict) -> str:
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["points"]:
         c = r["compute_s"]
-        te = "" if r["temporal_ensemble"] is None else (", ensembled" if r["temporal_ensemble"] else ", not ensembled")
-        lines.append(
-            f"| {r['point']} | {r['per_object']} | {r['steps']:,} | {r['chosen']}{te} | {_interval(r['seen'])} | "
+        lines.append(  # (an ACT checkpoint's label names its ensembling setting)
+            f"| {r['point']} | {r['per_object']} | {r['steps']:,} | {r['chosen']} | {_interval(r['seen'])} | "
             f"{_interval(r['last_checkpoint'])} | {r['vs_replay']['only_point']} / {r['vs_replay']['only_replay']}, "
             f"p = {r['vs_replay']['p_value']:.3g} | {_pct(r['ratio_to_teachers'])} | "
             f"{_interval(r['unseen']) if r['unseen'] else '—'} | {r['training']['trajectories']} trajectories, "
@@ -177,6 +176,8 @@ def format_markdown(curve, result: dict) -> str:
                   + ("." if len(same) == len(prefixes) else
                      f" (not: {', '.join(p['object_id'] for p in prefixes if not p['same'])}).")]
     lines += ["", "## Goals", ""]
+    if not result["goals"]:
+        lines.append("- This scale has no PCD+Contact point at its largest count and common step count: no goal applies.")
     for g in result["goals"]:
         lines.append(f"- {g['point']}: above replay with p < {GOAL_P}: **{'met' if g['above_replay'] else 'not met'}** "
                      f"(p = {g['p_value']:.3g}); >= {GOAL_RATIO:.0%} of the teachers' macro: "
