@@ -505,6 +505,7 @@ def test_grasp_families_count_what_the_demonstrations_teach_and_what_the_deploye
             return out
 
     (row,) = deployed_families(Replays(False), ds, pools)
+    assert json.loads(json.dumps(row)) == row  # plain JSON, as a scaling point writes it
     assert (row["same"], row["other"] + row["neither"], row["demonstration_follows_reference"]) == (2, 0, 2)
     assert row["median_wrist_error_m"] == 0.0
     (row,) = deployed_families(Replays(True), ds, pools)

@@ -78,13 +78,12 @@ def deployed_families(policy, ds: DemonstrationDataset, pools: dict) -> list[dic
             got = grasp_family(off)
             counts["demonstration_follows_reference"] += taught == fam[object_id][ds.trajectories[idx[j]].reference_index]
             counts["same" if got == taught else "other" if got in fam[object_id] else "neither"] += 1
-            counts["within_lateral_of_middle"] += abs(off[1]) < LATERAL_M and taught in ("+y", "-y")
+            counts["within_lateral_of_middle"] += bool(abs(off[1]) < LATERAL_M and taught in ("+y", "-y"))
             offsets.append(off.tolist())
             misses.append(float(np.linalg.norm(commanded[j] - a["actions"][k, WRIST_POS])))
         rows.append(dict(object_id=object_id, trajectories=len(idx), families=sorted(set(fam[object_id])),
-                         same=counts["same"], other=counts["other"], neither=counts["neither"],
-                         within_lateral_of_middle=counts["within_lateral_of_middle"],
-                         demonstration_follows_reference=counts["demonstration_follows_reference"],
+                         **{k: int(counts[k]) for k in ("same", "other", "neither", "within_lateral_of_middle",
+                                                         "demonstration_follows_reference")},
                          median_wrist_error_m=float(np.median(misses)), deployed_offsets_m=offsets))
     return rows
 
