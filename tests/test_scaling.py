@@ -115,3 +115,34 @@ def test_a_point_trained_again_on_a_fresh_machine_is_selected_afresh_and_scores_
     assert records(fresh) == records(curve)  # one processor model: the same weights, the same trials
     other = curve.points()[1]  # a point whose results were restored is not trained
     assert not (fresh.out / "runs" / curve.label(other) / "model.safetensors").exists()
+
+
+def test_a_teacher_is_found_by_its_sha256_exactly_or_refused(monkeypatch, tmp_path):
+    """A published teacher's folder comes from the artifact store by sha256, named relative to the
+    repository as demonstrations record it; a float16 copy would collect other demonstrations."""
+    from unidex_bench.paths import REPO_ROOT
+    from unidex_bench.reproduction import scaling
+    from unidex_bench.utils import artifact_store
+
+    folder = REPO_ROOT / "outputs" / "artifacts" / "0123456789abcdef"
+    calls = []
+
+    def fake(kind):
+        def locate(spec, sha256, restore=False, **_):
+            calls.append((spec, sha256, restore))
+            return artifact_store.Located(folder, "in git history", kind)
+        return locate
+
+    monkeypatch.setattr(artifact_store, "locate", fake("history"))
+    assert scaling._teacher_dir(dict(spec="x/specialist", sha256="ab" * 32)) == "outputs/artifacts/0123456789abcdef"
+    assert calls == [("x/specialist", "ab" * 32, True)]
+    monkeypatch.setattr(artifact_store, "locate", fake("float16"))
+    with pytest.raises(FileNotFoundError, match="only a float16 copy"):
+        scaling._teacher_dir(dict(spec="x/specialist", sha256="ab" * 32))
+    monkeypatch.setattr(artifact_store, "locate", lambda *a, **k: None)
+    with pytest.raises(FileNotFoundError, match="fetch the full history"):
+        scaling._teacher_dir(dict(spec="x/specialist", sha256="ab" * 32))
+    assert scaling._teacher_dir(dict(spec="reference_replay", sha256=None)) == "reference_replay"
+    # the cpu scale's teachers are the published reproduction's specialists, by sha256
+    teachers = ScalingCurve(get_scale("cpu"), tmp_path, progress=False).teachers()
+    assert len(teachers) == 10 and all(len(t["sha256"]) == 64 for t in teachers.values())

@@ -444,11 +444,15 @@ def _teacher_dir(teacher: dict) -> str:
     from unidex_bench.utils.artifact_store import locate
 
     found = locate(teacher["spec"], teacher["sha256"], restore=True)
+    if found is not None and not found.exact:
+        raise FileNotFoundError(f"only a float16 copy of the teacher {teacher['spec']} is here ({found.how}): its "
+                                "demonstrations would not be the published teachers'; fetch the full git history")
     if found is None:
         raise FileNotFoundError(f"the teacher {teacher['spec']} (sha256 {teacher['sha256'][:12]}...) is in neither the "
                                 "checkout, its git history nor a float16 copy: fetch the full history "
                                 "(git fetch --unshallow) or train the reproduction's specialists")
-    return repository_relative(str(found.path))  # what the demonstrations and records name as their source
+    folder = Path(found.folder).resolve()  # named relative to the repository, as demonstrations record it
+    return str(folder.relative_to(REPO_ROOT.resolve())) if folder.is_relative_to(REPO_ROOT.resolve()) else str(folder)
 
 
 def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]:
