@@ -72,6 +72,12 @@ def score_checkpoint(policy, source: str, label: str, objects, trials: int, out:
                 per_reference={o: {str(i): list(c) for i, c in refs.items()} for o, refs in per_reference(recs).items()})
 
 
+def best_row(rows: list[dict]) -> dict:
+    """The row with the most successes; ties go to the row listed later: the later checkpoint, and at one
+    checkpoint the setting listed later (ensembling on)."""
+    return max(reversed(rows), key=lambda r: r["successes"])
+
+
 def select_checkpoint(run: Path, objects, trials: int = 50, workers: int = 2, progress: bool = True,
                       references=None, task_version: int | None = None) -> dict:
     """Evaluate every checkpoint of ``run`` on the selection trials; write and return selection.json.
@@ -108,8 +114,7 @@ def _select_checkpoint(run: Path, objects: list, trials: int, workers: int, prog
             modes.append(getattr(policy, "control_mode", None))
             label = name if ensembled is None else f"{name}_{'ensembled' if ensembled else 'not_ensembled'}"
             rows.append(dict(score(policy, str(ckpt), label, sets[-1], version), temporal_ensemble=ensembled))
-    # ties: the later checkpoint, and at one checkpoint the setting listed later (ensembling on)
-    best = max(range(len(rows)), key=lambda i: (rows[i]["successes"], i))
+    best = rows.index(best_row(rows))
     replay = None
     if modes[best] == RESIDUAL_CONTROL:
         replay = score(load_policy(REPLAY_POLICY), REPLAY_POLICY, REPLAY_POLICY, sets[best], rows[best]["task_version"])

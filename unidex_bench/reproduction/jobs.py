@@ -131,6 +131,25 @@ class JobRunner:
             atomic_write_text(self.archive / PUBLISHED_POINTER, json.dumps(dict(published=str(relative)), indent=1) + "\n")
         return dropped
 
+    def restore_plan(self) -> None:
+        """A fresh machine: the plan (``plan.md``, the budget written before the first job) from the archive,
+        or from its published folder where the archive does not keep it twice."""
+        plan = self.out / "plan.md"
+        kept = [root / "plan.md" for root in (self.archive, self.published) if root is not None]
+        kept = [p for p in kept if p.is_file()]
+        if not plan.is_file() and kept:
+            shutil.copy2(kept[0], plan)
+
+    def archive_plan(self) -> bool:
+        """Archive this run's plan, unless the archive's published folder holds it byte for byte (a fresh
+        machine then reads it there): the archive keeps no second copy. Returns whether it is archived."""
+        plan, archived = self.out / "plan.md", self.archive / "plan.md"
+        if self.published is not None and same_contents(plan, self.published / "plan.md"):
+            archived.unlink(missing_ok=True)
+            return False
+        copy_path(plan, archived)
+        return True
+
     def restore_jobs(self) -> int:
         """Copy archived jobs whose files are not here (a fresh machine, or a new ``out``); returns how many."""
         if not self.has_archive:

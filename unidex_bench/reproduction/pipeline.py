@@ -18,7 +18,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -26,7 +25,7 @@ from typing import Callable
 from unidex_bench.leaderboards.front_page import in_front, write_front_page
 from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
 from unidex_bench.reproduction.costs import format_costs, format_plan, format_revision
-from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests, same_contents
+from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
 
@@ -288,21 +287,11 @@ class Pipeline(JobRunner):
         if self.archive is not None and (self.archive / "manifests").is_dir():
             # (the dataset's card is archived outside any job's files)
             outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(dest, also=DATASET_CARD_FILES)
-        if self.archive is not None and (self.archive / "plan.md").is_file() and not self._archive_plan():
+        if self.archive is not None and (self.archive / "plan.md").is_file() and not self.archive_plan():
             outputs["archive_duplicates_dropped"] = outputs.get("archive_duplicates_dropped", 0) + 1
         if in_front(dest):  # into the repository's leaderboards/: the index and the front page list the new rows
             write_front_page(REPO_ROOT)
         return outputs
-
-    def _archive_plan(self) -> bool:
-        """Archive this run's plan, unless the archive's published folder holds it byte for byte (a fresh
-        machine then reads it there): the archive keeps no second copy. Returns whether it is archived."""
-        plan_md, archived = self.out / "plan.md", self.archive / "plan.md"
-        if self.published is not None and same_contents(plan_md, self.published / "plan.md"):
-            archived.unlink(missing_ok=True)
-            return False
-        copy_path(plan_md, archived)
-        return True
 
     def _train_baseline_then_evaluate(self, job: Job, evaluate: bool) -> None:
         """Train a baseline, then (``evaluate``) run its evaluations at once: their records (archived) are
@@ -374,11 +363,7 @@ class Pipeline(JobRunner):
         if restored:
             self.log(f"restored {restored} finished jobs from {self.archive}")
         plan_md = self.out / "plan.md"
-        archived_plan = self.archive / "plan.md" if self.archive is not None else None
-        published_plan = self.published / "plan.md" if self.published is not None else None
-        kept_plan = archived_plan if archived_plan is not None and archived_plan.is_file() else published_plan
-        if not plan_md.is_file() and kept_plan is not None and kept_plan.is_file():
-            shutil.copy2(kept_plan, plan_md)  # a fresh machine: the budget written before the first job
+        self.restore_plan()
         if not plan_md.is_file():  # the budget, written down before the first job runs
             atomic_write_text(plan_md, format_plan(self, self.plan()))
         else:  # jobs the scale gained since: appended with their projections, the original budget kept as it was
@@ -387,7 +372,7 @@ class Pipeline(JobRunner):
             if added:
                 atomic_write_text(plan_md, text.rstrip("\n") + "\n\n" + format_revision(self, added))
         if self.archive is not None:
-            self._archive_plan()
+            self.archive_plan()
         for stage in selected:
             jobs = self.jobs(stage)  # after the stages before it ran: their outputs are its inputs
             todo = [j for j in jobs if not self.is_done(j)]

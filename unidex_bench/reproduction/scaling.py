@@ -170,7 +170,13 @@ class ScalingCurve(JobRunner):
         return point.label(self.default_steps(point.baseline))
 
     def teachers(self) -> dict[str, dict]:
-        """object id -> dict(spec, sha256): the policy that collects its demonstrations."""
+        """object id -> dict(spec, sha256): the policy that collects its demonstrations (read once: every
+        job's inputs name them)."""
+        if "_teachers" not in self.__dict__:
+            self._teachers = self._find_teachers()
+        return self._teachers
+
+    def _find_teachers(self) -> dict[str, dict]:
         t = self.scale.teachers
         if isinstance(t, dict):
             missing = [o for o in self.scale.seen if o not in t]
@@ -310,13 +316,12 @@ class ScalingCurve(JobRunner):
     def current(self, job: Job) -> dict | None:
         """The manifest of ``job`` under its current inputs, here or in the archive (whose copy a fresh
         machine restores only where it has every portable file: a trained checkpoint's is kept here)."""
-        m = self.finished(job.stage, job.name)
-        if m is not None and m["key"] == job.key:
-            return m
-        if self.has_archive:
-            for _, am in self.archived_manifests():
-                if (am["stage"], am["job"]) == (job.stage, job.name) and am["key"] == job.key:
-                    return am
+        for root in (self.out, self.archive, self.published):  # the archive's own copy before the published one
+            path = self.manifest_path(job, root=root) if root is not None else None
+            if path is not None and path.is_file():
+                m = json.loads(path.read_text())
+                if m["key"] == job.key:
+                    return m
         return None
 
     def results_done(self, point: Point) -> bool:
@@ -344,13 +349,11 @@ class ScalingCurve(JobRunner):
         restored = self.restore_jobs()
         if restored:
             self.log(f"restored {restored} finished jobs from {self.archive}")
-        plan, kept = self.out / "plan.md", (self.archive / "plan.md" if self.archive is not None else None)
-        if not plan.is_file() and kept is not None and kept.is_file():
-            copy_path(kept, plan)  # a fresh machine: the budget written before the first job, kept as it was
-        if not plan.is_file():  # the budget, written down before the first job runs
-            atomic_write_text(plan, self.format_plan())
-        if kept is not None and not kept.is_file():
-            copy_path(plan, kept)
+        self.restore_plan()  # a fresh machine: the budget written before the first job, kept as it was
+        if not (self.out / "plan.md").is_file():  # the budget, written down before the first job runs
+            atomic_write_text(self.out / "plan.md", self.format_plan())
+        if self.archive is not None:
+            self.archive_plan()
         labels = {self.label(p): p for p in self.points()}
         unknown = sorted(set(only_points or ()) - set(labels))
         if unknown:
@@ -370,7 +373,7 @@ class ScalingCurve(JobRunner):
                 self.run_job(job)
         for point in needed:
             self.log(f"[points] {self.label(point)}")
-            trained_before = [self.is_done(j) for j in self.point_jobs(point) if j.stage == "training"][0]
+            trained_before = self.is_done(next(j for j in self.point_jobs(point) if j.stage == "training"))
             for stage in POINT_STAGES:  # rebuilt per stage: each job's inputs name the one before it
                 for job in (j for j in self.point_jobs(point) if j.stage == stage):
                     if stage == "selection" and not trained_before and not self.is_done(job) and \
@@ -496,13 +499,13 @@ def _train(config: dict, out: Path, rel: str, progress: bool) -> dict:
 
 
 def _select(out: Path, rel: str, objects: list, trials: int, workers: int, progress: bool) -> dict:
-    from unidex_bench.evaluation.select import select_checkpoint
+    from unidex_bench.evaluation.select import best_row, select_checkpoint
 
     summary = select_checkpoint(Path(out) / rel, objects, trials, workers, progress)
     rows = {r["checkpoint"]: r for r in summary["checkpoints"]}
     chosen = rows[summary["chosen"]]
-    # the last checkpoint's own setting, chosen the same way (ties: the one listed later, ensembling on)
-    last = max(summary["last_settings"], key=lambda k: (rows[k]["successes"], summary["last_settings"].index(k)))
+    # the last checkpoint's own setting, chosen by selection's rule among its rows
+    last = best_row([rows[k] for k in summary["last_settings"]])["checkpoint"]
     deployable = summary.get("selected") or chosen["path"]
     relative = lambda p: str(Path(p).resolve().relative_to(Path(out).resolve()))
     return dict(chosen=summary["chosen"], temporal_ensemble=summary["temporal_ensemble"], deployable=relative(deployable),

@@ -16,6 +16,7 @@ from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records
 from unidex_bench.evaluation.placements import BINS_CM, format_bin, placement_bins
+from unidex_bench.evaluation.results import macro_average, per_object
 from unidex_bench.evaluation.stats import wilson_interval
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.reproduction.costs import hours
@@ -30,16 +31,15 @@ def _records(out: Path, name: str) -> dict:
 
 
 def summarize(records: dict) -> dict:
-    """Per-object successes, their macro, and the pooled successes with a Wilson interval."""
-    per: dict[str, list[int]] = {}
-    for r in records.values():
-        kn = per.setdefault(r["object_id"], [0, 0])
-        kn[0] += bool(r["success_once"])
-        kn[1] += 1
-    k, n = sum(v[0] for v in per.values()), sum(v[1] for v in per.values())
+    """Per-object successes (``results.per_object``), their macro (``results.macro_average``), and the
+    pooled successes with a Wilson interval."""
+    table = per_object(records)
+    if table.empty:
+        return dict(per_object={}, macro=math.nan, successes=0, trials=0, ci_low=0.0, ci_high=1.0)
+    k, n = int(table["successes"].sum()), int(table["trials"].sum())
     lo, hi = wilson_interval(k, n)
-    macro = sum(a / b for a, b in per.values()) / len(per) if per else math.nan
-    return dict(per_object=dict(sorted(per.items())), macro=macro, successes=k, trials=n, ci_low=lo, ci_high=hi)
+    per = {r.object_id: [int(r.successes), int(r.trials)] for r in table.itertuples()}
+    return dict(per_object=per, macro=macro_average(table), successes=k, trials=n, ci_low=lo, ci_high=hi)
 
 
 def _manifest(curve, point, stage: str, name: str) -> dict:
