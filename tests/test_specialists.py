@@ -715,3 +715,89 @@ def test_the_ablation_knobs_reach_the_update_and_a_reward_scale_scales_the_criti
     old = {k: v for k, v in SpecialistConfig().to_dict().items() if k != "reward_scale"}
     assert _fixed(old) == _fixed(SpecialistConfig().to_dict())
     assert _fixed(SpecialistConfig(reward_scale=0.5).to_dict()) != _fixed(SpecialistConfig().to_dict())
+
+
+class _SyntheticRollouts:
+    """Transitions without a simulation, drawn from a generator whose state a saved run keeps: enough for
+    the training loop's schedule and resume, which do not depend on what the data mean."""
+
+    obs_dim, action_dim, device = 5, 3, torch.device("cpu")
+
+    def __init__(self, *args, **kwargs):
+        from torchrl.data import Bounded
+
+        self.action_spec = Bounded(-1.0, 1.0, shape=(1, self.action_dim))
+        self.count = 0
+
+    def collect(self, actor_net, steps):
+        from tensordict import TensorDict
+
+        g = torch.Generator().manual_seed(self.count)
+        self.count += 1
+        flags = torch.zeros(1, steps, 1, dtype=torch.bool)
+        done = flags.clone()
+        done[:, -1] = True
+        return TensorDict(
+            observation=torch.randn(1, steps, self.obs_dim, generator=g),
+            action=torch.rand(1, steps, self.action_dim, generator=g) * 1.8 - 0.9,
+            done=flags, terminated=flags.clone(), truncated=flags.clone(),
+            next=TensorDict(observation=torch.randn(1, steps, self.obs_dim, generator=g),
+                            reward=torch.rand(1, steps, 1, generator=g), done=done, terminated=flags.clone(),
+                            truncated=done.clone(), success_once=done.clone(), batch_size=(1, steps)),
+            batch_size=(1, steps))
+
+    def rng_states(self):
+        return [dict(count=self.count)]
+
+    def set_rng_states(self, states):
+        self.count = states[0]["count"]
+
+    def close(self):
+        pass
+
+
+def test_the_adaptive_schedule_follows_each_updates_exact_kl_and_resumes_its_rate(tmp_path, monkeypatch):
+    """--adaptive-lr-kl: the actor's rate is divided by 1.5 past twice the target KL, multiplied by 1.5 below
+    half of it, within [lr / 100, lr x 100], from the update's exact KL on the whole batch (logged as
+    update_kl beside the distance from the zero residual); a warm-up update leaves it; a resumed run goes
+    on from the saved rate. --adam-eps reaches the optimizer."""
+    import argparse
+
+    from unidex_bench.cli import training as training_commands
+    from unidex_bench.specialists import ppo
+    from unidex_bench.specialists.ppo import _fixed, adapted_lr, make_optimizer
+
+    cfg = SpecialistConfig(**{**tiny_config(lr=1e-4, lr_schedule="adaptive", desired_kl=0.01).to_dict(),
+                              "updates": 5, "rollout_steps": 32})
+    assert adapted_lr(cfg, 1e-4, 0.05) == pytest.approx(1e-4 / 1.5)
+    assert adapted_lr(cfg, 1e-4, 0.001) == pytest.approx(1.5e-4)
+    assert adapted_lr(cfg, 1e-4, 0.01) == 1e-4
+    assert adapted_lr(cfg, 9e-3, 0.0) == pytest.approx(1e-2) and adapted_lr(cfg, 1.1e-6, 1.0) == pytest.approx(1e-6)
+    with pytest.raises(ValueError, match="critic its own"):
+        SpecialistConfig(lr_schedule="adaptive", critic_lr=None)
+
+    monkeypatch.setattr(ppo, "make_rollouts", lambda cfg, seed_offset=0, loop=None: _SyntheticRollouts())
+    whole = read_progress(train(cfg, tmp_path / "whole", progress_bar=False))
+    lrs = [r["actor_lr"] for r in whole]
+    assert lrs[:2] == [1e-4, 1e-4]  # the critic's warm-up update (KL 0) does not move the rate
+    assert whole[0]["update_kl"] == 0 and whole[0]["kl_from_zero_residual"] == 0  # the zero last layer
+    for previous, row in zip(whole[1:], whole[2:]):
+        assert row["actor_lr"] == pytest.approx(adapted_lr(cfg, previous["actor_lr"], previous["update_kl"]))
+    assert whole[-1]["kl_from_zero_residual"] > 0 and len(set(lrs)) > 1
+    train(cfg, tmp_path / "cut", progress_bar=False, until_update=3)
+    assert [r["actor_lr"] for r in read_progress(train(cfg, tmp_path / "cut", progress_bar=False))] == lrs
+
+    parser = argparse.ArgumentParser()
+    training_commands.add_commands(parser.add_subparsers(dest="command"))
+    args = parser.parse_args(["train-specialist", "--object", OBJ, "--adaptive-lr-kl", "0.003", "--adam-eps", "1e-5"])
+    parsed = training_commands._specialist_config(args, [OBJ])
+    assert (parsed.lr_schedule, parsed.desired_kl, parsed.adam_eps) == ("adaptive", 0.003, 1e-5)
+    with pytest.raises(SystemExit):
+        parser.parse_args(["train-specialist", "--object", OBJ, "--adaptive-lr-kl", "0.003", "--anneal-lr"])
+    import torch.nn as nn
+
+    optim = make_optimizer(parsed, nn.Linear(2, 2), nn.Linear(2, 2))
+    assert all(group["eps"] == 1e-5 for group in optim.param_groups)
+    old = {k: v for k, v in SpecialistConfig().to_dict().items() if k not in ("adam_eps", "desired_kl")}
+    assert _fixed(old) == _fixed(SpecialistConfig().to_dict())  # runs from before these settings resume
+    assert _fixed(SpecialistConfig(adam_eps=1e-5).to_dict()) != _fixed(SpecialistConfig().to_dict())

@@ -40,8 +40,14 @@ def add_commands(sub) -> None:
                         help="gradient clipping (default 1.0; ManiSkill's and CleanRL's PPO use 0.5)")
         tr.add_argument("--reward-scale", type=POSITIVE_FLOAT, default=None,
                         help="multiply the rewards by this before GAE: the scale of the critic's targets (default 1)")
-        tr.add_argument("--anneal-lr", action="store_true",
-                        help="the actor's learning rate falls linearly to 0 at --updates")
+        schedule = tr.add_mutually_exclusive_group()
+        schedule.add_argument("--anneal-lr", action="store_true",
+                              help="the actor's learning rate falls linearly to 0 at --updates")
+        schedule.add_argument("--adaptive-lr-kl", type=POSITIVE_FLOAT, default=None, metavar="KL",
+                              help="the actor's learning rate follows each update's KL towards this target "
+                              "(rsl_rl's adaptive schedule: /1.5 past 2 x KL, x1.5 below KL / 2), e.g. 0.003")
+        tr.add_argument("--adam-eps", type=POSITIVE_FLOAT, default=None,
+                        help="Adam's epsilon (default torch's 1e-8; ManiSkill's and CleanRL's PPO use 1e-5)")
         tr.add_argument("--snapshot-every", type=POSITIVE, default=None,
                         help="updates between kept copies of the actor, for model selection (default 50)")
         tr.add_argument("--logger", default="csv", choices=LOGGERS,
@@ -205,7 +211,8 @@ def _specialist_config(args, objects):
         cfg = cfg.for_gpu(args.num_envs or 8192)
     overrides = dict(num_envs=args.num_envs, updates=args.updates, time_budget_min=args.time_budget_min,
                      rollout_steps=args.rollout_steps, lr=args.lr, critic_lr=args.critic_lr, seed=args.seed,
-                     snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else None,
+                     snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else "adaptive" if args.adaptive_lr_kl else None,
+                     desired_kl=args.adaptive_lr_kl, adam_eps=args.adam_eps,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references, residual_start_sd=args.residual_start_sd,

@@ -49,7 +49,16 @@ class SpecialistConfig:
     # "linear": the actor's rate falls linearly to 0 at ``updates`` (CleanRL's anneal_lr). Near a good
     # policy the gradient's signal shrinks while its noise does not, and at a constant rate the noise's
     # random walk undid the gain: both bleach runs on synthesized-v3 peaked near update 50-100, then fell.
+    # "adaptive": the actor's rate follows the update's KL (rsl_rl's schedule, once per update on the
+    # whole batch's exact KL): divided by 1.5 past 2 x ``desired_kl``, multiplied by 1.5 below half of
+    # it, kept within [lr / 100, lr x 100]. At a constant rate the logged KL grew 10-fold over the bleach run
+    # that fell (the actor's zero last layer grows, so each Adam step moves the policy further), and the annealed run,
+    # which did not fall, ran at 0.0005-0.003.
     lr_schedule: str = "constant"
+    desired_kl: float = 0.003  # the "adaptive" schedule's target
+    # Adam's epsilon: torch's default; ManiSkill's and CleanRL's PPO use 1e-5, which damps the steps of
+    # weights whose gradients are tiny (the actor's deep layers, behind a last layer that starts at zero).
+    adam_eps: float = 1e-8
     target_kl: float | None = 0.02  # stop an update's epochs early past this approximate KL
     critic_warmup_updates: int = 10  # fit the critic before the actor moves: early advantages are noise
     domain_randomization: bool = True
@@ -102,8 +111,12 @@ class SpecialistConfig:
         if self.task_version not in SUPPORTED_TASK_VERSIONS:
             raise ValueError(f"task_version {self.task_version!r} is not one this release builds; choose one of "
                              f"{SUPPORTED_TASK_VERSIONS}")
-        if self.lr_schedule not in ("constant", "linear"):
-            raise ValueError(f"lr_schedule must be 'constant' or 'linear', got {self.lr_schedule!r}")
+        if self.lr_schedule not in ("constant", "linear", "adaptive"):
+            raise ValueError(f"lr_schedule must be 'constant', 'linear' or 'adaptive', got {self.lr_schedule!r}")
+        if self.lr_schedule == "adaptive" and self.critic_lr is None:
+            raise ValueError("the adaptive schedule sets the actor's rate alone: give the critic its own (critic_lr)")
+        if not self.desired_kl > 0 or not self.adam_eps > 0:
+            raise ValueError(f"desired_kl and adam_eps must be positive, got {self.desired_kl}, {self.adam_eps}")
         if self.num_envs < 1 or self.rollout_steps < 1 or self.updates < 1:
             raise ValueError("num_envs, rollout_steps and updates must be positive")
         if (self.num_envs * self.rollout_steps) % self.minibatches:

@@ -11,7 +11,8 @@ from unidex_bench.runs.logs import read_scalar_table, scalars_dir
 PROGRESS_FIELDS = ["update", "frames", "wall_s", "episodes", "success_rate", "reward_mean", "loss_objective",
                    "loss_critic", "approx_kl", "epochs_run", "action_std",
                    # PPO's diagnostics, logged since they were added (None in older runs)
-                   "normalizer_kl", "clip_fraction", "explained_variance"]
+                   "normalizer_kl", "clip_fraction", "explained_variance",
+                   "update_kl", "kl_from_zero_residual", "actor_lr"]
 _COUNTS = ("update", "frames", "episodes", "epochs_run")
 PROGRESS_CSV = "progress.csv"  # the table runs wrote before the specialists logged through TorchRL
 

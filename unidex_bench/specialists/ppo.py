@@ -89,9 +89,10 @@ def make_optimizer(cfg: SpecialistConfig, actor_net, critic_net) -> torch.optim.
     kernel's 2.5 ms (2 threads, this 2-core AMD EPYC), a twentieth of a CPU update. The same update to
     float rounding."""
     if cfg.critic_lr is None:  # one group, as runs made before the critic had its own rate (they resume)
-        return torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr, fused=True)
+        return torch.optim.Adam([*actor_net.parameters(), *critic_net.parameters()], lr=cfg.lr, eps=cfg.adam_eps,
+                                fused=True)
     return torch.optim.Adam([dict(params=actor_net.parameters(), lr=cfg.lr),
-                             dict(params=critic_net.parameters(), lr=cfg.critic_lr)], fused=True)
+                             dict(params=critic_net.parameters(), lr=cfg.critic_lr)], eps=cfg.adam_eps, fused=True)
 
 
 def load_optimizer_state(optim: torch.optim.Adam, state: dict) -> None:
@@ -102,11 +103,23 @@ def load_optimizer_state(optim: torch.optim.Adam, state: dict) -> None:
         group["fused"], group["foreach"] = True, None
 
 
-def actor_lr(cfg: SpecialistConfig, update: int) -> float:
-    """The actor's learning rate for update ``update`` (0-based) under ``cfg.lr_schedule``."""
+def actor_lr(cfg: SpecialistConfig, update: int, current: float | None = None) -> float:
+    """The actor's learning rate for update ``update`` (0-based) under ``cfg.lr_schedule``; ``current``:
+    the rate the optimizer holds (the adaptive schedule's, kept in its saved state), None for ``lr``."""
     if cfg.lr_schedule == "linear":
         return cfg.lr * (1.0 - update / cfg.updates)
+    if cfg.lr_schedule == "adaptive" and current is not None:
+        return current
     return cfg.lr
+
+
+def adapted_lr(cfg: SpecialistConfig, lr: float, update_kl: float) -> float:
+    """The adaptive schedule's next rate after an update whose exact KL was ``update_kl``."""
+    if update_kl > 2.0 * cfg.desired_kl:
+        lr /= 1.5
+    elif update_kl < 0.5 * cfg.desired_kl:
+        lr *= 1.5
+    return min(max(lr, cfg.lr / 100.0), cfg.lr * 100.0)
 
 
 def log_update(log, row: dict) -> None:
@@ -195,9 +208,12 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
         stop = cfg.updates if until_update is None else min(cfg.updates, until_update)
         while update < stop:
             batch = rollouts.collect(actor_net, cfg.rollout_steps)
-            optim.param_groups[0]["lr"] = actor_lr(cfg, update)  # group 0: the actor (or both, one group)
-            row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim,
-                              train_actor=update >= cfg.critic_warmup_updates)
+            lr = optim.param_groups[0]["lr"] = actor_lr(cfg, update, optim.param_groups[0]["lr"])
+            train_actor = update >= cfg.critic_warmup_updates
+            row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor=train_actor)
+            row["actor_lr"] = lr  # group 0: the actor (or both, one group)
+            if cfg.lr_schedule == "adaptive" and train_actor:  # (a warm-up's KL is 0: no signal)
+                optim.param_groups[0]["lr"] = adapted_lr(cfg, lr, row["update_kl"])
             update += 1
             frames += batch.numel()
             elapsed = wall + budget.elapsed_s()
@@ -252,8 +268,10 @@ def _fixed(config: dict) -> dict:
     """The settings a resumed run must share (how long to train may change, except under a linear
     schedule, whose length is part of it)."""
     fixed = {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
-    if fixed.get("reward_scale", 1.0) == 1.0:  # runs from before the setting existed resume under its default
-        fixed.pop("reward_scale", None)
+    defaults = SpecialistConfig.__dataclass_fields__
+    for name in ("reward_scale", "adam_eps", "desired_kl"):  # runs from before these existed resume under their defaults
+        if fixed.get(name, defaults[name].default) == defaults[name].default:
+            fixed.pop(name, None)
     if config.get("lr_schedule") == "linear":
         fixed["updates"] = config["updates"]
     return fixed
@@ -292,7 +310,8 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
     actor_net.norm.update(batch["observation"])
     critic_net.norm.load_state_dict(actor_net.norm.state_dict())
     with torch.no_grad():
-        row["normalizer_kl"] = gaussian_kl(*acted, *actor_net(batch["observation"])).mean().item()
+        before = actor_net(batch["observation"])  # the policy the update starts from (the ratios' old one)
+        row["normalizer_kl"] = gaussian_kl(*acted, *before).mean().item()
         dist = actor.get_dist(batch.clone())
         batch.set(loss_fn.tensor_keys.sample_log_prob, dist.log_prob(batch["action"]))
         if cfg.reward_scale != 1.0:  # the critic's target scale (the row above logged the unscaled reward)
@@ -332,6 +351,14 @@ def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, t
             break
     if not all(math.isfinite(x) for x in objectives + critics):
         raise FloatingPointError("PPO produced a non-finite loss; lower SpecialistConfig.lr")
+    with torch.no_grad():
+        # The update's exact KL on the whole batch, after its last step (TorchRL's kl_approx is a sample
+        # estimate taken before each minibatch's step), and how far the policy now is from the zero
+        # residual (reference replay under the same exploration): a KL that per update stays small can
+        # still add up over a run, and the integrator turns a shifted mean into a drifting wrist.
+        loc, scale = actor_net(batch["observation"])
+        row["update_kl"] = round(gaussian_kl(*before, loc, scale).mean().item(), 6)
+        row["kl_from_zero_residual"] = round(gaussian_kl(torch.zeros_like(loc), scale, loc, scale).mean().item(), 5)
     row.update(loss_objective=round(sum(objectives) / len(objectives), 5),
                loss_critic=round(sum(critics) / len(critics), 5), approx_kl=round(kls[-1], 5),
                epochs_run=epochs_run, clip_fraction=round(sum(clipped) / len(clipped), 4) if clipped else None)
