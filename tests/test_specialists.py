@@ -108,7 +108,8 @@ def test_worker_rollouts_give_the_collectors_transitions():
             rollouts.close()
     old, new = batches["collector"], batches["workers"]
     assert new.batch_size == old.batch_size == (1, 210)
-    assert set(new.keys(True, True)) <= set(old.keys(True, True))  # the collector adds its own (loc, scale, ...)
+    # the collector adds its own (loc, scale, ...); the workers each step's episode's reference
+    assert set(new.keys(True, True)) - {"object_index", "reference_index"} <= set(old.keys(True, True))
     for batch in (old, new):
         assert batch["next", "truncated"].squeeze(-1).nonzero().tolist() == [[0, 199]]  # the 200-step limit
         assert not batch["next", "terminated"].any()
@@ -729,21 +730,25 @@ class _SyntheticRollouts:
         self.action_spec = Bounded(-1.0, 1.0, shape=(1, self.action_dim))
         self.count = 0
 
-    def collect(self, actor_net, steps):
+    def collect(self, actor_net, steps, reference_weights=None):
         from tensordict import TensorDict
 
+        self.reference_weights = reference_weights
         g = torch.Generator().manual_seed(self.count)
         self.count += 1
         flags = torch.zeros(1, steps, 1, dtype=torch.bool)
         done = flags.clone()
-        done[:, -1] = True
+        done[:, -1] = True  # one episode per rollout, following reference (rollout number mod 2)
         return TensorDict(
+            object_index=torch.zeros(1, steps, dtype=torch.long),
+            reference_index=torch.full((1, steps), (self.count - 1) % 2, dtype=torch.long),
             observation=torch.randn(1, steps, self.obs_dim, generator=g),
             action=torch.rand(1, steps, self.action_dim, generator=g) * 1.8 - 0.9,
             done=flags, terminated=flags.clone(), truncated=flags.clone(),
             next=TensorDict(observation=torch.randn(1, steps, self.obs_dim, generator=g),
                             reward=torch.rand(1, steps, 1, generator=g), done=done, terminated=flags.clone(),
-                            truncated=done.clone(), success_once=done.clone(), batch_size=(1, steps)),
+                            truncated=done.clone(), success_once=done & (self.count % 2 == 1),  # reference 0 lifts
+                            batch_size=(1, steps)),
             batch_size=(1, steps))
 
     def rng_states(self):
@@ -801,3 +806,67 @@ def test_the_adaptive_schedule_follows_each_updates_exact_kl_and_resumes_its_rat
     old = {k: v for k, v in SpecialistConfig().to_dict().items() if k not in ("adam_eps", "desired_kl")}
     assert _fixed(old) == _fixed(SpecialistConfig().to_dict())  # runs from before these settings resume
     assert _fixed(SpecialistConfig(adam_eps=1e-5).to_dict()) != _fixed(SpecialistConfig().to_dict())
+
+
+def test_the_reference_curriculum_draws_what_training_fails_on_and_resumes(tmp_path, monkeypatch):
+    """Each finished episode moves its reference's running success; references are drawn in proportion to
+    floor + (1 - floor) x (1 - success), unseen ones at 1; the state resumes; a saved state over other
+    sets is refused; it cannot be combined with hand-set weights or run on the collector."""
+    from unidex_bench.specialists import ppo
+    from unidex_bench.specialists.checkpoint import load_trainer_state
+    from unidex_bench.specialists.curriculum import ReferenceCurriculum, reference_counts
+    from unidex_bench.runs.logs import read_scalar
+
+    sizes = reference_counts([OBJ], "synthesized-v3")
+    assert sizes[OBJ] >= 2
+    curriculum = ReferenceCurriculum(sizes, floor=0.25, rate=0.5)
+    assert curriculum.weights() == {OBJ: [1.0] * sizes[OBJ]}
+    rollouts = _SyntheticRollouts()
+    for _ in range(4):  # reference 0 lifts in every episode, reference 1 in none
+        curriculum.observe(rollouts.collect(None, 4))
+    w = curriculum.weights()[OBJ]
+    assert w[0] == pytest.approx(0.25) and w[1] == pytest.approx(1.0) and w[2:] == [1.0] * (sizes[OBJ] - 2)
+    again = ReferenceCurriculum.from_state(sizes, 0.25, 0.5, json.loads(json.dumps(curriculum.state())))
+    assert again.weights() == curriculum.weights()
+    with pytest.raises(ValueError, match="reference set changed"):
+        ReferenceCurriculum.from_state({OBJ: sizes[OBJ] + 1}, 0.25, 0.5, curriculum.state())
+    with pytest.raises(ValueError, match="drop reference_weights"):
+        SpecialistConfig(reference_curriculum=True, reference_weights={"005_tomato_soup_can": [1.0] * sizes[OBJ]})
+    with pytest.raises(ValueError, match="CPU backend"):
+        SpecialistConfig(reference_curriculum=True, sim_backend="physx_cuda")
+
+    made = []
+    monkeypatch.setattr(ppo, "make_rollouts", lambda cfg, seed_offset=0, loop=None: made.append(_SyntheticRollouts()) or made[-1])
+    cfg = SpecialistConfig(**{**tiny_config(reference_curriculum=True, curriculum_rate=0.5).to_dict(), "updates": 4})
+    out = train(cfg, tmp_path / "run", progress_bar=False, until_update=3)
+    saved = load_trainer_state(out)["curriculum"]["success"][OBJ]
+    assert saved[0] == 1.0 and saved[1] == 0.0  # updates 1 and 3 followed reference 0, update 2 reference 1
+    assert made[-1].reference_weights == {OBJ: [0.25, 1.0, *[1.0] * (sizes[OBJ] - 2)]}  # sent to update 3
+    train(cfg, out, progress_bar=False)
+    assert made[-1].reference_weights == {OBJ: [0.25, 1.0, *[1.0] * (sizes[OBJ] - 2)]}  # the saved state, resumed
+    assert [v for _, v in read_scalar(out, f"reference_success_{OBJ}_1")] == [0.0, 0.0, 0.0]  # updates 2-4
+
+
+def test_worker_rollouts_report_each_episodes_reference_and_draw_the_next_by_the_weights_sent():
+    from unidex_bench.specialists.ppo import build_modules
+    from unidex_bench.specialists.rollouts import WorkerRollouts
+
+    rollouts = WorkerRollouts([OBJ], 1, seed=11, domain_randomization=False, augment_references=False,
+                              reference="synthesized-v3")
+    try:
+        cfg = SpecialistConfig(object_ids=[OBJ], num_envs=1, hidden=[8])
+        actor_net, *_ = build_modules(cfg, rollouts.obs_dim, rollouts.action_dim, rollouts.action_spec)
+        first = rollouts.collect(actor_net, 4)  # uniform draws: the task's own
+        assert first["object_index"].eq(0).all() and first["reference_index"].unique().numel() == 1
+        k = int(first["reference_index"][0, 0])
+        from unidex_bench.specialists.curriculum import reference_counts
+
+        n = reference_counts([OBJ], "synthesized-v3")[OBJ]
+        other = (k + 1) % n
+        weights = [0.0] * n
+        weights[other] = 1.0
+        batch = rollouts.collect(actor_net, 200, reference_weights={OBJ: weights})  # the episode ends at step 196
+        refs = batch["reference_index"][0]
+        assert refs[:196].eq(k).all() and refs[196:].eq(other).all()  # the weights apply from the next reset
+    finally:
+        rollouts.close()

@@ -59,6 +59,9 @@ def add_commands(sub) -> None:
         tr.add_argument("--reference-weights", type=weights, default=None, metavar="W0,W1,...",
                         help="one object's references drawn in proportion to these weights in training (one per "
                         "reference of the set; default uniform, as evaluations draw). Set them on training seeds only")
+        tr.add_argument("--reference-curriculum", action="store_true",
+                        help="draw each reference in proportion to how often training fails on it (one rule for every "
+                        "object, in place of --reference-weights; specialists.curriculum)")
         tr.add_argument("--exploration-std", type=POSITIVE_FLOAT, default=None, metavar="STD",
                         help="the exploration std of the residual's actions at the start (default 0.05; the "
                         "residual controller integrates the noise, so it costs grasps: scripts/exploration_cost.py "
@@ -213,6 +216,7 @@ def _specialist_config(args, objects):
                      rollout_steps=args.rollout_steps, lr=args.lr, critic_lr=args.critic_lr, seed=args.seed,
                      snapshot_every=args.snapshot_every, lr_schedule="linear" if args.anneal_lr else "adaptive" if args.adaptive_lr_kl else None,
                      desired_kl=args.adaptive_lr_kl, adam_eps=args.adam_eps,
+                     reference_curriculum=True if args.reference_curriculum else None,
                      domain_randomization=False if args.no_domain_randomization else None,
                      augment_references=False if args.no_reference_augmentation else None,
                      references=args.references, residual_start_sd=args.residual_start_sd,

@@ -22,10 +22,12 @@ def save_policy(folder: Path, actor_net, meta: dict) -> None:
 
 
 def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim, update: int, frames: int,
-                       wall_s: float, env_rng_states: list | None = None, segments: list | None = None) -> None:
+                       wall_s: float, env_rng_states: list | None = None, segments: list | None = None,
+                       curriculum: dict | None = None) -> None:
     """``env_rng_states``: the rollout workers' generator states; with torch's RNG state (saved here too)
     a resumed run continues the random streams instead of reseeding. ``segments``: which code trained
-    which updates (``runs.run_dir.training_segments``)."""
+    which updates (``runs.run_dir.training_segments``). ``curriculum``: the reference curriculum's state
+    (``curriculum.ReferenceCurriculum.state``), None without one."""
     import torch
 
     tensors = {f"actor.{k}": v for k, v in actor_net.state_dict().items()}
@@ -34,7 +36,8 @@ def save_trainer_state(folder: Path, config: dict, actor_net, critic_net, optim,
     tensors.update(opt_tensors)
     tensors["rng.torch"] = torch.get_rng_state()
     meta = dict(config=json.dumps(config), optim=json.dumps(opt_meta), update=str(update), frames=str(frames),
-                wall_s=str(wall_s), env_rng=json.dumps(env_rng_states), segments=json.dumps(segments))
+                wall_s=str(wall_s), env_rng=json.dumps(env_rng_states), segments=json.dumps(segments),
+                curriculum=json.dumps(curriculum))
     save_tensors(tensors, Path(folder) / "trainer_state.safetensors", meta)
 
 
@@ -58,4 +61,5 @@ def load_trainer_state(folder: Path) -> dict:
         update=int(meta["update"]), frames=int(meta["frames"]), wall_s=float(meta["wall_s"]),
         torch_rng=tensors.get("rng.torch"), env_rng=json.loads(meta.get("env_rng", "null")),
         segments=json.loads(meta.get("segments", "null")),  # None: a state written before they were kept
+        curriculum=json.loads(meta.get("curriculum", "null")),
     )

@@ -72,6 +72,12 @@ class SpecialistConfig:
     # (wrist position m, wrist rotation deg, fingertips m): exploration of offsets the integrator's action
     # noise does not reach (the task's _start_residual). None: every episode starts at zero.
     residual_start_sd: list[float] | None = None
+    # One rule for every object instead of hand-set reference_weights (``curriculum.ReferenceCurriculum``):
+    # each reference drawn in proportion to floor + (1 - floor) x (1 - its running training success),
+    # the running rate moving by ``curriculum_rate`` per update. CPU worker rollouts only.
+    reference_curriculum: bool = False
+    curriculum_floor: float = 0.25
+    curriculum_rate: float = 0.1
     # Fine-tuning: a specialist checkpoint folder (config.json + model.safetensors) whose actor (its mean
     # network and observation normalizer) starts this run; the exploration stds are this run's, the
     # critic starts afresh and is fitted during the warm-up updates. ``init_actor_sha256`` records which
@@ -105,6 +111,14 @@ class SpecialistConfig:
             unknown = set(self.reference_weights) - set(self.object_ids)
             if unknown:
                 raise ValueError(f"reference_weights names objects this run does not train on: {sorted(unknown)}")
+        if self.reference_curriculum and self.reference_weights is not None:
+            raise ValueError("reference_curriculum sets the reference weights itself; drop reference_weights")
+        if self.reference_curriculum and self.sim_backend != "physx_cpu":
+            raise ValueError("the reference curriculum runs on the CPU backend's worker rollouts; physx_cuda's "
+                             "collector does not report each episode's reference yet")
+        if not 0 < self.curriculum_floor <= 1 or not 0 < self.curriculum_rate <= 1:
+            raise ValueError(f"curriculum_floor and curriculum_rate must be in (0, 1], got {self.curriculum_floor}, "
+                             f"{self.curriculum_rate}")
         from unidex_bench.tasks.grasp_lift import check_residual_start_sd
 
         check_residual_start_sd(self.residual_start_sd)

@@ -37,6 +37,7 @@ from unidex_bench.runs.logs import scalars_dir, training_logger, trim_scalars
 from unidex_bench.runs.run_dir import TimeBudget, check_resumable, training_segments
 from unidex_bench.specialists.checkpoint import load_trainer_state, save_policy, save_trainer_state
 from unidex_bench.specialists.config import SpecialistConfig
+from unidex_bench.specialists.curriculum import ReferenceCurriculum, reference_counts
 from unidex_bench.specialists.curves import PROGRESS_CSV, PROGRESS_FIELDS, plot_learning_curve, read_progress
 from unidex_bench.specialists.env import CONTROL_MODE, GraspLiftTorchRLEnv
 from unidex_bench.specialists.networks import Actor, Critic
@@ -195,7 +196,14 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     log = training_logger(logger, out)
 
     if isinstance(rollouts, CollectorRollouts):
+        if cfg.reference_curriculum:
+            raise ValueError("the reference curriculum needs each episode's reference, which the worker rollouts "
+                             "report and TorchRL's collector does not: train on the CPU backend's workers")
         rollouts.bind(actor, cfg.rollout_steps)
+    curriculum = None
+    if cfg.reference_curriculum:
+        curriculum = ReferenceCurriculum.from_state(reference_counts(cfg.object_ids, cfg.references), cfg.curriculum_floor,
+                                                    cfg.curriculum_rate, state.get("curriculum") if state else None)
     gae = GAE(gamma=cfg.gamma, lmbda=cfg.gae_lambda, value_network=critic, average_gae=False)
     loss_fn = ClipPPOLoss(actor, critic, clip_epsilon=cfg.clip_epsilon, entropy_coeff=cfg.entropy_coeff,
                           critic_coeff=cfg.critic_coeff, loss_critic_type="l2", normalize_advantage=True)
@@ -207,7 +215,11 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     try:
         stop = cfg.updates if until_update is None else min(cfg.updates, until_update)
         while update < stop:
-            batch = rollouts.collect(actor_net, cfg.rollout_steps)
+            if curriculum is None:
+                batch = rollouts.collect(actor_net, cfg.rollout_steps)
+            else:  # this update's weights draw the episodes that start in its rollout
+                batch = rollouts.collect(actor_net, cfg.rollout_steps, reference_weights=curriculum.weights())
+                curriculum.observe(batch)
             lr = optim.param_groups[0]["lr"] = actor_lr(cfg, update, optim.param_groups[0]["lr"])
             train_actor = update >= cfg.critic_warmup_updates
             row = _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor=train_actor)
@@ -219,12 +231,18 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
             elapsed = wall + budget.elapsed_s()
             row.update(update=update, frames=frames, wall_s=round(elapsed, 1))
             log_update(log, row)
+            if curriculum is not None:  # each reference's running training success (None: none finished yet)
+                for object_id, rates in curriculum.success.items():
+                    for k, rate in enumerate(rates):
+                        if rate is not None:
+                            log.log_scalar(f"reference_success_{object_id}_{k}", rate, step=update)
             bar.update(1)
             bar.set_postfix(success=row["success_rate"], kl=row["approx_kl"])
             budget_over = budget.over()
             snapshot_due = cfg.snapshot_every and update % cfg.snapshot_every == 0
             if update % cfg.save_every == 0 or snapshot_due or update >= stop or budget_over:
-                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states())
+                _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, elapsed, rollouts.rng_states(),
+                      None if curriculum is None else curriculum.state())
             if budget_over:
                 break
     finally:
@@ -269,7 +287,7 @@ def _fixed(config: dict) -> dict:
     schedule, whose length is part of it)."""
     fixed = {k: v for k, v in config.items() if k not in ("updates", "time_budget_min", "save_every", "snapshot_every")}
     defaults = SpecialistConfig.__dataclass_fields__
-    for name in ("reward_scale", "adam_eps", "desired_kl"):  # runs from before these existed resume under their defaults
+    for name in ("reward_scale", "adam_eps", "desired_kl", "reference_curriculum", "curriculum_floor", "curriculum_rate"):  # runs from before these existed resume under their defaults
         if fixed.get(name, defaults[name].default) == defaults[name].default:
             fixed.pop(name, None)
     if config.get("lr_schedule") == "linear":
@@ -277,7 +295,7 @@ def _fixed(config: dict) -> dict:
     return fixed
 
 
-def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None):
+def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, env_rng_states=None, curriculum=None):
     from unidex_bench.tasks.grasp_lift import state_layout
 
     provenance = {k: meta[k] for k in ("segments", "versions") if k in meta}
@@ -292,7 +310,7 @@ def _save(out, cfg, meta, actor_net, critic_net, optim, update, frames, wall_s, 
         save_policy(snap, actor_net, policy_meta)
     save_policy(out, actor_net, policy_meta)
     save_trainer_state(out, cfg.to_dict(), actor_net, critic_net, optim, update, frames, wall_s, env_rng_states,
-                       meta.get("segments"))
+                       meta.get("segments"), curriculum)
 
 
 def _ppo_update(cfg, batch, actor_net, critic_net, actor, gae, loss_fn, optim, train_actor: bool = True) -> dict:

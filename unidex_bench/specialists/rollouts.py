@@ -43,7 +43,8 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
     except Exception:  # noqa: BLE001 (the main process names the worker and re-raises)
         conn.send(("error", traceback.format_exc()))
         return
-    actor, obs, success_once, elapsed = None, None, False, 0
+    task, object_ids = env.unwrapped, list(make_env.object_ids)
+    actor, obs, success_once, elapsed, episode = None, None, False, 0, (0, 0)
     reset_seed = first_seed  # the first episode's seed; afterwards the worker's episode generator draws
     while True:
         msg = conn.recv()
@@ -63,19 +64,23 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
                     env.rng_state = state
                 reset_seed, obs = None, None  # the next episode is drawn from the restored generator
                 conn.send(("ok", None))
-            elif msg[0] == "rollout":
-                _, actor_spec, weights, steps = msg
+            elif msg[0] == "rollout":  # (a curriculum's reference weights, when given, apply from the next reset)
+                _, actor_spec, weights, steps, *reference_weights = msg
+                if reference_weights and reference_weights[0] is not None:
+                    task.set_reference_weights(reference_weights[0])
                 if actor is None:
                     with torch.random.fork_rng(devices=[]):  # its initial weights are overwritten: draw nothing
                         actor = Actor(**actor_spec)
                 actor.load_state_dict({k: torch.from_numpy(v) for k, v in weights.items()})
                 policy = ActorInference(actor)  # the forward in numpy (its docstring says why)
                 out = {k: [] for k in ("observation", "success_once", "action", "next_observation", "reward",
-                                       "terminated", "truncated", "next_success_once")}
+                                       "terminated", "truncated", "next_success_once", "object_index",
+                                       "reference_index")}
                 for _ in range(steps):
                     if obs is None:
                         obs, _ = env.reset(seed=reset_seed)
                         reset_seed, success_once, elapsed = None, False, 0
+                        episode = (object_ids.index(task.object_specs[0].object_id), int(task.ref_index[0]))
                     x = np.asarray(obs, dtype=np.float32).reshape(-1)
                     action = sample_tanh_normal(*policy(x))[0]
                     next_obs, reward, _, _, info = env.step(action.numpy())
@@ -91,6 +96,8 @@ def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) 
                     out["terminated"].append(terminated)
                     out["truncated"].append(truncated)
                     out["next_success_once"].append(success_once)
+                    out["object_index"].append(episode[0])  # which of object_ids, which reference of its set
+                    out["reference_index"].append(episode[1])
                     obs = None if terminated or truncated else next_obs
                 conn.send(("ok", {k: np.asarray(v) for k, v in out.items()}))
             else:
@@ -165,10 +172,12 @@ class WorkerRollouts:
             conn.send(msg)
         return self._gather()
 
-    def collect(self, actor_net, steps: int) -> TensorDict:
+    def collect(self, actor_net, steps: int, reference_weights: dict[str, list[float]] | None = None) -> TensorDict:
+        """``reference_weights``: the workers' reference weights from their next episodes on (a curriculum;
+        None: unchanged). Each step carries its episode's ``object_index`` and ``reference_index``."""
         spec = actor_net.spec
         weights = {k: v.detach().cpu().numpy() for k, v in actor_net.state_dict().items()}
-        parts = self._ask(*[("rollout", spec, weights, steps)] * self.num_envs)
+        parts = self._ask(*[("rollout", spec, weights, steps, reference_weights)] * self.num_envs)
         stack = lambda key, dtype: torch.as_tensor(np.stack([p[key] for p in parts]), dtype=dtype)
         col = lambda key, dtype: stack(key, dtype).unsqueeze(-1)
         terminated, truncated = col("terminated", torch.bool), col("truncated", torch.bool)
@@ -176,6 +185,7 @@ class WorkerRollouts:
         return TensorDict(
             observation=stack("observation", torch.float32), success_once=col("success_once", torch.bool),
             action=stack("action", torch.float32), done=false, terminated=false.clone(), truncated=false.clone(),
+            object_index=stack("object_index", torch.long), reference_index=stack("reference_index", torch.long),
             next=TensorDict(observation=stack("next_observation", torch.float32), reward=col("reward", torch.float32),
                             terminated=terminated, truncated=truncated, done=terminated | truncated,
                             success_once=col("next_success_once", torch.bool), batch_size=(self.num_envs, steps)),

@@ -34,6 +34,14 @@ class ReferenceTracking:
             out[object_id] = np.cumsum(w) / w.sum()
         return out
 
+    def set_reference_weights(self, weights: dict[str, list[float]]) -> None:
+        """Training's reference weights from the next reset on (a curriculum that moves during training:
+        ``specialists.curriculum``); an object not built yet has its pool read now."""
+        for object_id in weights:
+            if object_id not in self._reference_pools:
+                self._reference_pools[object_id] = self.reference_set.pool(object_id, self._reference_seed)
+        self.reference_weights = self._check_reference_weights(weights)
+
     def _choose_references(self, env_idx: torch.Tensor, obj_pos: torch.Tensor, yaw: torch.Tensor) -> None:
         """Per reset sub-scene: a reference of its object, drawn from the seed, moved to the placement."""
         n, specs = self.num_envs, [self.object_specs[i % len(self.object_specs)] for i in range(self.num_envs)]
