@@ -789,6 +789,7 @@ def test_the_adaptive_schedule_follows_each_updates_exact_kl_and_resumes_its_rat
     for previous, row in zip(whole[1:], whole[2:]):
         assert row["actor_lr"] == pytest.approx(adapted_lr(cfg, previous["actor_lr"], previous["update_kl"]))
     assert whole[-1]["kl_from_zero_residual"] > 0 and len(set(lrs)) > 1
+    assert lrs[3] != cfg.lr  # (so a resume that started over from lr would show)
     train(cfg, tmp_path / "cut", progress_bar=False, until_update=3)
     assert [r["actor_lr"] for r in read_progress(train(cfg, tmp_path / "cut", progress_bar=False))] == lrs
 
@@ -814,8 +815,9 @@ def test_the_reference_curriculum_draws_what_training_fails_on_and_resumes(tmp_p
     sets is refused; it cannot be combined with hand-set weights or run on the collector."""
     from unidex_bench.specialists import ppo
     from unidex_bench.specialists.checkpoint import load_trainer_state
-    from unidex_bench.specialists.curriculum import ReferenceCurriculum, reference_counts
     from unidex_bench.runs.logs import read_scalar
+    from unidex_bench.specialists.curriculum import ReferenceCurriculum, reference_counts
+    from unidex_bench.specialists.ppo import _fixed
 
     sizes = reference_counts([OBJ], "synthesized-v3")
     assert sizes[OBJ] >= 2
@@ -845,6 +847,12 @@ def test_the_reference_curriculum_draws_what_training_fails_on_and_resumes(tmp_p
     train(cfg, out, progress_bar=False)
     assert made[-1].reference_weights == {OBJ: [0.25, 1.0, *[1.0] * (sizes[OBJ] - 2)]}  # the saved state, resumed
     assert [v for _, v in read_scalar(out, f"reference_success_{OBJ}_1")] == [0.0, 0.0, 0.0]  # updates 2-4
+    with pytest.raises(ValueError, match="worker rollouts"):  # before any rollout starts
+        train(cfg, tmp_path / "collector", progress_bar=False, loop="collector")
+    assert not (tmp_path / "collector" / "trainer_state.safetensors").exists()
+    old = {k: v for k, v in SpecialistConfig().to_dict().items() if "curriculum" not in k}
+    assert _fixed(old) == _fixed(SpecialistConfig().to_dict())  # runs from before the curriculum resume
+    assert _fixed(SpecialistConfig(reference_curriculum=True).to_dict()) != _fixed(SpecialistConfig().to_dict())
 
 
 def test_worker_rollouts_report_each_episodes_reference_and_draw_the_next_by_the_weights_sent():
@@ -865,8 +873,9 @@ def test_worker_rollouts_report_each_episodes_reference_and_draw_the_next_by_the
         other = (k + 1) % n
         weights = [0.0] * n
         weights[other] = 1.0
-        batch = rollouts.collect(actor_net, 200, reference_weights={OBJ: weights})  # the episode ends at step 196
-        refs = batch["reference_index"][0]
-        assert refs[:196].eq(k).all() and refs[196:].eq(other).all()  # the weights apply from the next reset
+        batch = rollouts.collect(actor_net, 200, reference_weights={OBJ: weights})
+        refs, ends = batch["reference_index"][0], batch["next", "done"][0, :, 0].nonzero().flatten().tolist()
+        assert ends and ends[-1] < 199  # the first episode ended inside this rollout, another began
+        assert refs[:ends[0] + 1].eq(k).all() and refs[ends[0] + 1:].eq(other).all()  # from the next reset on
     finally:
         rollouts.close()

@@ -51,9 +51,9 @@ class SpecialistConfig:
     # random walk undid the gain: both bleach runs on synthesized-v3 peaked near update 50-100, then fell.
     # "adaptive": the actor's rate follows the update's KL (rsl_rl's schedule, once per update on the
     # whole batch's exact KL): divided by 1.5 past 2 x ``desired_kl``, multiplied by 1.5 below half of
-    # it, kept within [lr / 100, lr x 100]. At a constant rate the logged KL grew 10-fold over the bleach run
-    # that fell (the actor's zero last layer grows, so each Adam step moves the policy further), and the annealed run,
-    # which did not fall, ran at 0.0005-0.003.
+    # it, kept within [lr / 100, lr x 100]. At a constant rate the logged KL grew 1.6-3.9-fold over each
+    # bleach run (the actor's zero last layer grows, so each Adam step moves the policy further); the
+    # annealed run's fell 5-fold.
     lr_schedule: str = "constant"
     desired_kl: float = 0.003  # the "adaptive" schedule's target
     # Adam's epsilon: torch's default; ManiSkill's and CleanRL's PPO use 1e-5, which damps the steps of

@@ -3,9 +3,10 @@ place of hand-set reference weights.
 
 The specialists' notes found one reference per object that PPO rarely corrects (the drill's reference 2,
 the bleach cleanser's reference 4) while drawing every reference equally often; the bleach cleanser
-needed weights set by hand from reference replay's failures. Here each finished training episode updates
-a running success rate of its (object, reference), and the next episodes draw each reference in
-proportion to ``floor + (1 - floor) * (1 - success)``: references that training fails on are drawn up to
+needed weights set by hand from reference replay's failures. Here the training episodes that finish in
+an update move a running success rate of their (object, reference) by ``rate`` towards their mean (the
+first episodes of a reference set it), and the next episodes draw each reference in proportion to
+``floor + (1 - floor) * (1 - success)``: references that training fails on are drawn up to
 ``1 / floor`` times as often as those it solves, and none stops being drawn. A reference not yet seen
 finishing weighs 1, the most, so every reference is tried early. Scoring levels by what training does
 on them and drawing the weak ones more often is the idea of Prioritized Level Replay (Jiang, Grefenstette

@@ -168,6 +168,9 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     if state is not None:
         check_resumable(out, _fixed(state["config"]), _fixed(cfg.to_dict()))
     start = state["update"] if state else 0
+    if cfg.reference_curriculum and (loop or "workers") != "workers":  # (the config refuses physx_cuda)
+        raise ValueError("the reference curriculum needs each episode's reference, which the worker rollouts "
+                         "report and TorchRL's collector does not: train with the worker rollouts")
     # the checkpoints record the set's identity; resolving it here names a wrong set before workers start
     reference_set = reference_set_info(cfg.object_ids, cfg.references)
     continued = state is not None and state.get("torch_rng") is not None and state.get("env_rng") is not None
@@ -196,9 +199,6 @@ def train(cfg: SpecialistConfig, out: Path, progress_bar: bool = True, name: str
     log = training_logger(logger, out)
 
     if isinstance(rollouts, CollectorRollouts):
-        if cfg.reference_curriculum:
-            raise ValueError("the reference curriculum needs each episode's reference, which the worker rollouts "
-                             "report and TorchRL's collector does not: train on the CPU backend's workers")
         rollouts.bind(actor, cfg.rollout_steps)
     curriculum = None
     if cfg.reference_curriculum:
