@@ -447,3 +447,75 @@ def test_the_archive_keeps_no_second_copy_of_what_is_published_and_restores_it_f
     cpu = Pipeline(get_scale("cpu"), tmp_path / "cpu", archive=REPO_ROOT / "leaderboards/reproduction/cpu/archive",
                    progress=False, log=lambda _: None)
     assert cpu.published is not None and cpu.restore() == len(cpu.finished_manifests()) == 49
+
+
+def test_the_tables_and_publish_jobs_are_keyed_by_the_code_that_renders_them(tmp_path, monkeypatch):
+    """A change to the code that writes the tables, the published folder or the scaling report makes
+    those jobs again although the records they read are the same."""
+    from unidex_bench.reproduction import pipeline, scaling
+    from unidex_bench.reproduction.scaling import ScalingCurve
+    from unidex_bench.reproduction.scaling import get_scale as scaling_scale
+    from unidex_bench.utils.provenance import source_sha256
+
+    assert source_sha256("unidex_bench.evaluation.stats") == source_sha256("unidex_bench.evaluation.stats")
+    assert source_sha256("unidex_bench.evaluation.stats") != source_sha256("unidex_bench.evaluation.results")
+    with pytest.raises(ValueError, match="no source"):
+        source_sha256("unidex_bench.no_such_module")
+
+    def keys():
+        pipe = Pipeline(get_scale("cpu"), tmp_path / "cpu")
+        curve = ScalingCurve(scaling_scale("cpu"), tmp_path / "curve", progress=False)
+        return (pipe.jobs("tables")[0].key, pipe.jobs("publish")[0].key, pipe.jobs("evaluation")[0].key,
+                curve._report_job().key, curve._publish_job().key)
+
+    before = keys()
+    assert Pipeline(get_scale("cpu"), tmp_path / "cpu").jobs("tables")[0].inputs["code"] == source_sha256(*pipeline.TABLES_CODE)
+    monkeypatch.setattr(pipeline, "source_sha256", lambda *modules: "edited")
+    monkeypatch.setattr(scaling, "source_sha256", lambda *modules: "edited")
+    after = keys()
+    assert [a != b for a, b in zip(before, after)] == [True, True, False, True, True]  # an evaluation's stays
+
+
+def test_a_regenerated_dataset_card_goes_beside_the_first_never_over_it(tmp_path, monkeypatch):
+    """The archive keeps the first dataset card; a regeneration with other trajectories writes its card in
+    dataset/regenerated/<n>/ once per content, a regeneration the same bit for bit writes none; publishing
+    puts the first card at dataset/ and the later ones beside it, even when the archive's first card is the
+    published copy (dropped from the archive as a duplicate)."""
+    from unidex_bench.reproduction import pipeline
+
+    pipe = Pipeline(tiny_scale(), tmp_path / "run", archive=tmp_path / "archive", progress=False)
+
+    def card_here(content: str, cpu: str) -> None:
+        atomic = pipe.out / "dataset"
+        atomic.mkdir(parents=True, exist_ok=True)
+        (atomic / "dataset_card.json").write_text(json.dumps(dict(cpu=cpu, objects=[dict(object_id=OBJ, content_sha256=content)])))
+        (atomic / "README.md").write_text(f"collected on {cpu}")
+
+    first_card = tmp_path / "archive" / "files" / "dataset" / "dataset_card.json"
+    card_here("aaa", "EPYC")
+    assert pipe.archive_dataset_card(False, {}) == first_card
+    card_here("aaa", "Xeon")  # the same trajectories on another processor
+    assert pipe.archive_dataset_card(True, dict(different=[])) is None
+    card_here("bbb", "Xeon")
+    beside = pipe.archive_dataset_card(True, dict(different=[OBJ]))
+    assert beside == tmp_path / "archive" / "files" / "dataset" / "regenerated" / "1" / "dataset_card.json"
+    assert pipe.archive_dataset_card(True, dict(different=[OBJ])) == beside  # the same content once
+    card_here("ccc", "Xeon")
+    assert pipe.archive_dataset_card(True, dict(different=[OBJ])).parent.name == "2"
+    assert json.loads(first_card.read_text())["cpu"] == "EPYC"
+
+    dest = tmp_path / "published"
+    (pipe.archive / "manifests").mkdir()  # (an archive of jobs: publishing drops its duplicates)
+    def publish(out, d, archived):  # as tables.publish does with the card: this machine's, over the published one
+        (d / "dataset").mkdir(parents=True, exist_ok=True)
+        (d / "dataset" / "dataset_card.json").write_text((out / "dataset" / "dataset_card.json").read_text())
+        return {}
+
+    monkeypatch.setattr(pipeline, "publish", publish)
+    for _ in range(2):  # the second time the archive holds no copy of the first card: it is the published one
+        pipe._publish(dest, [])
+        assert json.loads((dest / "dataset" / "dataset_card.json").read_text())["cpu"] == "EPYC"
+        assert (dest / "dataset" / "README.md").read_text() == "collected on EPYC"
+        assert [json.loads((dest / "dataset" / "regenerated" / n / "dataset_card.json").read_text())["objects"][0]["content_sha256"]
+                for n in ("1", "2")] == ["bbb", "ccc"]
+        assert not (pipe.archive / "files" / "dataset" / "dataset_card.json").exists()  # dropped as a duplicate

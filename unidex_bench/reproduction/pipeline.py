@@ -23,14 +23,22 @@ from pathlib import Path
 from typing import Callable
 
 from unidex_bench.leaderboards.front_page import in_front, write_front_page
-from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256
+from unidex_bench.paths import REPO_ROOT, atomic_write_bytes, atomic_write_text, file_sha256
 from unidex_bench.reproduction.costs import format_costs, format_plan, format_revision
 from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
+from unidex_bench.utils.provenance import source_sha256
 
+# The code that renders the tables and the published folder: part of those jobs' keys, so that a change
+# to it makes them again (their inputs, the records, may be unchanged)
+TABLES_CODE = ("unidex_bench.reproduction.tables", "unidex_bench.evaluation.results", "unidex_bench.evaluation.stats",
+               "unidex_bench.evaluation.compare", "unidex_bench.specialists.curves")
+PUBLISH_CODE = ("unidex_bench.reproduction.tables", "unidex_bench.reproduction.pipeline",
+                "unidex_bench.leaderboards.front_page")
 # The dataset's card and README: published with the tables (the dataset itself is regenerated, not archived)
 DATASET_CARD_FILES = ("dataset/dataset_card.json", "dataset/README.md")
+REGENERATED_CARDS = "dataset/regenerated"  # the cards of datasets regenerated with other trajectories
 STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask", "evaluation", "tables", "publish")
 
 
@@ -266,7 +274,8 @@ class Pipeline(JobRunner):
         keys = [d["key"] for d in done if d]
         # and what the records hold: records moved aside and made again under the same key write new tables
         records = {j.name: file_sha256(self.out / j.paths[0]) for j, d in zip(evals, done) if d}
-        return [Job("tables", "table_4_1", dict(evaluations=keys, records=records, scale=self.scale.name), write_tables,
+        return [Job("tables", "table_4_1", dict(evaluations=keys, records=records, scale=self.scale.name,
+                                                code=source_sha256(*TABLES_CODE)), write_tables,
                     (self.out, self.scale.to_dict()), paths=("tables",), projected_s=60.0,
                     waits_for=None if all(done) else "evaluation")]
 
@@ -276,17 +285,28 @@ class Pipeline(JobRunner):
         dest = self.publish_to / self.scale.name
         # the manifests of jobs that ran on another machine and were not restored here (a trained baseline)
         archived = [str(p) for p in self.archived_only()] if done else []
-        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest)), self._publish,
+        return [Job("publish", "leaderboard", dict(tables=done and done["key"], dest=str(dest),
+                                                   code=source_sha256(*PUBLISH_CODE)), self._publish,
                     (dest, archived), paths=(), projected_s=30.0, waits_for=None if done else "tables")]
 
     def _publish(self, dest: Path, archived: list[str]) -> dict:
         """Publish into ``dest``; then the archive keeps no second copy of what ``dest`` holds byte for byte
         (a fresh machine restores those files from ``dest``), and the front page is rebuilt where ``dest`` is
-        one of the repository's boards."""
+        one of the repository's boards. The dataset card published is the archive's first one (the
+        dataset the first rows trained on), with the cards of regenerated datasets beside it."""
+        cards = {}  # read before publishing: the archive's copy may be the one published before, at dest
+        if self.archive is not None:
+            cards = {rel: self.archived_file(rel).read_bytes() for rel in DATASET_CARD_FILES if self.archived_file(rel).is_file()}
+            regenerated = self.archived_file(REGENERATED_CARDS)
+            cards.update({str(Path(REGENERATED_CARDS) / p.relative_to(regenerated)): p.read_bytes()
+                          for p in (sorted(regenerated.rglob("*")) if regenerated.is_dir() else []) if p.is_file()})
         outputs = publish(self.out, dest, archived)
+        for rel, data in cards.items():
+            atomic_write_bytes(dest / rel, data)
         if self.archive is not None and (self.archive / "manifests").is_dir():
             # (the dataset's card is archived outside any job's files)
-            outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(dest, also=DATASET_CARD_FILES)
+            outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(
+                dest, also=(*DATASET_CARD_FILES, REGENERATED_CARDS))
         if self.archive is not None and (self.archive / "plan.md").is_file() and not self.archive_plan():
             outputs["archive_duplicates_dropped"] = outputs.get("archive_duplicates_dropped", 0) + 1
         if in_front(dest):  # into the repository's leaderboards/: the index and the front page list the new rows
@@ -424,9 +444,31 @@ class Pipeline(JobRunner):
                              f"{regenerated['cpu']}): baselines trained here train on other data than those "
                              "trained there; the dataset card says so")
                 if self.archive is not None:  # the card is published; the dataset is regenerated, not archived
-                    for rel in DATASET_CARD_FILES:
-                        copy_path(self.out / rel, self.archive / "files" / rel)
+                    self.archive_dataset_card(previous is not None, regenerated)
             atomic_write_text(self.out / "costs.md", format_costs(self))
+
+    def archive_dataset_card(self, has_first: bool, regenerated: dict) -> Path | None:
+        """Archive the card of the dataset just written under ``out``. The archive keeps the first card,
+        that of the dataset the rows trained first were trained on; a dataset regenerated with other
+        trajectories (on another processor) has its card written beside it, in
+        ``dataset/regenerated/<n>/``, never over it, and once per distinct content. Returns where the card
+        went, None when the first one stands for it (``has_first`` and the same trajectories)."""
+        if not has_first:
+            for rel in DATASET_CARD_FILES:
+                copy_path(self.out / rel, self.archive / "files" / rel)
+            return self.archive / "files" / DATASET_CARD_FILES[0]
+        if not regenerated.get("different"):
+            return None
+        content = lambda card: {r["object_id"]: r["content_sha256"] for r in json.loads(card.read_text())["objects"]}
+        beside = self.archive / "files" / REGENERATED_CARDS
+        kept = sorted(beside.glob("*/dataset_card.json")) if beside.is_dir() else []
+        for card in kept:
+            if content(card) == content(self.out / DATASET_CARD_FILES[0]):
+                return card
+        folder = beside / str(len(kept) + 1)
+        for rel in DATASET_CARD_FILES:
+            copy_path(self.out / rel, folder / Path(rel).name)
+        return folder / "dataset_card.json"
 
     def finished_manifests(self) -> list[dict]:
         """Every finished job's manifest under ``out``, and the archive's for jobs not finished here (a fresh

@@ -40,9 +40,14 @@ from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256, reposi
 from unidex_bench.reproduction.costs import hours
 from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES
+from unidex_bench.utils.provenance import source_sha256
 
 POINT_STAGES = ("training", "selection", "evaluation", "modes")  # a point's jobs, in the order they run
 ALL_STAGES = ("demonstrations", *POINT_STAGES, "report", "publish")
+# The code that renders the report and the published folder: part of those jobs' keys (``source_sha256``)
+REPORT_CODE = ("unidex_bench.reproduction.scaling_report", "unidex_bench.evaluation.placements",
+               "unidex_bench.evaluation.results", "unidex_bench.evaluation.stats", "unidex_bench.evaluation.compare")
+PUBLISH_CODE = ("unidex_bench.reproduction.scaling", "unidex_bench.leaderboards.front_page")
 VISUAL = ("act_pcd_contact", "act_pcd_only", "act_onehot_only", "act_token_only")
 
 
@@ -332,13 +337,15 @@ class ScalingCurve(JobRunner):
         done = [self.current(j) if self.is_done(j) else None for j in self._reference_jobs() + [
             j for p in self.points() for j in self.point_jobs(p) if j.stage in ("evaluation", "modes")]]
         ready = all(m is not None for m in done)
-        return Job("report", "scaling", dict(jobs=sorted(m["key"] for m in done if m)), self.write_report, (),
+        return Job("report", "scaling", dict(jobs=sorted(m["key"] for m in done if m), code=source_sha256(*REPORT_CODE)),
+                   self.write_report, (),
                    paths=("report",), projected_s=60.0, waits_for=None if ready else "points")
 
     def _publish_job(self) -> Job:
         report = self.finished("report", "scaling")
         dest = Path(self.publish_to) / self.scale.name
-        return Job("publish", "scaling", dict(report=report and report["key"], dest=str(dest)), self.publish, (dest,),
+        return Job("publish", "scaling", dict(report=report and report["key"], dest=str(dest),
+                                              code=source_sha256(*PUBLISH_CODE)), self.publish, (dest,),
                    paths=(), projected_s=30.0, waits_for=None if report else "report")
 
     # ---- running -------------------------------------------------------------------------------------

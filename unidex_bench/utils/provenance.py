@@ -42,6 +42,21 @@ def diff_sha256() -> str | None:
     return hashlib.sha256(out.encode()).hexdigest() if out else None
 
 
+def source_sha256(*modules: str) -> str:
+    """sha256 over the source files of the named modules (e.g. "unidex_bench.reproduction.tables"), in
+    sorted order: the key of a job whose output is the code's own rendering (tables, a report), so that
+    it is made again when that code changes, commit or not."""
+    import importlib.util
+
+    digest = hashlib.sha256()
+    for name in sorted(modules):
+        spec = importlib.util.find_spec(name)
+        if spec is None or spec.origin is None:
+            raise ValueError(f"no source for module {name!r}")
+        digest.update(name.encode() + b"\0" + Path(spec.origin).read_bytes())
+    return digest.hexdigest()[:16]
+
+
 def versions() -> dict[str, str]:
     from importlib.metadata import PackageNotFoundError, version
 
