@@ -78,6 +78,39 @@ def test_wilson_interval_hand_computed():
         wilson_interval(11, 10)
 
 
+def test_the_paired_tests_power_holm_and_difference_interval_against_hand_and_brute_force():
+    from itertools import product
+
+    from scipy.stats import binom
+
+    from unidex_bench.evaluation.stats import (holm_adjusted, paired_difference_interval, paired_exact_power,
+                                               paired_exact_test, pairs_for_power)
+
+    def brute(p_only_a, p_only_b, n):  # every outcome of n pairs, tested with the test itself
+        total = 0.0
+        for d, k in product(range(n + 1), repeat=2):
+            if k <= d and k > d - k and paired_exact_test(k, d - k) < 0.05:
+                total += binom.pmf(d, n, p_only_a + p_only_b) * binom.pmf(k, d, p_only_a / (p_only_a + p_only_b))
+        return total
+
+    for p_only_a, p_only_b, n in ((0.3, 0.1, 40), (0.25, 0.2, 60), (0.2, 0.2, 30)):
+        assert paired_exact_power(p_only_a, p_only_b, n) == pytest.approx(brute(p_only_a, p_only_b, n), abs=1e-12)
+    n = pairs_for_power(0.683, 0.555)  # the paper's PCD+Contact against PCD Only, independent given the trial
+    psi = 0.683 * 0.445 + 0.555 * 0.317
+    split = ((psi + 0.128) / 2, (psi - 0.128) / 2)
+    assert paired_exact_power(*split, n) >= 0.8 > paired_exact_power(*split, n - 1)
+    assert pairs_for_power(0.683, 0.555, discordance=0.2) < n  # policies that fail on the same trials need fewer
+    with pytest.raises(ValueError, match="A must be ahead"):
+        pairs_for_power(0.5, 0.6)
+    assert holm_adjusted([0.01, 0.04, 0.03, 0.2]) == pytest.approx([0.04, 0.09, 0.09, 0.2])
+    assert holm_adjusted([]) == []
+    lo, hi = paired_difference_interval(30, 10, 200)  # (31 - 11) / 202 +- 1.96 sqrt((42 / 202 - (20 / 202)^2) / 202)
+    half = 1.959963984540054 * ((42 / 202 - (20 / 202) ** 2) / 202) ** 0.5
+    assert (lo, hi) == pytest.approx((20 / 202 - half, 20 / 202 + half))
+    with pytest.raises(ValueError, match="discordant pairs"):
+        paired_difference_interval(150, 60, 200)
+
+
 def test_references_build_cli(tmp_path):
     assert cli_main(["references", "build", "--out", str(tmp_path), "--objects", "025_mug"]) == 0
     files = sorted(p.name for p in tmp_path.iterdir())

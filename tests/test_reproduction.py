@@ -181,6 +181,9 @@ def test_tables_read_the_records_and_publish_refuses_an_unclean_tree(tmp_path):
     pooled = next(c for c in data["comparisons"] if c["a"] == "act_pcd_contact (seeds 0-1)")
     one_seed = next(c for c in data["comparisons"] if c["a"] == "act_pcd_contact")
     assert pooled["trials"] == 2 * one_seed["trials"] and len(pooled["per_seed"]) == 2
+    # the pooled row is the ordering's headline test: Holm-corrected over the family, with the trials 80%
+    # power needs at the paper's gap; a single seed's row is not in the family
+    assert pooled["p_holm"] >= pooled["p_value"] and pooled["pairs_for_power"] == 241 and "p_holm" not in one_seed
     assert "PCD+Contact 68.3 > PCD Only 55.5 (RQ2), training seeds 0-1 pooled" in text
     # the plan was written before the first job; the jobs the new seeds add are appended as a revision
     before = (pipe.out / "plan.md").read_text()

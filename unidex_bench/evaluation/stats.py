@@ -28,3 +28,75 @@ def paired_exact_test(only_a: int, only_b: int) -> float:
     if n == 0:
         return 1.0
     return float(binomtest(only_a, n, 0.5).pvalue)
+
+
+def paired_difference_interval(only_a: int, only_b: int, trials: int, z: float = 1.959963984540054) -> tuple[float, float]:
+    """A 95% interval (default) for A's success rate minus B's on ``trials`` paired trials, of which A alone
+    succeeded in ``only_a`` and B alone in ``only_b``: Bonett and Price's (2012) adjusted Wald interval
+    (one pseudo-pair added to each discordant cell), clipped to [-1, 1]."""
+    if trials <= 0:
+        return -1.0, 1.0
+    if only_a < 0 or only_b < 0 or only_a + only_b > trials:
+        raise ValueError(f"discordant pairs must be non-negative and at most the trials; got {only_a}, {only_b} of {trials}")
+    pa, pb = (only_a + 1) / (trials + 2), (only_b + 1) / (trials + 2)
+    half = z * math.sqrt(max(0.0, pa + pb - (pa - pb) ** 2) / (trials + 2))
+    return max(-1.0, pa - pb - half), min(1.0, pa - pb + half)
+
+
+def holm_adjusted(pvalues: list[float]) -> list[float]:
+    """Holm's step-down adjustment of a family of p-values (in the order given): reject at level alpha
+    where the adjusted p is below alpha; controls the family-wise error rate under any dependence."""
+    m = len(pvalues)
+    order = sorted(range(m), key=lambda i: pvalues[i])
+    adjusted, running = [0.0] * m, 0.0
+    for rank, i in enumerate(order):
+        running = max(running, min(1.0, (m - rank) * pvalues[i]))
+        adjusted[i] = running
+    return adjusted
+
+
+def paired_exact_power(p_only_a: float, p_only_b: float, trials: int, alpha: float = 0.05) -> float:
+    """The probability that ``paired_exact_test`` on ``trials`` paired trials finds A better (p < alpha,
+    A ahead) when each pair is A-only with probability ``p_only_a`` and B-only with ``p_only_b``: exact,
+    over the number of discordant pairs D ~ Binomial(trials, p_only_a + p_only_b) and A's share of them."""
+    import numpy as np
+    from scipy.stats import binom
+
+    discordant = p_only_a + p_only_b
+    if trials <= 0 or discordant <= 0:
+        return 0.0
+    d = np.arange(trials + 1)
+    # the test at 1/2 is symmetric: its two-sided p for k > d/2 is 2 P(X >= k); the smallest such k with
+    # p < alpha is the critical count (a count past d: none rejects)
+    k = np.maximum(binom.isf(alpha / 2, d, 0.5) + 1, np.floor(d / 2) + 1)
+    k = np.where(2 * binom.sf(k - 1, d, 0.5) < alpha, k, k + 1)
+    reject = binom.sf(k - 1, d, p_only_a / discordant)
+    return float(np.sum(binom.pmf(d, trials, discordant) * reject))
+
+
+def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: float = 0.05,
+                    discordance: float | None = None, limit: int = 100_000) -> int | None:
+    """The fewest paired trials at which ``paired_exact_power`` reaches ``power`` when A succeeds at
+    ``rate_a`` and B at ``rate_b`` (A ahead). ``discordance``: the share of pairs on which exactly one
+    succeeds; None takes A and B as independent given the trial, rate_a (1 - rate_b) + rate_b (1 - rate_a),
+    the most discordance those rates allow short of negative correlation, so the count is conservative
+    for policies that fail on the same hard trials. None when ``limit`` trials do not reach it."""
+    gap = rate_a - rate_b
+    if not gap > 0:
+        raise ValueError(f"A must be ahead of B to plan a test of A > B; got {rate_a} and {rate_b}")
+    psi = rate_a * (1 - rate_b) + rate_b * (1 - rate_a) if discordance is None else discordance
+    if not gap <= psi <= 1:
+        raise ValueError(f"the discordance {psi} must lie between the gap {gap} and 1")
+    p_only_a, p_only_b = (psi + gap) / 2, (psi - gap) / 2
+    # the normal approximation (Connor 1987) brackets the search; the exact power is not monotone in n
+    # (a discrete test), so the answer is the first n from a little below it whose power reaches the goal
+    from scipy.stats import norm
+
+    za, zb = norm.isf(alpha / 2), norm.isf(1 - power)
+    guess = int(((za * math.sqrt(psi) + zb * math.sqrt(psi - gap * gap)) / gap) ** 2)
+    n = max(1, int(guess * 0.8))
+    while n <= limit:
+        if paired_exact_power(p_only_a, p_only_b, n, alpha) >= power:
+            return n
+        n += 1
+    return None

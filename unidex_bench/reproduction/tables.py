@@ -13,7 +13,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records, records_device
 from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, the paper's name, its macro)
-from unidex_bench.evaluation.stats import paired_exact_test, wilson_interval
+from unidex_bench.evaluation.stats import (holm_adjusted, paired_difference_interval, paired_exact_test, pairs_for_power,
+                                           wilson_interval)
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.reproduction.scales import baseline_label
 from unidex_bench.runs.records import load_records
@@ -193,13 +194,28 @@ def write_tables(out: Path, scale: dict) -> dict:
         if pooled is not None:
             comparisons.append(pooled)
             claims[(pooled["a"], pooled["b"])] = f"{claim}, training seeds 0-{n - 1} pooled"
+    headline = _headline_tests(comparisons, seeds)
     lines += ["", "## The paper's orderings on paired trials", "",
-              "Exact McNemar test over the trials both policies ran, summed over the seen objects; no correction "
-              "for multiple comparisons.", "",
-              "| the paper's claim | A successes | B successes | only A | only B | p | here |", "|---|---|---|---|---|---|---|"]
+              "Exact McNemar test over the trials both policies ran, summed over the seen objects. Each ordering's "
+              "headline row (its training seeds pooled where there are several, else seed 0) is one test of a family "
+              "of the paper's orderings, Holm-corrected over that family; its verdict reads the corrected p. The other "
+              "rows (single seeds) are uncorrected. A - B is the paired difference in success rate with Bonett and "
+              "Price's 95% interval; the last number is how many paired trials the exact test needs for 80% power "
+              "at the paper's gap, taking the two policies as independent given the trial (conservative).", "",
+              "| the paper's claim | A successes | B successes | only A | only B | A - B, pp [95%] | p | p, Holm | "
+              "pairs for 80% power | here |", "|---|---|---|---|---|---|---|---|---|---|"]
     for c in comparisons:
+        lo, hi = paired_difference_interval(c["only_a"], c["only_b"], c["trials"])
+        test = headline.get((c["a"], c["b"]))
+        holm, verdict, needed = "-", c["verdict"] + ("" if c["verdict"].startswith("not paired") else " (uncorrected)"), "-"
+        if test is not None:
+            holm, needed = f"{test['p_holm']:.3g}", test["pairs_for_power"] or "-"
+            c.update(p_holm=test["p_holm"], pairs_for_power=test["pairs_for_power"])
+            if not c["verdict"].startswith("not paired"):
+                verdict = c["verdict"] = _verdict(c["a_successes"], c["b_successes"], test["p_holm"])
         lines.append(f"| {claims[(c['a'], c['b'])]} | {c['a_successes']}/{c['trials']} | {c['b_successes']}/{c['trials']} | "
-                     f"{c['only_a']} | {c['only_b']} | {c['p_value']:.3g} | {c['verdict']} |")
+                     f"{c['only_a']} | {c['only_b']} | {100 * (c['only_a'] - c['only_b']) / c['trials']:+.1f} "
+                     f"[{100 * lo:+.1f}, {100 * hi:+.1f}] | {c['p_value']:.3g} | {holm} | {needed} | {verdict} |")
     lines += ["", "## Where every number comes from", "",
               "Each row's per-trial records and run file (commit, configuration, reference set, backend, versions, "
               "CPU), relative to this folder.", "", "| row | records | run file |", "|---|---|---|"]
@@ -232,6 +248,23 @@ def write_tables(out: Path, scale: dict) -> dict:
     return dict(macros={k: v and v["macro"] for k, v in macros.items()},
                 comparisons=[{k: c[k] for k in ("a", "b", "only_a", "only_b", "p_value", "verdict")} for c in comparisons],
                 portable=["tables"])
+
+
+def _headline_tests(comparisons: list[dict], seeds: dict) -> dict:
+    """Per ordering of ``ORDERINGS`` its headline comparison (its seeds pooled where several were trained,
+    else seed 0), with the family's Holm-corrected p and the paired trials 80% power needs at the paper's
+    gap: {(a, b) of the comparison: dict(p_holm, pairs_for_power)}."""
+    paper = {label: m for label, _, m in ROWS}
+    by_pair = {(c["a"], c["b"]): c for c in comparisons}
+    chosen = []
+    for a, b, _ in ORDERINGS:
+        n = min(seeds.get(a, 1), seeds.get(b, 1))
+        c = by_pair.get((f"{a} (seeds 0-{n - 1})", f"{b} (seeds 0-{n - 1})")) if n > 1 else by_pair.get((a, b))
+        if c is not None:
+            chosen.append((c, paper[a] / 100, paper[b] / 100))
+    adjusted = holm_adjusted([c["p_value"] for c, _, _ in chosen])
+    return {(c["a"], c["b"]): dict(p_holm=p, pairs_for_power=pairs_for_power(ra, rb))
+            for (c, ra, rb), p in zip(chosen, adjusted)}
 
 
 def _links(out: Path, label: str, objects, kind: str) -> str:
