@@ -41,6 +41,10 @@ def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_pat
     assert main(["reproduce", "--scale", "cpu", "--dry-run", "--out", str(tmp_path / "cpu")]) == 0
     text = capsys.readouterr().out
     assert "| specialists | 021_bleach_cleanser |" in text and "**total**" in text
+    # the tests are registered in the plan before anything runs, with their trials and power: at the cpu
+    # scale's 2 seeds x 50 trials x 10 objects, State+Contact against State has 60% at the paper's gap
+    prereg = text.split("## Pre-registered tests")[1]
+    assert "| State+Contact 58.4 > State 53.4 (RQ2) | 2 | 1000 | 0.60 | 0.36 | 1588 |" in prereg
     assert not (tmp_path / "cpu").exists()
     # the cpu scale's multi-task RL takes as many transitions as its specialists together
     cpu = Pipeline(get_scale("cpu"), tmp_path / "cpu")

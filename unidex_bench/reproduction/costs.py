@@ -55,6 +55,9 @@ def format_plan(pipe, jobs: list[Job]) -> str:
     lines += [f"| **total** | **{hours(total)}** |", ""]
     if s.name == "paper":
         lines += [_paper_gpu_note(pipe), ""]
+    from unidex_bench.reproduction.tables import preregistration
+
+    lines += preregistration(s)
     return "\n".join(lines)
 
 

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records, records_device
 from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, the paper's name, its macro)
-from unidex_bench.evaluation.stats import (holm_adjusted, paired_difference_interval, paired_exact_test, pairs_for_power,
-                                           wilson_interval)
+from unidex_bench.evaluation.stats import (holm_adjusted, paired_difference_interval, paired_exact_power,
+                                           paired_exact_test, pairs_for_power, wilson_interval)
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.reproduction.scales import baseline_label
 from unidex_bench.runs.records import load_records
@@ -265,6 +265,36 @@ def _headline_tests(comparisons: list[dict], seeds: dict) -> dict:
     adjusted = holm_adjusted([c["p_value"] for c, _, _ in chosen])
     return {(c["a"], c["b"]): dict(p_holm=p, pairs_for_power=pairs_for_power(ra, rb))
             for (c, ra, rb), p in zip(chosen, adjusted)}
+
+
+def preregistration(scale) -> list[str]:
+    """The tests a scale will run, written into its plan.md before any job runs: every ordering of
+    ``ORDERINGS``, its seeds and paired trials, the family's correction, and the power those trials have
+    at the paper's gap (``scale``: a ReproductionScale)."""
+    paper = {label: m for label, _, m in ROWS}
+    family = len(ORDERINGS)
+    lines = ["## Pre-registered tests", "",
+             f"Written before any evaluation. Each ordering below is tested with the two-sided exact McNemar test on the "
+             f"trials both rows ran, summed over the seen objects: per training seed (descriptive, uncorrected) and, "
+             f"where a row has several seeds, with every seed's pair pooled (stratified by seed: the pairs of seed i "
+             f"with seed i). The headline test of each ordering (pooled, else seed 0) is one of a family of {family}, "
+             f"Holm-corrected at 5%; an ordering is reproduced or reversed only on its corrected p. Power is exact "
+             f"for that test at the paper's gap, taking the two rows as independent given the trial (conservative "
+             f"when they fail on the same hard trials); at 5% / {family} it bounds the power of Holm's first step.", "",
+             f"| ordering | seeds | paired trials (pooled) | power at 5% | power at 5% / {family} | pairs for 80% power |",
+             "|---|---|---|---|---|---|"]
+    seeds = scale.baseline_seeds or {}
+    for a, b, claim in ORDERINGS:
+        n_seeds = min(seeds.get(a, 1), seeds.get(b, 1))
+        per_object = min(scale.eval_trials if a == "specialists" else scale.eval_trials_generalist,
+                         scale.eval_trials_generalist) * scale.eval_seeds
+        pairs = n_seeds * per_object * len(scale.objects)
+        ra, rb = paper[a] / 100, paper[b] / 100
+        psi = ra * (1 - rb) + rb * (1 - ra)
+        split = ((psi + ra - rb) / 2, (psi - ra + rb) / 2)
+        lines.append(f"| {claim} | {n_seeds} | {pairs} | {paired_exact_power(*split, pairs):.2f} | "
+                     f"{paired_exact_power(*split, pairs, 0.05 / family):.2f} | {pairs_for_power(ra, rb)} |")
+    return lines + [""]
 
 
 def _links(out: Path, label: str, objects, kind: str) -> str:
