@@ -1,0 +1,190 @@
+"""The PPO ablations of ``experiments/specialists/ablations/PLAN.md``, run in the plan's order and kept.
+
+Each (object, seed, arm) is trained with ``unidex-bench train-specialist`` (which resumes an interrupted
+run), selected on the 50 training-seed selection trials with ``unidex-bench select``, and then copied,
+without its weights, into ``experiments/specialists/ablations/<object>/<arm>_seed<seed>/`` (config.json,
+the learning curve and its CSV logs, the selection and its records). A run already kept there is skipped,
+so the command can be started again after an interruption, in a later session, on another machine.
+
+Every arm must run the same training code: ``ledger.json`` beside the kept runs records, per run, the
+commit and a hash of the source that trains and selects (agents, objects, references, tasks,
+specialists, evaluation). A run whose hash differs from the first run's is refused unless
+``--allow-code-change REASON`` says why (the reason is kept in the ledger).
+
+    .venv/bin/python scripts/ppo_ablations.py run --work outputs/ablations
+    .venv/bin/python scripts/ppo_ablations.py status
+
+The adaptive arm's target KL is the control's own median ``update_kl`` over its first 50 updates (same
+object and seed), the rule the plan fixed before any arm ran; the control runs first for that reason.
+"""
+
+from __future__ import annotations
+
+import argparse
+import hashlib
+import json
+import shutil
+import statistics
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+KEPT = Path("experiments/specialists/ablations")
+
+OBJECTS = ("021_bleach_cleanser", "036_wood_block")
+SEEDS = (0, 1)
+BASE = ("--references synthesized-v3 --task-version 3 --no-domain-randomization --no-reference-augmentation "
+        "--lr 1e-5 --critic-lr 3e-4 --rollout-steps 800 --critic-warmup-updates 0 --updates 180 "
+        "--snapshot-every 25 --exploration-std 0.02").split()
+# One change each against the control (PLAN.md); later flags override the base's (argparse keeps the last).
+ARMS = {
+    "control": (),
+    "rollout_2400": ("--rollout-steps", "2400", "--updates", "60", "--snapshot-every", "10"),
+    "gamma_0.95": ("--gamma", "0.95"),
+    "reward_scale_0.1": ("--reward-scale", "0.1"),
+    "grad_0.5": ("--max-grad-norm", "0.5"),
+    "adam_eps_1e-5": ("--adam-eps", "1e-5"),
+    "adaptive_kl": None,  # its target is read from the control's log
+}
+TARGET_UPDATES = 50
+# The source that trains a specialist and selects its checkpoint: a change to any of it makes arms
+# incomparable. Documentation, leaderboards, baselines and the CLI's other commands may change.
+TRAINING_SOURCE = ("agents", "objects", "references", "tasks", "specialists", "evaluation", "registration.py")
+
+
+def training_source_sha256(root: Path) -> str:
+    digest = hashlib.sha256()
+    package = root / "unidex_bench"
+    for part in TRAINING_SOURCE:
+        path = package / part
+        files = [path] if path.is_file() else sorted(path.rglob("*.py"))
+        for f in files:
+            digest.update(str(f.relative_to(package)).encode() + b"\0" + f.read_bytes())
+    return digest.hexdigest()[:16]
+
+
+def plan() -> list[tuple[str, int, str]]:
+    return [(obj, seed, arm) for obj in OBJECTS for seed in SEEDS for arm in ARMS]
+
+
+def kept_dir(obj: str, seed: int, arm: str) -> Path:
+    return KEPT / obj / f"{arm}_seed{seed}"
+
+
+def is_kept(obj: str, seed: int, arm: str) -> bool:
+    return (kept_dir(obj, seed, arm) / "selection" / "selection.json").is_file()
+
+
+def adaptive_target(control_run: Path) -> float:
+    from unidex_bench.specialists.curves import read_progress
+
+    values = [r["update_kl"] for r in read_progress(control_run)[:TARGET_UPDATES] if r.get("update_kl") is not None]
+    if len(values) < TARGET_UPDATES:
+        raise SystemExit(f"{control_run}: the control logged update_kl on {len(values)} of its first "
+                         f"{TARGET_UPDATES} updates; the adaptive arm's target needs all of them (run the control first)")
+    return statistics.median(values)
+
+
+def arm_flags(obj: str, seed: int, arm: str, work: Path) -> list[str]:
+    if ARMS[arm] is not None:
+        return list(ARMS[arm])
+    control = kept_dir(obj, seed, "control")
+    if not control.is_dir():
+        control = work / obj / f"control_seed{seed}"
+    return ["--adaptive-lr-kl", f"{adaptive_target(control):.6g}"]
+
+
+def git(*args: str) -> str:
+    return subprocess.run(["git", *args], cwd=REPO, check=True, capture_output=True, text=True).stdout.strip()
+
+
+def run_command(cmd: list[str]) -> None:
+    print("+", " ".join(cmd), flush=True)
+    subprocess.run(cmd, cwd=REPO, check=True)
+
+
+def keep(run: Path, dest: Path) -> None:
+    """Copy what the plan compares (no weights) into ``dest``, whole or not at all."""
+    tmp = dest.with_name(dest.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    tmp.mkdir(parents=True)
+    for name in ("config.json", "learning_curve.png"):
+        if (run / name).is_file():
+            shutil.copy2(run / name, tmp / name)
+    shutil.copytree(run / "logs" / "scalars", tmp / "logs" / "scalars")
+    shutil.copytree(run / "selection", tmp / "selection")
+    if dest.exists():
+        shutil.rmtree(dest)
+    tmp.rename(dest)
+
+
+def read_ledger() -> dict:
+    path = REPO / KEPT / "ledger.json"
+    return json.loads(path.read_text()) if path.is_file() else {"runs": {}}
+
+
+def write_ledger(ledger: dict) -> None:
+    from unidex_bench.paths import atomic_write_text
+
+    atomic_write_text(REPO / KEPT / "ledger.json", json.dumps(ledger, indent=2, sort_keys=True) + "\n")
+
+
+def cmd_run(args) -> int:
+    python = Path(sys.executable)
+    cli = [str(python), "-m", "unidex_bench.cli"]
+    source = training_source_sha256(REPO)
+    ledger = read_ledger()
+    first = next(iter(sorted(ledger["runs"].values(), key=lambda r: r["finished"])), None)
+    if first and first["training_source"] != source and not args.allow_code_change:
+        raise SystemExit(f"the training code changed since the first kept run (source {first['training_source']} "
+                         f"at {first['commit'][:7]}, now {source}): arms would not be comparable. Run at a "
+                         f"commit with the same source, or pass --allow-code-change REASON")
+    todo = [p for p in plan() if (not args.objects or p[0] in args.objects) and not is_kept(*p)]
+    print(f"{len(plan()) - len(todo)} of {len(plan())} runs kept; {len(todo)} to run", flush=True)
+    for obj, seed, arm in todo[: args.max_runs]:
+        if git("status", "--porcelain", "--untracked-files=no"):
+            raise SystemExit("tracked files differ from the commit: commit or stash them first (every run "
+                             "records the clean commit it was made at)")
+        out = args.work / obj / f"{arm}_seed{seed}"
+        flags = arm_flags(obj, seed, arm, args.work)
+        started = time.time()
+        run_command(cli + ["train-specialist", "--object", obj, *BASE, *flags, "--seed", str(seed), "--out", str(out)])
+        run_command(cli + ["select", str(out), "--objects", obj, "--trials", "50", "--workers", str(args.workers)])
+        dest = REPO / kept_dir(obj, seed, arm)
+        keep(REPO / out, dest)
+        ledger["runs"][f"{obj}/{arm}_seed{seed}"] = dict(
+            commit=git("rev-parse", "HEAD"), training_source=source, flags=flags,
+            session_wall_s=round(time.time() - started, 1), finished=time.strftime("%Y-%m-%dT%H:%M:%S"),
+            **({"code_change": args.allow_code_change} if args.allow_code_change else {}))
+        write_ledger(ledger)
+        print(f"kept {dest.relative_to(REPO)}", flush=True)
+    return 0
+
+
+def cmd_status(args) -> int:
+    for obj, seed, arm in plan():
+        print(f"{'kept' if is_kept(obj, seed, arm) else 'to run':7s} {obj} seed {seed} {arm}")
+    print("training source now:", training_source_sha256(REPO))
+    return 0
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="train, select and keep the runs not yet kept, in the plan's order")
+    run.add_argument("--work", type=Path, default=Path("outputs/ablations"), help="where runs train (untracked)")
+    run.add_argument("--objects", nargs="*", default=None, choices=OBJECTS)
+    run.add_argument("--max-runs", type=int, default=None, help="stop after this many runs")
+    run.add_argument("--workers", type=int, default=2, help="selection's evaluation workers")
+    run.add_argument("--allow-code-change", default=None, metavar="REASON")
+    run.set_defaults(func=cmd_run)
+    status = sub.add_parser("status", help="which runs are kept")
+    status.set_defaults(func=cmd_status)
+    args = parser.parse_args()
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
