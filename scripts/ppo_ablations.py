@@ -7,8 +7,8 @@ the learning curve and its CSV logs, the selection and its records). A run alrea
 so the command can be started again after an interruption, in a later session, on another machine.
 
 Every arm must run the same training code: ``ledger.json`` beside the kept runs records, per run, the
-commit and a hash of the source that trains and selects (agents, objects, references, tasks,
-specialists, evaluation). A run whose hash differs from the first run's is refused unless
+commit and a hash of the source that trains and selects (``TRAINING_SOURCE``: agents, objects,
+references, tasks, specialists and the evaluation modules selection runs). A run whose hash differs from the first run's is refused unless
 ``--allow-code-change REASON`` says why (the reason is kept in the ledger).
 
     .venv/bin/python scripts/ppo_ablations.py run --work outputs/ablations
@@ -49,9 +49,11 @@ ARMS = {
     "adaptive_kl": None,  # its target is read from the control's log
 }
 TARGET_UPDATES = 50
-# The source that trains a specialist and selects its checkpoint: a change to any of it makes arms
-# incomparable. Documentation, leaderboards, baselines and the CLI's other commands may change.
-TRAINING_SOURCE = ("agents", "objects", "references", "tasks", "specialists", "evaluation", "registration.py")
+# The source that trains a specialist and scores its checkpoints on the selection trials: a change to any
+# of it makes arms incomparable. The rest (statistics, reports, documentation, baselines, the CLI's other
+# commands) may change between runs.
+TRAINING_SOURCE = ("agents", "objects", "references", "tasks", "specialists", "registration.py",
+                   *(f"evaluation/{m}.py" for m in ("select", "runner", "policy", "protocol", "results", "submission")))
 
 
 def training_source_sha256(root: Path) -> str:

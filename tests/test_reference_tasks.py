@@ -99,6 +99,12 @@ def test_the_paired_tests_power_holm_and_difference_interval_against_hand_and_br
     psi = 0.683 * 0.445 + 0.555 * 0.317
     split = ((psi + 0.128) / 2, (psi - 0.128) / 2)
     assert paired_exact_power(*split, n) >= 0.8 > paired_exact_power(*split, n - 1)
+    # the fewest: no smaller n reaches 80% (the exact power is not monotone, so every n is checked)
+    for rate_a, rate_b in ((0.943, 0.683), (0.9, 0.6)):
+        fewest, psi = pairs_for_power(rate_a, rate_b), rate_a * (1 - rate_b) + rate_b * (1 - rate_a)
+        gap = rate_a - rate_b
+        powers = [paired_exact_power((psi + gap) / 2, (psi - gap) / 2, m) for m in range(1, fewest + 1)]
+        assert powers[-1] >= 0.8 and max(powers[:-1]) < 0.8
     assert pairs_for_power(0.683, 0.555, discordance=0.2) < n  # policies that fail on the same trials need fewer
     with pytest.raises(ValueError, match="A must be ahead"):
         pairs_for_power(0.5, 0.6)

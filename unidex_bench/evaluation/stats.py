@@ -55,6 +55,20 @@ def holm_adjusted(pvalues: list[float]) -> list[float]:
     return adjusted
 
 
+def _reject_given_discordant(max_discordant: int, share_a: float, alpha: float):
+    """For d = 0..max_discordant discordant pairs, the probability that ``paired_exact_test`` rejects with A
+    ahead when each discordant pair is A's with probability ``share_a``."""
+    import numpy as np
+    from scipy.stats import binom
+
+    d = np.arange(max_discordant + 1)
+    # the test at 1/2 is symmetric: its two-sided p for k > d/2 is 2 P(X >= k); the smallest such k with
+    # p < alpha is the critical count (a count past d: none rejects)
+    k = np.maximum(binom.isf(alpha / 2, d, 0.5) + 1, np.floor(d / 2) + 1)
+    k = np.where(2 * binom.sf(k - 1, d, 0.5) < alpha, k, k + 1)
+    return binom.sf(k - 1, d, share_a)
+
+
 def paired_exact_power(p_only_a: float, p_only_b: float, trials: int, alpha: float = 0.05) -> float:
     """The probability that ``paired_exact_test`` on ``trials`` paired trials finds A better (p < alpha,
     A ahead) when each pair is A-only with probability ``p_only_a`` and B-only with ``p_only_b``: exact,
@@ -65,13 +79,8 @@ def paired_exact_power(p_only_a: float, p_only_b: float, trials: int, alpha: flo
     discordant = p_only_a + p_only_b
     if trials <= 0 or discordant <= 0:
         return 0.0
-    d = np.arange(trials + 1)
-    # the test at 1/2 is symmetric: its two-sided p for k > d/2 is 2 P(X >= k); the smallest such k with
-    # p < alpha is the critical count (a count past d: none rejects)
-    k = np.maximum(binom.isf(alpha / 2, d, 0.5) + 1, np.floor(d / 2) + 1)
-    k = np.where(2 * binom.sf(k - 1, d, 0.5) < alpha, k, k + 1)
-    reject = binom.sf(k - 1, d, p_only_a / discordant)
-    return float(np.sum(binom.pmf(d, trials, discordant) * reject))
+    reject = _reject_given_discordant(trials, p_only_a / discordant, alpha)
+    return float(np.sum(binom.pmf(np.arange(trials + 1), trials, discordant) * reject))
 
 
 def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: float = 0.05,
@@ -81,22 +90,25 @@ def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: flo
     succeeds; None takes A and B as independent given the trial, rate_a (1 - rate_b) + rate_b (1 - rate_a),
     the most discordance those rates allow short of negative correlation, so the count is conservative
     for policies that fail on the same hard trials. None when ``limit`` trials do not reach it."""
+    import numpy as np
+    from scipy.stats import binom
+
     gap = rate_a - rate_b
     if not gap > 0:
         raise ValueError(f"A must be ahead of B to plan a test of A > B; got {rate_a} and {rate_b}")
     psi = rate_a * (1 - rate_b) + rate_b * (1 - rate_a) if discordance is None else discordance
     if not gap <= psi <= 1:
         raise ValueError(f"the discordance {psi} must lie between the gap {gap} and 1")
-    p_only_a, p_only_b = (psi + gap) / 2, (psi - gap) / 2
-    # the normal approximation (Connor 1987) brackets the search; the exact power is not monotone in n
-    # (a discrete test), so the answer is the first n from a little below it whose power reaches the goal
-    from scipy.stats import norm
-
-    za, zb = norm.isf(alpha / 2), norm.isf(1 - power)
-    guess = int(((za * math.sqrt(psi) + zb * math.sqrt(psi - gap * gap)) / gap) ** 2)
-    n = max(1, int(guess * 0.8))
+    p_only_a = (psi + gap) / 2
+    # The exact power is not monotone in n (a discrete test), so every n is tried from 1: the first that
+    # reaches the goal is the fewest. The rejection probability given d discordant pairs does not depend
+    # on n, so it is computed once, over blocks that grow as the search goes on.
+    reject, n, size = None, 1, 1024
     while n <= limit:
-        if paired_exact_power(p_only_a, p_only_b, n, alpha) >= power:
+        if reject is None or len(reject) <= n:
+            size = min(max(size, 2 * n), limit)
+            reject = _reject_given_discordant(size, p_only_a / psi, alpha)
+        if float(np.sum(binom.pmf(np.arange(n + 1), n, psi) * reject[: n + 1])) >= power:
             return n
         n += 1
     return None
