@@ -13,6 +13,7 @@ references, tasks, specialists and the evaluation modules selection runs). A run
 
     .venv/bin/python scripts/ppo_ablations.py run --work outputs/ablations
     .venv/bin/python scripts/ppo_ablations.py status
+    .venv/bin/python scripts/ppo_ablations.py report     # RESULTS.md and results.png from the kept runs
 
 The adaptive arm's target KL is the control's own median ``update_kl`` over its first 50 updates (same
 object and seed), the rule the plan fixed before any arm ran; the control runs first for that reason.
@@ -172,6 +173,138 @@ def cmd_status(args) -> int:
     return 0
 
 
+WINDOW = 30  # updates: the plan's "training success over the last 30 updates"
+
+
+def _successes(records: Path) -> dict[str, bool]:
+    from unidex_bench.runs.records import load_records
+
+    return {k: bool(r["success_once"]) for k, r in load_records(records).items()}
+
+
+def _training_success(rows: list[dict], first: bool) -> float | None:
+    part = rows[:WINDOW] if first else rows[-WINDOW:]
+    values = [r["success_rate"] for r in part if r.get("success_rate") is not None]
+    return sum(values) / len(values) if values else None
+
+
+def kept_summary(obj: str, seed: int, arm: str) -> dict | None:
+    """What the plan compares, for one kept run: the last checkpoint's successes by selection trial, the
+    best snapshot's count (the selection's choice), training success over the first and last windows."""
+    from unidex_bench.specialists.curves import read_progress
+
+    if not is_kept(obj, seed, arm):
+        return None
+    run = REPO / kept_dir(obj, seed, arm)
+    selection = json.loads((run / "selection" / "selection.json").read_text())
+    counts = {c["checkpoint"]: c["successes"] for c in selection["checkpoints"]}
+    best = max(counts.values())
+    rows = read_progress(run)
+    return dict(last=_successes(run / "selection" / "records" / "last.jsonl"), last_count=counts["last"],
+                best_count=best, chosen=selection["chosen"], trials=selection["trials_per_object"],
+                replay=selection["reference_replay"]["successes"], updates=len(rows),
+                train_first=_training_success(rows, True), train_last=_training_success(rows, False),
+                wall_s=rows[-1].get("wall_s") if rows else None)
+
+
+def _fmt(x: float | None, digits: int = 2) -> str:
+    return "-" if x is None else f"{x:.{digits}f}"
+
+
+def report_table() -> str:
+    """Per object, each arm against the control, pooled over the seeds both have kept: the last
+    checkpoint's paired exact test on the selection trials, training success in the first and last
+    windows, best snapshot minus last. An arm with fewer seeds than the plan's says so."""
+    from unidex_bench.evaluation.stats import paired_difference_interval, paired_exact_test
+
+    lines = [f"Made by `scripts/ppo_ablations.py report` from the kept runs; selection trials 700000-700049 "
+             f"(training seeds), task version 3, `synthesized-v3`. Training success: mean over the first and the "
+             f"last {WINDOW} updates. Last - control: the last checkpoint's paired difference on the selection "
+             f"trials, pooled over the seeds both runs have, with Bonett and Price's 95% interval and the "
+             f"two-sided exact McNemar p (uncorrected; 6 arms per object).", ""]
+    for obj in OBJECTS:
+        lines += [f"## {obj}", "", "| arm | seeds | last (per seed) | best snapshot - last | replay | "
+                  "training success first -> last | last - control [95%] | p | minutes (per seed) |",
+                  "|---|---|---|---|---|---|---|---|---|"]
+        for arm in ARMS:
+            runs = {seed: kept_summary(obj, seed, arm) for seed in SEEDS}
+            runs = {seed: r for seed, r in runs.items() if r is not None}
+            if not runs:
+                lines.append(f"| {arm} | 0 of {len(SEEDS)} | to run | | | | | | |")
+                continue
+            per_seed = lambda f: ", ".join(f(r) for r in runs.values())  # noqa: E731
+            cells = [arm, f"{', '.join(map(str, runs))} ({len(runs)} of {len(SEEDS)})",
+                     per_seed(lambda r: f"{r['last_count']}/{r['trials']}"),
+                     per_seed(lambda r: f"{r['best_count'] - r['last_count']:+d}"),
+                     per_seed(lambda r: f"{r['replay']}/{r['trials']}"),
+                     per_seed(lambda r: f"{_fmt(r['train_first'])} -> {_fmt(r['train_last'])}")]
+            controls = {seed: kept_summary(obj, seed, "control") for seed in runs}
+            shared = [seed for seed, c in controls.items() if c is not None]
+            if arm == "control" or not shared:
+                cells += ["-", "-"]
+            else:
+                only_arm = only_control = pairs = 0
+                for seed in shared:
+                    a, c = runs[seed]["last"], controls[seed]["last"]
+                    keys = a.keys() & c.keys()
+                    pairs += len(keys)
+                    only_arm += sum(a[k] and not c[k] for k in keys)
+                    only_control += sum(c[k] and not a[k] for k in keys)
+                low, high = paired_difference_interval(only_arm, only_control, pairs)
+                diff = (only_arm - only_control) / pairs
+                cells += [f"{diff:+.3f} [{low:+.3f}, {high:+.3f}] ({pairs} pairs, seeds {', '.join(map(str, shared))})",
+                          f"{paired_exact_test(only_arm, only_control):.3g}"]
+            cells.append(per_seed(lambda r: _fmt(r["wall_s"] / 60 if r["wall_s"] else None, 0)))
+            lines.append("| " + " | ".join(cells) + " |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def report_figure(png: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from unidex_bench.specialists.curves import read_progress
+
+    fig, axes = plt.subplots(1, len(OBJECTS), figsize=(6 * len(OBJECTS), 3.6), squeeze=False)
+    for ax, obj in zip(axes[0], OBJECTS):
+        for i, arm in enumerate(ARMS):
+            for seed in SEEDS:
+                if not is_kept(obj, seed, arm):
+                    continue
+                rows = read_progress(REPO / kept_dir(obj, seed, arm))
+                # windows over frames, so arms with a different rollout size share the x axis
+                frames, success = [], []
+                for k in range(0, len(rows), 10):
+                    part = [r for r in rows[k:k + 10] if r.get("success_rate") is not None]
+                    if part:
+                        frames.append(part[-1]["frames"] / 1e3)
+                        success.append(sum(r["success_rate"] for r in part) / len(part))
+                ax.plot(frames, success, color=f"C{i}", linestyle="-" if seed == 0 else "--",
+                        label=f"{arm} seed {seed}")
+        ax.set_title(obj, fontsize=10)
+        ax.set_xlabel("thousand transitions")
+        ax.set_ylabel("training success (windows of 10 updates)")
+        if ax.lines:
+            ax.legend(fontsize=6)
+    fig.tight_layout()
+    fig.savefig(png, dpi=110)
+    plt.close(fig)
+
+
+def cmd_report(args) -> int:
+    from unidex_bench.paths import atomic_write_text
+
+    out = REPO / KEPT
+    atomic_write_text(out / "RESULTS.md", "# PPO ablations: results so far\n\n![training success](results.png)\n\n"
+                      + report_table())
+    report_figure(out / "results.png")
+    print((out / "RESULTS.md").read_text())
+    return 0
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True)
@@ -184,6 +317,8 @@ def main() -> int:
     run.set_defaults(func=cmd_run)
     status = sub.add_parser("status", help="which runs are kept")
     status.set_defaults(func=cmd_status)
+    report = sub.add_parser("report", help="RESULTS.md and results.png from the kept runs")
+    report.set_defaults(func=cmd_report)
     args = parser.parse_args()
     return args.func(args)
 
