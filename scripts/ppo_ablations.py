@@ -174,6 +174,7 @@ def cmd_status(args) -> int:
 
 
 WINDOW = 30  # updates: the plan's "training success over the last 30 updates"
+WINDOW_FRAMES = WINDOW * 1600  # in transitions, the control's 30 updates, so arms of other rollout sizes compare
 
 
 def _successes(records: Path) -> dict[str, bool]:
@@ -183,9 +184,12 @@ def _successes(records: Path) -> dict[str, bool]:
 
 
 def _training_success(rows: list[dict], first: bool) -> float | None:
-    part = rows[:WINDOW] if first else rows[-WINDOW:]
-    values = [r["success_rate"] for r in part if r.get("success_rate") is not None]
-    return sum(values) / len(values) if values else None
+    """The share of training episodes that succeeded in the first (or last) WINDOW_FRAMES transitions."""
+    total = rows[-1]["frames"] if rows else 0
+    part = [r for r in rows if (r["frames"] <= WINDOW_FRAMES if first else r["frames"] > total - WINDOW_FRAMES)]
+    part = [r for r in part if r.get("success_rate") is not None and r.get("episodes")]
+    episodes = sum(r["episodes"] for r in part)
+    return sum(r["success_rate"] * r["episodes"] for r in part) / episodes if episodes else None
 
 
 def kept_summary(obj: str, seed: int, arm: str) -> dict | None:
@@ -218,8 +222,8 @@ def report_table() -> str:
     from unidex_bench.evaluation.stats import paired_difference_interval, paired_exact_test
 
     lines = [f"Made by `scripts/ppo_ablations.py report` from the kept runs; selection trials 700000-700049 "
-             f"(training seeds), task version 3, `synthesized-v3`. Training success: mean over the first and the "
-             f"last {WINDOW} updates. Last - control: the last checkpoint's paired difference on the selection "
+             f"(training seeds), task version 3, `synthesized-v3`. Training success: the share of training episodes "
+             f"that succeeded in the first and the last {WINDOW_FRAMES:,} transitions ({WINDOW} of the control's updates). Last - control: the last checkpoint's paired difference on the selection "
              f"trials, pooled over the seeds both runs have, with Bonett and Price's 95% interval and the "
              f"two-sided exact McNemar p (uncorrected; 6 arms per object).", ""]
     for obj in OBJECTS:
