@@ -279,18 +279,20 @@ def report_figure(png: Path) -> None:
                 if not is_kept(obj, seed, arm):
                     continue
                 rows = read_progress(REPO / kept_dir(obj, seed, arm))
-                # windows over frames, so arms with a different rollout size share the x axis
-                frames, success = [], []
-                for k in range(0, len(rows), 10):
-                    part = [r for r in rows[k:k + 10] if r.get("success_rate") is not None]
-                    if part:
-                        frames.append(part[-1]["frames"] / 1e3)
-                        success.append(sum(r["success_rate"] for r in part) / len(part))
+                # windows of 16,000 transitions (10 of the control's updates), so arms of other rollout sizes
+                # share the x axis; each window's share of successful episodes
+                windows: dict[int, list[dict]] = {}
+                for r in rows:
+                    if r.get("success_rate") is not None and r.get("episodes"):
+                        windows.setdefault(int((r["frames"] - 1) // 16_000), []).append(r)
+                frames = [(k + 1) * 16 for k in sorted(windows)]
+                success = [sum(r["success_rate"] * r["episodes"] for r in windows[k]) / sum(r["episodes"] for r in windows[k])
+                           for k in sorted(windows)]
                 ax.plot(frames, success, color=f"C{i}", linestyle="-" if seed == 0 else "--",
                         label=f"{arm} seed {seed}")
         ax.set_title(obj, fontsize=10)
         ax.set_xlabel("thousand transitions")
-        ax.set_ylabel("training success (windows of 10 updates)")
+        ax.set_ylabel("training success (windows of 16,000 transitions)")
         if ax.lines:
             ax.legend(fontsize=6)
     fig.tight_layout()
