@@ -73,7 +73,7 @@ def plan() -> list[tuple[str, int, str]]:
 
 
 def kept_dir(obj: str, seed: int, arm: str) -> Path:
-    return KEPT / obj / f"{arm}_seed{seed}"
+    return REPO / KEPT / obj / f"{arm}_seed{seed}"
 
 
 def is_kept(obj: str, seed: int, arm: str) -> bool:
@@ -155,7 +155,7 @@ def cmd_run(args) -> int:
         started = time.time()
         run_command(cli + ["train-specialist", "--object", obj, *BASE, *flags, "--seed", str(seed), "--out", str(out)])
         run_command(cli + ["select", str(out), "--objects", obj, "--trials", "50", "--workers", str(args.workers)])
-        dest = REPO / kept_dir(obj, seed, arm)
+        dest = kept_dir(obj, seed, arm)
         keep(REPO / out, dest)
         ledger["runs"][f"{obj}/{arm}_seed{seed}"] = dict(
             commit=git("rev-parse", "HEAD"), training_source=source, flags=flags,
@@ -199,7 +199,7 @@ def kept_summary(obj: str, seed: int, arm: str) -> dict | None:
 
     if not is_kept(obj, seed, arm):
         return None
-    run = REPO / kept_dir(obj, seed, arm)
+    run = kept_dir(obj, seed, arm)
     selection = json.loads((run / "selection" / "selection.json").read_text())
     counts = {c["checkpoint"]: c["successes"] for c in selection["checkpoints"]}
     best = max(counts.values())
@@ -278,7 +278,7 @@ def report_figure(png: Path) -> None:
             for seed in SEEDS:
                 if not is_kept(obj, seed, arm):
                     continue
-                rows = read_progress(REPO / kept_dir(obj, seed, arm))
+                rows = read_progress(kept_dir(obj, seed, arm))
                 # windows of 16,000 transitions (10 of the control's updates), so arms of other rollout sizes
                 # share the x axis; each window's share of successful episodes
                 windows: dict[int, list[dict]] = {}
