@@ -22,7 +22,7 @@ object and seed), the rule the plan fixed before any arm ran; the control runs f
 from __future__ import annotations
 
 import argparse
-import hashlib
+import importlib
 import json
 import shutil
 import statistics
@@ -57,15 +57,24 @@ TRAINING_SOURCE = ("agents", "objects", "references", "tasks", "specialists", "r
                    *(f"evaluation/{m}.py" for m in ("select", "runner", "policy", "protocol", "results", "submission")))
 
 
-def training_source_sha256(root: Path) -> str:
-    digest = hashlib.sha256()
-    package = root / "unidex_bench"
+def training_modules() -> list[str]:
+    """The modules of ``TRAINING_SOURCE``, by name (packages with every module under them)."""
+    import pkgutil
+
+    names = []
     for part in TRAINING_SOURCE:
-        path = package / part
-        files = [path] if path.is_file() else sorted(path.rglob("*.py"))
-        for f in files:
-            digest.update(str(f.relative_to(package)).encode() + b"\0" + f.read_bytes())
-    return digest.hexdigest()[:16]
+        name = "unidex_bench." + part.removesuffix(".py").replace("/", ".")
+        names.append(name)
+        if not part.endswith(".py"):
+            package = importlib.import_module(name)
+            names += [m.name for m in pkgutil.walk_packages(package.__path__, name + ".")]
+    return sorted(names)
+
+
+def training_source_sha256() -> str:
+    from unidex_bench.utils.provenance import source_sha256
+
+    return source_sha256(*training_modules())
 
 
 def plan() -> list[tuple[str, int, str]]:
@@ -137,7 +146,7 @@ def write_ledger(ledger: dict) -> None:
 def cmd_run(args) -> int:
     python = Path(sys.executable)
     cli = [str(python), "-m", "unidex_bench.cli"]
-    source = training_source_sha256(REPO)
+    source = training_source_sha256()
     ledger = read_ledger()
     first = next(iter(sorted(ledger["runs"].values(), key=lambda r: r["finished"])), None)
     if first and first["training_source"] != source and not args.allow_code_change:
@@ -169,7 +178,7 @@ def cmd_run(args) -> int:
 def cmd_status(args) -> int:
     for obj, seed, arm in plan():
         print(f"{'kept' if is_kept(obj, seed, arm) else 'to run':7s} {obj} seed {seed} {arm}")
-    print("training source now:", training_source_sha256(REPO))
+    print("training source now:", training_source_sha256())
     return 0
 
 

@@ -39,18 +39,15 @@ def test_the_driver_runs_the_plans_arms_with_the_plans_flags(driver):
     assert driver.plan()[0] == (driver.OBJECTS[0], 0, "control")  # the adaptive arm's target comes first
 
 
-def test_the_training_source_hash_follows_training_code_only(driver, tmp_path):
-    package = tmp_path / "unidex_bench"
-    for rel in ("specialists/ppo.py", "tasks/grasp_lift.py", "evaluation/select.py", "evaluation/stats.py",
-                "registration.py", "leaderboards/board.py"):
-        (package / rel).parent.mkdir(parents=True, exist_ok=True)
-        (package / rel).write_text(f"# {rel}\n")
-    first = driver.training_source_sha256(tmp_path)
-    (package / "evaluation/stats.py").write_text("# statistics changed\n")
-    (package / "leaderboards/board.py").write_text("# a board changed\n")
-    assert driver.training_source_sha256(tmp_path) == first
-    (package / "specialists/ppo.py").write_text("# the trainer changed\n")
-    assert driver.training_source_sha256(tmp_path) != first
+def test_the_training_source_hash_follows_training_code_only(driver):
+    from unidex_bench.utils.provenance import source_sha256
+
+    modules = driver.training_modules()
+    assert {"unidex_bench.specialists.ppo", "unidex_bench.specialists.rollouts", "unidex_bench.tasks.grasp_lift",
+            "unidex_bench.evaluation.select", "unidex_bench.evaluation.runner", "unidex_bench.registration"} <= set(modules)
+    assert not [m for m in modules if m in ("unidex_bench.evaluation.stats", "unidex_bench.evaluation.compare")
+                or m.startswith(("unidex_bench.leaderboards", "unidex_bench.baselines", "unidex_bench.cli"))]
+    assert driver.training_source_sha256() == source_sha256(*modules)
 
 
 def _kept_run(root: Path, arm: str, successes: list[bool], last: int, best: int, rates: list[float], episodes: int):
