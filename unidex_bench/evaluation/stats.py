@@ -73,14 +73,30 @@ def paired_exact_power(p_only_a: float, p_only_b: float, trials: int, alpha: flo
     """The probability that ``paired_exact_test`` on ``trials`` paired trials finds A better (p < alpha,
     A ahead) when each pair is A-only with probability ``p_only_a`` and B-only with ``p_only_b``: exact,
     over the number of discordant pairs D ~ Binomial(trials, p_only_a + p_only_b) and A's share of them."""
-    import numpy as np
-    from scipy.stats import binom
-
     discordant = p_only_a + p_only_b
     if trials <= 0 or discordant <= 0:
         return 0.0
-    reject = _reject_given_discordant(trials, p_only_a / discordant, alpha)
-    return float(np.sum(binom.pmf(np.arange(trials + 1), trials, discordant) * reject))
+    return _power(_reject_given_discordant(trials, p_only_a / discordant, alpha), trials, discordant)
+
+
+def _power(reject, trials: int, discordant: float) -> float:
+    """The power on ``trials`` pairs, each discordant with probability ``discordant``, from ``reject`` (the
+    rejection probability given d discordant pairs, d = 0..trials at least)."""
+    import numpy as np
+    from scipy.stats import binom
+
+    return float(np.sum(binom.pmf(np.arange(trials + 1), trials, discordant) * reject[: trials + 1]))
+
+
+def discordant_split(rate_a: float, rate_b: float, discordance: float | None = None) -> tuple[float, float]:
+    """(P(only A succeeds), P(only B succeeds)) on a pair when A succeeds at ``rate_a`` and B at ``rate_b``;
+    ``discordance``: the share of pairs on which exactly one succeeds, None taking A and B as independent
+    given the trial, rate_a (1 - rate_b) + rate_b (1 - rate_a)."""
+    gap = rate_a - rate_b
+    psi = rate_a * (1 - rate_b) + rate_b * (1 - rate_a) if discordance is None else discordance
+    if not abs(gap) <= psi <= 1:
+        raise ValueError(f"the discordance {psi} must lie between the gap {abs(gap)} and 1")
+    return (psi + gap) / 2, (psi - gap) / 2
 
 
 def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: float = 0.05,
@@ -90,16 +106,10 @@ def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: flo
     succeeds; None takes A and B as independent given the trial, rate_a (1 - rate_b) + rate_b (1 - rate_a),
     the most discordance those rates allow short of negative correlation, so the count is conservative
     for policies that fail on the same hard trials. None when ``limit`` trials do not reach it."""
-    import numpy as np
-    from scipy.stats import binom
-
-    gap = rate_a - rate_b
-    if not gap > 0:
+    if not rate_a > rate_b:
         raise ValueError(f"A must be ahead of B to plan a test of A > B; got {rate_a} and {rate_b}")
-    psi = rate_a * (1 - rate_b) + rate_b * (1 - rate_a) if discordance is None else discordance
-    if not gap <= psi <= 1:
-        raise ValueError(f"the discordance {psi} must lie between the gap {gap} and 1")
-    p_only_a = (psi + gap) / 2
+    p_only_a, p_only_b = discordant_split(rate_a, rate_b, discordance)
+    psi = p_only_a + p_only_b
     # The exact power is not monotone in n (a discrete test), so every n is tried from 1: the first that
     # reaches the goal is the fewest. The rejection probability given d discordant pairs does not depend
     # on n, so it is computed once, over blocks that grow as the search goes on.
@@ -108,7 +118,7 @@ def pairs_for_power(rate_a: float, rate_b: float, power: float = 0.8, alpha: flo
         if reject is None or len(reject) <= n:
             size = min(max(size, 2 * n), limit)
             reject = _reject_given_discordant(size, p_only_a / psi, alpha)
-        if float(np.sum(binom.pmf(np.arange(n + 1), n, psi) * reject[: n + 1])) >= power:
+        if _power(reject, n, psi) >= power:
             return n
         n += 1
     return None

@@ -13,8 +13,8 @@ from pathlib import Path
 
 from unidex_bench.evaluation.compare import compare_records, records_device
 from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, the paper's name, its macro)
-from unidex_bench.evaluation.stats import (holm_adjusted, paired_difference_interval, paired_exact_power,
-                                           paired_exact_test, pairs_for_power, wilson_interval)
+from unidex_bench.evaluation.stats import (discordant_split, holm_adjusted, paired_difference_interval,
+                                           paired_exact_power, paired_exact_test, pairs_for_power, wilson_interval)
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.reproduction.scales import baseline_label
 from unidex_bench.runs.records import load_records
@@ -290,8 +290,7 @@ def preregistration(scale) -> list[str]:
                          scale.eval_trials_generalist) * scale.eval_seeds
         pairs = n_seeds * per_object * len(scale.objects)
         ra, rb = paper[a] / 100, paper[b] / 100
-        psi = ra * (1 - rb) + rb * (1 - ra)
-        split = ((psi + ra - rb) / 2, (psi - ra + rb) / 2)
+        split = discordant_split(ra, rb)
         lines.append(f"| {claim} | {n_seeds} | {pairs} | {paired_exact_power(*split, pairs):.2f} | "
                      f"{paired_exact_power(*split, pairs, 0.05 / family):.2f} | {pairs_for_power(ra, rb)} |")
     return lines + [""]
