@@ -239,9 +239,9 @@ def report_table() -> str:
         lines += [f"## {obj}", "", "| arm | seeds | last (per seed) | best snapshot - last | replay | "
                   "training success first -> last | last - control [95%] | p | minutes (per seed) |",
                   "|---|---|---|---|---|---|---|---|---|"]
+        kept = {arm: {seed: kept_summary(obj, seed, arm) for seed in SEEDS} for arm in ARMS}  # each run read once
         for arm in ARMS:
-            runs = {seed: kept_summary(obj, seed, arm) for seed in SEEDS}
-            runs = {seed: r for seed, r in runs.items() if r is not None}
+            runs = {seed: r for seed, r in kept[arm].items() if r is not None}
             if not runs:
                 lines.append(f"| {arm} | 0 of {len(SEEDS)} | to run | | | | | | |")
                 continue
@@ -251,7 +251,7 @@ def report_table() -> str:
                      per_seed(lambda r: f"{r['best_count'] - r['last_count']:+d}"),
                      per_seed(lambda r: f"{r['replay']}/{r['trials']}"),
                      per_seed(lambda r: f"{_fmt(r['train_first'])} -> {_fmt(r['train_last'])}")]
-            controls = {seed: kept_summary(obj, seed, "control") for seed in runs}
+            controls = {seed: kept["control"][seed] for seed in runs}
             shared = [seed for seed, c in controls.items() if c is not None]
             if arm == "control" or not shared:
                 cells += ["-", "-"]
