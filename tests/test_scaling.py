@@ -101,9 +101,19 @@ def test_a_point_trained_again_on_a_fresh_machine_is_selected_afresh_and_scores_
     (archive / "manifests" / "evaluation" / f"{gone}.json").unlink()
     for f in (archive / "files" / "evaluation").rglob(f"{gone}.*"):
         f.unlink()
+    demos = (archive / "manifests" / "demonstrations" / f"{OBJ}.json").read_text()
     fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
     fresh.run(only_points=[label])
     assert (fresh.out / "runs" / label / "model.safetensors").is_file()
+    # the demonstrations were rebuilt from the archived kept seeds, the same bits, and the archive's
+    # manifest (the collection's commit and counts) stands as it was
+    from unidex_bench.specialists.collect import trajectories_sha256
+
+    rebuilt = fresh.finished("demonstrations", OBJ)["outputs"]
+    assert rebuilt["regenerated"]["same_as_recorded"] and rebuilt["kept_seeds"] == curve.finished(
+        "demonstrations", OBJ)["outputs"]["kept_seeds"]
+    assert trajectories_sha256(fresh.out / "dataset" / OBJ) == trajectories_sha256(curve.out / "dataset" / OBJ)
+    assert (archive / "manifests" / "demonstrations" / f"{OBJ}.json").read_text() == demos
     # the other machine's selection records went aside, and the checkpoints trained here were scored
     assert list((fresh.out / "stale" / "runs" / label).glob("selection.stale-*"))
     assert (fresh.out / "runs" / label / "selected" / "model.safetensors").is_file()
@@ -146,3 +156,24 @@ def test_a_teacher_is_found_by_its_sha256_exactly_or_refused(monkeypatch, tmp_pa
     # the cpu scale's teachers are the published reproduction's specialists, by sha256
     teachers = ScalingCurve(get_scale("cpu"), tmp_path, progress=False).teachers()
     assert len(teachers) == 10 and all(len(t["sha256"]) == 64 for t in teachers.values())
+
+
+def test_a_rebuild_that_differs_from_the_recorded_hashes_goes_aside_and_the_object_is_collected_afresh(curve, tmp_path):
+    """Another processor's bits: the rebuilt trajectories do not match the archived prefix hashes, so they
+    are not taken for the recorded collection; the object is collected (and verified) again."""
+    import shutil
+
+    archive = tmp_path / "archive"
+    shutil.copytree(curve.archive, archive)
+    path = archive / "manifests" / "demonstrations" / f"{OBJ}.json"
+    m = json.loads(path.read_text())
+    m["outputs"]["prefix_sha256"]["1"] = "0" * 64  # as another processor's collection would have recorded
+    path.write_text(json.dumps(m))
+    fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
+    job = fresh.jobs("demonstrations")[0]
+    fresh.run_job(job)
+    assert (fresh.out / "stale" / "dataset" / f"{OBJ}.regenerated-different").is_dir()
+    collected = fresh.finished("demonstrations", OBJ)["outputs"]
+    assert "regenerated" not in collected and collected["candidates"] >= 2
+    assert collected["prefix_sha256"] == curve.finished("demonstrations", OBJ)["outputs"]["prefix_sha256"]
+    assert json.loads(path.read_text())["outputs"]["prefix_sha256"]["1"] != "0" * 64  # the archive has the new one

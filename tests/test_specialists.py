@@ -10,7 +10,8 @@ import torch
 from unidex_bench.baselines.dataset import DemonstrationDataset, split_value
 from unidex_bench.evaluation.submission import load_policy
 from unidex_bench.specialists.collect import (
-    COLLECT_SEED_BASE, CollectConfig, VerificationConfig, collect_object, kept_seeds, verify, write_card,
+    COLLECT_SEED_BASE, CollectConfig, RegenerationDiverged, VerificationConfig, collect_object, kept_seeds,
+    regenerate_object, trajectories_sha256, verify, write_card,
 )
 from unidex_bench.specialists.config import SpecialistConfig
 from unidex_bench.specialists.curves import read_progress
@@ -289,6 +290,29 @@ def test_interrupted_collection_resumes_without_duplicates_or_losses(dataset_dir
     # a finished collection asked again does nothing
     again = collect_object(OBJ, "reference_replay", out, CollectConfig(per_object=2, references=REPLAY_SET), progress=False)
     assert again["candidates"] == summary["candidates"]
+
+
+def test_the_kept_seeds_rebuild_the_same_trajectories_without_the_rejected_candidates_or_verification(
+        dataset_dir, tmp_path, monkeypatch):
+    import unidex_bench.specialists.collect as collect
+
+    out, _, summary = dataset_dir
+    seeds = summary["kept_seeds"]
+    assert seeds == kept_seeds(out / OBJ)
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, references=REPLAY_SET)
+    rebuilt = regenerate_object(OBJ, "reference_replay", tmp_path / "rebuilt", seeds, cfg, progress=False)
+    assert rebuilt["kept_seeds"] == seeds and rebuilt["kept"] == 2
+    assert trajectories_sha256(tmp_path / "rebuilt" / OBJ) == trajectories_sha256(out / OBJ)
+    # a kept seed that fails when rolled out again (another processor's bits) stops the rebuild, keeping
+    # what came before it, and a folder that holds other seeds is refused
+    rollout = collect.RolloutEnv.run
+    monkeypatch.setattr(collect.RolloutEnv, "run", lambda self, policy, seed, *a, **kw:
+                        (False, None) if seed == seeds[1] else rollout(self, policy, seed, *a, **kw))
+    with pytest.raises(RegenerationDiverged, match=f"kept seed {seeds[1]} fails"):
+        regenerate_object(OBJ, "reference_replay", tmp_path / "diverged", seeds, cfg, progress=False)
+    assert kept_seeds(tmp_path / "diverged" / OBJ) == seeds[:1]
+    with pytest.raises(ValueError, match="not a prefix"):
+        regenerate_object(OBJ, "reference_replay", tmp_path / "diverged", seeds[1:], cfg, progress=False)
 
 
 def test_a_regenerated_dataset_card_names_the_objects_whose_trajectories_differ(dataset_dir, tmp_path):

@@ -21,9 +21,12 @@ object, each point trained for the same number of gradient steps, so that more d
   grasp modes, and each point's compute.
 
 A point runs start to finish (train, select, evaluate, modes) before the next starts: a trained checkpoint
-stays out of the archive, so a run that moves between machines loses the point in progress (and, for
-the points still to run, the demonstrations, collected again on the new machine: the same bits on the
-same processor model); the records, selections and mode counts it archives are what the report reads.
+stays out of the archive, so a run that moves between machines loses the point in progress. The
+demonstrations stay out of it too (gigabytes), but each object's archived manifest names its kept seeds
+and its prefix hashes: the new machine rebuilds them from the seeds (one rollout per kept trajectory,
+no verification rollouts), and takes them for the recorded collection only where every hash comes out
+the same (the same processor model); otherwise it collects that object afresh. The records,
+selections and mode counts it archives are what the report reads.
 A point trained again on another machine is selected afresh, and its selection's key names the trained
 weights, so new weights re-run its evaluations too. Jobs, keys, manifests and the
 archive are ``jobs.JobRunner``'s, as for ``reproduce``.
@@ -32,6 +35,7 @@ archive are ``jobs.JobRunner``'s, as for ``reproduce``.
 from __future__ import annotations
 
 import json
+import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
@@ -239,11 +243,31 @@ class ScalingCurve(JobRunner):
             inputs = dict(teacher=identity["teachers"][o], references=self._references_sha([o]),
                           task_version=s.task_version, verification_rollouts=s.verification_rollouts)
             kept_per_min = self.rates["kept_per_min_at_full_success"] / 2 * 0.6  # a teacher keeps ~60% of candidates
-            jobs.append(Job("demonstrations", o, inputs, _collect,
-                            (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
-                             s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress),
-                            paths=(f"dataset/{o}",), projected_s=60 * n / kept_per_min))
+            job = Job("demonstrations", o, inputs, _collect, paths=(f"dataset/{o}",), projected_s=60 * n / kept_per_min)
+            # a collection recorded under these inputs (here or in the archive) with its kept seeds: a machine
+            # without its files rebuilds them from the seeds, about one rollout per kept trajectory
+            recorded = self.current(job)
+            recorded = recorded["outputs"] if recorded and len(recorded["outputs"].get("kept_seeds") or ()) >= n else None
+            if recorded is not None:
+                job.projected_s = 60 * n / (self.rates["kept_per_min_at_full_success"] / 2 * 6)
+            job.args = (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
+                        s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress,
+                        recorded)
+            jobs.append(job)
         return jobs
+
+    def finish_job(self, job: Job, outputs: dict, wall_s: float) -> dict:
+        if job.stage != "demonstrations" or not outputs.get("regenerated"):
+            return super().finish_job(job, outputs, wall_s)
+        # rebuilt from the recorded collection's kept seeds, the same bits: that collection's manifest
+        # (its commit, counts and wall) stands, here with the rebuild noted; the archive keeps it as it was
+        recorded = self.current(job)
+        manifest = dict(recorded, outputs=dict(recorded["outputs"], regenerated=outputs["regenerated"]))
+        atomic_write_text(self.manifest_path(job), json.dumps(manifest, indent=1, default=str))
+        self.manifest_path(job, started=True).unlink(missing_ok=True)
+        self.log(f"[demonstrations] {job.name}: rebuilt from the {len(recorded['outputs']['kept_seeds'])} recorded kept seeds "
+                 f"in {outputs['regenerated']['wall_s'] / 60:.1f} min, the same trajectories as collected")
+        return manifest["outputs"]
 
     def is_done(self, job: Job) -> bool:
         if not super().is_done(job):
@@ -474,17 +498,46 @@ def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]
 
 # ---- what the jobs do (module level: collection runs them in worker processes) -------------------------
 def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_object: int, max_candidates: int,
-             references: str, task_version: int, rollouts: int, counts: list, progress: bool) -> dict:
-    """Collect, and record the content sha256 of each point's first N (``counts``): a published dataset of
-    the same teachers can be compared with the prefix it should equal."""
+             references: str, task_version: int, rollouts: int, counts: list, progress: bool,
+             recorded: dict | None = None) -> dict:
+    """Collect, and record the kept seeds and the content sha256 of each point's first N (``counts``): a
+    published dataset of the same teachers can be compared with the prefix it should equal.
+
+    ``recorded``: the outputs of a collection under the same inputs (another machine's): its kept seeds
+    are rolled out again and, where every recorded prefix hash comes out the same, returned with
+    ``regenerated`` added; otherwise (another processor's bits) the rebuilt folder goes aside and the
+    object is collected afresh, verification and all."""
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object
+    from unidex_bench.specialists.collect import (
+        CollectConfig, RegenerationDiverged, VerificationConfig, collect_object, kept_seeds, regenerate_object,
+        trajectories_sha256,
+    )
+    from unidex_bench.utils.provenance import cpu_model
 
     cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references,
                         task_version=task_version, verification=VerificationConfig(rollouts=rollouts))
     policy = _teacher_dir(dict(spec=spec, sha256=sha256))
-    from unidex_bench.specialists.collect import trajectories_sha256
-
+    folder = Path(dataset) / object_id
+    if recorded is not None:
+        have = kept_seeds(folder) if folder.is_dir() else []
+        try:
+            if have != recorded["kept_seeds"][:len(have)]:  # left by a collection that kept other seeds
+                raise RegenerationDiverged(f"{object_id}: {folder} holds other kept seeds than the recorded collection")
+            rebuilt = regenerate_object(object_id, policy, dataset, recorded["kept_seeds"][:per_object], cfg,
+                                        progress=progress, load_policy=load_policy)
+            differ = [n for n, h in sorted(recorded["prefix_sha256"].items(), key=lambda kv: int(kv[0]))
+                      if int(n) <= per_object and trajectories_sha256(folder, int(n)) != h]
+            why = f"its first {differ[0]} differ from the recorded hash" if differ else None
+        except RegenerationDiverged as e:
+            rebuilt, why = None, str(e)
+        if why is None:
+            return dict(recorded, regenerated=dict(wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model(),
+                                                   same_as_recorded=True))
+        aside = Path(dataset).parent / "stale" / "dataset" / f"{object_id}.regenerated-different"
+        aside.parent.mkdir(parents=True, exist_ok=True)
+        shutil.rmtree(aside, ignore_errors=True)
+        folder.rename(aside)
+        print(f"{object_id}: rebuilt from the recorded kept seeds, {why}; moved aside to {aside}, collecting afresh")
     summary = collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
     if summary["kept"] < per_object:
         raise ValueError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "

@@ -208,15 +208,9 @@ def trajectories_sha256(folder: Path, limit: int | None = None) -> str:
     return digest.hexdigest()
 
 
-def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
-                   progress: bool = True, on_kept: Callable[[int], None] | None = None,
-                   load_policy: Callable | None = None) -> dict:
-    """Collect until ``cfg.per_object`` trajectories of ``object_id`` are kept; resumes from ``out``.
-
-    ``load_policy(spec)`` turns the spec into a policy (the command line passes the evaluator's loader,
-    which knows checkpoints, entry points and servers); without it only built-in names are known."""
-    from tqdm import tqdm
-
+def _open_collection(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig, load_policy: Callable | None):
+    """What collecting and regenerating both start with: the object's folder (its shards validated), the
+    specialist, and the reference set, checked against what the folder already holds."""
     from unidex_bench.evaluation.policy import BUILTIN
 
     if load_policy is None:
@@ -234,11 +228,6 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
     folder = Path(out) / object_id
     folder.mkdir(parents=True, exist_ok=True)
     metas = [s.validate() for s in shards(folder)]  # a corrupt shard is named before any work is done
-    state_path = folder / "collection_state.json"
-    state = CollectionState.load(state_path)
-    kept = kept_seeds(folder)
-    if kept:  # a kill after a shard write and before the state write: the shards win
-        state.next_candidate = max(state.next_candidate, max(kept) - COLLECT_SEED_BASE + 1)
     policy = load_policy(policy_spec)
     if policy.control_mode != "pd_wrist_fingertip_residual" or policy.obs_mode != "state":
         raise ValueError(f"{policy_spec!r} is a {policy.obs_mode}/{policy.control_mode} policy; collection rolls out "
@@ -253,12 +242,41 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
             raise ValueError(f"{folder} holds trajectories collected on task version {collected_task_version(meta)}, "
                              f"not {cfg.task_version}; collect into another --out, or pass --task-version "
                              f"{collected_task_version(meta)}")
+    source = dict(policy=policy_spec, policy_name=policy.name, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
+    return folder, policy, references, source
+
+
+def _keep(folder: Path, ep: Episode, env: RolloutEnv, cfg: CollectConfig, description: str, kept: list[int]) -> None:
+    """Append a kept episode to the object's shards (sealing a full one) and its seed to ``kept``."""
+    shard = Shard(folder / f"shard_{len(kept) // cfg.shard_size:03d}.h5")
+    shard.append(ep, env_info(env.env_kwargs), "rl", description, TARGET_CONTROL_MODE)
+    kept.append(ep.seed)
+    if len(kept) % cfg.shard_size == 0:
+        shard.seal()  # full: its parts become the one ManiSkill .h5
+
+
+def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
+                   progress: bool = True, on_kept: Callable[[int], None] | None = None,
+                   load_policy: Callable | None = None) -> dict:
+    """Collect until ``cfg.per_object`` trajectories of ``object_id`` are kept; resumes from ``out``.
+
+    ``load_policy(spec)`` turns the spec into a policy (the command line passes the evaluator's loader,
+    which knows checkpoints, entry points and servers); without it only built-in names are known. The
+    summary names the kept seeds in order (``kept_seeds``), from which ``regenerate_object`` rebuilds
+    the same trajectories without the rejected candidates and the verification rollouts."""
+    from tqdm import tqdm
+
+    folder, policy, references, source = _open_collection(object_id, policy_spec, out, cfg, load_policy)
+    state_path = folder / "collection_state.json"
+    state = CollectionState.load(state_path)
+    kept = kept_seeds(folder)
+    if kept:  # a kill after a shard write and before the state write: the shards win
+        state.next_candidate = max(state.next_candidate, max(kept) - COLLECT_SEED_BASE + 1)
     references_info = reference_set_info([object_id], references)
     max_candidates = cfg.max_candidates or 20 * cfg.per_object
     env = RolloutEnv(object_id, references, cfg.task_version)
     bar = tqdm(total=cfg.per_object, initial=min(len(kept), cfg.per_object), desc=f"collect {object_id}",
                disable=not progress)
-    source = dict(policy=policy_spec, policy_name=policy.name, checkpoint_sha256=getattr(policy, "checkpoint_sha256", None))
     t0, wall0 = time.monotonic(), state.wall_s
     try:
         while len(kept) < cfg.per_object and state.next_candidate < max_candidates:
@@ -269,12 +287,8 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
                             cfg.verification.rollouts)
             if result.admitted:
                 ep.info.update(verification=asdict(result), source=source)
-                shard = Shard(folder / f"shard_{len(kept) // cfg.shard_size:03d}.h5")
-                shard.append(ep, env_info(env.env_kwargs), "rl", f"verified rollouts of {policy.name} "
-                             f"({cfg.verification.rollouts} verification rollouts)", TARGET_CONTROL_MODE)
-                kept.append(seed)
-                if len(kept) % cfg.shard_size == 0:
-                    shard.seal()  # full: its parts become the one ManiSkill .h5
+                _keep(folder, ep, env, cfg, f"verified rollouts of {policy.name} ({cfg.verification.rollouts} "
+                      "verification rollouts)", kept)
                 bar.update(1)
             state.next_candidate += 1
             state.candidates += 1
@@ -295,7 +309,52 @@ def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConf
         print(f"{object_id}: only {len(kept)} of {cfg.per_object} kept after {state.candidates} candidates "
               f"(max_candidates {max_candidates})")
     return dict(object_id=object_id, kept=len(kept), **asdict(state), source=source, references=references_info,
-                task_version=cfg.task_version)
+                task_version=cfg.task_version, kept_seeds=kept)
+
+
+class RegenerationDiverged(RuntimeError):
+    """A recorded kept seed did not succeed when rolled out again: this processor computes other bits
+    than the one that collected it, and the seed list no longer names verified trajectories."""
+
+
+def regenerate_object(object_id: str, policy_spec: str, out: Path, seeds: list[int], cfg: CollectConfig = CollectConfig(),
+                      progress: bool = True, load_policy: Callable | None = None) -> dict:
+    """Rebuild an object's kept trajectories from the seeds a collection kept (its summary's
+    ``kept_seeds``, in order): each seed rolled out once, recorded, without the rejected candidates and
+    the verification rollouts, which decided only which seeds to keep (a rollout is a function of its
+    seed, so the same processor model gives the same bits). Resumes from ``out``. Whether the result is
+    the recorded collection is for the caller to check with ``trajectories_sha256`` against its hashes:
+    PhysX on another processor model may compute other bits, and a seed that then fails raises
+    ``RegenerationDiverged`` (collect instead). Returns dict(object_id, kept, kept_seeds, wall_s)."""
+    from tqdm import tqdm
+
+    folder, policy, references, source = _open_collection(object_id, policy_spec, out, cfg, load_policy)
+    seeds = [int(s) for s in seeds]
+    kept = kept_seeds(folder)
+    if kept != seeds[:len(kept)]:
+        raise ValueError(f"{folder} holds seeds {kept[:5]}... that are not a prefix of the seeds to regenerate "
+                         f"{seeds[:5]}...; regenerate into an empty folder")
+    env = RolloutEnv(object_id, references, cfg.task_version)
+    bar = tqdm(total=len(seeds), initial=len(kept), desc=f"regenerate {object_id}", disable=not progress)
+    t0 = time.monotonic()
+    try:
+        for seed in seeds[len(kept):]:
+            ok, ep = env.run(policy, seed, record=True, stop_when_decided=cfg.stop_when_decided)
+            if not ok:
+                raise RegenerationDiverged(
+                    f"{object_id}: kept seed {seed} fails when rolled out again on this processor; its "
+                    "trajectories differ from the recorded collection's: collect them instead")
+            # not verified again here: the recorded collection admitted this seed
+            ep.info.update(verification=dict(admitted=True, regenerated_from_kept_seeds=True), source=source)
+            _keep(folder, ep, env, cfg, f"regenerated verified rollouts of {policy.name} (the kept seeds of a "
+                  f"collection with {cfg.verification.rollouts} verification rollouts)", kept)
+            bar.update(1)
+    finally:
+        bar.close()
+        env.close()
+    for s in shards(folder):
+        s.seal()
+    return dict(object_id=object_id, kept=len(kept), kept_seeds=kept, wall_s=time.monotonic() - t0)
 
 
 def _compare_with(previous: dict, rows: list[dict], cpu: str) -> dict:
