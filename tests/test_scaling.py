@@ -105,15 +105,20 @@ def test_a_point_trained_again_on_a_fresh_machine_is_selected_afresh_and_scores_
     fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
     fresh.run(only_points=[label])
     assert (fresh.out / "runs" / label / "model.safetensors").is_file()
-    # the demonstrations were rebuilt from the archived kept seeds, the same bits, and the archive's
-    # manifest (the collection's commit and counts) stands as it was
-    from unidex_bench.specialists.collect import trajectories_sha256
+    # the demonstrations the point trains on (its first 1 per object) were rebuilt from the archived kept
+    # seeds, the same bits, and the archive's manifest (the collection's commit and counts) stands as it was
+    from unidex_bench.specialists.collect import kept_seeds, trajectories_sha256
 
     rebuilt = fresh.finished("demonstrations", OBJ)["outputs"]
-    assert rebuilt["regenerated"]["same_as_recorded"] and rebuilt["kept_seeds"] == curve.finished(
-        "demonstrations", OBJ)["outputs"]["kept_seeds"]
-    assert trajectories_sha256(fresh.out / "dataset" / OBJ) == trajectories_sha256(curve.out / "dataset" / OBJ)
+    assert rebuilt["regenerated"]["same_as_recorded"] and rebuilt["regenerated"]["kept"] == 1
+    assert kept_seeds(fresh.out / "dataset" / OBJ) == kept_seeds(curve.out / "dataset" / OBJ)[:1]
+    assert trajectories_sha256(fresh.out / "dataset" / OBJ) == trajectories_sha256(curve.out / "dataset" / OBJ, 1)
     assert (archive / "manifests" / "demonstrations" / f"{OBJ}.json").read_text() == demos
+    # a point on more of them rebuilds the rest, resuming
+    assert not all(fresh.is_done(j) for j in fresh._demonstrations_jobs(2))
+    fresh.run_job(fresh._demonstrations_jobs(2)[0])
+    assert fresh.kept_here(OBJ) == 2
+    assert trajectories_sha256(fresh.out / "dataset" / OBJ) == trajectories_sha256(curve.out / "dataset" / OBJ)
     # the other machine's selection records went aside, and the checkpoints trained here were scored
     assert list((fresh.out / "stale" / "runs" / label).glob("selection.stale-*"))
     assert (fresh.out / "runs" / label / "selected" / "model.safetensors").is_file()

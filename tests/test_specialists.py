@@ -299,9 +299,13 @@ def test_the_kept_seeds_rebuild_the_same_trajectories_without_the_rejected_candi
     out, _, summary = dataset_dir
     seeds = summary["kept_seeds"]
     assert seeds == kept_seeds(out / OBJ)
-    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=1, references=REPLAY_SET)
+    cfg = CollectConfig(per_object=2, verification=VerificationConfig(rollouts=1), shard_size=2, references=REPLAY_SET)
+    # the first, finished (its shard sealed short of full), then resumed to both: another shard layout
+    # than the collection's, the same trajectories
+    regenerate_object(OBJ, "reference_replay", tmp_path / "rebuilt", seeds[:1], cfg, progress=False)
     rebuilt = regenerate_object(OBJ, "reference_replay", tmp_path / "rebuilt", seeds, cfg, progress=False)
     assert rebuilt["kept_seeds"] == seeds and rebuilt["kept"] == 2
+    assert [len(s.episodes()) for s in shards(tmp_path / "rebuilt" / OBJ)] == [1, 1]
     assert trajectories_sha256(tmp_path / "rebuilt" / OBJ) == trajectories_sha256(out / OBJ)
     # a kept seed that fails when rolled out again (another processor's bits) stops the rebuild, keeping
     # what came before it, and a folder that holds other seeds is refused

@@ -234,8 +234,10 @@ class ScalingCurve(JobRunner):
         return [*self._demonstrations_jobs(), *self._reference_jobs(),
                 *[j for p in self.points() for j in self.point_jobs(p)], self._report_job()]
 
-    def _demonstrations_jobs(self) -> list[Job]:
-        s, n = self.scale, max(self.scale.per_object)
+    def _demonstrations_jobs(self, per_object: int | None = None) -> list[Job]:
+        """Each object's collection, asked for ``per_object`` trajectories (default the largest count; the
+        count is not an input, so asking more later resumes the same job)."""
+        s, n = self.scale, per_object or max(self.scale.per_object)
         identity = self._data_identity()
         jobs = []
         for o, teacher in self.teachers().items():
@@ -247,9 +249,12 @@ class ScalingCurve(JobRunner):
             # a collection recorded under these inputs (here or in the archive) with its kept seeds: a machine
             # without its files rebuilds them from the seeds, about one rollout per kept trajectory
             recorded = self.current(job)
-            recorded = recorded["outputs"] if recorded and len(recorded["outputs"].get("kept_seeds") or ()) >= n else None
+            # (and a hash of exactly the first n, so that the whole rebuild is checked against the record)
+            recorded = recorded["outputs"] if recorded and len(recorded["outputs"].get("kept_seeds") or ()) >= n and \
+                str(n) in recorded["outputs"].get("prefix_sha256", {}) else None
             if recorded is not None:
                 job.projected_s = 60 * n / (self.rates["kept_per_min_at_full_success"] / 2 * 6)
+            # (args[4], the count asked, is what ``is_done`` compares with the count on this machine)
             job.args = (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
                         s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress,
                         recorded)
@@ -265,19 +270,25 @@ class ScalingCurve(JobRunner):
         manifest = dict(recorded, outputs=dict(recorded["outputs"], regenerated=outputs["regenerated"]))
         atomic_write_text(self.manifest_path(job), json.dumps(manifest, indent=1, default=str))
         self.manifest_path(job, started=True).unlink(missing_ok=True)
-        self.log(f"[demonstrations] {job.name}: rebuilt from the {len(recorded['outputs']['kept_seeds'])} recorded kept seeds "
-                 f"in {outputs['regenerated']['wall_s'] / 60:.1f} min, the same trajectories as collected")
+        self.log(f"[demonstrations] {job.name}: the first {outputs['regenerated']['kept']} rebuilt from the recorded kept "
+                 f"seeds in {outputs['regenerated']['wall_s'] / 60:.1f} min, the same trajectories as collected")
         return manifest["outputs"]
 
     def is_done(self, job: Job) -> bool:
         if not super().is_done(job):
             return False
-        if job.stage == "demonstrations":  # collected under these inputs, and as many as the scale asks
-            return self.finished(job.stage, job.name)["outputs"]["kept"] >= max(self.scale.per_object)
+        if job.stage == "demonstrations":  # collected under these inputs, and as many here as asked
+            return self.kept_here(job.name) >= job.args[4]
         return True
 
-    def _dataset_ready(self) -> bool:
-        return all(self.is_done(j) for j in self._demonstrations_jobs())
+    def kept_here(self, object_id: str) -> int:
+        """How many of an object's demonstrations this machine holds, by its manifest: the collection's
+        count, or as many as a rebuild from the recorded kept seeds has made."""
+        outputs = self.finished("demonstrations", object_id)["outputs"]
+        return outputs["regenerated"]["kept"] if "regenerated" in outputs else outputs["kept"]
+
+    def _dataset_ready(self, per_object: int | None = None) -> bool:
+        return all(self.is_done(j) for j in self._demonstrations_jobs(per_object))
 
     def point_jobs(self, point: Point) -> list[Job]:
         s, label = self.scale, self.label(point)
@@ -289,7 +300,7 @@ class ScalingCurve(JobRunner):
         train = Job("training", label, dict(config=cfg, data=self._data_identity()), _train,
                     (cfg, self.out, rel, self.progress), paths=(rel,),
                     projected_s=cfg["train"]["steps"] * cfg["train"]["batch_size"] / samples_per_s,
-                    waits_for=None if self._dataset_ready() else "demonstrations")
+                    waits_for=None if self._dataset_ready(point.per_object) else "demonstrations")
         checkpoints = cfg["train"]["steps"] // s.snapshot_every if s.snapshot_every else 1
         settings = 2 if cfg["family"] == "act" else 1
         trained = self.current(train)  # the weights it selects among (a retrain with other bits re-keys it)
@@ -392,7 +403,10 @@ class ScalingCurve(JobRunner):
         todo = [p for label, p in labels.items() if not only_points or label in only_points]
         needed = [p for p in todo if not self.results_done(p)]
         if needed or not all(self.is_done(j) for j in self._reference_jobs()):
-            demos = [j for j in self._demonstrations_jobs() if not self.is_done(j)]
+            # as many per object as the points to run train on: a machine rebuilding from the recorded
+            # kept seeds makes only those (a 30-per-object point needs 300 rollouts, not 2,000)
+            wanted = max(p.per_object for p in needed) if needed else None
+            demos = [j for j in self._demonstrations_jobs(wanted) if not self.is_done(j)]
             if needed and demos:
                 self.log(f"[demonstrations] {len(demos)} objects to collect")
                 if len(demos) > 1 and self.scale.workers > 1:
@@ -531,7 +545,7 @@ def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_o
         except RegenerationDiverged as e:
             rebuilt, why = None, str(e)
         if why is None:
-            return dict(recorded, regenerated=dict(wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model(),
+            return dict(recorded, regenerated=dict(kept=rebuilt["kept"], wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model(),
                                                    same_as_recorded=True))
         aside = Path(dataset).parent / "stale" / "dataset" / f"{object_id}.regenerated-different"
         aside.parent.mkdir(parents=True, exist_ok=True)
@@ -542,7 +556,8 @@ def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_o
     if summary["kept"] < per_object:
         raise ValueError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
                          "the teacher admits too few (raise the scale's max_candidates_per_kept)")
-    summary["prefix_sha256"] = {str(n): trajectories_sha256(Path(dataset) / object_id, n) for n in counts}
+    # (only the counts collected: a collection asked for fewer than the largest count has no longer prefix)
+    summary["prefix_sha256"] = {str(n): trajectories_sha256(folder, n) for n in counts if n <= summary["kept"]}
     return summary
 
 

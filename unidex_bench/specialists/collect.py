@@ -247,12 +247,19 @@ def _open_collection(object_id: str, policy_spec: str, out: Path, cfg: CollectCo
 
 
 def _keep(folder: Path, ep: Episode, env: RolloutEnv, cfg: CollectConfig, description: str, kept: list[int]) -> None:
-    """Append a kept episode to the object's shards (sealing a full one) and its seed to ``kept``."""
-    shard = Shard(folder / f"shard_{len(kept) // cfg.shard_size:03d}.h5")
-    shard.append(ep, env_info(env.env_kwargs), "rl", description, TARGET_CONTROL_MODE)
+    """Append a kept episode to the object's last open shard, or a new one (sealing a full one), and its
+    seed to ``kept``. A sealed shard that is not full (a finished collection of fewer, resumed to more)
+    is left as it is: the episodes' order, not their files, is the dataset (``trajectories_sha256``)."""
+    existing = shards(folder)
+    last = existing[-1] if existing else None
+    if last is not None and not last.read_json().get("sealed") and len(last.episodes()) >= cfg.shard_size:
+        last.seal()  # full, but a kill came before its sealing
+    if last is None or last.read_json().get("sealed"):
+        last = Shard(folder / f"shard_{len(existing):03d}.h5")
+    last.append(ep, env_info(env.env_kwargs), "rl", description, TARGET_CONTROL_MODE)
     kept.append(ep.seed)
-    if len(kept) % cfg.shard_size == 0:
-        shard.seal()  # full: its parts become the one ManiSkill .h5
+    if len(last.episodes()) >= cfg.shard_size:
+        last.seal()  # full: its parts become the one ManiSkill .h5
 
 
 def collect_object(object_id: str, policy_spec: str, out: Path, cfg: CollectConfig = CollectConfig(),
