@@ -28,6 +28,9 @@ RATES = dict(
     # verified collection with reference replay (about every candidate kept), kept/min on 2 workers
     # (bench_pipeline_454fb9f.txt: 13.8-15.3); a specialist that succeeds with rate p keeps about p^6
     kept_per_min_at_full_success=14.5,
+    # a kept trajectory rebuilt from its recorded seed (one recorded rollout), kept/min in one of 2 worker
+    # processes (benchmarks/results/rebuild/: 23.2 and 25.9 for the master chef can and the wood block)
+    rebuilt_per_min_per_process=24.0,
     # zoo training, samples/s on 2 cores (leaderboards/baselines/HOW.md: 320,000 samples in 103 min for
     # PCD+Contact, 64,000 in 12 min for State+Contact, 1,024,000 in 33 min for DP, 768,000 in 39 min for BC-T)
     train_samples_per_s=dict(act=52.0, act_state=89.0, diffusion=517.0, bct=328.0),

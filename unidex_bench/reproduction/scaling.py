@@ -253,7 +253,7 @@ class ScalingCurve(JobRunner):
             recorded = recorded["outputs"] if recorded and len(recorded["outputs"].get("kept_seeds") or ()) >= n and \
                 str(n) in recorded["outputs"].get("prefix_sha256", {}) else None
             if recorded is not None:
-                job.projected_s = 60 * n / (self.rates["kept_per_min_at_full_success"] / 2 * 6)
+                job.projected_s = 60 * n / self.rates["rebuilt_per_min_per_process"]
             # (args[4], the count asked, is what ``is_done`` compares with the count on this machine)
             job.args = (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
                         s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress,
