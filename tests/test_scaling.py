@@ -182,3 +182,57 @@ def test_a_rebuild_that_differs_from_the_recorded_hashes_goes_aside_and_the_obje
     assert "regenerated" not in collected and collected["candidates"] >= 2
     assert collected["prefix_sha256"] == curve.finished("demonstrations", OBJ)["outputs"]["prefix_sha256"]
     assert json.loads(path.read_text())["outputs"]["prefix_sha256"]["1"] != "0" * 64  # the archive has the new one
+
+
+def _archived(curve, tmp_path, edit):
+    """A copy of the curve's archive whose demonstrations manifest ``edit`` changes, and a fresh machine on it."""
+    import shutil
+
+    archive = tmp_path / "archive"
+    shutil.copytree(curve.archive, archive)
+    path = archive / "manifests" / "demonstrations" / f"{OBJ}.json"
+    m = json.loads(path.read_text())
+    edit(m["outputs"])
+    path.write_text(json.dumps(m))
+    return ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None), path
+
+
+def test_a_record_of_fewer_kept_seeds_is_rebuilt_and_collected_on_from_its_counts(curve, tmp_path):
+    """A collection archived at 1 per object, asked for 2 on a fresh machine: the first is rebuilt from its
+    kept seed and checked against its hash, then collection goes on from the recorded candidate counts,
+    and the result is the same collection as one made at 2 from the start."""
+    from unidex_bench.specialists.collect import COLLECT_SEED_BASE, kept_seeds, trajectories_sha256
+
+    full = curve.finished("demonstrations", OBJ)["outputs"]
+
+    def one(o):
+        o.update(kept=1, kept_seeds=o["kept_seeds"][:1], prefix_sha256={"1": o["prefix_sha256"]["1"]})
+        o["next_candidate"] = o["candidates"] = o["kept_seeds"][0] - COLLECT_SEED_BASE + 1
+
+    fresh, _ = _archived(curve, tmp_path, one)
+    fresh.run_job(fresh._demonstrations_jobs(2)[0])
+    out = fresh.finished("demonstrations", OBJ)["outputs"]
+    assert out["rebuilt_from_kept_seeds"]["kept"] == 1 and "regenerated" not in out
+    assert out["kept_seeds"] == full["kept_seeds"] == kept_seeds(fresh.out / "dataset" / OBJ)
+    assert out["prefix_sha256"] == full["prefix_sha256"]
+    assert (out["next_candidate"], out["candidates"]) == (full["next_candidate"], full["candidates"])
+    assert trajectories_sha256(fresh.out / "dataset" / OBJ) == trajectories_sha256(curve.out / "dataset" / OBJ)
+
+
+def test_a_collection_recorded_without_kept_seeds_is_collected_again_compared_and_kept_beside(curve, tmp_path):
+    """An archived collection from before kept seeds were recorded: a fresh machine collects the object
+    again, and the new manifest (which the archive now holds) keeps the earlier one's record and says
+    which of its prefix hashes came out the same."""
+    fresh, path = _archived(curve, tmp_path, lambda o: o.pop("kept_seeds"))
+    fresh.run_job(fresh._demonstrations_jobs(1)[0])
+    out = fresh.finished("demonstrations", OBJ)["outputs"]
+    earlier = out["earlier_collection"]
+    assert out["kept"] == 1 and earlier["kept"] == 2 and earlier["same_prefixes"] == ["1"]
+    assert earlier["different_prefixes"] == [] and earlier["prefix_sha256"]["2"] == \
+        curve.finished("demonstrations", OBJ)["outputs"]["prefix_sha256"]["2"]
+    archived = json.loads(path.read_text())["outputs"]
+    assert archived["kept_seeds"] == out["kept_seeds"] and archived["earlier_collection"] == earlier
+    # asked for more later, the record of the earlier collection is carried on, and compared again
+    fresh.run_job(fresh._demonstrations_jobs(2)[0])
+    again = fresh.finished("demonstrations", OBJ)["outputs"]["earlier_collection"]
+    assert again["same_prefixes"] == ["1", "2"] and again["kept"] == 2

@@ -247,17 +247,23 @@ class ScalingCurve(JobRunner):
             kept_per_min = self.rates["kept_per_min_at_full_success"] / 2 * 0.6  # a teacher keeps ~60% of candidates
             job = Job("demonstrations", o, inputs, _collect, paths=(f"dataset/{o}",), projected_s=60 * n / kept_per_min)
             # a collection recorded under these inputs (here or in the archive) with its kept seeds: a machine
-            # without its files rebuilds them from the seeds, about one rollout per kept trajectory
-            recorded = self.current(job)
-            # (and a hash of exactly the first n, so that the whole rebuild is checked against the record)
-            recorded = recorded["outputs"] if recorded and len(recorded["outputs"].get("kept_seeds") or ()) >= n and \
-                str(n) in recorded["outputs"].get("prefix_sha256", {}) else None
+            # without its files rebuilds them from the seeds, about one rollout per kept trajectory, and
+            # collects on from there where the record holds fewer than n
+            manifest = self.current(job)
+            prior = manifest["outputs"] if manifest else {}
+            rebuildable = min(n, len(prior.get("kept_seeds") or ()))
+            # (and a hash of exactly the first ones rebuilt, so that the whole rebuild is checked against the record)
+            recorded = prior if rebuildable and str(rebuildable) in prior.get("prefix_sha256", {}) else None
+            # a collection recorded before kept seeds were: what the new one is compared with, and keeps
+            earlier = prior.get("earlier_collection") or (
+                _earlier_record(manifest) if manifest and not prior.get("kept_seeds") else None)
             if recorded is not None:
-                job.projected_s = 60 * n / self.rates["rebuilt_per_min_per_process"]
+                job.projected_s = 60 * rebuildable / self.rates["rebuilt_per_min_per_process"] + \
+                    60 * (n - rebuildable) / kept_per_min
             # (args[4], the count asked, is what ``is_done`` compares with the count on this machine)
             job.args = (o, teacher["spec"], teacher["sha256"], self.out / "dataset", n, s.max_candidates_per_kept * n,
                         s.references, s.task_version, s.verification_rollouts, sorted(s.per_object), self.progress,
-                        recorded)
+                        recorded, earlier)
             jobs.append(job)
         return jobs
 
@@ -511,20 +517,30 @@ def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]
 
 
 # ---- what the jobs do (module level: collection runs them in worker processes) -------------------------
+def _earlier_record(manifest: dict) -> dict:
+    """What a collection's manifest says of it, for the collection that replaces it to be compared with."""
+    o = manifest["outputs"]
+    return dict({k: o[k] for k in ("kept", "candidates", "wall_s", "prefix_sha256") if k in o},
+                commit=manifest.get("code", {}).get("code_commit"), cpu=manifest.get("code", {}).get("cpu"),
+                finished=manifest.get("finished"))
+
+
 def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_object: int, max_candidates: int,
              references: str, task_version: int, rollouts: int, counts: list, progress: bool,
-             recorded: dict | None = None) -> dict:
+             recorded: dict | None = None, earlier: dict | None = None) -> dict:
     """Collect, and record the kept seeds and the content sha256 of each point's first N (``counts``): a
     published dataset of the same teachers can be compared with the prefix it should equal.
 
     ``recorded``: the outputs of a collection under the same inputs (another machine's): its kept seeds
     are rolled out again and, where every recorded prefix hash comes out the same, returned with
-    ``regenerated`` added; otherwise (another processor's bits) the rebuilt folder goes aside and the
-    object is collected afresh, verification and all."""
+    ``regenerated`` added, or, where it kept fewer than ``per_object``, collected on from its counts;
+    otherwise (another processor's bits) the rebuilt folder goes aside and the object is collected
+    afresh, verification and all. ``earlier``: a collection recorded without its kept seeds, which this
+    one replaces: its prefix hashes are compared with this one's and it is kept in ``earlier_collection``."""
     from unidex_bench.evaluation.submission import load_policy
     from unidex_bench.specialists.collect import (
-        CollectConfig, RegenerationDiverged, VerificationConfig, collect_object, kept_seeds, regenerate_object,
-        trajectories_sha256,
+        CollectConfig, CollectionState, RegenerationDiverged, VerificationConfig, collect_object, kept_seeds,
+        regenerate_object, trajectories_sha256,
     )
     from unidex_bench.utils.provenance import cpu_model
 
@@ -532,32 +548,57 @@ def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_o
                         task_version=task_version, verification=VerificationConfig(rollouts=rollouts))
     policy = _teacher_dir(dict(spec=spec, sha256=sha256))
     folder = Path(dataset) / object_id
+    rebuilt = None
     if recorded is not None:
         have = kept_seeds(folder) if folder.is_dir() else []
+        seeds = recorded["kept_seeds"][:per_object]
         try:
-            if have != recorded["kept_seeds"][:len(have)]:  # left by a collection that kept other seeds
+            if have[:len(seeds)] != seeds[:len(have)]:  # left by a collection that kept other seeds
                 raise RegenerationDiverged(f"{object_id}: {folder} holds other kept seeds than the recorded collection")
-            rebuilt = regenerate_object(object_id, policy, dataset, recorded["kept_seeds"][:per_object], cfg,
-                                        progress=progress, load_policy=load_policy)
+            if len(have) < len(seeds):
+                rebuilt = regenerate_object(object_id, policy, dataset, seeds, cfg, progress=progress,
+                                            load_policy=load_policy)
+            # (else here already: collected on this machine, or rebuilt by a run that was interrupted)
             differ = [n for n, h in sorted(recorded["prefix_sha256"].items(), key=lambda kv: int(kv[0]))
-                      if int(n) <= per_object and trajectories_sha256(folder, int(n)) != h]
+                      if int(n) <= len(seeds) and trajectories_sha256(folder, int(n)) != h]
             why = f"its first {differ[0]} differ from the recorded hash" if differ else None
         except RegenerationDiverged as e:
             rebuilt, why = None, str(e)
-        if why is None:
-            return dict(recorded, regenerated=dict(kept=rebuilt["kept"], wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model(),
-                                                   same_as_recorded=True))
-        aside = Path(dataset).parent / "stale" / "dataset" / f"{object_id}.regenerated-different"
-        aside.parent.mkdir(parents=True, exist_ok=True)
-        shutil.rmtree(aside, ignore_errors=True)
-        folder.rename(aside)
-        print(f"{object_id}: rebuilt from the recorded kept seeds, {why}; moved aside to {aside}, collecting afresh")
+        if why is None and len(seeds) >= per_object:
+            return dict(recorded, regenerated=dict(kept=len(seeds), wall_s=round((rebuilt or {}).get("wall_s", 0.0), 1),
+                                                   cpu=cpu_model(), same_as_recorded=True))
+        if why is None:  # the recorded collection kept fewer: collect on from its counts
+            state_path = folder / "collection_state.json"
+            if not state_path.is_file():
+                fields = CollectionState.__dataclass_fields__
+                CollectionState(**{k: recorded[k] for k in fields if k in recorded}).save(state_path)
+            if rebuilt is not None:
+                rebuilt = dict(kept=len(seeds), wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model())
+                print(f"{object_id}: the recorded {len(seeds)} rebuilt from their kept seeds; collecting on to {per_object}")
+        else:
+            aside = Path(dataset).parent / "stale" / "dataset" / f"{object_id}.regenerated-different"
+            aside.parent.mkdir(parents=True, exist_ok=True)
+            shutil.rmtree(aside, ignore_errors=True)
+            folder.rename(aside)
+            rebuilt = None
+            print(f"{object_id}: rebuilt from the recorded kept seeds, {why}; moved aside to {aside}, collecting afresh")
+        earlier = earlier or recorded.get("earlier_collection")
     summary = collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
     if summary["kept"] < per_object:
         raise ValueError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
                          "the teacher admits too few (raise the scale's max_candidates_per_kept)")
     # (only the counts collected: a collection asked for fewer than the largest count has no longer prefix)
     summary["prefix_sha256"] = {str(n): trajectories_sha256(folder, n) for n in counts if n <= summary["kept"]}
+    if rebuilt is not None:
+        summary["rebuilt_from_kept_seeds"] = rebuilt
+    if earlier is not None:
+        both = sorted(set(summary["prefix_sha256"]) & set(earlier.get("prefix_sha256", {})), key=int)
+        same = [n for n in both if summary["prefix_sha256"][n] == earlier["prefix_sha256"][n]]
+        summary["earlier_collection"] = dict(earlier, same_prefixes=same,
+                                             different_prefixes=[n for n in both if n not in same])
+        if len(same) < len(both):
+            print(f"{object_id}: the first {[n for n in both if n not in same][0]} differ from the earlier "
+                  f"collection's (commit {earlier.get('commit')}, cpu {earlier.get('cpu')})")
     return summary
 
 
