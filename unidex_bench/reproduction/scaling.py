@@ -25,7 +25,8 @@ stays out of the archive, so a run that moves between machines loses the point i
 demonstrations stay out of it too (gigabytes), but each object's archived manifest names its kept seeds
 and its prefix hashes: the new machine rebuilds them from the seeds (one rollout per kept trajectory,
 no verification rollouts), and takes them for the recorded collection only where every hash comes out
-the same (the same processor model); otherwise it collects that object afresh. The records,
+the same (the same processor model); otherwise it collects that object afresh. A record of fewer than
+asked is rebuilt and collected on from its counts. The records,
 selections and mode counts it archives are what the report reads.
 A point trained again on another machine is selected afresh, and its selection's key names the trained
 weights, so new weights re-run its evaluations too. Jobs, keys, manifests and the
