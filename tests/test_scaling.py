@@ -210,7 +210,9 @@ def test_a_record_of_fewer_kept_seeds_is_rebuilt_and_collected_on_from_its_count
         o["next_candidate"] = o["candidates"] = o["kept_seeds"][0] - COLLECT_SEED_BASE + 1
 
     fresh, _ = _archived(curve, tmp_path, one)
-    fresh.run_job(fresh._demonstrations_jobs(2)[0])
+    # (the 2-per-object point's demonstrations and nothing else, although its results are archived)
+    fresh.run(only_points=["act_state_contact_2per_object"], demonstrations_only=True)
+    assert not any(fresh.out.rglob("model.safetensors")) and not (fresh.out / "report").exists()
     out = fresh.finished("demonstrations", OBJ)["outputs"]
     assert out["rebuilt_from_kept_seeds"]["kept"] == 1 and "regenerated" not in out
     assert out["kept_seeds"] == full["kept_seeds"] == kept_seeds(fresh.out / "dataset" / OBJ)

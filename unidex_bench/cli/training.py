@@ -156,6 +156,9 @@ def add_commands(sub) -> None:
                     help="once every point is done, copy the report, records and selections into <this>/<scale> "
                     "(e.g. leaderboards/baselines/scaling; only from a clean commit)")
     sc.add_argument("--dry-run", action="store_true", help="print every job and its projected cost")
+    sc.add_argument("--demonstrations-only", action="store_true",
+                    help="make the demonstrations the points (--points, or all) train on, then stop; each object's "
+                    "collection goes into the archive as it finishes, so another machine rebuilds it from the seeds")
     sc.set_defaults(command_handler=_scaling_curve)
 
 
@@ -319,7 +322,8 @@ def _scaling_curve(args) -> int:
 
     signal.signal(signal.SIGTERM, stop)
     try:
-        curve.run(only_points=args.points, publish=args.publish_to is not None)
+        curve.run(only_points=args.points, publish=args.publish_to is not None,
+                  demonstrations_only=args.demonstrations_only)
     except (ValueError, FileNotFoundError) as e:
         raise UserError(str(e)) from None
     print(f"scaling curve {args.scale}: {curve.out} (plan.md, costs.md, report/)")

@@ -391,9 +391,10 @@ class ScalingCurve(JobRunner):
                    paths=(), projected_s=30.0, waits_for=None if report else "report")
 
     # ---- running -------------------------------------------------------------------------------------
-    def run(self, only_points=None, publish: bool = False) -> None:
+    def run(self, only_points=None, publish: bool = False, demonstrations_only: bool = False) -> None:
         """Collect, then each point start to finish (``only_points``: these labels), then the report when
-        every point is done; ``publish`` copies it into ``publish_to``."""
+        every point is done; ``publish`` copies it into ``publish_to``. ``demonstrations_only``: stop once
+        the demonstrations those points train on are made (each object's job archived as it finishes)."""
         self.out.mkdir(parents=True, exist_ok=True)
         restored = self.restore_jobs()
         if restored:
@@ -408,19 +409,17 @@ class ScalingCurve(JobRunner):
         if unknown:
             raise ValueError(f"no point named {', '.join(unknown)}; the points: {', '.join(labels)}")
         todo = [p for label, p in labels.items() if not only_points or label in only_points]
+        if demonstrations_only:  # the points' data, whether or not their results are done
+            wanted = max(p.per_object for p in todo)
+            self._make_demonstrations(wanted)
+            self.log(f"[demonstrations] {wanted} per object here")
+            return
         needed = [p for p in todo if not self.results_done(p)]
         if needed or not all(self.is_done(j) for j in self._reference_jobs()):
-            # as many per object as the points to run train on: a machine rebuilding from the recorded
-            # kept seeds makes only those (a 30-per-object point needs 300 rollouts, not 2,000)
-            wanted = max(p.per_object for p in needed) if needed else None
-            demos = [j for j in self._demonstrations_jobs(wanted) if not self.is_done(j)]
-            if needed and demos:
-                self.log(f"[demonstrations] {len(demos)} objects to collect")
-                if len(demos) > 1 and self.scale.workers > 1:
-                    self.run_parallel(demos, self.scale.workers)
-                else:
-                    for job in demos:
-                        self.run_job(job)
+            if needed:
+                # as many per object as the points to run train on: a machine rebuilding from the recorded
+                # kept seeds makes only those (a 30-per-object point needs 300 rollouts, not 2,000)
+                self._make_demonstrations(max(p.per_object for p in needed))
             for job in self._reference_jobs():
                 self.run_job(job)
         for point in needed:
@@ -445,6 +444,16 @@ class ScalingCurve(JobRunner):
         atomic_write_text(self.out / "costs.md", self.format_costs())
         if publish:
             self.run_job(self._publish_job())
+
+    def _make_demonstrations(self, per_object: int) -> None:
+        demos = [j for j in self._demonstrations_jobs(per_object) if not self.is_done(j)]
+        if demos:
+            self.log(f"[demonstrations] {len(demos)} objects to collect")
+            if len(demos) > 1 and self.scale.workers > 1:
+                self.run_parallel(demos, self.scale.workers)
+            else:
+                for job in demos:
+                    self.run_job(job)
 
     # ---- writing -------------------------------------------------------------------------------------
     def format_plan(self) -> str:
