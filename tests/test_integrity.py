@@ -3,6 +3,7 @@ records are keyed by what made them, run files carry their provenance, residuals
 mistakes get one-line errors, and malformed inputs raise the format's own error."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -326,7 +327,8 @@ def test_every_published_run_files_numbers_follow_from_its_records():
 
     tracked = subprocess.run(["git", "ls-files", "leaderboards", "experiments"], cwd=REPO_ROOT, check=True,
                              capture_output=True, text=True).stdout.split()
-    runs = [REPO_ROOT / n for n in tracked if "/runs/" in n and n.endswith(".json")]
+    # (a run file sits in a folder named runs; a training run's own folder under runs/ holds its config)
+    runs = [REPO_ROOT / n for n in tracked if Path(n).parent.name == "runs" and n.endswith(".json")]
     assert len(runs) > 100
     for run in runs:
         records = run.parent.parent / "records" / f"{run.stem}.jsonl"
