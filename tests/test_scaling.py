@@ -238,3 +238,44 @@ def test_a_collection_recorded_without_kept_seeds_is_collected_again_compared_an
     fresh.run_job(fresh._demonstrations_jobs(2)[0])
     again = fresh.finished("demonstrations", OBJ)["outputs"]["earlier_collection"]
     assert again["same_prefixes"] == ["1", "2"] and again["kept"] == 2
+
+
+def test_the_report_shows_the_curve_so_far_while_points_are_still_to_run(curve, tmp_path):
+    """A point whose evaluation is not in: the report of the others is written (no training), names the
+    point still to run, and a goal point not yet run is 'not measured', never met or missed."""
+    import shutil
+
+    from unidex_bench.reproduction.scaling_report import format_markdown, goals
+
+    archive = tmp_path / "archive"
+    shutil.copytree(curve.archive, archive)
+    last = curve.label(curve.points()[-1])
+    (archive / "manifests" / "evaluation" / f"{last}_selected.json").unlink()
+    fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
+    fresh.restore_jobs()
+    report = fresh._report_job()
+    assert report.waits_for is None
+    fresh.run_job(report)
+    result = json.loads((fresh.out / "report" / "scaling.json").read_text())
+    assert [r["point"] for r in result["points"]] == [curve.label(p) for p in curve.points()[:-1]]
+    assert result["points_to_run"] == [last] and not any(fresh.out.rglob("model.safetensors"))
+    assert f"The curve so far: 2 of 3 points.** Still to run: `{last}`" in (fresh.out / "report" / "scaling.md").read_text()
+    # the goal belongs to PCD+Contact at the largest count: in the plan, not run, so not measured
+    with_goal = ScalingCurve(ScalingScale("goal", baselines=("act_pcd_contact",), per_object=(1, 2), steps=2, longer=None,
+                                          objects=(OBJ,), unseen_objects=(), teachers={OBJ: "reference_replay"}),
+                             tmp_path / "goal", progress=False)
+    found = goals(with_goal, [])
+    assert found == [dict(point="act_pcd_contact_2per_object", measured=False)]
+    assert "**not measured yet**" in format_markdown(with_goal, dict(result, points=[], goals=found))
+
+
+def test_publishing_copies_the_records_and_writes_the_folder_page_from_the_report(curve, tmp_path):
+    out = curve.publish(tmp_path / "board")
+    board = tmp_path / "board"
+    page = (board / "README.md").read_text()
+    assert page.startswith("# Data-scaling curve, scale test") and "## How this was made" in page
+    assert page.startswith((curve.out / "report" / "scaling.md").read_text())
+    label = curve.label(curve.points()[0])
+    assert (board / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes() == \
+        (curve.out / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes()
+    assert (board / "selections" / f"{label}.json").is_file() and "README.md" in out["copied"]

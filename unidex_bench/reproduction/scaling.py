@@ -378,7 +378,9 @@ class ScalingCurve(JobRunner):
     def _report_job(self) -> Job:
         done = [self.current(j) if self.is_done(j) else None for j in self._reference_jobs() + [
             j for p in self.points() for j in self.point_jobs(p) if j.stage in ("evaluation", "modes")]]
-        ready = all(m is not None for m in done)
+        # the references and at least one point: the curve so far (its inputs, the jobs done, change as
+        # each later point lands, so the report is written again then)
+        ready = all(self.is_done(j) for j in self._reference_jobs()) and any(self.results_done(p) for p in self.points())
         return Job("report", "scaling", dict(jobs=sorted(m["key"] for m in done if m), code=source_sha256(*REPORT_CODE)),
                    self.write_report, (),
                    paths=("report",), projected_s=60.0, waits_for=None if ready else "points")
@@ -392,8 +394,8 @@ class ScalingCurve(JobRunner):
 
     # ---- running -------------------------------------------------------------------------------------
     def run(self, only_points=None, publish: bool = False, demonstrations_only: bool = False) -> None:
-        """Collect, then each point start to finish (``only_points``: these labels), then the report when
-        every point is done; ``publish`` copies it into ``publish_to``. ``demonstrations_only``: stop once
+        """Collect, then each point start to finish (``only_points``: these labels), then the report of the
+        points done so far (written again as more land); ``publish`` copies it into ``publish_to``. ``demonstrations_only``: stop once
         the demonstrations those points train on are made (each object's job archived as it finishes)."""
         self.out.mkdir(parents=True, exist_ok=True)
         restored = self.restore_jobs()
@@ -437,9 +439,11 @@ class ScalingCurve(JobRunner):
             atomic_write_text(self.out / "costs.md", self.format_costs())
         report = self._report_job()
         if report.waits_for:
-            self.log("[report] waits for the points still to run: " + ", ".join(
-                self.label(p) for p in self.points() if not self.results_done(p)))
+            self.log("[report] waits for a point's results")
             return
+        todo = [self.label(p) for p in self.points() if not self.results_done(p)]
+        if todo:
+            self.log("[report] the curve so far; still to run: " + ", ".join(todo))
         self.run_job(report)
         atomic_write_text(self.out / "costs.md", self.format_costs())
         if publish:
@@ -496,6 +500,17 @@ class ScalingCurve(JobRunner):
             selection = self.out / "runs" / self.label(p) / "selection" / "selection.json"
             if selection.is_file():
                 copy_path(selection, dest / "selections" / f"{self.label(p)}.json")
+        # the folder's page (and its title on the front page): the report, and how it was made
+        report = json.loads((self.out / "report" / "scaling.json").read_text())
+        how = ["", "## How this was made", "",
+               f"`{report['command']}` at commit {report.get('code_commit', '?')}"
+               f"{' (with uncommitted changes)' if report.get('code_dirty') else ''}, on {report.get('cpu', '?')}. "
+               "Per-trial records in `evaluation/records/`, run files in `evaluation/runs/`, each job's manifest "
+               "(its inputs, commit and wall time) in `manifests/`, each point's checkpoint selection on training "
+               "seeds in `selections/`, the budget written before the first job in `plan.md` and where it went in "
+               "`costs.md`; the figure is `report/scaling.png`."]
+        atomic_write_text(dest / "README.md", (self.out / "report" / "scaling.md").read_text() + "\n".join(how) + "\n")
+        copied.append("README.md")
         if in_front(dest):
             write_front_page(REPO_ROOT)
         return dict(dest=str(dest), copied=copied)

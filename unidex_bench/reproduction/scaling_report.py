@@ -6,6 +6,10 @@ on the seen objects (the mean of per-object rates, as Table 4.1) with the pooled
 interval, the paired exact test against reference replay on the same trials, the ratio to the teachers'
 macro on the same trials, the unseen objects, the last checkpoint beside the chosen one, success by
 placement offset, the grasp modes of its deployment, and what the point cost.
+
+The report is written once the first point's results are in and again as each later point lands, so the
+curve so far is readable (and publishable) while the rest still runs; it names the points still to run
+and calls a goal "not measured" until its point is in.
 """
 
 from __future__ import annotations
@@ -58,7 +62,7 @@ def point_rows(curve) -> list[dict]:
         teachers.update(_records(out, f"teacher_{o}"))
     teacher = summarize(teachers)
     rows = []
-    for p in curve.points():
+    for p in done_points(curve):
         label = curve.label(p)
         selection = _manifest(curve, p, "selection", label)["outputs"]
         training = _manifest(curve, p, "training", label)["outputs"]
@@ -89,6 +93,15 @@ def point_rows(curve) -> list[dict]:
     return rows
 
 
+def done_points(curve) -> list:
+    """The points whose evaluations and grasp modes are done, in the plan's order."""
+    return [p for p in curve.points() if curve.results_done(p)]
+
+
+def points_to_run(curve) -> list[str]:
+    return [curve.label(p) for p in curve.points() if not curve.results_done(p)]
+
+
 def published_prefixes(curve) -> list[dict]:
     """Per object: whether the first K demonstrations here are those of the teachers' published dataset of
     K per object (its card's content sha256), for the K among the curve's counts."""
@@ -112,15 +125,21 @@ def published_prefixes(curve) -> list[dict]:
 
 def goals(curve, rows: list[dict]) -> list[dict]:
     """The curve's goal at its largest count for the visuo-tactile ACT at the common step count: above
-    replay with a paired p < 0.05, and at least 70% of the teachers' macro."""
+    replay with a paired p < 0.05, and at least 70% of the teachers' macro. A goal point the plan holds
+    but whose results are not in yet is listed with ``measured`` False."""
     s, found = curve.scale, []
-    for r in rows:
-        if r["baseline"] == "act_pcd_contact" and r["per_object"] == max(s.per_object) and \
-                r["steps"] == curve.default_steps(r["baseline"]):
-            above = r["vs_replay"]["only_point"] > r["vs_replay"]["only_replay"] and r["vs_replay"]["p_value"] < GOAL_P
-            found.append(dict(point=r["point"], above_replay=above, p_value=r["vs_replay"]["p_value"],
-                              ratio_to_teachers=r["ratio_to_teachers"],
-                              ratio_met=r["ratio_to_teachers"] is not None and r["ratio_to_teachers"] >= GOAL_RATIO))
+    by_label = {r["point"]: r for r in rows}
+    for p in curve.points():
+        if p.baseline != "act_pcd_contact" or p.per_object != max(s.per_object) or p.steps != curve.default_steps(p.baseline):
+            continue
+        r = by_label.get(curve.label(p))
+        if r is None:
+            found.append(dict(point=curve.label(p), measured=False))
+            continue
+        above = r["vs_replay"]["only_point"] > r["vs_replay"]["only_replay"] and r["vs_replay"]["p_value"] < GOAL_P
+        found.append(dict(point=r["point"], measured=True, above_replay=above, p_value=r["vs_replay"]["p_value"],
+                          ratio_to_teachers=r["ratio_to_teachers"],
+                          ratio_met=r["ratio_to_teachers"] is not None and r["ratio_to_teachers"] >= GOAL_RATIO))
     return found
 
 
@@ -137,14 +156,19 @@ def format_markdown(curve, result: dict) -> str:
     s = curve.scale
     replay, teacher = result["reference_replay"], result["teachers"]
     lines = [f"# Data-scaling curve, scale {s.name} (task version {s.task_version}, {s.references})", "",
-             *[f"- {n}" for n in s.notes], "",
-             f"Reference replay on the same trials: {_interval(replay)}; the teachers: {_interval(teacher)}. "
-             "Macro = the mean of the seen objects' success rates; in brackets the pooled successes' Wilson 95% "
-             "interval. Chosen = the checkpoint (and ensembling) chosen on training seeds; last = the last "
-             "checkpoint, its ensembling chosen the same way.", "",
-             "| point | demos/object | steps | chosen | seen: chosen | seen: last | vs replay (point only / replay only, p) "
-             "| / teachers | unseen: chosen | training | compute |",
-             "|---|---|---|---|---|---|---|---|---|---|---|"]
+             *[f"- {n}" for n in s.notes], ""]
+    todo = result.get("points_to_run") or []
+    if todo:
+        done = len(result["points"])
+        lines += [f"**The curve so far: {done} of {done + len(todo)} points.** Still to run: "
+                  + ", ".join(f"`{t}`" for t in todo) + ". This report is written again as each one lands.", ""]
+    lines += [f"Reference replay on the same trials: {_interval(replay)}; the teachers: {_interval(teacher)}. "
+              "Macro = the mean of the seen objects' success rates; in brackets the pooled successes' Wilson 95% "
+              "interval. Chosen = the checkpoint (and ensembling) chosen on training seeds; last = the last "
+              "checkpoint, its ensembling chosen the same way.", "",
+              "| point | demos/object | steps | chosen | seen: chosen | seen: last | vs replay (point only / replay only, p) "
+              "| / teachers | unseen: chosen | training | compute |",
+              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for r in result["points"]:
         c = r["compute_s"]
         lines.append(  # (an ACT checkpoint's label names its ensembling setting)
@@ -179,6 +203,10 @@ def format_markdown(curve, result: dict) -> str:
     if not result["goals"]:
         lines.append("- This scale has no PCD+Contact point at its largest count and common step count: no goal applies.")
     for g in result["goals"]:
+        if not g.get("measured", True):
+            lines.append(f"- {g['point']}: above replay with p < {GOAL_P}, and >= {GOAL_RATIO:.0%} of the teachers' "
+                         "macro: **not measured yet** (the point is still to run).")
+            continue
         lines.append(f"- {g['point']}: above replay with p < {GOAL_P}: **{'met' if g['above_replay'] else 'not met'}** "
                      f"(p = {g['p_value']:.3g}); >= {GOAL_RATIO:.0%} of the teachers' macro: "
                      f"**{'met' if g['ratio_met'] else 'not met'}** ({_pct(g['ratio_to_teachers'])}).")
@@ -232,7 +260,7 @@ def write_report(curve) -> dict:
     result = dict(command=command_line(), scale=curve.scale.to_dict(),
                   reference_replay=summarize(_records(out, "reference_replay")),
                   reference_replay_bins=placement_bins(_records(out, "reference_replay")),
-                  teachers=summarize(teachers), points=rows, **provenance())
+                  teachers=summarize(teachers), points=rows, points_to_run=points_to_run(curve), **provenance())
     result["goals"] = goals(curve, rows)
     result["published_prefixes"] = published_prefixes(curve)
     folder = out / "report"
