@@ -4,6 +4,7 @@ report from the records, and a fresh machine that restores the results from the 
 training again."""
 
 import json
+import shutil
 
 import pytest
 
@@ -92,7 +93,6 @@ def test_the_cpu_scale_plans_the_issue_points_and_unknown_points_are_refused(tmp
 def test_a_point_trained_again_on_a_fresh_machine_is_selected_afresh_and_scores_the_same(curve, tmp_path):
     """One evaluation missing from the archive: the fresh machine collects, trains that point again, scores
     its checkpoints afresh instead of resuming the other machine's selection records, and evaluates."""
-    import shutil
 
     label = curve.label(curve.points()[0])
     archive = tmp_path / "archive"
@@ -166,7 +166,6 @@ def test_a_teacher_is_found_by_its_sha256_exactly_or_refused(monkeypatch, tmp_pa
 def test_a_rebuild_that_differs_from_the_recorded_hashes_goes_aside_and_the_object_is_collected_afresh(curve, tmp_path):
     """Another processor's bits: the rebuilt trajectories do not match the archived prefix hashes, so they
     are not taken for the recorded collection; the object is collected (and verified) again."""
-    import shutil
 
     archive = tmp_path / "archive"
     shutil.copytree(curve.archive, archive)
@@ -186,7 +185,6 @@ def test_a_rebuild_that_differs_from_the_recorded_hashes_goes_aside_and_the_obje
 
 def _archived(curve, tmp_path, edit):
     """A copy of the curve's archive whose demonstrations manifest ``edit`` changes, and a fresh machine on it."""
-    import shutil
 
     archive = tmp_path / "archive"
     shutil.copytree(curve.archive, archive)
@@ -243,7 +241,6 @@ def test_a_collection_recorded_without_kept_seeds_is_collected_again_compared_an
 def test_the_report_shows_the_curve_so_far_while_points_are_still_to_run(curve, tmp_path):
     """A point whose evaluation is not in: the report of the others is written (no training), names the
     point still to run, and a goal point not yet run is 'not measured', never met or missed."""
-    import shutil
 
     from unidex_bench.reproduction.scaling_report import format_markdown, goals
 
@@ -270,6 +267,11 @@ def test_the_report_shows_the_curve_so_far_while_points_are_still_to_run(curve, 
 
 
 def test_publishing_copies_the_records_and_writes_the_folder_page_from_the_report(curve, tmp_path):
+    # (on a copy of the archive: publishing drops from it what the board holds, and other tests read it)
+    archive = tmp_path / "archive"
+    shutil.copytree(curve.archive, archive)
+    before = sorted(str(p.relative_to(archive)) for p in archive.rglob("*") if p.is_file())
+    curve = ScalingCurve(TINY, curve.out, archive=archive, progress=False, log=lambda _: None)
     out = curve.publish(tmp_path / "board")
     board = tmp_path / "board"
     page = (board / "README.md").read_text()
@@ -279,3 +281,20 @@ def test_publishing_copies_the_records_and_writes_the_folder_page_from_the_repor
     assert (board / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes() == \
         (curve.out / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes()
     assert (board / "selections" / f"{label}.json").is_file() and "README.md" in out["copied"]
+    # the archive keeps no byte-identical copy of what the board holds, and names the board instead
+    assert out["archive_duplicates_dropped"] > 0
+    assert json.loads((archive / "published.json").read_text()) == {"published": "../board"}
+    kept = [p for p in archive.rglob("*") if p.is_file() and p.name != "published.json"]
+    for p in kept:
+        twin = board / p.relative_to(archive / "files") if p.is_relative_to(archive / "files") else board / p.relative_to(archive)
+        assert not (twin.is_file() and twin.read_bytes() == p.read_bytes()), f"{p} is kept twice"
+    assert len(kept) < len(before)
+    # a fresh machine restores the same results from the archive and the board together, training nothing
+    fresh = ScalingCurve(TINY, tmp_path / "fresh", archive=archive, progress=False, log=lambda _: None)
+    fresh.run()
+    assert not (tmp_path / "fresh" / "dataset").exists()
+    a = json.loads((curve.out / "report" / "scaling.json").read_text())["points"]
+    b = json.loads((tmp_path / "fresh" / "report" / "scaling.json").read_text())["points"]
+    strip = lambda rows: [{k: v for k, v in r.items() if k != "compute_s"} for r in rows]
+    assert strip(a) == strip(b)
+    assert (tmp_path / "fresh" / "plan.md").read_bytes() == (curve.out / "plan.md").read_bytes()

@@ -29,8 +29,9 @@ the same (the same processor model); otherwise it collects that object afresh. A
 asked is rebuilt and collected on from its counts. The records,
 selections and mode counts it archives are what the report reads.
 A point trained again on another machine is selected afresh, and its selection's key names the trained
-weights, so new weights re-run its evaluations too. Jobs, keys, manifests and the
-archive are ``jobs.JobRunner``'s, as for ``reproduce``.
+weights, so new weights re-run its evaluations too. Publishing drops from the archive what the published
+folder holds byte for byte, and a fresh machine restores those files from there. Jobs, keys, manifests
+and the archive are ``jobs.JobRunner``'s, as for ``reproduce``.
 """
 
 from __future__ import annotations
@@ -511,9 +512,16 @@ class ScalingCurve(JobRunner):
                "`costs.md`; the figure is `report/scaling.png`."]
         atomic_write_text(dest / "README.md", (self.out / "report" / "scaling.md").read_text() + "\n".join(how) + "\n")
         copied.append("README.md")
+        dropped = 0
+        if self.archive is not None and (self.archive / "manifests").is_dir():
+            # the archive keeps no second copy of what ``dest`` now holds byte for byte (records, run files,
+            # manifests, the report): it names ``dest``, and a fresh machine restores those from there
+            dropped = self.drop_archived_duplicates(dest)
+            if (self.archive / "plan.md").is_file() and not self.archive_plan():
+                dropped += 1
         if in_front(dest):
             write_front_page(REPO_ROOT)
-        return dict(dest=str(dest), copied=copied)
+        return dict(dest=str(dest), copied=copied, archive_duplicates_dropped=dropped)
 
 
 def _teacher_dir(teacher: dict) -> str:
