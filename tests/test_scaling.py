@@ -281,6 +281,7 @@ def test_publishing_copies_the_records_and_writes_the_folder_page_from_the_repor
     assert (board / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes() == \
         (curve.out / "evaluation" / "records" / f"{label}_selected.jsonl").read_bytes()
     assert (board / "selections" / f"{label}.json").is_file() and "README.md" in out["copied"]
+    assert not list((board / "manifests").rglob("*.started.json"))  # only finished jobs' manifests
     # the archive keeps no byte-identical copy of what the board holds, and names the board instead
     assert out["archive_duplicates_dropped"] > 0
     assert json.loads((archive / "published.json").read_text()) == {"published": "../board"}

@@ -497,6 +497,8 @@ class ScalingCurve(JobRunner):
             if (self.out / rel).exists():
                 copy_path(self.out / rel, dest / rel)
                 copied.append(rel)
+        for started in (dest / "manifests").glob("*/*.started.json"):
+            started.unlink()  # a job in progress (this publish job's own): not a finished job's record
         for p in self.points():
             selection = self.out / "runs" / self.label(p) / "selection" / "selection.json"
             if selection.is_file():
