@@ -26,6 +26,7 @@ from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
 
 
+UNFINISHED_MANIFESTS = "*.started.json"  # a job in progress: never published as a finished job's record
 PUBLISHED_POINTER = "published.json"  # in an archive: the published folder that holds what it does not keep twice
 
 
@@ -129,6 +130,16 @@ class JobRunner:
         if dropped:
             relative = Path(os.path.relpath(published.resolve(), self.archive.resolve()))
             atomic_write_text(self.archive / PUBLISHED_POINTER, json.dumps(dict(published=str(relative)), indent=1) + "\n")
+        return dropped
+
+    def drop_published_copies(self, published: Path, also: tuple = ()) -> int:
+        """After publishing into ``published``: the archive keeps no second copy of what it holds byte for
+        byte, jobs' files and manifests (``drop_archived_duplicates``) and the plan; returns how many went."""
+        if self.archive is None:
+            return 0
+        dropped = self.drop_archived_duplicates(published, also) if (self.archive / "manifests").is_dir() else 0
+        if (self.archive / "plan.md").is_file() and not self.archive_plan():
+            dropped += 1
         return dropped
 
     def restore_plan(self) -> None:
@@ -279,11 +290,12 @@ def now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%S%z")
 
 
-def copy_path(src: Path, dst: Path) -> None:
-    """A file or a folder (merged into an existing one)."""
+def copy_path(src: Path, dst: Path, ignore: tuple[str, ...] = ()) -> None:
+    """A file or a folder (merged into an existing one), a folder's files matching ``ignore`` (glob
+    patterns) left out."""
     dst.parent.mkdir(parents=True, exist_ok=True)
     if src.is_dir():
-        shutil.copytree(src, dst, dirs_exist_ok=True)
+        shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns(*ignore) if ignore else None)
     else:
         shutil.copy2(src, dst)
 

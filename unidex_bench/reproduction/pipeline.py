@@ -303,12 +303,10 @@ class Pipeline(JobRunner):
         outputs = publish(self.out, dest, archived)
         for rel, data in cards.items():
             atomic_write_bytes(dest / rel, data)
-        if self.archive is not None and (self.archive / "manifests").is_dir():
-            # (the dataset's card is archived outside any job's files)
-            outputs["archive_duplicates_dropped"] = self.drop_archived_duplicates(
-                dest, also=(*DATASET_CARD_FILES, REGENERATED_CARDS))
-        if self.archive is not None and (self.archive / "plan.md").is_file() and not self.archive_plan():
-            outputs["archive_duplicates_dropped"] = outputs.get("archive_duplicates_dropped", 0) + 1
+        # (the dataset's card is archived outside any job's files)
+        dropped = self.drop_published_copies(dest, also=(*DATASET_CARD_FILES, REGENERATED_CARDS))
+        if dropped or (self.archive is not None and (self.archive / "manifests").is_dir()):
+            outputs["archive_duplicates_dropped"] = dropped
         if in_front(dest):  # into the repository's leaderboards/: the index and the front page list the new rows
             write_front_page(REPO_ROOT)
         return outputs

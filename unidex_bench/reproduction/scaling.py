@@ -44,7 +44,7 @@ from typing import Callable
 
 from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256, repository_relative
 from unidex_bench.reproduction.costs import hours
-from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
+from unidex_bench.reproduction.jobs import UNFINISHED_MANIFESTS, Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES
 from unidex_bench.utils.provenance import source_sha256
 
@@ -376,6 +376,10 @@ class ScalingCurve(JobRunner):
         """Whether a point's evaluations and grasp modes are done (its checkpoint is then not needed)."""
         return all(self.is_done(j) for j in self.point_jobs(point) if j.stage in ("evaluation", "modes"))
 
+    def points_to_run(self) -> list[str]:
+        """The labels of the points whose results are not in yet, in the plan's order."""
+        return [self.label(p) for p in self.points() if not self.results_done(p)]
+
     def _report_job(self) -> Job:
         done = [self.current(j) if self.is_done(j) else None for j in self._reference_jobs() + [
             j for p in self.points() for j in self.point_jobs(p) if j.stage in ("evaluation", "modes")]]
@@ -442,7 +446,7 @@ class ScalingCurve(JobRunner):
         if report.waits_for:
             self.log("[report] waits for a point's results")
             return
-        todo = [self.label(p) for p in self.points() if not self.results_done(p)]
+        todo = self.points_to_run()
         if todo:
             self.log("[report] the curve so far; still to run: " + ", ".join(todo))
         self.run_job(report)
@@ -495,10 +499,8 @@ class ScalingCurve(JobRunner):
         copied = []
         for rel in ("report", "evaluation/records", "evaluation/runs", "modes", "plan.md", "costs.md", "manifests"):
             if (self.out / rel).exists():
-                copy_path(self.out / rel, dest / rel)
+                copy_path(self.out / rel, dest / rel, ignore=(UNFINISHED_MANIFESTS,))
                 copied.append(rel)
-        for started in (dest / "manifests").glob("*/*.started.json"):
-            started.unlink()  # a job in progress (this publish job's own): not a finished job's record
         for p in self.points():
             selection = self.out / "runs" / self.label(p) / "selection" / "selection.json"
             if selection.is_file():
@@ -514,13 +516,9 @@ class ScalingCurve(JobRunner):
                "`costs.md`; the figure is `report/scaling.png`."]
         atomic_write_text(dest / "README.md", (self.out / "report" / "scaling.md").read_text() + "\n".join(how) + "\n")
         copied.append("README.md")
-        dropped = 0
-        if self.archive is not None and (self.archive / "manifests").is_dir():
-            # the archive keeps no second copy of what ``dest`` now holds byte for byte (records, run files,
-            # manifests, the report): it names ``dest``, and a fresh machine restores those from there
-            dropped = self.drop_archived_duplicates(dest)
-            if (self.archive / "plan.md").is_file() and not self.archive_plan():
-                dropped += 1
+        # the archive keeps no second copy of what ``dest`` now holds byte for byte (records, run files,
+        # manifests, the report, the plan): it names ``dest``, and a fresh machine restores those from there
+        dropped = self.drop_published_copies(dest)
         if in_front(dest):
             write_front_page(REPO_ROOT)
         return dict(dest=str(dest), copied=copied, archive_duplicates_dropped=dropped)

@@ -62,7 +62,7 @@ def point_rows(curve) -> list[dict]:
         teachers.update(_records(out, f"teacher_{o}"))
     teacher = summarize(teachers)
     rows = []
-    for p in done_points(curve):
+    for p in (p for p in curve.points() if curve.results_done(p)):
         label = curve.label(p)
         selection = _manifest(curve, p, "selection", label)["outputs"]
         training = _manifest(curve, p, "training", label)["outputs"]
@@ -91,15 +91,6 @@ def point_rows(curve) -> list[dict]:
                            evaluation=sum(_manifest(curve, p, "evaluation", n)["wall_s"] for n in evaluations),
                            modes=_manifest(curve, p, "modes", label)["wall_s"])))
     return rows
-
-
-def done_points(curve) -> list:
-    """The points whose evaluations and grasp modes are done, in the plan's order."""
-    return [p for p in curve.points() if curve.results_done(p)]
-
-
-def points_to_run(curve) -> list[str]:
-    return [curve.label(p) for p in curve.points() if not curve.results_done(p)]
 
 
 def published_prefixes(curve) -> list[dict]:
@@ -260,7 +251,7 @@ def write_report(curve) -> dict:
     result = dict(command=command_line(), scale=curve.scale.to_dict(),
                   reference_replay=summarize(_records(out, "reference_replay")),
                   reference_replay_bins=placement_bins(_records(out, "reference_replay")),
-                  teachers=summarize(teachers), points=rows, points_to_run=points_to_run(curve), **provenance())
+                  teachers=summarize(teachers), points=rows, points_to_run=curve.points_to_run(), **provenance())
     result["goals"] = goals(curve, rows)
     result["published_prefixes"] = published_prefixes(curve)
     folder = out / "report"

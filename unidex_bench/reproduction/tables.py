@@ -16,6 +16,7 @@ from unidex_bench.evaluation.results import TABLE_4_1_ROWS as ROWS  # (label, th
 from unidex_bench.evaluation.stats import (discordant_split, holm_adjusted, paired_difference_interval,
                                            paired_exact_power, paired_exact_test, pairs_for_power, wilson_interval)
 from unidex_bench.paths import atomic_write_text
+from unidex_bench.reproduction.jobs import UNFINISHED_MANIFESTS, copy_path
 from unidex_bench.reproduction.scales import baseline_label
 from unidex_bench.runs.records import load_records
 
@@ -364,10 +365,7 @@ def publish(out: Path, dest: Path, archived_manifests=()) -> dict:
         src = out / rel
         if not src.exists():
             continue
-        dst = dest / rel
-        dst.parent.mkdir(parents=True, exist_ok=True)
-        (shutil.copytree(src, dst, dirs_exist_ok=True, ignore=shutil.ignore_patterns("*.npz", "*.started.json"))
-         if src.is_dir() else shutil.copy2(src, dst))
+        copy_path(src, dest / rel, ignore=("*.npz", UNFINISHED_MANIFESTS))
         copied.append(rel)
     for path in map(Path, archived_manifests):  # jobs finished on another machine, not restored here
         target = dest / "manifests" / path.parent.name / path.name
