@@ -36,6 +36,7 @@ from unidex_bench.evaluation.protocol import Trial, with_secret
 from unidex_bench.runs.identity import with_episode_end
 from unidex_bench.runs.records import append_records, check_identity, load_records, trial_key_secret
 from unidex_bench.tasks.grasp_lift import EPISODE_STEPS, LIFT_SUCCESS, TASK_VERSION, can_still_succeed
+from unidex_bench.utils.processes import preloaded_context, take_environment
 
 LIFT_DETECT = 0.03  # m: above this the object counts as lifted off the table
 
@@ -372,26 +373,11 @@ def prepare_worker(recipe: dict, obs_mode: str, control_mode: str, first_object:
 
 
 def worker_context():
-    """The start method of the evaluator's worker processes: a fork server that has imported the
-    simulation and policy stack once (torch, ManiSkill, SAPIEN: about 4 s per process when each worker
-    spawns a fresh interpreter), so that every later pool starts in milliseconds (the pipeline's and a
-    selection's many evaluations, the fresh pools that replace a dead or hung worker); "spawn" where
-    there is no fork server. A forked worker inherits the server's environment variables, not this
-    process's, so each worker takes this process's (``take_environment``)."""
-    import multiprocessing as mp
-
-    if "forkserver" not in mp.get_all_start_methods():
-        return mp.get_context("spawn")
-    context = mp.get_context("forkserver")
-    context.set_forkserver_preload(["unidex_bench.evaluation.runner"])  # no effect once the server runs
-    return context
-
-
-def take_environment(environ: dict) -> None:
-    """Make ``environ`` (the evaluating process's variables) this worker's: one forked from the fork server
-    inherits the server's instead (see ``worker_context``)."""
-    os.environ.clear()
-    os.environ.update(environ)
+    """The start method of the evaluator's worker processes: forked from a server that has imported this
+    module's stack once, so that every later pool starts in milliseconds (the pipeline's and a
+    selection's many evaluations, the fresh pools that replace a dead or hung worker); each worker takes
+    this process's environment variables (``take_environment``)."""
+    return preloaded_context(["unidex_bench.evaluation.runner"])
 
 
 def _worker_start(recipe: dict, obs_mode: str, control_mode: str, first_object: str, references,

@@ -24,6 +24,7 @@ from typing import Callable
 
 from unidex_bench.paths import atomic_write_text
 from unidex_bench.utils.artifact_store import copy_with_pruned, restorable
+from unidex_bench.utils.processes import preloaded_context, take_environment
 
 
 UNFINISHED_MANIFESTS = "*.started.json"  # a job in progress: never published as a finished job's record
@@ -251,15 +252,16 @@ class JobRunner:
             atomic_write_text(started, json.dumps(dict(json.loads(started.read_text()), wall_s=round(wall_s, 1)), indent=1))
 
     def run_parallel(self, jobs: list[Job], workers: int) -> None:
-        """Run ``jobs`` side by side in ``workers`` processes, finishing them in order."""
+        """Run ``jobs`` side by side in ``workers`` processes, finishing them in order. The workers fork from
+        a server that has imported the jobs' modules once, not each its own interpreter's."""
         from concurrent.futures import ProcessPoolExecutor
-        import multiprocessing as mp
 
         earlier = {job.name: self.begin_job(job) for job in jobs}  # raises first for a job that waits
         t0 = time.monotonic()
-        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=mp.get_context("spawn"))
+        context = preloaded_context(sorted({job.fn.__module__ for job in jobs}))
+        pool = ProcessPoolExecutor(min(workers, len(jobs)), mp_context=context)
         try:
-            futures = {job.name: pool.submit(timed, job.fn, *job.args) for job in jobs}
+            futures = {job.name: pool.submit(timed, job.fn, *job.args, environ=dict(os.environ)) for job in jobs}
             for job in jobs:  # manifests in order; each job's wall is its own, in its worker
                 try:
                     outputs, seconds = futures[job.name].result()
@@ -280,8 +282,11 @@ class JobRunner:
             pool.shutdown(wait=True)
 
 
-def timed(fn: Callable, *args) -> tuple[dict, float]:
-    """``fn(*args)`` and the seconds it took (in a worker process, so each job's cost is its own)."""
+def timed(fn: Callable, *args, environ: dict | None = None) -> tuple[dict, float]:
+    """``fn(*args)`` and the seconds it took (in a worker process, so each job's cost is its own), under
+    ``environ`` (the starting process's variables, which a forked worker does not inherit)."""
+    if environ is not None:
+        take_environment(environ)
     t0 = time.monotonic()
     return fn(*args), time.monotonic() - t0
 

@@ -17,7 +17,7 @@ generator.
 from __future__ import annotations
 
 import base64
-import multiprocessing as mp
+import os
 import traceback
 
 import numpy as np
@@ -29,12 +29,14 @@ from torchrl.modules.distributions.continuous import SafeTanhTransform
 from unidex_bench.agents.residual_controller import RESIDUAL_DIM
 from unidex_bench.specialists.env import EPISODE_STEPS, GraspLiftTorchRLEnv, _CPUWorker, first_seeds
 from unidex_bench.specialists.networks import Actor, ActorInference
+from unidex_bench.utils.processes import preloaded_context, take_environment
 
 
-def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int) -> None:
+def _worker_main(conn, make_env: _CPUWorker, first_seed: int, action_seed: int, environ: dict) -> None:
     """One worker: reports its observation size once built, then answers ("rollout", actor_spec, weights,
     steps), ("get_rng",), ("set_rng", state) and ("close",) on ``conn``; every answer is ("ok", payload),
     or ("error", traceback) for an exception, which the main process re-raises naming the worker."""
+    take_environment(environ)  # forked from the fork server: its variables, not the trainer's
     try:
         env = make_env()  # sets one torch thread: the two workers own the two cores
         torch.manual_seed(action_seed)
@@ -126,11 +128,13 @@ def _decode(text: str) -> torch.Tensor:
 
 
 class WorkerRollouts:
-    """``num_envs`` worker processes (spawned), worker i with one env seeded ``seed + i`` and actions
-    seeded ``seed + i`` in torch. ``collect(actor_net, steps)`` returns one batch [num_envs, steps]."""
+    """``num_envs`` worker processes, worker i with one env seeded ``seed + i`` and actions seeded
+    ``seed + i`` in torch. ``collect(actor_net, steps)`` returns one batch [num_envs, steps]. The workers
+    fork from a server that has imported this module once (``preloaded_context``): a short run, a sweep's
+    or a fine-tuning's next run, starts its workers in milliseconds, not seconds each."""
 
     def __init__(self, object_ids: list[str], num_envs: int, seed: int, **env_kwargs):
-        ctx = mp.get_context("spawn")
+        ctx = preloaded_context(["unidex_bench.specialists.rollouts"])
         self._conns, self._procs = [], []
         self.num_envs = num_envs
         seeds = first_seeds(seed, num_envs)
@@ -138,7 +142,8 @@ class WorkerRollouts:
             for i in range(num_envs):
                 parent, child = ctx.Pipe()
                 proc = ctx.Process(target=_worker_main, daemon=True, name=f"ppo-rollout-{i}",
-                                   args=(child, _CPUWorker(object_ids, seed + i, **env_kwargs), int(seeds[i]), seed + i))
+                                   args=(child, _CPUWorker(object_ids, seed + i, **env_kwargs), int(seeds[i]), seed + i,
+                                         dict(os.environ)))
                 proc.start()
                 child.close()
                 self._conns.append(parent)
