@@ -21,8 +21,10 @@ OBJ2 = "004_sugar_box"  # with OBJ, lifted by reference replay on the scripted r
 def tiny_scale(**changes):
     specialist = dict(num_envs=1, rollout_steps=8, updates=2, hidden=[32, 32], minibatches=2, epochs=1,
                       save_every=1, snapshot_every=2, critic_warmup_updates=1)
+    # one verification rollout per candidate, not the paper's five: the collection's code path is the same
     return replace(CPU, name="tiny", objects=(OBJ,), unseen_objects=(), specialist={**specialist, **changes},
-                   specialist_overrides={}, selection_trials=1, early_stop_rate=None, eval_trials=2, workers=1)
+                   specialist_overrides={}, selection_trials=1, early_stop_rate=None, eval_trials=2, workers=1,
+                   verification_rollouts=1)
 
 
 def test_the_plan_lists_every_stage_at_both_scales_with_the_papers_sizes(tmp_path, capsys):

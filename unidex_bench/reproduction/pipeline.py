@@ -129,8 +129,9 @@ class Pipeline(JobRunner):
 
     def _candidates(self, rate: float | None) -> int:
         s = self.scale
-        p6 = max((rate if rate is not None else (s.early_stop_rate or 0.9)) ** 6, 1.0 / s.max_candidates_per_kept)
-        return max(s.min_candidates, math.ceil(s.candidate_margin * s.demonstrations_per_object / p6))
+        admitted = max((rate if rate is not None else (s.early_stop_rate or 0.9)) ** (1 + s.verification_rollouts),
+                       1.0 / s.max_candidates_per_kept)
+        return max(s.min_candidates, math.ceil(s.candidate_margin * s.demonstrations_per_object / admitted))
 
     def _demonstrations_jobs(self) -> list[Job]:
         s, refs, jobs = self.scale, self._references(), []
@@ -139,23 +140,26 @@ class Pipeline(JobRunner):
             rate = chosen["selection_rate"] if chosen else None
             candidates = self._candidates(rate)
             inputs = dict(policy_sha256=chosen and chosen["checkpoint_sha256"], per_object=s.demonstrations_per_object,
-                          max_candidates=candidates, verification_rollouts=5, references=refs and refs["sha256"],
+                          max_candidates=candidates, verification_rollouts=s.verification_rollouts, references=refs and refs["sha256"],
                           versions=self._versions())
             policy = chosen and str(self.out / chosen["checkpoint"])
             jobs.append(Job("demonstrations", o, inputs, _collect, (o, policy, self.out / "dataset", s.demonstrations_per_object,
-                                                                   candidates, refs and refs["id"], self.progress),
+                                                                   candidates, refs and refs["id"], s.verification_rollouts,
+                                                                   self.progress),
                             paths=(f"dataset/{o}",), projected_s=self._collection_s(rate, candidates),
                             waits_for=None if chosen else "specialists"))
         return jobs
 
     def _collection_s(self, rate: float | None, candidates: int) -> float:
-        """One process's time for one object: a candidate runs until its first failed rollout (of 6), and
-        about p^6 of candidates are kept; a rollout's cost is RATES' kept trajectory (6 rollouts) over 6."""
+        """One process's time for one object: a candidate runs until its first failed rollout (of 1 + the
+        verification rollouts, n), and about p^n of candidates are kept; a rollout's cost is RATES' kept
+        trajectory (6 rollouts) over 6."""
         s = self.scale
         p = rate if rate is not None else (s.early_stop_rate or 0.9)
         rollout_s = 60 / (self.rates["kept_per_min_at_full_success"] / 2) / 6
-        rollouts_per_candidate = sum(p ** i for i in range(6))
-        needed = min(candidates, s.demonstrations_per_object / max(p ** 6, 1e-9))
+        n = 1 + s.verification_rollouts
+        rollouts_per_candidate = sum(p ** i for i in range(n))
+        needed = min(candidates, s.demonstrations_per_object / max(p ** n, 1e-9))
         return needed * rollouts_per_candidate * rollout_s
 
     def _dataset_key(self) -> str | None:
@@ -575,11 +579,12 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
 
 
 def _collect(object_id: str, policy: str, dataset: Path, per_object: int, max_candidates: int, references,
-             progress: bool) -> dict:
+             verification_rollouts: int, progress: bool) -> dict:
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.specialists.collect import CollectConfig, collect_object
+    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object
 
-    cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references)
+    cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references,
+                        verification=VerificationConfig(rollouts=verification_rollouts))
     return collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
 
 

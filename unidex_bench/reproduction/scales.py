@@ -53,9 +53,12 @@ class ReproductionScale:
     specialist_overrides: dict = field(default_factory=dict)
     early_stop_rate: float | None = 0.9  # stop a specialist once a snapshot reaches this on the selection trials
     selection_trials: int = 50  # per object, training seeds (select)
-    # demonstrations: kept per object; candidates sized from the chosen specialist's selection rate p
-    # (the 6-of-6 verification admits about p^6 of them), times this margin, within the bounds
+    # demonstrations: kept per object, each a candidate whose verification rollouts (perturbed placements;
+    # the paper's "Robot Demonstrations from Specialist Rollouts": 5) all succeed; candidates sized from the
+    # chosen specialist's selection rate p (1 + 5 rollouts admit about p^6 of them), times this margin,
+    # within the bounds
     demonstrations_per_object: int = 30
+    verification_rollouts: int = 5
     candidate_margin: float = 1.5
     min_candidates: int = 40
     max_candidates_per_kept: int = 20
