@@ -31,3 +31,4 @@ bench: setup
 	$(PY) benchmarks/bench_evaluate.py
 	$(PY) benchmarks/bench_ray.py
 	$(PY) benchmarks/bench_pipeline.py
+	$(PY) benchmarks/bench_worker_start.py
