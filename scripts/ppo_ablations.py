@@ -270,7 +270,23 @@ def report_table() -> str:
             cells.append(per_seed(lambda r: _fmt(r["wall_s"] / 60 if r["wall_s"] else None, 0)))
             lines.append("| " + " | ".join(cells) + " |")
         lines.append("")
-    return "\n".join(lines)
+    return "\n".join(lines + source_table())
+
+
+def source_table() -> list[str]:
+    """The training sources the kept runs were made on, in order, each with its runs and, after the first,
+    what the ledger says changed (the reason given to ``--allow-code-change``)."""
+    by_source: dict[str, list] = {}
+    for name, run in sorted(read_ledger()["runs"].items(), key=lambda item: item[1]["finished"]):
+        by_source.setdefault(run["training_source"], []).append((name, run))
+    lines = ["## Training source", "", "The hash of the source that trains and selects (`TRAINING_SOURCE`) each "
+             "kept run was made on. A run on another source than the first kept run's was allowed with the "
+             "reason given here.", "", "| source | runs (commit) | what changed |", "|---|---|---|"]
+    for source, runs in by_source.items():
+        names = ", ".join(f"{name} ({run['commit'][:7]})" for name, run in runs)
+        changes = "; ".join(sorted({run["code_change"] for _, run in runs if run.get("code_change")})) or "-"
+        lines.append(f"| {source} | {names} | {changes} |")
+    return lines + [""]
 
 
 def report_figure(png: Path) -> None:

@@ -84,3 +84,11 @@ def test_the_report_compares_each_arm_with_the_control_on_the_same_trials(driver
     control_row = next(line for line in table.splitlines() if line.startswith("| control "))
     assert "6/10" in control_row and "+1" in control_row
     assert "| rollout_2400 | 0 of 2 | to run |" in table
+    # each training source with its runs; a later one with the reason the ledger gives for it
+    driver.write_ledger(dict(runs={
+        "o/control_seed0": dict(training_source="aaaa", commit="1" * 40, finished="2026-01-01T00:00:00", flags=[]),
+        "o/gamma_0.95_seed0": dict(training_source="bbbb", commit="2" * 40, finished="2026-01-02T00:00:00", flags=[],
+                                   code_change="the workers fork")}))
+    sources = driver.report_table().split("## Training source")[1]
+    assert "| aaaa | o/control_seed0 (1111111) | - |" in sources
+    assert "| bbbb | o/gamma_0.95_seed0 (2222222) | the workers fork |" in sources
