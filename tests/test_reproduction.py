@@ -293,6 +293,13 @@ def test_every_stage_runs_end_to_end_on_a_tiny_scale(tmp_path, monkeypatch):
     for root in (fresh.out, archive):  # (not in the archive either, which would restore it)
         (root / "manifests" / "evaluation" / "act_state_unseen.json").unlink()
     fresh.run(["demonstrations", "baselines", "evaluation"])  # the dataset is needed again, and made again
+    # rebuilt from the archived collections' kept seeds (one rollout each, no candidates or verification
+    # rollouts again), checked against their recorded hashes; the collections' manifests stand as recorded
+    for o in (OBJ, OBJ2):
+        first, rebuilt = pipe.finished("demonstrations", o), fresh.finished("demonstrations", o)
+        assert rebuilt["outputs"]["regenerated"]["same_as_recorded"] and rebuilt["outputs"]["regenerated"]["kept"] == 2
+        assert rebuilt["outputs"]["kept_seeds"] == first["outputs"]["kept_seeds"] and rebuilt["wall_s"] == first["wall_s"]
+        assert rebuilt["outputs"]["prefix_sha256"] == first["outputs"]["prefix_sha256"] != {}
     # made again from the same specialists on this processor: the same trajectories bit for bit, and the
     # card says so (on another processor model it would name the objects that differ)
     card = json.loads((fresh.out / "dataset" / "dataset_card.json").read_text())

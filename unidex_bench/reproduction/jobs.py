@@ -71,6 +71,18 @@ class JobRunner:
         path = self.out / "manifests" / stage / f"{name}.json"
         return json.loads(path.read_text()) if path.is_file() else None
 
+    def current(self, job: Job) -> dict | None:
+        """The manifest of ``job`` under its current inputs, here, in the archive or in its published folder
+        (a fresh machine restores the archive's copy only where it has every portable file, so a job whose
+        files stay out of the archive, a collection's or a trained checkpoint's, is found here)."""
+        for root in (self.out, self.archive, self.published):  # the archive's own copy before the published one
+            path = self.manifest_path(job, root=root) if root is not None else None
+            if path is not None and path.is_file():
+                m = json.loads(path.read_text())
+                if m["key"] == job.key:
+                    return m
+        return None
+
     def is_done(self, job: Job) -> bool:
         m = self.finished(job.stage, job.name)
         return m is not None and m["key"] == job.key and all((self.out / p).exists() for p in job.paths)

@@ -25,6 +25,7 @@ from typing import Callable
 from unidex_bench.leaderboards.front_page import in_front, write_front_page
 from unidex_bench.paths import REPO_ROOT, atomic_write_bytes, atomic_write_text, file_sha256
 from unidex_bench.reproduction.costs import format_costs, format_plan, format_revision
+from unidex_bench.reproduction.demonstrations import RebuildsCollections, collect_or_rebuild, recorded_collection
 from unidex_bench.reproduction.jobs import Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES, ReproductionScale, baseline_label
 from unidex_bench.reproduction.tables import publish, write_tables
@@ -43,11 +44,12 @@ STAGES = ("references", "specialists", "demonstrations", "baselines", "multitask
 
 
 @dataclass
-class Pipeline(JobRunner):
+class Pipeline(RebuildsCollections, JobRunner):
     """The stages of one scale under ``out``. ``archive``: a folder (committed with the repository) where
     each finished job's portable files go, and from where a fresh machine restores them, so a run that
-    spans machines loses only what is cheap to redo (the dataset, regenerated exactly from the archived
-    specialists)."""
+    spans machines loses only what is cheap to redo: the dataset, rebuilt from its collections' recorded
+    kept seeds with the archived specialists (``demonstrations``), or collected again from them where no
+    seeds were recorded."""
 
     scale: ReproductionScale
     out: Path
@@ -143,11 +145,18 @@ class Pipeline(JobRunner):
                           max_candidates=candidates, verification_rollouts=s.verification_rollouts, references=refs and refs["sha256"],
                           versions=self._versions())
             policy = chosen and str(self.out / chosen["checkpoint"])
-            jobs.append(Job("demonstrations", o, inputs, _collect, (o, policy, self.out / "dataset", s.demonstrations_per_object,
-                                                                   candidates, refs and refs["id"], s.verification_rollouts,
-                                                                   self.progress),
-                            paths=(f"dataset/{o}",), projected_s=self._collection_s(rate, candidates),
-                            waits_for=None if chosen else "specialists"))
+            job = Job("demonstrations", o, inputs, _collect, paths=(f"dataset/{o}",),
+                      projected_s=self._collection_s(rate, candidates), waits_for=None if chosen else "specialists")
+            # a collection recorded under these inputs (here, or in the archive: another machine's) with its
+            # kept seeds: a machine without the files rebuilds them from the seeds, about one rollout per
+            # kept trajectory, instead of collecting and verifying every candidate again
+            recorded, rebuildable = recorded_collection(self.current(job), s.demonstrations_per_object)
+            if recorded is not None:
+                job.projected_s = 60 * rebuildable / self.rates["rebuilt_per_min_per_process"] + self._collection_s(
+                    rate, candidates) * (1 - rebuildable / s.demonstrations_per_object)
+            job.args = (o, policy, self.out / "dataset", s.demonstrations_per_object, candidates, refs and refs["id"],
+                        s.verification_rollouts, self.progress, recorded)
+            jobs.append(job)
         return jobs
 
     def _collection_s(self, rate: float | None, candidates: int) -> float:
@@ -579,13 +588,15 @@ def _train_and_select_specialist(recipe: dict, out: Path, rel: str, trials: int,
 
 
 def _collect(object_id: str, policy: str, dataset: Path, per_object: int, max_candidates: int, references,
-             verification_rollouts: int, progress: bool) -> dict:
+             verification_rollouts: int, progress: bool, recorded: dict | None = None) -> dict:
+    """The specialist's collection, or its rebuild from ``recorded`` (``demonstrations.collect_or_rebuild``),
+    with the content sha256 of its trajectories, against which a rebuild on another machine is checked."""
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig, collect_object
+    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig
 
     cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references,
                         verification=VerificationConfig(rollouts=verification_rollouts))
-    return collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
+    return collect_or_rebuild(object_id, policy, dataset, cfg, [per_object], progress, load_policy, recorded=recorded)
 
 
 def _train_baseline(config: dict, out: Path, rel: str, progress: bool) -> dict:

@@ -23,10 +23,8 @@ object, each point trained for the same number of gradient steps, so that more d
 A point runs start to finish (train, select, evaluate, modes) before the next starts: a trained checkpoint
 stays out of the archive, so a run that moves between machines loses the point in progress. The
 demonstrations stay out of it too (gigabytes), but each object's archived manifest names its kept seeds
-and its prefix hashes: the new machine rebuilds them from the seeds (one rollout per kept trajectory,
-no verification rollouts), and takes them for the recorded collection only where every hash comes out
-the same (the same processor model); otherwise it collects that object afresh. A record of fewer than
-asked is rebuilt and collected on from its counts. The records,
+and its prefix hashes, from which a new machine rebuilds them (``demonstrations``, as ``reproduce`` does).
+The records,
 selections and mode counts it archives are what the report reads.
 A point trained again on another machine is selected afresh, and its selection's key names the trained
 weights, so new weights re-run its evaluations too. Publishing drops from the archive what the published
@@ -37,13 +35,14 @@ and the archive are ``jobs.JobRunner``'s, as for ``reproduce``.
 from __future__ import annotations
 
 import json
-import shutil
 from dataclasses import asdict, dataclass, field, replace
 from pathlib import Path
 from typing import Callable
 
 from unidex_bench.paths import REPO_ROOT, atomic_write_text, file_sha256, repository_relative
 from unidex_bench.reproduction.costs import hours
+from unidex_bench.reproduction.demonstrations import (RebuildsCollections, collect_or_rebuild, earlier_record,
+                                                      recorded_collection)
 from unidex_bench.reproduction.jobs import UNFINISHED_MANIFESTS, Job, JobRunner, copy_path, manifests
 from unidex_bench.reproduction.scales import RATES
 from unidex_bench.utils.provenance import source_sha256
@@ -133,7 +132,7 @@ class Point:
 
 
 @dataclass
-class ScalingCurve(JobRunner):
+class ScalingCurve(RebuildsCollections, JobRunner):
     """The curve's jobs under ``out``; ``archive`` (committed with the repository) keeps each finished job's
     records, selections and mode counts, from where a fresh machine restores them."""
 
@@ -252,13 +251,11 @@ class ScalingCurve(JobRunner):
             # without its files rebuilds them from the seeds, about one rollout per kept trajectory, and
             # collects on from there where the record holds fewer than n
             manifest = self.current(job)
-            prior = manifest["outputs"] if manifest else {}
-            rebuildable = min(n, len(prior.get("kept_seeds") or ()))
-            # (and a hash of exactly the first ones rebuilt, so that the whole rebuild is checked against the record)
-            recorded = prior if rebuildable and str(rebuildable) in prior.get("prefix_sha256", {}) else None
+            recorded, rebuildable = recorded_collection(manifest, n)
             # a collection recorded before kept seeds were: what the new one is compared with, and keeps
+            prior = manifest["outputs"] if manifest else {}
             earlier = prior.get("earlier_collection") or (
-                _earlier_record(manifest) if manifest and not prior.get("kept_seeds") else None)
+                earlier_record(manifest) if manifest and not prior.get("kept_seeds") else None)
             if recorded is not None:
                 job.projected_s = 60 * rebuildable / self.rates["rebuilt_per_min_per_process"] + \
                     60 * (n - rebuildable) / kept_per_min
@@ -268,19 +265,6 @@ class ScalingCurve(JobRunner):
                         recorded, earlier)
             jobs.append(job)
         return jobs
-
-    def finish_job(self, job: Job, outputs: dict, wall_s: float) -> dict:
-        if job.stage != "demonstrations" or not outputs.get("regenerated"):
-            return super().finish_job(job, outputs, wall_s)
-        # rebuilt from the recorded collection's kept seeds, the same bits: that collection's manifest
-        # (its commit, counts and wall) stands, here with the rebuild noted; the archive keeps it as it was
-        recorded = self.current(job)
-        manifest = dict(recorded, outputs=dict(recorded["outputs"], regenerated=outputs["regenerated"]))
-        atomic_write_text(self.manifest_path(job), json.dumps(manifest, indent=1, default=str))
-        self.manifest_path(job, started=True).unlink(missing_ok=True)
-        self.log(f"[demonstrations] {job.name}: the first {outputs['regenerated']['kept']} rebuilt from the recorded kept "
-                 f"seeds in {outputs['regenerated']['wall_s'] / 60:.1f} min, the same trajectories as collected")
-        return manifest["outputs"]
 
     def is_done(self, job: Job) -> bool:
         if not super().is_done(job):
@@ -360,17 +344,6 @@ class ScalingCurve(JobRunner):
             jobs.append(self._evaluation_job(f"teacher_{o}", dict(teacher=t["sha256"] or t["spec"]), t, [o],
                                              s.eval_trials, None, rate))
         return jobs
-
-    def current(self, job: Job) -> dict | None:
-        """The manifest of ``job`` under its current inputs, here or in the archive (whose copy a fresh
-        machine restores only where it has every portable file: a trained checkpoint's is kept here)."""
-        for root in (self.out, self.archive, self.published):  # the archive's own copy before the published one
-            path = self.manifest_path(job, root=root) if root is not None else None
-            if path is not None and path.is_file():
-                m = json.loads(path.read_text())
-                if m["key"] == job.key:
-                    return m
-        return None
 
     def results_done(self, point: Point) -> bool:
         """Whether a point's evaluations and grasp modes are done (its checkpoint is then not needed)."""
@@ -550,89 +523,18 @@ def _deployed(out: Path, selection: dict, which: str) -> tuple[str, bool | None]
 
 
 # ---- what the jobs do (module level: collection runs them in worker processes) -------------------------
-def _earlier_record(manifest: dict) -> dict:
-    """What a collection's manifest says of it, for the collection that replaces it to be compared with."""
-    o = manifest["outputs"]
-    return dict({k: o[k] for k in ("kept", "candidates", "wall_s", "prefix_sha256") if k in o},
-                commit=manifest.get("code", {}).get("code_commit"), cpu=manifest.get("code", {}).get("cpu"),
-                finished=manifest.get("finished"))
-
-
 def _collect(object_id: str, spec: str, sha256: str | None, dataset: Path, per_object: int, max_candidates: int,
              references: str, task_version: int, rollouts: int, counts: list, progress: bool,
              recorded: dict | None = None, earlier: dict | None = None) -> dict:
-    """Collect, and record the kept seeds and the content sha256 of each point's first N (``counts``): a
-    published dataset of the same teachers can be compared with the prefix it should equal.
-
-    ``recorded``: the outputs of a collection under the same inputs (another machine's): its kept seeds
-    are rolled out again and, where every recorded prefix hash comes out the same, returned with
-    ``regenerated`` added, or, where it kept fewer than ``per_object``, collected on from its counts;
-    otherwise (another processor's bits) the rebuilt folder goes aside and the object is collected
-    afresh, verification and all. ``earlier``: a collection recorded without its kept seeds, which this
-    one replaces: its prefix hashes are compared with this one's and it is kept in ``earlier_collection``."""
+    """The teacher's collection, or its rebuild from ``recorded`` (``demonstrations.collect_or_rebuild``),
+    with the content sha256 of each point's first N (``counts``)."""
     from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.specialists.collect import (
-        CollectConfig, CollectionState, RegenerationDiverged, VerificationConfig, collect_object, kept_seeds,
-        regenerate_object, trajectories_sha256,
-    )
-    from unidex_bench.utils.provenance import cpu_model
+    from unidex_bench.specialists.collect import CollectConfig, VerificationConfig
 
     cfg = CollectConfig(per_object=per_object, max_candidates=max_candidates, references=references,
                         task_version=task_version, verification=VerificationConfig(rollouts=rollouts))
-    policy = _teacher_dir(dict(spec=spec, sha256=sha256))
-    folder = Path(dataset) / object_id
-    rebuilt = None
-    if recorded is not None:
-        have = kept_seeds(folder) if folder.is_dir() else []
-        seeds = recorded["kept_seeds"][:per_object]
-        try:
-            if have[:len(seeds)] != seeds[:len(have)]:  # left by a collection that kept other seeds
-                raise RegenerationDiverged(f"{object_id}: {folder} holds other kept seeds than the recorded collection")
-            if len(have) < len(seeds):
-                rebuilt = regenerate_object(object_id, policy, dataset, seeds, cfg, progress=progress,
-                                            load_policy=load_policy)
-            # (else here already: collected on this machine, or rebuilt by a run that was interrupted)
-            differ = [n for n, h in sorted(recorded["prefix_sha256"].items(), key=lambda kv: int(kv[0]))
-                      if int(n) <= len(seeds) and trajectories_sha256(folder, int(n)) != h]
-            why = f"its first {differ[0]} differ from the recorded hash" if differ else None
-        except RegenerationDiverged as e:
-            rebuilt, why = None, str(e)
-        if why is None and len(seeds) >= per_object:
-            return dict(recorded, regenerated=dict(kept=len(seeds), wall_s=round((rebuilt or {}).get("wall_s", 0.0), 1),
-                                                   cpu=cpu_model(), same_as_recorded=True))
-        if why is None:  # the recorded collection kept fewer: collect on from its counts
-            state_path = folder / "collection_state.json"
-            if not state_path.is_file():
-                fields = CollectionState.__dataclass_fields__
-                CollectionState(**{k: recorded[k] for k in fields if k in recorded}).save(state_path)
-            if rebuilt is not None:
-                rebuilt = dict(kept=len(seeds), wall_s=round(rebuilt["wall_s"], 1), cpu=cpu_model())
-                print(f"{object_id}: the recorded {len(seeds)} rebuilt from their kept seeds; collecting on to {per_object}")
-        else:
-            aside = Path(dataset).parent / "stale" / "dataset" / f"{object_id}.regenerated-different"
-            aside.parent.mkdir(parents=True, exist_ok=True)
-            shutil.rmtree(aside, ignore_errors=True)
-            folder.rename(aside)
-            rebuilt = None
-            print(f"{object_id}: rebuilt from the recorded kept seeds, {why}; moved aside to {aside}, collecting afresh")
-        earlier = earlier or recorded.get("earlier_collection")
-    summary = collect_object(object_id, policy, dataset, cfg, progress=progress, load_policy=load_policy)
-    if summary["kept"] < per_object:
-        raise ValueError(f"{object_id}: {summary['kept']} of {per_object} kept within {max_candidates} candidates; "
-                         "the teacher admits too few (raise the scale's max_candidates_per_kept)")
-    # (only the counts collected: a collection asked for fewer than the largest count has no longer prefix)
-    summary["prefix_sha256"] = {str(n): trajectories_sha256(folder, n) for n in counts if n <= summary["kept"]}
-    if rebuilt is not None:
-        summary["rebuilt_from_kept_seeds"] = rebuilt
-    if earlier is not None:
-        both = sorted(set(summary["prefix_sha256"]) & set(earlier.get("prefix_sha256", {})), key=int)
-        same = [n for n in both if summary["prefix_sha256"][n] == earlier["prefix_sha256"][n]]
-        summary["earlier_collection"] = dict(earlier, same_prefixes=same,
-                                             different_prefixes=[n for n in both if n not in same])
-        if len(same) < len(both):
-            print(f"{object_id}: the first {[n for n in both if n not in same][0]} differ from the earlier "
-                  f"collection's (commit {earlier.get('commit')}, cpu {earlier.get('cpu')})")
-    return summary
+    return collect_or_rebuild(object_id, _teacher_dir(dict(spec=spec, sha256=sha256)), dataset, cfg, counts, progress,
+                              load_policy, recorded=recorded, earlier=earlier)
 
 
 def _train(config: dict, out: Path, rel: str, progress: bool) -> dict:
