@@ -269,6 +269,47 @@ def test_select_scores_every_checkpoint_on_training_seeds_and_keeps_the_records(
     assert sum(n for _, n in refs.values()) == 2 and sum(k for k, _ in refs.values()) == by["last"]["successes"]
 
 
+def test_the_fall_check_scores_the_best_snapshot_and_the_last_again_on_fresh_training_seeds(tmp_path, capsys):
+    """A run whose last checkpoint is worse than an earlier snapshot: selection chooses the snapshot, and
+    the fall check scores it and the last on other training seeds, paired, and says the run fell."""
+    from unidex_bench.cli import main
+    from unidex_bench.evaluation.fall_check import fall_check
+    from unidex_bench.evaluation.select import select_checkpoint
+    from unidex_bench.tasks.grasp_lift import state_layout
+
+    obs_dim = sum(n for _, n in state_layout("pd_wrist_fingertip_residual"))
+
+    def save(folder, zero: bool):  # the zero residual (reference replay) or saturated residuals
+        policy = MLPPolicy(obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=(8,))
+        for p in policy.net.parameters():
+            torch.nn.init.zeros_(p) if zero else torch.nn.init.constant_(p, 1.0)
+        save_checkpoint(policy, folder, obs_dim=obs_dim, action_dim=RESIDUAL_DIM, hidden=[8])
+
+    run = tmp_path / "run"
+    with pytest.raises(FileNotFoundError, match="unidex-bench select"):
+        fall_check(run, trials=2)
+    save(run / "snapshots" / "update_0010", zero=True)
+    save(run, zero=False)
+    select_checkpoint(run, [OBJ], trials=1, workers=1, progress=False, references="scripted-v1")
+    with pytest.raises(ValueError, match="selected on the reference set 'scripted-v1'"):
+        fall_check(run, trials=2, workers=1, progress=False)  # the checkpoints name no set: the default is another
+    assert main(["fall-check", str(run), "--trials", "2", "--workers", "1", "--references", "scripted-v1"]) == 0
+    printed = capsys.readouterr().out
+    assert "best earlier snapshot update_0010" in printed and "FELL" in printed
+    result = json.loads((run / "fall_check" / "fall_check.json").read_text())
+    assert result["best"]["checkpoint"] == "update_0010" and result["last"]["checkpoint"] == "last"
+    assert result["seeds"] == [710000, 710001] and result["references"]["id"] == "scripted-v1"
+    v = result["per_object"][OBJ]
+    assert (v["last"], v["best"], v["only_best"], v["difference"]) == (0, 2, 2, -1.0) and not v["within_tolerance"]
+    assert result["pooled"]["trials"] == 2 and v["interval"][0] <= v["difference"] <= v["interval"][1]
+    recs = [json.loads(l) for l in (run / "fall_check" / "records" / "best_update_0010.jsonl").read_text().splitlines()]
+    assert sorted(r["seed"] for r in recs) == [710000, 710001]  # fresh to selection's 700000 + i
+    # resumable: a second check reads the records instead of running the trials again
+    stamp = (run / "fall_check" / "records" / "last_last.jsonl").stat().st_mtime_ns
+    assert fall_check(run, trials=2, workers=1, progress=False, references="scripted-v1")["pooled"] == result["pooled"]
+    assert (run / "fall_check" / "records" / "last_last.jsonl").stat().st_mtime_ns == stamp
+
+
 def test_a_resume_is_refused_under_any_other_configuration_and_the_difference_named(tmp_path):
     from unidex_bench.runs.run_dir import check_resumable
 

@@ -76,6 +76,16 @@ def add_commands(sub) -> None:
                      help="the task version to select on (default: the one each checkpoint was trained on, where "
                           "its training recorded it, else the current one)")
     sel.set_defaults(command_handler=_select)
+    fall = sub.add_parser("fall-check", help="after `select`: the best earlier snapshot and the last checkpoint "
+                          "scored again on fresh training-seed trials (seeds 710000 + i), paired: did training fall "
+                          "back by its end? Records kept in <run>/fall_check/")
+    fall.add_argument("run", type=Path, help="a training run directory that `select` has scored")
+    fall.add_argument("--trials", type=POSITIVE, default=200, help="fresh trials per selected object (default 200)")
+    fall.add_argument("--workers", type=POSITIVE, default=max(1, os.cpu_count() or 2))
+    fall.add_argument("--tolerance", type=POSITIVE_FLOAT, default=0.05,
+                      help="no fall where the last is at most this far below the best (default 0.05, 5 points)")
+    references_option(fall, "the set each checkpoint was trained on (it must be the one selection ran on)")
+    fall.set_defaults(command_handler=_fall_check)
     cmp_ = sub.add_parser("compare", help="two policies' records on the same trials, trial by trial: successes "
                           "with Wilson intervals, discordant pairs and the exact McNemar p, per object")
     cmp_.add_argument("records", nargs=2, type=Path, help="two records files (.jsonl, with .identity.json beside)")
@@ -153,6 +163,23 @@ def _select(args) -> int:
     if summary.get("selected"):
         print(f"chosen temporal ensembling: {'on' if summary['temporal_ensemble'] else 'off'}; deploy {summary['selected']}")
     print(f"selection {args.run / 'selection' / 'selection.json'}")
+    return 0
+
+
+def _fall_check(args) -> int:
+    from unidex_bench.evaluation.fall_check import fall_check
+
+    result = fall_check(args.run, args.trials, args.workers, references=args.references, tolerance=args.tolerance)
+    seeds = result["seeds"]
+    print(f"fresh trials: seeds {seeds[0]}-{seeds[1]}; best earlier snapshot {result['best']['checkpoint']} "
+          f"({result['best']['selection_successes']}/{result['best']['selection_trials']} in selection), last "
+          f"{result['last']['checkpoint']} ({result['last']['selection_successes']}/{result['last']['selection_trials']})")
+    for name, v in [*result["per_object"].items(), ("pooled", result["pooled"])]:
+        print(f"{name:<22} last {v['last']:>4}/{v['trials']:<4} best {v['best']:>4}/{v['trials']:<4} "
+              f"last - best {100 * v['difference']:+.1f} points [{100 * v['interval'][0]:+.1f}, {100 * v['interval'][1]:+.1f}] "
+              f"p = {v['p_value']:.3g}  {'no fall' if v['within_tolerance'] else 'FELL'} "
+              f"(tolerance {100 * result['tolerance']:g} points)")
+    print(f"fall check {args.run / 'fall_check' / 'fall_check.json'}")
     return 0
 
 

@@ -53,14 +53,15 @@ def checkpoints(run: Path) -> list[Path]:
 
 def score_checkpoint(policy, source: str, label: str, objects, trials: int, out: Path, references, workers: int = 2,
                      progress: bool = True, simulations: Simulations | None = None,
-                     task_version: int = TASK_VERSION) -> dict:
+                     task_version: int = TASK_VERSION, block: int = SELECTION_BLOCK) -> dict:
     """One checkpoint on the selection trials: records under ``out/records/<label>.jsonl`` (resumable, so
     a checkpoint scored once, e.g. for early stopping, is not run again by ``select_checkpoint``).
-    ``simulations``: reuse the simulation of an earlier call (``runner.Simulations``)."""
+    ``simulations``: reuse the simulation of an earlier call (``runner.Simulations``). ``block``: the
+    trials' seed block (seeds block * 1000 + i; another block of training seeds for a fresh score)."""
     objects = list(objects)
     identity = dict(evaluation_identity(policy, source, objects, references, task_version),
-                    selection_block=SELECTION_BLOCK)
-    recs = evaluate(policy, selection_trials(objects, trials), Path(out) / "records" / f"{label}.jsonl", workers=workers,
+                    selection_block=block)
+    recs = evaluate(policy, selection_trials(objects, trials, block), Path(out) / "records" / f"{label}.jsonl", workers=workers,
                     progress=progress, identity=identity, references=references, simulations=simulations,
                     task_version=task_version)
     k, n = sum(bool(r["success_once"]) for r in recs.values()), len(recs)
