@@ -440,6 +440,27 @@ def test_episode_restored_through_env_states_reproduces_observations(dataset_dir
         env.close()
 
 
+def test_a_visuotactile_evaluation_env_observes_what_the_demonstration_recorded(dataset_dir):
+    """What a point-cloud generalist trains on is what it sees when deployed: the evaluator's env (the
+    visuo-tactile observation, the target control mode, no renderer) reset with a demonstration's seed
+    observes its recorded step 0, and after the demonstration's first action its step 1."""
+    import gymnasium as gym
+
+    out, _, _ = dataset_dir
+    shard = shards(out / OBJ)[0]
+    ep, data = shard.read_json()["episodes"][0], shard.load(0)
+    env = gym.make("UniDexGraspLift-v1", object_ids=[OBJ], obs_mode="visuotactile", control_mode="pd_wrist_fingertip_target",
+                   reconfiguration_freq=1, reward_mode="none", reference=REPLAY_SET, render_backend="none")
+    try:
+        obs, _ = env.reset(**ep["reset_kwargs"])
+        for t in (0, 1):
+            for key in ("pcd", "proprio", "contact"):
+                np.testing.assert_allclose(obs[key][0].numpy(), data["obs"][key][t], atol=1e-5, err_msg=f"{key} at step {t}")
+            obs, *_ = env.step(torch.as_tensor(data["actions"][:1]))
+    finally:
+        env.close()
+
+
 def test_corrupt_shard_gives_a_clear_error(dataset_dir, tmp_path):
     import shutil
 
