@@ -63,10 +63,10 @@ def fall_check(run: Path, trials: int = 200, workers: int = 2, progress: bool = 
             if row.get("temporal_ensemble") is not None:
                 policy.temporal_ensemble = row["temporal_ensemble"]
             used = reference_set_for_policy(policy, references)
-            if reference_set_info(objects, used)["id"] != row["references"]["id"]:
+            used_id = reference_set_info(objects, used)["id"]
+            if used_id != row["references"]["id"]:
                 raise ValueError(f"{run}: {row['checkpoint']} was selected on the reference set {row['references']['id']!r}, "
-                                 f"not on {reference_set_info(objects, used)['id']!r}; pass the set its selection ran on "
-                                 "(--references, as given to `select`)")
+                                 f"not on {used_id!r}; pass the set its selection ran on (--references, as given to `select`)")
             scored[role] = score_checkpoint(policy, str(checkpoint_dir(run, row["checkpoint"])), f"{role}_{row['checkpoint']}",
                                             objects, trials, out, used, workers, progress, simulations,
                                             row["task_version"], block=FALL_CHECK_BLOCK)

@@ -149,11 +149,11 @@ class Pipeline(RebuildsCollections, JobRunner):
                       projected_s=self._collection_s(rate, candidates), waits_for=None if chosen else "specialists")
             # a collection recorded under these inputs (here, or in the archive: another machine's) with its
             # kept seeds: a machine without the files rebuilds them from the seeds, about one rollout per
-            # kept trajectory, instead of collecting and verifying every candidate again
+            # kept trajectory, instead of collecting and verifying every candidate again (a collection
+            # keeps the count asked, an input here, so a recorded one is rebuilt whole)
             recorded, rebuildable = recorded_collection(self.current(job), s.demonstrations_per_object)
             if recorded is not None:
-                job.projected_s = 60 * rebuildable / self.rates["rebuilt_per_min_per_process"] + self._collection_s(
-                    rate, candidates) * (1 - rebuildable / s.demonstrations_per_object)
+                job.projected_s = 60 * rebuildable / self.rates["rebuilt_per_min_per_process"]
             job.args = (o, policy, self.out / "dataset", s.demonstrations_per_object, candidates, refs and refs["id"],
                         s.verification_rollouts, self.progress, recorded)
             jobs.append(job)
