@@ -114,6 +114,31 @@ def test_act_variants_see_what_the_paper_defines():
         ACTConfig(pcd_fingertips=False)
 
 
+def test_proprio_dropout_replaces_the_token_in_training_only_and_leaves_the_default_model_unchanged():
+    small = dict(d_model=16, nhead=2, dim_feedforward=32)
+    torch.manual_seed(0)
+    default = ACTModel(ACTConfig(**small))
+    assert not any("proprio_absent" in k for k in default.state_dict())  # earlier checkpoints load as before
+    torch.manual_seed(0)
+    net = ACTModel(ACTConfig(**small, proprio_dropout=0.5))
+    obs = dict(pcd=torch.rand(64, 512, 6), proprio=torch.rand(64, 42), contact=torch.zeros(64, 4))
+    net.train()
+    tokens = net.observation_tokens(obs)[0]
+    absent = (tokens == net.proprio_absent).all(-1)
+    assert 10 < int(absent.sum()) < 54  # about half the samples, each one whole token
+    other = dict(obs, proprio=torch.rand(64, 42))
+    torch.manual_seed(1)
+    a = net.observation_tokens(obs)[0]
+    torch.manual_seed(1)
+    b = net.observation_tokens(other)[0]
+    dropped = (a == net.proprio_absent).all(-1)
+    assert torch.equal(a[dropped], b[dropped]) and not torch.equal(a[~dropped], b[~dropped])
+    net.eval()
+    assert not (net.observation_tokens(obs)[0] == net.proprio_absent).all(-1).any()  # deployment sees every token
+    with pytest.raises(ValueError, match="proprio_dropout 1.0"):
+        ACTConfig(proprio_dropout=1.0)
+
+
 def test_pointnet_is_invariant_to_point_order():
     torch.manual_seed(0)
     levels = [SetAbstractionConfig(64, 0.05, 16, [32, 32, 64]), SetAbstractionConfig(16, 0.1, 16, [64, 128]),
@@ -475,7 +500,6 @@ def test_grasp_families_count_what_the_demonstrations_teach_and_what_the_deploye
     checkpoint's real deployment runs through the same measurement."""
     import importlib.util
 
-    from unidex_bench.agents.action_layout import WRIST_POS
     from unidex_bench.baselines.grasp_modes import demonstration_families, deployed_families
     from unidex_bench.references.families import set_families
     from unidex_bench.references.sets import resolve_reference_set

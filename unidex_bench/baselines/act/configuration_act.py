@@ -55,6 +55,12 @@ class ACTConfig:
     latent_dim: int = 32
     kl_weight: float = 10.0
     dropout: float = 0.1
+    # training only: the share of samples whose proprioception token is replaced by a learned "absent"
+    # token. 0 is the paper's recipe. Teacher-forced, the trained policies move their wrist target with
+    # the object by only 0.1-0.4 of its displacement when the scene input alone changes: they read the
+    # placement from the wrist the demonstration already moved (copycat; Wen et al. 2020), which a
+    # closed loop never gets from its first steps. Dropping the token makes the scene carry it.
+    proprio_dropout: float = 0.0
     pointnet: list[SetAbstractionConfig] = field(default_factory=_pointnet_lite)
     # absolute point positions seen by every PointNet++ level: (p - center) / scale, in m (the object's
     # nominal place; placements vary +-0.15 m)
@@ -72,6 +78,8 @@ class ACTConfig:
             raise ValueError("pcd_fingertips / pcd_contact_labels need use_pcd")
         if self.pcd_contact_labels and not self.pcd_fingertips:
             raise ValueError("contact labels live on the FK fingertip points: pcd_contact_labels needs pcd_fingertips")
+        if not 0.0 <= self.proprio_dropout < 1.0:
+            raise ValueError(f"proprio_dropout {self.proprio_dropout}: a probability in [0, 1)")
 
     @property
     def obs_mode(self) -> str:

@@ -54,6 +54,8 @@ class ACTModel(nn.Module):
         d = cfg.d_model
         self.normalizer = Normalizer(stats)
         self.proprio_proj = nn.Linear(42, d)
+        if cfg.proprio_dropout > 0:
+            self.proprio_absent = nn.Parameter(torch.randn(d) * 0.02)
         n_tokens = 2  # latent, proprio
         if cfg.use_pcd:
             self.pointnet = PointNet2Encoder(cfg.pointnet, in_features=3, out_dim=d, xyz_center=cfg.xyz_center,
@@ -99,7 +101,11 @@ class ACTModel(nn.Module):
 
     def observation_tokens(self, obs: dict[str, torch.Tensor]) -> list[torch.Tensor]:
         cfg, dt = self.cfg, self.dtype
-        tokens = [self.proprio_proj(self.normalizer.zscore("proprio", obs["proprio"]).to(dt))]
+        proprio = self.proprio_proj(self.normalizer.zscore("proprio", obs["proprio"]).to(dt))
+        if self.training and cfg.proprio_dropout > 0:
+            absent = torch.rand(proprio.shape[0], 1, device=proprio.device) < cfg.proprio_dropout
+            proprio = torch.where(absent, self.proprio_absent.to(dt), proprio)
+        tokens = [proprio]
         if cfg.use_pcd:
             tokens.append(self.pointnet(self.point_cloud(obs["pcd"])))
         if cfg.state_object:
