@@ -275,16 +275,21 @@ def report_table() -> str:
 
 def source_table() -> list[str]:
     """The training sources the kept runs were made on, in order, each with its runs and, after the first,
-    what the ledger says changed (the reason given to ``--allow-code-change``)."""
+    what the ledger says changed: the reason given to ``--allow-code-change`` by the source's first run
+    that gave one. Later runs on a source restate it (each run's own text stays in the ledger)."""
     by_source: dict[str, list] = {}
     for name, run in sorted(read_ledger()["runs"].items(), key=lambda item: item[1]["finished"]):
         by_source.setdefault(run["training_source"], []).append((name, run))
     lines = ["## Training source", "", "The hash of the source that trains and selects (`TRAINING_SOURCE`) each "
              "kept run was made on. A run on another source than the first kept run's was allowed with the "
-             "reason given here.", "", "| source | runs (commit) | what changed |", "|---|---|---|"]
+             "reason given here, as its first run on that source gave it; every run's own reason is in "
+             "`ledger.json`.", "", "| source | runs (commit) | what changed |", "|---|---|---|"]
     for source, runs in by_source.items():
         names = ", ".join(f"{name} ({run['commit'][:7]})" for name, run in runs)
-        changes = "; ".join(sorted({run["code_change"] for _, run in runs if run.get("code_change")})) or "-"
+        reasons = [run["code_change"] for _, run in runs if run.get("code_change")]
+        changes = reasons[0] if reasons else "-"
+        if len(set(reasons)) > 1:
+            changes += f" ({len(set(reasons)) - 1} later run(s) of this source restate it in other words)"
         lines.append(f"| {source} | {names} | {changes} |")
     return lines + [""]
 

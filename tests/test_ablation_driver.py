@@ -88,7 +88,10 @@ def test_the_report_compares_each_arm_with_the_control_on_the_same_trials(driver
     driver.write_ledger(dict(runs={
         "o/control_seed0": dict(training_source="aaaa", commit="1" * 40, finished="2026-01-01T00:00:00", flags=[]),
         "o/gamma_0.95_seed0": dict(training_source="bbbb", commit="2" * 40, finished="2026-01-02T00:00:00", flags=[],
-                                   code_change="the workers fork")}))
+                                   code_change="the workers fork"),
+        "o/adam_eps_1e-5_seed0": dict(training_source="bbbb", commit="3" * 40, finished="2026-01-03T00:00:00", flags=[],
+                                      code_change="the workers fork; the same source as gamma_0.95_seed0")}))
     sources = driver.report_table().split("## Training source")[1]
     assert "| aaaa | o/control_seed0 (1111111) | - |" in sources
-    assert "| bbbb | o/gamma_0.95_seed0 (2222222) | the workers fork |" in sources
+    assert ("| bbbb | o/gamma_0.95_seed0 (2222222), o/adam_eps_1e-5_seed0 (3333333) | the workers fork "
+            "(1 later run(s) of this source restate it in other words) |") in sources
