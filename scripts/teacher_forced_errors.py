@@ -8,6 +8,14 @@ It separates what the model predicts on the demonstrations' states from what it 
 checkpoint whose teacher-forced errors match another's but whose closed-loop success does not fails on
 the states its own actions reach, not on the demonstrations'.
 
+It also measures where the prediction takes the object's place from (``scene_sensitivity``): each
+validation trajectory's scene input (the cloud, or the object's pose for the state variants) is swapped
+with another validation trajectory's of the same object at the same step, everything else kept, and the
+change of the predicted wrist target (xy) is regressed on the object's displacement. A slope of 1 means
+the scene alone places the wrist; a slope near 0 with small teacher-forced errors means the prediction
+reads the placement from proprioception, from the wrist the demonstration has already moved, which a
+closed loop has to earn from its own first steps (the copycat problem of behaviour cloning).
+
     .venv/bin/python scripts/teacher_forced_errors.py --data outputs/scaling/cpu/dataset \\
         --policies outputs/scaling/cpu/runs/act_pcd_contact_200per_object outputs/scaling/cpu/runs/act_state_contact_200per_object \\
         --out outputs/teacher_forced_errors
@@ -25,6 +33,7 @@ from pathlib import Path
 import numpy as np
 
 STEPS = (0, 10, 25, 50, 80, 120)
+SCENE_KEYS = ("pcd", "object_pose")  # what the policy sees of the object
 OFFSET_BINS_CM = (0.0, 5.0, 10.0, 15.0, 22.0)  # as the placement bins of the published records
 
 
@@ -38,7 +47,8 @@ def measure(policy_dir: Path, data: Path, steps=STEPS, batch: int = 64) -> dict:
     policy = load_policy(str(policy_dir))
     policy.temporal_ensemble = False  # each query a fresh chunk: its first action is what is compared
     train = policy.provenance["training"]["config"]["train"]
-    ds = DemonstrationDataset(data, "val", obs_keys=tuple(policy.layout), val_fraction=train["val_fraction"],
+    keys = tuple(dict.fromkeys((*policy.layout, "object_pose")))  # the object's pose: the swap's displacement
+    ds = DemonstrationDataset(data, "val", obs_keys=keys, val_fraction=train["val_fraction"],
                               per_object=train.get("per_object"), normalize=False)
     arrays = [ds._load(i, ("actions", *ds.obs_keys)) for i in range(len(ds.trajectories))]
     offsets = np.array([100 * math.hypot(*placement_from_seed(t.seed)[:2]) for t in ds.trajectories])
@@ -53,15 +63,48 @@ def measure(policy_dir: Path, data: Path, steps=STEPS, batch: int = 64) -> dict:
             err += [float(np.linalg.norm(action[j, WRIST_POS] - a["actions"][min(t, len(a["actions"]) - 1), WRIST_POS]))
                     for j, a in enumerate(part)]
         errors[t] = np.array(err)
+    sensitivity = scene_sensitivity(policy, ds, arrays, steps, batch)
     rows = []
     for t in steps:
-        row = dict(step=t, median_cm=round(100 * float(np.median(errors[t])), 2), by_offset={})
+        row = dict(step=t, scene_slope=sensitivity[t], median_cm=round(100 * float(np.median(errors[t])), 2), by_offset={})
         for lo, hi in zip(OFFSET_BINS_CM[:-1], OFFSET_BINS_CM[1:]):
             mine = errors[t][(offsets >= lo) & (offsets < hi)]
             row["by_offset"][f"{lo:g}-{hi:g}"] = dict(n=int(len(mine)), median_cm=round(100 * float(np.median(mine)), 2)
                                                       if len(mine) else None)
         rows.append(row)
     return dict(policy=repository_relative(str(Path(policy_dir).resolve())), trajectories=len(arrays), rows=rows)
+
+
+def _wrist_xy(policy, obs: dict[str, np.ndarray], batch: int) -> np.ndarray:
+    from unidex_bench.agents.action_layout import WRIST_POS
+
+    out = []
+    for start in range(0, len(obs["proprio"]), batch):
+        part = {k: v[start:start + batch] for k, v in obs.items()}
+        n = len(part["proprio"])
+        policy.reset(n, keys=list(range(n)))
+        out.append(policy.act(part)[:, WRIST_POS][:, :2])
+    return np.concatenate(out)
+
+
+def scene_sensitivity(policy, ds, arrays, steps, batch: int = 64, seed: int = 0) -> dict[int, float]:
+    """Per step, the slope of the predicted wrist target's xy change on the object's xy displacement when
+    only the scene input is swapped with another validation trajectory of the same object."""
+    objects = np.array([t.object_id for t in ds.trajectories])
+    rng = np.random.default_rng(seed)
+    partner = np.array([rng.choice(np.flatnonzero((objects == o) & (np.arange(len(objects)) != i)))
+                        for i, o in enumerate(objects)])
+    scene = [k for k in policy.layout if k in SCENE_KEYS]
+    slopes = {}
+    for t in steps:
+        at = [min(t, len(a["actions"]) - 1) for a in arrays]
+        obs = {k: np.stack([a[k][i] for a, i in zip(arrays, at)]) for k in policy.layout}
+        place = np.stack([a["object_pose"][i, :2] for a, i in zip(arrays, at)])
+        swapped = {**obs, **{k: obs[k][partner] for k in scene}}
+        moved = _wrist_xy(policy, swapped, batch) - _wrist_xy(policy, obs, batch)
+        shift = place[partner] - place
+        slopes[t] = round(float((moved * shift).sum() / (shift * shift).sum()), 3)
+    return slopes
 
 
 def main() -> None:
@@ -79,12 +122,16 @@ def main() -> None:
     bins = [f"{lo:g}-{hi:g}" for lo, hi in zip(OFFSET_BINS_CM[:-1], OFFSET_BINS_CM[1:])]
     lines = ["# Teacher-forced wrist error of the deployed prediction (validation demonstrations)", "",
              "Median distance, cm, between the wrist target of a fresh z = 0 chunk and the demonstration's at that step; "
-             "in brackets by the placement's offset from the nominal place (cm).", "",
-             "| policy | trajectories | step | median | " + " | ".join(bins) + " |", "|---|---|---|---|" + "---|" * len(bins)]
+             "in brackets by the placement's offset from the nominal place (cm). Scene slope: how far the predicted wrist "
+             "target moves per unit of the object's displacement when only the scene input (cloud or object pose) is swapped "
+             "with another validation trajectory's of the same object.", "",
+             "| policy | trajectories | step | median | " + " | ".join(bins) + " | scene slope |",
+             "|---|---|---|---|" + "---|" * len(bins) + "---|"]
     for r in results:
         for row in r["rows"]:
             cells = [f"{b['median_cm']} ({b['n']})" if b["median_cm"] is not None else "-" for b in row["by_offset"].values()]
-            lines.append(f"| {Path(r['policy']).name} | {r['trajectories']} | {row['step']} | {row['median_cm']} | " + " | ".join(cells) + " |")
+            lines.append(f"| {Path(r['policy']).name} | {r['trajectories']} | {row['step']} | {row['median_cm']} | " + " | ".join(cells)
+                         + f" | {row['scene_slope']} |")
     atomic_write_text(args.out / "teacher_forced_errors.md", "\n".join(lines) + "\n")
     print("\n".join(lines))
 

@@ -560,3 +560,51 @@ def test_training_under_bf16_autocast_keeps_fp32_weights_and_records_its_precisi
     cfg.train.precision = "fp16"
     with pytest.raises(ValueError, match="train.precision 'fp16'"):
         train(cfg, demos, tmp_path / "fp16", progress=False)
+
+
+def test_scene_sensitivity_tells_a_policy_that_follows_the_scene_from_one_that_follows_proprioception():
+    """The scene swap of scripts/teacher_forced_errors.py: slope 1 for a policy whose wrist target is the
+    object's place seen in the cloud, 0 for one that copies the wrist from proprioception; and the cloud
+    probe's ridge regression recovers a linear target."""
+    import importlib.util
+    from types import SimpleNamespace
+
+    spec = importlib.util.spec_from_file_location("teacher_forced", "scripts/teacher_forced_errors.py")
+    script = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(script)
+    rng = np.random.default_rng(0)
+    arrays, trajectories = [], []
+    for i in range(12):
+        place = np.r_[rng.uniform(-0.15, 0.15, 2), 0.05, 1.0, 0.0, 0.0, 0.0].astype(np.float32)
+        pcd = np.zeros((3, 512, 6), np.float32)
+        pcd[:, :, :2] = place[:2] + rng.normal(0, 0.01, (3, 512, 2))
+        arrays.append(dict(actions=np.zeros((3, 21), np.float32), pcd=pcd, object_pose=np.tile(place, (3, 1)),
+                           proprio=rng.normal(0, 0.1, (3, 42)).astype(np.float32)))
+        trajectories.append(SimpleNamespace(object_id=f"obj{i % 2}"))
+
+    class Follows:
+        layout = ("pcd", "proprio")
+
+        def __init__(self, scene: bool):
+            self.scene = scene
+
+        def reset(self, n, keys=None):
+            pass
+
+        def act(self, obs):
+            action = np.zeros((len(obs["proprio"]), 21), np.float32)
+            action[:, :2] = obs["pcd"][:, :, :2].mean(1) if self.scene else obs["proprio"][:, 23:25]
+            return action
+
+    ds = SimpleNamespace(trajectories=trajectories)
+    scene = script.scene_sensitivity(Follows(True), ds, arrays, steps=(0, 2), batch=5)
+    copycat = script.scene_sensitivity(Follows(False), ds, arrays, steps=(0, 2), batch=5)
+    assert all(abs(s - 1.0) < 0.02 for s in scene.values()) and all(s == 0.0 for s in copycat.values())
+
+    spec = importlib.util.spec_from_file_location("cloud_probe", "scripts/cloud_probe.py")
+    probe = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(probe)
+    x = rng.normal(size=(300, 8))
+    y = x[:, :2] * 0.05 + 0.01
+    fit = probe.ridge_probe(x[:150], y[:150], x[150:200], y[150:200], x[200:], y[200:])
+    assert fit["median_cm"] < 0.05 and fit["ridge"] == min(probe.RIDGE_STRENGTHS)
