@@ -116,7 +116,6 @@ def main() -> None:
     args = ap.parse_args()
     from unidex_bench.paths import atomic_write_text, repository_relative
 
-    torch.set_num_threads(max(1, torch.get_num_threads()))
     result = measure(args.policy, args.data, max_train=args.max_train)
     args.out.mkdir(parents=True, exist_ok=True)
     atomic_write_text(args.out / "cloud_probe.json", json.dumps(

@@ -20,16 +20,13 @@ from pathlib import Path
 FRESH_BLOCK = 730  # trial seeds 730000 + i
 
 
-def chosen_checkpoint(run: Path) -> tuple[Path, bool | None, dict]:
-    """The folder of the checkpoint a run's selection chose, its ensembling, and the selection."""
-    from unidex_bench.evaluation.fall_check import checkpoint_dir
-
+def chosen_row(run: Path) -> tuple[dict, list]:
+    """The row of the checkpoint a run's selection chose, and the objects it was selected on."""
     path = run / "selection" / "selection.json"
     if not path.is_file():
         raise FileNotFoundError(f"{run}: no selection/selection.json; run `unidex-bench select {run} --objects ...` first")
     selection = json.loads(path.read_text())
-    row = next(r for r in selection["checkpoints"] if r["checkpoint"] == selection["chosen"])
-    return checkpoint_dir(run, row["checkpoint"]), row.get("temporal_ensemble"), selection
+    return next(r for r in selection["checkpoints"] if r["checkpoint"] == selection["chosen"]), selection["objects"]
 
 
 def main() -> None:
@@ -41,35 +38,28 @@ def main() -> None:
     ap.add_argument("--out", type=Path, default=Path("outputs/fresh_trials"))
     args = ap.parse_args()
     from unidex_bench.evaluation.compare import compare_records
+    from unidex_bench.evaluation.fall_check import FALL_CHECK_BLOCK, rescore_selected
     from unidex_bench.evaluation.runner import Simulations
-    from unidex_bench.evaluation.select import SELECTION_BLOCK, score_checkpoint
+    from unidex_bench.evaluation.select import SELECTION_BLOCK
     from unidex_bench.evaluation.stats import paired_difference_interval
-    from unidex_bench.evaluation.submission import load_policy
-    from unidex_bench.paths import atomic_write_text
-    from unidex_bench.references.sets import reference_set_for_policy
+    from unidex_bench.paths import atomic_write_text, repository_relative
 
-    if args.block in (SELECTION_BLOCK, 710) or args.block >= 1000:
+    if args.block in (SELECTION_BLOCK, FALL_CHECK_BLOCK) or args.block >= 1000:
         raise ValueError(f"--block {args.block}: choose a block of training seeds (< 1000) other than selection's "
-                         f"({SELECTION_BLOCK}) and the fall check's (710)")
-    runs = dict(item.split("=", 1) for item in args.runs)
-    chosen = {name: chosen_checkpoint(Path(run)) for name, run in runs.items()}
-    objects = {tuple(sel["objects"]) for _, _, sel in chosen.values()}
+                         f"({SELECTION_BLOCK}) and the fall check's ({FALL_CHECK_BLOCK})")
+    runs = {name: Path(run) for name, run in (item.split("=", 1) for item in args.runs)}
+    chosen = {name: chosen_row(run) for name, run in runs.items()}
+    objects = {tuple(selected_on) for _, selected_on in chosen.values()}
     if len(objects) != 1:
         raise ValueError(f"the runs were selected on different objects ({sorted(objects)}); compare runs selected alike")
     objects = list(objects.pop())
-    scored = {}
     with Simulations() as simulations:
-        for name, (folder, ensemble, selection) in chosen.items():
-            policy = load_policy(str(folder))
-            if ensemble is not None:
-                policy.temporal_ensemble = ensemble
-            row = next(r for r in selection["checkpoints"] if r["checkpoint"] == selection["chosen"])
-            scored[name] = score_checkpoint(policy, str(folder), name, objects, args.trials, args.out,
-                                            reference_set_for_policy(policy, None), args.workers, True, simulations,
-                                            row["task_version"], block=args.block)
+        scored = {name: rescore_selected(runs[name], row, objects, args.trials, args.out, name, None, args.workers,
+                                         True, simulations, args.block) for name, (row, _) in chosen.items()}
     first, *others = list(runs)
     result = dict(block=args.block, trials_per_object=args.trials, objects=objects,
-                  scored={n: dict(checkpoint=str(chosen[n][0]), temporal_ensemble=chosen[n][1],
+                  scored={n: dict(checkpoint=repository_relative(str(Path(s["path"]).resolve())),
+                                  temporal_ensemble=chosen[n][0].get("temporal_ensemble"),
                                   successes=s["successes"], trials=s["trials"]) for n, s in scored.items()},
                   paired={})
     for other in others:

@@ -52,18 +52,12 @@ def measure(policy_dir: Path, data: Path, steps=STEPS, batch: int = 64) -> dict:
                               per_object=train.get("per_object"), normalize=False)
     arrays = [ds._load(i, ("actions", *ds.obs_keys)) for i in range(len(ds.trajectories))]
     offsets = np.array([100 * math.hypot(*placement_from_seed(t.seed)[:2]) for t in ds.trajectories])
-    errors = {}
+    errors, predicted = {}, {}
     for t in steps:
-        err = []
-        for start in range(0, len(arrays), batch):
-            part = arrays[start:start + batch]
-            policy.reset(len(part), keys=list(range(len(part))))
-            obs = {k: np.stack([a[k][min(t, len(a["actions"]) - 1)] for a in part]) for k in policy.layout}
-            action = policy.act(obs)
-            err += [float(np.linalg.norm(action[j, WRIST_POS] - a["actions"][min(t, len(a["actions"]) - 1), WRIST_POS]))
-                    for j, a in enumerate(part)]
-        errors[t] = np.array(err)
-    sensitivity = scene_sensitivity(policy, ds, arrays, steps, batch)
+        predicted[t] = _wrist_targets(policy, _observations(policy, arrays, t), batch)
+        demonstrated = np.stack([a["actions"][min(t, len(a["actions"]) - 1), WRIST_POS] for a in arrays])
+        errors[t] = np.linalg.norm(predicted[t] - demonstrated, axis=1)
+    sensitivity = scene_sensitivity(policy, ds, arrays, steps, batch, unswapped=predicted)
     rows = []
     for t in steps:
         row = dict(step=t, scene_slope=sensitivity[t], median_cm=round(100 * float(np.median(errors[t])), 2), by_offset={})
@@ -75,7 +69,13 @@ def measure(policy_dir: Path, data: Path, steps=STEPS, batch: int = 64) -> dict:
     return dict(policy=repository_relative(str(Path(policy_dir).resolve())), trajectories=len(arrays), rows=rows)
 
 
-def _wrist_xy(policy, obs: dict[str, np.ndarray], batch: int) -> np.ndarray:
+def _observations(policy, arrays, t: int) -> dict[str, np.ndarray]:
+    """Every trajectory's stored observation at step ``t`` (its last step where it is shorter)."""
+    return {k: np.stack([a[k][min(t, len(a["actions"]) - 1)] for a in arrays]) for k in policy.layout}
+
+
+def _wrist_targets(policy, obs: dict[str, np.ndarray], batch: int) -> np.ndarray:
+    """(N, 3) wrist targets of a fresh chunk per observation, the policy reset before each batch."""
     from unidex_bench.agents.action_layout import WRIST_POS
 
     out = []
@@ -83,13 +83,15 @@ def _wrist_xy(policy, obs: dict[str, np.ndarray], batch: int) -> np.ndarray:
         part = {k: v[start:start + batch] for k, v in obs.items()}
         n = len(part["proprio"])
         policy.reset(n, keys=list(range(n)))
-        out.append(policy.act(part)[:, WRIST_POS][:, :2])
+        out.append(policy.act(part)[:, WRIST_POS])
     return np.concatenate(out)
 
 
-def scene_sensitivity(policy, ds, arrays, steps, batch: int = 64, seed: int = 0) -> dict[int, float]:
+def scene_sensitivity(policy, ds, arrays, steps, batch: int = 64, seed: int = 0,
+                      unswapped: dict[int, np.ndarray] | None = None) -> dict[int, float]:
     """Per step, the slope of the predicted wrist target's xy change on the object's xy displacement when
-    only the scene input is swapped with another validation trajectory of the same object."""
+    only the scene input is swapped with another validation trajectory of the same object.
+    ``unswapped``: the wrist targets already predicted on the trajectories' own observations, per step."""
     objects = np.array([t.object_id for t in ds.trajectories])
     rng = np.random.default_rng(seed)
     partner = np.array([rng.choice(np.flatnonzero((objects == o) & (np.arange(len(objects)) != i)))
@@ -97,11 +99,11 @@ def scene_sensitivity(policy, ds, arrays, steps, batch: int = 64, seed: int = 0)
     scene = [k for k in policy.layout if k in SCENE_KEYS]
     slopes = {}
     for t in steps:
-        at = [min(t, len(a["actions"]) - 1) for a in arrays]
-        obs = {k: np.stack([a[k][i] for a, i in zip(arrays, at)]) for k in policy.layout}
-        place = np.stack([a["object_pose"][i, :2] for a, i in zip(arrays, at)])
+        obs = _observations(policy, arrays, t)
+        place = np.stack([a["object_pose"][min(t, len(a["actions"]) - 1), :2] for a in arrays])
         swapped = {**obs, **{k: obs[k][partner] for k in scene}}
-        moved = _wrist_xy(policy, swapped, batch) - _wrist_xy(policy, obs, batch)
+        own = unswapped[t] if unswapped is not None else _wrist_targets(policy, obs, batch)
+        moved = (_wrist_targets(policy, swapped, batch) - own)[:, :2]
         shift = place[partner] - place
         slopes[t] = round(float((moved * shift).sum() / (shift * shift).sum()), 3)
     return slopes

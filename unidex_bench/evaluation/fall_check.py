@@ -37,6 +37,23 @@ def checkpoint_dir(run: Path, label: str) -> Path:
     return run if name == "last" else run / "snapshots" / name
 
 
+def rescore_selected(run: Path, row: dict, objects: list, trials: int, out: Path, label: str, references,
+                     workers: int, progress: bool, simulations, block: int) -> dict:
+    """Score one row of ``run``'s selection again, with the ensembling selection chose for it, on the
+    trials of seed block ``block``; refuses a reference set other than the one its selection ran on."""
+    folder = checkpoint_dir(run, row["checkpoint"])
+    policy = load_policy(str(folder))
+    if row.get("temporal_ensemble") is not None:
+        policy.temporal_ensemble = row["temporal_ensemble"]
+    used = reference_set_for_policy(policy, references)
+    used_id = reference_set_info(objects, used)["id"]
+    if used_id != row["references"]["id"]:
+        raise ValueError(f"{run}: {row['checkpoint']} was selected on the reference set {row['references']['id']!r}, "
+                         f"not on {used_id!r}; pass the set its selection ran on (--references, as given to `select`)")
+    return score_checkpoint(policy, str(folder), label, objects, trials, out, used, workers, progress, simulations,
+                            row["task_version"], block=block)
+
+
 def fall_check(run: Path, trials: int = 200, workers: int = 2, progress: bool = True, references=None,
                tolerance: float = TOLERANCE) -> dict:
     """Score the best earlier snapshot and the last checkpoint of ``run`` (as its selection ranked them) on
@@ -59,17 +76,8 @@ def fall_check(run: Path, trials: int = 200, workers: int = 2, progress: bool = 
     scored = {}
     with Simulations() as simulations:
         for role, row in chosen.items():
-            policy = load_policy(str(checkpoint_dir(run, row["checkpoint"])))
-            if row.get("temporal_ensemble") is not None:
-                policy.temporal_ensemble = row["temporal_ensemble"]
-            used = reference_set_for_policy(policy, references)
-            used_id = reference_set_info(objects, used)["id"]
-            if used_id != row["references"]["id"]:
-                raise ValueError(f"{run}: {row['checkpoint']} was selected on the reference set {row['references']['id']!r}, "
-                                 f"not on {used_id!r}; pass the set its selection ran on (--references, as given to `select`)")
-            scored[role] = score_checkpoint(policy, str(checkpoint_dir(run, row["checkpoint"])), f"{role}_{row['checkpoint']}",
-                                            objects, trials, out, used, workers, progress, simulations,
-                                            row["task_version"], block=FALL_CHECK_BLOCK)
+            scored[role] = rescore_selected(run, row, objects, trials, out, f"{role}_{row['checkpoint']}", references,
+                                            workers, progress, simulations, FALL_CHECK_BLOCK)
     paired = compare_records(out / "records" / f"last_{chosen['last']['checkpoint']}.jsonl",
                              out / "records" / f"best_{chosen['best']['checkpoint']}.jsonl")
 
